@@ -1,0 +1,38 @@
+# The README's two commands: `make demo` and `make test`. Each sets itself up on a fresh machine.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# DDS traffic stays on this machine; a domain of our own so parallel runs don't hear each other.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= 42
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export MPLBACKEND := Agg
+
+.PHONY: venv demo test bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt setup.py package.xml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation .
+	touch $(STAMP)
+
+# The package is reinstalled on every run so the venv never runs stale code.
+reinstall: $(STAMP)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+
+demo: reinstall
+	$(VENV)/bin/ude-piezo simulate --frequency 1100 --duration 0.5
+
+test: reinstall
+	$(PY) -m pytest -q test
+
+bench: reinstall
+	$(PY) bench/sim_speed.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,33 @@
+"""Packaging for ude_piezo_control: an ament_python package that also installs with pip."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'ude_piezo_control'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'bench']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
+    ],
+    python_requires='>=3.10',
+    install_requires=['numpy', 'scipy', 'numba', 'PyYAML', 'mcap', 'matplotlib', 'tqdm'],
+    extras_require={
+        'test': ['pytest', 'rosbags', 'mcap-ros2-support'],
+    },
+    zip_safe=True,
+    maintainer='ude_piezo_control developers',
+    maintainer_email='dev@ude-piezo-control.invalid',
+    description='Output-feedback UDE control of a simulated piezoelectric nanopositioning stage.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'ude-piezo = ude_piezo_control.cli:main',
+        ],
+    },
+)

@@ -1,0 +1,1 @@
+"""bag layer of ude_piezo_control."""

@@ -1,0 +1,1 @@
+"""design layer of ude_piezo_control."""
