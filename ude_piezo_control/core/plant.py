@@ -1,0 +1,296 @@
+"""Simulated PI P-753 stage: amplifier, rate-dependent PI hysteresis, resonance, sensor.
+
+Signal chain of one sample (timing convention of DESIGN.md section 5)::
+
+    u_k --(DAC, d samples late)--> sat(u) --(gain G)--> v --(PI, eq. 32)--> h
+        --(resonance wn^2/(s^2 + 2 zeta wn s + wn^2), ZOH)--> y --(quantiser q, noise)--> y_meas
+
+At sample k the sensor value y_k is read, the controller computes u_k, and the DAC holds u_k over
+[k + d, k + d + 1) (d = ``input_delay_samples``, 1 for the real-time system: one sample of
+computation delay). The amplifier saturates its *input* to [input_voltage_min_v,
+input_voltage_max_v]; these limits belong to the hardware and apply whatever the controller does.
+
+Default parameters (an assumption: the paper gives no plant numbers) follow DESIGN.md section 5:
+fn = 2900 Hz, zeta = 0.15, ten play operators with thresholds 3 (i - 1) V and weights
+0.0655 * 0.7^(i-1) um/V on the piezo voltage (= 0.3 (i - 1) V and 0.655 * 0.7^(i-1) um/V
+referred to the amplifier input), a0 = 0.1311 um/V, beta = 1.5e-5 s, amplifier gain 10, sensor
+resolution 1.2 nm (one LSB of a 16-bit +-10 V ADC over 38 um).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ParameterError
+from .hysteresis import HysteresisParameters, PrandtlIshlinskii
+from .params import ParameterSet, param
+
+_N_OPERATORS = 10
+DEFAULT_THRESHOLDS_V = tuple(3.0 * i for i in range(_N_OPERATORS))
+DEFAULT_WEIGHTS_M_PER_V = tuple(0.0655e-6 * 0.7 ** i for i in range(_N_OPERATORS))
+
+#: Noise is drawn in blocks of this many samples, identically by every stepper and kernel.
+NOISE_BLOCK = 4096
+
+
+@dataclass(frozen=True)
+class PlantParameters(ParameterSet):
+    """Parameters of the simulated P-753 stage (node ``piezo_plant``)."""
+
+    sample_period_s: float = param(
+        1.0e-5, 'Sample period of the sensor and DAC in seconds', minimum=0.0,
+        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+    input_delay_samples: int = param(
+        1, 'Samples between computing a command and the DAC applying it (computation delay)',
+        minimum=0, maximum=100, read_only=True)
+    amplifier_gain: float = param(
+        10.0, 'Voltage gain of the piezo amplifier (E-505), V/V', minimum=0.0,
+        exclusive_minimum=True, read_only=True)
+    input_voltage_min_v: float = param(
+        -2.0, 'Lower saturation of the amplifier input in volts (hardware limit)',
+        read_only=True)
+    input_voltage_max_v: float = param(
+        12.0, 'Upper saturation of the amplifier input in volts (hardware limit)',
+        read_only=True)
+    resonance_frequency_hz: float = param(
+        2900.0, 'First resonance fn of the stage in hertz', minimum=0.0, exclusive_minimum=True)
+    damping_ratio: float = param(
+        0.15, 'Damping ratio zeta of the first resonance', minimum=0.0, exclusive_minimum=True,
+        maximum=10.0)
+    hysteresis_thresholds_v: tuple[float, ...] = param(
+        DEFAULT_THRESHOLDS_V, 'Static play-operator thresholds alpha_i on the piezo voltage, V',
+        minimum=0.0)
+    hysteresis_weights_m_per_v: tuple[float, ...] = param(
+        DEFAULT_WEIGHTS_M_PER_V, 'Play-operator weights a_i in metres per piezo volt',
+        minimum=0.0, exclusive_minimum=True)
+    hysteresis_linear_gain_m_per_v: float = param(
+        0.1311e-6, 'Linear term a_0 of the PI model in metres per piezo volt', minimum=0.0)
+    hysteresis_rate_coefficient_s: float = param(
+        1.5e-5, 'beta of the rate-dependent thresholds r_i = alpha_i + beta |dv/dt|, s',
+        minimum=0.0)
+    sensor_resolution_m: float = param(
+        1.2e-9, 'Quantisation step of the position sensor in metres (0: none)', minimum=0.0)
+    sensor_noise_std_m: float = param(
+        0.0, 'Standard deviation of white sensor noise in metres', minimum=0.0)
+    noise_seed: int = param(0, 'Seed of the sensor-noise generator', minimum=0)
+
+    def __post_init__(self) -> None:
+        self._validate_specs()
+        if self.input_voltage_min_v >= self.input_voltage_max_v:
+            raise ParameterError('input_voltage_min_v', self.input_voltage_min_v,
+                                 f'must be < input_voltage_max_v = {self.input_voltage_max_v}')
+        self.hysteresis()
+
+    def hysteresis(self) -> HysteresisParameters:
+        """The PI model of the stage (validates thresholds and weights)."""
+        return HysteresisParameters(self.hysteresis_thresholds_v,
+                                    self.hysteresis_weights_m_per_v,
+                                    self.hysteresis_linear_gain_m_per_v,
+                                    self.hysteresis_rate_coefficient_s)
+
+    def model(self) -> 'PlantModel':
+        """The discrete-time model this parameter set describes."""
+        wn = 2.0 * math.pi * self.resonance_frequency_hz
+        a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * self.damping_ratio * wn]])
+        b = np.array([0.0, wn * wn])
+        c = np.array([1.0, 0.0])
+        return PlantModel.from_continuous(
+            a, b, c, self.sample_period_s, self.hysteresis(), self.amplifier_gain,
+            self.input_voltage_min_v, self.input_voltage_max_v, self.sensor_resolution_m,
+            self.sensor_noise_std_m, self.noise_seed, self.input_delay_samples)
+
+
+#: Named plant presets: the default stage and the stress cases worth keeping (DESIGN.md 5).
+PRESETS: dict[str, dict[str, float]] = {
+    'default': {},
+    'low-damping': {'damping_ratio': 0.05},
+    'fn-low': {'resonance_frequency_hz': 0.8 * 2900.0},
+    'fn-high': {'resonance_frequency_hz': 1.2 * 2900.0},
+}
+
+
+def preset(name: str, **overrides: object) -> PlantParameters:
+    """Return the parameters of a named preset, optionally with fields overridden."""
+    if name not in PRESETS:
+        raise ParameterError('preset', name, 'must be one of ' + ', '.join(sorted(PRESETS)))
+    values: dict[str, object] = dict(PRESETS[name])
+    values.update(overrides)
+    return PlantParameters.from_mapping(values)
+
+
+def _zoh(a: NDArray[np.float64], b: NDArray[np.float64],
+         ts: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Exact zero-order-hold discretisation of x' = A x + B u (augmented matrix exponential)."""
+    from scipy.linalg import expm
+
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a * ts
+    m[:n, n] = b * ts
+    e = expm(m)
+    return np.ascontiguousarray(e[:n, :n]), np.ascontiguousarray(e[:n, n])
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """Discrete-time description of a plant, shared by the stepper and the compiled kernel.
+
+    The linear stage is x_{k+1} = phi x_k + gamma h_k, y_k = c x_k, driven by the hysteresis
+    output h_k (plus an optional additive input disturbance).
+    """
+
+    sample_period_s: float
+    phi: NDArray[np.float64]
+    gamma: NDArray[np.float64]
+    c: NDArray[np.float64]
+    hysteresis: HysteresisParameters
+    amplifier_gain: float
+    voltage_min_v: float
+    voltage_max_v: float
+    resolution_m: float
+    noise_std_m: float
+    noise_seed: int
+    delay_samples: int
+
+    @staticmethod
+    def from_continuous(a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64],
+                        ts: float, hysteresis: HysteresisParameters, gain: float,
+                        vmin: float, vmax: float, resolution: float, noise_std: float,
+                        seed: int, delay: int) -> 'PlantModel':
+        """Discretise a continuous linear stage exactly (ZOH) at sample period ``ts``."""
+        phi, gamma = _zoh(np.atleast_2d(np.asarray(a, float)),
+                          np.atleast_1d(np.asarray(b, float)), ts)
+        return PlantModel(ts, phi, gamma, np.atleast_1d(np.asarray(c, float)).copy(),
+                          hysteresis, float(gain), float(vmin), float(vmax), float(resolution),
+                          float(noise_std), int(seed), int(delay))
+
+    @staticmethod
+    def first_order(a_rad_s: float, b: float, ts: float, delay_samples: int = 0) -> 'PlantModel':
+        """The nominal plant b / (s + a) of eq. (4)-(5): no hysteresis, saturation or sensor.
+
+        Used to check the closed loop against Theorem 3 and eq. (22)-(23).
+        """
+        return PlantModel.from_continuous(
+            np.array([[-a_rad_s]]), np.array([b]), np.array([1.0]), ts,
+            HysteresisParameters.identity(), 1.0, -math.inf, math.inf, 0.0, 0.0, 0,
+            delay_samples)
+
+    @property
+    def order(self) -> int:
+        """Number of states of the linear stage."""
+        return int(self.phi.shape[0])
+
+
+class NoiseSource:
+    """Seeded white noise drawn in fixed blocks, so every consumer sees the same sequence."""
+
+    def __init__(self, std: float, seed: int) -> None:
+        self.std = std
+        self._rng = np.random.default_rng(seed)
+        self._block: NDArray[np.float64] = np.zeros(0)
+        self._i = 0
+
+    def next(self) -> float:
+        """Return the next sample (0.0 when the standard deviation is zero)."""
+        if self.std == 0.0:
+            return 0.0
+        if self._i >= self._block.size:
+            self._block = self._rng.standard_normal(NOISE_BLOCK) * self.std
+            self._i = 0
+        x = float(self._block[self._i])
+        self._i += 1
+        return x
+
+    def take(self, n: int) -> NDArray[np.float64]:
+        """Return the next ``n`` samples as an array."""
+        if self.std == 0.0:
+            return np.zeros(n)
+        return np.array([self.next() for _ in range(n)])
+
+
+def quantise(x: float, step: float) -> float:
+    """Round ``x`` to the nearest multiple of ``step`` (ties upwards); step 0 is no-op."""
+    if step == 0.0:
+        return x
+    return step * math.floor(x / step + 0.5)
+
+
+@dataclass
+class Plant:
+    """Sample-by-sample stepper of a :class:`PlantModel` (the plain-Python reference).
+
+    ``measurement`` is y_k as the sensor reads it; ``step(u_k)`` hands the DAC the command
+    computed at sample k and advances to k + 1.
+    """
+
+    model: PlantModel
+    _x: list[float] = field(init=False, repr=False)
+    _queue: list[float] = field(init=False, repr=False)
+    _pi: PrandtlIshlinskii = field(init=False, repr=False)
+    _noise: NoiseSource = field(init=False, repr=False)
+    _phi: list[list[float]] = field(init=False, repr=False)
+    _gamma: list[float] = field(init=False, repr=False)
+    _c: list[float] = field(init=False, repr=False)
+    step_index: int = field(init=False, default=0)
+    measurement: float = field(init=False, default=0.0)
+    applied_voltage_v: float = field(init=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        self._pi = PrandtlIshlinskii(self.model.hysteresis, self.model.sample_period_s)
+        # Python floats: indexing numpy arrays element by element is several times slower.
+        self._phi = self.model.phi.tolist()
+        self._gamma = self.model.gamma.tolist()
+        self._c = self.model.c.tolist()
+        self.reset()
+
+    def reset(self) -> None:
+        """Stage at rest at zero volts, sensor re-seeded, sample index 0."""
+        m = self.model
+        self._x = [0.0] * m.order
+        self._queue = [0.0] * m.delay_samples
+        self._pi.reset()
+        self._noise = NoiseSource(m.noise_std_m, m.noise_seed)
+        self.step_index = 0
+        self.applied_voltage_v = 0.0
+        self.measurement = self._measure()
+
+    @property
+    def position_m(self) -> float:
+        """True (unquantised, noise-free) position y_k in metres."""
+        c = self._c
+        y = 0.0
+        for i in range(len(self._x)):
+            y += c[i] * self._x[i]
+        return y
+
+    def _measure(self) -> float:
+        return quantise(self.position_m + self._noise.next(), self.model.resolution_m)
+
+    def step(self, command_v: float, input_disturbance: float = 0.0) -> float:
+        """Take the command u_k, advance one sample and return the measurement y_{k+1}.
+
+        ``input_disturbance`` is added to the input of the linear stage (after hysteresis).
+        """
+        m = self.model
+        u = min(max(command_v, m.voltage_min_v), m.voltage_max_v)
+        if m.delay_samples:
+            self._queue.append(u)
+            u = self._queue.pop(0)
+        self.applied_voltage_v = u
+        h = self._pi.step(m.amplifier_gain * u) + input_disturbance
+        phi, gamma, x = self._phi, self._gamma, self._x
+        n = len(x)
+        new = [0.0] * n
+        for i in range(n):
+            acc = gamma[i] * h
+            for j in range(n):
+                acc += phi[i][j] * x[j]
+            new[i] = acc
+        self._x = new
+        self.step_index += 1
+        self.measurement = self._measure()
+        return self.measurement

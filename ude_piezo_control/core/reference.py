@@ -1,0 +1,279 @@
+"""Reference trajectories y_r(t) as pure functions of time (metres, seconds).
+
+Every reference is a frozen object called with a time or an array of times; the same call serves
+the offline simulator (whole arrays) and the reference node (one sample at a time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import ParameterError
+from .params import ParameterSet, param
+
+FloatArray = NDArray[np.float64]
+
+
+def _positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0.0):
+        raise ParameterError(name, value, 'must be > 0')
+
+
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ParameterError(name, value, 'must be finite')
+
+
+@dataclass(frozen=True)
+class Sine:
+    """The paper's reference y_r = offset + A sin(w t + phase), w = 2 pi f (Section IV.B).
+
+    With the defaults (offset 1 um, A 1 um, phase -pi/2) it is 1 + sin(w t - pi/2) um.
+    """
+
+    frequency_hz: float
+    amplitude_m: float = 1.0e-6
+    offset_m: float = 1.0e-6
+    phase_rad: float = -math.pi / 2.0
+
+    def __post_init__(self) -> None:
+        _positive('frequency_hz', self.frequency_hz)
+        for name in ('amplitude_m', 'offset_m', 'phase_rad'):
+            _finite(name, getattr(self, name))
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        return self.offset_m + self.amplitude_m * np.sin(
+            2.0 * math.pi * self.frequency_hz * t + self.phase_rad)
+
+    @property
+    def period_s(self) -> float | None:
+        """The period, for choosing whole-period analysis windows."""
+        return 1.0 / self.frequency_hz
+
+
+@dataclass(frozen=True)
+class Step:
+    """A step from ``offset_m`` to ``offset_m + amplitude_m`` at ``time_s``."""
+
+    amplitude_m: float = 1.0e-6
+    offset_m: float = 0.0
+    time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ('amplitude_m', 'offset_m', 'time_s'):
+            _finite(name, getattr(self, name))
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        return np.where(t >= self.time_s, self.offset_m + self.amplitude_m,
+                        self.offset_m).astype(np.float64)
+
+    @property
+    def period_s(self) -> float | None:
+        """Not periodic."""
+        return None
+
+
+@dataclass(frozen=True)
+class Triangle:
+    """A symmetric triangle wave between ``offset_m`` and ``offset_m + 2 amplitude_m``.
+
+    It starts at the bottom at t = 0 (like the paper's sine).
+    """
+
+    frequency_hz: float
+    amplitude_m: float = 1.0e-6
+    offset_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive('frequency_hz', self.frequency_hz)
+        _finite('amplitude_m', self.amplitude_m)
+        _finite('offset_m', self.offset_m)
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        phase = np.mod(t * self.frequency_hz, 1.0)
+        tri = 1.0 - np.abs(1.0 - 2.0 * phase)  # 0 -> 1 -> 0 over one period
+        return self.offset_m + 2.0 * self.amplitude_m * tri
+
+    @property
+    def period_s(self) -> float | None:
+        """The period."""
+        return 1.0 / self.frequency_hz
+
+
+@dataclass(frozen=True)
+class Multisine:
+    """offset + sum_i A_i sin(2 pi f_i t + phi_i)."""
+
+    frequencies_hz: tuple[float, ...]
+    amplitudes_m: tuple[float, ...]
+    phases_rad: tuple[float, ...] = ()
+    offset_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, 'frequencies_hz', tuple(float(x) for x in self.frequencies_hz))
+        object.__setattr__(self, 'amplitudes_m', tuple(float(x) for x in self.amplitudes_m))
+        phases = tuple(float(x) for x in self.phases_rad) or (0.0,) * len(self.frequencies_hz)
+        object.__setattr__(self, 'phases_rad', phases)
+        if not self.frequencies_hz:
+            raise ParameterError('frequencies_hz', [], 'needs at least one frequency')
+        for i, f in enumerate(self.frequencies_hz):
+            _positive(f'frequencies_hz[{i}]', f)
+        for name in ('amplitudes_m', 'phases_rad'):
+            if len(getattr(self, name)) != len(self.frequencies_hz):
+                raise ParameterError(name, list(getattr(self, name)),
+                                     f'needs one value per frequency ({len(self.frequencies_hz)})')
+        _finite('offset_m', self.offset_m)
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        out = np.full(t.shape, self.offset_m, dtype=np.float64)
+        for f, a, ph in zip(self.frequencies_hz, self.amplitudes_m, self.phases_rad):
+            out = out + a * np.sin(2.0 * math.pi * f * t + ph)
+        return out
+
+    @property
+    def period_s(self) -> float | None:
+        """Period of the lowest frequency (whole periods of every tone only if harmonic)."""
+        return 1.0 / min(self.frequencies_hz)
+
+
+@dataclass(frozen=True)
+class Chirp:
+    """A linear chirp offset + A sin(phi(t)), f(t) = f0 + (f1 - f0) t / T for 0 <= t <= T.
+
+    After T the frequency stays at f1 (the phase continues).
+    """
+
+    start_hz: float
+    stop_hz: float
+    duration_s: float
+    amplitude_m: float = 1.0e-6
+    offset_m: float = 1.0e-6
+
+    def __post_init__(self) -> None:
+        _positive('start_hz', self.start_hz)
+        _positive('stop_hz', self.stop_hz)
+        _positive('duration_s', self.duration_s)
+        _finite('amplitude_m', self.amplitude_m)
+        _finite('offset_m', self.offset_m)
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        big_t = self.duration_s
+        rate = (self.stop_hz - self.start_hz) / big_t
+        tc = np.minimum(t, big_t)
+        phase = 2.0 * math.pi * (self.start_hz * tc + 0.5 * rate * tc * tc
+                                 + self.stop_hz * (t - tc))
+        return self.offset_m + self.amplitude_m * np.sin(phase)
+
+    @property
+    def period_s(self) -> float | None:
+        """Not periodic."""
+        return None
+
+
+@dataclass(frozen=True)
+class Sampled:
+    """Samples (t_i, y_i) linearly interpolated; held constant outside [t_0, t_end]."""
+
+    times_s: tuple[float, ...]
+    values_m: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.times_s, dtype=np.float64)
+        y = np.asarray(self.values_m, dtype=np.float64)
+        if t.ndim != 1 or t.size < 1 or t.shape != y.shape:
+            raise ParameterError('values_m', f'{y.size} values',
+                                 f'needs one value per time ({t.size}), at least one')
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+            raise ParameterError('times_s', 'non-finite sample', 'samples must be finite')
+        bad = np.nonzero(np.diff(t) <= 0.0)[0]
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise ParameterError(f'times_s[{i}]', float(t[i]),
+                                 f'must be > times_s[{i - 1}] = {float(t[i - 1])} (increasing)')
+        object.__setattr__(self, '_t', t)
+        object.__setattr__(self, '_y', y)
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        return np.interp(np.asarray(t, dtype=np.float64), self._t,  # type: ignore[attr-defined]
+                         self._y).astype(np.float64)  # type: ignore[attr-defined]
+
+    @property
+    def period_s(self) -> float | None:
+        """Not periodic."""
+        return None
+
+
+Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled
+
+WAVEFORMS = ('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
+
+
+@dataclass(frozen=True)
+class ReferenceParameters(ParameterSet):
+    """Parameters of the reference generator (node ``reference_generator``)."""
+
+    sample_period_s: float = param(
+        1.0e-5, 'Sample period of the reference in seconds', minimum=0.0,
+        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+    waveform: str = param('sine', 'Reference shape', choices=WAVEFORMS)
+    frequency_hz: float = param(1100.0, 'Frequency of sine/triangle; chirp start, Hz',
+                                minimum=0.0, exclusive_minimum=True)
+    amplitude_m: float = param(1.0e-6, 'Amplitude in metres')
+    offset_m: float = param(1.0e-6, 'Offset in metres')
+    phase_rad: float = param(-math.pi / 2.0, 'Phase of the sine in radians')
+    step_time_s: float = param(0.0, 'Time of the step, s', minimum=0.0)
+    chirp_stop_hz: float = param(2000.0, 'Final frequency of the chirp, Hz', minimum=0.0,
+                                 exclusive_minimum=True)
+    chirp_duration_s: float = param(0.5, 'Sweep time of the chirp, s', minimum=0.0,
+                                    exclusive_minimum=True)
+    multisine_frequencies_hz: tuple[float, ...] = param(
+        (100.0, 300.0), 'Frequencies of the multisine, Hz', minimum=0.0, exclusive_minimum=True)
+    multisine_amplitudes_m: tuple[float, ...] = param(
+        (1.0e-6, 0.2e-6), 'Amplitudes of the multisine, m')
+    samples_file: str = param('', 'CSV file of (time_s, reference_m) rows for waveform samples')
+
+    def __post_init__(self) -> None:
+        self._validate_specs()
+        if self.waveform == 'samples' and not self.samples_file:
+            raise ParameterError('samples_file', '', 'is required when waveform is samples')
+
+    def build(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
+        """The reference these parameters describe (``load_samples`` reads a CSV file)."""
+        w = self.waveform
+        if w == 'sine':
+            return Sine(self.frequency_hz, self.amplitude_m, self.offset_m, self.phase_rad)
+        if w == 'step':
+            return Step(self.amplitude_m, self.offset_m, self.step_time_s)
+        if w == 'triangle':
+            return Triangle(self.frequency_hz, self.amplitude_m, self.offset_m)
+        if w == 'multisine':
+            return Multisine(self.multisine_frequencies_hz, self.multisine_amplitudes_m,
+                             (), self.offset_m)
+        if w == 'chirp':
+            return Chirp(self.frequency_hz, self.chirp_stop_hz, self.chirp_duration_s,
+                         self.amplitude_m, self.offset_m)
+        if load_samples is None:
+            raise ParameterError('samples_file', self.samples_file,
+                                 'cannot be read here (no loader given)')
+        return load_samples(self.samples_file)
+
+
+def sampled_from_rows(rows: Sequence[Sequence[float]]) -> Sampled:
+    """Build a :class:`Sampled` reference from (time, value) rows."""
+    return Sampled(tuple(float(r[0]) for r in rows), tuple(float(r[1]) for r in rows))
+
+
+def describe(ref: Reference) -> Mapping[str, Any]:
+    """A small dict describing a reference (for reports)."""
+    return {'type': type(ref).__name__.lower(), **{
+        k: v for k, v in vars(ref).items() if not k.startswith('_')}}

@@ -1,0 +1,297 @@
+"""The output-feedback UDE controller of eq. (9), in discrete time.
+
+Continuous-time form
+--------------------
+With the reference model (2), y_m' = -a_m y_m + b_m y_r, the bracket of eq. (9) is
+-a_m y_m + b_m y_r + k e = s Y_m + k (Y_m - Y), so with 1 - G_f = N/D (eq. 10):
+
+    b U = [a N - s (D - N) - k D] / N  Y  +  D / N  V,      V = (k - a_m) Y_m + b_m Y_r.
+
+Both paths share the one denominator N(s) = s prod (s^2 + (n w)^2): the internal model
+(integrator and resonators) appears once. Realising the y-path and the r-path separately would
+leave a second, unstabilised copy of it whose state grows without bound (DESIGN.md 5).
+
+Realisation
+-----------
+Partial fractions over the roots p of N (0 and +-j n w), with residues taken from the factors
+(at a root of N the y-numerator is -(p + k) D(p)):
+
+    b U = d_y Y + d_v V + sum_p [R_y(p) Y + R_v(p) V] / (s - p),
+    R_y(p) = -(p + k) D(p) / N'(p),   R_v(p) = D(p) / N'(p),
+    d_y = a - k - alpha - sum alpha_n,  d_v = 1.
+
+Each mode is one block of a block-diagonal state space: an integrator, and for each harmonic a
+rotation block [[0, -n w], [n w, 0]] (well scaled whatever the frequency).
+
+Discretisation
+--------------
+Zero-order hold (exact matrix exponential) of every block, and of the reference model. ZOH maps
+every pole exactly, z = exp(p T_s): the integrator to z = 1 and each resonator to
+z = exp(+-j n w T_s) on the unit circle, for *all* harmonics at once. So the discrete loop has
+its internal-model zeros exactly at n w and the notch of 1 - G_f is exact. Prewarped Tustin is
+exact at one frequency only, and plain Tustin moves the notch (1100 Hz lands at 1099.56 Hz).
+
+Difference equations, per sample k (``update``), with x the controller state:
+
+    v_k   = (k - a_m) y_m,k + b_m r_k
+    u*_k  = (C x_k + d_y y_k + d_v v_k) / b,    u_k = sat(u*_k)
+    x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k
+    y_m,k+1 = phi_m y_m,k + gamma_m r_k
+    e_k   = y_m,k - y_k
+    u_d^_k = -a_m y_m,k + b_m r_k + k e_k + a y_k - b u*_k          (eq. 7 with u_d -> u_d^)
+
+The command u_k is computed from y_k and applied by the DAC one sample later (the plant's
+``input_delay_samples``); the estimator uses the controller's own u*_k, not a previous sample:
+feeding it "the previous u" would put an extra delay inside the UDE loop and move the
+internal-model zeros off the unit circle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ParameterError
+from .filters import UDEFilter
+from .params import ParameterSet, param
+
+PI = math.pi
+
+
+@dataclass(frozen=True)
+class ControllerParameters(ParameterSet):
+    """Parameters of the UDE controller (node ``ude_controller``); defaults: Section IV.B.
+
+    The model b / (s + a) is in SI units: y in metres, u in volts, so b is in m/(V s)
+    (the paper's b = 260000 pi um/(V s) is 0.26 pi m/(V s)).
+    """
+
+    sample_period_s: float = param(
+        1.0e-5, 'Sample period of the controller in seconds', minimum=0.0,
+        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+    model_pole_rad_s: float = param(
+        60000.0 * PI, 'a of the first-order model b/(s+a), rad/s', minimum=0.0,
+        exclusive_minimum=True)
+    model_gain_m_per_v_s: float = param(
+        0.26 * PI, 'b of the first-order model b/(s+a), m/(V s); nonzero, sign of the plant gain')
+    reference_model_pole_rad_s: float = param(
+        50000.0 * PI, 'a_m of the reference model (2), rad/s', minimum=0.0,
+        exclusive_minimum=True)
+    reference_model_gain_rad_s: float = param(
+        50000.0 * PI, 'b_m of the reference model (2), rad/s', minimum=0.0,
+        exclusive_minimum=True)
+    error_gain_per_s: float = param(
+        200000.0, 'k of the error dynamics (3), 1/s', minimum=0.0, exclusive_minimum=True)
+    filter_alpha_rad_s: float = param(
+        1000.0, 'alpha of the UDE filter (10): real pole of D(s), rad/s', minimum=0.0,
+        exclusive_minimum=True)
+    internal_model_frequency_hz: float = param(
+        1100.0, 'Base frequency f of the internal model, w = 2 pi f (the reference frequency)',
+        minimum=0.0, exclusive_minimum=True)
+    internal_model_harmonics: tuple[int, ...] = param(
+        (1,), 'Harmonic multiples n of the internal model, eq. (10); empty: low-pass G_f',
+        minimum=1)
+    internal_model_alpha_rad_s: tuple[float, ...] = param(
+        (1800.0 * PI,), 'alpha_n of eq. (10), one per harmonic, rad/s', minimum=0.0,
+        exclusive_minimum=True)
+    internal_model_beta_rad2_s2: tuple[float, ...] = param(
+        (810000.0 * PI ** 2,), 'beta_n of eq. (10), one per harmonic, rad^2/s^2', minimum=0.0,
+        exclusive_minimum=True)
+    voltage_min_v: float = param(-2.0, 'Lower limit of the command in volts')
+    voltage_max_v: float = param(12.0, 'Upper limit of the command in volts')
+
+    def __post_init__(self) -> None:
+        self._validate_specs()
+        if self.model_gain_m_per_v_s == 0.0:
+            raise ParameterError('model_gain_m_per_v_s', 0.0, 'must be nonzero')
+        if self.voltage_min_v >= self.voltage_max_v:
+            raise ParameterError('voltage_min_v', self.voltage_min_v,
+                                 f'must be < voltage_max_v = {self.voltage_max_v}')
+        n = len(self.internal_model_harmonics)
+        for name in ('internal_model_alpha_rad_s', 'internal_model_beta_rad2_s2'):
+            if len(getattr(self, name)) != n:
+                raise ParameterError(name, list(getattr(self, name)),
+                                     f'needs one value per harmonic ({n})')
+        self.filter()
+
+    def filter(self) -> UDEFilter:
+        """The UDE filter G_f these parameters describe."""
+        return UDEFilter.internal_model(
+            self.internal_model_frequency_hz, self.filter_alpha_rad_s,
+            list(zip(self.internal_model_harmonics, self.internal_model_alpha_rad_s,
+                     self.internal_model_beta_rad2_s2)))
+
+    def discretise(self) -> 'DiscreteUDE':
+        """The discrete-time controller at ``sample_period_s`` (see the module notes)."""
+        return DiscreteUDE.design(self)
+
+
+def _modal_blocks(p: ControllerParameters, gf: UDEFilter) -> tuple[
+        list[float], list[tuple[float, complex, complex]]]:
+    """Residues of the y- and v-paths at the roots of N: integrator and resonators."""
+    k = p.error_gain_per_s
+    oms = gf.internal_model_frequencies_rad_s
+    # N'(0) = prod (n w)^2 ; D(0) = alpha prod beta_n.
+    dn0 = math.prod(om * om for om in oms)
+    d0 = complex(gf.d_of(0.0))
+    integrator = [(-(0.0 + k) * d0 / dn0).real, (d0 / dn0).real]
+    resonators = []
+    for i, om in enumerate(oms):
+        pole = 1j * om
+        # N'(p) at p = j om_i: p * 2p * prod_{j != i} (p^2 + om_j^2).
+        dn = pole * 2.0 * pole
+        for j, other in enumerate(oms):
+            if j != i:
+                dn *= pole * pole + other * other
+        dp = complex(gf.d_of(pole))
+        resonators.append((om, -(pole + k) * dp / dn, dp / dn))
+    return integrator, resonators
+
+
+@dataclass(frozen=True)
+class DiscreteUDE:
+    """Matrices of the discrete controller (already divided by b) and of the reference model.
+
+    State update x+ = phi x + gamma_y y + gamma_v v; command u* = c x + d_y y + d_v v.
+    """
+
+    params: ControllerParameters
+    phi: NDArray[np.float64]
+    gamma_y: NDArray[np.float64]
+    gamma_v: NDArray[np.float64]
+    c: NDArray[np.float64]
+    d_y: float
+    d_v: float
+    ref_phi: float
+    ref_gamma: float
+
+    @staticmethod
+    def design(p: ControllerParameters) -> 'DiscreteUDE':
+        """Build the block-diagonal ZOH realisation of eq. (9) (module notes)."""
+        ts = p.sample_period_s
+        b = p.model_gain_m_per_v_s
+        gf = p.filter()
+        integrator, resonators = _modal_blocks(p, gf)
+        n = gf.order
+        phi = np.zeros((n, n))
+        gy = np.zeros(n)
+        gv = np.zeros(n)
+        c = np.zeros(n)
+        phi[0, 0] = 1.0
+        gy[0] = ts * integrator[0] / b
+        gv[0] = ts * integrator[1] / b
+        c[0] = 1.0
+        for i, (om, ry, rv) in enumerate(resonators):
+            j = 1 + 2 * i
+            # rho/(s - p) + conj = (beta1 s + beta0)/(s^2 + om^2), beta1 = 2 Re rho,
+            # beta0 = -2 om Im rho; state space A = [[0, -om], [om, 0]], C = [0, 1],
+            # B = [beta0 / om, beta1].
+            th = om * ts
+            cs, sn = math.cos(th), math.sin(th)
+            phi[j:j + 2, j:j + 2] = [[cs, -sn], [sn, cs]]
+            c[j + 1] = 1.0
+            for rho, g in ((ry, gy), (rv, gv)):
+                b0, b1 = -2.0 * rho.imag, 2.0 * rho.real
+                # Gamma = A^-1 (Phi - I) B, A^-1 = [[0, 1/om], [-1/om, 0]].
+                q0 = (cs - 1.0) * b0 - sn * b1
+                q1 = sn * b0 + (cs - 1.0) * b1
+                g[j] = q1 / om / b
+                g[j + 1] = -q0 / om / b
+        d_y = (p.model_pole_rad_s - p.error_gain_per_s - gf.d_leading_sum()) / b
+        d_v = 1.0 / b
+        am, bm = p.reference_model_pole_rad_s, p.reference_model_gain_rad_s
+        ref_phi = math.exp(-am * ts)
+        ref_gamma = bm * (1.0 - ref_phi) / am
+        return DiscreteUDE(p, phi, gy, gv, c, d_y, d_v, ref_phi, ref_gamma)
+
+    @property
+    def order(self) -> int:
+        """Number of controller states (the reference model's y_m not counted)."""
+        return int(self.phi.shape[0])
+
+    def poles(self) -> NDArray[np.complex128]:
+        """Eigenvalues of phi: 1 and exp(+-j n w T_s), all on the unit circle."""
+        return np.linalg.eigvals(self.phi)
+
+    def frequency_response(self, z: complex) -> tuple[complex, complex]:
+        """Transfer functions (U*/Y, U*/V) of the controller block at z."""
+        n = self.order
+        m = z * np.eye(n) - self.phi
+        ky = self.c @ np.linalg.solve(m, self.gamma_y) + self.d_y
+        kv = self.c @ np.linalg.solve(m, self.gamma_v) + self.d_v
+        return complex(ky), complex(kv)
+
+
+@dataclass
+class UDEController:
+    """Sample-by-sample stepper of :class:`DiscreteUDE` (the plain-Python reference).
+
+    ``update(r_k, y_k)`` returns the saturated command u_k; the diagnostics of that sample
+    (``reference_model``, ``tracking_error``, ``disturbance_estimate``, ``unsaturated_command``)
+    are attributes afterwards.
+    """
+
+    design: DiscreteUDE
+    reference_model: float = field(init=False, default=0.0)
+    tracking_error: float = field(init=False, default=0.0)
+    disturbance_estimate: float = field(init=False, default=0.0)
+    unsaturated_command: float = field(init=False, default=0.0)
+    _x: list[float] = field(init=False, repr=False)
+    _ym: float = field(init=False, repr=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        d = self.design
+        self._phi = d.phi.tolist()
+        self._gy = d.gamma_y.tolist()
+        self._gv = d.gamma_v.tolist()
+        self._c = d.c.tolist()
+        self.reset()
+
+    def reset(self) -> None:
+        """Zero every state (controller and reference model)."""
+        self._x = [0.0] * self.design.order
+        self._ym = 0.0
+        self.reference_model = 0.0
+        self.tracking_error = 0.0
+        self.disturbance_estimate = 0.0
+        self.unsaturated_command = 0.0
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """Controller states followed by y_m (for boundedness checks)."""
+        return tuple(self._x) + (self._ym,)
+
+    def update(self, reference_m: float, measurement_m: float) -> float:
+        """One sample: read r_k and y_k, return u_k (volts); see the module's equations."""
+        d = self.design
+        p = d.params
+        r, y = reference_m, measurement_m
+        ym = self._ym
+        v = (p.error_gain_per_s - p.reference_model_pole_rad_s) * ym \
+            + p.reference_model_gain_rad_s * r
+        x = self._x
+        n = len(x)
+        u = d.d_y * y + d.d_v * v
+        for i in range(n):
+            u += self._c[i] * x[i]
+        new = [0.0] * n
+        for i in range(n):
+            acc = self._gy[i] * y + self._gv[i] * v
+            row = self._phi[i]
+            for j in range(n):
+                acc += row[j] * x[j]
+            new[i] = acc
+        self._x = new
+        self._ym = d.ref_phi * ym + d.ref_gamma * r
+        e = ym - y
+        self.reference_model = ym
+        self.tracking_error = e
+        self.unsaturated_command = u
+        self.disturbance_estimate = (-p.reference_model_pole_rad_s * ym
+                                     + p.reference_model_gain_rad_s * r
+                                     + p.error_gain_per_s * e + p.model_pole_rad_s * y
+                                     - p.model_gain_m_per_v_s * u)
+        return min(max(u, p.voltage_min_v), p.voltage_max_v)
