@@ -24,7 +24,7 @@ def _quantise(x: float, step: float) -> float:
 @njit(cache=True, nogil=True)
 def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
              p_phi, p_gamma, p_c, thr, wgt, a0, beta, gain, vmin, vmax, res, ts,
-             c_phi, c_gy, c_gv, c_c, d_y, d_v, ref_phi, ref_gamma,
+             c_phi, c_gy, c_gv, c_c, d_y, d_v, ref_phi, ref_g0, ref_g1,
              a, b, am, bm, k, umin, umax,
              px, pw, pv, pi, dbuf, cx, cym,
              out_y, out_ytrue, out_u, out_ym, out_e, out_dhat, out_uraw, state_max):
@@ -32,7 +32,7 @@ def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
 
     State arrays (updated in place): ``px`` plant states, ``pw`` play operators,
     ``pv[0]`` previous piezo voltage, ``pi[0]`` PI started flag, ``pi[1]`` DAC queue index,
-    ``dbuf`` DAC queue, ``cx`` controller states, ``cym[0]`` reference-model state.
+    ``dbuf`` DAC queue, ``cx`` controller states, ``cym`` the previous (y_m, r).
     ``state_max`` accumulates max |state| of (cx..., y_m).
     """
     n = px.size
@@ -50,7 +50,7 @@ def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
         y = _quantise(ytrue + noise[s], res)
         # --- controller: u_k from r_k, y_k
         rk = r[s]
-        ym = cym[0]
+        ym = ref_phi * cym[0] + ref_g0 * cym[1] + ref_g1 * rk
         v = (k - am) * ym + bm * rk
         u = d_y * y + d_v * v
         for i in range(m):
@@ -65,9 +65,10 @@ def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
             ax = abs(new_c[i])
             if ax > state_max[i]:
                 state_max[i] = ax
-        cym[0] = ref_phi * ym + ref_gamma * rk
-        if abs(cym[0]) > state_max[m]:
-            state_max[m] = abs(cym[0])
+        cym[0] = ym
+        cym[1] = rk
+        if abs(ym) > state_max[m]:
+            state_max[m] = abs(ym)
         e = ym - y
         dhat = -am * ym + bm * rk + k * e + a * y - b * u
         cmd = min(max(u, umin), umax)

@@ -143,10 +143,11 @@ def _run_compiled(pm: PlantModel, cd: DiscreteUDE, r: FloatArray,
              np.asarray(hp.weights_m_per_v, float), hp.linear_gain_m_per_v,
              hp.rate_coefficient_s, pm.amplifier_gain, pm.voltage_min_v, pm.voltage_max_v,
              pm.resolution_m, pm.sample_period_s,
-             cd.phi, cd.gamma_y, cd.gamma_v, cd.c, cd.d_y, cd.d_v, cd.ref_phi, cd.ref_gamma,
+             cd.phi, cd.gamma_y, cd.gamma_v, cd.c, cd.d_y, cd.d_v, cd.ref_phi,
+             cd.ref_gamma0, cd.ref_gamma1,
              p.model_pole_rad_s, p.model_gain_m_per_v_s, p.reference_model_pole_rad_s,
              p.reference_model_gain_rad_s, p.error_gain_per_s, p.voltage_min_v, p.voltage_max_v,
              np.zeros(pm.order), np.zeros(hp.operators), np.zeros(1),
              np.zeros(2, dtype=np.int64), np.zeros(pm.delay_samples), np.zeros(cd.order),
-             np.zeros(1), y_o, yt_o, u_o, ym_o, e_o, d_o, ur_o, smax)
+             np.zeros(2), y_o, yt_o, u_o, ym_o, e_o, d_o, ur_o, smax)
     return SimulationResult(pm.sample_period_s, r, y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o, smax)

@@ -31,12 +31,19 @@ z = exp(+-j n w T_s) on the unit circle, for *all* harmonics at once. So the dis
 its internal-model zeros exactly at n w and the notch of 1 - G_f is exact. Prewarped Tustin is
 exact at one frequency only, and plain Tustin moves the notch (1100 Hz lands at 1099.56 Hz).
 
+The reference model is discretised with a first-order hold (exact for r linear between
+samples, error O(T_s^2) for a smooth r). The loop makes y follow the *continuous* reference
+model at the internal-model frequency (the ratio of the discrete residues of the v- and y-paths
+equals the continuous one), so a ZOH reference model, which lags a smooth r by half a sample,
+would report a spurious error e = y_m - y of about w T_s / 2 of the amplitude (35 nm at
+1100 Hz for 1 um) that is not a tracking error at all.
+
 Difference equations, per sample k (``update``), with x the controller state:
 
+    y_m,k = phi_m y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k                (FOH of eq. 2)
     v_k   = (k - a_m) y_m,k + b_m r_k
     u*_k  = (C x_k + d_y y_k + d_v v_k) / b,    u_k = sat(u*_k)
     x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k
-    y_m,k+1 = phi_m y_m,k + gamma_m r_k
     e_k   = y_m,k - y_k
     u_d^_k = -a_m y_m,k + b_m r_k + k e_k + a y_k - b u*_k          (eq. 7 with u_d -> u_d^)
 
@@ -152,6 +159,50 @@ def _modal_blocks(p: ControllerParameters, gf: UDEFilter) -> tuple[
 
 
 @dataclass(frozen=True)
+class ContinuousUDE:
+    """The block-diagonal continuous-time realisation of eq. (9), already divided by b.
+
+    x' = a x + b_y y + b_v v,  u = c x + d_y y + d_v v  (see the module notes).
+    """
+
+    a: NDArray[np.float64]
+    b_y: NDArray[np.float64]
+    b_v: NDArray[np.float64]
+    c: NDArray[np.float64]
+    d_y: float
+    d_v: float
+
+    @staticmethod
+    def realise(p: ControllerParameters) -> 'ContinuousUDE':
+        """Integrator and rotation blocks with the residues of the y- and v-paths."""
+        b = p.model_gain_m_per_v_s
+        gf = p.filter()
+        integrator, resonators = _modal_blocks(p, gf)
+        n = gf.order
+        a = np.zeros((n, n))
+        by = np.zeros(n)
+        bv = np.zeros(n)
+        c = np.zeros(n)
+        by[0], bv[0], c[0] = integrator[0] / b, integrator[1] / b, 1.0
+        for i, (om, ry, rv) in enumerate(resonators):
+            j = 1 + 2 * i
+            # rho/(s - p) + conj = (beta1 s + beta0)/(s^2 + om^2), beta1 = 2 Re rho,
+            # beta0 = -2 om Im rho: A = [[0, -om], [om, 0]], C = [0, 1], B = [beta0/om, beta1].
+            a[j, j + 1], a[j + 1, j] = -om, om
+            c[j + 1] = 1.0
+            by[j], by[j + 1] = -2.0 * ry.imag / b, 2.0 * ry.real / b
+            bv[j], bv[j + 1] = -2.0 * rv.imag / b, 2.0 * rv.real / b
+        d_y = (p.model_pole_rad_s - p.error_gain_per_s - gf.d_leading_sum()) / b
+        return ContinuousUDE(a, by, bv, c, d_y, 1.0 / b)
+
+    def transfer(self, s: complex) -> tuple[complex, complex]:
+        """(U/Y, U/V) at the complex frequency s."""
+        m = s * np.eye(self.a.shape[0]) - self.a
+        return (complex(self.c @ np.linalg.solve(m, self.b_y) + self.d_y),
+                complex(self.c @ np.linalg.solve(m, self.b_v) + self.d_v))
+
+
+@dataclass(frozen=True)
 class DiscreteUDE:
     """Matrices of the discrete controller (already divided by b) and of the reference model.
 
@@ -166,46 +217,35 @@ class DiscreteUDE:
     d_y: float
     d_v: float
     ref_phi: float
-    ref_gamma: float
+    ref_gamma0: float
+    ref_gamma1: float
 
     @staticmethod
     def design(p: ControllerParameters) -> 'DiscreteUDE':
-        """Build the block-diagonal ZOH realisation of eq. (9) (module notes)."""
+        """ZOH of :class:`ContinuousUDE`, block by block in closed form (module notes)."""
         ts = p.sample_period_s
-        b = p.model_gain_m_per_v_s
-        gf = p.filter()
-        integrator, resonators = _modal_blocks(p, gf)
-        n = gf.order
-        phi = np.zeros((n, n))
-        gy = np.zeros(n)
-        gv = np.zeros(n)
-        c = np.zeros(n)
-        phi[0, 0] = 1.0
-        gy[0] = ts * integrator[0] / b
-        gv[0] = ts * integrator[1] / b
-        c[0] = 1.0
-        for i, (om, ry, rv) in enumerate(resonators):
-            j = 1 + 2 * i
-            # rho/(s - p) + conj = (beta1 s + beta0)/(s^2 + om^2), beta1 = 2 Re rho,
-            # beta0 = -2 om Im rho; state space A = [[0, -om], [om, 0]], C = [0, 1],
-            # B = [beta0 / om, beta1].
+        cont = ContinuousUDE.realise(p)
+        n = cont.a.shape[0]
+        phi = np.eye(n)
+        gy = cont.b_y * ts
+        gv = cont.b_v * ts
+        for j in range(1, n, 2):
+            om = cont.a[j + 1, j]
             th = om * ts
             cs, sn = math.cos(th), math.sin(th)
             phi[j:j + 2, j:j + 2] = [[cs, -sn], [sn, cs]]
-            c[j + 1] = 1.0
-            for rho, g in ((ry, gy), (rv, gv)):
-                b0, b1 = -2.0 * rho.imag, 2.0 * rho.real
-                # Gamma = A^-1 (Phi - I) B, A^-1 = [[0, 1/om], [-1/om, 0]].
-                q0 = (cs - 1.0) * b0 - sn * b1
-                q1 = sn * b0 + (cs - 1.0) * b1
-                g[j] = q1 / om / b
-                g[j + 1] = -q0 / om / b
-        d_y = (p.model_pole_rad_s - p.error_gain_per_s - gf.d_leading_sum()) / b
-        d_v = 1.0 / b
+            # Gamma = A^-1 (Phi - I) B with A^-1 = [[0, 1/om], [-1/om, 0]].
+            for bc, g in ((cont.b_y, gy), (cont.b_v, gv)):
+                q0 = (cs - 1.0) * bc[j] - sn * bc[j + 1]
+                q1 = sn * bc[j] + (cs - 1.0) * bc[j + 1]
+                g[j], g[j + 1] = q1 / om, -q0 / om
         am, bm = p.reference_model_pole_rad_s, p.reference_model_gain_rad_s
+        # First-order hold (exact for r linear between samples), see the module notes.
         ref_phi = math.exp(-am * ts)
-        ref_gamma = bm * (1.0 - ref_phi) / am
-        return DiscreteUDE(p, phi, gy, gv, c, d_y, d_v, ref_phi, ref_gamma)
+        i0 = (1.0 - ref_phi) / am
+        i1 = i0 - (1.0 - ref_phi * (1.0 + am * ts)) / (am * am * ts)
+        return DiscreteUDE(p, phi, gy, gv, cont.c.copy(), cont.d_y, cont.d_v, ref_phi,
+                           bm * (i0 - i1), bm * i1)
 
     @property
     def order(self) -> int:
@@ -241,6 +281,7 @@ class UDEController:
     unsaturated_command: float = field(init=False, default=0.0)
     _x: list[float] = field(init=False, repr=False)
     _ym: float = field(init=False, repr=False, default=0.0)
+    _r_prev: float = field(init=False, repr=False, default=0.0)
 
     def __post_init__(self) -> None:
         d = self.design
@@ -254,6 +295,7 @@ class UDEController:
         """Zero every state (controller and reference model)."""
         self._x = [0.0] * self.design.order
         self._ym = 0.0
+        self._r_prev = 0.0
         self.reference_model = 0.0
         self.tracking_error = 0.0
         self.disturbance_estimate = 0.0
@@ -261,7 +303,7 @@ class UDEController:
 
     @property
     def state(self) -> tuple[float, ...]:
-        """Controller states followed by y_m (for boundedness checks)."""
+        """Controller states followed by the last y_m (for boundedness checks)."""
         return tuple(self._x) + (self._ym,)
 
     def update(self, reference_m: float, measurement_m: float) -> float:
@@ -269,7 +311,7 @@ class UDEController:
         d = self.design
         p = d.params
         r, y = reference_m, measurement_m
-        ym = self._ym
+        ym = d.ref_phi * self._ym + d.ref_gamma0 * self._r_prev + d.ref_gamma1 * r
         v = (p.error_gain_per_s - p.reference_model_pole_rad_s) * ym \
             + p.reference_model_gain_rad_s * r
         x = self._x
@@ -285,7 +327,8 @@ class UDEController:
                 acc += row[j] * x[j]
             new[i] = acc
         self._x = new
-        self._ym = d.ref_phi * ym + d.ref_gamma * r
+        self._ym = ym
+        self._r_prev = r
         e = ym - y
         self.reference_model = ym
         self.tracking_error = e

@@ -1,0 +1,360 @@
+"""Read finished rosbag2 MCAP bags into numpy arrays, one set per topic.
+
+Accepts a bag directory (with ``metadata.yaml``, or holding exactly one ``.mcap`` file) or a bare
+``.mcap`` file, written by `BagWriter`, rosbag2 or rosbags.  Unfinished files (no footer, as a
+SIGKILLed writer leaves them) are refused with a `BagError` pointing to `recover`; every error
+from the ``mcap`` package is reported as a `BagError` naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from . import cdr
+from .errors import BagError
+from .mcap_records import MAGIC
+from .writer import PARAMETERS_METADATA, VERSION_METADATA
+
+__all__ = [
+    'BagContents',
+    'FLOAT64',
+    'CLOCK',
+    'ProgressCallback',
+    'TopicData',
+    'read_bag',
+    'resolve_bag_files',
+]
+
+FLOAT64 = 'std_msgs/msg/Float64'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+
+ProgressCallback = Callable[[int, int], None]
+"""Called as ``progress(messages_read, messages_total)`` while reading."""
+
+_PROGRESS_EVERY = 16384
+_FOOTER_SIZE = 9 + 20 + len(MAGIC)
+
+
+@dataclass(frozen=True)
+class TopicData:
+    """The messages of one topic, in log-time order.
+
+    Attributes
+    ----------
+    name, type_name : str
+        Topic and message type (``std_msgs/msg/Float64``).
+    offered_qos_profiles : str
+        The channel's ``offered_qos_profiles`` metadata (rosbag2's YAML).
+    type_description_hash : str
+        RIHS01 hash from the channel or ``metadata.yaml``; ``''`` if neither has one.
+    log_time_ns, publish_time_ns : ndarray of int64
+        Receive and send times, ns.
+    values : ndarray or None
+        ``data`` (float64) for ``std_msgs/msg/Float64``; the clock time in ns (int64) for
+        ``rosgraph_msgs/msg/Clock``; None for other types.
+    payloads : list of bytes or None
+        The raw CDR payloads, kept for types without `values` (or when asked for).
+    """
+
+    name: str
+    type_name: str
+    offered_qos_profiles: str
+    type_description_hash: str
+    log_time_ns: NDArray[np.int64]
+    publish_time_ns: NDArray[np.int64]
+    values: NDArray[Any] | None
+    payloads: list[bytes] | None = None
+
+    @property
+    def count(self) -> int:
+        """Number of messages."""
+        return int(self.log_time_ns.size)
+
+
+@dataclass(frozen=True)
+class BagContents:
+    """Everything `read_bag` found in a bag.
+
+    Attributes
+    ----------
+    path : Path
+        What was read (the directory, or the bare file).
+    files : list of Path
+        The MCAP files read.
+    topics : dict of str to TopicData
+        Per topic, in the order the channels were defined.
+    metadata : dict of str to dict of str to str
+        All MCAP metadata records by name (``rosbag2``, the run info, ...).
+    parameters : dict
+        The run's parameters (from `BagWriter.write_run_info`); empty if not recorded.
+    package_version : str or None
+        Version of the package that wrote the run, if recorded.
+    bag_info : dict or None
+        ``rosbag2_bagfile_information`` from ``metadata.yaml``, if the bag has one.
+    """
+
+    path: Path
+    files: list[Path]
+    topics: dict[str, TopicData]
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    parameters: dict[str, Any] = field(default_factory=dict)
+    package_version: str | None = None
+    bag_info: dict[str, Any] | None = None
+
+    def __getitem__(self, topic: str) -> TopicData:
+        try:
+            return self.topics[topic]
+        except KeyError:
+            known = ', '.join(self.topics) or 'none'
+            raise KeyError(f'{self.path}: no topic {topic!r} (topics: {known})') from None
+
+    @property
+    def message_count(self) -> int:
+        """Messages read, all topics."""
+        return sum(t.count for t in self.topics.values())
+
+
+def _load_metadata_yaml(path: Path) -> dict[str, Any]:
+    try:
+        loaded = yaml.safe_load(path.read_text(encoding='utf-8'))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise BagError(path, f'cannot read metadata.yaml ({type(exc).__name__}: {exc})') from None
+    info = loaded.get('rosbag2_bagfile_information') if isinstance(loaded, dict) else None
+    if not isinstance(info, dict):
+        raise BagError(path, 'has no rosbag2_bagfile_information mapping')
+    return info
+
+
+def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | None]:
+    """The MCAP files of a bag and its ``metadata.yaml`` content.
+
+    Parameters
+    ----------
+    path : str or Path
+        A bag directory or an ``.mcap`` file.
+
+    Returns
+    -------
+    files : list of Path
+        The files to read, in order.
+    bag_info : dict or None
+        ``rosbag2_bagfile_information`` if the directory has a ``metadata.yaml``.
+
+    Raises
+    ------
+    BagError
+        If nothing readable is there.
+    """
+    path = Path(path)
+    if path.is_file():
+        return [path], None
+    if not path.exists():
+        raise BagError(path, 'no such bag file or directory')
+    if not path.is_dir():
+        raise BagError(path, 'is neither a file nor a directory')
+    meta = path / 'metadata.yaml'
+    if meta.is_file():
+        info = _load_metadata_yaml(meta)
+        storage = info.get('storage_identifier')
+        if storage != 'mcap':
+            raise BagError(meta, f'storage_identifier is {storage!r}; only mcap bags are read')
+        names = info.get('relative_file_paths') or []
+        files = [path / str(n) for n in names]
+        if not files:
+            raise BagError(meta, 'relative_file_paths is empty')
+        for f in files:
+            if not f.is_file():
+                raise BagError(f, 'listed in metadata.yaml but missing')
+        return files, info
+    found = sorted(path.glob('*.mcap'))
+    if len(found) != 1:
+        raise BagError(path, f'has no metadata.yaml and {len(found)} .mcap files (need one)')
+    return found, None
+
+
+class _Accumulator:
+    __slots__ = ('name', 'type_name', 'qos', 'hash', 'log', 'pub', 'data')
+
+    def __init__(self, name: str, type_name: str, qos: str, digest: str) -> None:
+        self.name = name
+        self.type_name = type_name
+        self.qos = qos
+        self.hash = digest
+        self.log: list[int] = []
+        self.pub: list[int] = []
+        self.data: list[bytes] = []
+
+
+def _check_finished(path: Path, handle: Any) -> None:
+    handle.seek(0, 2)
+    size = handle.tell()
+    handle.seek(0)
+    head = handle.read(len(MAGIC))
+    if head != MAGIC:
+        raise BagError(path, 'is not an MCAP file (bad magic at the start)')
+    if size < 2 * len(MAGIC) + _FOOTER_SIZE - len(MAGIC):
+        raise BagError(path, f'is truncated ({size} bytes, no footer)')
+    handle.seek(size - len(MAGIC))
+    if handle.read(len(MAGIC)) != MAGIC:
+        raise BagError(path, 'is unfinished or truncated (no footer magic at the end); '
+                       'ude_piezo_control.bag.recover can rewrite its complete chunks')
+    handle.seek(0)
+
+
+def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator],
+               metadata: dict[str, dict[str, str]], progress: ProgressCallback | None,
+               done: int, total_hint: int | None) -> tuple[int, int]:
+    from mcap.reader import make_reader
+    try:
+        handle = open(path, 'rb')
+    except OSError as exc:
+        raise BagError(path, f'cannot open ({exc.strerror})') from None
+    with handle:
+        _check_finished(path, handle)
+        try:
+            reader = make_reader(handle, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is None:
+                raise BagError(path, 'has no summary section')
+            total = total_hint
+            if total is None:
+                stats = summary.statistics
+                total = done + (stats.message_count if stats is not None else 0)
+            by_channel: dict[int, _Accumulator | None] = {}
+            for channel_id, channel in summary.channels.items():
+                schema = summary.schemas.get(channel.schema_id)
+                type_name = schema.name if schema is not None else ''
+                if wanted is not None and channel.topic not in wanted:
+                    by_channel[channel_id] = None
+                    continue
+                acc = accs.get(channel.topic)
+                if acc is None:
+                    acc = _Accumulator(channel.topic, type_name,
+                                       channel.metadata.get('offered_qos_profiles', ''),
+                                       channel.metadata.get('topic_type_hash', ''))
+                    accs[channel.topic] = acc
+                by_channel[channel_id] = acc
+            countdown = _PROGRESS_EVERY
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                acc = by_channel.get(channel.id)
+                if acc is None:
+                    continue
+                acc.log.append(message.log_time)
+                acc.pub.append(message.publish_time)
+                acc.data.append(message.data)
+                done += 1
+                countdown -= 1
+                if not countdown:
+                    countdown = _PROGRESS_EVERY
+                    if progress is not None:
+                        progress(done, max(total, done))
+            for record in reader.iter_metadata():
+                metadata[record.name] = dict(record.metadata)
+        except BagError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure inside mcap means a bad file
+            raise BagError(path, f'corrupt MCAP data ({type(exc).__name__}: {exc})') from None
+    return done, total
+
+
+def _decode(acc: _Accumulator, keep_payloads: bool, source: Path) -> TopicData:
+    log = np.asarray(acc.log, dtype=np.int64)
+    pub = np.asarray(acc.pub, dtype=np.int64)
+    data = acc.data
+    if log.size > 1 and bool(np.any(log[1:] < log[:-1])):
+        order = np.argsort(log, kind='stable')
+        log, pub = log[order], pub[order]
+        data = [data[i] for i in order]
+    values: NDArray[Any] | None = None
+    try:
+        if acc.type_name == FLOAT64:
+            if all(len(d) == cdr.FLOAT64_SIZE for d in data):
+                values = cdr.decode_float64_many(b''.join(data), len(data))
+            else:
+                values = np.array([cdr.decode_float64(d) for d in data], dtype=np.float64)
+        elif acc.type_name == CLOCK:
+            pairs = [cdr.decode_clock(d) for d in data]
+            values = np.array([s * 1_000_000_000 + n for s, n in pairs], dtype=np.int64)
+    except cdr.CdrError as exc:
+        raise BagError(source, f'topic {acc.name}: {exc}') from None
+    return TopicData(
+        name=acc.name,
+        type_name=acc.type_name,
+        offered_qos_profiles=acc.qos,
+        type_description_hash=acc.hash,
+        log_time_ns=log,
+        publish_time_ns=pub,
+        values=values,
+        payloads=list(data) if keep_payloads or values is None else None,
+    )
+
+
+def read_bag(path: str | Path, *, topics: Iterable[str] | None = None,
+             progress: ProgressCallback | None = None,
+             keep_payloads: bool = False) -> BagContents:
+    """Read a finished bag into per-topic numpy arrays.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory or ``.mcap`` file.
+    topics : iterable of str, optional
+        Only these topics (default: all).
+    progress : callable, optional
+        ``progress(messages_read, messages_total)``, called every 16384 messages and at the end;
+        e.g. ``lambda n, total: bar.update(n - bar.n)`` for a tqdm bar with ``total=total``.
+    keep_payloads : bool
+        Also keep the raw CDR payloads of topics that have decoded `TopicData.values`.
+
+    Returns
+    -------
+    BagContents
+        Topics, metadata records and the run info.
+
+    Raises
+    ------
+    BagError
+        If the bag is missing, unfinished, truncated or corrupt (the message names the file).
+    """
+    root = Path(path)
+    files, info = resolve_bag_files(root)
+    wanted = None if topics is None else set(topics)
+    accs: dict[str, _Accumulator] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    total_hint: int | None = None
+    if info is not None and len(files) > 1 and isinstance(info.get('message_count'), int):
+        total_hint = int(info['message_count'])
+    done = 0
+    total = 0
+    for file in files:
+        done, total = _read_file(file, wanted, accs, metadata, progress, done, total_hint)
+    if progress is not None:
+        progress(done, max(total, done))
+    hashes: Mapping[str, str] = {}
+    if info is not None:
+        hashes = {
+            str(t['topic_metadata']['name']): str(t['topic_metadata'].get('type_description_hash')
+                                                  or '')
+            for t in info.get('topics_with_message_count') or []
+            if isinstance(t, dict) and isinstance(t.get('topic_metadata'), dict)
+        }
+    for acc in accs.values():
+        if not acc.hash:
+            acc.hash = hashes.get(acc.name, '')
+    decoded = {name: _decode(acc, keep_payloads, files[0]) for name, acc in accs.items()}
+    parameters: dict[str, Any] = {}
+    for key, text in metadata.get(PARAMETERS_METADATA, {}).items():
+        try:
+            parameters[key] = json.loads(text)
+        except ValueError:
+            parameters[key] = text
+    version = metadata.get(VERSION_METADATA, {}).get('package_version')
+    return BagContents(path=root, files=files, topics=decoded, metadata=metadata,
+                       parameters=parameters, package_version=version, bag_info=info)

@@ -1,0 +1,114 @@
+"""Linear analysis of the discrete closed loop (controller + linear plant + DAC delay).
+
+The loop is the one :func:`~ude_piezo_control.core.simulate.simulate` runs, with the hysteresis
+replaced by a gain (its small-signal slope; 1 for the nominal plant b/(s + a)), and no
+saturation or quantisation. Closed-loop state, in this order: plant x (n), DAC queue (d),
+controller x_c (m), reference model (y_m,k-1, r_k-1) (2). Inputs: the reference r and an additive
+disturbance at the input of the linear stage; output: the position y.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..core.plant import PlantModel
+from ..core.ude import DiscreteUDE
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """x+ = A x + B [r, d]^T,  y = C x; sample period ``sample_period_s``."""
+
+    a: NDArray[np.float64]
+    b: NDArray[np.float64]
+    c: NDArray[np.float64]
+    sample_period_s: float
+
+    def poles(self) -> NDArray[np.complex128]:
+        """Eigenvalues of A (z-plane)."""
+        return np.linalg.eigvals(self.a)
+
+    def s_poles(self) -> NDArray[np.complex128]:
+        """The poles mapped to the s-plane, log(z) / T_s (pure delays, z = 0, omitted)."""
+        z = self.poles().astype(complex)
+        return np.log(z[np.abs(z) > 0.0]) / self.sample_period_s
+
+    def is_stable(self) -> bool:
+        """All poles strictly inside the unit circle."""
+        return bool(np.max(np.abs(self.poles())) < 1.0)
+
+    def frequency_response(self, frequency_hz: ArrayLike) -> NDArray[np.complex128]:
+        """Responses (y/r, y/d) at the given frequencies, shape (len(f), 2)."""
+        f = np.atleast_1d(np.asarray(frequency_hz, dtype=float))
+        out = np.empty((f.size, 2), dtype=complex)
+        eye = np.eye(self.a.shape[0])
+        for i, fi in enumerate(f):
+            z = np.exp(2j * np.pi * fi * self.sample_period_s)
+            out[i] = self.c @ np.linalg.solve(z * eye - self.a, self.b)
+        return out
+
+
+def closed_loop(plant: PlantModel, controller: DiscreteUDE,
+                hysteresis_gain_m_per_v: float | None = None) -> ClosedLoop:
+    """Build the linear discrete closed loop of ``plant`` and ``controller``.
+
+    Parameters
+    ----------
+    hysteresis_gain_m_per_v
+        Slope replacing the PI model (per piezo volt); default: a_0 + sum a_i, the slope
+        of a monotone branch far from its reversal.
+    """
+    if hysteresis_gain_m_per_v is None:
+        h = plant.hysteresis
+        hysteresis_gain_m_per_v = h.linear_gain_m_per_v + sum(h.weights_m_per_v)
+    g = plant.amplifier_gain * hysteresis_gain_m_per_v
+    p = controller.params
+    n, d, m = plant.order, plant.delay_samples, controller.order
+    size = n + d + m + 2
+    ix, iq, ic, iy = 0, n, n + d, n + d + m
+    a = np.zeros((size, size))
+    b = np.zeros((size, 2))
+    # Reference model (FOH): ym_k = phi s1 + g0 s2 + g1 r_k, s1 = ym_k-1, s2 = r_k-1.
+    ym_row = np.zeros(size)
+    ym_row[iy] = controller.ref_phi
+    ym_row[iy + 1] = controller.ref_gamma0
+    ym_r = controller.ref_gamma1
+    # Controller: u = cc xc + d_y y + d_v v, v = (k - am) ym + bm r, y = cp x.
+    k_v_ym = p.error_gain_per_s - p.reference_model_pole_rad_s
+    bm = p.reference_model_gain_rad_s
+    v_row = k_v_ym * ym_row
+    v_r = k_v_ym * ym_r + bm
+    u_row = controller.d_v * v_row
+    u_row[ix:ix + n] += controller.d_y * plant.c
+    u_row[ic:ic + m] += controller.c
+    u_r = controller.d_v * v_r
+    # Plant input: the command after d samples (queue), times the gain.
+    if d == 0:
+        applied_row, applied_r = u_row, u_r
+    else:
+        applied_row = np.zeros(size)
+        applied_row[iq] = 1.0
+        applied_r = 0.0
+        for j in range(d - 1):
+            a[iq + j, iq + j + 1] = 1.0
+        a[iq + d - 1] = u_row
+        b[iq + d - 1, 0] = u_r
+    a[ix:ix + n] += plant.phi @ np.eye(n, size)
+    a[ix:ix + n] += np.outer(plant.gamma * g, applied_row)
+    b[ix:ix + n, 0] = plant.gamma * g * applied_r
+    b[ix:ix + n, 1] = plant.gamma
+    # Controller state.
+    a[ic:ic + m, ic:ic + m] = controller.phi
+    a[ic:ic + m, ix:ix + n] += np.outer(controller.gamma_y, plant.c)
+    a[ic:ic + m] += np.outer(controller.gamma_v, v_row)
+    b[ic:ic + m, 0] = controller.gamma_v * v_r
+    # Reference model.
+    a[iy] = ym_row
+    b[iy, 0] = ym_r
+    b[iy + 1, 0] = 1.0
+    c = np.zeros(size)
+    c[ix:ix + n] = plant.c
+    return ClosedLoop(a, b, c, plant.sample_period_s)
