@@ -41,6 +41,7 @@ __all__ = [
     'PROGRESS_SUFFIX',
     'VERSION_METADATA',
     'bag_file_name',
+    'write_metadata_yaml',
 ]
 
 DEFAULT_CHUNK_SIZE = 768 * 1024
@@ -61,6 +62,33 @@ _PROGRESS_EVERY = 1024
 def bag_file_name(directory: str | Path) -> str:
     """Name rosbag2 gives the first (and here only) file of a bag directory: ``<dir>_0.mcap``."""
     return f'{Path(directory).resolve().name}_0.mcap'
+
+
+def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
+    """Write ``<directory>/metadata.yaml`` atomically (temporary file, fsync, rename).
+
+    Parameters
+    ----------
+    directory : str or Path
+        The bag directory.
+    info : mapping
+        The ``rosbag2_bagfile_information`` mapping.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    target = Path(directory) / 'metadata.yaml'
+    text = yaml.safe_dump({'rosbag2_bagfile_information': dict(info)}, sort_keys=False,
+                          default_flow_style=False, width=math.inf)
+    tmp = target.with_name('.metadata.yaml.tmp')
+    with open(tmp, 'w', encoding='utf-8') as out:
+        out.write(text)
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, target)
+    return target
 
 
 class _Channel:
@@ -110,6 +138,9 @@ class BagWriter:
     progress_interval_s : float or None
         How often (at most) the per-topic message counts are written to the progress file, so
         that `recover` can tell how many messages a killed writer lost; None disables it.
+    listed_file_name : str, optional
+        File name to list in the bag information (``relative_file_paths``, ``files``) when the
+        file will be renamed after closing (as `recover` does); default the real name.
 
     Examples
     --------
@@ -121,7 +152,8 @@ class BagWriter:
     def __init__(self, directory: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
                  compression: str | None = None, custom_data: Mapping[str, str] | None = None,
                  file_name: str | None = None, write_metadata_yaml: bool = True,
-                 progress_interval_s: float | None = 0.5) -> None:
+                 progress_interval_s: float | None = 0.5,
+                 listed_file_name: str | None = None) -> None:
         if chunk_size < 1:
             raise ValueError(f'chunk_size = {chunk_size!r}: must be >= 1 byte')
         if compression not in (None, '', 'zstd'):
@@ -133,6 +165,8 @@ class BagWriter:
         self.path = self.directory / (file_name or bag_file_name(self.directory))
         self.metadata_path = self.directory / 'metadata.yaml'
         self.progress_path = self.path.with_name(self.path.name + PROGRESS_SUFFIX)
+        self._listed_name = listed_file_name or self.path.name
+        self._info: dict[str, Any] | None = None
         if write_metadata_yaml and self.metadata_path.exists():
             raise BagError(self.metadata_path, 'already exists; refusing to overwrite a bag')
         self.custom_data: dict[str, str] = dict(custom_data or {})
@@ -180,7 +214,8 @@ class BagWriter:
     def add_topic(self, name: str, type_name: str,
                   qos: Qos | Sequence[Qos] | str = Qos(), *,
                   type_description_hash: str | None = None,
-                  definition: str | None = None) -> int:
+                  definition: str | None = None,
+                  definition_encoding: str = 'ros2msg') -> int:
         """Register a topic (an MCAP channel with its schema).
 
         Parameters
@@ -194,7 +229,9 @@ class BagWriter:
         type_description_hash : str, optional
             RIHS01 hash; default from `msgdefs.type_hash`.
         definition : str, optional
-            ``ros2msg`` schema text; default from `msgdefs.message_definition`.
+            Schema text; default the ``ros2msg`` text from `msgdefs.message_definition`.
+        definition_encoding : str
+            Schema encoding of ``definition`` (``ros2msg``, ``ros2idl``); used only with it.
 
         Returns
         -------
@@ -216,9 +253,12 @@ class BagWriter:
         package, namespace, short = split_type_name(type_name)
         full_type = f'{package}/{namespace}/{short}'
         if full_type not in self._schemas:
-            text = definition if definition is not None else message_definition(full_type)
+            if definition is None:
+                text, encoding = message_definition(full_type), 'ros2msg'
+            else:
+                text, encoding = definition, definition_encoding
             schema_id = len(self._schemas) + 1
-            data = rec.schema(schema_id, full_type, 'ros2msg', text.encode('utf-8'))
+            data = rec.schema(schema_id, full_type, encoding, text.encode('utf-8'))
             self._schemas[full_type] = (schema_id, data)
             self._emit(data)
         schema_id = self._schemas[full_type][0]
@@ -405,6 +445,14 @@ class BagWriter:
         rows[:, 4:] = flat.view(np.uint8).reshape(-1, 8)
         self.write_fixed_size(topic, rows, log_time_ns, publish_time_ns)
 
+    def checkpoint(self) -> None:
+        """Write the progress file now, without closing the open chunk.
+
+        After a crash, `recover` compares these counts with what it could read back.
+        """
+        self._check_open()
+        self._write_progress()
+
     def flush(self) -> None:
         """Write the open chunk (even if small) and the progress file now."""
         self._check_open()
@@ -437,6 +485,7 @@ class BagWriter:
         try:
             self._finish_chunk()
             info = self._bag_information()
+            self._info = info
             serialized = yaml.safe_dump(info, sort_keys=False, default_flow_style=False,
                                         width=math.inf)
             self._add_metadata('rosbag2', {'serialized_metadata': serialized})
@@ -448,15 +497,25 @@ class BagWriter:
             self._by_topic = {}
             self._file.close()
         if self._write_yaml:
-            text = yaml.safe_dump({'rosbag2_bagfile_information': info}, sort_keys=False,
-                                  default_flow_style=False, width=math.inf)
-            tmp = self.metadata_path.with_name('.metadata.yaml.tmp')
-            with open(tmp, 'w', encoding='utf-8') as out:
-                out.write(text)
-                out.flush()
-                os.fsync(out.fileno())
-            os.replace(tmp, self.metadata_path)
+            write_metadata_yaml(self.directory, info)
         self.progress_path.unlink(missing_ok=True)
+
+    def bag_information(self) -> dict[str, Any]:
+        """The ``rosbag2_bagfile_information`` mapping written on close.
+
+        Returns
+        -------
+        dict
+            The mapping (also stored in the ``rosbag2`` metadata record).
+
+        Raises
+        ------
+        ValueError
+            If the writer is not closed yet.
+        """
+        if self._info is None:
+            raise ValueError(f'{self.path}: bag information is final only after close()')
+        return self._info
 
     # -- internals -------------------------------------------------------------------------------
 
@@ -567,7 +626,7 @@ class BagWriter:
     def _bag_information(self) -> dict[str, Any]:
         start, end = (self._start, self._end) if self._end >= 0 else (0, 0)
         count = self.message_count
-        name = self.path.name
+        name = self._listed_name
         return {
             'version': _METADATA_VERSION,
             'storage_identifier': 'mcap',
@@ -608,7 +667,7 @@ class BagWriter:
             self._write_progress(now)
 
     def _write_progress(self, now: int | None = None) -> None:
-        if self._progress_interval_ns is None:
+        if self._progress_interval_ns is None or self._closed:
             return
         now = time.monotonic_ns() if now is None else now
         self._next_progress_ns = now + self._progress_interval_ns
