@@ -245,7 +245,7 @@ class ReferenceParameters(ParameterSet):
     def __post_init__(self) -> None:
         self._validate_specs()
         if self.waveform == 'samples' and not self.samples_file:
-            raise ParameterError('samples_file', '', 'is required when waveform is samples')
+            raise ParameterError('samples_file', '', 'must be given when waveform is samples')
 
     def build(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
         """The reference these parameters describe (``load_samples`` reads a CSV file)."""

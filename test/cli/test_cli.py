@@ -1,0 +1,66 @@
+"""The ``ude-piezo`` command line: help, JSON output, one-line errors."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+EXE = shutil.which('ude-piezo') or None
+
+
+def run(*args):
+    cmd = [EXE] if EXE else [sys.executable, '-m', 'ude_piezo_control.cli']
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=120)
+
+
+def test_help_on_every_subcommand():
+    top = run('--help')
+    assert top.returncode == 0 and 'simulate' in top.stdout
+    for sub in ['simulate']:
+        r = run(sub, '--help')
+        assert r.returncode == 0
+        assert '--frequency' in r.stdout and '--json' in r.stdout
+
+
+@pytest.mark.parametrize('f, lo, hi', [(100.0, 5e-9, 20e-9), (1100.0, 15e-9, 60e-9)])
+def test_simulate_json(f, lo, hi):
+    r = run('simulate', '--frequency', str(f), '--duration', '0.2', '--json')
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    for key in ['rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
+                'max_abs_ref_error_m', 'stable', 'frequency_hz', 'sample_period_s', 'steps',
+                'window_s']:
+        assert key in m
+    assert m['stable'] is True
+    assert lo < m['rms_error_m'] < hi
+    assert m['steps'] == 20000 and m['sample_period_s'] == 1e-5 and m['frequency_hz'] == f
+    assert m['max_abs_error_m'] >= m['rms_error_m']
+    assert m['rma'] == pytest.approx(m['max_abs_error_m'] / 2e-6, rel=1e-3)
+
+
+def test_simulate_table_and_unstable_preset():
+    r = run('simulate', '--preset', 'low-damping', '--duration', '0.05')
+    assert r.returncode == 0
+    assert 'RMS' in r.stdout and 'NO' in r.stdout
+    j = json.loads(run('simulate', '--preset', 'low-damping', '--duration', '0.05',
+                       '--json').stdout)
+    assert j['stable'] is False
+
+
+@pytest.mark.parametrize('args, needle', [
+    (['simulate', '--set', 'plant.damping_ratio=-1'], 'damping_ratio'),
+    (['simulate', '--set', 'controller.model_gain_m_per_v_s=0'], 'model_gain_m_per_v_s'),
+    (['simulate', '--frequency', 'fast'], '--frequency'),
+    (['simulate', '--duration', '-1'], 'duration_s'),
+    (['simulate', '--config', '/nonexistent.yaml'], 'nonexistent.yaml'),
+    (['simulate', '--preset', 'soft'], 'soft'),
+    (['simulate', '--set', 'plant.sample_period_s=0'], 'sample_period_s'),
+])
+def test_bad_input_is_one_line_nonzero(args, needle):
+    r = run(*args)
+    assert r.returncode != 0
+    assert 'Traceback' not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]

@@ -1,0 +1,161 @@
+"""``ude-piezo``: command-line entry point. Argument parsing only; the work is in the layers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any, Callable, Sequence
+
+from . import __version__
+from .config import ConfigError
+
+EPILOG_UNITS = 'All values are SI (metres, volts, seconds); tables print nm and um.'
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f'{self.prog}: error: {message} (see --help)\n')
+        sys.exit(2)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def print_json(obj: dict[str, Any]) -> None:
+    """Print one JSON object; non-finite numbers become null (strict JSON)."""
+    print(json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False))
+
+
+def _nm(x: float | None) -> str:
+    if x is None or not math.isfinite(x):
+        return 'inf'
+    return f'{x * 1e9:10.2f} nm'
+
+
+def format_metrics(m: dict[str, Any], title: str) -> str:
+    """The metrics table printed by ``simulate`` and ``experiment``."""
+    rma = m['rma']
+    rma_text = f'{rma * 100:9.2f} %' if rma is not None and math.isfinite(rma) else 'inf'
+    lines = [
+        title,
+        f"steady-state window: last {m['window_s']:.4g} s of {m['steps']} steps"
+        f" at T_s = {m['sample_period_s'] * 1e6:g} us",
+        f"{'':24s}{'e = y_m - y':>15s}{'e_r = y_r - y':>17s}",
+        f"{'RMS':24s}{_nm(m['rms_error_m']):>15s}{_nm(m['rms_ref_error_m']):>17s}",
+        f"{'max |.|':24s}{_nm(m['max_abs_error_m']):>15s}{_nm(m['max_abs_ref_error_m']):>17s}",
+        f"{'RMA (max|e| / p-p y_r)':24s}{rma_text:>15s}",
+        f"{'stable':24s}{'yes' if m['stable'] else 'NO':>15s}",
+    ]
+    for key, label in (('steps_per_s', 'steps per second'),
+                       ('deadline_misses', 'deadline misses')):
+        if key in m:
+            lines.append(f'{label:24s}{m[key]:>15.6g}')
+    return '\n'.join(lines)
+
+
+def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> None:
+    from .core.plant import PRESETS
+
+    p.add_argument('--preset', default='default', choices=sorted(PRESETS),
+                   help='plant preset (default: %(default)s)')
+    p.add_argument('--config', action='append', default=[], metavar='FILE',
+                   help='ROS parameter YAML (node_name: ros__parameters: ...); repeatable, '
+                        'later files win')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', dest='overrides',
+                   help='override one parameter, e.g. plant.damping_ratio=0.1 or '
+                        'controller.error_gain_per_s=1e5; repeatable')
+    p.add_argument('--frequency', type=float, metavar='HZ',
+                   help='reference frequency, also the internal-model frequency '
+                        '(default: 1100, the paper\'s experiment)')
+    p.add_argument('--duration', type=float, default=default_duration, metavar='S',
+                   help='simulated time in seconds (default: %(default)s)')
+    p.add_argument('--json', action='store_true', help='print one JSON object instead of a table')
+
+
+def _config_from(args: argparse.Namespace) -> Any:
+    from .config import build_config
+
+    cfg = build_config(args.preset, args.config, args.overrides, args.frequency)
+    for note in cfg.warnings():
+        sys.stderr.write(f'warning: {note}\n')
+    return cfg
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Run the offline closed loop and print its metrics."""
+    from .runs import simulate_run
+
+    cfg = _config_from(args)
+    metrics = simulate_run(cfg, args.duration, engine=args.engine)
+    if args.json:
+        print_json(metrics)
+    else:
+        print(format_metrics(metrics, _title(cfg, args.duration, 'offline simulation')))
+    return 0
+
+
+def _title(cfg: Any, duration: float, what: str) -> str:
+    r = cfg.reference
+    shape = f'{r.frequency_hz:g} Hz {r.waveform}' if r.waveform in ('sine', 'triangle') \
+        else r.waveform
+    return (f'UDE control of the simulated P-753 (preset {cfg.preset}), {shape}, '
+            f'{duration:g} s, {what}')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``ude-piezo`` argument parser with every subcommand."""
+    parser = _Parser(prog='ude-piezo', description=(
+        'Output-feedback UDE control (Dai, Ren and Zhong) of a simulated PI P-753 '
+        'nanopositioning stage. ' + EPILOG_UNITS))
+    parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser('simulate', help='offline closed loop on the compiled core',
+                       description=(
+                           'Simulate the closed loop offline (no ROS) and print the tracking '
+                           'metrics over the steady-state window (the second half of the run, '
+                           'whole reference periods). Defaults: the paper\'s gains (Section '
+                           'IV.B), the default plant, 1100 Hz, 0.5 s. stable means: all signals '
+                           'finite, no command saturation in the window, and no error growth. '
+                           + EPILOG_UNITS))
+    _add_run_options(p, 0.5)
+    p.add_argument('--engine', choices=['compiled', 'python'], default='compiled',
+                   help='numba kernel or the plain-Python steppers (default: %(default)s)')
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: parse, run, and turn expected errors into one line and exit status 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    from .core.errors import ParameterError
+
+    try:
+        return func(args)
+    except (ParameterError, ConfigError) as exc:
+        sys.stderr.write(f'ude-piezo {args.command}: error: {exc}\n')
+        return 2
+    except OSError as exc:
+        sys.stderr.write(f'ude-piezo {args.command}: error: {exc}\n')
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f'ude-piezo {args.command}: interrupted\n')
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

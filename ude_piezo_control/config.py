@@ -1,0 +1,260 @@
+"""Run configuration: presets, ROS-style YAML files and ``KEY=VALUE`` overrides.
+
+A YAML file has the layout the ROS nodes read (``node_name: ros__parameters: {...}``) with the
+node names ``piezo_plant``, ``ude_controller`` and ``reference_generator`` (``/**`` applies to
+all three, e.g. for ``sample_period_s``). Unknown node names and unknown parameter names are
+errors, never silently ignored. Overrides name a component and a field:
+``plant.damping_ratio=0.1``, ``controller.error_gain_per_s=1.0e5``,
+``reference.waveform=triangle`` (the node names work as prefixes too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+from .core.errors import ParameterError
+from .core.params import ParameterSet
+from .core.plant import PRESETS, PlantParameters, preset
+from .core.reference import ReferenceParameters, Sampled, sampled_from_rows
+from .core.ude import ControllerParameters
+
+NODE_NAMES = {
+    'piezo_plant': 'plant',
+    'ude_controller': 'controller',
+    'reference_generator': 'reference',
+}
+COMPONENTS: dict[str, type[ParameterSet]] = {
+    'plant': PlantParameters,
+    'controller': ControllerParameters,
+    'reference': ReferenceParameters,
+}
+#: Parameters every node has besides its own (ROS's own, or read by the graph tooling).
+COMMON_KEYS = {'use_sim_time'}
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is malformed; the message names file and key."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Parameters of all three components of one run."""
+
+    plant: PlantParameters
+    controller: ControllerParameters
+    reference: ReferenceParameters
+    preset: str = 'default'
+
+    def __post_init__(self) -> None:
+        periods = {'plant': self.plant.sample_period_s,
+                   'controller': self.controller.sample_period_s,
+                   'reference': self.reference.sample_period_s}
+        if len(set(periods.values())) != 1:
+            raise ParameterError('sample_period_s', periods,
+                                 'must be the same for plant, controller and reference')
+
+    @property
+    def sample_period_s(self) -> float:
+        """The common sample period."""
+        return self.plant.sample_period_s
+
+    def as_ros_parameters(self) -> dict[str, dict[str, dict[str, Any]]]:
+        """The configuration as a ROS parameter file mapping (node -> ros__parameters)."""
+        out = {}
+        for node, comp in NODE_NAMES.items():
+            out[node] = {'ros__parameters': getattr(self, comp).as_dict()}
+        return out
+
+    def warnings(self) -> list[str]:
+        """Consistency remarks that are not errors (a deliberate mismatch is allowed)."""
+        notes = []
+        r, c = self.reference, self.controller
+        if r.waveform == 'sine' and c.internal_model_harmonics and not math.isclose(
+                r.frequency_hz, c.internal_model_frequency_hz, rel_tol=1e-9):
+            notes.append(f'the internal model is at {c.internal_model_frequency_hz} Hz but the '
+                         f'reference at {r.frequency_hz} Hz (use --frequency to set both)')
+        return notes
+
+
+def parse_value(text: str) -> Any:
+    """Parse an override value: numbers (``1e-3`` included), booleans, lists, strings."""
+    stripped = text.strip()
+    for conv in (int, float):
+        try:
+            return conv(stripped)
+        except ValueError:
+            pass
+    try:
+        value = yaml.safe_load(stripped)
+    except yaml.YAMLError:
+        return stripped
+    if isinstance(value, list):
+        return [parse_value(str(v)) if isinstance(v, str) else v for v in value]
+    return value
+
+
+def _suggest(key: str, options: Iterable[str]) -> str:
+    close = difflib.get_close_matches(key, list(options), n=1)
+    return f' (did you mean {close[0]!r}?)' if close else ''
+
+
+def _component(name: str) -> str:
+    if name in COMPONENTS:
+        return name
+    if name in NODE_NAMES:
+        return NODE_NAMES[name]
+    raise ConfigError(f'unknown component {name!r}; use one of '
+                      + ', '.join(list(COMPONENTS) + list(NODE_NAMES))
+                      + _suggest(name, list(COMPONENTS) + list(NODE_NAMES)))
+
+
+def _field_names(component: str) -> list[str]:
+    return [f.name for f in dataclasses.fields(COMPONENTS[component])]
+
+
+def _check_key(component: str, key: str, where: str) -> None:
+    names = _field_names(component)
+    if key not in names:
+        raise ConfigError(f'{where}: unknown parameter {key!r} of {component}'
+                          + _suggest(key, names))
+
+
+def _numeric_hint(value: Any) -> str:
+    if isinstance(value, str):
+        try:
+            float(value)
+        except ValueError:
+            return ''
+        return ' (YAML reads 1e-3 as a string: write 1.0e-3)'
+    return ''
+
+
+def load_yaml(path: str | Path) -> dict[str, dict[str, Any]]:
+    """Read a ROS parameter file into {component: {field: value}}; every key is checked."""
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f'{p}: cannot read: {exc.strerror or exc}') from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f'{p}: not valid YAML: {str(exc).splitlines()[0]}') from None
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f'{p}: expected a mapping of node names at the top level')
+    out: dict[str, dict[str, Any]] = {c: {} for c in COMPONENTS}
+    for node, body in doc.items():
+        node_name = str(node).lstrip('/')
+        targets: list[str]
+        if node_name in ('**', '*'):
+            targets = list(COMPONENTS)
+        elif node_name in NODE_NAMES:
+            targets = [NODE_NAMES[node_name]]
+        else:
+            raise ConfigError(f'{p}: unknown node name {node!r}; known: '
+                              + ', '.join(NODE_NAMES) + _suggest(node_name, NODE_NAMES))
+        if not isinstance(body, dict) or set(body) != {'ros__parameters'}:
+            raise ConfigError(f'{p}: {node}: expected exactly one key ros__parameters')
+        params = body['ros__parameters'] or {}
+        if not isinstance(params, dict):
+            raise ConfigError(f'{p}: {node}.ros__parameters must be a mapping')
+        for key, value in params.items():
+            if key in COMMON_KEYS:
+                continue
+            if len(targets) == 1:
+                _check_key(targets[0], key, f'{p}: {node}')
+                owners = targets
+            else:
+                owners = [c for c in targets if key in _field_names(c)]
+                if not owners:
+                    raise ConfigError(f'{p}: {node}: unknown parameter {key!r}')
+            for comp in owners:
+                out[comp][key] = value
+    return out
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """Parse ``component.field=value`` strings into {component: {field: value}}."""
+    out: dict[str, dict[str, Any]] = {c: {} for c in COMPONENTS}
+    for item in items:
+        key, sep, value = item.partition('=')
+        if not sep:
+            raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
+        comp, dot, name = key.strip().partition('.')
+        if not dot:
+            raise ConfigError(f'--set {item!r}: the key needs a component, e.g. '
+                              'plant.damping_ratio')
+        comp = _component(comp)
+        _check_key(comp, name, f'--set {key}')
+        out[comp][name] = parse_value(value)
+    return out
+
+
+def _build(cls: type[ParameterSet], base: Mapping[str, Any], source: str) -> Any:
+    try:
+        return cls.from_mapping(base)  # type: ignore[attr-defined]
+    except ParameterError as exc:
+        hint = _numeric_hint(exc.value)
+        raise ParameterError(exc.field, exc.value, exc.bound + hint + f' [{source}]') from None
+    except TypeError as exc:
+        raise ConfigError(f'{source}: {exc}') from None
+
+
+def build_config(preset_name: str = 'default', files: Iterable[str | Path] = (),
+                 overrides: Iterable[str] = (), frequency_hz: float | None = None) -> RunConfig:
+    """Combine, in order of precedence: preset < files < ``frequency_hz`` < overrides."""
+    if preset_name not in PRESETS:
+        raise ParameterError('preset', preset_name, 'must be one of ' + ', '.join(PRESETS))
+    values: dict[str, dict[str, Any]] = {c: {} for c in COMPONENTS}
+    values['plant'].update(PRESETS[preset_name])
+    sources = [f'preset {preset_name}']
+    for f in files:
+        for comp, vals in load_yaml(f).items():
+            values[comp].update(vals)
+        sources.append(str(f))
+    if frequency_hz is not None:
+        values['reference']['frequency_hz'] = frequency_hz
+        values['controller']['internal_model_frequency_hz'] = frequency_hz
+    ov = parse_overrides(overrides)
+    for comp, vals in ov.items():
+        values[comp].update(vals)
+    src = ', '.join(sources)
+    plant = _build(PlantParameters, values['plant'], src)
+    ctrl = _build(ControllerParameters, values['controller'], src)
+    ref = _build(ReferenceParameters, values['reference'], src)
+    return RunConfig(plant, ctrl, ref, preset_name)
+
+
+def load_samples_csv(path: str) -> Sampled:
+    """Read a reference from a CSV file of ``time_s,reference_m`` rows (a header is allowed)."""
+    import csv
+
+    rows: list[tuple[float, float]] = []
+    try:
+        with open(path, newline='') as fh:
+            for lineno, row in enumerate(csv.reader(fh), start=1):
+                if not row or row[0].lstrip().startswith('#'):
+                    continue
+                try:
+                    rows.append((float(row[0]), float(row[1])))
+                except (ValueError, IndexError):
+                    if lineno == 1 and not rows:
+                        continue  # header
+                    raise ConfigError(f'{path}:{lineno}: expected two numbers '
+                                      f'(time_s, reference_m), got {row!r}') from None
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read: {exc.strerror or exc}') from None
+    if not rows:
+        raise ConfigError(f'{path}: no samples')
+    return sampled_from_rows(rows)
+
+
+__all__ = ['ConfigError', 'RunConfig', 'build_config', 'load_yaml', 'parse_overrides',
+           'parse_value', 'load_samples_csv', 'preset']
