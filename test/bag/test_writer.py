@@ -1,0 +1,241 @@
+"""Bags from BagWriter, read by rosbags, mcap and mcap-ros2 as rosbag2 bags."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, write_sample_bag
+from conftest import y_value
+
+from ude_piezo_control.bag import msgdefs
+from ude_piezo_control.bag.cdr import encode_float64
+from ude_piezo_control.bag.errors import BagError
+from ude_piezo_control.bag.qos import Qos, serialize_qos_profiles
+from ude_piezo_control.bag.writer import BagWriter
+
+N = 1000
+
+
+def _rosbags_values(path: Path) -> dict[str, list[tuple[int, float]]]:
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, list[tuple[int, float]]] = {}
+    with AnyReader([path]) as reader:
+        for conn, timestamp, raw in reader.messages(connections=reader.connections):
+            msg = reader.deserialize(raw, conn.msgtype)
+            value = msg.data if conn.msgtype == 'std_msgs/msg/Float64' else (
+                msg.clock.sec * 10**9 + msg.clock.nanosec)
+            out.setdefault(conn.topic, []).append((timestamp, value))
+    return out
+
+
+@pytest.mark.parametrize('bare', [False, True], ids=['directory', 'bare-mcap'])
+def test_rosbags_anyreader_reads_our_bag(sample_bag: Path, bare: bool) -> None:
+    path = sample_bag / 'run_0.mcap' if bare else sample_bag
+    got = _rosbags_values(path)
+    assert sorted(got) == sorted([Y_TOPIC, U_TOPIC, CLOCK_TOPIC])
+    assert [v for _, v in got[Y_TOPIC]] == [y_value(i) for i in range(N)]
+    assert [t for t, _ in got[Y_TOPIC]] == [START_NS + i * PERIOD_NS for i in range(N)]
+    assert [v for _, v in got[U_TOPIC]] == [-float(i) for i in range(N)]
+    assert [t for t, _ in got[U_TOPIC]] == [START_NS + i * PERIOD_NS + 1 for i in range(N)]
+    assert [v for _, v in got[CLOCK_TOPIC]] == [START_NS + i * PERIOD_NS for i in range(N)]
+
+
+def test_rosbags_parses_metadata_yaml(sample_bag: Path) -> None:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(sample_bag) as reader:
+        assert reader.message_count == 3 * N
+        assert reader.start_time == START_NS
+        assert reader.duration == (N - 1) * PERIOD_NS + 1 + 1
+        assert reader.ros_distro == 'jazzy'
+        assert reader.storage.metadata.custom == {'ude_piezo_control.package_version': '0.1.0'}
+        conns = {c.topic: c for c in reader.connections}
+        assert conns[Y_TOPIC].msgcount == N
+        assert conns[Y_TOPIC].digest == msgdefs.type_hash('std_msgs/msg/Float64')
+        qos = conns[Y_TOPIC].ext.offered_qos_profiles[0]
+        assert qos.depth == 10
+        assert qos.reliability.name == 'RELIABLE'
+        assert qos.deadline.sec == 9223372036 and qos.deadline.nsec == 854775807
+        assert sum(1 for _ in reader.messages()) == 3 * N
+
+
+def test_metadata_yaml_is_complete_and_matches_channels(sample_bag: Path) -> None:
+    from mcap.reader import make_reader
+
+    info = yaml.safe_load((sample_bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['version'] == 9
+    assert info['storage_identifier'] == 'mcap'
+    assert info['relative_file_paths'] == ['run_0.mcap']
+    assert info['message_count'] == 3 * N
+    assert info['starting_time'] == {'nanoseconds_since_epoch': START_NS}
+    assert info['duration'] == {'nanoseconds': (N - 1) * PERIOD_NS + 1}
+    assert info['compression_format'] == '' and info['compression_mode'] == ''
+    assert info['ros_distro'] == 'jazzy'
+    assert info['files'] == [{'path': 'run_0.mcap',
+                              'starting_time': {'nanoseconds_since_epoch': START_NS},
+                              'duration': {'nanoseconds': (N - 1) * PERIOD_NS + 1},
+                              'message_count': 3 * N}]
+    topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
+    assert {k: v['message_count'] for k, v in topics.items()} == {
+        Y_TOPIC: N, U_TOPIC: N, CLOCK_TOPIC: N}
+    with open(sample_bag / 'run_0.mcap', 'rb') as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        assert summary is not None
+        for channel in summary.channels.values():
+            meta = topics[channel.topic]['topic_metadata']
+            schema = summary.schemas[channel.schema_id]
+            assert channel.message_encoding == 'cdr'
+            assert schema.encoding == 'ros2msg'
+            assert schema.name == meta['type']
+            assert schema.data.decode() == msgdefs.message_definition(meta['type'])
+            assert channel.metadata['offered_qos_profiles'] == meta['offered_qos_profiles']
+            assert channel.metadata['topic_type_hash'] == meta['type_description_hash']
+            assert meta['serialization_format'] == 'cdr'
+        records = {m.name: m.metadata for m in reader.iter_metadata()}
+    inner = yaml.safe_load(records['rosbag2']['serialized_metadata'])
+    assert inner == info
+    assert json.loads(records['ude_piezo_control.parameters']['plant']) == {'gain_m_per_v': 1.5e-6}
+    assert records['ude_piezo_control.version'] == {'package_version': '0.1.0'}
+
+
+def test_mcap_ros2_reader_gets_our_values(sample_bag: Path) -> None:
+    from mcap_ros2.reader import read_ros2_messages
+
+    got: dict[str, list[tuple[int, int, object]]] = {}
+    for m in read_ros2_messages(str(sample_bag / 'run_0.mcap')):
+        got.setdefault(m.channel.topic, []).append((m.log_time_ns, m.publish_time_ns, m.ros_msg))
+    assert [msg.data for _, _, msg in got[Y_TOPIC]] == [y_value(i) for i in range(N)]
+    t0 = START_NS
+    assert [(lt, pt) for lt, pt, _ in got[Y_TOPIC][:2]] == [
+        (t0, t0 - 7_000), (t0 + PERIOD_NS, t0 + PERIOD_NS - 7_000)]
+    clock = got[CLOCK_TOPIC][5][2]
+    assert clock.clock.sec * 10**9 + clock.clock.nanosec == t0 + 5 * PERIOD_NS
+
+
+def test_qos_string_is_rosbag2s_format() -> None:
+    text = serialize_qos_profiles(Qos(history='keep_all', depth=0, reliability='best_effort',
+                                      deadline_ns=1_500_000_000))
+    assert text == (
+        '- history: keep_all\n'
+        '  depth: 0\n'
+        '  reliability: best_effort\n'
+        '  durability: volatile\n'
+        '  deadline:\n'
+        '    sec: 1\n'
+        '    nsec: 500000000\n'
+        '  lifespan:\n'
+        '    sec: 9223372036\n'
+        '    nsec: 854775807\n'
+        '  liveliness: automatic\n'
+        '  liveliness_lease_duration:\n'
+        '    sec: 9223372036\n'
+        '    nsec: 854775807\n'
+        '  avoid_ros_namespace_conventions: false')
+    with pytest.raises(ValueError, match='reliability'):
+        Qos(reliability='sometimes')
+
+
+def test_custom_qos_reaches_rosbags(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import Reader
+
+    with BagWriter(tmp_path / 'q') as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64', Qos(reliability='best_effort', depth=1))
+        bag.write('/y', encode_float64(2.0), 5)
+    with Reader(tmp_path / 'q') as reader:
+        qos = reader.connections[0].ext.offered_qos_profiles[0]
+        assert (qos.reliability.name, qos.depth) == ('BEST_EFFORT', 1)
+        assert [t for _, t, _ in reader.messages()] == [5]
+
+
+def test_chunks_are_768_kib_and_uncompressed(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    n = 60_000  # 43-byte message records: 18 290 per 786 432-byte chunk
+    with BagWriter(tmp_path / 'c') as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        bag.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+    with open(tmp_path / 'c' / 'c_0.mcap', 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    sizes = [c.uncompressed_size for c in summary.chunk_indexes]
+    assert len(sizes) == 4
+    assert sizes[:3] == [18_290 * 43] * 3
+    assert sizes[3] == (n - 3 * 18_290) * 43
+    assert {c.compression for c in summary.chunk_indexes} == {''}
+    assert summary.statistics is not None and summary.statistics.message_count == n
+
+
+def test_zstd_bag_reads_back_smaller(tmp_path: Path) -> None:
+    from ude_piezo_control.bag.reader import read_bag
+
+    n = 20_000
+    values = np.zeros(n)
+    for comp, name in ((None, 'plain'), ('zstd', 'zstd')):
+        with BagWriter(tmp_path / name, compression=comp) as bag:
+            bag.add_topic('/y', 'std_msgs/msg/Float64')
+            bag.write_float64_values('/y', values, np.arange(n) * 10)
+    plain = (tmp_path / 'plain' / 'plain_0.mcap').stat().st_size
+    small = (tmp_path / 'zstd' / 'zstd_0.mcap').stat().st_size
+    assert small < plain / 2  # message indexes (16 B a message) stay uncompressed
+    back = read_bag(tmp_path / 'zstd')
+    assert back['/y'].count == n and not back['/y'].values.any()  # type: ignore[union-attr]
+    assert len(_rosbags_values(tmp_path / 'zstd')['/y']) == n
+
+
+def test_batch_writes_give_the_same_file_as_single_writes(tmp_path: Path) -> None:
+    n = 40_000
+    values = np.cos(np.arange(n) * 0.01)
+    times = START_NS + np.arange(n, dtype=np.int64) * PERIOD_NS
+    with BagWriter(tmp_path / 'a', file_name='x.mcap', write_metadata_yaml=False) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        for v, t in zip(values, times):
+            bag.write('/y', encode_float64(float(v)), int(t), int(t) - 5)
+    with BagWriter(tmp_path / 'b', file_name='x.mcap', write_metadata_yaml=False) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        bag.write_float64_values('/y', values[:777], times[:777], times[:777] - 5)
+        bag.write_float64_values('/y', values[777:], times[777:], times[777:] - 5)
+    assert (tmp_path / 'a' / 'x.mcap').read_bytes() == (tmp_path / 'b' / 'x.mcap').read_bytes()
+    assert not (tmp_path / 'a' / 'metadata.yaml').exists()
+
+
+def test_writer_refuses_misuse(tmp_path: Path) -> None:
+    write_sample_bag(tmp_path / 'run', n=3)
+    with pytest.raises(BagError, match='metadata.yaml'):
+        BagWriter(tmp_path / 'run')
+    with BagWriter(tmp_path / 'w') as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        with pytest.raises(ValueError, match='already registered'):
+            bag.add_topic('/y', 'std_msgs/msg/Float64')
+        with pytest.raises(ValueError, match="'/nope' is not registered"):
+            bag.write('/nope', encode_float64(1.0), 1)
+        with pytest.raises(ValueError, match='uint64'):
+            bag.write('/y', encode_float64(1.0), -1)
+        with pytest.raises(ValueError, match='reserved'):
+            bag.add_metadata('rosbag2', {})
+        bag.write('/y', encode_float64(1.0), 1)
+        assert bag.counts == {'/y': 1}
+    with pytest.raises(ValueError, match='closed'):
+        bag.write('/y', encode_float64(1.0), 2)
+    assert not (tmp_path / 'w' / 'w_0.mcap.progress.json').exists()
+
+
+def test_messages_out_of_order_are_indexed_in_time_order(tmp_path: Path) -> None:
+    from ude_piezo_control.bag.reader import read_bag
+
+    times = [50, 10, 40, 20, 30]
+    with BagWriter(tmp_path / 'o') as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        for t in times:
+            bag.write('/y', encode_float64(t / 10), t)
+    got = _rosbags_values(tmp_path / 'o')['/y']
+    assert got == [(10, 1.0), (20, 2.0), (30, 3.0), (40, 4.0), (50, 5.0)]
+    back = read_bag(tmp_path / 'o')['/y']
+    assert back.log_time_ns.tolist() == [10, 20, 30, 40, 50]
+    assert back.values.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]  # type: ignore[union-attr]
