@@ -34,7 +34,8 @@ def test_short_type_name_is_accepted() -> None:
 
 
 @pytest.mark.parametrize('type_name', TYPES)
-def test_fallback_table_equals_share_files(type_name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fallback_table_equals_share_files(type_name: str,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
     from_files = msgdefs.message_definition(type_name)
     hash_from_files = msgdefs.type_hash(type_name)
     monkeypatch.setattr(msgdefs, '_share_dirs', lambda: [])

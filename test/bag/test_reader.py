@@ -25,7 +25,8 @@ def test_values_and_times_round_trip(sample_bag: Path, bare: bool) -> None:
     assert y.values.tobytes() == np.array([y_value(i) for i in range(N)]).tobytes()
     assert np.array_equal(y.log_time_ns, times)
     assert np.array_equal(y.publish_time_ns, times - 7_000)
-    assert np.array_equal(bag[U_TOPIC].values, -np.arange(N, dtype=float))  # type: ignore[arg-type]
+    u = bag[U_TOPIC].values
+    assert u is not None and np.array_equal(u, -np.arange(N, dtype=float))
     assert np.array_equal(bag[U_TOPIC].log_time_ns, times + 1)
     assert np.array_equal(bag[CLOCK_TOPIC].values, times)  # type: ignore[arg-type]
     assert y.type_description_hash == msgdefs.type_hash('std_msgs/msg/Float64')

@@ -67,7 +67,8 @@ def test_rosbags_parses_metadata_yaml(sample_bag: Path) -> None:
 def test_metadata_yaml_is_complete_and_matches_channels(sample_bag: Path) -> None:
     from mcap.reader import make_reader
 
-    info = yaml.safe_load((sample_bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    text = (sample_bag / 'metadata.yaml').read_text()
+    info = yaml.safe_load(text)['rosbag2_bagfile_information']
     assert info['version'] == 9
     assert info['storage_identifier'] == 'mcap'
     assert info['relative_file_paths'] == ['run_0.mcap']

@@ -448,7 +448,8 @@ class BagWriter:
     def checkpoint(self) -> None:
         """Write the progress file now, without closing the open chunk.
 
-        After a crash, `recover` compares these counts with what it could read back.
+        After a crash, `recover` compares these counts with what it could read back.  Does
+        nothing if the writer was made with ``progress_interval_s=None``.
         """
         self._check_open()
         self._write_progress()
