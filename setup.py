@@ -28,6 +28,10 @@ setup(
     entry_points={
         'console_scripts': [
             'ude-piezo = ude_piezo_control.cli:main',
+            'plant_node = ude_piezo_control.nodes.plant_node:main',
+            'reference_node = ude_piezo_control.nodes.reference_node:main',
+            'controller_node = ude_piezo_control.nodes.controller_node:main',
+            'recorder_node = ude_piezo_control.nodes.recorder_node:main',
         ],
     },
 )

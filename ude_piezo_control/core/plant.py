@@ -258,6 +258,27 @@ class Plant:
         self.applied_voltage_v = 0.0
         self.measurement = self._measure()
 
+    def retune(self, model: PlantModel) -> None:
+        """Swap in new parameters between samples, keeping the physical state.
+
+        The linear stage's states ([y, dy/dt] for the resonance) and the play operators keep
+        their values; the DAC queue keeps its commands. The sample period, the DAC delay and
+        the number of play operators must not change.
+        """
+        old = self.model
+        if (model.sample_period_s != old.sample_period_s or model.order != old.order
+                or model.delay_samples != old.delay_samples
+                or model.hysteresis.operators != old.hysteresis.operators):
+            raise ParameterError('plant', 'retune',
+                                 'sample period, order, DAC delay and operator count are fixed')
+        w, v_prev, started = self._pi._w, self._pi._v_prev, self._pi._started
+        self.model = model
+        self._pi = PrandtlIshlinskii(model.hysteresis, model.sample_period_s)
+        self._pi._w, self._pi._v_prev, self._pi._started = w, v_prev, started
+        self._phi = model.phi.tolist()
+        self._gamma = model.gamma.tolist()
+        self._c = model.c.tolist()
+
     @property
     def position_m(self) -> float:
         """True (unquantised, noise-free) position y_k in metres."""

@@ -301,6 +301,22 @@ class UDEController:
         self.disturbance_estimate = 0.0
         self.unsaturated_command = 0.0
 
+    def retune(self, design: DiscreteUDE) -> None:
+        """Swap in a new design between samples.
+
+        The state vector is kept when the order is unchanged (a change of gains is then
+        applied without resetting the internal model); a different order resets it.
+        """
+        if design.params.sample_period_s != self.design.params.sample_period_s:
+            raise ParameterError('sample_period_s', design.params.sample_period_s,
+                                 'cannot change while running')
+        keep = design.order == self.design.order
+        x, ym, r_prev = self._x, self._ym, self._r_prev
+        self.design = design
+        self.__post_init__()
+        if keep:
+            self._x, self._ym, self._r_prev = x, ym, r_prev
+
     @property
     def state(self) -> tuple[float, ...]:
         """Controller states followed by the last y_m (for boundedness checks)."""

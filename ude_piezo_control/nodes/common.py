@@ -1,0 +1,268 @@
+"""What the three nodes share: QoS, parameters from the core's specs, gated publishers, main().
+
+QoS of the loop topics (``reference``, ``displacement``, ``voltage``, the controller's
+diagnostics and ``/clock`` as published by the plant): RELIABLE, VOLATILE, KEEP_LAST with
+depth ``LOOP_QOS_DEPTH`` on both ends. In lockstep at most one sample per topic is in flight,
+so the depth only matters in wall-clock mode and for recorders; reliable because a lost sample
+would stall the lockstep loop (KEEP_LAST never blocks the publisher: a subscriber that falls
+``depth`` samples behind loses the oldest, which the controller's and the recorder's counters
+reveal). Best effort can be chosen with the ``qos_reliability`` parameter.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from ..core.errors import ParameterError
+from ..core.params import ParameterSet, Spec, specs
+
+LOOP_QOS_DEPTH = 1000
+MODES = ('lockstep', 'wallclock')
+
+
+def ensure_localhost() -> None:
+    """Keep DDS discovery on loopback unless the user chose otherwise (DESIGN.md 1)."""
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+def loop_qos(reliability: str = 'reliable', depth: int = LOOP_QOS_DEPTH) -> Any:
+    """The QoS profile of the loop topics (module notes)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    rel = {'reliable': ReliabilityPolicy.RELIABLE,
+           'best_effort': ReliabilityPolicy.BEST_EFFORT}[reliability]
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    """Parameters every node of the graph has besides its component's own."""
+
+    mode: str = 'lockstep'
+    qos_reliability: str = 'reliable'
+
+
+COMMON_SPECS: dict[str, tuple[Any, Spec]] = {
+    'mode': ('lockstep', Spec('Timing: lockstep (simulated time on /clock) or wallclock',
+                              read_only=True, choices=MODES)),
+    'qos_reliability': ('reliable', Spec('Reliability of the loop topics: reliable or '
+                                         'best_effort', read_only=True,
+                                         choices=('reliable', 'best_effort'))),
+}
+
+
+def _descriptor(name: str, default: Any, spec: Spec) -> Any:
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    bounds = spec.bound_text()
+    desc = ParameterDescriptor(name=name, description=(
+        spec.description + ('' if bounds == 'no bound' else f' ({bounds})')),
+        read_only=spec.read_only)
+    scalar = default[0] if isinstance(default, tuple) and default else default
+    if isinstance(default, tuple) and not default:
+        scalar = None
+    lo = spec.minimum if spec.minimum is not None else None
+    hi = spec.maximum if spec.maximum is not None else None
+    if (lo is not None or hi is not None) and not isinstance(scalar, (bool, str)):
+        # ROS ranges are inclusive; strict bounds are enforced by the node's own check.
+        if isinstance(scalar, int) or (isinstance(default, tuple) and not default):
+            desc.integer_range = [IntegerRange(
+                from_value=int(lo) if lo is not None else -2 ** 62,
+                to_value=int(hi) if hi is not None else 2 ** 62, step=0)]
+        else:
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(lo) if lo is not None else -sys.float_info.max,
+                to_value=float(hi) if hi is not None else sys.float_info.max, step=0.0)]
+    if spec.choices:
+        desc.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    return desc
+
+
+def _ros_value(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def declare_component(node: Any, cls: type[ParameterSet]) -> Any:
+    """Declare every field of ``cls`` as a ROS parameter and build the validated object.
+
+    Raises :class:`ParameterError` (field, value, bound) when the values given at start
+    (``--params-file``, ``-p``, overrides) are invalid.
+    """
+    values = {}
+    for f, spec in specs(cls):
+        default = f.default
+        if isinstance(default, tuple) and not default:
+            from rclpy.parameter import Parameter
+            p = node.declare_parameter(f.name, Parameter.Type.DOUBLE_ARRAY,
+                                       _descriptor(f.name, default, spec))
+        else:
+            p = node.declare_parameter(f.name, _ros_value(default),
+                                       _descriptor(f.name, default, spec))
+        values[f.name] = _from_ros(p.value)
+    return cls.from_mapping(values)  # type: ignore[attr-defined]
+
+
+def declare_min_subscribers(node: Any, name: str = 'min_subscribers', default: int = 1,
+                            what: str = 'the loop topic') -> int:
+    """Declare how many matched subscriptions a gated publisher waits for (read-only)."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    value = node.declare_parameter(name, default, ParameterDescriptor(
+        description=f'Matched subscriptions of {what} required before its first message '
+                    '(count a recorder that must see sample 0)', read_only=True)).value
+    if not isinstance(value, int) or value < 0:
+        raise ParameterError(name, value, 'must be an integer >= 0')
+    return value
+
+
+def declare_common(node: Any) -> NodeOptions:
+    """Declare ``mode`` and ``qos_reliability`` (read-only)."""
+    out = {}
+    for name, (default, spec) in COMMON_SPECS.items():
+        value = node.declare_parameter(name, default, _descriptor(name, default, spec)).value
+        spec.check(name, value)
+        out[name] = value
+    return NodeOptions(**out)
+
+
+def _from_ros(value: Any) -> Any:
+    if value is None:
+        return ()
+    if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+        return tuple(value.tolist() if hasattr(value, 'tolist') else value)
+    return value
+
+
+def validated_change(current: ParameterSet, params: Sequence[Any]) -> ParameterSet:
+    """Apply ROS parameter changes to a parameter object or raise ParameterError."""
+    names = {f.name for f, _ in specs(type(current))}
+    changes = {}
+    for p in params:
+        if p.name in names:
+            changes[p.name] = _from_ros(p.value)
+    if not changes:
+        return current
+    return current.replace(**changes)
+
+
+def set_parameters_result(ok: bool, reason: str = '') -> Any:
+    """A rcl_interfaces SetParametersResult."""
+    from rcl_interfaces.msg import SetParametersResult
+
+    return SetParametersResult(successful=ok, reason=reason)
+
+
+class GatedPublisher:
+    """Holds messages back until the publisher has ``min_subscribers`` matched subscriptions.
+
+    A sample published before DDS has matched a subscription is lost (VOLATILE durability);
+    in lockstep that would stall the loop at its first sample. Once open the gate stays open
+    and costs one attribute test per message.
+    """
+
+    def __init__(self, node: Any, msg_type: Any, topic: str, qos: Any,
+                 min_subscribers: int = 1) -> None:
+        self.publisher = node.create_publisher(msg_type, topic, qos)
+        self.min_subscribers = min_subscribers
+        self.open = min_subscribers <= 0
+        self.backlog: deque[Any] = deque()
+        self.published = 0
+        self._node = node
+        self._timer: Any = None
+
+    def publish(self, msg: Any) -> None:
+        """Publish now, or queue (a copy) until the gate opens."""
+        if self.open:
+            self.publisher.publish(msg)
+            self.published += 1
+            return
+        if self.publisher.get_subscription_count() >= self.min_subscribers and not self.backlog:
+            self.open = True
+            self.publish(msg)
+            return
+        self.backlog.append(_copy(msg))
+        if self._timer is None:
+            self._timer = self._node.create_timer(0.002, self._retry)
+
+    def _retry(self) -> None:
+        if self.publisher.get_subscription_count() < self.min_subscribers:
+            return
+        self.open = True
+        while self.backlog:
+            self.publisher.publish(self.backlog.popleft())
+            self.published += 1
+        if self._timer is not None:
+            self._timer.cancel()
+            self._node.destroy_timer(self._timer)
+            self._timer = None
+
+
+def _copy(msg: Any) -> Any:
+    out = type(msg)()
+    for slot in msg.get_fields_and_field_types():
+        setattr(out, slot, getattr(msg, slot))
+    return out
+
+
+def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> int:
+    """``main()`` of an executable: init, spin an EventsExecutor, destroy, shutdown.
+
+    Invalid start-up parameters end the process with a one-line reason and exit status 2.
+    """
+    ensure_localhost()
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
+
+    args = list(sys.argv if argv is None else argv)
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = factory()
+        except ParameterError as exc:
+            sys.stderr.write(f'{args[0]}: error: invalid parameter: {exc}\n')
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        done = Future()
+        node.on_finished = lambda: done.done() or done.set_result(True)
+        # EventsExecutor.spin() does not return here (rclpy 7.1.6): spin towards a future that
+        # the node completes when its run is over, in slices so Ctrl-C is seen.
+        while rclpy.ok() and not done.done():
+            executor.spin_until_future_complete(done, timeout_sec=0.5)
+        code = int(getattr(node, 'exit_code', 0))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            report = getattr(node, 'final_report', None)
+            if report is not None:
+                report()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+def sample_index(time_ns: int, period_ns: int) -> int | None:
+    """k with t = k T_s exactly, or None when t is not on the sample grid."""
+    k, rem = divmod(time_ns, period_ns)
+    return k if rem == 0 else None
+
+
+def period_ns(sample_period_s: float) -> int:
+    """The sample period in integer nanoseconds (the grid of /clock)."""
+    ns = round(sample_period_s * 1e9)
+    if ns <= 0 or not math.isclose(ns, sample_period_s * 1e9, rel_tol=1e-9, abs_tol=1e-6):
+        raise ParameterError('sample_period_s', sample_period_s,
+                             'must be a whole number of nanoseconds')
+    return ns

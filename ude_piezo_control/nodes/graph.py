@@ -1,0 +1,311 @@
+"""Run the three nodes as a ROS 2 graph, in one process or one process per node.
+
+In one process every node shares one ``Context`` and one ``EventsExecutor`` (about 14x faster
+than the single-threaded executor here, DESIGN.md 2); with ``processes=True`` each node is its
+own process started from its executable, and this process runs only the recorder. Either way
+the recorder captures every sample of the loop topics, the counts are checked against what the
+loop must have published, and the signals come back as arrays for the metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from ..config import RunConfig
+from ..core.simulate import step_count
+from .common import ensure_localhost
+
+FloatArray = NDArray[np.float64]
+
+#: Signals of a run: recorder topic -> name used in results.
+SIGNAL_TOPICS = {
+    'reference_m': '/reference',
+    'measurement_m': '/displacement',
+    'command_v': '/voltage',
+    'reference_model_m': '/ude_controller/reference_model',
+    'tracking_error_m': '/ude_controller/tracking_error',
+    'disturbance_estimate': '/ude_controller/disturbance_estimate',
+}
+EXECUTABLES = {'plant': 'plant_node', 'reference': 'reference_node',
+               'controller': 'controller_node'}
+
+
+class GraphError(RuntimeError):
+    """The graph run failed (timeout, lost messages, a node's error); the message says why."""
+
+
+@dataclass
+class GraphRun:
+    """Result of one graph run."""
+
+    signals: dict[str, FloatArray]
+    steps: int
+    wall_s: float
+    counts: dict[str, int]
+    expected: int
+    deadline_misses: int = 0
+    stall_resends: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def steps_per_s(self) -> float:
+        """Loop samples per wall-clock second."""
+        return self.steps / self.wall_s if self.wall_s > 0 else math.nan
+
+
+def node_parameters(cfg: RunConfig, duration_s: float, mode: str, recording: bool,
+                    autostart: bool, qos_reliability: str = 'reliable') -> dict[str, dict[str, Any]]:
+    """ROS parameters of each node ({node name: {name: value}}) for this run."""
+    sim = mode == 'lockstep'
+    ros = {n: body['ros__parameters'] for n, body in cfg.as_ros_parameters().items()}
+    common = {'mode': mode, 'qos_reliability': qos_reliability}
+    # /clock subscriptions: the reference's own, the use_sim_time ones of reference and
+    # controller, and the recorder's.
+    clock_subs = 3 + (1 if recording else 0)
+    ros['piezo_plant'].update(common, duration_s=float(duration_s),
+                              min_subscribers=2 if recording else 1,
+                              min_clock_subscribers=clock_subs, autostart=autostart)
+    extra = 1 if recording else 0
+    ros['reference_generator'].update(common, use_sim_time=sim, min_subscribers=1 + extra)
+    ros['ude_controller'].update(common, use_sim_time=sim, min_subscribers=1 + extra,
+                                 min_diagnostics_subscribers=extra)
+    return ros
+
+
+def _overrides(values: dict[str, Any]) -> list[Any]:
+    from rclpy.parameter import Parameter
+
+    out = []
+    for k, v in values.items():
+        if isinstance(v, list) and not v:
+            out.append(Parameter(k, Parameter.Type.DOUBLE_ARRAY, []))
+        else:
+            out.append(Parameter(k, value=v))
+    return out
+
+
+def _collect(recorder: Any, steps: int) -> dict[str, FloatArray]:
+    from ..bag.cdr import decode_float64_many
+
+    out = {}
+    for name, topic in SIGNAL_TOPICS.items():
+        chunks = recorder.payloads[topic]
+        out[name] = decode_float64_many(b''.join(chunks), len(chunks)) if chunks \
+            else np.zeros(0)
+    return out
+
+
+def _check_counts(counts: dict[str, int], expected: int, resends: int) -> list[str]:
+    problems = []
+    for topic, n in counts.items():
+        want = expected + (resends if topic == '/clock' else 0)
+        if n != want:
+            problems.append(f'{topic}: recorded {n} of {want} published')
+    return problems
+
+
+def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
+              processes: bool = False, domain_id: int | None = None,
+              timeout_s: float | None = None, writer: Any = None,
+              qos_reliability: str = 'reliable') -> GraphRun:
+    """Run the closed loop over ROS topics for ``duration_s`` of (simulated) time.
+
+    Raises :class:`GraphError` if the run times out, a node fails, or the recorder did not get
+    every message that was published.
+    """
+    ensure_localhost()
+    steps = step_count(duration_s, cfg.sample_period_s)
+    if timeout_s is None:
+        timeout_s = 60.0 + steps / 500.0  # generous: a stalled loop makes no progress at all
+    params = node_parameters(cfg, duration_s, mode, True, autostart=not processes,
+                             qos_reliability=qos_reliability)
+    if processes:
+        return _run_processes(params, steps, mode, domain_id, timeout_s, writer,
+                              qos_reliability)
+    return _run_in_process(params, steps, mode, domain_id, timeout_s, writer, qos_reliability)
+
+
+def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
+                    domain_id: int | None, timeout_s: float, writer: Any,
+                    qos_reliability: str) -> GraphRun:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
+
+    from . import controller_node, plant_node, recorder_node, reference_node
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    nodes: list[Any] = []
+    try:
+        rec = recorder_node.make_node(context=ctx, writer=writer, parameter_overrides=_overrides(
+            {'mode': mode, 'qos_reliability': qos_reliability}))
+        nodes.append(rec)
+        ref = reference_node.make_node(context=ctx, parameter_overrides=_overrides(
+            params['reference_generator']))
+        nodes.append(ref)
+        ctrl = controller_node.make_node(context=ctx, parameter_overrides=_overrides(
+            params['ude_controller']))
+        nodes.append(ctrl)
+        plant = plant_node.make_node(context=ctx, parameter_overrides=_overrides(
+            params['piezo_plant']))
+        nodes.append(plant)
+        executor = EventsExecutor(context=ctx)
+        for n in nodes:
+            executor.add_node(n)
+        t0 = time.perf_counter()
+        deadline = t0 + timeout_s
+        done = Future()
+        plant.on_finished = lambda: done.set_result(True)
+        while not done.done():
+            executor.spin_until_future_complete(done, timeout_sec=1.0)
+            if ref.errors:
+                raise GraphError('reference_generator: ' + ref.errors[0])
+            if time.perf_counter() > deadline:
+                raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
+                                 f'{plant.plant.step_index} of {steps}')
+        wall = time.perf_counter() - t0
+        # Let the recorder drain what is already in flight (bounded: no new samples come).
+        drain_until = time.perf_counter() + 5.0
+        while _short(rec.counts, steps, plant.stall_resends) and \
+                time.perf_counter() < drain_until:
+            executor.spin_once(timeout_sec=0.01)
+        problems = _check_counts(rec.counts, steps, plant.stall_resends)
+        if problems:
+            raise GraphError('messages lost: ' + '; '.join(problems))
+        run = GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps,
+                       plant.deadline_misses, plant.stall_resends)
+        return run
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        ctx.try_shutdown()
+
+
+def _short(counts: dict[str, int], steps: int, resends: int) -> bool:
+    return any(n < steps + (resends if t == '/clock' else 0) for t, n in counts.items())
+
+
+def executable(name: str) -> str:
+    """Path of one of our executables: next to this Python, or on PATH."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        raise GraphError(f'executable {name!r} not found (is the package installed?)')
+    return found
+
+
+def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
+                   domain_id: int | None, timeout_s: float, writer: Any,
+                   qos_reliability: str) -> GraphRun:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import Empty
+
+    from . import recorder_node
+
+    env = dict(os.environ)
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    tmp = tempfile.mkdtemp(prefix='ude_piezo_graph_')
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    rec = None
+    try:
+        files = {}
+        for node in ('piezo_plant', 'reference_generator', 'ude_controller'):
+            path = Path(tmp) / f'{node}.yaml'
+            path.write_text(yaml.safe_dump({node: {'ros__parameters': params[node]}}))
+            files[node] = path
+        rec = recorder_node.make_node(context=ctx, writer=writer, parameter_overrides=_overrides(
+            {'mode': mode, 'qos_reliability': qos_reliability}))
+        starter = rec.create_publisher(Empty, '/piezo_plant/start', 10)
+        logs = {}
+        for comp, node in (('reference', 'reference_generator'), ('controller', 'ude_controller'),
+                           ('plant', 'piezo_plant')):
+            logs[comp] = open(Path(tmp) / f'{node}.log', 'wb')
+            procs[comp] = subprocess.Popen(
+                [executable(EXECUTABLES[comp]), '--ros-args', '--params-file', str(files[node])],
+                env=env, stdout=logs[comp], stderr=subprocess.STDOUT)
+        executor = EventsExecutor(context=ctx)
+        executor.add_node(rec)
+        t_start = time.perf_counter()
+        deadline = t_start + timeout_s
+        # Start once the recorder hears every loop topic and the plant hears the starter.
+        while not (all(v >= 1 for v in rec.matched().values())
+                   and starter.get_subscription_count() >= 1):
+            executor.spin_once(timeout_sec=0.01)
+            _check_alive(procs, logs, tmp)
+            if time.perf_counter() > deadline:
+                raise GraphError('timed out waiting for the nodes to connect')
+        starter.publish(Empty())
+        t0 = time.perf_counter()
+        while procs['plant'].poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+            for comp in ('reference', 'controller'):
+                if procs[comp].poll() is not None:
+                    raise GraphError(f'{EXECUTABLES[comp]} exited with status '
+                                     f'{procs[comp].returncode}: {_tail(logs[comp].name)}')
+            if time.perf_counter() > deadline:
+                raise GraphError(f'timed out after {timeout_s:.0f} s; recorder counts '
+                                 f'{rec.counts}')
+        wall = time.perf_counter() - t0
+        if procs['plant'].returncode != 0:
+            raise GraphError(f'plant_node exited with status {procs["plant"].returncode}: '
+                             f'{_tail(logs["plant"].name)}')
+        drain_until = time.perf_counter() + 10.0
+        while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
+            executor.spin_once(timeout_sec=0.01)
+        resends = max(0, rec.counts['/clock'] - steps)
+        problems = _check_counts(rec.counts, steps, resends)
+        if problems:
+            raise GraphError('messages lost: ' + '; '.join(problems))
+        return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps, 0, resends)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if rec is not None:
+            rec.destroy_node()
+        ctx.try_shutdown()
+        if not os.environ.get("UDE_KEEP_TMP"): shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _check_alive(procs: dict[str, Any], logs: dict[str, Any], tmp: str) -> None:
+    for comp, proc in procs.items():
+        if proc.poll() is not None:
+            raise GraphError(f'{EXECUTABLES[comp]} exited with status {proc.returncode} '
+                             f'before the run started: {_tail(logs[comp].name)}')
+
+
+def _tail(path: str) -> str:
+    try:
+        lines = Path(path).read_text(errors='replace').strip().splitlines()
+    except OSError:
+        return '(no output)'
+    return ' | '.join(lines[-3:]) if lines else '(no output)'

@@ -1,0 +1,229 @@
+"""``piezo_plant``: the simulated P-753 stage as a ROS 2 node (thin wrapper of core.plant).
+
+Topics (relative names; SI units, REP 103):
+
+- subscribes ``voltage`` (std_msgs/Float64, V): the amplifier input command u_k;
+- publishes ``displacement`` (std_msgs/Float64, m): the quantised sensor reading y_k;
+- publishes ``/clock`` (rosgraph_msgs/Clock) in lockstep mode: t_k = k T_s;
+- publishes ``~/deadline_misses`` (std_msgs/UInt64) in wall-clock mode, once a second.
+
+Lockstep: the plant publishes t_k and y_k, waits for the command u_k, hands it to its DAC
+queue, advances to k + 1 and publishes again: one sample per command, deterministic whatever
+the machine's speed. Wall-clock: a timer samples at 1 / T_s; at each tick the newest command
+is applied (if none arrived since the previous tick, the previous one is held and a deadline
+miss is counted).
+
+The amplifier limits (``input_voltage_min_v``/``input_voltage_max_v``) are read-only and enforced
+here whatever the controller sends; a non-finite command is never applied (the previous one is
+held and the event counted).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any, Callable
+
+from ..core.errors import ParameterError
+from ..core.plant import Plant, PlantParameters
+from .common import (GatedPublisher, declare_common, declare_component, loop_qos, period_ns,
+                     run_node, set_parameters_result, validated_change)
+
+NODE_NAME = 'piezo_plant'
+#: Fields that define the shape of the simulation and cannot change while it runs.
+FIXED_AT_RUN_TIME = ('hysteresis_thresholds_v',)
+
+
+def _declare_run_parameters(node: Any) -> tuple[float, int, int, bool]:
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    def ro(name: str, default: Any, text: str) -> Any:
+        return node.declare_parameter(name, default, ParameterDescriptor(
+            description=text, read_only=True)).value
+
+    dur = ro('duration_s', 0.0, 'Stop after this much simulated time, s (0: run until stopped)')
+    subs = ro('min_subscribers', 1, 'Matched subscriptions of displacement required before '
+              'the first sample (2 when a recorder must see sample 0)')
+    clock_subs = ro('min_clock_subscribers', 1, 'Matched subscriptions of /clock required '
+                    'before the first sample (use_sim_time subscriptions count too)')
+    autostart = ro('autostart', True, 'Start the loop as soon as the subscribers are matched '
+                   '(false: wait for a message on ~/start)')
+    if not (math.isfinite(dur) and dur >= 0.0):
+        raise ParameterError('duration_s', dur, 'must be >= 0')
+    for name, v in (('min_subscribers', subs), ('min_clock_subscribers', clock_subs)):
+        if v < 0:
+            raise ParameterError(name, v, 'must be >= 0')
+    return float(dur), int(subs), int(clock_subs), bool(autostart)
+
+
+def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
+    """Create the plant node (rclpy must be initialised in the node's context)."""
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Float64, UInt64
+
+    class PlantNode(Node):  # type: ignore[misc]
+        """The stage; see the module docstring."""
+
+        def __init__(self) -> None:
+            super().__init__(node_name, **node_kwargs)
+            self.options = declare_common(self)
+            self.params: PlantParameters = declare_component(self, PlantParameters)
+            self.duration_s, min_subs, clock_subs, autostart = _declare_run_parameters(self)
+            ts = self.params.sample_period_s
+            self.period_ns = period_ns(ts)
+            self.total_steps = 0 if self.duration_s == 0.0 else max(
+                1, int(round(self.duration_s / ts)))
+            self.plant = Plant(self.params.model())
+            self._pending: PlantParameters | None = None
+            self.changes_applied: list[tuple[int, dict[str, Any]]] = []
+            self.nonfinite_commands = 0
+            self.deadline_misses = 0
+            self.ticks = 0
+            self.commands_received = 0
+            self.finished = False
+            self.exit_code = 0
+            self.on_finished: Callable[[], None] | None = None
+            qos = loop_qos(self.options.qos_reliability)
+            self._y = Float64()
+            self._clock_msg = Clock()
+            self._last_cmd = 0.0
+            self._fresh = False
+            self.pub_y = GatedPublisher(self, Float64, 'displacement', qos, min_subs)
+            self.sub_u = self.create_subscription(Float64, 'voltage', self._on_voltage, qos)
+            self.lockstep = self.options.mode == 'lockstep'
+            self.started = False
+            self.stall_resends = 0
+            self._progress_mark = -1
+            if self.lockstep:
+                self.pub_clock = GatedPublisher(self, Clock, '/clock', qos, clock_subs)
+                # A /clock tick lost before DDS matched everything would stall the loop: tick
+                # again (the reference ignores repeated ticks; y_k is never re-sent).
+                self._stall_timer = self.create_timer(0.5, self._check_stall)
+            else:
+                self.pub_misses = self.create_publisher(UInt64, '~/deadline_misses', 10)
+                self._misses_msg = UInt64()
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            if autostart:
+                self.start()
+            else:
+                from std_msgs.msg import Empty
+                self._start_sub = self.create_subscription(
+                    Empty, '~/start', lambda _msg: self.start(), 10)
+
+        def start(self) -> None:
+            """Begin the run (lockstep: publish sample 0; wall clock: start the timer)."""
+            if self.started:
+                return
+            self.started = True
+            if self.lockstep:
+                self._publish_sample()
+            else:
+                self._timer = self.create_timer(self.params.sample_period_s, self._on_tick)
+                self._report_timer = self.create_timer(1.0, self._publish_misses)
+
+        def _check_stall(self) -> None:
+            k = self.plant.step_index
+            if self.started and not self.finished and k == self._progress_mark \
+                    and self.pub_clock.open:
+                self.stall_resends += 1
+                self.pub_clock.publish(self._clock_msg)
+            self._progress_mark = k
+
+        # -- lockstep ---------------------------------------------------------------------
+        def _publish_sample(self) -> None:
+            t = self.plant.step_index * self.period_ns
+            self._clock_msg.clock.sec, self._clock_msg.clock.nanosec = divmod(t, 1_000_000_000)
+            self.pub_clock.publish(self._clock_msg)
+            self._y.data = self.plant.measurement
+            self.pub_y.publish(self._y)
+
+        def _on_voltage(self, msg: Any) -> None:
+            self.commands_received += 1
+            u = msg.data
+            if not math.isfinite(u):
+                self.nonfinite_commands += 1
+                u = self._last_cmd
+            self._last_cmd = u
+            if not self.lockstep:
+                self._fresh = True
+                return
+            if self.finished:
+                return
+            self._apply_pending()
+            self.plant.step(u)
+            if self.total_steps and self.plant.step_index >= self.total_steps:
+                self._finish()
+                return
+            self._publish_sample()
+
+        # -- wall clock -------------------------------------------------------------------
+        def _on_tick(self) -> None:
+            if self.finished:
+                return
+            if self.ticks > 0 and not self._fresh:
+                self.deadline_misses += 1
+            self._fresh = False
+            self.ticks += 1
+            self._apply_pending()
+            if self.ticks > 1:
+                self.plant.step(self._last_cmd)
+            self._y.data = self.plant.measurement
+            self.pub_y.publish(self._y)
+            if self.total_steps and self.ticks >= self.total_steps:
+                self._finish()
+
+        def _publish_misses(self) -> None:
+            self._misses_msg.data = self.deadline_misses
+            self.pub_misses.publish(self._misses_msg)
+
+        # -- parameters -------------------------------------------------------------------
+        def _on_set_parameters(self, params: list[Any]) -> Any:
+            try:
+                new = validated_change(self._pending or self.params, params)
+            except ParameterError as exc:
+                return set_parameters_result(False, str(exc))
+            for name in FIXED_AT_RUN_TIME:
+                if len(getattr(new, name)) != len(getattr(self.params, name)):
+                    return set_parameters_result(
+                        False, f'{name}: the number of play operators is fixed while running')
+            if new is not self.params:
+                self._pending = new
+            return set_parameters_result(True)
+
+        def _apply_pending(self) -> None:
+            if self._pending is None:
+                return
+            new, self._pending = self._pending, None
+            changed = {k: v for k, v in new.as_dict().items()
+                       if v != self.params.as_dict()[k]}
+            self.plant.retune(new.model())
+            self.params = new
+            self.changes_applied.append((self.plant.step_index, changed))
+            self.get_logger().info(f'parameters applied at sample {self.plant.step_index}: '
+                                   + ', '.join(f'{k}={v}' for k, v in changed.items()))
+
+        # -- end --------------------------------------------------------------------------
+        def _finish(self) -> None:
+            self.finished = True
+            if self.on_finished is not None:
+                self.on_finished()
+
+        def final_report(self) -> None:
+            sys.stderr.write(
+                f'{self.get_name()}: {self.plant.step_index} samples, '
+                f'{self.commands_received} commands, {self.deadline_misses} deadline misses, '
+                f'{self.nonfinite_commands} non-finite commands ignored\n')
+            if not self.lockstep:
+                self._publish_misses()
+
+    return PlantNode()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Executable ``plant_node``; ends by itself after ``duration_s`` when it is set."""
+    return run_node(make_node, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

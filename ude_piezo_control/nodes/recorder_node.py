@@ -1,0 +1,119 @@
+"""``loop_recorder``: records the loop's topics generically (serialized CDR, as rosbag2 does).
+
+Every topic is subscribed with ``raw=True``: the payload bytes go unchanged into a rosbag2 bag
+directory (``bag_directory``; MCAP in rosbag2's format, see ``ude_piezo_control.bag``) and/or
+are kept in memory for the run's analysis. Receive times: in lockstep the simulated time of the
+latest /clock tick (the recorder subscribes /clock itself), otherwise the wall clock.
+The recorder counts what it received per topic; whoever started the run compares those counts
+with what was published.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Any
+
+from .common import loop_qos, run_node
+
+NODE_NAME = 'loop_recorder'
+
+#: The loop's topics as seen from the root namespace, with their types.
+DEFAULT_TOPICS = (
+    ('/clock', 'rosgraph_msgs/msg/Clock'),
+    ('/reference', 'std_msgs/msg/Float64'),
+    ('/displacement', 'std_msgs/msg/Float64'),
+    ('/voltage', 'std_msgs/msg/Float64'),
+    ('/ude_controller/reference_model', 'std_msgs/msg/Float64'),
+    ('/ude_controller/tracking_error', 'std_msgs/msg/Float64'),
+    ('/ude_controller/disturbance_estimate', 'std_msgs/msg/Float64'),
+)
+
+
+def message_class(type_name: str) -> Any:
+    """Import the Python class of ``pkg/msg/Name``."""
+    pkg, _, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | None = None,
+              writer: Any = None, keep: bool = True, **node_kwargs: Any) -> Any:
+    """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
+
+    ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
+    ``keep`` keeps every payload in memory (``payloads``) for analysis.
+    """
+    from rclpy.node import Node
+
+    from ..bag.cdr import decode_clock
+
+    class RecorderNode(Node):  # type: ignore[misc]
+        """See the module docstring."""
+
+        def __init__(self) -> None:
+            super().__init__(node_name, **node_kwargs)
+            rel = self.declare_parameter('qos_reliability', 'reliable').value
+            self.lockstep = self.declare_parameter('mode', 'lockstep').value == 'lockstep'
+            self.topics = tuple(topics or DEFAULT_TOPICS)
+            self.writer = writer
+            self.keep = keep
+            self.counts = {name: 0 for name, _ in self.topics}
+            self.payloads: dict[str, list[bytes]] = {name: [] for name, _ in self.topics}
+            self.times: dict[str, list[int]] = {name: [] for name, _ in self.topics}
+            self.now_ns = 0
+            self.finished = False
+            self.exit_code = 0
+            qos = loop_qos(rel)
+            self.subscriptions_by_topic = {}
+            for name, type_name in self.topics:
+                if writer is not None:
+                    from ..bag.qos import Qos
+                    writer.add_topic(name, type_name, Qos(depth=qos.depth,
+                                                          reliability=rel))
+                cb = self._clock_callback(name) if type_name == 'rosgraph_msgs/msg/Clock' \
+                    else self._callback(name)
+                self.subscriptions_by_topic[name] = self.create_subscription(
+                    message_class(type_name), name, cb, qos, raw=True)
+
+        def matched(self) -> dict[str, int]:
+            """Publishers matched to each subscription."""
+            return {n: s.get_publisher_count() for n, s in self.subscriptions_by_topic.items()}
+
+        def _store(self, name: str, data: bytes, t: int) -> None:
+            self.counts[name] += 1
+            if self.keep:
+                self.payloads[name].append(data)
+                self.times[name].append(t)
+            if self.writer is not None:
+                self.writer.write(name, data, t, t)
+
+        def _callback(self, name: str) -> Any:
+            def cb(data: bytes) -> None:
+                t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
+                self._store(name, data, t)
+            return cb
+
+        def _clock_callback(self, name: str) -> Any:
+            def cb(data: bytes) -> None:
+                sec, nsec = decode_clock(data)
+                self.now_ns = sec * 1_000_000_000 + nsec
+                t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
+                self._store(name, data, t)
+            return cb
+
+        def final_report(self) -> None:
+            sys.stderr.write(f'{self.get_name()}: ' + ', '.join(
+                f'{k} {v}' for k, v in self.counts.items()) + '\n')
+
+    return RecorderNode()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Executable ``recorder_node``: records the loop into ``bag_directory``."""
+    def factory() -> Any:
+        return make_node()
+    return run_node(factory, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""``reference_generator``: publishes y_r(t) on ``reference`` (std_msgs/Float64, m).
+
+Lockstep: for every /clock tick t_k = k T_s it publishes r_k = y_r(k T_s), evaluated exactly as
+the offline simulator evaluates it (in blocks of samples, same expression), so the graph is
+sample-exact. A tick that is not one sample after the previous one (a plant with another sample
+period, or a lost tick) is reported as an error and the generator stops: a mismatched loop is
+never run silently. Wall-clock: a timer at 1 / T_s publishes y_r(t - t_0).
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+
+from ..config import load_samples_csv
+from ..core.errors import ParameterError
+from ..core.reference import Reference, ReferenceParameters
+from .common import (GatedPublisher, declare_common, declare_component, declare_min_subscribers, loop_qos, period_ns,
+                     run_node, set_parameters_result, validated_change)
+
+NODE_NAME = 'reference_generator'
+BLOCK = 1024
+
+
+def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
+    """Create the reference node."""
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Float64
+
+    class ReferenceNode(Node):  # type: ignore[misc]
+        """The reference generator; see the module docstring."""
+
+        def __init__(self) -> None:
+            super().__init__(node_name, **node_kwargs)
+            self.options = declare_common(self)
+            self.params: ReferenceParameters = declare_component(self, ReferenceParameters)
+            self.reference: Reference = self.params.build(load_samples_csv)
+            ts = self.params.sample_period_s
+            self.period_ns = period_ns(ts)
+            self.published = 0
+            self.last_index: int | None = None
+            self.repeated_ticks = 0
+            self.errors: list[str] = []
+            self.finished = False
+            self.exit_code = 0
+            self._block_start = -1
+            self._block = np.zeros(0)
+            self._msg = Float64()
+            qos = loop_qos(self.options.qos_reliability)
+            self.pub = GatedPublisher(self, Float64, 'reference', qos,
+                                      declare_min_subscribers(self, what='reference'))
+            if self.options.mode == 'lockstep':
+                self.sub = self.create_subscription(Clock, '/clock', self._on_clock, qos)
+            else:
+                self._t0: int | None = None
+                self._timer = self.create_timer(ts, self._on_tick)
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        def value_at(self, k: int) -> float:
+            """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
+            if not (self._block_start <= k < self._block_start + self._block.size):
+                self._block_start = k
+                idx = np.arange(k, k + BLOCK)
+                self._block = np.asarray(self.reference(idx * self.params.sample_period_s),
+                                         dtype=np.float64)
+            return float(self._block[k - self._block_start])
+
+        def _on_clock(self, msg: Any) -> None:
+            if self.finished:
+                return
+            t = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+            k, rem = divmod(t, self.period_ns)
+            expected = 0 if self.last_index is None else self.last_index + 1
+            if rem == 0 and k == expected - 1:
+                self.repeated_ticks += 1  # the plant ticked again after a stall: answered
+                return
+            if rem or k != expected:
+                self._fail(f'clock tick t = {t} ns is not sample {expected} of T_s = '
+                           f'{self.period_ns} ns (k = {t / self.period_ns:g}): the plant and '
+                           'the reference disagree on the sample period, or a tick was lost')
+                return
+            self.last_index = k
+            self._msg.data = self.value_at(k)
+            self.pub.publish(self._msg)
+            self.published += 1
+
+        def _on_tick(self) -> None:
+            now = self.get_clock().now().nanoseconds
+            if self._t0 is None:
+                self._t0 = now
+            self._msg.data = float(self.reference(np.float64((now - self._t0) * 1e-9)))
+            self.pub.publish(self._msg)
+            self.published += 1
+
+        def _fail(self, reason: str) -> None:
+            self.errors.append(reason)
+            self.get_logger().error(reason)
+            self.finished = True
+            self.exit_code = 1
+
+        def _on_set_parameters(self, params: list[Any]) -> Any:
+            try:
+                new = validated_change(self.params, params)
+                ref = new.build(load_samples_csv) if new is not self.params else self.reference
+            except (ParameterError, ValueError) as exc:
+                return set_parameters_result(False, str(exc))
+            # Applied before the next sample: the callback runs between message callbacks.
+            self.params, self.reference = new, ref
+            self._block_start = -1
+            return set_parameters_result(True)
+
+        def final_report(self) -> None:
+            sys.stderr.write(f'{self.get_name()}: {self.published} samples published\n')
+
+    return ReferenceNode()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Executable ``reference_node``."""
+    return run_node(make_node, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
