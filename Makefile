@@ -27,6 +27,7 @@ reinstall: $(STAMP)
 
 demo: reinstall
 	$(VENV)/bin/ude-piezo simulate --frequency 1100 --duration 0.5
+	$(VENV)/bin/ude-piezo experiment --frequency 1100 --duration 0.2 --bag runs/demo-$$(date +%Y%m%d-%H%M%S)
 
 test: reinstall
 	$(PY) -m pytest -q test

@@ -105,6 +105,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run the three nodes over ROS topics and print the metrics."""
+    from .nodes.graph import GraphError
+    from .runs import default_bag_dir, experiment_run
+
+    cfg = _config_from(args)
+    bag = None if args.no_bag else (args.bag or default_bag_dir())
+    try:
+        metrics = experiment_run(cfg, args.duration, mode=args.mode, processes=args.processes,
+                                 bag_dir=bag, domain_id=args.domain_id)
+    except GraphError as exc:
+        sys.stderr.write(f'ude-piezo experiment: error: {exc}\n')
+        return 1
+    if args.json:
+        print_json(metrics)
+    else:
+        where = 'one process per node' if args.processes else 'one process, EventsExecutor'
+        print(format_metrics(metrics, _title(cfg, args.duration,
+                                             f'ROS graph ({args.mode}, {where})')))
+        print('recorded: ' + ', '.join(f'{k} {v}' for k, v in metrics['recorded'].items()))
+        if bag:
+            print(f'bag: {bag}')
+    return 0
+
+
 def _title(cfg: Any, duration: float, what: str) -> str:
     r = cfg.reference
     shape = f'{r.frequency_hz:g} Hz {r.waveform}' if r.waveform in ('sine', 'triangle') \
@@ -134,11 +159,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--engine', choices=['compiled', 'python'], default='compiled',
                    help='numba kernel or the plain-Python steppers (default: %(default)s)')
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser('experiment', help='the three nodes in a ROS 2 graph, recorded',
+                       description=(
+                           'Run the plant, reference and controller nodes over std_msgs/Float64 '
+                           'topics for --duration, record the loop into a rosbag2 MCAP bag and '
+                           'print the same metrics as simulate, plus steps_per_s. lockstep '
+                           '(default): simulated time on /clock, sample-exact with simulate. '
+                           'wallclock: the plant samples on a wall timer; late commands are '
+                           'counted as deadline misses. ROS_AUTOMATIC_DISCOVERY_RANGE defaults '
+                           'to LOCALHOST: no DDS traffic leaves the machine. ' + EPILOG_UNITS))
+    _add_run_options(p, 0.1)
+    p.add_argument('--mode', choices=['lockstep', 'wallclock'], default='lockstep',
+                   help='timing mode (default: %(default)s)')
+    p.add_argument('--processes', action='store_true',
+                   help='each node in its own process, started from its executable '
+                        '(default: all nodes in this process on one EventsExecutor)')
+    p.add_argument('--bag', metavar='DIR',
+                   help='bag directory to record into (default: a new runs/run-<time>)')
+    p.add_argument('--no-bag', action='store_true', help='do not record')
+    p.add_argument('--domain-id', type=int, metavar='N',
+                   help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
+    p.set_defaults(func=cmd_experiment)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: parse, run, and turn expected errors into one line and exit status 2."""
+    import os
+
+    # DDS stays on loopback unless the user set the variable (say so in --help).
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func

@@ -41,3 +41,91 @@ def simulate_run(cfg: RunConfig, duration_s: float, engine: str = 'compiled') ->
     m['engine'] = engine
     m['duration_s'] = result.steps * result.sample_period_s
     return m
+
+
+def default_bag_dir(root: str = 'runs') -> str:
+    """A fresh timestamped bag directory under ``root`` (never an existing one)."""
+    import datetime
+    import os
+
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    base = os.path.join(root, f'run-{stamp}')
+    path, i = base, 1
+    while os.path.exists(path):
+        i += 1
+        path = f'{base}-{i}'
+    return path
+
+
+def run_parameters(cfg: RunConfig, params: dict[str, Any]) -> dict[str, Any]:
+    """Everything an offline analysis needs to know about a run (stored in its bag)."""
+    return {'nodes': params, 'preset': cfg.preset}
+
+
+def experiment_run(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
+                   processes: bool = False, bag_dir: str | None = None,
+                   domain_id: int | None = None) -> dict[str, Any]:
+    """Run the ROS graph, optionally record it, and return the metrics of the run.
+
+    The keys are those of :func:`simulate_run` plus ``steps_per_s``, ``mode``,
+    ``processes``, ``recorded`` (messages per topic), ``bag`` and, in wall-clock mode,
+    ``deadline_misses``.
+    """
+    from . import __version__
+    from .nodes.graph import node_parameters, run_graph
+
+    writer = None
+    if bag_dir is not None:
+        from .bag.writer import BagWriter
+
+        writer = BagWriter(bag_dir)
+        writer.write_run_info(run_parameters(cfg, node_parameters(
+            cfg, duration_s, mode, True, not processes)), __version__)
+    try:
+        run = run_graph(cfg, duration_s, mode=mode, processes=processes, domain_id=domain_id,
+                        writer=writer)
+    finally:
+        if writer is not None:
+            writer.close()
+    sig = run.signals
+    ref = build_reference(cfg)
+    p = cfg.controller
+    if mode == 'lockstep':
+        m = tracking_metrics(sig['reference_m'], sig['reference_model_m'], sig['measurement_m'],
+                             sig['command_v'], cfg.sample_period_s,
+                             (p.voltage_min_v, p.voltage_max_v), ref.period_s,
+                             cfg.reference.frequency_hz
+                             if cfg.reference.waveform in ('sine', 'triangle') else None,
+                             lsb_m=cfg.plant.sensor_resolution_m or 1.2e-9)
+    else:
+        m = wallclock_metrics(cfg, sig, ref)
+        m['deadline_misses'] = run.deadline_misses
+    m.update(preset=cfg.preset, waveform=cfg.reference.waveform, mode=mode,
+             processes=processes, steps_per_s=run.steps_per_s, wall_s=run.wall_s,
+             recorded=run.counts, bag=bag_dir, duration_s=run.steps * cfg.sample_period_s)
+    return m
+
+
+def wallclock_metrics(cfg: RunConfig, sig: dict[str, Any], ref: Reference) -> dict[str, Any]:
+    """Metrics of a wall-clock run from the controller's own diagnostics (one per command).
+
+    The controller answers each measurement it gets; its y_m and e = y_m - y are exact for
+    those samples, so e is taken from ``tracking_error``, y = y_m - e, and y_r from the
+    reference values the controller used are not recorded per command: e_r is left out (None).
+    """
+    import numpy as np
+
+    p = cfg.controller
+    ym = sig['reference_model_m']
+    e = sig['tracking_error_m']
+    n = min(ym.size, e.size, sig['command_v'].size)
+    y = ym[:n] - e[:n]
+    m = tracking_metrics(ym[:n], ym[:n], y, sig['command_v'][:n], cfg.sample_period_s,
+                         (p.voltage_min_v, p.voltage_max_v), ref.period_s,
+                         cfg.reference.frequency_hz, lsb_m=cfg.plant.sensor_resolution_m)
+    m['rms_ref_error_m'] = None
+    m['max_abs_ref_error_m'] = None
+    m['rma'] = m['max_abs_error_m'] / float(np.ptp(ym[n // 2:n])) if n > 1 else None
+    m['steps'] = int(sig['measurement_m'].size)
+    m['commands'] = int(n)
+    return m

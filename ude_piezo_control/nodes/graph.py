@@ -139,62 +139,128 @@ def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
     return _run_in_process(params, steps, mode, domain_id, timeout_s, writer, qos_reliability)
 
 
+class InProcessGraph:
+    """The loop's nodes in one context on one EventsExecutor (used by runs and tests).
+
+    Parameters
+    ----------
+    params
+        {node name: {parameter: value}} as made by :func:`node_parameters`.
+    nodes
+        Which of 'recorder', 'reference', 'controller', 'plant' to create.
+    """
+
+    def __init__(self, params: dict[str, dict[str, Any]], *, mode: str = 'lockstep',
+                 domain_id: int | None = None, writer: Any = None,
+                 qos_reliability: str = 'reliable',
+                 nodes: tuple[str, ...] = ('recorder', 'reference', 'controller', 'plant')
+                 ) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.experimental import EventsExecutor
+
+        from . import controller_node, plant_node, recorder_node, reference_node
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.nodes: list[Any] = []
+        self.recorder = self.reference = self.controller = self.plant = None
+        makers = {
+            'recorder': lambda: recorder_node.make_node(
+                context=self.context, writer=writer, parameter_overrides=_overrides(
+                    {'mode': mode, 'qos_reliability': qos_reliability})),
+            'reference': lambda: reference_node.make_node(
+                context=self.context,
+                parameter_overrides=_overrides(params['reference_generator'])),
+            'controller': lambda: controller_node.make_node(
+                context=self.context, parameter_overrides=_overrides(params['ude_controller'])),
+            'plant': lambda: plant_node.make_node(
+                context=self.context, parameter_overrides=_overrides(params['piezo_plant'])),
+        }
+        try:
+            for name in ('recorder', 'reference', 'controller', 'plant'):
+                if name in nodes:
+                    node = makers[name]()
+                    setattr(self, name, node)
+                    self.nodes.append(node)
+            self.executor = EventsExecutor(context=self.context)
+            for n in self.nodes:
+                self.executor.add_node(n)
+        except BaseException:
+            self.close()
+            raise
+
+    def spin_until(self, predicate: Any, timeout_s: float) -> bool:
+        """Spin until ``predicate()`` is true or ``timeout_s`` of wall time has passed."""
+        from rclpy.task import Future
+
+        deadline = time.perf_counter() + timeout_s
+        while not predicate():
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return False
+            if self.reference is not None and self.reference.errors:
+                raise GraphError('reference_generator: ' + self.reference.errors[0])
+            self.executor.spin_once(timeout_sec=min(0.05, left))
+        return True
+
+    def run_until_finished(self, timeout_s: float) -> float:
+        """Spin until the plant has run its samples; return the wall time it took."""
+        from rclpy.task import Future
+
+        plant = self.plant
+        assert plant is not None
+        done = Future()
+        plant.on_finished = lambda: done.done() or done.set_result(True)
+        if plant.finished:
+            done.set_result(True)
+        t0 = time.perf_counter()
+        deadline = t0 + timeout_s
+        while not done.done():
+            self.executor.spin_until_future_complete(done, timeout_sec=1.0)
+            if self.reference is not None and self.reference.errors:
+                raise GraphError('reference_generator: ' + self.reference.errors[0])
+            if time.perf_counter() > deadline:
+                raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
+                                 f'{plant.plant.step_index}')
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        """Destroy the nodes and shut the context down."""
+        for n in self.nodes:
+            n.destroy_node()
+        self.nodes = []
+        self.context.try_shutdown()
+
+    def __enter__(self) -> 'InProcessGraph':
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
                     domain_id: int | None, timeout_s: float, writer: Any,
                     qos_reliability: str) -> GraphRun:
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.experimental import EventsExecutor
-    from rclpy.task import Future
-
-    from . import controller_node, plant_node, recorder_node, reference_node
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    nodes: list[Any] = []
-    try:
-        rec = recorder_node.make_node(context=ctx, writer=writer, parameter_overrides=_overrides(
-            {'mode': mode, 'qos_reliability': qos_reliability}))
-        nodes.append(rec)
-        ref = reference_node.make_node(context=ctx, parameter_overrides=_overrides(
-            params['reference_generator']))
-        nodes.append(ref)
-        ctrl = controller_node.make_node(context=ctx, parameter_overrides=_overrides(
-            params['ude_controller']))
-        nodes.append(ctrl)
-        plant = plant_node.make_node(context=ctx, parameter_overrides=_overrides(
-            params['piezo_plant']))
-        nodes.append(plant)
-        executor = EventsExecutor(context=ctx)
-        for n in nodes:
-            executor.add_node(n)
-        t0 = time.perf_counter()
-        deadline = t0 + timeout_s
-        done = Future()
-        plant.on_finished = lambda: done.set_result(True)
-        while not done.done():
-            executor.spin_until_future_complete(done, timeout_sec=1.0)
-            if ref.errors:
-                raise GraphError('reference_generator: ' + ref.errors[0])
-            if time.perf_counter() > deadline:
-                raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
-                                 f'{plant.plant.step_index} of {steps}')
-        wall = time.perf_counter() - t0
-        # Let the recorder drain what is already in flight (bounded: no new samples come).
-        drain_until = time.perf_counter() + 5.0
-        while _short(rec.counts, steps, plant.stall_resends) and \
-                time.perf_counter() < drain_until:
-            executor.spin_once(timeout_sec=0.01)
-        problems = _check_counts(rec.counts, steps, plant.stall_resends)
+    with InProcessGraph(params, mode=mode, domain_id=domain_id, writer=writer,
+                        qos_reliability=qos_reliability) as g:
+        wall = g.run_until_finished(timeout_s)
+        rec, plant = g.recorder, g.plant
+        if mode == 'lockstep':
+            # Let the recorder drain what is already in flight (no new samples come).
+            g.spin_until(lambda: not _short(rec.counts, steps, plant.stall_resends), 5.0)
+            problems = _check_counts(rec.counts, steps, plant.stall_resends)
+        else:
+            published = {'/displacement': plant.pub_y.published,
+                         '/reference': g.reference.pub.published,
+                         '/voltage': g.controller.pub_u.published}
+            g.spin_until(lambda: all(rec.counts[t] >= n for t, n in published.items()), 5.0)
+            problems = [f'{t}: recorded {rec.counts[t]} of {n} published'
+                        for t, n in published.items() if rec.counts[t] != n]
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
-        run = GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps,
-                       plant.deadline_misses, plant.stall_resends)
-        return run
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        ctx.try_shutdown()
+        return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps,
+                        plant.deadline_misses, plant.stall_resends)
 
 
 def _short(counts: dict[str, int], steps: int, resends: int) -> bool:

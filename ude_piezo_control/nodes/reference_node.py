@@ -57,6 +57,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             else:
                 self._t0: int | None = None
                 self._timer = self.create_timer(ts, self._on_tick)
+                self._on_tick()  # r(0) is there before the plant's first sample
             self.add_on_set_parameters_callback(self._on_set_parameters)
 
         def value_at(self, k: int) -> float:
