@@ -1,6 +1,7 @@
 """The ``ude-piezo`` command line: help, JSON output, one-line errors."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -10,15 +11,16 @@ import pytest
 EXE = shutil.which('ude-piezo') or None
 
 
-def run(*args):
+def run(*args, env=None):
     cmd = [EXE] if EXE else [sys.executable, '-m', 'ude_piezo_control.cli']
-    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=120)
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300,
+                          env=env)
 
 
 def test_help_on_every_subcommand():
     top = run('--help')
     assert top.returncode == 0 and 'simulate' in top.stdout
-    for sub in ['simulate']:
+    for sub in ['simulate', 'experiment']:
         r = run(sub, '--help')
         assert r.returncode == 0
         assert '--frequency' in r.stdout and '--json' in r.stdout
@@ -64,3 +66,24 @@ def test_bad_input_is_one_line_nonzero(args, needle):
     assert 'Traceback' not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]
+
+
+METRIC_KEYS = ['rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
+               'max_abs_ref_error_m', 'stable', 'frequency_hz', 'sample_period_s', 'steps',
+               'window_s']
+
+
+@pytest.mark.parametrize('extra', [[], ['--processes']])
+def test_experiment_agrees_with_simulate(extra, tmp_path):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(200 + os.getpid() % 30 + len(extra)))
+    args = ['--frequency', '1100', '--duration', '0.05', '--json']
+    sim = json.loads(run('simulate', *args).stdout)
+    r = run('experiment', *args, '--bag', str(tmp_path / 'bag'), *extra, env=env)
+    assert r.returncode == 0, r.stderr
+    exp = json.loads(r.stdout)
+    for key in METRIC_KEYS:
+        assert exp[key] == sim[key], key
+    assert exp['steps_per_s'] > 0
+    assert all(n == 5000 for n in exp['recorded'].values())
+    assert (tmp_path / 'bag' / 'metadata.yaml').exists()
+    assert (tmp_path / 'bag' / 'bag_0.mcap').exists()

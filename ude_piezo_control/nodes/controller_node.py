@@ -22,10 +22,15 @@ from typing import Any
 from ..core.errors import ParameterError
 from ..core.ude import ControllerParameters, UDEController
 from .common import (GatedPublisher, declare_common, declare_component, declare_min_subscribers,
-                     loop_qos, run_node,
+                     loop_qos, period_ns, run_node,
                      set_parameters_result, validated_change)
 
 NODE_NAME = 'ude_controller'
+#: The clock check runs at sample CHECK_AT and every CHECK_MASK + 1 samples after it.
+CHECK_AT = 64
+CHECK_MASK = 0xFFFF
+#: Samples of slack between /clock (best effort, depth 1) and our own count.
+CLOCK_TOLERANCE = 4
 
 
 def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
@@ -49,6 +54,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._pending: ControllerParameters | None = None
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
             self.samples = 0
+            self.errors: list[str] = []
+            self._period_ns = period_ns(self.params.sample_period_s)
             self.finished = False
             self.exit_code = 0
             self._ys: deque[float] = deque()
@@ -98,8 +105,12 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._latest_r = msg.data
 
         def _compute(self, r: float, y: float) -> None:
+            if self.errors:
+                return
             if self._pending is not None:
                 self._apply_pending()
+            if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
+                self._check_clock()
             c = self.controller
             self._u.data = c.update(r, y)
             self.pub_u.publish(self._u)
@@ -111,6 +122,21 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.pub_e.publish(self._e)
                 self.pub_d.publish(self._d)
             self.samples += 1
+
+        def _check_clock(self) -> None:
+            # The plant's /clock says t_k; our own count says k T_s: they disagree when the
+            # plant samples with another period (the discretisation would then be wrong).
+            now = self.get_clock().now().nanoseconds
+            k = self.samples
+            if now == 0:
+                return  # no /clock (a plant that does not publish one): nothing to compare
+            if abs(now - k * self._period_ns) > CLOCK_TOLERANCE * self._period_ns:
+                reason = (f'/clock is at {now} ns at sample {k}, but {k} samples of our '
+                          f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the plant '
+                          'runs with another sample period; stopping')
+                self.errors.append(reason)
+                self.get_logger().error(reason)
+                self.exit_code = 1
 
         def _on_set_parameters(self, params: list[Any]) -> Any:
             try:

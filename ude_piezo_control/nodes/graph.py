@@ -199,10 +199,14 @@ class InProcessGraph:
             left = deadline - time.perf_counter()
             if left <= 0:
                 return False
-            if self.reference is not None and self.reference.errors:
-                raise GraphError('reference_generator: ' + self.reference.errors[0])
+            self._raise_node_errors()
             self.executor.spin_once(timeout_sec=min(0.05, left))
         return True
+
+    def _raise_node_errors(self) -> None:
+        for node in (self.reference, self.controller):
+            if node is not None and node.errors:
+                raise GraphError(f'{node.get_name()}: {node.errors[0]}')
 
     def run_until_finished(self, timeout_s: float) -> float:
         """Spin until the plant has run its samples; return the wall time it took."""
@@ -218,8 +222,7 @@ class InProcessGraph:
         deadline = t0 + timeout_s
         while not done.done():
             self.executor.spin_until_future_complete(done, timeout_sec=1.0)
-            if self.reference is not None and self.reference.errors:
-                raise GraphError('reference_generator: ' + self.reference.errors[0])
+            self._raise_node_errors()
             if time.perf_counter() > deadline:
                 raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
                                  f'{plant.plant.step_index}')
