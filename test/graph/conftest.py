@@ -11,5 +11,5 @@ _ids = itertools.count()
 
 @pytest.fixture
 def domain_id():
-    """A domain of this test's own (100..199, offset by the process id between runs)."""
-    return 100 + (os.getpid() + next(_ids)) % 100
+    """A domain of this test's own (10..79, offset by the process id between runs)."""
+    return 10 + (os.getpid() + 3 * next(_ids)) % 70

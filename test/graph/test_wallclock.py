@@ -23,8 +23,9 @@ def test_missing_controller_makes_every_sample_a_deadline_miss(domain_id):
         g.run_until_finished(30.0)
         plant = g.plant
         assert plant.ticks == 50
-        # No command ever arrives: every sample after the first is late.
-        assert plant.deadline_misses == plant.ticks - 1
+        # No command ever arrives: the loop never closes, every sample is start-up.
+        assert plant.startup_samples == plant.ticks
+        assert plant.deadline_misses == 0
 
 
 def test_wallclock_run_counts_and_reports(domain_id):
@@ -37,3 +38,35 @@ def test_wallclock_run_counts_and_reports(domain_id):
     assert run.counts['/clock'] == 0
     assert 0 <= run.deadline_misses <= 200
     assert run.wall_s == pytest.approx(0.2, rel=0.5)
+
+
+def test_late_commands_are_counted_as_deadline_misses(domain_id):
+    # A controller that answers only every other measurement: half the samples miss.
+    from std_msgs.msg import Float64
+
+    cfg = config()
+    params = node_parameters(cfg, 0.1, 'wallclock', False, True)
+    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
+                        nodes=('reference', 'plant')) as g:
+        from rclpy.node import Node
+
+        from ude_piezo_control.nodes.common import loop_qos
+
+        lazy = Node('lazy_controller', context=g.context)
+        pub = lazy.create_publisher(Float64, 'voltage', loop_qos())
+        seen = [0]
+
+        def on_y(msg):
+            seen[0] += 1
+            if seen[0] % 2:
+                pub.publish(Float64(data=0.5))
+        lazy.create_subscription(Float64, 'displacement', on_y, loop_qos())
+        g.executor.add_node(lazy)
+        g.nodes.append(lazy)
+        g.run_until_finished(30.0)
+        plant = g.plant
+        closed = plant.ticks - plant.startup_samples
+        assert plant.ticks == 100
+        assert closed > 80
+        # After the loop closed, every second sample had no fresh command.
+        assert abs(plant.deadline_misses - closed / 2) <= 2

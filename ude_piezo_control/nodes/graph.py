@@ -58,6 +58,7 @@ class GraphRun:
     counts: dict[str, int]
     expected: int
     deadline_misses: int = 0
+    startup_samples: int = 0
     stall_resends: int = 0
     notes: list[str] = field(default_factory=list)
 
@@ -263,7 +264,7 @@ def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
         return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps,
-                        plant.deadline_misses, plant.stall_resends)
+                        plant.deadline_misses, plant.startup_samples, plant.stall_resends)
 
 
 def _short(counts: dict[str, int], steps: int, resends: int) -> bool:

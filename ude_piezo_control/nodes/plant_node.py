@@ -11,7 +11,7 @@ Lockstep: the plant publishes t_k and y_k, waits for the command u_k, hands it t
 queue, advances to k + 1 and publishes again: one sample per command, deterministic whatever
 the machine's speed. Wall-clock: a timer samples at 1 / T_s; at each tick the newest command
 is applied (if none arrived since the previous tick, the previous one is held and a deadline
-miss is counted).
+miss is counted; samples before the first command ever arrives are counted apart, as start-up).
 
 The amplifier limits (``input_voltage_min_v``/``input_voltage_max_v``) are read-only and enforced
 here whatever the controller sends; a non-finite command is never applied (the previous one is
@@ -79,6 +79,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
             self.nonfinite_commands = 0
             self.deadline_misses = 0
+            self.startup_samples = 0
             self.ticks = 0
             self.commands_received = 0
             self.finished = False
@@ -161,7 +162,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
         def _on_tick(self) -> None:
             if self.finished:
                 return
-            if self.ticks > 0 and not self._fresh:
+            if self.commands_received == 0:
+                self.startup_samples += 1  # the loop is not closed yet: not a miss
+            elif not self._fresh:
                 self.deadline_misses += 1
             self._fresh = False
             self.ticks += 1

@@ -36,6 +36,10 @@ def message_class(type_name: str) -> Any:
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
 
+#: Pass as ``writer`` to let the node open (and close) its own bag at ``bag_directory``.
+OWN_WRITER = object()
+
+
 def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | None = None,
               writer: Any = None, keep: bool = True, **node_kwargs: Any) -> Any:
     """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
@@ -55,7 +59,8 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
             rel = self.declare_parameter('qos_reliability', 'reliable').value
             self.lockstep = self.declare_parameter('mode', 'lockstep').value == 'lockstep'
             self.topics = tuple(topics or DEFAULT_TOPICS)
-            self.writer = writer
+            self.owns_writer = writer is OWN_WRITER
+            self.writer = self._open_own_bag() if self.owns_writer else writer
             self.keep = keep
             self.counts = {name: 0 for name, _ in self.topics}
             self.payloads: dict[str, list[bytes]] = {name: [] for name, _ in self.topics}
@@ -66,14 +71,30 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
             qos = loop_qos(rel)
             self.subscriptions_by_topic = {}
             for name, type_name in self.topics:
-                if writer is not None:
+                if self.writer is not None:
                     from ..bag.qos import Qos
-                    writer.add_topic(name, type_name, Qos(depth=qos.depth,
+                    self.writer.add_topic(name, type_name, Qos(depth=qos.depth,
                                                           reliability=rel))
                 cb = self._clock_callback(name) if type_name == 'rosgraph_msgs/msg/Clock' \
                     else self._callback(name)
                 self.subscriptions_by_topic[name] = self.create_subscription(
                     message_class(type_name), name, cb, qos, raw=True)
+
+        def _open_own_bag(self) -> Any:
+            from rcl_interfaces.msg import ParameterDescriptor
+
+            from .. import __version__
+            from ..bag.writer import BagWriter
+            from ..runs import default_bag_dir
+
+            directory = self.declare_parameter('bag_directory', '', ParameterDescriptor(
+                description='Bag directory to create (default: a new runs/run-<time>)',
+                read_only=True)).value or default_bag_dir()
+            self.bag_directory = directory
+            bag = BagWriter(directory)
+            bag.write_run_info({'recorder': self.get_fully_qualified_name()}, __version__)
+            self.get_logger().info(f'recording into {directory}')
+            return bag
 
         def matched(self) -> dict[str, int]:
             """Publishers matched to each subscription."""
@@ -104,15 +125,16 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
         def final_report(self) -> None:
             sys.stderr.write(f'{self.get_name()}: ' + ', '.join(
                 f'{k} {v}' for k, v in self.counts.items()) + '\n')
+            if self.owns_writer and self.writer is not None:
+                self.writer.close()
+                sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
 
     return RecorderNode()
 
 
 def main(argv: list[str] | None = None) -> int:
     """Executable ``recorder_node``: records the loop into ``bag_directory``."""
-    def factory() -> Any:
-        return make_node()
-    return run_node(factory, argv)
+    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv)
 
 
 if __name__ == '__main__':
