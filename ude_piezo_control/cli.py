@@ -130,6 +130,52 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bag_recover(args: argparse.Namespace) -> int:
+    """Rewrite a bag whose writer was killed; say what was recovered and lost."""
+    from .bag.recover import recover
+
+    report = recover(args.bag)
+    if args.json:
+        print_json({k: (str(v) if hasattr(v, 'parts') else v)
+                    for k, v in vars(report).items()})
+    else:
+        print(report.summary())
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Publish recorded messages into a live graph."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
+
+    from .nodes import replay_node
+
+    topics = replay_node.topics_from_bag(args.bag, args.topics)
+    mode = 'lockstep' if args.lockstep else ('fast' if args.rate == 0 else 'timed')
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=args.domain_id)
+    node = None
+    try:
+        node = replay_node.make_node(topics, mode=mode, rate=args.rate, clock=args.clock,
+                                     min_subscribers=args.min_subscribers, context=ctx)
+        done = Future()
+        node.on_finished = lambda: done.done() or done.set_result(True)
+        ex = EventsExecutor(context=ctx)
+        ex.add_node(node)
+        sys.stderr.write(f'replaying {", ".join(t.name for t in topics)} from {args.bag} '
+                         f'({mode}); Ctrl-C stops\n')
+        while not done.done() and ctx.ok():
+            ex.spin_until_future_complete(done, timeout_sec=0.5)
+        node.final_report()
+    finally:
+        if node is not None:
+            node.destroy_node()
+        ctx.try_shutdown()
+    return 0
+
+
 def _title(cfg: Any, duration: float, what: str) -> str:
     r = cfg.reference
     shape = f'{r.frequency_hz:g} Hz {r.waveform}' if r.waveform in ('sine', 'triangle') \
@@ -181,6 +227,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--domain-id', type=int, metavar='N',
                    help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser('replay', help='publish a bag\'s messages into a live graph',
+                       description=(
+                           'Publish recorded messages unchanged (serialized CDR). --lockstep: '
+                           'driven by a live plant\'s /clock, the messages of sample k at tick '
+                           'k (e.g. a recorded /reference into a live controller and plant). '
+                           '--rate R: at the recorded times scaled by R (0: as fast as '
+                           'possible). --clock: also publish /clock (timed and fast modes). '
+                           'ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST.'))
+    p.add_argument('bag', help='bag directory or .mcap file')
+    p.add_argument('--topics', nargs='+', metavar='TOPIC',
+                   help='topics to replay (default: all but /clock)')
+    g = p.add_mutually_exclusive_group()
+    g.add_argument('--rate', type=float, default=1.0, help='time scale (default 1.0; 0: fast)')
+    g.add_argument('--lockstep', action='store_true', help='one sample per live /clock tick')
+    p.add_argument('--clock', action='store_true', help='publish /clock too')
+    p.add_argument('--min-subscribers', type=int, default=1, metavar='N',
+                   help='matched subscriptions per topic before the first message (default 1)')
+    p.add_argument('--domain-id', type=int, metavar='N', help='ROS_DOMAIN_ID for this run')
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser('bag', help='bag maintenance', description='Bag maintenance.')
+    bag_sub = p.add_subparsers(dest='bag_command', metavar='ACTION', parser_class=_Parser)
+    bag_sub.required = True
+    r = bag_sub.add_parser('recover', help='recover a bag whose recorder was killed',
+                           description=(
+                               'Read every complete chunk of a bag whose writer died (no '
+                               'footer), rewrite a finished bag in place (the damaged file is '
+                               'kept as *.damaged) and report messages recovered and lost.'))
+    r.add_argument('bag', help='bag directory or .mcap file')
+    r.add_argument('--json', action='store_true', help='print the report as JSON')
+    r.set_defaults(func=cmd_bag_recover)
     return parser
 
 
@@ -197,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return func(args)
-    except (ParameterError, ConfigError) as exc:
+    except (ParameterError, ConfigError, ValueError) as exc:
         sys.stderr.write(f'ude-piezo {args.command}: error: {exc}\n')
         return 2
     except OSError as exc:

@@ -50,8 +50,11 @@ def topics_from_bag(path: str, names: list[str] | None = None) -> list[ReplayTop
         missing = sorted(set(names) - {t.name for t in out})
         if missing:
             from ..bag.errors import BagError
-            raise BagError(path, 'has no topic ' + ', '.join(missing) + '; it has '
-                           + ', '.join(sorted(bag.topics)))
+            info = bag.bag_info or {}
+            known = sorted(t['topic_metadata']['name']
+                           for t in info.get('topics_with_message_count', []))
+            raise BagError(path, 'has no topic ' + ', '.join(missing)
+                           + ('; it has ' + ', '.join(known) if known else ''))
     return out
 
 

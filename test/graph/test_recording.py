@@ -1,0 +1,92 @@
+"""Recording: bags readable by other tools, nothing lost, a killed recorder recovered."""
+
+import os
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+
+from ude_piezo_control.bag.reader import read_bag
+from ude_piezo_control.bag.recover import recover
+from ude_piezo_control.config import build_config
+from ude_piezo_control.core.simulate import simulate
+from ude_piezo_control.nodes.graph import InProcessGraph, executable, node_parameters
+from ude_piezo_control.runs import build_reference, experiment_run
+
+
+def test_long_run_records_every_message(tmp_path, domain_id):
+    # 20000 lockstep samples at the graph's full rate: recorded == published, per topic
+    # (experiment_run raises if any topic is short).
+    cfg = build_config(frequency_hz=1100.0)
+    m = experiment_run(cfg, 0.2, bag_dir=str(tmp_path / 'run'), domain_id=domain_id)
+    assert m['recorded'] == {t: 20000 for t in m['recorded']}
+    bag = read_bag(str(tmp_path / 'run'))
+    assert {t: d.count for t, d in bag.topics.items()} == m['recorded']
+    info = bag.bag_info
+    assert info['message_count'] == 7 * 20000
+
+
+def test_experiment_bag_opens_in_rosbags_and_mcap_ros2(tmp_path, domain_id):
+    from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+
+    cfg = build_config(frequency_hz=100.0)
+    bag_dir = tmp_path / 'run'
+    experiment_run(cfg, 0.01, bag_dir=str(bag_dir), domain_id=domain_id)
+    core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=1000)
+    for path in (bag_dir, bag_dir / 'run_0.mcap'):
+        with AnyReader([path]) as reader:
+            conns = [c for c in reader.connections if c.topic == '/displacement']
+            values = [reader.deserialize(raw, c.msgtype).data
+                      for c, _, raw in reader.messages(connections=conns)]
+            times = [t for _, t, _ in reader.messages(connections=conns)]
+        np.testing.assert_array_equal(values, core.measurement_m)
+        assert times[:3] == [0, 10000, 20000]  # log time = simulated time in lockstep
+    got = {}
+    for m in read_ros2_messages(str(bag_dir / 'run_0.mcap'), topics=['/voltage']):
+        got.setdefault(m.channel.topic, []).append(m.ros_msg.data)
+    np.testing.assert_array_equal(got['/voltage'], core.command_v)
+    bag = read_bag(str(bag_dir))
+    assert bag.package_version == '0.1.0'
+    assert 'nodes' in bag.parameters and 'ude_controller' in bag.parameters['nodes']
+
+
+def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
+    bag_dir = tmp_path / 'killed'
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    rec = subprocess.Popen([executable('recorder_node'), '--ros-args', '-p',
+                            f'bag_directory:={bag_dir}'], env=env, stderr=subprocess.PIPE)
+    cfg = build_config(frequency_hz=1100.0)
+    steps = 40000
+    params = node_parameters(cfg, steps * cfg.sample_period_s, 'lockstep', True, True)
+    try:
+        with InProcessGraph(params, domain_id=domain_id,
+                            nodes=('reference', 'controller', 'plant')) as g:
+            # The plant's gates wait for the external recorder, so it sees sample 0.
+            assert g.spin_until(lambda: g.plant.plant.step_index >= 30000, 120.0)
+            rec.send_signal(signal.SIGKILL)
+            rec.wait(timeout=10)
+            g.run_until_finished(120.0)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+            rec.wait()
+    assert rec.returncode == -signal.SIGKILL
+    report = recover(str(bag_dir))
+    assert report.chunks_recovered >= 10 and not report.had_footer
+    core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
+    bag = read_bag(str(bag_dir))  # the rewritten, finished bag
+    for topic, expected in (('/displacement', core.measurement_m),
+                            ('/voltage', core.command_v), ('/reference', core.reference_m)):
+        got = bag.topics[topic].values
+        n = got.size
+        assert n >= 20000, topic
+        # An exact prefix: every recovered message is the right one, in order.
+        np.testing.assert_array_equal(got, expected[:n])
+        # Lost at most what one 768 KiB chunk (about 13000 messages of all topics) held,
+        # plus what was in flight.
+        if report.expected is not None:
+            assert report.expected[topic] - n <= 13000
+    assert (bag_dir / 'killed_0.mcap').exists()
+    assert any(p.name.endswith('.damaged') for p in bag_dir.iterdir())
