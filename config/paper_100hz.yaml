@@ -24,3 +24,4 @@ ude_controller:
     internal_model_beta_rad2_s2: [7994379.56488238]  # beta_1 = 810000 pi^2
     voltage_min_v: -2.0
     voltage_max_v: 12.0
+    anti_windup: True

@@ -24,7 +24,7 @@ def _quantise(x: float, step: float) -> float:
 @njit(cache=True, nogil=True)
 def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
              p_phi, p_gamma, p_c, thr, wgt, a0, beta, gain, vmin, vmax, res, ts,
-             c_phi, c_gy, c_gv, c_c, d_y, d_v, ref_phi, ref_g0, ref_g1,
+             c_phi, c_gy, c_gv, c_c, c_aw, d_y, d_v, ref_phi, ref_g0, ref_g1,
              a, b, am, bm, k, umin, umax,
              px, pw, pv, pi, dbuf, cx, cym,
              out_y, out_ytrue, out_u, out_ym, out_e, out_dhat, out_uraw, state_max):
@@ -55,11 +55,13 @@ def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
         u = d_y * y + d_v * v
         for i in range(m):
             u += c_c[i] * cx[i]
+        cmd = min(max(u, umin), umax)
+        excess = cmd - u
         for i in range(m):
             acc = c_gy[i] * y + c_gv[i] * v
             for j in range(m):
                 acc += c_phi[i, j] * cx[j]
-            new_c[i] = acc
+            new_c[i] = acc + c_aw[i] * excess
         for i in range(m):
             cx[i] = new_c[i]
             ax = abs(new_c[i])
@@ -71,7 +73,6 @@ def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
             state_max[m] = abs(ym)
         e = ym - y
         dhat = -am * ym + bm * rk + k * e + a * y - b * u
-        cmd = min(max(u, umin), umax)
         out_y[s] = y
         out_ytrue[s] = ytrue
         out_u[s] = cmd

@@ -43,7 +43,7 @@ Difference equations, per sample k (``update``), with x the controller state:
     y_m,k = phi_m y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k                (FOH of eq. 2)
     v_k   = (k - a_m) y_m,k + b_m r_k
     u*_k  = (C x_k + d_y y_k + d_v v_k) / b,    u_k = sat(u*_k)
-    x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k
+    x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k + L (u_k - u*_k)        (anti-windup)
     e_k   = y_m,k - y_k
     u_d^_k = -a_m y_m,k + b_m r_k + k e_k + a y_k - b u*_k          (eq. 7 with u_d -> u_d^)
 
@@ -109,6 +109,9 @@ class ControllerParameters(ParameterSet):
         exclusive_minimum=True)
     voltage_min_v: float = param(-2.0, 'Lower limit of the command in volts')
     voltage_max_v: float = param(12.0, 'Upper limit of the command in volts')
+    anti_windup: bool = param(
+        True, 'Feed the saturation excess back into the controller states (observer form); '
+        'no effect while the command is inside its limits')
 
     def __post_init__(self) -> None:
         self._validate_specs()
@@ -219,6 +222,7 @@ class DiscreteUDE:
     ref_phi: float
     ref_gamma0: float
     ref_gamma1: float
+    gamma_aw: NDArray[np.float64]
 
     @staticmethod
     def design(p: ControllerParameters) -> 'DiscreteUDE':
@@ -244,8 +248,10 @@ class DiscreteUDE:
         ref_phi = math.exp(-am * ts)
         i0 = (1.0 - ref_phi) / am
         i1 = i0 - (1.0 - ref_phi * (1.0 + am * ts)) / (am * am * ts)
-        return DiscreteUDE(p, phi, gy, gv, cont.c.copy(), cont.d_y, cont.d_v, ref_phi,
-                           bm * (i0 - i1), bm * i1)
+        c = cont.c.copy()
+        aw = anti_windup_gain(phi, c, p) if p.anti_windup else np.zeros(n)
+        return DiscreteUDE(p, phi, gy, gv, c, cont.d_y, cont.d_v, ref_phi,
+                           bm * (i0 - i1), bm * i1, aw)
 
     @property
     def order(self) -> int:
@@ -263,6 +269,34 @@ class DiscreteUDE:
         ky = self.c @ np.linalg.solve(m, self.gamma_y) + self.d_y
         kv = self.c @ np.linalg.solve(m, self.gamma_v) + self.d_v
         return complex(ky), complex(kv)
+
+
+def anti_windup_gain(phi: NDArray[np.float64], c: NDArray[np.float64],
+                     p: ControllerParameters) -> NDArray[np.float64]:
+    """Gain L of x+ = ... + L (sat(u*) - u*) that makes phi - L c Schur (Ackermann).
+
+    While the command saturates, the controller states then evolve with the eigenvalues of
+    phi - L c instead of the integrator and resonators on the unit circle: chosen as
+    exp(p T_s) for the roots p of the filter denominator D(s), i.e. the UDE's estimator runs
+    on the *applied* command, as eq. (8) reads with the saturated u. Inside the limits the
+    correction is exactly zero and the controller is the one of eq. (9).
+    """
+    n = phi.shape[0]
+    poles = np.exp(p.filter().denominator_roots() * p.sample_period_s)
+    coeffs = np.real(np.poly(poles))
+    obs = np.empty((n, n))
+    row = c.astype(float).copy()
+    for i in range(n):
+        obs[i] = row
+        row = row @ phi
+    des = np.zeros((n, n))
+    power = np.eye(n)
+    for a_i in coeffs[::-1]:
+        des += a_i * power
+        power = power @ phi
+    e_n = np.zeros(n)
+    e_n[-1] = 1.0
+    return np.ascontiguousarray(des @ np.linalg.solve(obs, e_n))
 
 
 @dataclass
@@ -289,6 +323,7 @@ class UDEController:
         self._gy = d.gamma_y.tolist()
         self._gv = d.gamma_v.tolist()
         self._c = d.c.tolist()
+        self._aw = d.gamma_aw.tolist()
         self.reset()
 
     def reset(self) -> None:
@@ -335,13 +370,15 @@ class UDEController:
         u = d.d_y * y + d.d_v * v
         for i in range(n):
             u += self._c[i] * x[i]
+        cmd = min(max(u, p.voltage_min_v), p.voltage_max_v)
+        excess = cmd - u
         new = [0.0] * n
         for i in range(n):
             acc = self._gy[i] * y + self._gv[i] * v
             row = self._phi[i]
             for j in range(n):
                 acc += row[j] * x[j]
-            new[i] = acc
+            new[i] = acc + self._aw[i] * excess
         self._x = new
         self._ym = ym
         self._r_prev = r
@@ -353,4 +390,4 @@ class UDEController:
                                      + p.reference_model_gain_rad_s * r
                                      + p.error_gain_per_s * e + p.model_pole_rad_s * y
                                      - p.model_gain_m_per_v_s * u)
-        return min(max(u, p.voltage_min_v), p.voltage_max_v)
+        return cmd
