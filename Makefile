@@ -25,9 +25,14 @@ $(STAMP): requirements.txt setup.py package.xml
 reinstall: $(STAMP)
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
 
+# The paper's 1100 Hz experiment: offline truth, then the three nodes in lockstep over ROS
+# topics, recorded to MCAP, analysed from the bag alone, figures written.
+DEMO_BAG = runs/demo-$(shell date +%Y%m%d-%H%M%S)
 demo: reinstall
 	$(VENV)/bin/ude-piezo simulate --frequency 1100 --duration 0.5
-	$(VENV)/bin/ude-piezo experiment --frequency 1100 --duration 0.2 --bag runs/demo-$$(date +%Y%m%d-%H%M%S)
+	$(VENV)/bin/ude-piezo experiment --frequency 1100 --duration 0.5 --bag $(DEMO_BAG)
+	$(VENV)/bin/ude-piezo analyze $(DEMO_BAG) --plots $(DEMO_BAG)/figures
+	@echo "demo: bag $(DEMO_BAG), figure $(DEMO_BAG)/figures/fig6.png"
 
 test: reinstall
 	$(PY) -m pytest -q test

@@ -130,6 +130,68 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(args: argparse.Namespace) -> int:
+    """Metrics (and Fig. 6-style figures) of recorded runs, from the bags alone."""
+    from .analysis.bagrun import load_run, run_metrics
+
+    runs, results = [], []
+    for path in args.bags:
+        bar = _progress_bar(f'reading {path}', args.json)
+        try:
+            run = load_run(path, frequency_hz=args.frequency, sample_period_s=args.sample_period,
+                           progress=bar.update if bar else None)
+        finally:
+            if bar:
+                bar.close()
+        runs.append(run)
+        m = run_metrics(run)
+        results.append(m)
+    figures: list[str] = []
+    if args.plots:
+        from .analysis.figures import fig6
+
+        figures = [str(p) for p in fig6(runs, args.plots)]
+    if args.json:
+        out = results[0] if len(results) == 1 else {'runs': results}
+        if figures:
+            out = dict(out, figures=figures)
+        print_json(out)
+        return 0
+    for path, m in zip(args.bags, results):
+        print(format_metrics(m, f'recorded run {path} ({m.get("mode") or "?"})'))
+        for note in m.get('assumptions') or []:
+            print(f'  assumed: {note}')
+        print()
+    for f in figures:
+        print(f'figure: {f}')
+    return 0
+
+
+class _Bar:
+    def __init__(self, desc: str) -> None:
+        from tqdm import tqdm
+
+        self._tqdm = tqdm(total=0, desc=desc, unit='msg', unit_scale=True, leave=False,
+                          file=sys.stderr)
+
+    def update(self, done: int, total: int) -> None:
+        t = self._tqdm
+        if t.total != total:
+            t.total = total
+        t.n = done
+        t.refresh()
+
+    def close(self) -> None:
+        self._tqdm.close()
+
+
+def _progress_bar(desc: str, quiet: bool) -> '_Bar | None':
+    """A progress bar on stderr when it is a terminal (never in --json output)."""
+    if quiet or not sys.stderr.isatty():
+        return None
+    return _Bar(desc)
+
+
 def cmd_bag_recover(args: argparse.Namespace) -> int:
     """Rewrite a bag whose writer was killed; say what was recovered and lost."""
     from .bag.recover import recover
@@ -227,6 +289,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--domain-id', type=int, metavar='N',
                    help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser('analyze', help='metrics and figures of recorded runs (bags)',
+                       description=(
+                           'Compute the metrics of simulate (same JSON keys) from rosbag2 bags '
+                           'alone, and with --plots write a figure in the style of the '
+                           'paper\'s Fig. 6, one row per bag: output vs reference, the '
+                           'compensated hysteresis loop, the tracking error, and the Bode '
+                           'magnitudes of 1 - Gf, 1/(s+k) and Hd of the recorded design. '
+                           'Bags from other producers need /reference and /displacement; '
+                           'what had to be assumed is reported.'))
+    p.add_argument('bags', nargs='+', metavar='BAG', help='bag directory or .mcap file')
+    p.add_argument('--json', action='store_true', help='print JSON instead of tables')
+    p.add_argument('--plots', metavar='DIR', help='write the figure (fig6.png) into DIR')
+    p.add_argument('--frequency', type=float, metavar='HZ',
+                   help='reference frequency if the bag does not say (default: estimated)')
+    p.add_argument('--sample-period', type=float, metavar='S',
+                   help='sample period if the bag does not say (default: from log times)')
+    p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser('replay', help='publish a bag\'s messages into a live graph',
                        description=(

@@ -20,10 +20,13 @@ def run(*args, env=None):
 def test_help_on_every_subcommand():
     top = run('--help')
     assert top.returncode == 0 and 'simulate' in top.stdout
+    for sub in ['simulate', 'experiment', 'analyze', 'replay']:
+        r = run(sub, '--help')
+        assert r.returncode == 0 and 'usage' in r.stdout
     for sub in ['simulate', 'experiment']:
         r = run(sub, '--help')
-        assert r.returncode == 0
         assert '--frequency' in r.stdout and '--json' in r.stdout
+    assert run('bag', 'recover', '--help').returncode == 0
 
 
 @pytest.mark.parametrize('f, lo, hi', [(100.0, 5e-9, 20e-9), (1100.0, 15e-9, 60e-9)])
@@ -87,3 +90,22 @@ def test_experiment_agrees_with_simulate(extra, tmp_path):
     assert all(n == 5000 for n in exp['recorded'].values())
     assert (tmp_path / 'bag' / 'metadata.yaml').exists()
     assert (tmp_path / 'bag' / 'bag_0.mcap').exists()
+
+
+def test_analyze_reproduces_experiment_and_writes_figure(tmp_path):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(230 + os.getpid() % 2))
+    bag = tmp_path / 'run'
+    exp = json.loads(run('experiment', '--frequency', '100', '--duration', '0.03', '--json',
+                         '--bag', str(bag), env=env).stdout)
+    r = run('analyze', str(bag), '--json', '--plots', str(tmp_path / 'figs'))
+    assert r.returncode == 0, r.stderr
+    ana = json.loads(r.stdout)
+    for key in METRIC_KEYS:
+        assert ana[key] == exp[key], key
+    assert (tmp_path / 'figs' / 'fig6.png').stat().st_size > 10000
+    bad = tmp_path / 'broken.mcap'
+    bad.write_bytes((bag / 'run_0.mcap').read_bytes()[:5000])
+    r = run('analyze', str(bad))
+    assert r.returncode == 2 and 'broken.mcap' in r.stderr and 'Traceback' not in r.stderr
+    r = run('replay', str(bad))
+    assert r.returncode == 2 and 'broken.mcap' in r.stderr and 'Traceback' not in r.stderr
