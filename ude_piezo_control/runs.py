@@ -100,6 +100,7 @@ def experiment_run(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
     else:
         m = wallclock_metrics(cfg, sig, ref)
         m['deadline_misses'] = run.deadline_misses
+        m['startup_samples'] = run.startup_samples
     m.update(preset=cfg.preset, waveform=cfg.reference.waveform, mode=mode,
              processes=processes, steps_per_s=run.steps_per_s, wall_s=run.wall_s,
              recorded=run.counts, bag=bag_dir, duration_s=run.steps * cfg.sample_period_s)
