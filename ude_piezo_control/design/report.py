@@ -71,7 +71,7 @@ def _branch_slope(plant: PlantParameters, travel_v: float) -> float:
 
 
 def branch_travel_v(plant: PlantParameters, displacement_m: float) -> float:
-    """Piezo-voltage travel Dv of a monotone branch from a reversal that moves by ``displacement_m``.
+    """Piezo-voltage travel Dv of a branch from a reversal that moves by ``displacement_m``.
 
     Solves a_0 Dv + sum a_i max(0, Dv - 2 r_i) = displacement (rate-independent thresholds).
     """

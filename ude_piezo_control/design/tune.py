@@ -58,7 +58,8 @@ LOG_BOUNDS = {'k': (1.0e3, 1.0e6), 'alpha': (1.0, 1.0e5), 'wn': (50.0, 2.0e5),
 def robust_plants(base: PlantParameters,
                   cases: Sequence[tuple[float, float]] = ROBUST_SET) -> list[PlantParameters]:
     """The plants of the robustness set, varied from ``base``."""
-    return [base.replace(damping_ratio=z, resonance_frequency_hz=f * NOMINAL_RESONANCE_HZ) for z, f in cases]
+    return [base.replace(damping_ratio=z, resonance_frequency_hz=f * NOMINAL_RESONANCE_HZ)
+            for z, f in cases]
 
 
 def large_signal_gains(plant: PlantParameters, points: int = 3) -> list[float]:
@@ -364,5 +365,6 @@ def write_tuned_yaml(cfg: RunConfig, path: str | Path, *, comment: str = '') -> 
     return out
 
 
-__all__ = ['ROBUST_SET', 'default_harmonics', 'initial_design', 'large_signal_gains', 'robust_plants',
+__all__ = ['ROBUST_SET', 'default_harmonics', 'initial_design', 'large_signal_gains',
+           'robust_plants',
            'tracking_rms', 'tune', 'write_tuned_yaml']
