@@ -64,7 +64,11 @@ def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
         with InProcessGraph(params, domain_id=domain_id,
                             nodes=('reference', 'controller', 'plant')) as g:
             # The plant's gates wait for the external recorder, so it sees sample 0.
-            assert g.spin_until(lambda: g.plant.plant.step_index >= 30000, 120.0)
+            ok = g.spin_until(lambda: g.plant.plant.step_index >= 30000, 120.0)
+            assert ok, (f'loop stuck at sample {g.plant.plant.step_index}; gates: displacement '
+                        f'{g.plant.pub_y.open}, clock {g.plant.pub_clock.open}, voltage '
+                        f'{g.controller.pub_u.open}, reference {g.reference.pub.open}; '
+                        f'recorder alive: {rec.poll() is None}')
             rec.send_signal(signal.SIGKILL)
             rec.wait(timeout=10)
             g.run_until_finished(120.0)

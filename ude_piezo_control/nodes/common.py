@@ -162,29 +162,30 @@ class GatedPublisher:
     """Holds messages back until the publisher has ``min_subscribers`` matched subscriptions.
 
     A sample published before DDS has matched a subscription is lost (VOLATILE durability);
-    in lockstep that would stall the loop at its first sample. Once open the gate stays open
-    and costs one attribute test per message.
+    in lockstep that would stall the loop at its first sample. Once the gate is open,
+    ``publish`` *is* the rclpy publisher's own method: no cost per message afterwards.
     """
 
     def __init__(self, node: Any, msg_type: Any, topic: str, qos: Any,
                  min_subscribers: int = 1) -> None:
         self.publisher = node.create_publisher(msg_type, topic, qos)
         self.min_subscribers = min_subscribers
-        self.open = min_subscribers <= 0
         self.backlog: deque[Any] = deque()
-        self.published = 0
         self._node = node
         self._timer: Any = None
+        self.open = False
+        if min_subscribers <= 0:
+            self._open()
+
+    def _open(self) -> None:
+        self.open = True
+        self.publish = self.publisher.publish  # type: ignore[method-assign]
 
     def publish(self, msg: Any) -> None:
         """Publish now, or queue (a copy) until the gate opens."""
-        if self.open:
+        if not self.backlog and self.publisher.get_subscription_count() >= self.min_subscribers:
+            self._open()
             self.publisher.publish(msg)
-            self.published += 1
-            return
-        if self.publisher.get_subscription_count() >= self.min_subscribers and not self.backlog:
-            self.open = True
-            self.publish(msg)
             return
         self.backlog.append(_copy(msg))
         if self._timer is None:
@@ -193,10 +194,9 @@ class GatedPublisher:
     def _retry(self) -> None:
         if self.publisher.get_subscription_count() < self.min_subscribers:
             return
-        self.open = True
         while self.backlog:
             self.publisher.publish(self.backlog.popleft())
-            self.published += 1
+        self._open()
         if self._timer is not None:
             self._timer.cancel()
             self._node.destroy_timer(self._timer)

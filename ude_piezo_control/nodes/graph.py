@@ -255,9 +255,9 @@ def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
             g.spin_until(lambda: not _short(rec.counts, steps, plant.stall_resends), 5.0)
             problems = _check_counts(rec.counts, steps, plant.stall_resends)
         else:
-            published = {'/displacement': plant.pub_y.published,
-                         '/reference': g.reference.pub.published,
-                         '/voltage': g.controller.pub_u.published}
+            published = {'/displacement': plant.ticks,
+                         '/reference': g.reference.published,
+                         '/voltage': g.controller.samples}
             g.spin_until(lambda: all(rec.counts[t] >= n for t, n in published.items()), 5.0)
             problems = [f'{t}: recorded {rec.counts[t]} of {n} published'
                         for t, n in published.items() if rec.counts[t] != n]

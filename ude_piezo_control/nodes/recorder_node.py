@@ -14,7 +14,7 @@ import importlib
 import sys
 from typing import Any
 
-from .common import loop_qos, run_node
+from .common import declare_common, loop_qos, run_node
 
 NODE_NAME = 'loop_recorder'
 
@@ -56,8 +56,9 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
 
         def __init__(self) -> None:
             super().__init__(node_name, **node_kwargs)
-            rel = self.declare_parameter('qos_reliability', 'reliable').value
-            self.lockstep = self.declare_parameter('mode', 'lockstep').value == 'lockstep'
+            options = declare_common(self)  # validated before any file is opened
+            rel = options.qos_reliability
+            self.lockstep = options.mode == 'lockstep'
             self.topics = tuple(topics or DEFAULT_TOPICS)
             self.owns_writer = writer is OWN_WRITER
             self.writer = self._open_own_bag() if self.owns_writer else writer
