@@ -192,6 +192,48 @@ def _progress_bar(desc: str, quiet: bool) -> '_Bar | None':
     return _Bar(desc)
 
 
+def cmd_design(args: argparse.Namespace) -> int:
+    """Linear design report (and optionally auto-tuning) of a controller on a plant preset."""
+    from .design.report import design_report, format_report, jsonable, plot_design
+
+    cfg = _config_from(args)
+    tuned = None
+    if args.tune:
+        from .design.tune import tune, write_tuned_yaml
+
+        freq = cfg.reference.frequency_hz
+        harmonics = args.harmonics
+        params, info = tune(cfg, freq, harmonics=harmonics, budget=args.budget,
+                            time_limit_s=args.time_limit, gain_margin_db=args.gain_margin,
+                            phase_margin_deg=args.phase_margin)
+        cfg = type(cfg)(cfg.plant, params, cfg.reference, cfg.preset)
+        out = args.output or f'config/tuned_{cfg.preset}_{freq:g}hz.yaml'
+        write_tuned_yaml(cfg, out, comment=(
+            f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}: '
+            f'RMS e_m {info["rms_error_m"] * 1e9:.2f} nm (paper gains '
+            f'{info["paper_rms_error_m"] * 1e9:.2f} nm)'))
+        tuned = dict(info, yaml=out)
+    band = tuple(args.band) if args.band else None
+    rep = design_report(cfg, delta=args.delta, band_hz=band)
+    if tuned is not None:
+        rep['tuning'] = tuned
+    if args.plot:
+        rep['plot'] = str(plot_design(cfg, args.plot, delta=args.delta))
+    if args.json:
+        print(json.dumps(jsonable(_jsonable(rep)), indent=2, sort_keys=True))
+    else:
+        print(format_report(rep))
+        if tuned is not None:
+            print(f"tuned: RMS e_m {tuned['rms_error_m'] * 1e9:.2f} nm "
+                  f"(paper's gains {tuned['paper_rms_error_m'] * 1e9:.2f} nm), "
+                  f"feasible: {tuned['feasible']}; written to {tuned['yaml']}")
+        if args.plot:
+            print(f"plot: {rep['plot']}")
+    for w in rep.get('warnings', []):
+        sys.stderr.write(f'warning: {w}\n')
+    return 0
+
+
 def cmd_bag_recover(args: argparse.Namespace) -> int:
     """Rewrite a bag whose writer was killed; say what was recovered and lost."""
     from .bag.recover import recover
@@ -290,6 +332,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
     p.set_defaults(func=cmd_experiment)
 
+    p = sub.add_parser('design', help='linear design report, margins, tuning',
+                       description=(
+                           'Linearise the loop (hysteresis slope range, resonance, one-sample '
+                           'delay, at T_s) and report discrete closed-loop poles, gain and '
+                           'phase margins (python-control), |Hd| at w and its harmonics, '
+                           'condition (25) for --delta over --band, and with --plot the Bode '
+                           'magnitudes of 1 - Gf, 1/(s+k) and Hd (the paper\'s Fig. 6, 4th '
+                           'column). Warns when the design is unstable on the plant. --tune '
+                           'chooses k, alpha, alpha_n, beta_n for best RMS error under the '
+                           'margins on every preset, and writes a YAML file for the nodes.'))
+    _add_run_options(p, 0.1)
+    p.add_argument('--delta', type=float, default=1e-6,
+                   help='tolerance of condition (25) (default: the paper\'s 1e-6)')
+    p.add_argument('--band', type=float, nargs=2, metavar=('F1', 'F2'),
+                   help='band of condition (25) in Hz (default: the internal-model frequency)')
+    p.add_argument('--plot', metavar='FILE', help='write the Bode magnitudes to FILE (PNG)')
+    p.add_argument('--tune', action='store_true', help='auto-tune the controller first')
+    p.add_argument('--harmonics', type=int, nargs='+', metavar='N',
+                   help='harmonics of the tuned internal model (default: chosen by the tuner)')
+    p.add_argument('--budget', type=int, default=300, help='tuning evaluations (default 300)')
+    p.add_argument('--time-limit', type=float, default=55.0, metavar='S',
+                   help='tuning wall-time limit (default 55 s)')
+    p.add_argument('--gain-margin', type=float, default=6.0, metavar='DB',
+                   help='required gain margin (default 6 dB)')
+    p.add_argument('--phase-margin', type=float, default=30.0, metavar='DEG',
+                   help='required phase margin (default 30 deg)')
+    p.add_argument('--output', metavar='FILE',
+                   help='tuned YAML (default: config/tuned_<preset>_<f>hz.yaml)')
+    p.set_defaults(func=cmd_design)
+
     p = sub.add_parser('analyze', help='metrics and figures of recorded runs (bags)',
                        description=(
                            'Compute the metrics of simulate (same JSON keys) from rosbag2 bags '
@@ -327,6 +399,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help='matched subscriptions per topic before the first message (default 1)')
     p.add_argument('--domain-id', type=int, metavar='N', help='ROS_DOMAIN_ID for this run')
     p.set_defaults(func=cmd_replay)
+
+    try:
+        from .study_cli import register
+    except ImportError:  # the comparison/sweep commands are optional
+        pass
+    else:
+        register(sub, _add_run_options, _config_from, print_json)
 
     p = sub.add_parser('bag', help='bag maintenance', description='Bag maintenance.')
     bag_sub = p.add_subparsers(dest='bag_command', metavar='ACTION', parser_class=_Parser)
