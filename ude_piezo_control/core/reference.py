@@ -213,7 +213,29 @@ class Sampled:
         return None
 
 
-Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled
+@dataclass(frozen=True)
+class Clipped:
+    """Another reference limited to the stage's travel [low_m, high_m]."""
+
+    inner: 'Reference'
+    low_m: float
+    high_m: float
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        return np.clip(self.inner(t), self.low_m, self.high_m)
+
+    def exceeds(self, t: ArrayLike) -> bool:
+        """Whether the unclipped reference leaves the travel at any of the times ``t``."""
+        raw = self.inner(t)
+        return bool(np.any(raw < self.low_m) or np.any(raw > self.high_m))
+
+    @property
+    def period_s(self) -> float | None:
+        """The inner reference's period."""
+        return self.inner.period_s
+
+
+Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled | Clipped
 
 WAVEFORMS = ('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
 
@@ -241,13 +263,25 @@ class ReferenceParameters(ParameterSet):
     multisine_amplitudes_m: tuple[float, ...] = param(
         (1.0e-6, 0.2e-6), 'Amplitudes of the multisine, m')
     samples_file: str = param('', 'CSV file of (time_s, reference_m) rows for waveform samples')
+    travel_min_m: float = param(0.0, 'Lower end of the stage travel: the reference is clipped '
+                                'to it, m')
+    travel_max_m: float = param(38.0e-6, 'Upper end of the stage travel (P-753: 38 um): the '
+                                'reference is clipped to it, m')
 
     def __post_init__(self) -> None:
         self._validate_specs()
         if self.waveform == 'samples' and not self.samples_file:
             raise ParameterError('samples_file', '', 'must be given when waveform is samples')
+        if self.travel_min_m >= self.travel_max_m:
+            raise ParameterError('travel_min_m', self.travel_min_m,
+                                 f'must be < travel_max_m = {self.travel_max_m}')
 
     def build(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
+        """The reference these parameters describe, clipped to the travel."""
+        return Clipped(self.build_unclipped(load_samples), self.travel_min_m, self.travel_max_m)
+
+    def build_unclipped(self, load_samples: Callable[[str], Sampled] | None = None
+                        ) -> Reference:
         """The reference these parameters describe (``load_samples`` reads a CSV file)."""
         w = self.waveform
         if w == 'sine':

@@ -21,7 +21,8 @@ from typing import Any, Callable, Sequence
 from ..core.errors import ParameterError
 from ..core.params import ParameterSet, Spec, specs
 
-LOOP_QOS_DEPTH = 1000
+LOOP_QOS_DEPTH = 10000
+KNOWN_NODES = ('piezo_plant', 'reference_generator', 'ude_controller', 'loop_recorder')
 MODES = ('lockstep', 'wallclock')
 
 
@@ -139,6 +140,50 @@ def _from_ros(value: Any) -> Any:
     return value
 
 
+def check_overrides(node: Any, tolerated: Sequence[str] = ('use_sim_time',)) -> None:
+    """Refuse parameters given for this node (params file, -p) that it does not have.
+
+    rclpy ignores them silently; a misspelt key would then leave a default in place.
+    """
+    import difflib
+
+    declared = set(node._parameters)  # noqa: SLF001 (rclpy keeps no public list)
+    for name, p in node._parameter_overrides.items():  # noqa: SLF001
+        if name in declared or name in tolerated or name.startswith('qos_overrides.'):
+            continue
+        close = difflib.get_close_matches(name, sorted(declared), n=1)
+        raise ParameterError(name, p.value, f'unknown parameter of {node.get_name()}'
+                             + (f' (did you mean {close[0]!r}?)' if close else ''))
+
+
+def check_params_files(argv: Sequence[str], known: Sequence[str]) -> list[str]:
+    """Warnings for sections of --params-file files that name none of our nodes."""
+    import difflib
+
+    import yaml
+
+    notes = []
+    args = list(argv)
+    for i, a in enumerate(args):
+        if a == '--params-file' and i + 1 < len(args):
+            path = args[i + 1]
+            try:
+                with open(path) as fh:
+                    doc = yaml.safe_load(fh) or {}
+            except (OSError, yaml.YAMLError) as exc:
+                notes.append(f'{path}: cannot read: {exc}')
+                continue
+            for section in doc if isinstance(doc, dict) else ():
+                name = str(section).lstrip('/')
+                if name in ('**', '*') or name.split('/')[-1] in known:
+                    continue
+                close = difflib.get_close_matches(name.split('/')[-1], list(known), n=1)
+                notes.append(f'{path}: section {section!r} matches none of our nodes '
+                             f'({", ".join(known)})'
+                             + (f'; did you mean {close[0]!r}?' if close else ''))
+    return notes
+
+
 def validated_change(current: ParameterSet, params: Sequence[Any]) -> ParameterSet:
     """Apply ROS parameter changes to a parameter object or raise ParameterError."""
     names = {f.name for f, _ in specs(type(current))}
@@ -222,6 +267,8 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
     from rclpy.task import Future
 
     args = list(sys.argv if argv is None else argv)
+    for note in check_params_files(args, KNOWN_NODES):
+        sys.stderr.write(f'{os.path.basename(args[0])}: warning: {note}\n')
     rclpy.init(args=args)
     node = None
     code = 0

@@ -11,18 +11,26 @@ Topics (relative names; SI units):
 Lockstep: measurements and references are paired in arrival order (the k-th of each), and u_k
 is computed as soon as both are there. Wall-clock: every measurement is answered at once with
 the newest reference (none is computed before the first reference arrives).
+
+Bad input never reaches the controller states (``core.safety``): a non-finite or out-of-range
+measurement makes the node hold its previous command; references are clipped to the travel.
+Counts are published on ``~/bad_inputs`` (std_msgs/UInt64) and logged at a throttled rate; a
+silent plant is reported on ``~/fault`` (std_msgs/String).
 """
 
 from __future__ import annotations
 
+import math
 import sys
+import time
 from collections import deque
 from typing import Any
 
 from ..core.errors import ParameterError
+from ..core.safety import ControllerSafety
 from ..core.ude import ControllerParameters, UDEController
-from .common import (GatedPublisher, declare_common, declare_component, declare_min_subscribers,
-                     loop_qos, period_ns, run_node,
+from .common import (GatedPublisher, check_overrides, declare_common, declare_component,
+                     declare_min_subscribers, loop_qos, period_ns, run_node,
                      set_parameters_result, validated_change)
 
 NODE_NAME = 'ude_controller'
@@ -31,6 +39,12 @@ CHECK_AT = 64
 CHECK_MASK = 0xFFFF
 #: Samples of slack between /clock (best effort, depth 1) and our own count.
 CLOCK_TOLERANCE = 4
+
+
+def _wall_clock() -> Any:
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
@@ -46,6 +60,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             super().__init__(node_name, **node_kwargs)
             self.options = declare_common(self)
             self.params: ControllerParameters = declare_component(self, ControllerParameters)
+            self.safety: ControllerSafety = declare_component(self, ControllerSafety)
             self.diagnostics = bool(self.declare_parameter(
                 'publish_diagnostics', True, ParameterDescriptor(
                     description='Publish y_m, e and the disturbance estimate every sample',
@@ -83,9 +98,88 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                                                       qos)
                 self.sub_r = self.create_subscription(Float64, 'reference', self._on_r_wall,
                                                       qos)
+            self.bad_measurements = 0
+            self.bad_references = 0
+            self.clipped_references = 0
+            self.faults: list[str] = []
+            self._last_valid_r: float | None = None
+            self._held = self.safety.safe_voltage_v
+            from std_msgs.msg import String, UInt64
+            self.pub_bad = self.create_publisher(UInt64, '~/bad_inputs', 10)
+            self.pub_fault = self.create_publisher(String, '~/fault', 10)
+            self._bad_msg = UInt64()
+            self._fault_msg = String()
+            self._silent = False
+            self._last_y_ns: int | None = None
+            self._watchdog = self.create_timer(0.05, self._check_plant, clock=_wall_clock())
             self.add_on_set_parameters_callback(self._on_set_parameters)
+            check_overrides(self)
+
+        # -- input validation -------------------------------------------------------------
+        def _valid_y(self, y: float) -> bool:
+            s = self.safety
+            if math.isfinite(y) and s.measurement_min_m <= y <= s.measurement_max_m:
+                return True
+            self.bad_measurements += 1
+            self.get_logger().warning(
+                f'invalid measurement {y!r} m (valid: {s.measurement_min_m}..'
+                f'{s.measurement_max_m}); holding {self._held} V '
+                f'[{self.bad_measurements} so far]', throttle_duration_sec=1.0)
+            self._publish_bad()
+            return False
+
+        def _clean_r(self, r: float) -> float:
+            s = self.safety
+            if not math.isfinite(r):
+                self.bad_references += 1
+                self.get_logger().warning(f'non-finite reference {r!r} ignored',
+                                          throttle_duration_sec=1.0)
+                self._publish_bad()
+                return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
+            if r < s.reference_min_m or r > s.reference_max_m:
+                self.clipped_references += 1
+                self.get_logger().warning(
+                    f'reference {r!r} m outside the travel {s.reference_min_m}..'
+                    f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
+                    throttle_duration_sec=1.0)
+                r = min(max(r, s.reference_min_m), s.reference_max_m)
+            self._last_valid_r = r
+            return r
+
+        def _publish_bad(self) -> None:
+            self._bad_msg.data = self.bad_measurements + self.bad_references
+            self.pub_bad.publish(self._bad_msg)
+
+        # -- plant watchdog ---------------------------------------------------------------
+        def _check_plant(self) -> None:
+            if self._last_y_ns is None:
+                return
+            now = time.monotonic_ns()
+            silent_s = (now - self._last_y_ns) * 1e-9
+            if silent_s <= self.safety.measurement_timeout_s or self._silent:
+                return
+            self._silent = True
+            reason = f'plant silent for {silent_s:.3f} s (timeout ' \
+                     f'{self.safety.measurement_timeout_s} s)'
+            if not self.lockstep:
+                self._u.data = self.safety.safe_voltage_v
+                self.pub_u.publish(self._u)
+                reason += f': published the safe voltage {self.safety.safe_voltage_v} V'
+            self.faults.append(reason)
+            self.get_logger().error(reason)
+            self._fault_msg.data = reason
+            self.pub_fault.publish(self._fault_msg)
+
+        def _seen_y(self) -> None:
+            self._last_y_ns = time.monotonic_ns()
+            if self._silent:
+                self._silent = False
+                self.get_logger().info('plant is back: control resumed')
+                self._fault_msg.data = ''
+                self.pub_fault.publish(self._fault_msg)
 
         def _on_y(self, msg: Any) -> None:
+            self._seen_y()
             if self._rs:
                 self._compute(self._rs.popleft(), msg.data)
             else:
@@ -98,6 +192,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._rs.append(msg.data)
 
         def _on_y_wall(self, msg: Any) -> None:
+            self._seen_y()
             if self._latest_r is not None:
                 self._compute(self._latest_r, msg.data)
 
@@ -112,7 +207,11 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
                 self._check_clock()
             c = self.controller
-            self._u.data = c.update(r, y)
+            r = self._clean_r(r)
+            if self._valid_y(y):
+                self._held = self._u.data = c.update(r, y)
+            else:
+                self._u.data = self._held  # the states never see the bad sample
             self.pub_u.publish(self._u)
             if self.diagnostics:
                 self._ym.data = c.reference_model
@@ -143,8 +242,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 new = validated_change(self._pending or self.params, params)
                 if new is not self.params:
                     new.discretise()
+                safety = validated_change(self.safety, params)
             except ParameterError as exc:
                 return set_parameters_result(False, str(exc))
+            self.safety = safety
             if new is not self.params:
                 self._pending = new
             return set_parameters_result(True)

@@ -40,6 +40,8 @@ SIGNAL_TOPICS = {
     'tracking_error_m': '/ude_controller/tracking_error',
     'disturbance_estimate': '/ude_controller/disturbance_estimate',
 }
+#: A process-mode run whose recorder sees no new command for this long has stalled.
+STALL_TIMEOUT_S = 10.0
 EXECUTABLES = {'plant': 'plant_node', 'reference': 'reference_node',
                'controller': 'controller_node'}
 
@@ -329,13 +331,23 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
                 raise GraphError('timed out waiting for the nodes to connect')
         starter.publish(Empty())
         t0 = time.perf_counter()
+        progress, progress_t = -1, t0
         while procs['plant'].poll() is None:
             executor.spin_once(timeout_sec=0.05)
             for comp in ('reference', 'controller'):
                 if procs[comp].poll() is not None:
                     raise GraphError(f'{EXECUTABLES[comp]} exited with status '
                                      f'{procs[comp].returncode}: {_tail(logs[comp].name)}')
-            if time.perf_counter() > deadline:
+            now = time.perf_counter()
+            done = rec.counts['/voltage']
+            if done != progress:
+                progress, progress_t = done, now
+            elif now - progress_t > STALL_TIMEOUT_S:
+                raise GraphError(f'the loop stalled at sample {done} (no command for '
+                                 f'{STALL_TIMEOUT_S:.0f} s); recorder counts {rec.counts}; '
+                                 + '; '.join(f'{EXECUTABLES[c]}: {_tail(logs[c].name)}'
+                                             for c in procs))
+            if now > deadline:
                 raise GraphError(f'timed out after {timeout_s:.0f} s; recorder counts '
                                  f'{rec.counts}')
         wall = time.perf_counter() - t0

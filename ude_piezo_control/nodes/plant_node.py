@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from typing import Any, Callable
 
 from ..core.errors import ParameterError
 from ..core.plant import Plant, PlantParameters
-from .common import (GatedPublisher, declare_common, declare_component, loop_qos, period_ns,
+from ..core.safety import PlantSafety
+from .common import (GatedPublisher, check_overrides, declare_common, declare_component, loop_qos, period_ns,
                      run_node, set_parameters_result, validated_change)
 
 NODE_NAME = 'piezo_plant'
@@ -69,6 +71,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             super().__init__(node_name, **node_kwargs)
             self.options = declare_common(self)
             self.params: PlantParameters = declare_component(self, PlantParameters)
+            self.safety: PlantSafety = declare_component(self, PlantSafety)
+            self.faults: list[str] = []
+            self._timed_out = False
+            self._last_cmd_ns: int | None = None
             self.duration_s, min_subs, clock_subs, autostart = _declare_run_parameters(self)
             ts = self.params.sample_period_s
             self.period_ns = period_ns(ts)
@@ -105,6 +111,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.pub_misses = self.create_publisher(UInt64, '~/deadline_misses', 10)
                 self._misses_msg = UInt64()
             self.add_on_set_parameters_callback(self._on_set_parameters)
+            check_overrides(self)
             if autostart:
                 self.start()
             else:
@@ -148,6 +155,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._last_cmd = u
             if not self.lockstep:
                 self._fresh = True
+                self._last_cmd_ns = time.monotonic_ns()
+                if self._timed_out:
+                    self._timed_out = False
+                    self.get_logger().info('commands are back: following the controller again')
                 return
             if self.finished:
                 return
@@ -169,12 +180,32 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._fresh = False
             self.ticks += 1
             self._apply_pending()
+            self._watchdog()
             if self.ticks > 1:
                 self.plant.step(self._last_cmd)
             self._y.data = self.plant.measurement
             self.pub_y.publish(self._y)
             if self.total_steps and self.ticks >= self.total_steps:
                 self._finish()
+
+        def _watchdog(self) -> None:
+            # The amplifier's own protection: no command for too long, ramp to the safe input.
+            if self._last_cmd_ns is None:
+                return
+            silent_s = (time.monotonic_ns() - self._last_cmd_ns) * 1e-9
+            if silent_s <= self.safety.command_timeout_s:
+                return
+            if not self._timed_out:
+                self._timed_out = True
+                reason = (f'no command for {silent_s:.3f} s (timeout '
+                          f'{self.safety.command_timeout_s} s): ramping to '
+                          f'{self.safety.safe_voltage_v} V')
+                self.faults.append(reason)
+                self.get_logger().error(reason)
+            step = self.safety.safe_ramp_v_per_s * self.params.sample_period_s
+            target = self.safety.safe_voltage_v
+            u = self._last_cmd
+            self._last_cmd = min(u + step, target) if u < target else max(u - step, target)
 
         def _publish_misses(self) -> None:
             self._misses_msg.data = self.deadline_misses
@@ -184,8 +215,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
         def _on_set_parameters(self, params: list[Any]) -> Any:
             try:
                 new = validated_change(self._pending or self.params, params)
+                safety = validated_change(self.safety, params)
             except ParameterError as exc:
                 return set_parameters_result(False, str(exc))
+            self.safety = safety
             for name in FIXED_AT_RUN_TIME:
                 if len(getattr(new, name)) != len(getattr(self.params, name)):
                     return set_parameters_result(

@@ -17,7 +17,7 @@ import numpy as np
 from ..config import load_samples_csv
 from ..core.errors import ParameterError
 from ..core.reference import Reference, ReferenceParameters
-from .common import (GatedPublisher, declare_common, declare_component, declare_min_subscribers, loop_qos, period_ns,
+from .common import (GatedPublisher, check_overrides, declare_common, declare_component, declare_min_subscribers, loop_qos, period_ns,
                      run_node, set_parameters_result, validated_change)
 
 NODE_NAME = 'reference_generator'
@@ -43,6 +43,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.published = 0
             self.last_index: int | None = None
             self.repeated_ticks = 0
+            self.clipped_blocks = 0
             self.errors: list[str] = []
             self.finished = False
             self.exit_code = 0
@@ -59,14 +60,21 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._timer = self.create_timer(ts, self._on_tick)
                 self._on_tick()  # r(0) is there before the plant's first sample
             self.add_on_set_parameters_callback(self._on_set_parameters)
+            check_overrides(self)
 
         def value_at(self, k: int) -> float:
             """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
             if not (self._block_start <= k < self._block_start + self._block.size):
                 self._block_start = k
                 idx = np.arange(k, k + BLOCK)
-                self._block = np.asarray(self.reference(idx * self.params.sample_period_s),
-                                         dtype=np.float64)
+                t = idx * self.params.sample_period_s
+                self._block = np.asarray(self.reference(t), dtype=np.float64)
+                if getattr(self.reference, 'exceeds', None) and self.reference.exceeds(t):
+                    self.clipped_blocks += 1
+                    self.get_logger().warning(
+                        f'the reference leaves the travel {self.params.travel_min_m}..'
+                        f'{self.params.travel_max_m} m near t = {t[0]:.6g} s: clipped',
+                        throttle_duration_sec=1.0)
             return float(self._block[k - self._block_start])
 
         def _on_clock(self, msg: Any) -> None:
@@ -101,6 +109,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.get_logger().error(reason)
             self.finished = True
             self.exit_code = 1
+            on_finished = getattr(self, 'on_finished', None)
+            if on_finished is not None:
+                on_finished()  # the executable ends with status 1 and the reason in its log
 
         def _on_set_parameters(self, params: list[Any]) -> Any:
             try:
