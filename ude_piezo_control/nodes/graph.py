@@ -124,11 +124,12 @@ def _check_counts(counts: dict[str, int], expected: int, resends: int) -> list[s
 def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
               processes: bool = False, domain_id: int | None = None,
               timeout_s: float | None = None, writer: Any = None,
-              qos_reliability: str = 'reliable') -> GraphRun:
+              qos_reliability: str = 'reliable', monitor: Any = None) -> GraphRun:
     """Run the closed loop over ROS topics for ``duration_s`` of (simulated) time.
 
     Raises :class:`GraphError` if the run times out, a node fails, or the recorder did not get
-    every message that was published.
+    every message that was published. ``monitor(recorder, processes)`` (process mode only) is
+    called on every turn of the supervising loop, e.g. to inject a fault.
     """
     ensure_localhost()
     steps = step_count(duration_s, cfg.sample_period_s)
@@ -138,7 +139,7 @@ def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
                              qos_reliability=qos_reliability)
     if processes:
         return _run_processes(params, steps, mode, domain_id, timeout_s, writer,
-                              qos_reliability)
+                              qos_reliability, monitor)
     return _run_in_process(params, steps, mode, domain_id, timeout_s, writer, qos_reliability)
 
 
@@ -286,7 +287,7 @@ def executable(name: str) -> str:
 
 def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
                    domain_id: int | None, timeout_s: float, writer: Any,
-                   qos_reliability: str) -> GraphRun:
+                   qos_reliability: str, monitor: Any = None) -> GraphRun:
     import rclpy
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
@@ -334,6 +335,8 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         progress, progress_t = -1, t0
         while procs['plant'].poll() is None:
             executor.spin_once(timeout_sec=0.05)
+            if monitor is not None:
+                monitor(rec, procs)
             for comp in ('reference', 'controller'):
                 if procs[comp].poll() is not None:
                     raise GraphError(f'{EXECUTABLES[comp]} exited with status '
