@@ -45,9 +45,10 @@ def test_default_run_sends_no_dds_packet_off_loopback(tmp_path, net):
           f'elsewhere {len(off_lo)} (interfaces: {sorted(names.values())}); '
           f'dropped by kernel: {cap.dropped}')
     assert cap.dropped == 0, cap.report  # a lossy capture proves nothing
+    # Nothing on any other interface (eth0 and whatever else exists or comes up).
+    assert off_lo == [], [f'{names.get(p.ifindex, p.ifindex)} {p.src}:{p.sport} -> '
+                          f'{p.dst}:{p.dport}' for p in off_lo[:20]]
     # Control: the capture sees this run's DDS traffic, on loopback, between local addresses.
     assert sum(p.rtps for p in on_lo) >= 20, per_if
     assert all(p.src.startswith('127.') and p.dst.startswith('127.') for p in on_lo
                if '.' in p.src), {(p.src, p.dst) for p in on_lo}
-    assert off_lo == [], [f'{names.get(p.ifindex, p.ifindex)} {p.src}:{p.sport} -> '
-                          f'{p.dst}:{p.dport}' for p in off_lo[:20]]
