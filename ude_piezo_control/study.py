@@ -10,7 +10,8 @@ Controllers (all on the same plant, loop, saturation and metrics; DESIGN.md 5):
   runs the tuner, and the sweeps *rescale* the nearest tuned design (see
   :func:`rescale_design`), which is stated in every result as its ``source``;
 - ``conventional-ude``: first-order G_f (:func:`~ude_piezo_control.baselines.conventional_ude`);
-- ``pid``: Ziegler-Nichols PID on the linear model (:func:`~ude_piezo_control.baselines.pid_baseline`);
+- ``pid``: Ziegler-Nichols PID on the linear model
+  (:func:`~ude_piezo_control.baselines.pid_baseline`);
 - ``inverse-pi+pi``: inverse-PI feedforward + PI feedback
   (:func:`~ude_piezo_control.baselines.inverse_pi_baseline`).
 
@@ -213,8 +214,9 @@ class Designer:
         if controller == 'conventional-ude':
             p, info = self._once('conv', lambda: conventional_ude(cfg.plant, cfg.controller))
             return Design(controller, f, ude=p.replace(internal_model_frequency_hz=f), source=(
-                f"k = {p.error_gain_per_s:.4g} 1/s, T_f = {info['filter_time_constant_s'] * 1e6:.4g}"
-                ' us (widest first-order G_f with 6 dB / 30 deg margins)'))
+                f'k = {p.error_gain_per_s:.4g} 1/s, '
+                f"T_f = {info['filter_time_constant_s'] * 1e6:.4g} us"
+                ' (widest first-order G_f with 6 dB / 30 deg margins)'))
         if controller == 'pid':
             b = self._once('pid', lambda: pid_baseline(cfg.plant))
             return Design(controller, f, baseline=b, source=b.rule)
@@ -458,7 +460,8 @@ def format_sweep(result: dict[str, Any]) -> str:
             for c in ctrls:
                 v = series[c][i]
                 mark = '' if stable[c][i] else '*'
-                cells += f'{v * scale:17.2f}{mark or " "}' if math.isfinite(v) else f'{"inf*":>18s}'
+                cells += (f'{v * scale:17.2f}{mark or " "}' if math.isfinite(v)
+                          else f'{"inf*":>18s}')
             lines.append(f'{f:8g}{cells}')
     return '\n'.join(lines)
 
@@ -631,7 +634,8 @@ def plot_map(result: dict[str, Any], path: str | Path) -> Path:
         ax.set_ylabel('damping ratio zeta')
         # The target region: zeta 0.05 .. 0.2, fn +-20 %.
         zi = [i for i, z in enumerate(zs) if 0.05 - 1e-12 <= z <= 0.2 + 1e-12]
-        fj = [j for j, x in enumerate(result['resonance_factors']) if 0.8 - 1e-12 <= x <= 1.2 + 1e-12]
+        fj = [j for j, x in enumerate(result['resonance_factors'])
+              if 0.8 - 1e-12 <= x <= 1.2 + 1e-12]
         if zi and fj:
             ax.add_patch(plt.Rectangle((fj[0] - 0.5, zi[0] - 0.5), len(fj), len(zi), fill=False,
                                        ec='orange', lw=2))

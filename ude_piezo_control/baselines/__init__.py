@@ -1,4 +1,4 @@
-"""Baseline controllers on the same plant and loop as the UDE: PID, and inverse-PI feedforward + PI.
+"""Baselines on the UDE's plant and loop: PID, and inverse-PI feedforward + PI feedback.
 
 The loop is the one of :func:`~ude_piezo_control.core.simulate.simulate` (DESIGN.md 5): at
 sample k the sensor gives y_k (quantised), the controller computes u_k from r_k and y_k, the

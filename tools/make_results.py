@@ -1,0 +1,307 @@
+#!/usr/bin/env python3
+"""Regenerate docs/results.md and its figures from the ``ude-piezo`` commands (``make results``).
+
+Every table and figure is made by running the command printed above it (``ude-piezo ... --json``
+in a subprocess of this interpreter); the text tables are the commands' own formatting of that
+JSON (what the command prints without ``--json``). Extra checks not covered by a command (design
+reports of the tuned files on each preset, a fresh tune() where the sweep misses a target) call
+the library directly and say so.
+
+Usage: ``.venv/bin/python tools/make_results.py [--quick]`` from the repository root
+(``--quick``: shorter runs, for trying the script; the committed file is made without it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / 'docs'
+FIGS = DOCS / 'figures'
+RMA_LIMIT = 0.02
+RMA_BAND_HZ = 1450.0
+TARGET_RMS_M = {100.0: 3.3e-9, 1100.0: 22.2e-9}
+
+
+def ude_piezo(*args: str) -> tuple[str, dict[str, Any], float]:
+    """Run ``ude-piezo ARGS --json``; return the command as shown, its JSON and wall time."""
+    cmd = [sys.executable, '-m', 'ude_piezo_control.cli', *args, '--json']
+    env = dict(os.environ, MPLBACKEND='Agg')
+    t0 = time.monotonic()
+    sys.stderr.write('$ ude-piezo ' + ' '.join(args) + '\n')
+    out = subprocess.run(cmd, cwd=ROOT, env=env, check=True, stdout=subprocess.PIPE, text=True)
+    took = time.monotonic() - t0
+    sys.stderr.write(f'  ({took:.1f} s)\n')
+    return 'ude-piezo ' + ' '.join(args), json.loads(out.stdout), took
+
+
+def nm(x: float | None) -> str:
+    return 'inf' if x is None or not math.isfinite(x) else f'{x * 1e9:.2f} nm'
+
+
+def pct(x: float | None) -> str:
+    return 'inf' if x is None or not math.isfinite(x) else f'{x * 100:.2f} %'
+
+
+def yes(ok: bool | None) -> str:
+    return 'n/a' if ok is None else ('**met**' if ok else '**missed**')
+
+
+def code(text: str) -> str:
+    return '```\n' + text.rstrip() + '\n```\n'
+
+
+def _retune_task(f: float) -> dict[str, Any]:
+    from ude_piezo_control.config import build_config
+    from ude_piezo_control.design.tune import tune
+    from ude_piezo_control.study import Design, run_design
+
+    p, info = tune('default', f)
+    cfg = build_config('default', frequency_hz=f)
+    m = run_design(cfg.plant, cfg.reference, Design('tuned-ude', f, ude=p), 0.5)
+    return {'frequency_hz': f, 'feasible': info['feasible'], 'harmonics':
+            list(p.internal_model_harmonics), 'rms_error_m': m['rms_error_m'],
+            'rma': m['rma'], 'stable': m['stable'], 'elapsed_s': info['elapsed_s']}
+
+
+def tuned_reports() -> list[dict[str, Any]]:
+    """Design report (linear, python-control) of each tuned file on each preset."""
+    import dataclasses
+
+    from ude_piezo_control.config import build_config
+    from ude_piezo_control.core.plant import PRESETS
+    from ude_piezo_control.design.report import design_report
+    from ude_piezo_control.study import tuned_files
+
+    out = []
+    for f, path in sorted(tuned_files([ROOT / 'config']).items()):
+        base = build_config('default', [path])
+        for name in PRESETS:
+            cfg = dataclasses.replace(build_config(name, [path]), controller=base.controller)
+            rep = design_report(cfg)
+            out.append({'file': f'config/{path.name}', 'frequency_hz': f, 'preset': name,
+                        'stable': rep['stable'], 'gain_margin_db': rep['gain_margin_db'],
+                        'phase_margin_deg': rep['phase_margin_deg'],
+                        'controller': base.controller.as_dict()})
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--quick', action='store_true', help='short runs (not for committing)')
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT))
+    from ude_piezo_control import study
+    from ude_piezo_control.study import LABELS
+
+    FIGS.mkdir(parents=True, exist_ok=True)
+    compare_s = '0.1' if args.quick else '0.5'
+    sweep_s = '0.05' if args.quick else '0.2'
+    t_start = time.monotonic()
+
+    c_cmd, comp, c_t = ude_piezo('compare', '--frequency', '100', '1100', '--duration',
+                                 compare_s, '--no-progress')
+    s_cmd, sweep, s_t = ude_piezo('sweep', '--duration', sweep_s, '--plot',
+                                  'docs/figures/frequency_sweep.png')
+    maps = {}
+    for f in ('100', '1100'):
+        maps[f] = ude_piezo('sweep', '--robustness', '--frequency', f, '--duration', sweep_s,
+                            '--plot', f'docs/figures/robustness_{f}hz.png')
+    reports = tuned_reports()
+
+    # --- targets
+    rows = {(r['controller'], r['frequency_hz']): r for r in comp['rows']}
+    tuned_rms = {f: rows[('tuned-ude', f)]['rms_error_m'] for f in TARGET_RMS_M}
+    rma = study.sweep_series(sweep, 'rma')['tuned-ude']
+    stab = study.sweep_series(sweep, 'stable')['tuned-ude']
+    band = [(f, v, bool(s)) for f, v, s in zip(sweep['frequencies_hz'], rma, stab)
+            if f <= RMA_BAND_HZ]
+    rma_bad = [(f, v) for f, v, s in band if not (s and v <= RMA_LIMIT)]
+    retuned = []
+    if rma_bad and not args.quick:
+        sys.stderr.write('re-tuning at ' + ', '.join(f'{f:g}' for f, _ in rma_bad) + ' Hz\n')
+        retuned = study.run_pool(_retune_task, [f for f, _ in rma_bad], workers=2,
+                                 desc='tune()', progress=True)
+    presets_ok = all(r['stable'] for r in reports) and all(
+        m[1]['maps']['tuned-ude']['presets_stable'] for m in maps.values())
+    sweep_src = {r['frequency_hz']: r['source'] for r in sweep['rows']
+                 if r['controller'] == 'tuned-ude'}
+
+    md: list[str] = []
+    w = md.append
+    w('# Results: UDE designs and baselines on the simulated P-753\n')
+    w('Generated by `make results` (`.venv/bin/python tools/make_results.py`); do not edit by '
+      'hand. Every table and figure below is the output of the command shown above it (run '
+      'with `--json`; the tables are what the command prints without `--json`). All runs are '
+      'offline on the compiled core, plant preset `default` unless said otherwise (DESIGN.md '
+      '5: fn = 2900 Hz, zeta = 0.15, rate-dependent PI hysteresis, 1.2 nm sensor LSB, one '
+      'sample of DAC delay at T_s = 10 us, -2 .. 12 V); reference 1 + sin(2 pi f t - pi/2) '
+      'um. Metrics over the steady-state window (second half of the run, whole periods). '
+      'e_m = y_m - y is the paper\'s error against the UDE\'s reference model; for the '
+      'baselines (which have no reference model) the *same* y_m is used. e_r = y_r - y.\n')
+    if args.quick:
+        w('**Made with `--quick` (short runs): not the committed numbers.**\n')
+
+    w('## Targets of issue 5\n')
+    w('| target | measured (tuned UDE) | |')
+    w('|---|---|---|')
+    for f, lim in TARGET_RMS_M.items():
+        w(f'| RMS e_m <= {lim * 1e9:.1f} nm at {f:g} Hz | {nm(tuned_rms[f])} '
+          f'({compare_s} s run; paper gains: {nm(rows[("paper-ude", f)]["rms_error_m"])}) | '
+          f'{yes(tuned_rms[f] <= lim)} |')
+    worst = max(band, key=lambda t: t[1] if t[2] else math.inf)
+    w(f'| RMA <= 2 % at every frequency up to {RMA_BAND_HZ:g} Hz | worst {pct(worst[1])} at '
+      f'{worst[0]:g} Hz; above 2 %: '
+      + (', '.join(f'{f:g} Hz ({pct(v)})' for f, v in rma_bad) or 'none')
+      + f' | {yes(not rma_bad)} |')
+    w(f'| tuned designs stable on every preset (zeta 0.05 .. 0.2, fn +-20 %) | linear design '
+      f'report on the 4 presets and both robustness maps | {yes(presets_ok)} |')
+    w('')
+    if rma_bad:
+        w('Why the RMA target is missed between about 500 Hz and 1 kHz (the physics, not the '
+          'tuner):\n')
+        w('- The residual error is the odd harmonics of the hysteresis. For f between ~390 and '
+          '~970 Hz the 3rd harmonic 3f lies between 1160 Hz and the resonance (2900 Hz) and is '
+          'amplified by it (|P| peaks at 3.4x near 2834 Hz); at 900 Hz, 3f = 2700 Hz sits on the '
+          'peak.')
+        w('- A resonator at 3f would remove it, but the tuner only places harmonics with n f '
+          'below half the lowest resonance of its robustness set (0.5 x 0.8 x 2900 = 1160 Hz): '
+          'an internal-model pole pair at 2.7 kHz next to a resonance that moves by +-20 % '
+          'cannot keep the 6 dB / 30 deg margin (tune.py measured no feasible point with [1, 3] '
+          'or [1, 3, 5] at 1100 Hz). The robustness target and the RMA target conflict there.')
+        w('- Above ~1 kHz 3f moves past the resonance, the plant attenuates it, and the error '
+          f'falls again ({pct(band[-1][1])} at {band[-1][0]:g} Hz).')
+        w('- At frequencies without a tuned file the sweep uses the nearest tuned design '
+          'rescaled to f (k, alpha kept; alpha_n, beta_n scaled); see the sweep\'s sources. '
+          + ('A fresh `tune()` at each missed frequency (library call, 0.5 s run) gives:'
+             if retuned else ''))
+        if retuned:
+            w('')
+            w('| f | harmonics | feasible | RMS e_m | RMA | stable |')
+            w('|---|---|---|---|---|---|')
+            for r in retuned:
+                w(f"| {r['frequency_hz']:g} Hz | {r['harmonics']} | {r['feasible']} | "
+                  f"{nm(r['rms_error_m'])} | {pct(r['rma'])} | {r['stable']} |")
+            w('')
+            w('so re-tuning does not close the gap: the limit is the margin constraint with a '
+              'resonance near 3f, not the search.')
+        w('')
+    w('Other honest notes:\n')
+    w(f'- At 100 Hz the tuned design gives {nm(tuned_rms[100.0])} for a target of 3.3 nm: '
+      'little room; the sensor LSB is 1.2 nm, so quantisation alone is ~0.35 nm RMS.')
+    w('- e_r (against the raw reference) has a floor of |1 - H_m(jw)| A / sqrt(2) from the '
+      'reference model\'s lag (31 nm at 1100 Hz), so e_r of every UDE design exceeds e_m at '
+      'high frequency; the paper\'s figures are e_m.')
+    w('- The hysteresis model\'s rate-dependent thresholds r_i + beta |dv/dt| are evaluated per '
+      'sample: a command that jumps by dv in one sample raises every threshold by beta dv / '
+      'T_s = 1.5 dv, so a saturating step freezes the play operators (seen in the PID '
+      'anti-windup test: 12 V gives 15.7 um after a one-sample jump, 38.6 um after a '
+      'gradual rise). Smooth references are not affected; worth knowing for step tests.')
+    w('')
+
+    w('## Compare: every controller at 100 and 1100 Hz\n')
+    w(f'`{c_cmd}`\n')
+    w(code(study.format_compare(comp)))
+    w('Baseline rules (details in `ude_piezo_control/baselines/__init__.py`):\n')
+    w('- **PID**: classic Ziegler-Nichols from the ultimate point of the linear model '
+      '(amplifier x largest hysteresis slope a_0 + sum a_i x ZOH resonance x one-sample '
+      'delay): f_180 = 4143.4 Hz, K_u = 3.290e5 V/m, T_u = 241.3 us -> K_p = 0.6 K_u = '
+      '1.974e5 V/m, T_i = T_u/2 = 120.7 us, T_d = T_u/8 = 30.2 us, N = 10, back-calculation '
+      'T_t = sqrt(T_i T_d). Error feedback only (no feedforward).')
+    w('- **Conventional UDE**: the paper\'s a, b, a_m, b_m, k with G_f = 1/(T_f s + 1); T_f is '
+      'the smallest keeping 6 dB / 30 deg on the plant over the hysteresis slope range: '
+      'T_f = 317 us (alpha = 3153 rad/s). Without the internal model, 1 - G_f is ~1 at the '
+      'reference frequency: the model error (b/(s+a) vs. the resonant stage) is not rejected.')
+    w('- **Inverse-PI + PI**: closed-form inverse of the stage\'s PI model taken as rate '
+      'independent (beta = 0; the inverse of a PI model with a_0 > 0 is a PI model with '
+      'thresholds phi(r_i) and weights -a_i/(s_i s_{i-1})), applied to the reference one '
+      'sample ahead (the DAC delay), divided by the amplifier gain; plus Ziegler-Nichols PI '
+      '(K_p = 0.45 K_u, T_i = T_u/1.2). Best of the baselines at low frequency (it removes the '
+      'hysteresis open loop), but nothing compensates the resonance\'s gain and phase: 16 % '
+      'gain error at 1100 Hz, left to a slow PI.')
+    w('')
+
+    w('## Frequency sweep\n')
+    w(f'`{s_cmd}` (2 workers)\n')
+    w('![frequency sweep](figures/frequency_sweep.png)\n')
+    w(code(study.format_sweep(sweep)))
+    w('Source of the tuned UDE at each frequency:\n')
+    for f, src in sweep_src.items():
+        w(f'- {f:g} Hz: {src}')
+    w('')
+    paper_rms = study.sweep_series(sweep, 'rms_error_m')['paper-ude']
+    paper_stab = study.sweep_series(sweep, 'stable')['paper-ude']
+    tuned_rms_s = study.sweep_series(sweep, 'rms_error_m')['tuned-ude']
+    freqs = sweep['frequencies_hz']
+    unst = [f for f, ok in zip(freqs, paper_stab) if not ok]
+    worse = [f for f, a, b, ok in zip(freqs, tuned_rms_s, paper_rms, paper_stab)
+             if ok and a > b]
+    if unst:
+        w('The paper\'s gains are unstable with the internal model at '
+          + ', '.join(f'{f:g}' for f in unst) + ' Hz.')
+    if worse:
+        w('The tuned UDE is worse than the paper\'s gains at ' + ', '.join(f'{f:g}' for f in worse)
+          + ' Hz: there it is a tuned design rescaled from another frequency (its k and alpha '
+          'were tuned for that frequency), not re-tuned.')
+    w('')
+
+    w('## Robustness maps (damping ratio x resonance frequency)\n')
+    for f, (cmd, res, t) in maps.items():
+        w(f'### {f} Hz\n')
+        w(f'`{cmd}` (2 workers)\n')
+        w(f'![robustness map {f} Hz](figures/robustness_{f}hz.png)\n')
+        w(code(study.format_map(res)))
+    w('A cell is stable when the linear loop is stable over the hysteresis slopes of the '
+      'reference\'s operating range and the nonlinear simulation is stable (finite, no '
+      'saturation, no error growth). The orange box is the target region (zeta 0.05 .. 0.2, '
+      'fn +-20 %).\n')
+    for f, (_, res, _) in maps.items():
+        for name, m in res['maps'].items():
+            cells = [c for row in m['cells'] for c in row]
+            n_ok = sum(c['stable'] for c in cells)
+            w(f"- {f} Hz, {LABELS[name]}: stable in {n_ok} of {len(cells)} cells; target "
+              f"region {'all stable' if m['presets_stable'] else 'NOT all stable'}.")
+    w('')
+    w('The paper\'s gains need more damping than the presets have (DESIGN.md 5: unstable for '
+      'zeta < 0.12; k is the robustness knob). The tuned designs trade some error where the '
+      'resonance comes closer to the error\'s harmonics (at 1100 Hz: fn rising towards 3f = '
+      '3.3 kHz; at 100 Hz: fn falling, lower damping) for stability over the whole grid.\n')
+
+    w('## Tuned designs\n')
+    w('Linear design report (`design_report`, python-control margins over the operating '
+      'hysteresis slopes) of each tuned file on each preset (library call, equivalent to '
+      '`ude-piezo design --config FILE --preset NAME`):\n')
+    w('| file | preset | stable | gain margin | phase margin |')
+    w('|---|---|---|---|---|')
+    for r in reports:
+        w(f"| {r['file']} | {r['preset']} | {r['stable']} | {r['gain_margin_db']:.1f} dB | "
+          f"{r['phase_margin_deg']:.1f} deg |")
+    w('')
+    seen = set()
+    for r in reports:
+        if r['file'] in seen:
+            continue
+        seen.add(r['file'])
+        c = r['controller']
+        w(f"- `{r['file']}`: k = {c['error_gain_per_s']:.4g} 1/s, alpha = "
+          f"{c['filter_alpha_rad_s']:.4g} rad/s, harmonics {c['internal_model_harmonics']}, "
+          f"alpha_n = {[round(x, 1) for x in c['internal_model_alpha_rad_s']]} rad/s, "
+          f"beta_n = {[f'{x:.4g}' for x in c['internal_model_beta_rad2_s2']]} rad^2/s^2 "
+          f"(paper: k = 2e5, alpha = 1000, alpha_1 = 1800 pi, beta_1 = 810000 pi^2)")
+    w('')
+    sys.stderr.write(f'total {time.monotonic() - t_start:.0f} s\n')
+    (DOCS / 'results.md').write_text('\n'.join(md))
+    sys.stderr.write(f'wrote {DOCS / "results.md"}\n')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
