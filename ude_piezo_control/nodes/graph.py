@@ -81,7 +81,9 @@ def node_parameters(cfg: RunConfig, duration_s: float, mode: str, recording: boo
     clock_subs = 3 + (1 if recording else 0)
     ros['piezo_plant'].update(common, duration_s=float(duration_s),
                               min_subscribers=2 if recording else 1,
-                              min_clock_subscribers=clock_subs, autostart=autostart)
+                              min_clock_subscribers=clock_subs, autostart=autostart,
+                              # one process: one DDS participant, matched at once
+                              start_settle_s=0.0 if autostart else 0.5)
     extra = 1 if recording else 0
     ros['reference_generator'].update(common, use_sim_time=sim, min_subscribers=1 + extra)
     ros['ude_controller'].update(common, use_sim_time=sim, min_subscribers=1 + extra,

@@ -36,7 +36,7 @@ NODE_NAME = 'piezo_plant'
 FIXED_AT_RUN_TIME = ('hysteresis_thresholds_v',)
 
 
-def _declare_run_parameters(node: Any) -> tuple[float, int, int, bool]:
+def _declare_run_parameters(node: Any) -> tuple[float, int, int, bool, float]:
     from rcl_interfaces.msg import ParameterDescriptor
 
     def ro(name: str, default: Any, text: str) -> Any:
@@ -50,12 +50,23 @@ def _declare_run_parameters(node: Any) -> tuple[float, int, int, bool]:
                     'before the first sample (use_sim_time subscriptions count too)')
     autostart = ro('autostart', True, 'Start the loop as soon as the subscribers are matched '
                    '(false: wait for a message on ~/start)')
+    settle = ro('start_settle_s', 0.5, 'Wall time the matched subscriptions must hold before '
+                'sample 0 (DDS may match the far end of a link a moment later and drop what '
+                'came first), s')
     if not (math.isfinite(dur) and dur >= 0.0):
         raise ParameterError('duration_s', dur, 'must be >= 0')
+    if not (math.isfinite(settle) and settle >= 0.0):
+        raise ParameterError('start_settle_s', settle, 'must be >= 0')
     for name, v in (('min_subscribers', subs), ('min_clock_subscribers', clock_subs)):
         if v < 0:
             raise ParameterError(name, v, 'must be >= 0')
-    return float(dur), int(subs), int(clock_subs), bool(autostart)
+    return float(dur), int(subs), int(clock_subs), bool(autostart), float(settle)
+
+
+def _steady_clock() -> Any:
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
@@ -75,7 +86,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.faults: list[str] = []
             self._timed_out = False
             self._last_cmd_ns: int | None = None
-            self.duration_s, min_subs, clock_subs, autostart = _declare_run_parameters(self)
+            (self.duration_s, min_subs, clock_subs, autostart,
+             self.settle_s) = _declare_run_parameters(self)
+            self._min_subs, self._clock_subs = min_subs, clock_subs
             ts = self.params.sample_period_s
             self.period_ns = period_ns(ts)
             self.total_steps = 0 if self.duration_s == 0.0 else max(
@@ -120,9 +133,40 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                     Empty, '~/start', lambda _msg: self.start(), 10)
 
         def start(self) -> None:
-            """Begin the run (lockstep: publish sample 0; wall clock: start the timer)."""
-            if self.started:
+            """Begin the run once the graph is connected and has settled.
+
+            Lockstep: publish sample 0; wall clock: start the sampling timer.
+            """
+            if self.started or getattr(self, '_start_timer', None) is not None:
                 return
+            self._settled_since: int | None = None
+            if self._connected() and self.settle_s == 0.0:
+                self._begin()
+                return
+            self._start_timer = self.create_timer(0.01, self._try_start,
+                                                  clock=_steady_clock())
+
+        def _connected(self) -> bool:
+            # min_subscribers 0 also waives the controller (tests of a plant on its own).
+            ok = (self.pub_y.publisher.get_subscription_count() >= self._min_subs
+                  and (self._min_subs == 0 or self.sub_u.get_publisher_count() >= 1))
+            if self.lockstep:
+                ok = ok and self.pub_clock.publisher.get_subscription_count() >= self._clock_subs
+            return ok
+
+        def _try_start(self) -> None:
+            now = time.monotonic_ns()
+            if not self._connected():
+                self._settled_since = None
+                return
+            if self._settled_since is None:
+                self._settled_since = now
+            if (now - self._settled_since) * 1e-9 >= self.settle_s:
+                self._start_timer.cancel()
+                self.destroy_timer(self._start_timer)
+                self._begin()
+
+        def _begin(self) -> None:
             self.started = True
             if self.lockstep:
                 self._publish_sample()
