@@ -10,11 +10,12 @@ export ROS_DOMAIN_ID ?= 42
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export MPLBACKEND := Agg
 
-.PHONY: venv demo test bench clean
+.PHONY: venv reinstall demo test bench results clean
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt setup.py package.xml
+$(STAMP): requirements.txt setup.py package.xml tools/install_system_deps.sh
+	sh tools/install_system_deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
@@ -39,6 +40,13 @@ test: reinstall
 
 bench: reinstall
 	$(PY) bench/sim_speed.py
+	$(PY) bench/ros_loop.py
+	$(PY) bench/wallclock_rate.py
+	$(PY) bench/bags.py
+
+# Regenerates docs/results.md (tables and figures, each with the command that made it).
+results: reinstall
+	$(PY) tools/make_results.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
