@@ -28,14 +28,18 @@ def main():
     best = None
     for rate in args.rates:
         ts = 1.0 / rate
-        # The paper's gains need 100 kHz (k T_s = 2); at these rates the controller gains are
-        # scaled so the loop stays stable: the timing, not the tracking, is measured here.
+        # The paper's gains need 100 kHz (k T_s = 2); at these rates they are unstable, so the
+        # controller is detuned (100x smaller gain through b) to keep the loop quiet: the
+        # timing, not the tracking, is measured here.
         cfg = build_config(overrides=[f'{c}.sample_period_s={ts}'
                                       for c in ('plant', 'controller', 'reference')]
                            + [f'controller.error_gain_per_s={0.2 * rate}',
                               f'controller.model_pole_rad_s={0.1 * rate}',
-                              f'controller.reference_model_pole_rad_s={0.2 * rate}',
-                              f'controller.reference_model_gain_rad_s={0.2 * rate}'])
+                              'controller.model_gain_m_per_v_s=80.0',
+                              'controller.internal_model_harmonics=[]',
+                              'controller.internal_model_alpha_rad_s=[]',
+                              'controller.internal_model_beta_rad2_s2=[]',
+                              f'controller.filter_alpha_rad_s={0.05 * rate}'])
         run = run_graph(cfg, args.seconds, mode='wallclock', domain_id=args.domain_id)
         frac = run.deadline_misses / run.steps
         print(f'{rate:9.0f}{run.steps:9d}{run.deadline_misses:8d}{100 * frac:9.3f}'

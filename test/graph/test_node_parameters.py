@@ -156,3 +156,22 @@ def test_invalid_start_parameters_exit_with_one_line(exe, arg, needle, domain_id
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0] and 'Traceback' not in r.stderr
+
+
+def test_empty_harmonics_from_yaml_give_the_low_pass_filter(ros_context, tmp_path):
+    # ROS cannot type an empty list; the arrays are dynamically typed and checked by us.
+    from ude_piezo_control.nodes import controller_node
+
+    y = tmp_path / 'lpf.yaml'
+    y.write_text('ude_controller:\n  ros__parameters:\n    internal_model_harmonics: []\n'
+                 '    internal_model_alpha_rad_s: []\n    internal_model_beta_rad2_s2: []\n'
+                 '    filter_alpha_rad_s: 3000.0\n')
+    ctx = ros_context(['--params-file', str(y)])
+    ctrl = controller_node.make_node(context=ctx)
+    try:
+        assert ctrl.params.internal_model_harmonics == ()
+        assert ctrl.controller.design.order == 1
+        r = set_param(ctrl, 'internal_model_harmonics', [1.5])
+        assert not r.successful and 'integer' in r.reason
+    finally:
+        ctrl.destroy_node()

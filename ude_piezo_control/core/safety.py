@@ -53,7 +53,7 @@ class PlantSafety(ParameterSet):
 
     safe_voltage_v: float = param(0.0, 'Amplifier input the plant ramps to when commands stop, V')
     command_timeout_s: float = param(
-        0.05, 'Wall time without a command before ramping to the safe voltage, s',
+        0.2, 'Wall time without a command before ramping to the safe voltage, s',
         minimum=0.0, exclusive_minimum=True)
     safe_ramp_v_per_s: float = param(
         100.0, 'Ramp rate towards the safe voltage, V/s', minimum=0.0, exclusive_minimum=True)

@@ -62,9 +62,11 @@ def _descriptor(name: str, default: Any, spec: Spec) -> Any:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
     bounds = spec.bound_text()
+    # Arrays are dynamically typed: ROS cannot type an empty list (YAML [] arrives as a byte
+    # array), and our own validation checks every element anyway.
     desc = ParameterDescriptor(name=name, description=(
         spec.description + ('' if bounds == 'no bound' else f' ({bounds})')),
-        read_only=spec.read_only)
+        read_only=spec.read_only, dynamic_typing=isinstance(default, tuple))
     scalar = default[0] if isinstance(default, tuple) and default else default
     if isinstance(default, tuple) and not default:
         scalar = None

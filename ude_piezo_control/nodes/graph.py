@@ -97,7 +97,7 @@ def _overrides(values: dict[str, Any]) -> list[Any]:
     out = []
     for k, v in values.items():
         if isinstance(v, list) and not v:
-            out.append(Parameter(k, Parameter.Type.DOUBLE_ARRAY, []))
+            out.append(Parameter(k, Parameter.Type.BYTE_ARRAY, []))  # what YAML [] gives
         else:
             out.append(Parameter(k, value=v))
     return out
