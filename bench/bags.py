@@ -38,8 +38,11 @@ per sample: ``/clock`` (rosgraph_msgs/Clock, t_k = k T_s) and six std_msgs/Float
    topics) and collecting the values of each topic into a numpy array. Both are warmed up on
    a small bag first; the decoded arrays are checked against the simulated signals.
 
-Defaults (``--samples 1000000``: 7e6 messages) keep the whole script under 3 minutes on a
-2-core machine; the baseline decoder alone takes about 80 s of that.
+Bag size: the full 1e6 samples (7e6 messages, 394 MiB; ``--samples 1000000``) make the
+baseline decoder alone take about 130 s on the 2-core machine this was written on (ours: about
+48 s), and the whole script over 4 minutes; the default is therefore ``--samples 500000``
+(3.5e6 messages, 5 s of simulated time), with ``--ros-samples 30000`` and ``--write-samples
+100000``, which keeps the whole script under 3 minutes there. The sizes used are printed.
 """
 
 from __future__ import annotations
@@ -497,12 +500,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], epilog='\n'.join(__doc__.splitlines()[2:]),
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--samples', type=positive, default=1_000_000,
-                    help='samples per topic of the analysis bag (7 topics; default %(default)s, '
-                         '~10 s of simulated time at 100 kHz)')
-    ap.add_argument('--ros-samples', type=positive, default=50_000,
+    ap.add_argument('--samples', type=positive, default=500_000,
+                    help='samples per topic of the analysis bag (7 topics; default %(default)s = '
+                         '5 s of simulated time at 100 kHz; the issue\'s 1000000 makes the '
+                         'baseline alone take > 2 min on 2 cores)')
+    ap.add_argument('--ros-samples', type=positive, default=30_000,
                     help='samples per topic published through ROS in 1a (default %(default)s)')
-    ap.add_argument('--write-samples', type=positive, default=200_000,
+    ap.add_argument('--write-samples', type=positive, default=100_000,
                     help='samples per topic written in 1b (default %(default)s)')
     ap.add_argument('--burst', type=positive, default=1000,
                     help='samples per topic published between executor turns in 1a (at most '
@@ -533,6 +537,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f'settings: --samples {args.samples} --ros-samples {args.ros_samples} '
           f'--write-samples {args.write_samples} --burst {args.burst} '
           f'--repeats {args.repeats} --domain-id {args.domain_id}', flush=True)
+    if args.samples < 1_000_000 and 'analysis' in parts:
+        print(f'note: analysis bag of {args.samples} samples per topic ({args.samples * 7} '
+              'messages), not the issue\'s 1e6 (7e6 messages): at 1e6 the baseline decoder '
+              'alone took ~130 s on 2 cores; pass --samples 1000000 for the full size',
+              flush=True)
 
     ros = write = analysis = None
     with tempfile.TemporaryDirectory(prefix='bench-bags-', dir=args.tmpdir) as tmp_name:
@@ -568,8 +577,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f'{"":{width}s}  {"ours":>10s}  {"baseline":>10s}  {"ratio":>7s}')
     for label, ours, base, ratio in rows:
         print(f'{label:{width}s}  {ours:>10s}  {base:>10s}  {ratio:>7s}')
-    print(f'baseline: mcap-ros2-support (ROS: deserialised subscriptions into '
-          f'mcap_ros2.writer.Writer; reading: read_ros2_messages, every message decoded)')
+    print('baseline: mcap-ros2-support (1a: deserialised subscriptions into '
+          'mcap_ros2.writer.Writer; 1b: Writer.write_message of message objects; 2: '
+          'read_ros2_messages, every message decoded)')
     print(f'total wall time {time.perf_counter() - t_start:.0f} s')
     return 0
 
