@@ -28,7 +28,7 @@ reinstall: $(STAMP)
 
 # The paper's 1100 Hz experiment: offline truth, then the three nodes in lockstep over ROS
 # topics, recorded to MCAP, analysed from the bag alone, figures written.
-DEMO_BAG = runs/demo-$(shell date +%Y%m%d-%H%M%S)
+DEMO_BAG := runs/demo-$(shell date +%Y%m%d-%H%M%S)
 demo: reinstall
 	$(VENV)/bin/ude-piezo simulate --frequency 1100 --duration 0.5
 	$(VENV)/bin/ude-piezo experiment --frequency 1100 --duration 0.5 --bag $(DEMO_BAG)
