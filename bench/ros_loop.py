@@ -236,8 +236,12 @@ def _our_params(steps: int, autostart: bool) -> dict[str, dict[str, Any]]:
     if period_ns != SAMPLE_PERIOD_NS:
         raise SystemExit(f'configured T_s = {period_ns} ns, this bench assumes '
                          f'{SAMPLE_PERIOD_NS} ns')
-    return node_parameters(cfg, steps * cfg.sample_period_s, 'lockstep', recording=False,
-                           autostart=autostart)
+    params = node_parameters(cfg, steps * cfg.sample_period_s, 'lockstep', recording=False,
+                             autostart=autostart)
+    # The harness waits until every link is matched on both ends before timing (as for the
+    # bare loop): the plant's own start-up settle time is not part of the loop's rate.
+    params['piezo_plant']['start_settle_s'] = 0.0
+    return params
 
 
 def run_ours_one_process(steps: int, domain_id: int, timeout_s: float,

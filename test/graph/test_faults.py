@@ -114,7 +114,7 @@ def test_silent_plant_gets_the_safe_voltage_and_resumes(domain_id):
         assert p.got['voltage'][1] == 0.25 and ctrl.faults and 'silent' in ctrl.faults[0]
         y_pub.publish(Float64(data=0.5e-6))
         assert g.spin_until(lambda: len(p.got['voltage']) == 3, 5.0)
-        assert not ctrl._silent  # resumed
+        assert g.spin_until(lambda: not ctrl._silent, 1.0)  # resumed (next watchdog turn)
 
 
 def test_silent_controller_makes_the_plant_ramp_to_safe(domain_id):

@@ -111,6 +111,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._fault_msg = String()
             self._silent = False
             self._last_y_ns: int | None = None
+            self._y_count = 0
+            self._y_count_seen = 0
             self._watchdog = self.create_timer(0.05, self._check_plant, clock=_wall_clock())
             self.add_on_set_parameters_callback(self._on_set_parameters)
             check_overrides(self)
@@ -152,9 +154,19 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
 
         # -- plant watchdog ---------------------------------------------------------------
         def _check_plant(self) -> None:
+            # Counts, not time stamps, per sample: the watchdog notes when the count moved.
+            now = time.monotonic_ns()
+            if self._y_count != self._y_count_seen:
+                self._y_count_seen = self._y_count
+                self._last_y_ns = now
+                if self._silent:
+                    self._silent = False
+                    self.get_logger().info('plant is back: control resumed')
+                    self._fault_msg.data = ''
+                    self.pub_fault.publish(self._fault_msg)
+                return
             if self._last_y_ns is None:
                 return
-            now = time.monotonic_ns()
             silent_s = (now - self._last_y_ns) * 1e-9
             if silent_s <= self.safety.measurement_timeout_s or self._silent:
                 return
@@ -170,16 +182,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._fault_msg.data = reason
             self.pub_fault.publish(self._fault_msg)
 
-        def _seen_y(self) -> None:
-            self._last_y_ns = time.monotonic_ns()
-            if self._silent:
-                self._silent = False
-                self.get_logger().info('plant is back: control resumed')
-                self._fault_msg.data = ''
-                self.pub_fault.publish(self._fault_msg)
-
         def _on_y(self, msg: Any) -> None:
-            self._seen_y()
+            self._y_count += 1
             if self._rs:
                 self._compute(self._rs.popleft(), msg.data)
             else:
@@ -192,7 +196,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._rs.append(msg.data)
 
         def _on_y_wall(self, msg: Any) -> None:
-            self._seen_y()
+            self._y_count += 1
             if self._latest_r is not None:
                 self._compute(self._latest_r, msg.data)
 
@@ -207,8 +211,11 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
                 self._check_clock()
             c = self.controller
-            r = self._clean_r(r)
-            if self._valid_y(y):
+            s = self.safety
+            if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
+                r = self._clean_r(r)
+            self._last_valid_r = r
+            if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
                 self._held = self._u.data = c.update(r, y)
             else:
                 self._u.data = self._held  # the states never see the bad sample

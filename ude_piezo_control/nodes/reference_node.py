@@ -22,6 +22,7 @@ from .common import (GatedPublisher, check_overrides, declare_common, declare_co
 
 NODE_NAME = 'reference_generator'
 BLOCK = 1024
+NO_BLOCK = -2 ** 62  # no block computed yet: every index is outside it
 
 
 def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
@@ -47,8 +48,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.errors: list[str] = []
             self.finished = False
             self.exit_code = 0
-            self._block_start = -1
+            self._block_start = NO_BLOCK
             self._block = np.zeros(0)
+            self._values: list[float] = []
             self._msg = Float64()
             qos = loop_qos(self.options.qos_reliability)
             self.pub = GatedPublisher(self, Float64, 'reference', qos,
@@ -64,18 +66,21 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
 
         def value_at(self, k: int) -> float:
             """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
-            if not (self._block_start <= k < self._block_start + self._block.size):
-                self._block_start = k
-                idx = np.arange(k, k + BLOCK)
-                t = idx * self.params.sample_period_s
-                self._block = np.asarray(self.reference(t), dtype=np.float64)
-                if getattr(self.reference, 'exceeds', None) and self.reference.exceeds(t):
-                    self.clipped_blocks += 1
-                    self.get_logger().warning(
-                        f'the reference leaves the travel {self.params.travel_min_m}..'
-                        f'{self.params.travel_max_m} m near t = {t[0]:.6g} s: clipped',
-                        throttle_duration_sec=1.0)
-            return float(self._block[k - self._block_start])
+            i = k - self._block_start
+            if 0 <= i < BLOCK:
+                return self._values[i]
+            self._block_start = k
+            idx = np.arange(k, k + BLOCK)
+            t = idx * self.params.sample_period_s
+            self._block = np.asarray(self.reference(t), dtype=np.float64)
+            if getattr(self.reference, 'exceeds', None) and self.reference.exceeds(t):
+                self.clipped_blocks += 1
+                self.get_logger().warning(
+                    f'the reference leaves the travel {self.params.travel_min_m}..'
+                    f'{self.params.travel_max_m} m near t = {t[0]:.6g} s: clipped',
+                    throttle_duration_sec=1.0)
+            self._values = self._block.tolist()  # Python floats: fast to index
+            return self._values[k - self._block_start]
 
         def _on_clock(self, msg: Any) -> None:
             if self.finished:
@@ -121,7 +126,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 return set_parameters_result(False, str(exc))
             # Applied before the next sample: the callback runs between message callbacks.
             self.params, self.reference = new, ref
-            self._block_start = -1
+            self._block_start = NO_BLOCK
             return set_parameters_result(True)
 
         def final_report(self) -> None:
