@@ -20,7 +20,7 @@ def run(*args, env=None):
 def test_help_on_every_subcommand():
     top = run('--help')
     assert top.returncode == 0 and 'simulate' in top.stdout
-    for sub in ['simulate', 'experiment', 'analyze', 'replay']:
+    for sub in ['simulate', 'experiment', 'analyze', 'replay', 'design', 'compare', 'sweep']:
         r = run(sub, '--help')
         assert r.returncode == 0 and 'usage' in r.stdout
     for sub in ['simulate', 'experiment']:
