@@ -292,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``ude-piezo`` argument parser with every subcommand."""
     parser = _Parser(prog='ude-piezo', description=(
         'Output-feedback UDE control (Dai, Ren and Zhong) of a simulated PI P-753 '
-        'nanopositioning stage. ' + EPILOG_UNITS))
+        'nanopositioning stage. ' + EPILOG_UNITS + ' ROS_AUTOMATIC_DISCOVERY_RANGE defaults to '
+        'LOCALHOST when unset: no DDS traffic leaves this machine unless you set it.'))
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
     sub.required = True

@@ -40,12 +40,14 @@ def test_wallclock_run_counts_and_reports(domain_id):
     assert run.wall_s == pytest.approx(0.2, rel=0.5)
 
 
-def test_late_commands_are_counted_as_deadline_misses(domain_id):
-    # A controller that answers only every other measurement: half the samples miss.
+@pytest.mark.parametrize('qos', ['reliable', 'best_effort'])
+def test_late_commands_are_counted_as_deadline_misses(domain_id, qos):
+    # A controller that answers only every other measurement (as if every other command were
+    # dropped on a best-effort link): half the samples miss, none is taken as a valid command.
     from std_msgs.msg import Float64
 
     cfg = config()
-    params = node_parameters(cfg, 0.1, 'wallclock', False, True)
+    params = node_parameters(cfg, 0.1, 'wallclock', False, True, qos_reliability=qos)
     with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
                         nodes=('reference', 'plant')) as g:
         from rclpy.node import Node
@@ -53,14 +55,14 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id):
         from ude_piezo_control.nodes.common import loop_qos
 
         lazy = Node('lazy_controller', context=g.context)
-        pub = lazy.create_publisher(Float64, 'voltage', loop_qos())
+        pub = lazy.create_publisher(Float64, 'voltage', loop_qos(qos))
         seen = [0]
 
         def on_y(msg):
             seen[0] += 1
             if seen[0] % 2:
                 pub.publish(Float64(data=0.5))
-        lazy.create_subscription(Float64, 'displacement', on_y, loop_qos())
+        lazy.create_subscription(Float64, 'displacement', on_y, loop_qos(qos))
         g.executor.add_node(lazy)
         g.nodes.append(lazy)
         g.run_until_finished(30.0)
@@ -70,3 +72,5 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id):
         assert closed > 80
         # After the loop closed, every second sample had no fresh command.
         assert abs(plant.deadline_misses - closed / 2) <= 2
+        assert plant.commands_received == (seen[0] + 1) // 2
+        assert plant.options.qos_reliability == qos

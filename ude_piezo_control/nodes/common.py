@@ -257,11 +257,28 @@ def _copy(msg: Any) -> Any:
     return out
 
 
-def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> int:
+HELP_FOOTER = """
+Parameters are ROS parameters: --ros-args --params-file FILE (config/*.yaml) or -p name:=value;
+`ros2 param describe` (or the node's parameter services) lists each with its unit and range.
+ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST when unset: no DDS traffic leaves this
+machine unless you set it (see the README for two machines).
+"""
+
+
+def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
+             help_text: str = '') -> int:
     """``main()`` of an executable: init, spin an EventsExecutor, destroy, shutdown.
 
     Invalid start-up parameters end the process with a one-line reason and exit status 2.
+    ``-h``/``--help`` before ``--ros-args`` prints ``help_text`` and exits.
     """
+    args0 = list(sys.argv if argv is None else argv)
+    user = args0[1:args0.index('--ros-args')] if '--ros-args' in args0 else args0[1:]
+    if '-h' in user or '--help' in user:
+        name = os.path.basename(args0[0]) if args0 else 'node'
+        print(f'usage: {name} [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n')
+        print(help_text.strip() + '\n' + HELP_FOOTER)
+        return 0
     ensure_localhost()
     import rclpy
     from rclpy.executors import ExternalShutdownException

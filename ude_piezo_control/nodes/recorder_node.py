@@ -135,7 +135,7 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
 
 def main(argv: list[str] | None = None) -> int:
     """Executable ``recorder_node``: records the loop into ``bag_directory``."""
-    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv)
+    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv, __doc__ or '')
 
 
 if __name__ == '__main__':

@@ -137,7 +137,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
 
 def main(argv: list[str] | None = None) -> int:
     """Executable ``reference_node``."""
-    return run_node(make_node, argv)
+    return run_node(make_node, argv, __doc__ or '')
 
 
 if __name__ == '__main__':
