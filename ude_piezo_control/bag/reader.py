@@ -4,11 +4,22 @@ Accepts a bag directory (with ``metadata.yaml``, or holding exactly one ``.mcap`
 ``.mcap`` file, written by `BagWriter`, rosbag2 or rosbags.  Unfinished files (no footer, as a
 SIGKILLed writer leaves them) are refused with a `BagError` pointing to `recover`; every error
 from the ``mcap`` package is reported as a `BagError` naming the file.
+
+The summary (channels, statistics, chunk indexes, metadata) is read with the ``mcap`` package;
+the chunks themselves go through `fastread` (numpy; a 7e6-message loop run reads in about 1 s
+instead of 50 s), which gives the same messages in the same order.  Whenever a file has
+anything `fastread` does not handle exactly as mcap would (no chunk indexes, an unknown
+compression, a CRC mismatch, a damaged record, two channels of one topic, ...), that file is
+read with mcap's ``iter_messages`` instead (logged at DEBUG level), so results and errors are
+those of mcap.  One difference remains: the fast path reports progress chunk by chunk, so a
+file found damaged late may have had progress reported before its `BagError` (mcap parses all
+chunks of a file before it yields the first message, and so fails before reporting any).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -17,7 +28,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from . import cdr
+from . import cdr, fastread
 from .errors import BagError
 from .mcap_records import MAGIC
 from .writer import PARAMETERS_METADATA, VERSION_METADATA
@@ -40,6 +51,11 @@ ProgressCallback = Callable[[int, int], None]
 
 _PROGRESS_EVERY = 16384
 _FOOTER_SIZE = 9 + 20 + len(MAGIC)
+_log = logging.getLogger(__name__)
+
+#: Read chunks with `fastread` when possible; False reads every file with mcap's iter_messages
+#: (the reference the fast path is tested against).
+USE_FAST_PATH = True
 
 
 @dataclass(frozen=True)
@@ -180,7 +196,9 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
 
 
 class _Accumulator:
-    __slots__ = ('name', 'type_name', 'qos', 'hash', 'log', 'pub', 'data')
+    """One topic's messages: `fastread.Piece` arrays and lists of the mcap path, in order."""
+
+    __slots__ = ('name', 'type_name', 'qos', 'hash', 'log', 'pub', 'data', 'parts')
 
     def __init__(self, name: str, type_name: str, qos: str, digest: str) -> None:
         self.name = name
@@ -190,6 +208,20 @@ class _Accumulator:
         self.log: list[int] = []
         self.pub: list[int] = []
         self.data: list[bytes] = []
+        self.parts: list[fastread.Piece | tuple[list[int], list[int], list[bytes]]] = []
+
+    def begin_lists(self) -> None:
+        """Start a new part that the mcap path appends to (``log``, ``pub``, ``data``)."""
+        self.log, self.pub, self.data = [], [], []
+        self.parts.append((self.log, self.pub, self.data))
+
+
+class _CallbackFailed(Exception):
+    """The progress callback raised (inside the fast path); re-raised as it is."""
+
+    def __init__(self, error: Exception) -> None:
+        super().__init__(str(error))
+        self.error = error
 
 
 def _check_finished(path: Path, handle: Any) -> None:
@@ -206,6 +238,48 @@ def _check_finished(path: Path, handle: Any) -> None:
         raise BagError(path, 'is unfinished or truncated (no footer magic at the end); '
                        'ude_piezo_control.bag.recover can rewrite its complete chunks')
     handle.seek(0)
+
+
+def _read_chunks_fast(path: Path, handle: Any, summary: Any,
+                      by_channel: Mapping[int, _Accumulator | None],
+                      progress: ProgressCallback | None, done: int, total: int
+                      ) -> tuple[dict[int, list[fastread.Piece]] | None, int]:
+    """The file's messages per channel via `fastread`, or None to read it with mcap.
+
+    Also returns the last ``messages_read`` passed to ``progress`` (-1 if none), so that the
+    mcap path, if it takes over, does not report those counts twice.
+    """
+    owners: dict[int, int] = {}
+    for channel_id, acc in by_channel.items():
+        if acc is not None and owners.setdefault(id(acc), channel_id) != channel_id:
+            _log.debug('%s: fast path not taken (channels %d and %d share topic %s); '
+                       'reading with mcap', path, owners[id(acc)], channel_id, acc.name)
+            return None, -1
+    channels = {channel_id: acc is not None for channel_id, acc in by_channel.items()}
+    state = {'read': 0, 'reported': -1}
+
+    def on_chunk(count: int) -> None:
+        before = state['read']
+        state['read'] = after = before + count
+        if progress is None:
+            return
+        for step in range(before // _PROGRESS_EVERY + 1, after // _PROGRESS_EVERY + 1):
+            value = done + step * _PROGRESS_EVERY
+            try:
+                progress(value, max(total, value))
+            except Exception as exc:  # noqa: BLE001 - the mcap path lets it become a BagError
+                raise _CallbackFailed(exc) from None
+            state['reported'] = value
+
+    try:
+        pieces = fastread.read_messages(handle, summary.chunk_indexes, channels, on_chunk)
+    except _CallbackFailed as failed:
+        raise failed.error from None
+    except Exception as exc:  # noqa: BLE001 - anything unusual: let mcap read the file
+        _log.debug('%s: fast path not taken (%s: %s); reading with mcap', path,
+                   type(exc).__name__, exc)
+        return None, state['reported']
+    return pieces, state['reported']
 
 
 def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator],
@@ -241,20 +315,34 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
                                        channel.metadata.get('topic_type_hash', ''))
                     accs[channel.topic] = acc
                 by_channel[channel_id] = acc
-            countdown = _PROGRESS_EVERY
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                acc = by_channel.get(channel.id)
-                if acc is None:
-                    continue
-                acc.log.append(message.log_time)
-                acc.pub.append(message.publish_time)
-                acc.data.append(message.data)
-                done += 1
-                countdown -= 1
-                if not countdown:
-                    countdown = _PROGRESS_EVERY
-                    if progress is not None:
-                        progress(done, max(total, done))
+            pieces, reported = None, -1
+            if USE_FAST_PATH:
+                pieces, reported = _read_chunks_fast(path, handle, summary, by_channel, progress,
+                                                     done, total)
+            if pieces is not None:
+                for channel_id, parts in pieces.items():
+                    acc = by_channel[channel_id]
+                    assert acc is not None
+                    acc.parts.extend(parts)
+                    done += sum(p.count for p in parts)
+            else:
+                for acc in {id(a): a for a in by_channel.values() if a is not None}.values():
+                    acc.begin_lists()
+                countdown = _PROGRESS_EVERY
+                for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                    acc = by_channel.get(channel.id)
+                    if acc is None:
+                        continue
+                    acc.log.append(message.log_time)
+                    acc.pub.append(message.publish_time)
+                    acc.data.append(message.data)
+                    done += 1
+                    countdown -= 1
+                    if not countdown:
+                        countdown = _PROGRESS_EVERY
+                        # after a late fast-path fallback: what it already reported, not again
+                        if progress is not None and done > reported:
+                            progress(done, max(total, done))
             for record in reader.iter_metadata():
                 metadata[record.name] = dict(record.metadata)
         except BagError:
@@ -264,10 +352,89 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
     return done, total
 
 
+def _rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
+    count, size = rows.shape
+    if size == 0:
+        return [b''] * count
+    blob = rows.tobytes()
+    return [blob[i:i + size] for i in range(0, count * size, size)]
+
+
+def _flatten(acc: _Accumulator) -> tuple[NDArray[np.int64], NDArray[np.int64], list[bytes]]:
+    """All parts as int64 times and a list of payloads (the mcap path's form)."""
+    logs: list[NDArray[np.int64]] = []
+    pubs: list[NDArray[np.int64]] = []
+    data: list[bytes] = []
+    for part in acc.parts:
+        if isinstance(part, fastread.Piece):
+            logs.append(part.log.astype(np.int64))
+            pubs.append(part.pub.astype(np.int64))
+            data.extend(_rows_to_bytes(part.rows) if part.rows is not None else part.blobs or [])
+        else:
+            logs.append(np.asarray(part[0], dtype=np.int64))
+            pubs.append(np.asarray(part[1], dtype=np.int64))
+            data.extend(part[2])
+    if not logs:
+        return np.asarray([], dtype=np.int64), np.asarray([], dtype=np.int64), data
+    return np.concatenate(logs), np.concatenate(pubs), data
+
+
+def _topic(acc: _Accumulator, log: NDArray[np.int64], pub: NDArray[np.int64],
+           values: NDArray[Any] | None, payloads: list[bytes] | None) -> TopicData:
+    return TopicData(
+        name=acc.name,
+        type_name=acc.type_name,
+        offered_qos_profiles=acc.qos,
+        type_description_hash=acc.hash,
+        log_time_ns=log,
+        publish_time_ns=pub,
+        values=values,
+        payloads=payloads,
+    )
+
+
+def _decode_rows(acc: _Accumulator, keep_payloads: bool) -> TopicData | None:
+    """Vectorised `_decode` when every part is a `fastread.Piece` of one payload size.
+
+    None when that is not so, or the payloads are anything but valid fixed-size CDR of the
+    two known types: `_decode` then gives the result (or the error) the mcap path would.
+    """
+    parts = acc.parts
+    if not parts or not all(isinstance(p, fastread.Piece) and p.rows is not None for p in parts):
+        return None
+    pieces: list[fastread.Piece] = parts  # type: ignore[assignment]
+    size = pieces[0].rows.shape[1]  # type: ignore[union-attr]
+    if any(p.rows.shape[1] != size for p in pieces):  # type: ignore[union-attr]
+        return None
+    log = np.concatenate([p.log for p in pieces]).astype(np.int64)
+    pub = np.concatenate([p.pub for p in pieces]).astype(np.int64)
+    rows = np.concatenate([p.rows for p in pieces])  # type: ignore[misc]
+    count = int(log.size)
+    if count > 1 and bool(np.any(log[1:] < log[:-1])):
+        order = np.argsort(log, kind='stable')
+        log, pub, rows = log[order], pub[order], rows[order]
+    values: NDArray[Any] | None = None
+    if acc.type_name in (FLOAT64, CLOCK):
+        header = np.frombuffer(cdr.CDR_LE_HEADER, dtype=np.uint8)
+        if size < cdr.CLOCK_SIZE or (acc.type_name == FLOAT64 and size != cdr.FLOAT64_SIZE):
+            return None
+        if not bool(np.all(rows[:, :4] == header)):
+            return None
+        if acc.type_name == FLOAT64:
+            values = rows[:, 4:12].copy().view('<f8').reshape(count).astype(np.float64)
+        else:
+            sec = rows[:, 4:8].copy().view('<i4').reshape(count).astype(np.int64)
+            nanosec = rows[:, 8:12].copy().view('<u4').reshape(count).astype(np.int64)
+            values = sec * 1_000_000_000 + nanosec
+    payloads = _rows_to_bytes(rows) if keep_payloads or values is None else None
+    return _topic(acc, log, pub, values, payloads)
+
+
 def _decode(acc: _Accumulator, keep_payloads: bool, source: Path) -> TopicData:
-    log = np.asarray(acc.log, dtype=np.int64)
-    pub = np.asarray(acc.pub, dtype=np.int64)
-    data = acc.data
+    fast = _decode_rows(acc, keep_payloads)
+    if fast is not None:
+        return fast
+    log, pub, data = _flatten(acc)
     if log.size > 1 and bool(np.any(log[1:] < log[:-1])):
         order = np.argsort(log, kind='stable')
         log, pub = log[order], pub[order]
@@ -284,16 +451,8 @@ def _decode(acc: _Accumulator, keep_payloads: bool, source: Path) -> TopicData:
             values = np.array([s * 1_000_000_000 + n for s, n in pairs], dtype=np.int64)
     except cdr.CdrError as exc:
         raise BagError(source, f'topic {acc.name}: {exc}') from None
-    return TopicData(
-        name=acc.name,
-        type_name=acc.type_name,
-        offered_qos_profiles=acc.qos,
-        type_description_hash=acc.hash,
-        log_time_ns=log,
-        publish_time_ns=pub,
-        values=values,
-        payloads=list(data) if keep_payloads or values is None else None,
-    )
+    return _topic(acc, log, pub, values,
+                  list(data) if keep_payloads or values is None else None)
 
 
 def read_bag(path: str | Path, *, topics: Iterable[str] | None = None,

@@ -1,0 +1,554 @@
+"""read_bag's numpy fast path (bag/fastread.py) gives exactly what the mcap path gives.
+
+Every bag here is read twice, with ``reader.USE_FAST_PATH`` on and off, and the two
+`BagContents` are compared field by field (values bit for bit, dtypes, times, order, payloads,
+metadata, parameters, progress calls).  Where the fast path must stand aside (damaged chunks,
+unlisted channels, compression it does not know, ...) the DEBUG log says so and the result or
+the `BagError` is still the mcap path's.
+
+Timing is not asserted.  ``UDE_PIEZO_BIG_BAG=1`` adds a check on a bag of ``ude-piezo
+experiment`` size (1e6 samples x 7 topics) that prints both read times.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import time
+import zlib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+from conftest import CLOCK_TOPIC, U_TOPIC, Y_TOPIC, write_sample_bag
+
+from ude_piezo_control.bag import reader
+from ude_piezo_control.bag.cdr import CDR_LE_HEADER, encode_clock_ns, encode_float64
+from ude_piezo_control.bag.errors import BagError
+from ude_piezo_control.bag.reader import BagContents, read_bag
+from ude_piezo_control.bag.writer import BagWriter, write_metadata_yaml
+
+FALLBACK = 'fast path not taken'
+BLOB_TYPE = 'test_msgs/msg/Blob'
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+def _read(path: Path, fast: bool, monkeypatch: pytest.MonkeyPatch,
+          **kwargs: Any) -> tuple[BagContents | BagError, list[tuple[int, int]]]:
+    calls: list[tuple[int, int]] = []
+    monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
+    try:
+        got: BagContents | BagError = read_bag(
+            path, progress=lambda n, t: calls.append((n, t)), **kwargs)
+    except BagError as exc:
+        got = exc
+    return got, calls
+
+
+def assert_same(fast: BagContents, slow: BagContents) -> None:
+    assert fast.path == slow.path and fast.files == slow.files
+    assert list(fast.topics) == list(slow.topics)
+    for name, a in fast.topics.items():
+        b = slow.topics[name]
+        assert (a.name, a.type_name, a.offered_qos_profiles, a.type_description_hash) == \
+            (b.name, b.type_name, b.offered_qos_profiles, b.type_description_hash)
+        for x, y in ((a.log_time_ns, b.log_time_ns), (a.publish_time_ns, b.publish_time_ns)):
+            assert x.dtype == y.dtype == np.int64 and np.array_equal(x, y), name
+        if b.values is None:
+            assert a.values is None, name
+        else:
+            assert a.values is not None and a.values.dtype == b.values.dtype, name
+            assert a.values.shape == b.values.shape and a.values.tobytes() == b.values.tobytes()
+        if b.payloads is None:
+            assert a.payloads is None, name
+        else:
+            assert a.payloads is not None and len(a.payloads) == len(b.payloads), name
+            assert all(type(p) is bytes for p in a.payloads)
+            assert a.payloads == [bytes(p) for p in b.payloads], name
+        assert a.count == b.count
+    assert fast.metadata == slow.metadata
+    assert fast.parameters == slow.parameters
+    assert fast.package_version == slow.package_version
+    assert fast.bag_info == slow.bag_info
+    assert fast.message_count == slow.message_count
+
+
+def compare(path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+            expect_fast: bool = True, **kwargs: Any) -> BagContents | BagError:
+    """Read both ways; the results (or errors) and progress calls must be the same."""
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger='ude_piezo_control.bag.reader'):
+        fast, fast_calls = _read(path, True, monkeypatch, **kwargs)
+    fell_back = any(FALLBACK in r.getMessage() for r in caplog.records)
+    assert fell_back == (not expect_fast), [r.getMessage() for r in caplog.records]
+    slow, slow_calls = _read(path, False, monkeypatch, **kwargs)
+    if isinstance(slow, BagError):
+        assert isinstance(fast, BagError), 'fast path read what mcap refuses'
+        assert str(fast) == str(slow) and fast.path == slow.path
+        # mcap parses every chunk of a file before it yields a message, so it fails before
+        # reporting anything of that file; the fast path reports chunk by chunk
+        assert fast_calls[:len(slow_calls)] == slow_calls
+        assert all(n % 16384 == 0 and n <= t for n, t in fast_calls[len(slow_calls):])
+    else:
+        assert not isinstance(fast, BagError), f'fast path refused a good bag: {fast}'
+        assert_same(fast, slow)
+        assert fast_calls == slow_calls
+    return slow
+
+
+def chunk_offsets(mcap: Path) -> list[tuple[int, int]]:
+    """(start, length) of every chunk, from the summary."""
+    from mcap.reader import make_reader
+
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return [(c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes]
+
+
+def records_start(data: bytes | bytearray, chunk: int) -> int:
+    """Offset of the first record inside an uncompressed chunk."""
+    name_length = struct.unpack_from('<I', data, chunk + 9 + 28)[0]
+    return chunk + 9 + 32 + name_length + 8
+
+
+def patch_chunk(mcap: Path, edit: Callable[[bytearray, int], None], zero_crc: bool,
+                chunk_number: int = 0) -> None:
+    """Apply ``edit(data, first_record_offset)`` inside a chunk; its CRC zeroed or kept."""
+    data = bytearray(mcap.read_bytes())
+    chunk = chunk_offsets(mcap)[chunk_number][0]
+    edit(data, records_start(data, chunk))
+    if zero_crc:
+        struct.pack_into('<I', data, chunk + 9 + 24, 0)
+    mcap.write_bytes(bytes(data))
+
+
+# --------------------------------------------------------------------------------------------
+# (a) our writer
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+@pytest.mark.parametrize('keep_payloads', [False, True])
+def test_our_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                 caplog: pytest.LogCaptureFixture, compression: str | None,
+                 keep_payloads: bool) -> None:
+    # 20000 samples x 3 topics: several chunks, several progress calls
+    bag = write_sample_bag(tmp_path / 'run', n=20_000, compression=compression)
+    for target in (bag, bag / 'run_0.mcap'):
+        got = compare(target, monkeypatch, caplog, keep_payloads=keep_payloads)
+        assert isinstance(got, BagContents) and got.message_count == 60_000
+    compare(bag, monkeypatch, caplog, topics=[U_TOPIC, CLOCK_TOPIC],
+            keep_payloads=keep_payloads)
+
+
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_small_chunks_and_batch_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                       caplog: pytest.LogCaptureFixture,
+                                       compression: str | None) -> None:
+    n = 5000
+    with BagWriter(tmp_path / 'b', chunk_size=1000, compression=compression) as w:
+        w.add_topic('/a', 'std_msgs/msg/Float64')
+        w.add_topic('/b', 'std_msgs/msg/Float64')
+        w.add_topic('/empty', 'std_msgs/msg/Float64')
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        t = np.arange(n) * 10
+        w.write_float64_values('/a', np.sin(np.arange(n)), t)
+        w.write_float64_values('/b', -np.arange(n, dtype=float), t + 3, t)
+        for k in range(0, n, 7):
+            w.write('/clock', encode_clock_ns(int(t[k])), int(t[k]))
+    got = compare(tmp_path / 'b', monkeypatch, caplog, keep_payloads=True)
+    assert isinstance(got, BagContents)
+    assert got['/empty'].count == 0 and got['/a'].count == n
+
+
+def test_out_of_order_times_are_sorted_the_same(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                caplog: pytest.LogCaptureFixture) -> None:
+    times = [50, 10, 40, 20, 30, 20, 10, 60]
+    with BagWriter(tmp_path / 'o', chunk_size=100) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        for i, t in enumerate(times):
+            bag.write('/y', encode_float64(float(i)), t, 1000 - i)
+    got = compare(tmp_path / 'o', monkeypatch, caplog, keep_payloads=True)
+    assert isinstance(got, BagContents)
+    assert got['/y'].log_time_ns.tolist() == sorted(times)
+
+
+def test_mixed_payload_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                             caplog: pytest.LogCaptureFixture) -> None:
+    """16-byte clocks between 12-byte Float64s (a period of 2 records), then irregular blobs."""
+    rng = np.random.default_rng(5)
+    with BagWriter(tmp_path / 'm', chunk_size=4096) as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        w.add_topic('/y', 'std_msgs/msg/Float64')
+        w.add_topic('/blob', BLOB_TYPE, definition='uint8[] data', type_description_hash='')
+        w.add_topic('/z', 'std_msgs/msg/Float64')
+        for k in range(3000):
+            t = 1000 * k
+            w.write('/clock', encode_clock_ns(t) + b'\0\0\0\0', t)
+            w.write('/y', encode_float64(k * 0.25), t)
+            if k < 1000:  # a period of 3 records: 16 + 12 + 12 byte payloads
+                w.write('/z', encode_float64(k), t + 1)
+                continue
+            if k % 5 == 0:
+                w.write('/blob', CDR_LE_HEADER + rng.bytes(int(rng.integers(0, 40))), t)
+            if k % 3 == 0:  # /z in some samples only: the pattern breaks up
+                w.write('/z', encode_float64(-k), t + 1)
+    got = compare(tmp_path / 'm', monkeypatch, caplog)
+    assert isinstance(got, BagContents)
+    assert got['/blob'].values is None and got['/blob'].payloads is not None
+    assert np.array_equal(got['/clock'].values, np.arange(3000) * 1000)  # type: ignore[arg-type]
+    compare(tmp_path / 'm', monkeypatch, caplog, keep_payloads=True, topics=['/blob', '/z'])
+
+
+def test_bad_cdr_payload_gives_the_same_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              caplog: pytest.LogCaptureFixture) -> None:
+    for name, payload in (('short', b'\x00\x01\x00\x00\x01'),
+                          ('big-endian', b'\x00\x00\x00\x00' + 8 * b'\x01')):
+        with BagWriter(tmp_path / name) as w:
+            w.add_topic('/y', 'std_msgs/msg/Float64')
+            w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+            for k in range(100):
+                w.write('/y', payload if k == 57 else encode_float64(k), k)
+                w.write('/clock', payload if k == 58 else encode_clock_ns(k), k)
+        got = compare(tmp_path / name, monkeypatch, caplog)
+        assert isinstance(got, BagError) and 'topic /y' in str(got)
+        got = compare(tmp_path / name, monkeypatch, caplog, topics=['/clock'])
+        assert isinstance(got, BagError) and 'topic /clock' in str(got)
+
+
+def test_multi_file_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                        caplog: pytest.LogCaptureFixture) -> None:
+    """Two files; the second has two channels of one topic, which only the mcap path reads."""
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+
+    from ude_piezo_control.bag.msgdefs import message_definition
+
+    d = tmp_path / 'multi'
+    n = 20_000
+    with BagWriter(d, file_name='multi_0.mcap', write_metadata_yaml=False) as w:
+        w.add_topic('/y', 'std_msgs/msg/Float64')
+        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+    info = dict(w.bag_information())
+    with open(d / 'multi_1.mcap', 'wb') as f:
+        mw = McapWriter(f, compression=CompressionType.ZSTD)
+        mw.start('ros2', 'test')
+        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg',
+                                    message_definition('std_msgs/msg/Float64').encode())
+        chans = [mw.register_channel('/y', 'cdr', schema) for _ in range(2)]
+        for k in range(n):
+            mw.add_message(chans[k % 2], log_time=10 * (n + k), publish_time=0,
+                           data=encode_float64(n + k), sequence=k)
+        mw.finish()
+    info['relative_file_paths'] = ['multi_0.mcap', 'multi_1.mcap']
+    info['message_count'] = 2 * n
+    write_metadata_yaml(d, info)
+    got = compare(d, monkeypatch, caplog, expect_fast=False, keep_payloads=True)
+    assert isinstance(got, BagContents)
+    assert np.array_equal(got['/y'].values, np.arange(2 * n, dtype=float))  # type: ignore
+    fallbacks = [r.getMessage() for r in caplog.records if 'reading with mcap' in r.getMessage()]
+    assert len(fallbacks) == 1 and 'multi_1.mcap' in fallbacks[0], fallbacks
+
+
+# --------------------------------------------------------------------------------------------
+# (b) other writers
+# --------------------------------------------------------------------------------------------
+def test_rosbags_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                        caplog: pytest.LogCaptureFixture) -> None:
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    float64 = store.types['std_msgs/msg/Float64']
+    path = tmp_path / 'rb'
+    n = 30_000
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        y = writer.add_connection('/y', 'std_msgs/msg/Float64', typestore=store)
+        u = writer.add_connection('/u', 'std_msgs/msg/Float64', typestore=store)
+        for i in range(n):
+            writer.write(y, 1000 + 10 * i, store.serialize_cdr(float64(data=0.5 * i - 3.0),
+                                                                y.msgtype))
+            if i % 3 == 0:
+                writer.write(u, 1001 + 10 * i, store.serialize_cdr(float64(data=-i), u.msgtype))
+    for target in (path, next(path.glob('*.mcap'))):
+        got = compare(target, monkeypatch, caplog)
+        assert isinstance(got, BagContents)
+        assert got['/y'].values.tolist() == [0.5 * i - 3.0 for i in range(n)]  # type: ignore
+    compare(path, monkeypatch, caplog, keep_payloads=True, topics=['/u'])
+
+
+@pytest.mark.parametrize('compression', ['NONE', 'ZSTD'])
+def test_mcap_package_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                             caplog: pytest.LogCaptureFixture, compression: str) -> None:
+    """mcap's own writer puts schema and channel records inside the chunks."""
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+
+    from ude_piezo_control.bag.msgdefs import message_definition
+
+    path = tmp_path / 'plain.mcap'
+    with open(path, 'wb') as f:
+        mw = McapWriter(f, compression=getattr(CompressionType, compression), chunk_size=2000)
+        mw.start('ros2', 'test')
+        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg',
+                                    message_definition('std_msgs/msg/Float64').encode())
+        a = mw.register_channel('/a', 'cdr', schema)
+        for k in range(500):
+            mw.add_message(a, log_time=k, publish_time=k, data=encode_float64(k), sequence=k)
+            if k == 250:  # a new channel in the middle of a chunk
+                b = mw.register_channel('/b', 'cdr', schema, metadata={'x': 'y'})
+            if k > 250:
+                mw.add_message(b, log_time=k, publish_time=k, data=encode_float64(-k),
+                               sequence=k)
+        mw.add_metadata('extra', {'k': 'v'})
+        mw.finish()
+    got = compare(path, monkeypatch, caplog, keep_payloads=True)
+    assert isinstance(got, BagContents) and got.metadata['extra'] == {'k': 'v'}
+
+
+# --------------------------------------------------------------------------------------------
+# (c) recovered bag
+# --------------------------------------------------------------------------------------------
+def test_recovered_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                       caplog: pytest.LogCaptureFixture) -> None:
+    from ude_piezo_control.bag.recover import recover
+
+    bag = write_sample_bag(tmp_path / 'run', n=30_000)
+    mcap = bag / 'run_0.mcap'
+    chunks = chunk_offsets(mcap)
+    assert len(chunks) >= 4
+    mcap.write_bytes(mcap.read_bytes()[:chunks[3][0] + 500])  # killed inside the 4th chunk
+    (bag / 'metadata.yaml').unlink()
+    report = recover(bag)
+    assert report.rewritten and report.chunks_recovered == 3
+    got = compare(bag, monkeypatch, caplog, keep_payloads=True)
+    assert isinstance(got, BagContents) and got.message_count == report.total_recovered
+    assert got[Y_TOPIC].count > 0
+
+
+# --------------------------------------------------------------------------------------------
+# (d) damaged files
+# --------------------------------------------------------------------------------------------
+def test_truncated_and_not_mcap(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                caplog: pytest.LogCaptureFixture) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000)
+    mcap = bag / 'run_0.mcap'
+    data = mcap.read_bytes()
+    for cut in (len(data) // 2, len(data) - 1, 30):
+        mcap.write_bytes(data[:cut])
+        for target in (bag, mcap):
+            got = compare(target, monkeypatch, caplog)
+            assert isinstance(got, BagError) and got.path == mcap and 'run_0.mcap' in str(got)
+    mcap.write_bytes(b'not an mcap file at all' * 10)
+    got = compare(mcap, monkeypatch, caplog)
+    assert isinstance(got, BagError) and 'bad magic' in str(got)
+
+
+def test_crc_mismatch_falls_back_and_fails_alike(tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 caplog: pytest.LogCaptureFixture) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000)
+    mcap = bag / 'run_0.mcap'
+
+    def flip(data: bytearray, first: int) -> None:
+        for k in range(first + 200, first + 260):
+            data[k] ^= 0xFF
+
+    patch_chunk(mcap, flip, zero_crc=False)
+    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
+    assert isinstance(got, BagError) and str(got).startswith(f'{mcap}: corrupt MCAP data')
+
+
+@pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
+def test_crc_mismatch_in_a_later_chunk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                       caplog: pytest.LogCaptureFixture,
+                                       chunk_number: int) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
+    mcap = bag / 'run_0.mcap'
+    data = bytearray(mcap.read_bytes())
+    start, _ = chunk_offsets(mcap)[chunk_number]
+    data[start + 9 + 24] ^= 0x01  # the stored CRC of the uncompressed records
+    mcap.write_bytes(bytes(data))
+    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
+    assert isinstance(got, BagError) and 'CRC' in str(got)
+
+
+def test_unknown_compression(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                             caplog: pytest.LogCaptureFixture) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
+    mcap = bag / 'run_0.mcap'
+    data = bytearray(mcap.read_bytes())
+    start, _ = chunk_offsets(mcap)[1]
+    at = start + 9 + 32
+    assert data[at:at + 4] == b'zstd'
+    data[at:at + 4] = b'xxxx'
+    mcap.write_bytes(bytes(data))
+    compare(mcap, monkeypatch, caplog, expect_fast=False)
+
+
+def _set_length(value: int, record: int) -> Callable[[bytearray, int], None]:
+    def edit(data: bytearray, first: int) -> None:
+        struct.pack_into('<Q', data, first + 43 * record + 1, value)
+    return edit
+
+
+def _set_opcode(value: int, record: int) -> Callable[[bytearray, int], None]:
+    def edit(data: bytearray, first: int) -> None:
+        data[first + 43 * record] = value
+    return edit
+
+
+def _set_channel(value: int, record: int) -> Callable[[bytearray, int], None]:
+    def edit(data: bytearray, first: int) -> None:
+        struct.pack_into('<H', data, first + 43 * record + 9, value)
+    return edit
+
+
+def _set_log_time(value: int, record: int) -> Callable[[bytearray, int], None]:
+    def edit(data: bytearray, first: int) -> None:
+        struct.pack_into('<Q', data, first + 43 * record + 15, value)
+    return edit
+
+
+@pytest.mark.parametrize('edit, expect_fast', [
+    (_set_length(2**62, 100), False),       # a record running past its chunk
+    (_set_length(10, 100), False),          # a message shorter than its fixed fields
+    (_set_length(34 + 43, 100), True),      # two records read as one message
+    (_set_opcode(0x99, 100), True),         # an unknown record: skipped by its length
+    (_set_opcode(0x03, 100), False),        # a "schema" that does not parse to its length
+    (_set_channel(77, 100), False),         # a channel the summary does not list
+    (_set_channel(2, 100), True),           # a message moved to another topic
+    (_set_log_time(2**63 + 5, 100), False),  # beyond int64
+    (_set_log_time(5, 100), True),          # out of order: sorted
+], ids=['length-huge', 'length-short', 'length-merge', 'opcode-unknown', 'opcode-schema',
+        'channel-unknown', 'channel-other', 'time-beyond-int64', 'time-early'])
+@pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
+def test_damaged_records_without_crc(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                     caplog: pytest.LogCaptureFixture,
+                                     edit: Callable[[bytearray, int], None],
+                                     expect_fast: bool, chunk_number: int) -> None:
+    """With the chunk CRC zeroed (not checked), mcap reads whatever it finds; so must we.
+
+    In chunk 2 the fast path has already reported progress when it stands aside; the mcap
+    path then does not report those counts again.
+    """
+    bag = write_sample_bag(tmp_path / 'run', n=20_000)
+    mcap = bag / 'run_0.mcap'
+    patch_chunk(mcap, edit, zero_crc=True, chunk_number=chunk_number)
+    for keep in (False, True):
+        try:
+            compare(mcap, monkeypatch, caplog, expect_fast=expect_fast, keep_payloads=keep)
+        except OverflowError:  # the mcap path's own failure on times >= 2**63
+            with pytest.raises(OverflowError):
+                _read(mcap, True, monkeypatch)
+
+
+def test_chunk_index_pointing_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        caplog: pytest.LogCaptureFixture) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000)
+    mcap = bag / 'run_0.mcap'
+    data = bytearray(mcap.read_bytes())
+    (start, _length), = chunk_offsets(mcap)[:1]
+    # the chunk index records sit in the summary; find the first one by its start offset
+    at = data.rfind(struct.pack('<Q', start))
+    struct.pack_into('<Q', data, at, start + 1)
+    # the footer's CRC covers the summary; mcap does not check it, so neither need we
+    mcap.write_bytes(bytes(data))
+    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
+    assert isinstance(got, BagError) and 'run_0.mcap' in str(got)
+
+
+def test_progress_callback_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    bag = write_sample_bag(tmp_path / 'run', n=20_000)
+    messages = []
+    for fast in (True, False):
+        monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
+        calls: list[int] = []
+
+        def progress(n: int, total: int) -> None:
+            calls.append(n)
+            if n >= 32768:
+                raise RuntimeError('stop')
+
+        with pytest.raises(BagError) as info:
+            read_bag(bag, progress=progress)
+        messages.append((str(info.value), calls))
+    assert messages[0] == messages[1]
+
+
+def test_no_messages_at_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                            caplog: pytest.LogCaptureFixture) -> None:
+    with BagWriter(tmp_path / 'e') as w:
+        w.add_topic('/y', 'std_msgs/msg/Float64')
+        w.write_run_info({'a': 1}, '0.1.0')
+    got = compare(tmp_path / 'e', monkeypatch, caplog, expect_fast=False, keep_payloads=True)
+    assert isinstance(got, BagContents) and got['/y'].count == 0
+
+
+def test_crc_is_checked_per_chunk(tmp_path: Path) -> None:
+    """The CRC the fast path compares is the one the writer stored (a sanity check)."""
+    bag = write_sample_bag(tmp_path / 'run', n=1000)
+    data = (bag / 'run_0.mcap').read_bytes()
+    start, length = chunk_offsets(bag / 'run_0.mcap')[0]
+    first = records_start(data, start)
+    crc = struct.unpack_from('<I', data, start + 9 + 24)[0]
+    assert zlib.crc32(data[first:start + length]) == crc
+
+
+# --------------------------------------------------------------------------------------------
+# the experiment-sized bag (opt-in)
+# --------------------------------------------------------------------------------------------
+@pytest.mark.skipif(os.environ.get('UDE_PIEZO_BIG_BAG') != '1',
+                    reason='set UDE_PIEZO_BIG_BAG=1 for the 1e6-sample bag (about 1 minute)')
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_experiment_sized_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                              compression: str | None, capsys: pytest.CaptureFixture[str]
+                              ) -> None:
+    from ude_piezo_control.bag.qos import Qos
+    from ude_piezo_control.config import build_config
+    from ude_piezo_control.core.simulate import simulate
+    from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
+    from ude_piezo_control.nodes.recorder_node import DEFAULT_TOPICS
+    from ude_piezo_control.runs import build_reference
+
+    n = 1_000_000
+    cfg = build_config('default', [], [], None)
+    result = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=n)
+    period = round(cfg.sample_period_s * 1e9)
+    times = np.arange(n, dtype=np.int64) * period
+    fields = {'/displacement': 'measurement_m', '/reference': 'reference_m',
+              '/voltage': 'command_v', '/ude_controller/reference_model': 'reference_model_m',
+              '/ude_controller/tracking_error': 'tracking_error_m',
+              '/ude_controller/disturbance_estimate': 'disturbance_estimate'}
+    from ude_piezo_control.bag.cdr import encode_float64_many
+    cols = []
+    for topic, _type in DEFAULT_TOPICS:
+        cols.append((topic, [encode_clock_ns(int(t)) for t in times] if topic == '/clock'
+                     else encode_float64_many(getattr(result, fields[topic]))))
+    with BagWriter(tmp_path / 'exp', compression=compression) as w:
+        for topic, type_name in DEFAULT_TOPICS:
+            w.add_topic(topic, type_name, Qos(depth=LOOP_QOS_DEPTH, reliability='reliable'))
+        write = w.write
+        for k, t in enumerate(times.tolist()):
+            for topic, col in cols:
+                write(topic, col[k], t, t)
+    del cols
+    elapsed = {}
+    got = {}
+    for fast in (True, False):
+        monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
+        t0 = time.perf_counter()
+        got[fast] = read_bag(tmp_path / 'exp')
+        elapsed[fast] = time.perf_counter() - t0
+    assert_same(got[True], got[False])
+    assert got[True].message_count == 7 * n
+    assert np.array_equal(got[True]['/clock'].values, times)  # type: ignore[arg-type]
+    for topic, name in fields.items():
+        assert got[True][topic].values.tobytes() == getattr(result, name).tobytes()  # type: ignore
+    with capsys.disabled():
+        print(f'\n[{compression or "uncompressed"}] read_bag of {7 * n} messages: fast '
+              f'{elapsed[True]:.2f} s, mcap {elapsed[False]:.2f} s, '
+              f'{elapsed[False] / elapsed[True]:.1f}x')
