@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -403,15 +402,9 @@ def run_processes(impl: str, steps: int, domain_id: int, timeout_s: float,
                 raise RuntimeError(f'{impl} {role} died: {_tail(tmp / f"{role}.log")}')
         return wall
     finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc in procs.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        from ude_piezo_control.nodes.graph import stop_processes
+
+        stop_processes(procs)
         for f in logs.values():
             f.close()
         if node is not None:

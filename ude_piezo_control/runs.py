@@ -1,4 +1,4 @@
-"""Glue between a :class:`~ude_piezo_control.config.RunConfig` and the core: build, run, measure."""
+"""Glue between a run configuration (:mod:`ude_piezo_control.config`) and the core."""
 
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def metrics_of(cfg: RunConfig, result: SimulationResult, reference: Reference) -
 def simulate_run(cfg: RunConfig, duration_s: float, engine: str = 'compiled') -> dict[str, Any]:
     """Simulate ``cfg`` offline for ``duration_s`` and return its metrics."""
     ref = build_reference(cfg)
-    result = simulate(cfg.plant, cfg.controller, ref, duration_s, engine=engine)  # type: ignore[arg-type]
+    result = simulate(cfg.plant, cfg.controller, ref, duration_s,
+                      engine=engine)  # type: ignore[arg-type]
     m = metrics_of(cfg, result, ref)
     m['engine'] = engine
     m['duration_s'] = result.steps * result.sample_period_s

@@ -5,7 +5,6 @@ import signal
 import subprocess
 
 import numpy as np
-import pytest
 
 from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.bag.recover import recover

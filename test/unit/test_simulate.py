@@ -22,7 +22,8 @@ def assert_same(a, b, rel=1e-12):
 
 @pytest.mark.parametrize('case', [
     dict(plant=dict(), ctrl=dict(), ref=Sine(1100.0)),
-    dict(plant=dict(sensor_noise_std_m=2e-9, noise_seed=7), ctrl=dict(internal_model_frequency_hz=100.0),
+    dict(plant=dict(sensor_noise_std_m=2e-9, noise_seed=7),
+         ctrl=dict(internal_model_frequency_hz=100.0),
          ref=Sine(100.0)),
     dict(plant=dict(input_delay_samples=0), ctrl=dict(), ref=Sine(1100.0)),
     dict(plant=dict(input_delay_samples=3), ctrl=dict(error_gain_per_s=5e4), ref=Step(2e-6)),

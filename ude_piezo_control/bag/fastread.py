@@ -238,7 +238,7 @@ class _Collector:
 
 
 def _check_other(records: bytes, pos: int, opcode: int, length: int) -> None:
-    """A schema or channel record in a chunk must parse to exactly its length (as mcap reads it)."""
+    """A schema or channel record in a chunk must parse to exactly its length (as mcap does)."""
     if opcode not in (OP_SCHEMA, OP_CHANNEL):
         return  # skipped by its length, as mcap does
     from mcap.data_stream import ReadDataStream

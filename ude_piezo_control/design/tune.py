@@ -39,7 +39,6 @@ from numpy.typing import NDArray
 
 from ..config import RunConfig, build_config
 from ..core.plant import PlantParameters
-from ..core.simulate import simulate
 from ..core.ude import ControllerParameters, DiscreteUDE
 from .linear import closed_loop
 from .report import GAIN_MARGIN_DB, PHASE_MARGIN_DEG

@@ -40,6 +40,8 @@ SIGNAL_TOPICS = {
     'tracking_error_m': '/ude_controller/tracking_error',
     'disturbance_estimate': '/ude_controller/disturbance_estimate',
 }
+#: Set to keep the node logs of a process-mode run (their directory is printed).
+KEEP_LOGS_ENV = 'UDE_PIEZO_KEEP_LOGS'
 #: A process-mode run whose recorder sees no new command for this long has stalled.
 STALL_TIMEOUT_S = 10.0
 EXECUTABLES = {'plant': 'plant_node', 'reference': 'reference_node',
@@ -71,7 +73,8 @@ class GraphRun:
 
 
 def node_parameters(cfg: RunConfig, duration_s: float, mode: str, recording: bool,
-                    autostart: bool, qos_reliability: str = 'reliable') -> dict[str, dict[str, Any]]:
+                    autostart: bool, qos_reliability: str = 'reliable'
+                    ) -> dict[str, dict[str, Any]]:
     """ROS parameters of each node ({node name: {name: value}}) for this run."""
     sim = mode == 'lockstep'
     ros = {n: body['ros__parameters'] for n, body in cfg.as_ros_parameters().items()}
@@ -198,8 +201,6 @@ class InProcessGraph:
 
     def spin_until(self, predicate: Any, timeout_s: float) -> bool:
         """Spin until ``predicate()`` is true or ``timeout_s`` of wall time has passed."""
-        from rclpy.task import Future
-
         deadline = time.perf_counter() + timeout_s
         while not predicate():
             left = deadline - time.perf_counter()
@@ -302,6 +303,7 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         env['ROS_DOMAIN_ID'] = str(domain_id)
     tmp = tempfile.mkdtemp(prefix='ude_piezo_graph_')
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs: dict[str, Any] = {}
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain_id)
     rec = None
@@ -314,7 +316,6 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         rec = recorder_node.make_node(context=ctx, writer=writer, parameter_overrides=_overrides(
             {'mode': mode, 'qos_reliability': qos_reliability}))
         starter = rec.create_publisher(Empty, '/piezo_plant/start', 10)
-        logs = {}
         for comp, node in (('reference', 'reference_generator'), ('controller', 'ude_controller'),
                            ('plant', 'piezo_plant')):
             logs[comp] = open(Path(tmp) / f'{node}.log', 'wb')
@@ -368,19 +369,29 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
             raise GraphError('messages lost: ' + '; '.join(problems))
         return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps, 0, resends)
     finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc in procs.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_processes(procs)
+        for f in logs.values():
+            f.close()
         if rec is not None:
             rec.destroy_node()
         ctx.try_shutdown()
-        if not os.environ.get("UDE_KEEP_TMP"): shutil.rmtree(tmp, ignore_errors=True)
+        if os.environ.get(KEEP_LOGS_ENV):
+            sys.stderr.write(f'node logs kept in {tmp}\n')
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def stop_processes(procs: dict[str, 'subprocess.Popen[bytes]'], timeout_s: float = 10.0) -> None:
+    """Ctrl-C each process we started that still runs; kill (by its pid) what ignores it."""
+    for proc in procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc in procs.values():
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def _check_alive(procs: dict[str, Any], logs: dict[str, Any], tmp: str) -> None:

@@ -28,8 +28,8 @@ from typing import Any, Callable
 from ..core.errors import ParameterError
 from ..core.plant import Plant, PlantParameters
 from ..core.safety import PlantSafety
-from .common import (GatedPublisher, check_overrides, declare_common, declare_component, loop_qos, period_ns,
-                     run_node, set_parameters_result, validated_change)
+from .common import (GatedPublisher, check_overrides, declare_common, declare_component,
+                     loop_qos, period_ns, run_node, set_parameters_result, validated_change)
 
 NODE_NAME = 'piezo_plant'
 #: Fields that define the shape of the simulation and cannot change while it runs.

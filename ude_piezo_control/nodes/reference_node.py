@@ -17,8 +17,9 @@ import numpy as np
 from ..config import load_samples_csv
 from ..core.errors import ParameterError
 from ..core.reference import Reference, ReferenceParameters
-from .common import (GatedPublisher, check_overrides, declare_common, declare_component, declare_min_subscribers, loop_qos, period_ns,
-                     run_node, set_parameters_result, validated_change)
+from .common import (GatedPublisher, check_overrides, declare_common, declare_component,
+                     declare_min_subscribers, loop_qos, period_ns, run_node,
+                     set_parameters_result, validated_change)
 
 NODE_NAME = 'reference_generator'
 BLOCK = 1024
