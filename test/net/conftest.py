@@ -181,7 +181,12 @@ def venv_env(**extra: str) -> dict[str, str]:
     return env
 
 
+# Taken while this module is being imported: later, sys.modules['conftest'] may be another
+# test directory's conftest (they share the module name).
+_SELF = sys.modules[__name__]
+
+
 @pytest.fixture
 def net():
     """These helpers, as a fixture (test dirs share the module name ``conftest``)."""
-    return sys.modules[__name__]
+    return _SELF
