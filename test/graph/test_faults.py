@@ -17,7 +17,8 @@ TS = 1.0e-3
 
 
 def wall_config():
-    return build_config(overrides=[f'{c}.sample_period_s={TS}'
+    # 100 Hz: the internal model must lie below the Nyquist frequency of 1 kHz sampling.
+    return build_config(frequency_hz=100.0, overrides=[f'{c}.sample_period_s={TS}'
                                    for c in ('plant', 'controller', 'reference')]
                         + ['controller.error_gain_per_s=100.0'])
 

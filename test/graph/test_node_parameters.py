@@ -147,6 +147,9 @@ def test_mismatched_sample_periods_are_reported(domain_id):
     ('controller_node', 'model_gain_m_per_v_s:=0.0', 'model_gain_m_per_v_s'),
     ('plant_node', 'input_voltage_min_v:=20.0', 'input_voltage_min_v'),
     ('reference_node', 'waveform:=square', 'waveform'),
+    ('controller_node', 'error_gain_per_s:=fast', 'error_gain_per_s'),
+    ('controller_node', 'internal_model_frequency_hz:=100000.0', 'Nyquist'),
+    ('reference_node', 'waveform:=samples', 'samples_file'),
 ])
 def test_invalid_start_parameters_exit_with_one_line(exe, arg, needle, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),

@@ -36,6 +36,8 @@ CONFIG = Path(__file__).resolve().parents[2] / 'config'
                                 internal_model_beta_rad2_s2=(1.0, 1.0)),
      'internal_model_harmonics[1]'),
     (ControllerParameters, dict(voltage_min_v=5.0, voltage_max_v=5.0), 'voltage_min_v'),
+    (ControllerParameters, dict(internal_model_frequency_hz=60000.0),
+     'internal_model_frequency_hz'),  # above the Nyquist frequency of 10 us sampling
     (ControllerParameters, dict(error_gain_per_s='fast'), 'error_gain_per_s'),
     (ReferenceParameters, dict(waveform='square'), 'waveform'),
     (ReferenceParameters, dict(waveform='samples'), 'samples_file'),
@@ -125,3 +127,15 @@ def test_sampled_reference_validation():
     assert float(s(0.25)) == pytest.approx(0.5)
     with pytest.raises(ParameterError, match=r'times_s\[1\]'):
         Sampled((0.0, 0.0), (1.0, 2.0))
+
+
+def test_retuned_plant_applies_new_sensor_noise():
+    from ude_piezo_control.core.plant import Plant
+
+    p = PlantParameters(sensor_resolution_m=0.0)
+    plant = Plant(p.model())
+    plant.step(1.0)
+    assert plant.measurement == plant.position_m
+    plant.retune(p.replace(sensor_noise_std_m=1e-6).model())
+    plant.step(1.0)
+    assert plant.measurement != plant.position_m

@@ -278,6 +278,8 @@ class Plant:
         self._phi = model.phi.tolist()
         self._gamma = model.gamma.tolist()
         self._c = model.c.tolist()
+        if (model.noise_std_m, model.noise_seed) != (old.noise_std_m, old.noise_seed):
+            self._noise = NoiseSource(model.noise_std_m, model.noise_seed)
 
     @property
     def position_m(self) -> float:

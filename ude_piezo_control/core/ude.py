@@ -125,6 +125,13 @@ class ControllerParameters(ParameterSet):
             if len(getattr(self, name)) != n:
                 raise ParameterError(name, list(getattr(self, name)),
                                      f'needs one value per harmonic ({n})')
+        nyquist = 0.5 / self.sample_period_s
+        for i, h in enumerate(self.internal_model_harmonics):
+            if h * self.internal_model_frequency_hz >= nyquist:
+                raise ParameterError(
+                    'internal_model_frequency_hz', self.internal_model_frequency_hz,
+                    f'harmonic {h} at {h * self.internal_model_frequency_hz:g} Hz must be below '
+                    f'the Nyquist frequency {nyquist:g} Hz of T_s = {self.sample_period_s:g} s')
         self.filter()
 
     def filter(self) -> UDEFilter:
@@ -340,7 +347,8 @@ class UDEController:
         """Swap in a new design between samples.
 
         The state vector is kept when the order is unchanged (a change of gains is then
-        applied without resetting the internal model); a different order resets it.
+        applied without resetting the internal model); a different order keeps the integrator
+        and resets the resonators. The reference model always keeps its state.
         """
         if design.params.sample_period_s != self.design.params.sample_period_s:
             raise ParameterError('sample_period_s', design.params.sample_period_s,
@@ -349,8 +357,11 @@ class UDEController:
         x, ym, r_prev = self._x, self._ym, self._r_prev
         self.design = design
         self.__post_init__()
+        self._ym, self._r_prev = ym, r_prev  # eq. (2) does not depend on the filter
         if keep:
-            self._x, self._ym, self._r_prev = x, ym, r_prev
+            self._x = x
+        else:
+            self._x[0] = x[0]  # the integrator (the first mode) exists in every design
 
     @property
     def state(self) -> tuple[float, ...]:

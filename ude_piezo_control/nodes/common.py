@@ -62,11 +62,13 @@ def _descriptor(name: str, default: Any, spec: Spec) -> Any:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
     bounds = spec.bound_text()
-    # Arrays are dynamically typed: ROS cannot type an empty list (YAML [] arrives as a byte
-    # array), and our own validation checks every element anyway.
+    # Arrays and floats are dynamically typed: ROS cannot type an empty list (YAML [] arrives as
+    # a byte array) and rejects `k: 100000` for a double, while the CLI reads the same file;
+    # our own validation converts and checks every value anyway.
     desc = ParameterDescriptor(name=name, description=(
         spec.description + ('' if bounds == 'no bound' else f' ({bounds})')),
-        read_only=spec.read_only, dynamic_typing=isinstance(default, tuple))
+        read_only=spec.read_only,
+        dynamic_typing=isinstance(default, tuple) or isinstance(default, float))
     scalar = default[0] if isinstance(default, tuple) and default else default
     if isinstance(default, tuple) and not default:
         scalar = None
@@ -292,10 +294,14 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
     node = None
     code = 0
     try:
+        from rclpy.exceptions import ParameterException
+
         try:
             node = factory()
-        except ParameterError as exc:
-            sys.stderr.write(f'{args[0]}: error: invalid parameter: {exc}\n')
+        except (ParameterError, ParameterException, ValueError) as exc:
+            # ValueError: also ConfigError (a samples file) and LinAlgError.
+            text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            sys.stderr.write(f'{os.path.basename(args[0])}: error: invalid parameter: {text}\n')
             return 2
         executor = EventsExecutor()
         executor.add_node(node)

@@ -70,6 +70,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
             self.samples = 0
             self.errors: list[str] = []
+            self._warned_no_sim_time = False
             self._period_ns = period_ns(self.params.sample_period_s)
             self.finished = False
             self.exit_code = 0
@@ -232,7 +233,15 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
         def _check_clock(self) -> None:
             # The plant's /clock says t_k; our own count says k T_s: they disagree when the
             # plant samples with another period (the discretisation would then be wrong).
-            now = self.get_clock().now().nanoseconds
+            clock = self.get_clock()
+            if not getattr(clock, 'ros_time_is_active', False):
+                if not self._warned_no_sim_time:
+                    self._warned_no_sim_time = True
+                    self.get_logger().warning(
+                        'lockstep without use_sim_time: the sample period cannot be checked '
+                        'against /clock (start with -p use_sim_time:=true)')
+                return
+            now = clock.now().nanoseconds
             k = self.samples
             if now == 0:
                 return  # no /clock (a plant that does not publish one): nothing to compare
@@ -243,6 +252,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.errors.append(reason)
                 self.get_logger().error(reason)
                 self.exit_code = 1
+                on_finished = getattr(self, 'on_finished', None)
+                if on_finished is not None:
+                    on_finished()  # the executable ends with status 1 and the reason
 
         def _on_set_parameters(self, params: list[Any]) -> Any:
             try:
@@ -250,7 +262,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 if new is not self.params:
                     new.discretise()
                 safety = validated_change(self.safety, params)
-            except ParameterError as exc:
+            except (ParameterError, ValueError) as exc:  # LinAlgError is a ValueError
                 return set_parameters_result(False, str(exc))
             self.safety = safety
             if new is not self.params:

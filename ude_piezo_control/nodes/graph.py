@@ -327,7 +327,9 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         t_start = time.perf_counter()
         deadline = t_start + timeout_s
         # Start once the recorder hears every loop topic and the plant hears the starter.
-        while not (all(v >= 1 for v in rec.matched().values())
+        # In wall-clock mode nothing publishes /clock.
+        needed = [t for t, _ in rec.topics if mode == 'lockstep' or t != '/clock']
+        while not (all(rec.matched()[t] >= 1 for t in needed)
                    and starter.get_subscription_count() >= 1):
             executor.spin_once(timeout_sec=0.01)
             _check_alive(procs, logs, tmp)
@@ -361,10 +363,19 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
             raise GraphError(f'plant_node exited with status {procs["plant"].returncode}: '
                              f'{_tail(logs["plant"].name)}')
         drain_until = time.perf_counter() + 10.0
-        while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
-            executor.spin_once(timeout_sec=0.01)
-        resends = max(0, rec.counts['/clock'] - steps)
-        problems = _check_counts(rec.counts, steps, resends)
+        if mode == 'lockstep':
+            while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
+                executor.spin_once(timeout_sec=0.01)
+            resends = max(0, rec.counts['/clock'] - steps)
+            problems = _check_counts(rec.counts, steps, resends)
+        else:
+            # Wall clock: the plant publishes exactly `steps` samples; the other counts are
+            # the nodes' own (commands answer the measurements they got, late or not).
+            while rec.counts['/displacement'] < steps and time.perf_counter() < drain_until:
+                executor.spin_once(timeout_sec=0.01)
+            resends = 0
+            n = rec.counts['/displacement']
+            problems = [] if n == steps else [f'/displacement: recorded {n} of {steps}']
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
         return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps, 0, resends)

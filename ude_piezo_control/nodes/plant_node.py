@@ -262,11 +262,11 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 safety = validated_change(self.safety, params)
             except ParameterError as exc:
                 return set_parameters_result(False, str(exc))
-            self.safety = safety
             for name in FIXED_AT_RUN_TIME:
                 if len(getattr(new, name)) != len(getattr(self.params, name)):
                     return set_parameters_result(
                         False, f'{name}: the number of play operators is fixed while running')
+            self.safety = safety
             if new is not self.params:
                 self._pending = new
             return set_parameters_result(True)
