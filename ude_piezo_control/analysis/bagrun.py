@@ -36,6 +36,7 @@ from ..core.plant import PlantParameters
 from ..core.reference import ReferenceParameters
 from ..core.simulate import SimulationResult
 from ..core.ude import ControllerParameters
+from ..topics import SIGNAL_TOPICS
 from .metrics import tracking_metrics
 
 __all__ = [
@@ -50,15 +51,8 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 ProgressCallback = Callable[[int, int], None]
 
-#: Signal name -> topic, as the recorder writes them (``nodes.graph.SIGNAL_TOPICS``).
-LOOP_TOPICS: dict[str, str] = {
-    'reference_m': '/reference',
-    'measurement_m': '/displacement',
-    'command_v': '/voltage',
-    'reference_model_m': '/ude_controller/reference_model',
-    'tracking_error_m': '/ude_controller/tracking_error',
-    'disturbance_estimate': '/ude_controller/disturbance_estimate',
-}
+#: Signal name -> topic, as the recorder writes them.
+LOOP_TOPICS: dict[str, str] = SIGNAL_TOPICS
 _NODE_COMPONENTS: dict[str, tuple[str, type[Any]]] = {
     'piezo_plant': ('plant', PlantParameters),
     'ude_controller': ('controller', ControllerParameters),

@@ -27,19 +27,11 @@ from numpy.typing import NDArray
 
 from ..config import RunConfig
 from ..core.simulate import step_count
+from ..topics import SIGNAL_TOPICS
 from .common import ensure_localhost
 
 FloatArray = NDArray[np.float64]
 
-#: Signals of a run: recorder topic -> name used in results.
-SIGNAL_TOPICS = {
-    'reference_m': '/reference',
-    'measurement_m': '/displacement',
-    'command_v': '/voltage',
-    'reference_model_m': '/ude_controller/reference_model',
-    'tracking_error_m': '/ude_controller/tracking_error',
-    'disturbance_estimate': '/ude_controller/disturbance_estimate',
-}
 #: Set to keep the node logs of a process-mode run (their directory is printed).
 KEEP_LOGS_ENV = 'UDE_PIEZO_KEEP_LOGS'
 #: A process-mode run whose recorder sees no new command for this long has stalled.

@@ -14,20 +14,13 @@ import importlib
 import sys
 from typing import Any
 
+from ..topics import LOOP_TOPIC_TYPES
 from .common import declare_common, loop_qos, run_node
 
 NODE_NAME = 'loop_recorder'
 
 #: The loop's topics as seen from the root namespace, with their types.
-DEFAULT_TOPICS = (
-    ('/clock', 'rosgraph_msgs/msg/Clock'),
-    ('/reference', 'std_msgs/msg/Float64'),
-    ('/displacement', 'std_msgs/msg/Float64'),
-    ('/voltage', 'std_msgs/msg/Float64'),
-    ('/ude_controller/reference_model', 'std_msgs/msg/Float64'),
-    ('/ude_controller/tracking_error', 'std_msgs/msg/Float64'),
-    ('/ude_controller/disturbance_estimate', 'std_msgs/msg/Float64'),
-)
+DEFAULT_TOPICS = LOOP_TOPIC_TYPES
 
 
 def message_class(type_name: str) -> Any:
