@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 import pytest
-from conftest import CLOCK_TOPIC, U_TOPIC, Y_TOPIC, write_sample_bag
+from bag_samples import CLOCK_TOPIC, U_TOPIC, Y_TOPIC, write_sample_bag
 
 from ude_piezo_control.bag import reader
 from ude_piezo_control.bag.cdr import CDR_LE_HEADER, encode_clock_ns, encode_float64

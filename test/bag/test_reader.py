@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, y_value
+from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, y_value
 
 from ude_piezo_control.bag import msgdefs
 from ude_piezo_control.bag.errors import BagError

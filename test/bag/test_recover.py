@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Y_TOPIC, write_sample_bag
+from bag_samples import Y_TOPIC, write_sample_bag
 
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag

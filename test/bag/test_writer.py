@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, write_sample_bag
-from conftest import y_value
+from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, write_sample_bag
+from bag_samples import y_value
 
 from ude_piezo_control.bag import msgdefs
 from ude_piezo_control.bag.cdr import encode_float64
