@@ -146,6 +146,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         runs.append(run)
         m = run_metrics(run)
         results.append(m)
+        for warning in m['warnings']:
+            sys.stderr.write(f'warning: {path}: {warning}\n')
     figures: list[str] = []
     if args.plots:
         from .analysis.figures import fig6
@@ -159,6 +161,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return 0
     for path, m in zip(args.bags, results):
         print(format_metrics(m, f'recorded run {path} ({m.get("mode") or "?"})'))
+        print(f"  pairing: {m['pairing']}, {m['paired_samples']} samples paired"
+              + (f", {m['dropped_samples']} dropped at the end" if m['dropped_samples'] else ''))
         for note in m.get('assumptions') or []:
             print(f'  assumed: {note}')
         print()

@@ -19,8 +19,9 @@ from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import SimulationResult, simulate
 from ude_piezo_control.runs import build_reference, experiment_run, simulate_run
 
+from foreign_bags import write_timed_bag
+
 DURATION_S = 0.05
-DOMAIN_ID = 186  # this file's own ROS domain (181..190 are ours)
 START_NS = 1_700_000_000_000_000_000
 #: Keys of ``ude-piezo simulate --json`` that a bag determines.
 TRACKING_KEYS = ('rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
@@ -49,10 +50,11 @@ def sim_1100() -> tuple[Any, SimulationResult, dict[str, Any]]:
 
 # -- (a) a bag of ude-piezo experiment ----------------------------------------------------------
 
-def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path) -> None:
+def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path,
+                                                               domain_id: int) -> None:
     cfg = build_config(frequency_hz=1100.0)
     bag = tmp_path / 'run'
-    live = experiment_run(cfg, DURATION_S, bag_dir=str(bag), domain_id=DOMAIN_ID)
+    live = experiment_run(cfg, DURATION_S, bag_dir=str(bag), domain_id=domain_id)
     progress: list[tuple[int, int]] = []
     got = analyze(bag, progress=lambda n, total: progress.append((n, total)))
     assert_same(got, live, RUN_KEYS)
@@ -62,11 +64,13 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path) -
     assert got['controller_state_max'] is None and got['engine'] is None  # not recorded
     steps = int(round(DURATION_S / cfg.sample_period_s))
     assert got['recorded'] == {t: steps for t in LOOP_TOPICS.values()}
-    assert got['missing_topics'] == [] and got['assumptions'] == []
+    assert got['missing_topics'] == [] and got['assumptions'] == [] and got['warnings'] == []
+    assert (got['pairing'], got['paired_samples'], got['dropped_samples']) == ('sample', steps, 0)
+    assert got['unpaired_samples'] == {t: 0 for t in LOOP_TOPICS.values()}
     assert (got['sample_period_source'], got['frequency_source'],
             got['reference_model_source'], got['config_source']) == (
         'run info', 'run info', 'recorded', 'run info')
-    assert progress[-1] == (6 * steps, 7 * steps)  # loop topics read, /clock skipped
+    assert progress[-1] == (7 * steps, 7 * steps)  # loop topics and /clock read
     run = load_run(bag)
     assert run.config == cfg  # rebuilt field by field from the nodes' parameters
     assert run.mode == 'lockstep' and run.package_version is not None
@@ -76,7 +80,7 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path) -
 # -- (b) a bag from another producer --------------------------------------------------------------
 
 def write_rosbags_bag(path: Path, signals: dict[str, np.ndarray], period_ns: int = 10_000,
-                      use_typestore: bool = True) -> Path:
+                      use_typestore: bool = True, start_ns: int = START_NS) -> Path:
     """A rosbag2 MCAP bag written by rosbags' own Writer (no run info)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -89,7 +93,7 @@ def write_rosbags_bag(path: Path, signals: dict[str, np.ndarray], period_ns: int
             for k, v in enumerate(values.tolist()):
                 data = (store.serialize_cdr(float64(data=v), conn.msgtype) if use_typestore
                         else encode_float64(v))
-                writer.write(conn, START_NS + k * period_ns, data)
+                writer.write(conn, start_ns + k * period_ns, data)
     return path
 
 
@@ -148,9 +152,11 @@ def test_foreign_bag_missing_topics_and_unequal_counts(tmp_path: Path) -> None:
     only_y = write_rosbags_bag(tmp_path / 'only_y', {'/displacement': y})
     with pytest.raises(BagError, match=r'only_y.*missing topic\(s\) /reference'):
         analyze(only_y)
-    uneven = write_rosbags_bag(tmp_path / 'uneven', {'/reference': y, '/displacement': y[:-1]})
-    with pytest.raises(BagError, match=r'uneven.*/reference 50, /displacement 49'):
-        analyze(uneven)
+    t = START_NS + 10_000 * np.arange(50)
+    disjoint = write_timed_bag(tmp_path / 'disjoint', {
+        '/reference': (t, y), '/displacement': (t + 10**9, y)})  # 1 s later: no overlap
+    with pytest.raises(BagError, match=r'disjoint.*cannot pair samples.*do not overlap'):
+        analyze(disjoint)
 
 
 # -- (c) Fig. 6 -------------------------------------------------------------------------------

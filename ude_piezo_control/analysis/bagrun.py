@@ -2,15 +2,27 @@
 
 A bag from ``ude-piezo experiment`` holds the loop topics and the run info (every node's
 parameters, the preset); the `RunConfig` is rebuilt from those, and `analyze` gives the numbers
-of ``ude-piezo simulate --json`` from the bag alone. In lockstep the k-th message of each loop
-topic is sample k, so the topics must hold the same number of messages.
+of ``ude-piezo simulate --json`` from the bag alone.
+
+Samples are paired as `~ude_piezo_control.analysis.pairing` describes: in a lockstep bag of
+ours message i of each loop topic is sample i (checked against the recorded ``/clock`` ticks),
+and topics of unequal length (a killed node, a truncated file) pair over their common prefix
+with a warning naming the dropped samples; every other bag pairs each ``/displacement`` sample
+with the newest ``/reference`` at or before its log time.  Wall-clock bags of ours take y_m, e
+and u from the controller's own per-command diagnostics and e_r from the log-time pairing.
+
+The run info is checked against the data, and the data wins (with a warning): the reference
+frequency of a sine or triangle against the one estimated from ``/reference``
+(`FREQUENCY_TOLERANCE`), the sample period against the ``/clock`` ticks, and metadata.yaml's
+message counts against the files.
 
 Bags from other producers (no run info; e.g. written with rosbags' own ``Writer``) need only
 ``/reference`` and ``/displacement``; whatever is missing is assumed, and the result says so:
 
 - sample period: given, else the median log-time spacing of ``/displacement``;
-- y_m: ``/ude_controller/reference_model`` if recorded, else computed from y_r with the
-  reference model (2) of the default controller (first-order hold, as the controller does);
+- y_m: ``/ude_controller/reference_model`` if recorded (and answering every sample), else
+  computed from y_r with the reference model (2) of the default controller (first-order
+  hold, as the controller does);
 - frequency: given, else the FFT peak of y_r (Hann window, zero-padded, parabolic peak);
   the reference is then taken as periodic with that frequency for the whole-period window;
 - voltage limits and sensor LSB: those of the default controller and plant.
@@ -38,6 +50,7 @@ from ..core.simulate import SimulationResult
 from ..core.ude import ControllerParameters
 from ..topics import SIGNAL_TOPICS
 from .metrics import tracking_metrics
+from .pairing import Pairing, PairingError, pair_by_log_time, pair_by_sample
 
 __all__ = [
     'LOOP_TOPICS',
@@ -45,6 +58,7 @@ __all__ = [
     'analyze',
     'estimate_frequency_hz',
     'load_run',
+    'plant_voltage_limits',
     'run_metrics',
 ]
 
@@ -96,6 +110,13 @@ class RecordedRun:
         Loop topics the bag does not have.
     package_version : str or None
         Version of ude_piezo_control that wrote the bag, if recorded.
+    path : Path or None
+        The bag read.
+    pairing : Pairing or None
+        How messages were paired into samples (None for a simulation).
+    warnings : list of str
+        Things the data contradicted or lacked (dropped samples, run info that disagrees with
+        the data); each also goes to the user.
     """
 
     source: str
@@ -115,6 +136,8 @@ class RecordedRun:
     missing_topics: list[str] = field(default_factory=list)
     package_version: str | None = None
     path: Path | None = None
+    pairing: Pairing | None = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -283,10 +306,72 @@ def _reference_model(ctrl: ControllerParameters, r: FloatArray) -> FloatArray:
     return np.asarray(out, dtype=np.float64)
 
 
+#: Relative difference between the run info's reference frequency and the one estimated from
+#: ``/reference`` itself beyond which the data's value is used (with a warning).  The estimate
+#: of a recorded sine or triangle is good to ~1e-8 over ten periods; 1e-4 is 0.11 Hz at 1100 Hz.
+FREQUENCY_TOLERANCE = 1e-4
+#: The same for the sample period: run info against the spacing of the recorded /clock ticks.
+SAMPLE_PERIOD_TOLERANCE = 1e-6
+#: Wall-clock runs: the plant's timer against the median log-time spacing of /displacement.
+WALLCLOCK_PERIOD_TOLERANCE = 0.05
+#: At most this many of the last reference samples go into the frequency estimate.
+_ESTIMATE_SAMPLES = 200_000
+
+
+def _check_clock(root: Path, ticks: NDArray[np.int64] | None, ts: float,
+                 warnings: list[str]) -> float:
+    """The sample period the recorded /clock ticks show (``ts`` if they are too few)."""
+    if ticks is None or ticks.size < 2:
+        return ts
+    steps = np.diff(ticks)
+    if np.any(steps <= 0):
+        raise BagError(root, '/clock ticks do not advance; the bag is not a lockstep run')
+    data_ts = float(np.median(steps)) / 1e9
+    if not math.isclose(data_ts, ts, rel_tol=SAMPLE_PERIOD_TOLERANCE):
+        warnings.append(f'run info says T_s = {ts:g} s, the recorded /clock ticks are '
+                        f'{data_ts:g} s apart; the data\'s value is used')
+        return data_ts
+    return ts
+
+
+def _checked_frequency(cfg: RunConfig, reference_m: FloatArray, ts: float,
+                       warnings: list[str]) -> tuple[float | None, float | None]:
+    """(frequency, period) of the run info, checked against /reference itself."""
+    freq, period = _config_frequency(cfg)
+    if freq is None or cfg.reference.waveform not in ('sine', 'triangle'):
+        return freq, period
+    est = estimate_frequency_hz(reference_m[-_ESTIMATE_SAMPLES:], ts)
+    if est is None:
+        warnings.append(f'run info says the reference is a {freq:g} Hz '
+                        f'{cfg.reference.waveform}, but /reference is constant; not confirmed')
+        return freq, period
+    if abs(est / freq - 1.0) > FREQUENCY_TOLERANCE:
+        warnings.append(f'run info says the reference is {freq:.6g} Hz, /reference itself is '
+                        f'{est:.6g} Hz (tolerance {FREQUENCY_TOLERANCE:g} relative); the '
+                        'data\'s value is used')
+        return est, 1.0 / est
+    return freq, period
+
+
+def _check_bag_counts(bag: Any, warnings: list[str]) -> None:
+    """metadata.yaml's message counts against the messages actually read."""
+    info = bag.bag_info
+    if not info:
+        return
+    for entry in info.get('topics_with_message_count') or []:
+        meta = entry.get('topic_metadata') if isinstance(entry, dict) else None
+        if not isinstance(meta, dict):
+            continue
+        topic, listed = meta.get('name'), entry.get('message_count')
+        if topic in bag.topics and isinstance(listed, int) and listed != bag.topics[topic].count:
+            warnings.append(f'metadata.yaml lists {listed} messages on {topic}, the files hold '
+                            f'{bag.topics[topic].count}; the files are used')
+
+
 def load_run(path: str | Path, *, frequency_hz: float | None = None,
              sample_period_s: float | None = None,
              progress: ProgressCallback | None = None) -> RecordedRun:
-    """Read a bag into a `RecordedRun` (module notes: what is read, what is assumed).
+    """Read a bag into a `RecordedRun` (module notes: what is read, paired and assumed).
 
     Parameters
     ----------
@@ -302,28 +387,26 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     Raises
     ------
     BagError
-        A one-line message naming the file: unreadable bag, missing or inconsistent topics,
-        unusable run info.
+        A one-line message naming the file: unreadable bag, missing topics, times that cannot
+        be paired, unusable run info.
     """
-    from ..bag.reader import FLOAT64, read_bag
+    from ..bag.reader import CLOCK, FLOAT64, read_bag
 
     root = Path(path)
     for name, value in (('frequency_hz', frequency_hz), ('sample_period_s', sample_period_s)):
         if value is not None and not (math.isfinite(value) and value > 0.0):
             raise BagError(root, f'{name} = {value!r}: must be > 0')
-    bag = read_bag(root, topics=LOOP_TOPICS.values(), progress=progress)
+    bag = read_bag(root, topics=[*LOOP_TOPICS.values(), '/clock'], progress=progress)
     notes: list[str] = []
-    recorded = {t: bag.topics[t].count for t in LOOP_TOPICS.values() if t in bag.topics}
+    warnings: list[str] = []
+    present = {t: bag.topics[t] for t in LOOP_TOPICS.values() if t in bag.topics}
+    recorded = {t: d.count for t, d in present.items()}
     missing = [t for t in LOOP_TOPICS.values() if t not in bag.topics]
-    signals: dict[str, FloatArray] = {}
-    for name, topic in LOOP_TOPICS.items():
-        data = bag.topics.get(topic)
-        if data is None:
-            continue
+    for topic, data in present.items():
         if data.type_name != FLOAT64 or data.values is None:
             raise BagError(root, f'{topic} has type {data.type_name or "unknown"!r}, '
                            f'expected {FLOAT64}')
-        signals[name] = np.asarray(data.values, dtype=np.float64)
+    _check_bag_counts(bag, warnings)
 
     info = bag.parameters
     cfg = None
@@ -335,21 +418,23 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
                 f'{mode}' if cfg is not None else 'no run info')
     source = f'{root} ({producer})'
 
-    need = ['/displacement', '/ude_controller/reference_model', '/ude_controller/tracking_error',
-            '/voltage'] if mode == 'wallclock' else ['/reference', '/displacement']
-    absent = [t for t in need if t not in bag.topics]
+    absent = [t for t in ('/reference', '/displacement') if t not in present]
+    if mode == 'wallclock':
+        absent += [t for t in ('/ude_controller/reference_model',
+                               '/ude_controller/tracking_error', '/voltage') if t not in present]
     if absent:
         found = ', '.join(recorded) or 'none'
         raise BagError(root, f'missing topic(s) {", ".join(absent)} (loop topics found: '
                        f'{found})')
-    if mode != 'wallclock' and len(set(recorded.values())) > 1:
-        counts = ', '.join(f'{t} {n}' for t, n in recorded.items())
-        raise BagError(root, f'loop topics disagree in message count ({counts}); a lockstep '
-                       'run has one message per topic per sample')
-    if signals['measurement_m'].size == 0:
+    if present['/displacement'].count == 0:
         raise BagError(root, '/displacement has no messages')
+    clock = bag.topics.get('/clock')
+    ticks = (np.asarray(clock.values, dtype=np.int64)
+             if clock is not None and clock.type_name == CLOCK and clock.values is not None
+             and clock.count else None)
 
     # Sample period.
+    disp_log = present['/displacement'].log_time_ns
     if sample_period_s is not None:
         ts, ts_source = float(sample_period_s), 'given'
         if cfg is not None and not math.isclose(ts, cfg.sample_period_s, rel_tol=1e-12):
@@ -357,12 +442,45 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
                          f'{cfg.sample_period_s:g} s')
     elif cfg is not None:
         ts, ts_source = cfg.sample_period_s, 'run info'
+        if mode == 'lockstep':
+            ts = _check_clock(root, ticks, ts, warnings)
+        elif disp_log.size >= 2:
+            seen = float(np.median(np.diff(disp_log))) / 1e9
+            if not math.isclose(seen, ts, rel_tol=WALLCLOCK_PERIOD_TOLERANCE):
+                warnings.append(f'run info says T_s = {ts:g} s, /displacement arrived every '
+                                f'{seen:g} s (median); the run info is used')
     else:
-        ts = _period_from_log_times(root, '/displacement',
-                                    bag.topics['/displacement'].log_time_ns, notes)
+        ts = _period_from_log_times(root, '/displacement', disp_log, notes)
         ts_source = 'log times'
         notes.append(f'sample period {ts:g} s from the median log-time spacing of '
                      '/displacement')
+
+    # Pairing: message i = sample i in our lockstep bags, else by log time.
+    try:
+        if cfg is not None and mode == 'lockstep':
+            tick_ns = ticks if ticks is not None else \
+                int(disp_log[0]) + np.round(np.arange(disp_log.size) * ts * 1e9).astype(np.int64)
+            pairing = pair_by_sample({t: d.log_time_ns for t, d in present.items()}, tick_ns,
+                                     ts * 1e9)
+        else:
+            answers = {} if mode == 'wallclock' else {
+                t: d.log_time_ns for t, d in present.items()
+                if t not in ('/reference', '/displacement')}
+            pairing = pair_by_log_time(disp_log, {'/reference': present['/reference'].log_time_ns},
+                                       answers)
+    except PairingError as exc:
+        raise BagError(root, f'cannot pair samples: {exc}') from None
+    warnings.extend(pairing.warnings)
+    signals: dict[str, FloatArray] = {}
+    for name, topic in LOOP_TOPICS.items():
+        data = present.get(topic)
+        if data is None:
+            continue
+        values = np.asarray(data.values, dtype=np.float64)
+        if topic in pairing.index:
+            signals[name] = values[pairing.index[topic]]
+        elif mode == 'wallclock':
+            signals[name] = values  # the controller's own per-command diagnostics
 
     # Frequency and period of the reference.
     period: float | None
@@ -370,10 +488,10 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
         freq: float | None = float(frequency_hz)
         period, f_source = 1.0 / float(frequency_hz), 'given'
     elif cfg is not None:
-        freq, period = _config_frequency(cfg)
-        f_source = 'run info'
+        freq, period = _checked_frequency(cfg, signals['reference_m'], ts, warnings)
+        f_source = 'run info' if freq == _config_frequency(cfg)[0] else 'estimated'
     else:
-        freq = estimate_frequency_hz(signals['reference_m'], ts)
+        freq = estimate_frequency_hz(signals['reference_m'][-_ESTIMATE_SAMPLES:], ts)
         period = None if freq is None else 1.0 / freq
         f_source = 'estimated' if freq is not None else 'none'
         notes.append(f'reference frequency estimated from the FFT peak of y_r: {freq:.6g} Hz'
@@ -384,7 +502,7 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     if cfg is not None:
         ctrl = cfg.controller
         cfg_source = 'run info'
-        if ts_source == 'given' and ts != ctrl.sample_period_s:
+        if ts != ctrl.sample_period_s:
             ctrl = ctrl.replace(sample_period_s=ts)
     else:
         cfg_source = 'default'
@@ -402,8 +520,6 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     # Reference model output y_m.
     if 'reference_model_m' in signals:
         ym_source = 'recorded'
-    elif mode == 'wallclock':
-        raise BagError(root, 'missing /ude_controller/reference_model')
     else:
         signals['reference_model_m'] = _reference_model(ctrl, signals['reference_m'])
         ym_source = 'computed'
@@ -421,33 +537,52 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
                        sample_period_source=ts_source, frequency_source=f_source,
                        reference_model_source=ym_source, config_source=cfg_source,
                        assumptions=notes, recorded=recorded, missing_topics=missing,
-                       package_version=bag.package_version, path=root)
+                       package_version=bag.package_version, path=root, pairing=pairing,
+                       warnings=warnings)
+
+
+def _paired_ref_error(run: RecordedRun, lsb: float) -> dict[str, Any]:
+    """e_r = y_r - y of a wall-clock run over its log-time-paired samples."""
+    s = run.signals
+    yr, y = s['reference_m'], s['measurement_m']
+    m = tracking_metrics(yr, yr, y, np.zeros(y.size), run.sample_period_s, (-1.0, 1.0),
+                         run.period_s, run.frequency_hz, lsb_m=lsb)
+    return {k: m[k] for k in ('rms_ref_error_m', 'max_abs_ref_error_m')}
+
+
+def plant_voltage_limits(run: RecordedRun) -> tuple[float, float]:
+    """The amplifier's input limits: the run info's plant, else the default plant's."""
+    plant = run.config.plant if run.config is not None else PlantParameters()
+    return plant.input_voltage_min_v, plant.input_voltage_max_v
 
 
 def run_metrics(run: RecordedRun) -> dict[str, Any]:
     """The metrics of ``ude-piezo simulate --json`` for a recorded run, plus provenance.
 
     Keys not recorded in a bag are None: ``controller_state_max`` (controller states are not
-    published) and ``engine``; ``saturated_samples`` when ``/voltage`` is missing.
+    published) and ``engine``; ``saturated_samples`` when ``/voltage`` is missing.  Pairing
+    keys: ``pairing`` (``'sample'``/``'log_time'``), ``paired_samples``, ``unpaired_samples``
+    (per topic), ``dropped_samples`` (at the end, without a partner), ``warnings``.
     """
-    ctrl = run.controller
     cfg = run.config
     lsb = (cfg.plant.sensor_resolution_m if cfg is not None else 0.0) or _DEFAULT_LSB_M
     s = run.signals
+    limits = plant_voltage_limits(run)
     if run.mode == 'wallclock':
         from ..runs import build_reference, wallclock_metrics
 
         m = wallclock_metrics(cfg, s, build_reference(cfg))
-        if run.frequency_source == 'given':
+        m.update(_paired_ref_error(run, lsb))
+        if run.frequency_source in ('given', 'estimated'):
             m['frequency_hz'] = run.frequency_hz
     else:
         u = s.get('command_v')
         neutral = u is None
         if u is None:
-            u = np.full(run.steps, 0.5 * (ctrl.voltage_min_v + ctrl.voltage_max_v))
+            u = np.full(run.steps, 0.5 * (limits[0] + limits[1]))
         m = tracking_metrics(s['reference_m'], s['reference_model_m'], s['measurement_m'], u,
-                             run.sample_period_s, (ctrl.voltage_min_v, ctrl.voltage_max_v),
-                             run.period_s, run.frequency_hz, lsb_m=lsb)
+                             run.sample_period_s, limits, run.period_s, run.frequency_hz,
+                             lsb_m=lsb)
         if neutral:
             m['saturated_samples'] = None
     m['preset'] = cfg.preset if cfg is not None else None
@@ -455,6 +590,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
     m['controller_state_max'] = None
     m['engine'] = None
     m['duration_s'] = run.steps * run.sample_period_s
+    p = run.pairing
     m.update(
         source=run.source,
         bag=str(run.path) if run.path is not None else None,
@@ -467,6 +603,11 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
         reference_model_source=run.reference_model_source,
         config_source=run.config_source,
         assumptions=list(run.assumptions),
+        pairing=p.method if p is not None else None,
+        paired_samples=p.paired if p is not None else run.steps,
+        unpaired_samples=dict(p.unpaired) if p is not None else {},
+        dropped_samples=p.dropped_samples if p is not None else 0,
+        warnings=list(run.warnings),
     )
     return m
 
@@ -482,8 +623,9 @@ def analyze(path: str | Path, *, frequency_hz: float | None = None,
         The keys of ``ude-piezo simulate --json`` (``controller_state_max`` and ``engine`` are
         None: not recorded) plus ``source``, ``bag``, ``mode``, ``package_version``,
         ``recorded`` (messages per loop topic), ``missing_topics``, ``sample_period_source``,
-        ``frequency_source``, ``reference_model_source``, ``config_source`` and
-        ``assumptions`` (sentences).
+        ``frequency_source``, ``reference_model_source``, ``config_source``,
+        ``assumptions`` (sentences), the pairing keys of `run_metrics` and ``warnings``
+        (sentences: what the data contradicted or lacked).
     """
     return run_metrics(load_run(path, frequency_hz=frequency_hz,
                                 sample_period_s=sample_period_s, progress=progress))

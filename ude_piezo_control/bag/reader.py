@@ -181,13 +181,32 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
         storage = info.get('storage_identifier')
         if storage != 'mcap':
             raise BagError(meta, f'storage_identifier is {storage!r}; only mcap bags are read')
-        names = info.get('relative_file_paths') or []
-        files = [path / str(n) for n in names]
-        if not files:
+        names = info.get('relative_file_paths')
+        if names is None or names == []:
             raise BagError(meta, 'relative_file_paths is empty')
+        if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+            raise BagError(meta, 'relative_file_paths must be a list of file names, not '
+                           f'{type(names).__name__} {str(names)[:60]!r}')
+        doubled = sorted({n for n in names if names.count(n) > 1})
+        if doubled:
+            raise BagError(meta, f'relative_file_paths lists {", ".join(doubled)} more than '
+                           'once (its messages would be read twice)')
+        files = [path / n for n in names]
         for f in files:
             if not f.is_file():
                 raise BagError(f, 'listed in metadata.yaml but missing')
+        listed = {f.resolve() for f in files}
+        unlisted = sorted(f.name for f in path.glob('*.mcap') if f.resolve() not in listed)
+        if unlisted:
+            raise BagError(meta, f'does not list {", ".join(unlisted)}, which lies in the bag '
+                           'directory: add it to relative_file_paths, or remove it, or read '
+                           'the .mcap file by name')
+        for key, kind in (('message_count', int), ('topics_with_message_count', list),
+                          ('version', int)):
+            value = info.get(key)
+            if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
+                raise BagError(meta, f'{key} must be {"an integer" if kind is int else "a list"}'
+                               f', not {type(value).__name__} {str(value)[:60]!r}')
         return files, info
     found = sorted(path.glob('*.mcap'))
     if len(found) != 1:
