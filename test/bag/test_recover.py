@@ -143,3 +143,41 @@ def test_recover_missing_or_foreign(tmp_path: Path) -> None:
     junk.write_bytes(b'\x00' * 100)
     with pytest.raises(BagError, match='junk.mcap.*not an MCAP'):
         recover(junk)
+
+
+@pytest.mark.parametrize('damage', ['flip', 'zero'])
+def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: str) -> None:
+    from mcap.reader import make_reader
+
+    from ude_piezo_control.bag.writer import BagWriter
+
+    n = 4 * PER_CHUNK
+    with BagWriter(tmp_path / 'bad', progress_interval_s=None) as w:
+        w.add_topic('/y', 'std_msgs/msg/Float64')
+        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+    mcap = tmp_path / 'bad' / 'bad_0.mcap'
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) == 4
+    second = summary.chunk_indexes[1]
+    raw = bytearray(mcap.read_bytes())
+    middle = second.chunk_start_offset + second.chunk_length // 2
+    if damage == 'flip':
+        raw[middle] ^= 0x10
+    else:
+        raw[middle:middle + 64] = bytes(64)
+    mcap.write_bytes(bytes(raw))
+    with pytest.raises(BagError, match='bag recover'):
+        read_bag(tmp_path / 'bad')
+    report = recover(tmp_path / 'bad')
+    assert report.rewritten and report.had_footer
+    assert report.chunks_damaged == 1 and report.chunks_recovered == 3
+    assert report.recovered == {'/y': 3 * PER_CHUNK}
+    assert report.expected == {'/y': n} and report.expected_source == 'statistics'
+    assert report.lost_at_least == {'/y': PER_CHUNK}
+    text = report.summary()
+    assert "file's statistics listed" in text and 'chunk(s) failed their CRC' in text
+    back = read_bag(tmp_path / 'bad')['/y']
+    want = np.concatenate((np.arange(PER_CHUNK), np.arange(2 * PER_CHUNK, n))).astype(float)
+    assert np.array_equal(back.values, want)  # type: ignore[arg-type]
+    assert (tmp_path / 'bad' / 'bad_0.mcap.damaged').read_bytes() == bytes(raw)

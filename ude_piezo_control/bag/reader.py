@@ -367,7 +367,8 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
         except BagError:
             raise
         except Exception as exc:  # noqa: BLE001 - any failure inside mcap means a bad file
-            raise BagError(path, f'corrupt MCAP data ({type(exc).__name__}: {exc})') from None
+            raise BagError(path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); '
+                           '`ude-piezo bag recover` rewrites the intact chunks') from None
     return done, total
 
 

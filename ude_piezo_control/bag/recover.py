@@ -1,11 +1,15 @@
-"""Rewrite what is readable of an MCAP bag whose writer died (SIGKILL) into a finished bag.
+"""Rewrite what is readable of an MCAP bag whose writer died (SIGKILL), or of a finished file
+with a damaged chunk, into a finished bag.
 
 A killed writer leaves no summary and no footer, so the seeking readers (mcap's, mcap-ros2's,
 rosbags) refuse the file.  Its records are still there up to the last complete one: the
 records are walked in file order, each complete top-level record is parsed and CRC-checked with
 mcap's `StreamReader`, and schemas, channels, metadata and the messages of every intact chunk
 are written again with `BagWriter`.  The chunk that was open when the writer died never reached
-the file and is lost; a record cut short at the end is counted as unreadable tail.
+the file and is lost; a record cut short at the end is counted as unreadable tail.  A
+finished file is left alone only if every chunk decompresses to its stated size and CRC;
+otherwise its intact chunks are rewritten the same way, and its statistics record says how
+many messages the damaged ones held.
 
 Nothing is deleted: the damaged file is renamed ``<name>.damaged`` (``.damaged.1``, ... if that
 exists), as are its progress file and an old ``metadata.yaml``.
@@ -78,6 +82,9 @@ class RecoveryReport:
         Names of the metadata records carried over.
     renamed : dict of str to str
         Every file renamed (old -> new name), so nothing is silently moved.
+    expected_source : str or None
+        Where `expected` came from: ``'progress file'`` (a killed writer's last count) or
+        ``'statistics'`` (the summary of a finished file with a damaged chunk).
     """
 
     source: Path
@@ -95,6 +102,7 @@ class RecoveryReport:
     had_footer: bool
     metadata_records: list[str] = field(default_factory=list)
     renamed: dict[str, str] = field(default_factory=dict)
+    expected_source: str | None = None
 
     @property
     def total_recovered(self) -> int:
@@ -111,10 +119,15 @@ class RecoveryReport:
         lines.append(f'  -> {self.output}: {self.total_recovered} messages from '
                      f'{self.chunks_recovered} chunks ({self.chunks_damaged} damaged chunks, '
                      f'{self.orphan_messages} orphan messages dropped)')
+        if self.had_footer and self.chunks_damaged:
+            lines.append(f'  the file was finished, but {self.chunks_damaged} chunk(s) failed '
+                         'their CRC or did not parse: their messages are lost')
+        said = ('writer had recorded' if self.expected_source != 'statistics'
+                else "file's statistics listed")
         for topic, n in self.recovered.items():
             line = f'  {topic}: {n} recovered'
             if self.expected is not None and topic in self.expected:
-                line += (f', writer had recorded {self.expected[topic]}, '
+                line += (f', {said} {self.expected[topic]}, '
                          f'lost >= {(self.lost_at_least or {}).get(topic, 0)}')
             lines.append(line)
         return '\n'.join(lines)
@@ -231,7 +244,14 @@ def recover(path: str | Path) -> RecoveryReport:
         expected = _read_progress(progress_path) if progress_path.is_file() else None
 
         records = list(_scan_footer(handle, size)) if tail_magic else []
-        if records and (metadata_yaml.is_file() or not in_bag):
+        bad_chunks = _damaged_chunks(handle, size) if records else 0
+        expected_source = 'progress file' if expected is not None else None
+        if bad_chunks:
+            # A finished file with a damaged chunk: its statistics say what should be there.
+            counts = _statistics_counts(mcap_path)
+            if counts is not None:
+                expected, expected_source = counts, 'statistics'
+        if records and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
             return RecoveryReport(
                 source=mcap_path, output=None, rewritten=False, recovered={}, expected=expected,
                 lost_at_least=None, chunks_recovered=0, chunks_damaged=0, orphan_messages=0,
@@ -342,7 +362,64 @@ def recover(path: str | Path) -> RecoveryReport:
         expected=expected, lost_at_least=lost, chunks_recovered=chunks_ok,
         chunks_damaged=chunks_bad, orphan_messages=orphans, file_size=size,
         readable_bytes=readable, unreadable_tail_bytes=size - readable, had_footer=had_footer,
-        metadata_records=metadata_names, renamed=renamed)
+        metadata_records=metadata_names, renamed=renamed, expected_source=expected_source)
+
+
+def _chunk_intact(raw: bytes) -> bool:
+    """Whether a complete chunk record decompresses to its stated size and CRC."""
+    import zlib
+
+    try:
+        pos = RECORD_PREFIX.size + 16
+        size, crc, name_length = struct.unpack_from('<QII', raw, pos)
+        pos += 16
+        compression = raw[pos:pos + name_length].decode('ascii')
+        pos += name_length
+        (length,) = struct.unpack_from('<Q', raw, pos)
+        pos += 8
+        data = raw[pos:pos + length]
+        if len(data) != length:
+            return False
+        if compression == 'zstd':
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        elif compression == 'lz4':
+            import lz4.frame  # type: ignore[import-not-found,import-untyped]
+
+            data = lz4.frame.decompress(data)
+        elif compression != '':
+            return False
+    except Exception:  # noqa: BLE001 - any failure to decode means the chunk is damaged
+        return False
+    return len(data) == size and (crc == 0 or zlib.crc32(data) == crc)
+
+
+def _damaged_chunks(handle: io.BufferedReader, size: int) -> int:
+    """Chunks of a finished file that fail their CRC, plus 1 if framing stops early."""
+    bad = 0
+    for opcode, _offset, raw in _frame(handle, size):
+        if opcode == OP_FOOTER:
+            return bad
+        if opcode == OP_CHUNK and not _chunk_intact(raw):
+            bad += 1
+    return bad + 1  # the records stop making sense before the footer
+
+
+def _statistics_counts(path: Path) -> dict[str, int] | None:
+    """Messages per topic that a finished file's statistics record lists (None: unreadable)."""
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, 'rb') as f:
+            summary = make_reader(f).get_summary()
+        if summary is None or summary.statistics is None:
+            return None
+        return {summary.channels[cid].topic: int(n)
+                for cid, n in summary.statistics.channel_message_counts.items()
+                if cid in summary.channels}
+    except Exception:  # noqa: BLE001 - a damaged summary only means no expectation
+        return None
 
 
 def _scan_footer(handle: io.BufferedReader, size: int) -> Iterator[int]:
