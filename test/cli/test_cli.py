@@ -77,8 +77,8 @@ METRIC_KEYS = ['rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
 
 
 @pytest.mark.parametrize('extra', [[], ['--processes']])
-def test_experiment_agrees_with_simulate(extra, tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(200 + os.getpid() % 30 + len(extra)))
+def test_experiment_agrees_with_simulate(extra, tmp_path, domain_id):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     args = ['--frequency', '1100', '--duration', '0.05', '--json']
     sim = json.loads(run('simulate', *args).stdout)
     r = run('experiment', *args, '--bag', str(tmp_path / 'bag'), *extra, env=env)
@@ -92,8 +92,8 @@ def test_experiment_agrees_with_simulate(extra, tmp_path):
     assert (tmp_path / 'bag' / 'bag_0.mcap').exists()
 
 
-def test_analyze_reproduces_experiment_and_writes_figure(tmp_path):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(230 + os.getpid() % 2))
+def test_analyze_reproduces_experiment_and_writes_figure(tmp_path, domain_id):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     bag = tmp_path / 'run'
     exp = json.loads(run('experiment', '--frequency', '100', '--duration', '0.03', '--json',
                          '--bag', str(bag), env=env).stdout)

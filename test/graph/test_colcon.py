@@ -27,7 +27,8 @@ that by resolving the entry points exactly as the generated scripts do.
 (``colcon test`` itself runs ``python -m pytest`` in ``src/ude_piezo_control``, so there the
 source copy in the scratch workspace is imported, which is the same code.)
 
-Every ROS process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID in 171..180.
+Every ROS process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the first domain of this run's
+block (``ude_test_domains``): the ``colcon test`` run inside then derives the same block.
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ from pathlib import Path
 
 import pytest
 
+import ude_test_domains
+
 REPO = Path(__file__).resolve().parents[2]
 PKG = 'ude_piezo_control'
 VENV = Path(sys.prefix)
@@ -50,7 +53,7 @@ VENV_BIN = VENV / 'bin'
 COLCON = VENV_BIN / 'colcon'
 EXECUTABLES = ('plant_node', 'reference_node', 'controller_node', 'recorder_node')
 SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'config', PKG, 'test')
-DOMAIN_ID = 171 + os.getpid() % 10
+DOMAIN_ID = ude_test_domains.run_block()[0]
 PY = f'python{sys.version_info.major}.{sys.version_info.minor}'
 START_TIMEOUT_S = 20.0
 # What colcon test runs: quick unit tests (under a second) that read the package's config

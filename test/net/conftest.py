@@ -46,6 +46,12 @@ def domain_ports(domain_id: int) -> range:
     return range(start, start + DOMAIN_GAIN)
 
 
+def ephemeral_ports() -> range:
+    """The kernel's ephemeral port range: other programs' UDP sockets get ports from it."""
+    low, high = Path('/proc/sys/net/ipv4/ip_local_port_range').read_text().split()
+    return range(int(low), int(high) + 1)
+
+
 @dataclass(frozen=True)
 class Packet:
     """One captured UDP datagram."""

@@ -14,15 +14,14 @@ import subprocess
 import sys
 from collections import Counter
 
-DOMAIN_ID = 200
 #: Every variable that could widen or redirect discovery is removed, to test the default.
 UNSET = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
          'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
          'FASTDDS_BUILTIN_TRANSPORTS', 'RMW_IMPLEMENTATION')
 
 
-def test_default_run_sends_no_dds_packet_off_loopback(tmp_path, net):
-    env = net.venv_env(ROS_DOMAIN_ID=str(DOMAIN_ID))
+def test_default_run_sends_no_dds_packet_off_loopback(tmp_path, net, domain_id):
+    env = net.venv_env(ROS_DOMAIN_ID=str(domain_id))
     for name in UNSET:
         env.pop(name, None)
     cmd = [os.path.join(os.path.dirname(sys.executable), 'ude-piezo'), 'experiment',
@@ -35,7 +34,9 @@ def test_default_run_sends_no_dds_packet_off_loopback(tmp_path, net):
     names = net.interfaces()
     lo = [i for i, n in names.items() if n == 'lo']
     assert lo, names
-    ports = net.domain_ports(DOMAIN_ID)
+    ports = net.domain_ports(domain_id)
+    # Ports tell this run's DDS packets apart only if no other program can hold one of them.
+    assert ports.stop <= net.ephemeral_ports().start, (ports, net.ephemeral_ports())
     dds = [p for p in cap.packets if p.rtps or p.sport in ports or p.dport in ports]
     on_lo = [p for p in dds if p.ifindex in lo]
     off_lo = [p for p in dds if p.ifindex not in lo]

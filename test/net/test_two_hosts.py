@@ -17,6 +17,9 @@ runs it): a starter in host A publishes /piezo_plant/start once the ROS graph sh
 publisher and subscription of the loop and discovery has had a moment to settle on both sides.
 (With autostart True the first sample can be lost: the plant's gate counts its own matches, and
 a Fast DDS volatile reader that matches the plant's writer later drops what was sent before.)
+The starter stays as a witness: it subscribes the compared topics with the loop's QoS and ends
+once it holds every sample of each, so the recorder is stopped when nothing is in flight to host
+A any more (a condition with a timeout, not a fixed wait).
 
 The recorded displacement, voltage and reference must equal the offline core's within 1e-12
 of their peak-to-peak, and a capture on host A's veth must see the loop's RTPS traffic (the
@@ -47,9 +50,12 @@ from ude_piezo_control.runs import build_reference
 
 ADDR = {'a': '10.231.0.1', 'b': '10.231.0.2'}
 PREFIX = 24
-DOMAINS = {'xml': 201, 'env': 202}
 STEPS = 5000
 RUN_TIMEOUT_S = 45.0
+#: After the plant ends: the longest wait for the last samples to reach host A.
+DRAIN_TIMEOUT_S = 15.0
+#: The recorded topics compared with the offline core (and witnessed by the starter).
+CHECKED = ('/displacement', '/voltage', '/reference', '/ude_controller/tracking_error')
 #: Variables of the caller's environment that would change discovery; each run sets its own.
 DISCOVERY_VARS = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
                   'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
@@ -80,8 +86,10 @@ PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 """
 
 
-#: Runs in host A: starts the plant once the graph is complete (see the module docstring), and
-#: repeats the start (the plant ignores repeats) until the loop's first sample is seen.
+#: Runs in host A: starts the plant once the graph is complete (see the module docstring),
+#: repeats the start (the plant ignores repeats) until the loop's first sample is seen, then
+#: witnesses the run: it ends (status 0) once it has received every sample of every checked
+#: topic, i.e. nothing the recorder must get is still on its way into host A.
 STARTER = r"""
 import sys, time
 import rclpy
@@ -89,16 +97,23 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Empty, Float64
 
-SETTLE_S, TIMEOUT_S = float(sys.argv[1]), float(sys.argv[2])
-WANT = {'/displacement': (1, 3),  # the controller, the recorder and this starter
-        '/voltage': (1, 2), '/reference': (1, 2), '/clock': (1, 4),
-        '/piezo_plant/start': (0, 1)}
+SETTLE_S, TIMEOUT_S, STEPS = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+CHECKED = sys.argv[4:]
+# Subscriptions: the controller's, the recorder's and (for the checked topics) this starter's.
+WANT = {'/displacement': (1, 3), '/voltage': (1, 3), '/reference': (1, 3),
+        '/ude_controller/tracking_error': (1, 2), '/clock': (1, 4), '/piezo_plant/start': (0, 1)}
 rclpy.init()
 node = Node('two_hosts_starter')
 pub = node.create_publisher(Empty, '/piezo_plant/start', 10)
-seen = []
-node.create_subscription(Float64, '/displacement', seen.append,
-                         QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+got = {t: 0 for t in CHECKED}
+def counter(topic):
+    def cb(_msg):
+        got[topic] += 1
+    return cb
+# The loop's QoS (reliable, KEEP_LAST 10000: more than a run's samples, nothing is dropped).
+for t in CHECKED:
+    node.create_subscription(Float64, t, counter(t),
+                             QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE))
 deadline = time.monotonic() + TIMEOUT_S
 def counts():
     return {t: (node.count_publishers(t), node.count_subscribers(t)) for t in WANT}
@@ -113,16 +128,22 @@ end = time.monotonic() + SETTLE_S
 while time.monotonic() < end:
     rclpy.spin_once(node, timeout_sec=0.05)
 n = 0
-while not seen:
+while not got['/displacement']:
     pub.publish(Empty())
     n += 1
     end = time.monotonic() + 0.5
-    while not seen and time.monotonic() < end:
+    while not got['/displacement'] and time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     if time.monotonic() > deadline:
         print('starter: no sample after the start', flush=True)
         sys.exit(4)
 print(f'starter: loop running after {n} start message(s)', flush=True)
+while min(got.values()) < STEPS:
+    rclpy.spin_once(node, timeout_sec=0.05)
+    if time.monotonic() > deadline:
+        print(f'starter: samples received by the deadline: {got} of {STEPS}', flush=True)
+        sys.exit(5)
+print(f'starter: every sample arrived: {got}', flush=True)
 node.destroy_node()
 rclpy.shutdown()
 """
@@ -248,7 +269,8 @@ def _tail(path: Path, n: int = 6) -> str:
 
 
 @pytest.mark.parametrize('variant', ['xml', 'env'])
-def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_path, net):
+def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_path, net,
+                                                         domain_id):
     cfg = build_config(frequency_hz=1100.0)
     duration = STEPS * cfg.sample_period_s
     params = node_parameters(cfg, duration, 'lockstep', recording=True, autostart=False)
@@ -258,7 +280,7 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
     files['loop_recorder'] = _params_file(
         tmp_path / 'loop_recorder.yaml', 'loop_recorder',
         {'mode': 'lockstep', 'qos_reliability': 'reliable', 'bag_directory': str(bag_dir)})
-    base = net.venv_env(ROS_DOMAIN_ID=str(DOMAINS[variant]), PYTHONUNBUFFERED='1')
+    base = net.venv_env(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1')
     for name in DISCOVERY_VARS:
         base.pop(name, None)
     envs = {h: {**base, **_discovery_env(variant, h, tmp_path)} for h in 'ab'}
@@ -272,8 +294,9 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
         procs = {exe: hosts.start(h, [executable(exe), '--ros-args', '--params-file',
                                       str(files[node])], envs[h], logs[exe])
                  for h, exe, node in layout}
-        procs['starter'] = hosts.start('a', [sys.executable, '-c', STARTER, str(SETTLE_S),
-                                             str(RUN_TIMEOUT_S)], envs['a'], logs['starter'])
+        starter = [sys.executable, '-c', STARTER, str(SETTLE_S),
+                   str(RUN_TIMEOUT_S + DRAIN_TIMEOUT_S), str(STEPS), *CHECKED]
+        procs['starter'] = hosts.start('a', starter, envs['a'], logs['starter'])
         t0 = time.monotonic()
         plant = procs['plant_node']
         while plant.poll() is None:
@@ -287,7 +310,13 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
             time.sleep(0.05)
         wall = time.monotonic() - t0
         assert plant.returncode == 0, _tail(logs['plant_node'])
-        time.sleep(1.0)  # what is in flight reaches the recorder
+        # What is in flight reaches host A: the starter ends once it has every checked sample.
+        try:
+            procs['starter'].wait(timeout=DRAIN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f'samples still missing {DRAIN_TIMEOUT_S:.0f} s after the plant ended: '
+                        f'{_tail(logs["starter"])}', pytrace=False)
+        assert procs['starter'].returncode == 0, _tail(logs['starter'])
         rec = procs['recorder_node']
         rec.send_signal(signal.SIGINT)
         rec.wait(timeout=15)
@@ -295,9 +324,11 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
 
     bag = read_bag(bag_dir)
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=STEPS)
-    for topic, truth in (('/displacement', core.measurement_m), ('/voltage', core.command_v),
-                         ('/reference', core.reference_m),
-                         ('/ude_controller/tracking_error', core.tracking_error_m)):
+    truths = {'/displacement': core.measurement_m, '/voltage': core.command_v,
+              '/reference': core.reference_m,
+              '/ude_controller/tracking_error': core.tracking_error_m}
+    assert set(truths) == set(CHECKED)
+    for topic, truth in truths.items():
         got = bag[topic].values
         assert got.size == STEPS, f'{topic}: recorded {got.size} of {STEPS}'
         err = float(np.max(np.abs(got - truth)))
