@@ -310,6 +310,9 @@ def _reference_model(ctrl: ControllerParameters, r: FloatArray) -> FloatArray:
 #: ``/reference`` itself beyond which the data's value is used (with a warning).  The estimate
 #: of a recorded sine or triangle is good to ~1e-8 over ten periods; 1e-4 is 0.11 Hz at 1100 Hz.
 FREQUENCY_TOLERANCE = 1e-4
+#: Wall-clock runs: the reference's messages at their mean log-time spacing, whose timer jitter
+#: limits the estimate to ~1e-3.
+WALLCLOCK_FREQUENCY_TOLERANCE = 0.01
 #: The same for the sample period: run info against the spacing of the recorded /clock ticks.
 SAMPLE_PERIOD_TOLERANCE = 1e-6
 #: Wall-clock runs: the plant's timer against the median log-time spacing of /displacement.
@@ -335,8 +338,13 @@ def _check_clock(root: Path, ticks: NDArray[np.int64] | None, ts: float,
 
 
 def _checked_frequency(cfg: RunConfig, reference_m: FloatArray, ts: float,
-                       warnings: list[str]) -> tuple[float | None, float | None]:
-    """(frequency, period) of the run info, checked against /reference itself."""
+                       warnings: list[str], tolerance: float = FREQUENCY_TOLERANCE
+                       ) -> tuple[float | None, float | None]:
+    """(frequency, period) of the run info, checked against /reference itself.
+
+    ``reference_m`` is sampled every ``ts`` seconds: the paired samples of a lockstep run, or
+    the reference's own messages at their median log-time spacing in a wall-clock run.
+    """
     freq, period = _config_frequency(cfg)
     if freq is None or cfg.reference.waveform not in ('sine', 'triangle'):
         return freq, period
@@ -345,9 +353,9 @@ def _checked_frequency(cfg: RunConfig, reference_m: FloatArray, ts: float,
         warnings.append(f'run info says the reference is a {freq:g} Hz '
                         f'{cfg.reference.waveform}, but /reference is constant; not confirmed')
         return freq, period
-    if abs(est / freq - 1.0) > FREQUENCY_TOLERANCE:
+    if abs(est / freq - 1.0) > tolerance:
         warnings.append(f'run info says the reference is {freq:.6g} Hz, /reference itself is '
-                        f'{est:.6g} Hz (tolerance {FREQUENCY_TOLERANCE:g} relative); the '
+                        f'{est:.6g} Hz (tolerance {tolerance:g} relative); the '
                         'data\'s value is used')
         return est, 1.0 / est
     return freq, period
@@ -471,6 +479,7 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     except PairingError as exc:
         raise BagError(root, f'cannot pair samples: {exc}') from None
     warnings.extend(pairing.warnings)
+    notes.extend(pairing.notes)
     signals: dict[str, FloatArray] = {}
     for name, topic in LOOP_TOPICS.items():
         data = present.get(topic)
@@ -488,7 +497,15 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
         freq: float | None = float(frequency_hz)
         period, f_source = 1.0 / float(frequency_hz), 'given'
     elif cfg is not None:
-        freq, period = _checked_frequency(cfg, signals['reference_m'], ts, warnings)
+        ref_values, ref_ts = signals['reference_m'], ts
+        if mode != 'lockstep':
+            ref_log = present['/reference'].log_time_ns
+            if ref_log.size >= 2:
+                ref_values = np.asarray(present['/reference'].values, dtype=np.float64)
+                ref_ts = float(ref_log[-1] - ref_log[0]) / (ref_log.size - 1) / 1e9
+        freq, period = _checked_frequency(
+            cfg, ref_values, ref_ts, warnings,
+            FREQUENCY_TOLERANCE if mode == 'lockstep' else WALLCLOCK_FREQUENCY_TOLERANCE)
         f_source = 'run info' if freq == _config_frequency(cfg)[0] else 'estimated'
     else:
         freq = estimate_frequency_hz(signals['reference_m'][-_ESTIMATE_SAMPLES:], ts)
@@ -541,13 +558,16 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
                        warnings=warnings)
 
 
-def _paired_ref_error(run: RecordedRun, lsb: float) -> dict[str, Any]:
-    """e_r = y_r - y of a wall-clock run over its log-time-paired samples."""
+def _paired_ref_error(run: RecordedRun, window_s: float) -> dict[str, Any]:
+    """e_r = y_r - y of a wall-clock run over the last ``window_s`` of its paired samples."""
     s = run.signals
-    yr, y = s['reference_m'], s['measurement_m']
-    m = tracking_metrics(yr, yr, y, np.zeros(y.size), run.sample_period_s, (-1.0, 1.0),
-                         run.period_s, run.frequency_hz, lsb_m=lsb)
-    return {k: m[k] for k in ('rms_ref_error_m', 'max_abs_ref_error_m')}
+    n = int(s['measurement_m'].size)
+    length = min(n, max(1, int(round(window_s / run.sample_period_s))))
+    e_r = s['reference_m'][n - length:] - s['measurement_m'][n - length:]
+    if not np.all(np.isfinite(e_r)):
+        return {'rms_ref_error_m': math.inf, 'max_abs_ref_error_m': math.inf}
+    return {'rms_ref_error_m': float(np.sqrt(np.mean(np.square(e_r)))),
+            'max_abs_ref_error_m': float(np.max(np.abs(e_r)))}
 
 
 def plant_voltage_limits(run: RecordedRun) -> tuple[float, float]:
@@ -572,7 +592,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
         from ..runs import build_reference, wallclock_metrics
 
         m = wallclock_metrics(cfg, s, build_reference(cfg))
-        m.update(_paired_ref_error(run, lsb))
+        m.update(_paired_ref_error(run, float(m['window_s'])))
         if run.frequency_source in ('given', 'estimated'):
             m['frequency_hz'] = run.frequency_hz
     else:

@@ -20,7 +20,8 @@ sample. Two rules, chosen by what the bag is:
     controller applies), held for at most ``HOLD_FACTOR`` reference spacings: displacement
     samples before the first reference are unpaired (head), those later than the last
     reference plus the hold are dropped (tail).  Inside the run a longer gap keeps the newest
-    reference and is counted as stale (with a warning).  The controller's outputs (``/voltage``
+    reference and is counted as stale (a warning when more than
+    ``STALE_WARNING_FRACTION`` of the samples are, else a note).  The controller's outputs (``/voltage``
     and the diagnostics) answer a measurement: each sample takes the first such message logged
     at or after its own log time and before the next sample's; a topic that does not answer
     every paired sample is left out (and said so), never shifted.
@@ -38,6 +39,7 @@ from numpy.typing import NDArray
 __all__ = [
     'HOLD_FACTOR',
     'SAMPLE_SLACK',
+    'STALE_WARNING_FRACTION',
     'PairingError',
     'Pairing',
     'pair_by_log_time',
@@ -80,7 +82,9 @@ class Pairing:
     left_out : dict of str to str
         Topics that could not be paired with every sample, and why (log-time pairing).
     warnings : list of str
-        Sentences for the user (dropped, stale or left-out samples).
+        Sentences for the user (dropped, left-out samples, many stale ones).
+    notes : list of str
+        Sentences on what is normal but worth knowing (a few stale samples).
     """
 
     method: str
@@ -92,6 +96,12 @@ class Pairing:
     stale_samples: int = 0
     left_out: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+#: Stale samples above this fraction of the paired ones are a warning, below it a note (a
+#: wall-clock reference timer that hiccups once).
+STALE_WARNING_FRACTION = 1e-3
 
 
 def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
@@ -244,16 +254,17 @@ def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
         unpaired[topic] = int(np.asarray(raw).size - used)
     dropped = int(base.size - 1 - last)
     n_stale = int(np.count_nonzero(stale[span]))
-    warnings = []
+    warnings: list[str] = []
+    notes: list[str] = []
     if dropped:
         warnings.append(f'{dropped} sample(s) at the end had no partner ({base_topic} went on '
                         f'after the last {", ".join(held_ns)} message: the run ended early, '
                         f'e.g. a node was killed); metrics over {n} paired samples')
     if n_stale:
-        warnings.append(f'{n_stale} paired sample(s) used a {", ".join(held_ns)} older than '
+        (warnings if n_stale > STALE_WARNING_FRACTION * n else notes).append(f'{n_stale} paired sample(s) used a {", ".join(held_ns)} older than '
                         f'{HOLD_FACTOR:g} of its spacings (a pause in the reference)')
     for topic, why in left_out.items():
         warnings.append(f'{topic} left out: {why}')
     return Pairing('log_time', out_index, n, unpaired, dropped_samples=dropped,
                    head_samples=first, stale_samples=n_stale, left_out=left_out,
-                   warnings=warnings)
+                   warnings=warnings, notes=notes)
