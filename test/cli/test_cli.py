@@ -6,6 +6,8 @@ import shutil
 import subprocess
 import sys
 
+import matplotlib.image
+import numpy as np
 import pytest
 
 EXE = shutil.which('ude-piezo') or None
@@ -86,7 +88,8 @@ def test_experiment_agrees_with_simulate(extra, tmp_path, domain_id):
     exp = json.loads(r.stdout)
     for key in METRIC_KEYS:
         assert exp[key] == sim[key], key
-    assert exp['steps_per_s'] > 0
+    assert exp['steps_per_s'] == pytest.approx(exp['steps'] / exp['wall_s'], rel=1e-9)
+    assert 0 < exp['wall_s'] < 300  # the run's own wall time, within the subprocess timeout
     assert all(n == 5000 for n in exp['recorded'].values())
     assert (tmp_path / 'bag' / 'metadata.yaml').exists()
     assert (tmp_path / 'bag' / 'bag_0.mcap').exists()
@@ -102,7 +105,9 @@ def test_analyze_reproduces_experiment_and_writes_figure(tmp_path, domain_id):
     ana = json.loads(r.stdout)
     for key in METRIC_KEYS:
         assert ana[key] == exp[key], key
-    assert (tmp_path / 'figs' / 'fig6.png').stat().st_size > 10000
+    image = matplotlib.image.imread(tmp_path / 'figs' / 'fig6.png')
+    assert image.ndim == 3 and min(image.shape[:2]) > 300, image.shape
+    assert float(np.std(image[..., :3])) > 0.05  # a decoded picture with something drawn
     bad = tmp_path / 'broken.mcap'
     bad.write_bytes((bag / 'run_0.mcap').read_bytes()[:5000])
     r = run('analyze', str(bad))
