@@ -71,8 +71,9 @@ class Spec:
             return
         if isinstance(value, bool):
             return
-        x = float(value)
-        if not math.isfinite(x):
+        # Python ints are compared exactly: float() of one beyond 1e308 would overflow.
+        x = value if isinstance(value, int) else float(value)
+        if not isinstance(x, int) and not math.isfinite(x):
             raise ParameterError(name, value, 'must be finite')
         low_bad = self.minimum is not None and (
             x <= self.minimum if self.exclusive_minimum else x < self.minimum)
@@ -115,7 +116,10 @@ def _coerce(name: str, value: Any, default: Any) -> Any:
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParameterError(name, value, 'must be a number')
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise ParameterError(name, value, 'must be finite') from None
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ParameterError(name, value, 'must be a string')
