@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .analysis.metrics import tracking_metrics
+from .analysis.metrics import plant_input_limits_v, tracking_metrics
 from .config import RunConfig, load_samples_csv
 from .core.reference import Reference
 from .core.simulate import SimulationResult, simulate
@@ -16,16 +16,71 @@ def build_reference(cfg: RunConfig) -> Reference:
     return cfg.reference.build(load_samples_csv)
 
 
+def input_limits_v(cfg: RunConfig) -> tuple[float, float]:
+    """Limits of the input the plant receives: amplifier saturation and controller clip."""
+    p, c = cfg.plant, cfg.controller
+    return plant_input_limits_v((p.input_voltage_min_v, p.input_voltage_max_v),
+                                (c.voltage_min_v, c.voltage_max_v))
+
+
+def fundamental_period_s(reference: Reference) -> float | None:
+    """The period of ``reference``: None when it has none.
+
+    A multisine repeats with the greatest common divisor of its frequencies (taken as exact
+    fractions with denominators up to 1000), not with its lowest one.
+    """
+    from fractions import Fraction
+
+    from .core.reference import Clipped, Multisine
+
+    inner = reference.inner if isinstance(reference, Clipped) else reference
+    if isinstance(inner, Multisine):
+        g = Fraction(0)
+        for f in inner.frequencies_hz:
+            a, b = g, Fraction(f).limit_denominator(1000)
+            while b:
+                a, b = b, a % b
+            g = a
+        return 1.0 / float(g) if g > 0 else None
+    return reference.period_s
+
+
+def run_stability_inputs(cfg: RunConfig, reference_m: Any = None) -> dict[str, Any]:
+    """The keyword arguments of :func:`tracking_metrics` that ``cfg`` determines.
+
+    ``voltage_limits_v`` (:func:`input_limits_v`), ``lsb_m``, ``noise_std_m`` and
+    ``linear`` (:func:`~ude_piezo_control.design.linear.linear_stability`). For a reference
+    other than a sine or triangle, the hysteresis slopes are those of a branch as long as the
+    motion: the extent of ``reference_m`` (the run's reference samples) together with the
+    rest position 0 m the stage starts from; without samples, the whole range.
+    """
+    import numpy as np
+
+    from .design.linear import linear_stability
+
+    ptp = None
+    if reference_m is not None and cfg.reference.waveform not in ('sine', 'triangle'):
+        r = np.asarray(reference_m, dtype=float)
+        r = r[np.isfinite(r)]
+        if r.size:
+            ptp = float(max(np.max(r), 0.0) - min(np.min(r), 0.0))
+    return {'voltage_limits_v': input_limits_v(cfg),
+            'lsb_m': cfg.plant.sensor_resolution_m or 1.2e-9,
+            'noise_std_m': cfg.plant.sensor_noise_std_m,
+            'linear': linear_stability(cfg, peak_to_peak_m=ptp)}
+
+
+def _frequency(cfg: RunConfig) -> float | None:
+    return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') \
+        else None
+
+
 def metrics_of(cfg: RunConfig, result: SimulationResult, reference: Reference) -> dict[str, Any]:
     """The metrics dict of ``ude-piezo simulate --json`` for a finished run."""
-    p = cfg.controller
-    period = reference.period_s
-    freq = cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') \
-        else None
     m = tracking_metrics(result.reference_m, result.reference_model_m, result.measurement_m,
                          result.command_v, result.sample_period_s,
-                         (p.voltage_min_v, p.voltage_max_v), period, freq,
-                         lsb_m=cfg.plant.sensor_resolution_m or 1.2e-9)
+                         period_s=fundamental_period_s(reference), frequency_hz=_frequency(cfg),
+                         **run_stability_inputs(cfg, result.reference_m))
     m['preset'] = cfg.preset
     m['waveform'] = cfg.reference.waveform
     m['controller_state_max'] = [float(x) if math.isfinite(x) else math.inf
@@ -90,14 +145,11 @@ def experiment_run(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
             writer.close()
     sig = run.signals
     ref = build_reference(cfg)
-    p = cfg.controller
     if mode == 'lockstep':
         m = tracking_metrics(sig['reference_m'], sig['reference_model_m'], sig['measurement_m'],
                              sig['command_v'], cfg.sample_period_s,
-                             (p.voltage_min_v, p.voltage_max_v), ref.period_s,
-                             cfg.reference.frequency_hz
-                             if cfg.reference.waveform in ('sine', 'triangle') else None,
-                             lsb_m=cfg.plant.sensor_resolution_m or 1.2e-9)
+                             period_s=fundamental_period_s(ref), frequency_hz=_frequency(cfg),
+                             **run_stability_inputs(cfg, sig['reference_m']))
     else:
         m = wallclock_metrics(cfg, sig, ref)
         m['deadline_misses'] = run.deadline_misses
@@ -117,14 +169,14 @@ def wallclock_metrics(cfg: RunConfig, sig: dict[str, Any], ref: Reference) -> di
     """
     import numpy as np
 
-    p = cfg.controller
     ym = sig['reference_model_m']
     e = sig['tracking_error_m']
     n = min(ym.size, e.size, sig['command_v'].size)
     y = ym[:n] - e[:n]
     m = tracking_metrics(ym[:n], ym[:n], y, sig['command_v'][:n], cfg.sample_period_s,
-                         (p.voltage_min_v, p.voltage_max_v), ref.period_s,
-                         cfg.reference.frequency_hz, lsb_m=cfg.plant.sensor_resolution_m)
+                         period_s=fundamental_period_s(ref),
+                         frequency_hz=cfg.reference.frequency_hz,
+                         **run_stability_inputs(cfg, ym[:n]))
     m['rms_ref_error_m'] = None
     m['max_abs_ref_error_m'] = None
     m['rma'] = m['max_abs_error_m'] / float(np.ptp(ym[n // 2:n])) if n > 1 else None

@@ -34,7 +34,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from .analysis.metrics import tracking_metrics
+from .analysis.metrics import decidable_duration_s, plant_input_limits_v, tracking_metrics
 from .baselines import (BaselineDesign, conventional_ude, inverse_pi_baseline, pid_baseline,
                         simulate_baseline)
 from .config import ConfigError, RunConfig, build_config
@@ -61,8 +61,11 @@ SWEEP_FREQUENCIES_HZ = (10.0, 20.0, 50.0, 100.0, 200.0, 300.0, 500.0, 700.0, 900
 MAP_DAMPING = (0.03, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.3)
 MAP_RESONANCE_FACTORS = (0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
 NOMINAL_RESONANCE_HZ = 2900.0
-#: Every sweep run lasts at least this many reference periods (half of them in the window).
+#: Every sweep and map run is long enough for a stability verdict: its window holds at least
+#: this many reference periods (and 10 ms; :func:`run_duration_s`).
 MIN_PERIODS = 10
+#: ... and starts after this many time constants of the slowest closed-loop pole.
+SETTLE_TIME_CONSTANTS = 8.0
 
 Progress = Callable[[int, str], Any]
 
@@ -239,33 +242,76 @@ def check_controllers(names: Iterable[str]) -> list[str]:
 
 # --- one run ----------------------------------------------------------------------------------
 
-def run_duration_s(duration_s: float, frequency_hz: float) -> float:
-    """``duration_s``, lengthened to at least :data:`MIN_PERIODS` reference periods."""
-    return max(float(duration_s), MIN_PERIODS / float(frequency_hz))
+def run_duration_s(duration_s: float, frequency_hz: float, sample_period_s: float = 1.0e-5,
+                   max_abs_pole: float | None = None) -> float:
+    """``duration_s``, lengthened until the window can give a stability verdict.
+
+    The window (second half, whole periods) holds at least :data:`MIN_PERIODS` reference
+    periods and 10 ms (:func:`~ude_piezo_control.analysis.metrics.decidable_duration_s`), and,
+    when the slowest closed-loop pole ``max_abs_pole`` (< 1) is given, it starts only after
+    :data:`SETTLE_TIME_CONSTANTS` of its time constants -T_s / ln|z|: the start-up transient
+    has died out (the verdict would otherwise be "not settled", None).
+    """
+    d = float(duration_s)
+    if max_abs_pole is not None and 0.0 < max_abs_pole < 1.0:
+        tau = -sample_period_s / math.log(max_abs_pole)
+        d = max(d, 2.0 * SETTLE_TIME_CONSTANTS * tau)
+    return decidable_duration_s(d, sample_period_s, 1.0 / float(frequency_hz))
+
+
+def design_linear_stability(plant: PlantParameters, reference: ReferenceParameters,
+                            design: Design) -> dict[str, Any] | None:
+    """``linear_stable`` and ``max_abs_pole`` of a UDE design on ``plant`` (None: baseline)."""
+    from .design.linear import linear_stability
+
+    if design.ude is None:
+        return None
+    ref = reference.replace(waveform='sine', frequency_hz=design.frequency_hz)
+    return linear_stability(RunConfig(plant, design.ude, ref))
 
 
 def run_design(plant: PlantParameters, reference: ReferenceParameters, design: Design,
-               duration_s: float) -> dict[str, Any]:
-    """Simulate one design on ``plant`` (compiled core) and return its metrics."""
+               duration_s: float, *, lengthen: bool = False,
+               with_linear: bool = True) -> dict[str, Any]:
+    """Simulate one design on ``plant`` (compiled core) and return its metrics.
+
+    For a UDE design, ``linear_stable`` and ``max_abs_pole`` come from the design code
+    (:func:`design_linear_stability`) and an unstable linear loop makes ``stable`` false;
+    with ``with_linear=False`` both keys are still reported but ``stable`` is the
+    simulation's verdict alone. ``lengthen``: the run lasts :func:`run_duration_s` (a window
+    that can decide). Saturation is judged at the plant's input limits (narrowed by the UDE's
+    own command limits where tighter).
+    """
     ref = reference.replace(waveform='sine', frequency_hz=design.frequency_hz).build()
+    linear = design_linear_stability(plant, reference, design)
+    if lengthen:
+        duration_s = run_duration_s(duration_s, design.frequency_hz, plant.sample_period_s,
+                                    linear['max_abs_pole'] if linear else None)
+    limits = (plant.input_voltage_min_v, plant.input_voltage_max_v)
     if design.ude is not None:
         res = simulate(plant, design.ude, ref, duration_s)
+        limits = plant_input_limits_v(limits, (design.ude.voltage_min_v,
+                                               design.ude.voltage_max_v))
     elif design.baseline is not None:
         res = simulate_baseline(plant, design.baseline, ref, duration_s)
     else:
         raise ParameterError('design', design.controller, 'has neither a UDE nor a baseline')
     m = tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                         res.command_v, res.sample_period_s,
-                         (plant.input_voltage_min_v, plant.input_voltage_max_v), ref.period_s,
-                         design.frequency_hz, lsb_m=plant.sensor_resolution_m or 1.2e-9)
+                         res.command_v, res.sample_period_s, limits, ref.period_s,
+                         design.frequency_hz, lsb_m=plant.sensor_resolution_m or 1.2e-9,
+                         noise_std_m=plant.sensor_noise_std_m,
+                         linear=linear if with_linear else None)
+    if linear is not None:
+        m.update(linear_stable=linear['linear_stable'], max_abs_pole=linear['max_abs_pole'])
     m.update(controller=design.controller, source=design.source,
              duration_s=res.steps * res.sample_period_s)
     return m
 
 
 def _row(m: dict[str, Any]) -> dict[str, Any]:
-    keys = ('controller', 'frequency_hz') + METRICS + ('stable', 'max_abs_ref_error_m',
-                                                       'duration_s', 'window_s', 'source')
+    keys = ('controller', 'frequency_hz') + METRICS + (
+        'stable', 'stable_reason', 'linear_stable', 'max_abs_pole', 'max_abs_ref_error_m',
+        'duration_s', 'window_s', 'source')
     return {k: m[k] for k in keys}
 
 
@@ -292,7 +338,8 @@ def compare(cfg: RunConfig, frequencies_hz: Sequence[float], *, duration_s: floa
         for f in freqs:
             d = designer.design(c, f)
             designs[f'{c}@{f:g}'] = d.source
-            rows.append(_row(run_design(cfg.plant, cfg.reference, d, duration_s)))
+            rows.append(_row(run_design(cfg.plant, cfg.reference, d, duration_s,
+                                        lengthen=True)))
             bar.update(1)
     bar.close()
     return {'command': 'compare', 'preset': cfg.preset, 'duration_s': float(duration_s),
@@ -332,17 +379,27 @@ def format_compare(result: dict[str, Any]) -> str:
     head = (f"{'controller':28s}{'f / Hz':>8s}{'RMS e_m':>13s}{'max |e_m|':>13s}{'RMA':>10s}"
             f"{'RMS e_r':>13s}{'stable':>8s}")
     lines = [f"controllers on the {result['preset']} plant, {result['duration_s']:g} s per run "
-             '(metrics over the steady-state window)', head, '-' * len(head)]
+             '(longer where the window needs it; metrics over the steady-state window)', head,
+             '-' * len(head)]
     for r in result['rows']:
         lines.append(f"{LABELS.get(r['controller'], r['controller']):28s}"
                      f"{r['frequency_hz']:8g}{_fmt(r['rms_error_m'], 1e9, ' nm')}"
                      f"{_fmt(r['max_abs_error_m'], 1e9, ' nm')}{_fmt(r['rma'], 100, ' %', 8)}"
                      f"{_fmt(r['rms_ref_error_m'], 1e9, ' nm')}"
-                     f"{'yes' if r['stable'] else 'NO':>8s}")
+                     f"{_verdict(r['stable']):>8s}")
     lines.append('')
+    odd = [r for r in result['rows'] if r['stable'] is not True]
+    if odd:
+        lines.append('not stable:')
+        lines += [f"  {r['controller']} at {r['frequency_hz']:g} Hz: {r['stable_reason']}"
+                  for r in odd]
     lines += ['designs:'] + [f'  {k}: {v}' for k, v in result['designs'].items()]
     lines += ['notes:'] + [f'  {n}' for n in result['notes']]
     return '\n'.join(lines)
+
+
+def _verdict(stable: bool | None) -> str:
+    return 'yes' if stable else ('NO' if stable is False else '?')
 
 
 # --- worker pool ------------------------------------------------------------------------------
@@ -407,7 +464,7 @@ def run_pool(func: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int =
 def _sweep_task(task: tuple[PlantParameters, ReferenceParameters, Design, float]) -> dict[
         str, Any]:
     plant, ref, design, duration = task
-    return _row(run_design(plant, ref, design, run_duration_s(duration, design.frequency_hz)))
+    return _row(run_design(plant, ref, design, duration, lengthen=True))
 
 
 def frequency_sweep(cfg: RunConfig, frequencies_hz: Sequence[float] = SWEEP_FREQUENCIES_HZ, *,
@@ -415,7 +472,9 @@ def frequency_sweep(cfg: RunConfig, frequencies_hz: Sequence[float] = SWEEP_FREQ
                     workers: int = 2, progress: bool = True) -> dict[str, Any]:
     """RMS e_m, e_r (and max, RMA) against reference frequency for each controller.
 
-    Each run lasts ``duration_s`` or :data:`MIN_PERIODS` periods, whichever is longer. The
+    Each run lasts ``duration_s``, lengthened if needed so that its window gives a stability
+    verdict (:func:`run_duration_s`: at least :data:`MIN_PERIODS` periods and 10 ms, after the
+    start-up transient). The
     tuned UDE uses a tuned file when one matches, else the nearest one rescaled
     (:func:`rescale_design`); each row's ``source`` says which.
     """
@@ -432,21 +491,28 @@ def frequency_sweep(cfg: RunConfig, frequencies_hz: Sequence[float] = SWEEP_FREQ
 
 
 def sweep_series(result: dict[str, Any], key: str) -> dict[str, list[float]]:
-    """{controller: [value at each frequency]} of one metric (inf when not finite)."""
+    """{controller: [value at each frequency]} of one metric (inf when not finite).
+
+    For ``stable``: 1.0 stable, 0.0 unstable, nan undecided (``stable`` None).
+    """
     out: dict[str, list[float]] = {c: [] for c in result['controllers']}
     index = {(r['controller'], r['frequency_hz']): r for r in result['rows']}
     for c in result['controllers']:
         for f in result['frequencies_hz']:
             v = index[(c, f)][key]
-            out[c].append(float(v) if v is not None and math.isfinite(v) else math.inf)
+            if key == 'stable':
+                out[c].append(math.nan if v is None else float(bool(v)))
+            else:
+                out[c].append(float(v) if v is not None and math.isfinite(v) else math.inf)
     return out
 
 
 def format_sweep(result: dict[str, Any]) -> str:
     """Tables of RMS e_m and RMS e_r (nm) and RMA (%) against frequency."""
     ctrls = result['controllers']
-    lines = [f"frequency sweep on the {result['preset']} plant ({result['duration_s']:g} s or "
-             f"{result['min_periods']} periods per run); * = unstable"]
+    lines = [f"frequency sweep on the {result['preset']} plant ({result['duration_s']:g} s per "
+             f"run, longer where the window needs it to hold {result['min_periods']} periods "
+             f"and 10 ms); * = unstable, ? = undecided"]
     for key, title, scale, unit in (('rms_error_m', 'RMS e_m = y_m - y', 1e9, 'nm'),
                                     ('rms_ref_error_m', 'RMS e_r = y_r - y', 1e9, 'nm'),
                                     ('rma', 'RMA = max|e_m| / p-p y_r', 100.0, '%')):
@@ -459,9 +525,10 @@ def format_sweep(result: dict[str, Any]) -> str:
             cells = ''
             for c in ctrls:
                 v = series[c][i]
-                mark = '' if stable[c][i] else '*'
-                cells += (f'{v * scale:17.2f}{mark or " "}' if math.isfinite(v)
-                          else f'{"inf*":>18s}')
+                st = stable[c][i]
+                mark = ' ' if st == 1.0 else ('?' if math.isnan(st) else '*')
+                cells += (f'{v * scale:17.2f}{mark}' if math.isfinite(v)
+                          else f'{"inf" + mark.strip():>18s}')
             lines.append(f'{f:8g}{cells}')
     return '\n'.join(lines)
 
@@ -483,7 +550,7 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
         stable = sweep_series(result, 'stable')
         for c in result['controllers']:
             v = np.array(series[c]) * scale
-            ok = np.array([bool(s) and math.isfinite(x) for s, x in zip(stable[c], v)])
+            ok = np.array([s == 1.0 and math.isfinite(x) for s, x in zip(stable[c], v)])
             ax.plot(f[ok], v[ok], 'o-', ms=3, label=LABELS.get(c, c))
         if key == 'rms_error_m':
             ax.plot([100, 1100], [3.3, 22.2], 'k*', ms=10, label='paper, experiment')
@@ -508,25 +575,20 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
 # --- robustness map ---------------------------------------------------------------------------
 
 def _map_task(task: tuple[PlantParameters, ReferenceParameters, Design, float]) -> dict[str, Any]:
-    from .design.linear import closed_loop
-    from .design.report import hysteresis_gain_range
-
     plant, ref, design, duration = task
     assert design.ude is not None
-    pm = plant.model()
-    cd = design.ude.discretise()
-    lo, hi = hysteresis_gain_range(plant, ref.replace(frequency_hz=design.frequency_hz))[
-        'operating_m_per_v']
-    rho = max(float(np.max(np.abs(closed_loop(pm, cd, float(g)).poles())))
-              for g in np.geomspace(lo, hi, 3))
-    m = run_design(plant, ref, design, run_duration_s(duration, design.frequency_hz))
+    m = run_design(plant, ref, design, duration, lengthen=True, with_linear=False)
+    simulated = m['stable']
+    stable = False if not m['linear_stable'] else simulated
+    reason = (f"linear loop unstable: closed-loop pole at |z| = {m['max_abs_pole']:.6f}"
+              if not m['linear_stable'] else m['stable_reason'])
     return {'damping_ratio': plant.damping_ratio,
             'resonance_frequency_hz': plant.resonance_frequency_hz,
-            'max_abs_pole': rho, 'linear_stable': rho < 1.0,
-            'simulated_stable': bool(m['stable']),
-            'stable': bool(m['stable']) and rho < 1.0,
+            'max_abs_pole': m['max_abs_pole'], 'linear_stable': m['linear_stable'],
+            'simulated_stable': simulated, 'simulated_reason': m['stable_reason'],
+            'stable': stable, 'stable_reason': reason,
             'rms_error_m': m['rms_error_m'], 'rma': m['rma'],
-            'rms_ref_error_m': m['rms_ref_error_m']}
+            'rms_ref_error_m': m['rms_ref_error_m'], 'duration_s': m['duration_s']}
 
 
 def robustness_map(cfg: RunConfig, frequency_hz: float, *,
@@ -537,10 +599,11 @@ def robustness_map(cfg: RunConfig, frequency_hz: float, *,
                    progress: bool = True) -> dict[str, Any]:
     """Stability and RMS e_m over damping ratio x resonance frequency for UDE designs.
 
-    A cell is ``stable`` when the linear loop is stable at three slopes spanning the
-    hysteresis's operating range for the reference (the range ``ude-piezo design`` checks:
-    :func:`~ude_piezo_control.design.report.hysteresis_gain_range`; closed-loop poles of
-    design/linear.py) *and* the nonlinear simulation is (the metrics' rule).
+    A cell is ``stable`` when the linear loop is stable at the slopes spanning the
+    hysteresis's operating range for the reference (the points ``ude-piezo design`` checks:
+    :func:`~ude_piezo_control.design.linear.linear_stability`) *and* the nonlinear
+    simulation is (the metrics' rule, ``simulated_stable``; None when it cannot decide). Each
+    run is long enough for the rule to decide (:func:`run_duration_s`).
     """
     for d in designs:
         if d not in ('paper-ude', 'tuned-ude', 'conventional-ude'):
@@ -577,24 +640,29 @@ def robustness_map(cfg: RunConfig, frequency_hz: float, *,
 
 def _presets_stable(grid: list[list[dict[str, Any]]], zs: list[float],
                     fs: list[float]) -> bool | None:
-    """Every cell with 0.05 <= zeta <= 0.2 and 0.8 <= fn factor <= 1.2 stable (None: none)."""
+    """Every cell with 0.05 <= zeta <= 0.2 and 0.8 <= fn factor <= 1.2 stable.
+
+    False if one of them is not; None if there is none or one is undecided.
+    """
     inside = [grid[i][j]['stable'] for i, z in enumerate(zs) for j, x in enumerate(fs)
               if 0.05 - 1e-12 <= z <= 0.2 + 1e-12 and 0.8 - 1e-12 <= x <= 1.2 + 1e-12]
-    return all(inside) if inside else None
+    if not inside or (None in inside and False not in inside):
+        return None
+    return all(inside)
 
 
 def format_map(result: dict[str, Any]) -> str:
     """One table per design: RMS e_m in nm per cell, or UNST."""
     lines = [f"robustness map at {result['frequency_hz']:g} Hz: RMS e_m (nm) over damping ratio "
-             f"(rows) x resonance frequency (columns); UNST = unstable"]
+             f"(rows) x resonance frequency (columns); UNST = unstable, ? = undecided"]
     for name, m in result['maps'].items():
         lines += ['', f"{LABELS.get(name, name)} ({m['source']}); stable over zeta 0.05..0.2, "
                   f"fn +-20 %: {_yes(m['presets_stable'])}",
                   f"{'zeta':>6s}" + ''.join(f'{fn:>9.0f}' for fn in
                                            result['resonance_frequencies_hz'])]
         for z, row in zip(result['damping_ratios'], m['cells']):
-            cells = ''.join(f"{c['rms_error_m'] * 1e9:9.2f}" if c['stable'] else f"{'UNST':>9s}"
-                            for c in row)
+            cells = ''.join(f"{c['rms_error_m'] * 1e9:9.2f}" if c['stable'] else
+                            f"{'UNST' if c['stable'] is False else '?':>9s}" for c in row)
             lines.append(f'{z:6.3g}{cells}')
     return '\n'.join(lines)
 

@@ -183,15 +183,16 @@ def test_compiled_loop_equals_python_while_saturating():
 def test_baselines_are_stable_on_the_default_plant(f):
     plant = preset('default')
     conv, _ = conventional_ude(plant, ControllerParameters())
+    d = 0.2  # a window of 10 periods at 100 Hz: the least that gives a stability verdict
     runs = {
-        'pid': simulate_baseline(plant, pid_baseline(plant), Sine(f), 0.1),
-        'inverse-pi+pi': simulate_baseline(plant, inverse_pi_baseline(plant), Sine(f), 0.1),
+        'pid': simulate_baseline(plant, pid_baseline(plant), Sine(f), d),
+        'inverse-pi+pi': simulate_baseline(plant, inverse_pi_baseline(plant), Sine(f), d),
         'conventional-ude': simulate(plant, conv.replace(internal_model_frequency_hz=f),
-                                     Sine(f), 0.1),
+                                     Sine(f), d),
     }
     for name, res in runs.items():
         m = metrics(res, f)
-        assert m['stable'], name
+        assert m['stable'] is True, (name, m['stable_reason'])
         for key in ('rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m'):
             assert math.isfinite(m[key]), (name, key)
         # Tracking, not just bounded: well under the 1 um amplitude.

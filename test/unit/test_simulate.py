@@ -111,7 +111,7 @@ def test_window_is_second_half_in_whole_periods():
 
 def test_metrics_by_hand():
     ts = 1e-5
-    n = 1000
+    n = 4000  # a 20 ms window: long enough for a stability verdict (>= 10 ms, 10 blocks)
     yr = np.linspace(0.0, 2e-6, n)
     ym = yr.copy()
     y = ym - 1e-9 * np.where(np.arange(n) % 2 == 0, 1.0, -1.0)  # e = +-1 nm
@@ -119,7 +119,10 @@ def test_metrics_by_hand():
     m = tracking_metrics(yr, ym, y, u, ts, (-2.0, 12.0))
     assert m['rms_error_m'] == pytest.approx(1e-9)
     assert m['max_abs_error_m'] == pytest.approx(1e-9)
-    assert m['rma'] == pytest.approx(1e-9 / np.ptp(yr[500:]))
-    assert m['stable']
+    assert m['rma'] == pytest.approx(1e-9 / np.ptp(yr[n // 2:]))
+    assert m['stable'] is True
     u[-1] = 12.0
-    assert not tracking_metrics(yr, ym, y, u, ts, (-2.0, 12.0))['stable']
+    assert tracking_metrics(yr, ym, y, u, ts, (-2.0, 12.0))['stable'] is False
+    # A 5 ms window decides nothing.
+    short = tracking_metrics(yr[:1000], ym[:1000], y[:1000], u[:1000] * 0.0, ts, (-2.0, 12.0))
+    assert short['stable'] is None and 'too short' in short['stable_reason']

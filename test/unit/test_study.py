@@ -11,8 +11,8 @@ from ude_piezo_control.config import build_config
 from ude_piezo_control.core.ude import ControllerParameters
 
 ROW_KEYS = {'controller', 'frequency_hz', 'rms_error_m', 'max_abs_error_m', 'rma',
-            'rms_ref_error_m', 'stable', 'max_abs_ref_error_m', 'duration_s', 'window_s',
-            'source'}
+            'rms_ref_error_m', 'stable', 'stable_reason', 'linear_stable', 'max_abs_pole',
+            'max_abs_ref_error_m', 'duration_s', 'window_s', 'source'}
 
 
 def run_cli(capsys, *argv):
@@ -87,9 +87,10 @@ def test_tiny_sweep_two_workers_is_sane_and_deterministic():
         # Below the resonance the feedback loses gain as f grows: the error grows with f.
         assert rms[0] < rms[1] < rms[2], (c, rms)
         assert all(0.0 < x < 1e-6 for x in rms + ref)
-    # 10 periods at least: at 50 Hz the run lasts 0.2 s, not 0.04 s.
+    # 10 periods at least in the window (the second half): at 50 Hz the run lasts 0.4 s.
     row50 = next(r for r in two['rows'] if r['frequency_hz'] == 50.0)
-    assert row50['duration_s'] == pytest.approx(0.2)
+    assert row50['duration_s'] == pytest.approx(0.4)
+    assert all(r['stable'] is True for r in two['rows']), two['rows']
 
 
 def test_sweep_cli_json_and_plot(capsys, tmp_path):

@@ -9,10 +9,43 @@ Two errors are always reported (DESIGN.md 5):
 Window rule: the second half of the run, shortened at its start to a whole number of reference
 periods when the reference is periodic. It always ends at the last sample.
 
-Stability rule (``stable``): every signal finite; the command never reaches a voltage limit
-inside the window; and the error does not grow: the RMS of e over the last quarter of the run is
-at most 2x the RMS over the third quarter plus one sensor LSB (1.2 nm by default). A diverging
-loop either saturates or grows; a quantisation-limited one passes.
+Stability rule
+--------------
+``stable`` is True, False or None (cannot decide), always with ``stable_reason``, one short
+sentence. The window is cut into *blocks*: one reference period each (``period_s``), or 1 ms
+blocks when the reference has no period (step, chirp, CSV samples; ``period_s`` None); leading
+window samples that do not fill a block are not judged. The first rule that applies decides:
+
+1. False if a signal of the run is not finite.
+2. False if the linear loop is unstable: ``linear_stable`` false, i.e. a closed-loop pole of the
+   design code at |z| >= 1 at one of the hysteresis slopes ``ude-piezo design`` samples
+   (:func:`~ude_piezo_control.design.linear.linear_stability`). Only when the caller knows
+   the controller (``linear``); otherwise ``linear_stable`` and ``max_abs_pole`` are None.
+   This holds for a window of any length.
+3. None if the window holds fewer than 10 blocks or lasts less than 10 ms.
+4. False if the command is at or beyond the limits of the input the *plant* receives in any
+   judged sample: the amplifier's input saturation (``input_voltage_min_v`` ..
+   ``input_voltage_max_v``, -2 .. 12 V), narrowed by the controller's own limits where those
+   are tighter (:func:`plant_input_limits_v`).
+5. False if the error envelope grows: the per-block peak p_j = max |e| is fitted by least
+   squares as ln p_j = c + beta t_j (p_j floored at half an LSB); growth over the judged time
+   T_w, exp(beta T_w) > 1.25, together with a rise of the fitted envelope of more than the
+   floor (below). Every growth rate beta > ln(1.25) / T_w is resolved (0.89 /s in a 0.25 s
+   window).
+6. Limit cycle, for a periodic reference or one constant over the window: each half of the
+   judged blocks is folded onto one period (the mean of e per phase of the period; for a
+   constant reference, the mean). The fold holds e's periodic part, every harmonic of the
+   reference frequency; the rest, e_nh, is e failing to repeat period to period. With e_nh and
+   RMS e over the last half: False when e_nh > max(0.2 RMS e, floor); but None ("not settled")
+   when e_nh is still decaying (below 0.8 of its value in the first half). For a reference that
+   varies without a period this test is not made, and the reason says so.
+7. True otherwise.
+
+The floor is 3 sensor LSBs plus 3 standard deviations of the sensor noise (3.6 nm for the
+simulated stage): quantisation alone (LSB / sqrt(12) = 0.35 nm RMS when it does not repeat)
+never makes a run unstable, nor does the sub-nanometre residue of a good design. Every statistic
+is accumulated block by block (``analysis.stability.StabilityAccumulator``): O(one period +
+number of blocks) memory, fed in chunks of any size.
 """
 
 from __future__ import annotations
@@ -23,6 +56,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .stability import stability_verdict
 
 FloatArray = NDArray[np.float64]
 
@@ -61,7 +96,9 @@ def _rms(x: FloatArray) -> float:
 def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
                      measurement_m: FloatArray, command_v: FloatArray, sample_period_s: float,
                      voltage_limits_v: tuple[float, float], period_s: float | None = None,
-                     frequency_hz: float | None = None, lsb_m: float = 1.2e-9) -> dict[str, Any]:
+                     frequency_hz: float | None = None, lsb_m: float = 1.2e-9, *,
+                     noise_std_m: float = 0.0,
+                     linear: dict[str, Any] | None = None) -> dict[str, Any]:
     """Metrics of one run from its recorded signals (the keys of ``ude-piezo simulate --json``).
 
     Parameters
@@ -69,9 +106,31 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
     reference_m, reference_model_m, measurement_m, command_v
         y_r, y_m, y (as measured) and u, one value per sample.
     voltage_limits_v
-        (min, max) of the command; touching them inside the window counts as unstable.
+        (min, max) of the input the plant receives: the amplifier's input limits
+        (``PlantParameters.input_voltage_min_v``/``max_v``), narrowed to the controller's
+        limits where those are tighter (:func:`plant_input_limits_v`). A command at or beyond
+        them inside the window is saturation (``stable`` false).
     period_s
-        Reference period for a whole-period window; ``None`` if not periodic.
+        Reference period for a whole-period window and the stability blocks; ``None`` if not
+        periodic.
+    frequency_hz
+        Reported as is.
+    lsb_m, noise_std_m
+        Sensor resolution and noise standard deviation (the absolute floor of the stability
+        tests).
+    linear
+        ``{'linear_stable', 'max_abs_pole'}`` of the design
+        (:func:`~ude_piezo_control.design.linear.linear_stability`) when the controller is
+        known; ``stable`` is false when the linear loop is unstable. None: both keys None.
+
+    Returns
+    -------
+    dict
+        ``rms_error_m``, ``max_abs_error_m``, ``rma``, ``rms_ref_error_m``,
+        ``max_abs_ref_error_m``, ``stable`` (True, False or None), ``stable_reason``,
+        ``linear_stable``, ``max_abs_pole``, ``saturated_samples``, ``window_blocks``,
+        ``block_s``, ``envelope_growth``, ``non_periodic_rms_m``, ``non_periodic_bound_m``,
+        ``frequency_hz``, ``sample_period_s``, ``steps``, ``window_s``, ``window_start_s``.
     """
     steps = int(measurement_m.size)
     w = steady_state_window(steps, sample_period_s, period_s)
@@ -81,26 +140,68 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
     er = yr - y
     finite = bool(np.all(np.isfinite(reference_m)) and np.all(np.isfinite(measurement_m))
                   and np.all(np.isfinite(command_v)) and np.all(np.isfinite(reference_model_m)))
-    lo, hi = voltage_limits_v
-    saturated = int(np.count_nonzero((u <= lo) | (u >= hi))) if finite else steps
-    q3 = slice(steps // 2, (3 * steps) // 4)
-    q4 = slice((3 * steps) // 4, steps)
-    full_e = reference_model_m - measurement_m
-    growing = finite and _rms(full_e[q4]) > 2.0 * _rms(full_e[q3]) + lsb_m
-    stable = finite and saturated == 0 and not growing
+    verdict = stability_verdict(e, u, yr, sample_period_s, voltage_limits_v, period_s,
+                                finite=finite, linear=linear, lsb_m=lsb_m,
+                                noise_std_m=noise_std_m)
+    if not finite:
+        verdict['saturated_samples'] = steps
     ptp = float(np.ptp(yr)) if yr.size else math.nan
     max_e = float(np.max(np.abs(e))) if finite else math.inf
-    return {
+    out = {
         'rms_error_m': _rms(e) if finite else math.inf,
         'max_abs_error_m': max_e,
         'rma': max_e / ptp if ptp > 0.0 else math.nan,
         'rms_ref_error_m': _rms(er) if finite else math.inf,
         'max_abs_ref_error_m': float(np.max(np.abs(er))) if finite else math.inf,
-        'stable': bool(stable),
-        'saturated_samples': saturated,
+        'stable': verdict.pop('stable'),
+        'stable_reason': verdict.pop('stable_reason'),
         'frequency_hz': frequency_hz,
         'sample_period_s': sample_period_s,
         'steps': steps,
         'window_s': w.duration_s,
         'window_start_s': w.start * sample_period_s,
     }
+    out.update(verdict)
+    return out
+
+
+def plant_input_limits_v(plant_limits_v: tuple[float, float],
+                         controller_limits_v: tuple[float, float] | None = None
+                         ) -> tuple[float, float]:
+    """Limits of the input the plant receives: the amplifier's, narrowed by the controller's.
+
+    The command is clipped by the controller (if its limits are given) and then by the
+    amplifier's input saturation; whichever limit is tighter is where the loop saturates.
+    """
+    lo, hi = float(plant_limits_v[0]), float(plant_limits_v[1])
+    if controller_limits_v is not None:
+        lo = max(lo, float(controller_limits_v[0]))
+        hi = min(hi, float(controller_limits_v[1]))
+    return lo, hi
+
+
+def decidable_duration_s(duration_s: float, sample_period_s: float,
+                         period_s: float | None = None) -> float:
+    """The shortest run of at least ``duration_s`` whose window gives a stability verdict.
+
+    The window (:func:`steady_state_window`) must hold at least
+    :data:`~ude_piezo_control.analysis.stability.MIN_BLOCKS` whole blocks (reference periods,
+    or 1 ms blocks without a period) and last at least
+    :data:`~ude_piezo_control.analysis.stability.MIN_WINDOW_S`; the run is lengthened one
+    block at a time until the window rule and the block cut say so.
+    """
+    from .stability import BLOCK_S, MIN_BLOCKS, MIN_WINDOW_S, cut_window
+
+    ts = float(sample_period_s)
+    block_s = period_s if period_s is not None and period_s > 0.0 else BLOCK_S
+    need = max(MIN_BLOCKS * block_s, MIN_WINDOW_S)
+    steps = max(int(round(float(duration_s) / ts)), int(math.ceil(2.0 * need / ts)))
+    step = max(1, int(math.ceil(block_s / ts)))
+    for _ in range(1000):
+        w = steady_state_window(steps, ts, period_s)
+        n = w.stop - w.start
+        if (cut_window(n, ts, period_s).count >= MIN_BLOCKS
+                and n * ts >= MIN_WINDOW_S * (1.0 - 1e-9)):
+            return steps * ts
+        steps += step
+    raise ValueError(f'no decidable window found from {steps} steps')  # pragma: no cover

@@ -9,13 +9,18 @@ disturbance at the input of the linear stage; output: the position y.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..core.plant import PlantModel
 from ..core.ude import DiscreteUDE
+
+if TYPE_CHECKING:
+    from ..config import RunConfig
 
 
 @dataclass(frozen=True)
@@ -112,3 +117,53 @@ def closed_loop(plant: PlantModel, controller: DiscreteUDE,
     c = np.zeros(size)
     c[ix:ix + n] = plant.c
     return ClosedLoop(a, b, c, plant.sample_period_s)
+
+
+#: Hysteresis slopes sampled over the operating range (as ``design_report``'s default).
+GAIN_POINTS = 5
+
+
+def linear_stability(cfg: 'RunConfig', gain_points: int = GAIN_POINTS, *,
+                     peak_to_peak_m: float | None = None) -> dict[str, Any]:
+    """Largest closed-loop pole magnitude of ``cfg``'s linear loop over the hysteresis slopes.
+
+    The loop of :func:`closed_loop` (plant, DAC delay, discrete controller) is evaluated at
+    ``gain_points`` slopes spaced geometrically over the operating range of the reference
+    (:func:`~ude_piezo_control.design.report.hysteresis_gain_range`: from the slope after a
+    reversal up to the slope at the end of a branch as long as the reference makes it), the
+    points ``ude-piezo design`` samples, so both agree for a sine or triangle. For other
+    references the design code takes the whole range (any amplitude); give
+    ``peak_to_peak_m``, the extent of the motion (e.g. of the reference samples and the rest
+    position), to use the range of a branch that long instead. Results are cached per
+    (plant, controller, reference, extent): sweeps and tests ask again and again.
+
+    Returns
+    -------
+    dict
+        ``linear_stable`` (every pole strictly inside the unit circle at every slope),
+        ``max_abs_pole`` (the largest |z|), ``slopes_m_per_v`` (the slopes evaluated).
+    """
+    ref = cfg.reference
+    if peak_to_peak_m is not None and ref.waveform not in ('sine', 'triangle'):
+        if not (peak_to_peak_m >= 0.0 and np.isfinite(peak_to_peak_m)):
+            raise ValueError(f'peak_to_peak_m: need a finite value >= 0, got {peak_to_peak_m}')
+        # A sine of that peak-to-peak: the design code's rule for the branch length.
+        ref = ref.replace(waveform='sine', amplitude_m=0.5 * float(peak_to_peak_m))
+    rho, slopes = _linear_stability(cfg.plant, cfg.controller, ref, int(gain_points))
+    return {'linear_stable': bool(rho < 1.0), 'max_abs_pole': rho, 'slopes_m_per_v': list(slopes)}
+
+
+@functools.lru_cache(maxsize=512)
+def _linear_stability(plant: Any, controller: Any, reference: Any,
+                      gain_points: int) -> tuple[float, tuple[float, ...]]:
+    from .report import hysteresis_gain_range
+
+    pm = plant.model()
+    cd = controller.discretise()
+    lo, hi = hysteresis_gain_range(plant, reference)['operating_m_per_v']
+    if hi <= lo * (1.0 + 1e-12) or gain_points <= 1:
+        slopes = (float(hi),)
+    else:
+        slopes = tuple(float(g) for g in np.geomspace(lo, hi, gain_points))
+    rho = max(float(np.max(np.abs(closed_loop(pm, cd, g).poles()))) for g in slopes)
+    return rho, slopes
