@@ -186,6 +186,12 @@ class BagWriter:
             raise BagError(self.path, 'already exists; refusing to overwrite a bag') from None
         self._pos = 0
         self._closed = False
+        #: The first write error (a `BagError` naming the bag); nothing is written after it.
+        self.error: BagError | None = None
+        #: When True, `write` after a failed write returns instead of raising, so that a
+        #: subscription callback does not die mid-sample; whoever runs the recorder checks
+        #: `error` (the graph runner does, between spins).
+        self.defer_errors = False
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._channels: list[_Channel] = []
         self._by_topic: dict[str, _Channel] = {}
@@ -332,6 +338,10 @@ class BagWriter:
         ValueError
             If the topic is unknown, the writer closed, or a time is not a uint64.
         """
+        if self.error is not None:
+            if self.defer_errors:
+                return
+            raise self.error
         try:
             channel = self._by_topic[topic]
         except KeyError:
@@ -354,7 +364,12 @@ class BagWriter:
         if log_time_ns > self._chunk_end:
             self._chunk_end = log_time_ns
         if len(buf) >= self._chunk_size:
-            self._finish_chunk()
+            try:
+                self._finish_chunk()
+            except BagError:
+                if not self.defer_errors:
+                    raise
+                return
         self._until_progress -= 1
         if not self._until_progress:
             self._until_progress = _PROGRESS_EVERY
@@ -483,6 +498,12 @@ class BagWriter:
         """Write the last chunk, the summary and footer, then ``metadata.yaml``; idempotent."""
         if self._closed:
             return
+        if self.error is not None:
+            # Nothing more can be written: leave the file (and its progress file) for `recover`.
+            self._closed = True
+            self._by_topic = {}
+            self._file.close()
+            return
         try:
             self._finish_chunk()
             info = self._bag_information()
@@ -542,13 +563,32 @@ class BagWriter:
         return raw.astype(np.uint64)
 
     def _emit(self, data: bytes | bytearray | memoryview) -> None:
+        if self.error is not None:
+            raise self.error
         view = memoryview(data)
-        while view:
-            written = self._file.write(view)
-            if written is None:
-                raise OSError(f'{self.path}: non-blocking write refused')
-            view = view[written:]
+        try:
+            while view:
+                written = self._file.write(view)
+                if written is None:
+                    raise OSError(f'{self.path}: non-blocking write refused')
+                view = view[written:]
+        except OSError as exc:
+            self.error = self._write_failure(exc)
+            raise self.error from None
         self._pos += len(data)
+
+    def _write_failure(self, exc: OSError) -> BagError:
+        """One line for a failed write: the bag, what it holds, and what to do next."""
+        import errno
+
+        messages = sum(c.count for c in self._channels)
+        samples = self._by_topic['/displacement'].count if '/displacement' in self._by_topic \
+            else None
+        what = 'disk full' if exc.errno == errno.ENOSPC else 'write failed'
+        held = f'{messages} messages' + (f' ({samples} samples)' if samples is not None else '')
+        return BagError(self.directory, f'{what} after {held}: {exc.strerror or exc}; the bag is '
+                        f'unfinished: `ude-piezo bag recover {self.directory}` (where there is '
+                        'room: copy the directory first) rescues every complete chunk')
 
     def _channel_record(self, channel: _Channel) -> bytes:
         schema_id = self._schemas[channel.type_name][0]
@@ -679,5 +719,9 @@ class BagWriter:
             'wall_time_ns': time.time_ns(),
         }
         tmp = self.progress_path.with_name('.' + self.progress_path.name + '.tmp')
-        tmp.write_text(json.dumps(state), encoding='utf-8')
-        os.replace(tmp, self.progress_path)
+        try:
+            tmp.write_text(json.dumps(state), encoding='utf-8')
+            os.replace(tmp, self.progress_path)
+        except OSError:
+            # Best effort (a full disk): the last progress file that made it stays.
+            tmp.unlink(missing_ok=True)

@@ -9,6 +9,7 @@ loop must have published, and the signals come back as arrays for the metrics.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import shutil
@@ -19,7 +20,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import yaml
@@ -42,6 +43,74 @@ EXECUTABLES = {'plant': 'plant_node', 'reference': 'reference_node',
 
 class GraphError(RuntimeError):
     """The graph run failed (timeout, lost messages, a node's error); the message says why."""
+
+
+class RunInterrupted(GraphError):
+    """The run was stopped by SIGINT or SIGTERM (see `stop_on_signals`).
+
+    Attributes
+    ----------
+    signal_number : int
+        The signal that stopped it.
+    counts : dict of str to int
+        Messages the recorder had received per topic when it stopped.
+    """
+
+    def __init__(self, signal_number: int, counts: dict[str, int]) -> None:
+        name = signal.Signals(signal_number).name
+        loop = [n for t, n in counts.items() if t in SIGNAL_TOPICS.values()]
+        done = min(loop) if loop else 0
+        super().__init__(f'stopped by {name} after {done} complete samples')
+        self.signal_number = signal_number
+        self.counts = dict(counts)
+
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal number (130 for SIGINT, 143 for SIGTERM), as shells report it."""
+        return 128 + self.signal_number
+
+
+_stop_signal: list[int] = []
+#: Called on a stop signal: each wakes a spin that would otherwise wait for the run's end.
+_wakers: list[Any] = []
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """While active, SIGINT and SIGTERM stop a graph run between two spins (within 0.2 s).
+
+    The handler only notes the signal; the run loops raise `RunInterrupted`, so no callback is
+    cut short (a KeyboardInterrupt inside a publish would leave a traceback and a sample half
+    sent) and the caller can close the bag normally.  Main thread only.
+    """
+    previous = {}
+
+    def note(signum: int, _frame: Any) -> None:
+        _stop_signal.append(signum)
+        for wake in list(_wakers):
+            wake()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, note)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        _stop_signal.clear()
+
+
+def _check_stop(recorder: Any) -> None:
+    if _stop_signal:
+        counts = dict(recorder.counts) if recorder is not None else {}
+        raise RunInterrupted(_stop_signal[0], counts)
+
+
+def _check_writer(writer: Any) -> None:
+    """Stop the run with the bag writer's error (e.g. a full disk) as one line."""
+    error = getattr(writer, 'error', None)
+    if error is not None:
+        raise GraphError(str(error))
 
 
 @dataclass
@@ -129,6 +198,8 @@ def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
     called on every turn of the supervising loop, e.g. to inject a fault.
     """
     ensure_localhost()
+    if writer is not None:
+        writer.defer_errors = True  # a failed write stops the run between spins, not mid-sample
     steps = step_count(duration_s, cfg.sample_period_s)
     if timeout_s is None:
         timeout_s = 60.0 + steps / 500.0  # generous: a stalled loop makes no progress at all
@@ -202,6 +273,13 @@ class InProcessGraph:
             self.executor.spin_once(timeout_sec=min(0.05, left))
         return True
 
+    def _check(self) -> None:
+        """Raise for a stop signal, a failed bag writer or a node's own error."""
+        _check_stop(self.recorder)
+        if self.recorder is not None:
+            _check_writer(self.recorder.writer)
+        self._raise_node_errors()
+
     def _raise_node_errors(self) -> None:
         for node in (self.reference, self.controller):
             if node is not None and node.errors:
@@ -219,12 +297,20 @@ class InProcessGraph:
             done.set_result(True)
         t0 = time.perf_counter()
         deadline = t0 + timeout_s
-        while not done.done():
-            self.executor.spin_until_future_complete(done, timeout_sec=1.0)
-            self._raise_node_errors()
-            if time.perf_counter() > deadline:
-                raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
-                                 f'{plant.plant.step_index}')
+        # A busy EventsExecutor does not return at its timeout: a stop signal completes the
+        # future instead (the handler runs between two callbacks).
+        wake = (lambda: done.done() or done.set_result(False))
+        _wakers.append(wake)
+        try:
+            while not done.done():
+                self.executor.spin_until_future_complete(done, timeout_sec=0.2)
+                self._check()
+                if time.perf_counter() > deadline:
+                    raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
+                                     f'{plant.plant.step_index}')
+        finally:
+            _wakers.remove(wake)
+        self._check()  # a stop signal completes the future too
         return time.perf_counter() - t0
 
     def close(self) -> None:
@@ -293,7 +379,8 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
     env = dict(os.environ)
     if domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(domain_id)
-    tmp = tempfile.mkdtemp(prefix='ude_piezo_graph_')
+    _remove_stale_graph_dirs()
+    tmp = tempfile.mkdtemp(prefix=f'{GRAPH_DIR_PREFIX}{os.getpid()}_')
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Any] = {}
     ctx = Context()
@@ -310,9 +397,10 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         starter = rec.create_publisher(Empty, '/piezo_plant/start', 10)
         for comp, node in (('reference', 'reference_generator'), ('controller', 'ude_controller'),
                            ('plant', 'piezo_plant')):
-            logs[comp] = open(Path(tmp) / f'{node}.log', 'wb')
+            logs[comp] = open(Path(tmp) / f'{node}.log', 'w+b')
             procs[comp] = subprocess.Popen(
-                [executable(EXECUTABLES[comp]), '--ros-args', '--params-file', str(files[node])],
+                _dies_with_parent([executable(EXECUTABLES[comp]), '--ros-args',
+                                   '--params-file', str(files[node])]),
                 env=env, stdout=logs[comp], stderr=subprocess.STDOUT)
         executor = EventsExecutor(context=ctx)
         executor.add_node(rec)
@@ -324,20 +412,27 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         while not (all(rec.matched()[t] >= 1 for t in needed)
                    and starter.get_subscription_count() >= 1):
             executor.spin_once(timeout_sec=0.01)
+            _check_stop(rec)
             _check_alive(procs, logs, tmp)
             if time.perf_counter() > deadline:
                 raise GraphError('timed out waiting for the nodes to connect')
+        if not os.environ.get(KEEP_LOGS_ENV):
+            # The nodes have read their parameter files and hold their logs open: nothing is
+            # left behind even if this process is killed from here on.
+            shutil.rmtree(tmp, ignore_errors=True)
         starter.publish(Empty())
         t0 = time.perf_counter()
         progress, progress_t = -1, t0
         while procs['plant'].poll() is None:
             executor.spin_once(timeout_sec=0.05)
+            _check_stop(rec)
+            _check_writer(writer)
             if monitor is not None:
                 monitor(rec, procs)
             for comp in ('reference', 'controller'):
                 if procs[comp].poll() is not None:
                     raise GraphError(f'{EXECUTABLES[comp]} exited with status '
-                                     f'{procs[comp].returncode}: {_tail(logs[comp].name)}')
+                                     f'{procs[comp].returncode}: {_tail(logs[comp])}')
             now = time.perf_counter()
             done = rec.counts['/voltage']
             if done != progress:
@@ -345,15 +440,16 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
             elif now - progress_t > STALL_TIMEOUT_S:
                 raise GraphError(f'the loop stalled at sample {done} (no command for '
                                  f'{STALL_TIMEOUT_S:.0f} s); recorder counts {rec.counts}; '
-                                 + '; '.join(f'{EXECUTABLES[c]}: {_tail(logs[c].name)}'
+                                 + '; '.join(f'{EXECUTABLES[c]}: {_tail(logs[c])}'
                                              for c in procs))
             if now > deadline:
                 raise GraphError(f'timed out after {timeout_s:.0f} s; recorder counts '
                                  f'{rec.counts}')
         wall = time.perf_counter() - t0
+        _check_stop(rec)
         if procs['plant'].returncode != 0:
             raise GraphError(f'plant_node exited with status {procs["plant"].returncode}: '
-                             f'{_tail(logs["plant"].name)}')
+                             f'{_tail(logs["plant"])}')
         drain_until = time.perf_counter() + 10.0
         if mode == 'lockstep':
             while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
@@ -384,6 +480,47 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+#: Temporary directories of process-mode runs: ``<prefix><pid of the runner>_<random>``.
+GRAPH_DIR_PREFIX = 'ude_piezo_graph_'
+
+
+def _remove_stale_graph_dirs() -> None:
+    """Remove the temporary directories of process-mode runs whose runner no longer exists.
+
+    A runner removes its own directory once the nodes have started; only a runner killed while
+    they were starting leaves one behind, and the next run clears it.
+    """
+    for path in Path(tempfile.gettempdir()).glob(f'{GRAPH_DIR_PREFIX}*_*'):
+        pid_text = path.name[len(GRAPH_DIR_PREFIX):].split('_', 1)[0]
+        if not pid_text.isdigit() or Path(f'/proc/{pid_text}').exists():
+            continue
+        shutil.rmtree(path, ignore_errors=True)
+
+
+#: Run in the child before the node's executable: the kernel sends it SIGTERM when this
+#: process dies (PR_SET_PDEATHSIG survives exec), and it exits at once if this process is
+#: already gone.
+_TRAMPOLINE = (
+    'import ctypes, os, signal, sys\n'
+    'ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)\n'
+    'os.getppid() == int(sys.argv[1]) or sys.exit(1)\n'
+    'os.execv(sys.argv[2], sys.argv[2:])\n'
+)
+
+
+def _dies_with_parent(argv: list[str]) -> list[str]:
+    """``argv`` wrapped so that the child is terminated when this process dies (Linux)."""
+    if not sys.platform.startswith('linux'):
+        return argv
+    exe = argv[0]
+    with open(exe, 'rb') as f:
+        script = f.read(2) == b'#!'
+    # A console script is a Python file: exec this interpreter on it (its shebang may not be
+    # this interpreter).
+    target = [sys.executable, exe, *argv[1:]] if script else argv
+    return [sys.executable, '-c', _TRAMPOLINE, str(os.getpid()), *target]
+
+
 def stop_processes(procs: dict[str, 'subprocess.Popen[bytes]'], timeout_s: float = 10.0) -> None:
     """Ctrl-C each process we started that still runs; kill (by its pid) what ignores it."""
     for proc in procs.values():
@@ -401,12 +538,18 @@ def _check_alive(procs: dict[str, Any], logs: dict[str, Any], tmp: str) -> None:
     for comp, proc in procs.items():
         if proc.poll() is not None:
             raise GraphError(f'{EXECUTABLES[comp]} exited with status {proc.returncode} '
-                             f'before the run started: {_tail(logs[comp].name)}')
+                             f'before the run started: {_tail(logs[comp])}')
 
 
-def _tail(path: str) -> str:
+def _tail(log: Any) -> str:
+    """The last lines of a node's log (an open file shared with the node: read by pread, so
+    the node's write position is not moved, and readable after its directory was removed)."""
     try:
-        lines = Path(path).read_text(errors='replace').strip().splitlines()
-    except OSError:
+        fd = log.fileno()
+        size = os.fstat(fd).st_size
+        start = max(0, size - 4096)
+        text = os.pread(fd, size - start, start).decode('utf-8', errors='replace')
+    except (OSError, ValueError):
         return '(no output)'
+    lines = text.strip().splitlines()
     return ' | '.join(lines[-3:]) if lines else '(no output)'
