@@ -10,7 +10,7 @@ export ROS_DOMAIN_ID ?= 42
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export MPLBACKEND := Agg
 
-.PHONY: venv reinstall demo test bench results clean
+.PHONY: venv reinstall demo test bench results clean mutation
 
 venv: $(STAMP)
 
@@ -47,6 +47,12 @@ bench: reinstall
 # Regenerates docs/results.md (tables and figures, each with the command that made it).
 results: reinstall
 	$(PY) tools/make_results.py
+
+# Curated mutation testing of core/ and the bag writer/reader against the fast test dirs, one
+# mutant at a time; stops starting mutants after MUTATION_BUDGET_S. Report: docs/mutation.md.
+MUTATION_BUDGET_S ?= 5400
+mutation: reinstall
+	$(PY) tools/mutation.py --budget-s $(MUTATION_BUDGET_S)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,109 @@
+"""CDR payloads (bag/cdr.py) against rosbags' serializer, and on arbitrary bytes.
+
+Every float64 and every int32/uint32 clock field is encoded exactly as rosbags' own CDR
+serializer does (an independent implementation), decodes back bit for bit, and arbitrary bytes
+give a value or a `CdrError`, never another exception.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from ude_piezo_control.bag import cdr
+from ude_piezo_control.bag.cdr import CdrError
+
+
+@pytest.fixture(scope='module')
+def store():  # type: ignore[no-untyped-def]
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True)
+INT32 = st.integers(-2**31, 2**31 - 1)
+UINT32 = st.integers(0, 2**32 - 1)
+
+
+def bits(x: float) -> bytes:
+    return struct.pack('<d', x)
+
+
+@given(ANY_FLOAT)
+def test_float64_is_rosbags_cdr_and_round_trips(store, value: float) -> None:  # type: ignore
+    msg = store.types['std_msgs/msg/Float64'](data=value)
+    theirs = bytes(store.serialize_cdr(msg, 'std_msgs/msg/Float64'))
+    ours = cdr.encode_float64(value)
+    assert ours == theirs
+    assert bits(cdr.decode_float64(ours)) == bits(value)
+    assert bits(store.deserialize_cdr(ours, 'std_msgs/msg/Float64').data) == bits(value)
+
+
+@given(st.lists(ANY_FLOAT, max_size=20))
+def test_float64_many_equals_one_by_one(values: list[float]) -> None:
+    array = np.array(values, dtype=np.float64)
+    payloads = cdr.encode_float64_many(array)
+    assert payloads == [cdr.encode_float64(v) for v in values]
+    decoded = cdr.decode_float64_many(b''.join(payloads), len(values))
+    assert decoded.tobytes() == array.tobytes()
+
+
+@given(INT32, UINT32)
+def test_clock_is_rosbags_cdr_and_round_trips(store, sec: int, nanosec: int) -> None:  # type: ignore
+    time_ = store.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    msg = store.types['rosgraph_msgs/msg/Clock'](clock=time_)
+    theirs = bytes(store.serialize_cdr(msg, 'rosgraph_msgs/msg/Clock'))
+    assert cdr.encode_clock(sec, nanosec) == theirs
+    assert cdr.decode_clock(theirs) == (sec, nanosec)
+
+
+@given(st.integers(-2**80, 2**80), st.integers(-2**40, 2**40))
+def test_clock_out_of_range_is_a_cdr_error(sec: int, nanosec: int) -> None:
+    valid = -2**31 <= sec < 2**31 and 0 <= nanosec < 2**32
+    if valid:
+        assert len(cdr.encode_clock(sec, nanosec)) == cdr.CLOCK_SIZE
+    else:
+        with pytest.raises(CdrError):
+            cdr.encode_clock(sec, nanosec)
+
+
+@given(st.integers(-2**70, 2**70))
+def test_clock_ns_splits_like_ros_or_refuses(time_ns: int) -> None:
+    sec, nanosec = time_ns // 10**9, time_ns % 10**9  # floor seconds, 0 <= nanosec < 1e9
+    if -2**31 <= sec < 2**31:
+        assert cdr.decode_clock(cdr.encode_clock_ns(time_ns)) == (sec, nanosec)
+    else:
+        with pytest.raises(CdrError):
+            cdr.encode_clock_ns(time_ns)
+
+
+@given(st.binary(max_size=24), st.sampled_from([bytes, bytearray, memoryview]))
+def test_arbitrary_bytes_decode_or_give_a_cdr_error(raw: bytes, kind: type) -> None:
+    payload = kind(raw)
+    header_ok = raw[:4] == b'\x00\x01\x00\x00'
+    for decode, size, unpack in ((cdr.decode_float64, 12, '<d'), (cdr.decode_clock, 12, '<iI')):
+        if len(raw) >= size and header_ok:
+            expected = struct.unpack_from(unpack, raw, 4)
+            got = decode(payload)
+            got = got if isinstance(got, tuple) else (got,)
+            assert struct.pack(unpack, *got) == struct.pack(unpack, *expected)
+        else:
+            with pytest.raises(CdrError):
+                decode(payload)
+
+
+@given(st.binary(max_size=60), st.integers(-3, 6))
+def test_many_on_arbitrary_bytes_decodes_or_gives_a_cdr_error(raw: bytes, count: int) -> None:
+    rows_ok = count >= 0 and len(raw) == 12 * count and all(
+        raw[12 * i:12 * i + 4] == b'\x00\x01\x00\x00' for i in range(max(count, 0)))
+    if rows_ok:
+        values = cdr.decode_float64_many(raw, count)
+        assert values.tobytes() == b''.join(raw[12 * i + 4:12 * i + 12] for i in range(count))
+    else:
+        with pytest.raises(CdrError):
+            cdr.decode_float64_many(raw, count)

@@ -1,0 +1,468 @@
+"""Parameter sets at their boundaries: a valid set constructs, an invalid one is refused.
+
+Every field of the plant, controller, reference and safety parameter sets is drawn at random.
+The bounds below are written out by hand from the README's parameter tables and the physics (a
+sample period is positive and at most 10 ms, a damping ratio is in (0, 10], a dead time is a whole
+number of samples between 0 and 100, ...); they are *not* read from the code's specs, so a bound
+changed in the code fails here. A valid set must construct and keep the values given; a set
+with one invalid field (out of range, not finite, or of the wrong type) must raise
+`ParameterError` naming that field (``name`` or ``name[i]``), never any other exception.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
+
+from ude_piezo_control.core.errors import ParameterError
+from ude_piezo_control.core.plant import PlantParameters
+from ude_piezo_control.core.reference import (Chirp, Multisine, ReferenceParameters, Sampled,
+                                              Sine, Step, Triangle)
+from ude_piezo_control.core.safety import ControllerSafety, PlantSafety
+from ude_piezo_control.core.ude import ControllerParameters
+
+INF = math.inf
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The valid values of one field: a float/int interval, a bool, a string or a tuple."""
+
+    kind: str  # 'float', 'int', 'bool', 'str', 'floats', 'ints'
+    low: float = -INF
+    high: float = INF
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+
+
+def positive(high: float = INF) -> Bound:
+    return Bound('float', 0.0, high, low_open=True)
+
+
+def nonneg() -> Bound:
+    return Bound('float', 0.0)
+
+
+ANY = Bound('float')
+
+#: Hand-written bounds (README "Bad input", DESIGN.md 5); the cross-field rules are tested apart.
+PLANT = {
+    'sample_period_s': positive(1e-2),
+    'input_delay_samples': Bound('int', 0, 100),
+    'amplifier_gain': positive(),
+    'input_voltage_min_v': ANY,
+    'input_voltage_max_v': ANY,
+    'resonance_frequency_hz': positive(),
+    'damping_ratio': positive(10.0),
+    'hysteresis_thresholds_v': Bound('floats', 0.0),
+    'hysteresis_weights_m_per_v': Bound('floats', 0.0, low_open=True),
+    'hysteresis_linear_gain_m_per_v': nonneg(),
+    'hysteresis_rate_coefficient_s': nonneg(),
+    'sensor_resolution_m': nonneg(),
+    'sensor_noise_std_m': nonneg(),
+    'noise_seed': Bound('int', 0),
+}
+CONTROLLER = {
+    'sample_period_s': positive(1e-2),
+    'model_pole_rad_s': positive(),
+    'model_gain_m_per_v_s': ANY,  # any sign, nonzero (cross-field test)
+    'reference_model_pole_rad_s': positive(),
+    'reference_model_gain_rad_s': positive(),
+    'error_gain_per_s': positive(),
+    'filter_alpha_rad_s': positive(),
+    'internal_model_frequency_hz': positive(),
+    'internal_model_harmonics': Bound('ints', 1),
+    'internal_model_alpha_rad_s': Bound('floats', 0.0, low_open=True),
+    'internal_model_beta_rad2_s2': Bound('floats', 0.0, low_open=True),
+    'voltage_min_v': ANY,
+    'voltage_max_v': ANY,
+    'anti_windup': Bound('bool'),
+}
+REFERENCE = {
+    'sample_period_s': positive(1e-2),
+    'waveform': Bound('str', choices=('sine', 'step', 'triangle', 'multisine', 'chirp',
+                                      'samples')),
+    'frequency_hz': positive(),
+    'amplitude_m': ANY,
+    'offset_m': ANY,
+    'phase_rad': ANY,
+    'step_time_s': nonneg(),
+    'chirp_stop_hz': positive(),
+    'chirp_duration_s': positive(),
+    'multisine_frequencies_hz': Bound('floats', 0.0, low_open=True),
+    'multisine_amplitudes_m': Bound('floats'),
+    'samples_file': Bound('str'),
+    'travel_min_m': ANY,
+    'travel_max_m': ANY,
+}
+CONTROLLER_SAFETY = {
+    'measurement_min_m': ANY, 'measurement_max_m': ANY, 'reference_min_m': ANY,
+    'reference_max_m': ANY, 'safe_voltage_v': ANY, 'measurement_timeout_s': positive(),
+}
+PLANT_SAFETY = {
+    'safe_voltage_v': ANY, 'command_timeout_s': positive(), 'safe_ramp_v_per_s': positive(),
+}
+SETS: dict[str, tuple[type, dict[str, Bound]]] = {
+    'plant': (PlantParameters, PLANT),
+    'controller': (ControllerParameters, CONTROLLER),
+    'reference': (ReferenceParameters, REFERENCE),
+    'controller_safety': (ControllerSafety, CONTROLLER_SAFETY),
+    'plant_safety': (PlantSafety, PLANT_SAFETY),
+}
+
+
+def test_the_table_names_every_field() -> None:
+    """A field added to a parameter set without a bound here fails (so every field is drawn)."""
+    import dataclasses
+
+    for name, (cls, table) in SETS.items():
+        assert {f.name for f in dataclasses.fields(cls)} == set(table), name
+
+
+# -- strategies ------------------------------------------------------------------------------------
+
+def finite(bound: Bound) -> st.SearchStrategy[float]:
+    """Finite floats inside ``bound`` (magnitudes up to 1e12; tiny ones included)."""
+    low = max(bound.low, -1e12)
+    high = min(bound.high, 1e12)
+    return st.floats(low, high, exclude_min=bound.low_open and low == bound.low,
+                     exclude_max=bound.high_open and high == bound.high,
+                     allow_nan=False, allow_infinity=False)
+
+
+def valid_value(bound: Bound) -> st.SearchStrategy[Any]:
+    if bound.kind == 'float':
+        return finite(bound)
+    if bound.kind == 'int':
+        top = int(min(bound.high, 2**62))
+        return st.one_of(st.integers(int(bound.low), top),
+                         st.just(10**400) if bound.high == INF else st.just(top))
+    if bound.kind == 'bool':
+        return st.booleans()
+    if bound.kind == 'str':
+        return st.sampled_from(bound.choices) if bound.choices else st.text(max_size=20)
+    element = Bound('float' if bound.kind == 'floats' else 'int', bound.low, bound.high,
+                    bound.low_open, bound.high_open)
+    return st.lists(valid_value(element), min_size=1, max_size=4).map(tuple)
+
+
+def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
+    """Values of a scalar field that break its own bound or type."""
+    options: list[st.SearchStrategy[Any]] = [
+        st.sampled_from([None, 'text', [1.0], {'a': 1.0}, b'\x00'])]
+    if bound.kind == 'bool':
+        return st.one_of(st.sampled_from([0, 1, 0.0, 'true', None]))
+    if bound.kind == 'str':
+        options = [st.sampled_from([None, 1, 1.5, True, ['sine']])]
+        if bound.choices:
+            options.append(st.text(max_size=10).filter(lambda s: s not in bound.choices))
+        return st.one_of(options)
+    options.append(st.sampled_from([math.nan, INF, -INF, True, False]))
+    # Python ints beyond any float: never a valid float; for an int field, outside its bounds
+    huge = [h for h in (10**400, -10**400) if bound.kind == 'float'
+            or (h > 0 and bound.high < INF) or (h < 0 and bound.low > -INF)]
+    options.append(st.sampled_from(huge or [math.nan]))
+    if bound.kind == 'int':
+        options.append(st.floats(allow_nan=False, allow_infinity=False).filter(
+            lambda x: not x.is_integer()))
+    if bound.low > -INF:
+        below = (st.just(bound.low) if bound.low_open else st.nothing())
+        step_below = st.floats(-1e12, bound.low, exclude_max=True, allow_nan=False)
+        if bound.kind == 'int':
+            step_below = st.integers(-2**40, int(bound.low) - 1)  # type: ignore[assignment]
+        options += [below, step_below]
+    if bound.high < INF:
+        above = (st.just(bound.high) if bound.high_open else st.nothing())
+        step_above = st.floats(bound.high, 1e12, exclude_min=True, allow_nan=False)
+        if bound.kind == 'int':
+            step_above = st.integers(int(bound.high) + 1, 2**40)  # type: ignore[assignment]
+        options += [above, step_above]
+    return st.one_of(options)
+
+
+def invalid_value(bound: Bound) -> st.SearchStrategy[tuple[Any, int | None]]:
+    """(value, index of the bad element or None for the whole field)."""
+    if bound.kind in ('floats', 'ints'):
+        element = Bound('float' if bound.kind == 'floats' else 'int', bound.low, bound.high,
+                        bound.low_open, bound.high_open)
+
+        @st.composite
+        def bad_element(draw: Callable[..., Any]) -> tuple[Any, int | None]:
+            good = draw(st.lists(valid_value(element), min_size=1, max_size=3))
+            i = draw(st.integers(0, len(good)))
+            bad = draw(invalid_scalar(element).filter(
+                lambda v: not isinstance(v, (list, dict, bytes))))
+            return tuple(good[:i]) + (bad,) + tuple(good[i:]), i
+
+        return st.one_of(bad_element(),
+                         st.sampled_from([1.0, 'abc', None]).map(lambda v: (v, None)))
+    return invalid_scalar(bound).map(lambda v: (v, None))
+
+
+def same(a: Any, b: Any) -> bool:
+    if isinstance(a, tuple):
+        return isinstance(b, tuple) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and a == b or (isinstance(b, float) and float(a) == b)
+
+
+# -- valid sets --------------------------------------------------------------------------------
+
+@st.composite
+def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    values = {name: draw(valid_value(b)) for name, b in PLANT.items()
+              if not name.startswith('hysteresis_t') and not name.startswith('hysteresis_w')}
+    n = draw(st.integers(0, 5))
+    thresholds = sorted(draw(st.lists(finite(nonneg()), min_size=n, max_size=n)))
+    weights = draw(st.lists(finite(PLANT['hysteresis_weights_m_per_v'].__class__(
+        'float', 0.0, low_open=True)), min_size=n, max_size=n))
+    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+    values.update(hysteresis_thresholds_v=tuple(thresholds),
+                  hysteresis_weights_m_per_v=tuple(weights),
+                  input_voltage_min_v=lo, input_voltage_max_v=hi)
+    return values
+
+
+@st.composite
+def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    values = {name: draw(valid_value(b)) for name, b in CONTROLLER.items()
+              if not name.startswith('internal_model')}
+    assume(values['model_gain_m_per_v_s'] != 0.0)
+    ts = values['sample_period_s'] = draw(st.floats(1e-12, 1e-2, allow_nan=False))
+    n = draw(st.integers(0, 3))
+    harmonics = draw(st.lists(st.integers(1, 9), min_size=n, max_size=n, unique=True))
+    top = max(harmonics, default=1)
+    nyquist = 0.5 / ts
+    values['internal_model_frequency_hz'] = draw(st.floats(
+        nyquist / top * 1e-6, nyquist / top, exclude_max=True, allow_nan=False))
+    values['internal_model_harmonics'] = tuple(harmonics)
+    pos = finite(positive())
+    values['internal_model_alpha_rad_s'] = tuple(draw(st.lists(pos, min_size=n, max_size=n)))
+    values['internal_model_beta_rad2_s2'] = tuple(draw(st.lists(pos, min_size=n, max_size=n)))
+    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+    values.update(voltage_min_v=lo, voltage_max_v=hi)
+    return values
+
+
+@st.composite
+def reference_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    values = {name: draw(valid_value(b)) for name, b in REFERENCE.items()}
+    if values['waveform'] == 'samples' and not values['samples_file']:
+        values['samples_file'] = 'samples.csv'
+    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+    values.update(travel_min_m=lo, travel_max_m=hi)
+    return values
+
+
+@st.composite
+def ordered_pairs(draw: Callable[..., Any], table: dict[str, Bound],
+                  pairs: list[tuple[str, str]]) -> dict[str, Any]:
+    values = {name: draw(valid_value(b)) for name, b in table.items()}
+    for lo_name, hi_name in pairs:
+        lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+        values.update({lo_name: lo, hi_name: hi})
+    return values
+
+
+VALID = {
+    'plant': plant_values(),
+    'controller': controller_values(),
+    'reference': reference_values(),
+    'controller_safety': ordered_pairs(CONTROLLER_SAFETY, [
+        ('measurement_min_m', 'measurement_max_m'), ('reference_min_m', 'reference_max_m')]),
+    'plant_safety': ordered_pairs(PLANT_SAFETY, []),
+}
+
+
+@pytest.mark.parametrize('name', sorted(SETS))
+def test_a_valid_set_constructs_and_keeps_its_values(name: str) -> None:
+    cls, _ = SETS[name]
+
+    @given(VALID[name])
+    def check(values: dict[str, Any]) -> None:
+        obj = cls(**values)
+        for key, value in values.items():
+            assert same(value, getattr(obj, key)), (key, value, getattr(obj, key))
+
+    check()
+
+
+# -- invalid fields ----------------------------------------------------------------------------
+
+def _defaults(name: str) -> dict[str, Any]:
+    return {}
+
+
+@pytest.mark.parametrize('name', sorted(SETS))
+def test_one_invalid_field_is_refused_naming_it(name: str) -> None:
+    cls, table = SETS[name]
+    fields = sorted(table)
+
+    @given(st.sampled_from(fields).flatmap(
+        lambda f: invalid_value(table[f]).map(lambda v: (f, v[0], v[1]))))
+    def check(case: tuple[str, Any, int | None]) -> None:
+        field, value, index = case
+        with pytest.raises(ParameterError) as info:
+            cls(**{field: value})
+        expected = field if index is None else f'{field}[{index}]'
+        assert info.value.field in (field, expected), (info.value.field, field, value)
+        assert str(info.value).startswith(info.value.field)
+
+    check()
+
+
+@pytest.mark.parametrize('cls,low,high', [
+    (PlantParameters, 'input_voltage_min_v', 'input_voltage_max_v'),
+    (ControllerParameters, 'voltage_min_v', 'voltage_max_v'),
+    (ReferenceParameters, 'travel_min_m', 'travel_max_m'),
+    (ControllerSafety, 'measurement_min_m', 'measurement_max_m'),
+    (ControllerSafety, 'reference_min_m', 'reference_max_m'),
+])
+@given(data=st.data())
+def test_a_lower_limit_at_or_above_the_upper_is_refused(cls: type, low: str, high: str,
+                                                        data: st.DataObject) -> None:
+    hi = data.draw(finite(ANY))
+    lo = data.draw(st.floats(hi, 1e12, allow_nan=False))  # lo >= hi
+    with pytest.raises(ParameterError) as info:
+        cls(**{low: lo, high: hi})
+    assert info.value.field in (low, high)
+
+
+@given(st.integers(1, 9), st.floats(1e-7, 1e-2, allow_nan=False))
+def test_an_internal_model_harmonic_at_or_above_nyquist_is_refused(harmonic: int,
+                                                                   ts: float) -> None:
+    nyquist = 0.5 / ts
+    f = nyquist / harmonic  # at Nyquist (up to rounding), then above
+    while harmonic * f < nyquist:
+        f = math.nextafter(f, INF)
+    for freq in (f, f * 1.5):
+        with pytest.raises(ParameterError) as info:
+            ControllerParameters(sample_period_s=ts, internal_model_frequency_hz=freq,
+                                 internal_model_harmonics=(harmonic,))
+        assert info.value.field == 'internal_model_frequency_hz'
+
+
+def test_a_zero_model_gain_is_refused() -> None:
+    for zero in (0.0, -0.0, 0):
+        with pytest.raises(ParameterError) as info:
+            ControllerParameters(model_gain_m_per_v_s=zero)
+        assert info.value.field == 'model_gain_m_per_v_s'
+
+
+@given(st.integers(1, 4), st.integers(0, 4))
+def test_one_alpha_and_beta_per_harmonic(n: int, m: int) -> None:
+    assume(n != m)
+    harmonics = tuple(range(1, n + 1))
+    with pytest.raises(ParameterError) as info:
+        ControllerParameters(internal_model_frequency_hz=100.0, internal_model_harmonics=harmonics,
+                             internal_model_alpha_rad_s=(1000.0,) * m,
+                             internal_model_beta_rad2_s2=(1e6,) * n)
+    assert info.value.field == 'internal_model_alpha_rad_s'
+
+
+@given(st.lists(st.integers(1, 5), min_size=2, max_size=4).filter(
+    lambda h: len(set(h)) < len(h)))
+def test_a_repeated_harmonic_is_refused(harmonics: list[int]) -> None:
+    n = len(harmonics)
+    with pytest.raises(ParameterError) as info:
+        ControllerParameters(internal_model_frequency_hz=100.0,
+                             internal_model_harmonics=tuple(harmonics),
+                             internal_model_alpha_rad_s=(1000.0,) * n,
+                             internal_model_beta_rad2_s2=(1e6,) * n)
+    assert info.value.field.startswith('internal_model_harmonics[')
+
+
+def test_samples_waveform_needs_a_file() -> None:
+    with pytest.raises(ParameterError) as info:
+        ReferenceParameters(waveform='samples', samples_file='')
+    assert info.value.field == 'samples_file'
+
+
+# Plant hysteresis: the play operators' own checks (core/hysteresis.py) name the fields of
+# HysteresisParameters ('thresholds_v[1]', 'weights_m_per_v'), not those of PlantParameters
+# ('hysteresis_thresholds_v', 'hysteresis_weights_m_per_v'): a user who wrote the latter is
+# told about a name that appears in no parameter file. Reported to the lead (plant.py is not
+# ours); strict xfail, so the fix shows up as an XPASS to remove the mark.
+@pytest.mark.xfail(strict=True, reason='hysteresis errors name HysteresisParameters fields')
+@pytest.mark.parametrize('values,field', [
+    ({'hysteresis_thresholds_v': (1.0, 0.0), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
+     'hysteresis_thresholds_v[1]'),
+    ({'hysteresis_thresholds_v': (1.0,), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
+     'hysteresis_weights_m_per_v'),
+])
+def test_plant_hysteresis_errors_name_the_plant_field(values: dict[str, Any], field: str) -> None:
+    with pytest.raises(ParameterError) as info:
+        PlantParameters(**values)
+    assert info.value.field == field
+
+
+# -- the reference shapes (dataclasses of core/reference.py) -------------------------------
+
+NUMBERS = st.one_of(finite(ANY), st.sampled_from([math.nan, INF, -INF]))
+SHAPES: dict[type, dict[str, Bound]] = {
+    Sine: {'frequency_hz': positive(), 'amplitude_m': ANY, 'offset_m': ANY, 'phase_rad': ANY},
+    Step: {'amplitude_m': ANY, 'offset_m': ANY, 'time_s': ANY},
+    Triangle: {'frequency_hz': positive(), 'amplitude_m': ANY, 'offset_m': ANY},
+    Chirp: {'start_hz': positive(), 'stop_hz': positive(), 'duration_s': positive(),
+            'amplitude_m': ANY, 'offset_m': ANY},
+}
+
+
+def _inside(bound: Bound, x: float) -> bool:
+    if not math.isfinite(x):
+        return False
+    low_ok = x > bound.low if bound.low_open else x >= bound.low
+    high_ok = x < bound.high if bound.high_open else x <= bound.high
+    return low_ok and high_ok
+
+
+@pytest.mark.parametrize('cls', list(SHAPES), ids=lambda c: c.__name__)
+def test_reference_shapes_accept_exactly_their_valid_numbers(cls: type) -> None:
+    table = SHAPES[cls]
+
+    @given(st.fixed_dictionaries({k: NUMBERS for k in table}))
+    def check(values: dict[str, float]) -> None:
+        bad = [k for k in table if not _inside(table[k], values[k])]
+        if not bad:
+            ref = cls(**values)
+            assert all(getattr(ref, k) == v for k, v in values.items())
+            return
+        with pytest.raises(ParameterError) as info:
+            cls(**values)
+        assert info.value.field in bad
+
+    check()
+
+
+@given(st.lists(NUMBERS, max_size=4), st.lists(NUMBERS, max_size=4), finite(ANY))
+def test_multisine_needs_positive_frequencies_and_one_amplitude_each(
+        freqs: list[float], amps: list[float], offset: float) -> None:
+    valid = (len(freqs) >= 1 and len(amps) == len(freqs)
+             and all(_inside(positive(), f) for f in freqs))
+    if valid:
+        ref = Multisine(tuple(freqs), tuple(amps), (), offset)
+        assert ref.frequencies_hz == tuple(freqs)
+        return
+    with pytest.raises(ParameterError) as info:
+        Multisine(tuple(freqs), tuple(amps), (), offset)
+    assert info.value.field.split('[')[0] in ('frequencies_hz', 'amplitudes_m')
+
+
+@given(st.lists(NUMBERS, max_size=5), st.lists(finite(ANY), max_size=5))
+def test_sampled_needs_finite_increasing_times_one_value_each(times: list[float],
+                                                              values: list[float]) -> None:
+    valid = (len(times) >= 1 and len(times) == len(values)
+             and all(math.isfinite(t) for t in times)
+             and all(b > a for a, b in zip(times, times[1:])))
+    if valid:
+        ref = Sampled(tuple(times), tuple(values))
+        assert float(ref(times[0])) == values[0]
+        return
+    with pytest.raises(ParameterError) as info:
+        Sampled(tuple(times), tuple(values))
+    assert info.value.field.split('[')[0] in ('times_s', 'values_m')
