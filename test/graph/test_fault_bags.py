@@ -165,6 +165,18 @@ def test_bag_of_a_full_disk_analyses_after_recover(tmp_path: Path, domain_id: in
                                      '--bag', str(mount / 'run')], env=env, capture_output=True,
                               text=True, timeout=300)
         assert full.returncode != 0 and 'No space left on device' in full.stderr
+        # One line naming the bag, what it holds and the next step; no traceback.
+        assert 'Traceback' not in full.stderr and 'Exception in' not in full.stderr
+        line = [ln for ln in full.stderr.splitlines() if 'No space left' in ln]
+        assert len(line) == 1 and 'disk full after' in line[0] and 'samples)' in line[0]
+        assert str(mount / 'run') in line[0] and 'bag recover' in line[0]
+        # No room to recover in place: refused with where and how much, nothing left behind.
+        before = sorted(q.name for q in (mount / 'run').iterdir())
+        in_place = subprocess.run(CLI + ['bag', 'recover', str(mount / 'run')],
+                                  capture_output=True, text=True, timeout=120)
+        assert in_place.returncode == 2 and 'Traceback' not in in_place.stderr
+        assert 'room' in in_place.stderr and str(mount / 'run') in in_place.stderr
+        assert sorted(q.name for q in (mount / 'run').iterdir()) == before
         bag = tmp_path / 'run'
         shutil.copytree(mount / 'run', bag)  # recover where there is room
     finally:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,7 +227,6 @@ def recover(path: str | Path) -> RecoveryReport:
     output is written under a temporary name first and renamed into place at the end, so an
     interrupted recovery leaves the damaged file untouched.  Messages keep their file order.
     """
-    from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
     mcap_path, directory, in_bag = _locate(Path(path))
     size = mcap_path.stat().st_size
@@ -262,83 +262,114 @@ def recover(path: str | Path) -> RecoveryReport:
         temp_path = mcap_path.with_name(final_name + '.recovering')
         # A leftover of an interrupted recovery holds only copies of the damaged file's data.
         temp_path.unlink(missing_ok=True)
-        writer = BagWriter(directory, file_name=temp_path.name, listed_file_name=final_name,
-                           write_metadata_yaml=False, progress_interval_s=None)
-        schemas: dict[int, Any] = {}
-        topics: dict[int, str] = {}
-        pending: dict[int, Any] = {}
-        recovered: dict[str, int] = {}
-        metadata_names: list[str] = []
-        chunks_ok = 0
-        chunks_bad = 0
-        orphans = 0
-        readable = len(MAGIC)
-        had_footer = False
-        with writer:
-            def add_channel(ch: Any) -> None:
-                schema = schemas.get(ch.schema_id)
-                if schema is None:
-                    pending[ch.id] = ch
+        _check_room(directory, size)
+        try:
+            return _rewrite(handle, mcap_path, directory, in_bag, size, expected,
+                            expected_source, damaged, temp_path, metadata_yaml, progress_path)
+        except OSError as exc:
+            temp_path.unlink(missing_ok=True)  # never a partial file
+            raise BagError(directory, f'recovery failed writing {temp_path.name}: '
+                           f'{exc.strerror or exc}; the damaged file is untouched') from None
+        except BagError:
+            temp_path.unlink(missing_ok=True)
+            raise
+
+
+def _check_room(directory: Path, needed: int) -> None:
+    """Refuse to start a recovery that cannot finish: the output is about the input's size."""
+    free = shutil.disk_usage(directory).free
+    want = needed + (1 << 20)
+    if free < want:
+        raise BagError(directory, f'no room to recover in place: needs about {want / 1e6:.1f} '
+                       f'MB free there, has {free / 1e6:.1f} MB; copy the bag directory to a '
+                       'disk with room and recover the copy (nothing was changed)')
+
+
+def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag: bool,
+             size: int, expected: dict[str, int] | None, expected_source: str | None,
+             damaged: Path, temp_path: Path, metadata_yaml: Path,
+             progress_path: Path) -> RecoveryReport:
+    """Write the intact records of ``handle`` to ``temp_path``, then swap the files."""
+    from mcap.records import Channel, Chunk, Message, Metadata, Schema
+
+    final_name = mcap_path.name
+    writer = BagWriter(directory, file_name=temp_path.name, listed_file_name=final_name,
+                       write_metadata_yaml=False, progress_interval_s=None)
+    schemas: dict[int, Any] = {}
+    topics: dict[int, str] = {}
+    pending: dict[int, Any] = {}
+    recovered: dict[str, int] = {}
+    metadata_names: list[str] = []
+    chunks_ok = 0
+    chunks_bad = 0
+    orphans = 0
+    readable = len(MAGIC)
+    had_footer = False
+    with writer:
+        def add_channel(ch: Any) -> None:
+            schema = schemas.get(ch.schema_id)
+            if schema is None:
+                pending[ch.id] = ch
+                return
+            if ch.topic not in writer.counts:
+                writer.add_topic(
+                    ch.topic, schema.name, ch.metadata.get('offered_qos_profiles', ''),
+                    type_description_hash=ch.metadata.get('topic_type_hash') or None,
+                    definition=schema.data.decode('utf-8', errors='replace'),
+                    definition_encoding=schema.encoding)
+            topics[ch.id] = ch.topic
+            recovered.setdefault(ch.topic, 0)
+
+        def take(record: Any) -> None:
+            nonlocal orphans
+            if isinstance(record, Schema):
+                schemas.setdefault(record.id, record)
+                for cid, ch in list(pending.items()):
+                    if ch.schema_id == record.id:
+                        del pending[cid]
+                        add_channel(ch)
+            elif isinstance(record, Channel):
+                if record.id not in topics:
+                    add_channel(record)
+            elif isinstance(record, Message):
+                topic = topics.get(record.channel_id)
+                if topic is None:
+                    orphans += 1
                     return
-                if ch.topic not in writer.counts:
-                    writer.add_topic(
-                        ch.topic, schema.name, ch.metadata.get('offered_qos_profiles', ''),
-                        type_description_hash=ch.metadata.get('topic_type_hash') or None,
-                        definition=schema.data.decode('utf-8', errors='replace'),
-                        definition_encoding=schema.encoding)
-                topics[ch.id] = ch.topic
-                recovered.setdefault(ch.topic, 0)
+                writer.write(topic, record.data, record.log_time, record.publish_time)
+                recovered[topic] += 1
+            elif isinstance(record, Metadata):
+                if record.name == 'rosbag2':
+                    return
+                writer.add_metadata(record.name, dict(record.metadata))
+                metadata_names.append(record.name)
+                if record.name == VERSION_METADATA and 'package_version' in record.metadata:
+                    writer.custom_data['ude_piezo_control.package_version'] = \
+                        record.metadata['package_version']
 
-            def take(record: Any) -> None:
-                nonlocal orphans
-                if isinstance(record, Schema):
-                    schemas.setdefault(record.id, record)
-                    for cid, ch in list(pending.items()):
-                        if ch.schema_id == record.id:
-                            del pending[cid]
-                            add_channel(ch)
-                elif isinstance(record, Channel):
-                    if record.id not in topics:
-                        add_channel(record)
-                elif isinstance(record, Message):
-                    topic = topics.get(record.channel_id)
-                    if topic is None:
-                        orphans += 1
-                        return
-                    writer.write(topic, record.data, record.log_time, record.publish_time)
-                    recovered[topic] += 1
-                elif isinstance(record, Metadata):
-                    if record.name == 'rosbag2':
-                        return
-                    writer.add_metadata(record.name, dict(record.metadata))
-                    metadata_names.append(record.name)
-                    if record.name == VERSION_METADATA and 'package_version' in record.metadata:
-                        writer.custom_data['ude_piezo_control.package_version'] = \
-                            record.metadata['package_version']
-
-            for opcode, offset, raw in _frame(handle, size):
-                readable = offset + len(raw)
-                if opcode == OP_FOOTER:
-                    had_footer = True
-                    break
-                if opcode not in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK,
-                                  OP_METADATA):
-                    continue  # indexes and summary records are rebuilt by the writer
-                try:
-                    parsed = _parse(raw)
-                except Exception:  # noqa: BLE001 - a bad chunk is skipped, not fatal
-                    if opcode == OP_CHUNK:
-                        chunks_bad += 1
-                    continue
+        for opcode, offset, raw in _frame(handle, size):
+            readable = offset + len(raw)
+            if opcode == OP_FOOTER:
+                had_footer = True
+                break
+            if opcode not in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK,
+                              OP_METADATA):
+                continue  # indexes and summary records are rebuilt by the writer
+            try:
+                parsed = _parse(raw)
+            except Exception:  # noqa: BLE001 - a bad chunk is skipped, not fatal
                 if opcode == OP_CHUNK:
-                    chunks_ok += 1
-                for record in parsed:
-                    if not isinstance(record, Chunk):
-                        take(record)
-            if had_footer:
-                readable = size
-            writer.custom_data['ude_piezo_control.recovered_from'] = damaged.name
-        info = writer.bag_information()
+                    chunks_bad += 1
+                continue
+            if opcode == OP_CHUNK:
+                chunks_ok += 1
+            for record in parsed:
+                if not isinstance(record, Chunk):
+                    take(record)
+        if had_footer:
+            readable = size
+        writer.custom_data['ude_piezo_control.recovered_from'] = damaged.name
+    info = writer.bag_information()
 
     renamed: dict[str, str] = {}
     os.replace(mcap_path, damaged)
