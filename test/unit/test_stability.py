@@ -17,7 +17,6 @@ from ude_piezo_control.analysis.stability import (GROWTH_FACTOR, StabilityAccumu
                                                    cut_window, floor_m, stability_verdict)
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
-from ude_piezo_control.core.ude import ControllerParameters
 from ude_piezo_control.design.linear import linear_stability
 from ude_piezo_control.runs import build_reference, fundamental_period_s, simulate_run
 
@@ -170,6 +169,7 @@ def test_constant_reference_and_a_tone_and_a_chirp():
 
 def test_saturation_is_judged_at_the_given_limits():
     t = np.arange(20_000) * TS
+    # A command from a controller we do not know (a foreign bag): judged at the plant's limits.
     u = 5.0 + np.sin(2 * np.pi * 100.0 * t)
     u[-1] = 12.0
     v = verdict(residue(t), u=u)
@@ -256,10 +256,10 @@ def test_linear_stability_against_python_control(preset, files):
 
 # --- the unstable runs of the issue, judged on the simulation alone ----------------------------
 
-def sim_metrics(preset, freq, sets, duration_s, ctrl=None):
+def sim_metrics(preset, freq, sets, duration_s):
     cfg = build_config(preset, [], sets, freq)
     ref = build_reference(cfg)
-    res = simulate(cfg.plant, ctrl or cfg.controller, ref, duration_s)
+    res = simulate(cfg.plant, cfg.controller, ref, duration_s)
     return tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
                             res.command_v, TS, (cfg.plant.input_voltage_min_v,
                                                 cfg.plant.input_voltage_max_v),
@@ -284,11 +284,19 @@ def test_slow_growth_reads_false_without_the_linear_verdict():
 
 
 def test_a_command_that_saturates_at_the_amplifier_reads_false():
-    # Controller limits of +-100 V: the command never reaches them, the amplifier clips.
-    ctrl = ControllerParameters(voltage_min_v=-100.0, voltage_max_v=100.0)
-    m = sim_metrics('low-damping', 1100.0, [], 0.1, ctrl=ctrl)
+    # The paper's gains on low damping: the command runs into the amplifier's -2 .. 12 V.
+    m = sim_metrics('low-damping', 1100.0, [], 0.1)
     assert m['saturated_samples'] > 0
-    assert m['stable'] is False and 'plant input limits' in m['stable_reason']
+    assert m['stable'] is False and 'plant input limits (-2 .. 12 V)' in m['stable_reason']
+
+
+def test_input_limits_of_a_run_are_the_amplifiers_narrowed_by_the_controllers():
+    from ude_piezo_control.runs import input_limits_v
+
+    assert input_limits_v(build_config('default')) == (-2.0, 12.0)
+    narrow = build_config('default', overrides=['controller.voltage_min_v=0',
+                                                'controller.voltage_max_v=10'])
+    assert input_limits_v(narrow) == (0.0, 10.0)
 
 
 # --- the shipped designs ------------------------------------------------------------------------
