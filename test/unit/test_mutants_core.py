@@ -1,0 +1,57 @@
+"""Tests written to kill surviving mutants of the numerical core (docs/mutation.md).
+
+Each expected value comes from a hand calculation or scipy, never from a second copy of our
+equations: the plant's discrete matrices from ``scipy.signal.cont2discrete``, the first sample of
+the play operators from their definition (eq. 31 with "operators starting at 0").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete
+
+from ude_piezo_control.core.plant import preset
+from ude_piezo_control.core.reference import Step
+from ude_piezo_control.core.simulate import simulate
+from ude_piezo_control.core.ude import ControllerParameters
+
+
+def resonance_zoh(fn_hz: float, zeta: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    wn = 2.0 * math.pi * fn_hz
+    a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
+    b = np.array([[0.0], [wn * wn]])
+    phi, gamma, *_ = cont2discrete((a, b, np.array([[1.0, 0.0]]), np.zeros((1, 1))), ts, 'zoh')
+    return phi, gamma.reshape(-1)
+
+
+def first_pi_output(v: float, thresholds: tuple[float, ...], weights: tuple[float, ...],
+                    a0: float) -> float:
+    """PI output of the very first input sample: w_i(0) = max(v - r_i, min(v + r_i, 0))."""
+    return a0 * v + sum(a * max(v - r, min(v + r, 0.0)) for r, a in zip(thresholds, weights))
+
+
+@pytest.mark.parametrize('engine', ['compiled', 'python'])
+@pytest.mark.parametrize('amplitude_m', [3e-6, -1.5e-6])
+def test_first_sample_without_dac_delay_moves_the_stage_by_gamma_times_h0(
+        engine: str, amplitude_m: float) -> None:
+    """With no DAC delay the first command acts at once: y_1 = gamma_0 h(10 u_0), x_0 = 0.
+
+    Kills a sign flip in the kernel's first-sample branch of the play operators (with the usual
+    one-sample delay that sample is always u = 0 and the branch contributes nothing).
+    """
+    ts = 1e-5
+    plant = preset('default', input_delay_samples=0, sensor_resolution_m=0.0)
+    ctrl = ControllerParameters(sample_period_s=ts)
+    res = simulate(plant, ctrl, Step(amplitude_m, 0.0, 0.0), steps=3, engine=engine)
+    u0 = float(res.command_v[0])
+    assert u0 != 0.0
+    v0 = plant.amplifier_gain * min(max(u0, plant.input_voltage_min_v), plant.input_voltage_max_v)
+    assert abs(v0) > plant.hysteresis_thresholds_v[1]  # at least two operators leave zero
+    h0 = first_pi_output(v0, plant.hysteresis_thresholds_v, plant.hysteresis_weights_m_per_v,
+                         plant.hysteresis_linear_gain_m_per_v)
+    _, gamma = resonance_zoh(plant.resonance_frequency_hz, plant.damping_ratio, ts)
+    assert res.position_m[0] == 0.0
+    assert res.position_m[1] == pytest.approx(gamma[0] * h0, rel=1e-9)
