@@ -188,20 +188,16 @@ def read_damaged(bags: dict[str, tuple[bytes, Path]], name: str,
         return None
 
 
-# Findings of these properties in bag/reader.py (not ours to change; reported with the minimal
-# inputs, which are also the explicit tests at the end of this file):
-# F1 a flipped bit in a chunk index (summary) drops that chunk silently, although the footer
-#    holds a summary CRC and the statistics record the real message count;
-# F2 a message log time >= 2**63 in a file without chunk CRCs raises OverflowError, not BagError;
-# F3 a damaged record length in a file without chunk CRCs loses messages silently (fewer than
+# Findings of these properties in bag/reader.py, fixed there (the explicit tests at the end hold
+# the minimal inputs):
+# F1 a flipped bit in a chunk index (summary) dropped that chunk silently, although the
+#    statistics record the real message count;
+# F2 a message log time >= 2**63 in a file without chunk CRCs raised OverflowError, not BagError;
+# F3 a damaged record length in a file without chunk CRCs lost messages silently (fewer than
 #    the statistics record says).
-# The property tests below are marked non-strict: whether a bounded random search hits a finding
-# is a matter of chance; the explicit tests at the end are strict, so a fix shows as an XPASS
-# there (then remove these marks too).
-FINDING_F2 = pytest.mark.xfail(strict=False, reason='F2: OverflowError from reader._flatten')
 
 
-@pytest.mark.parametrize('name', ['ours', pytest.param('rosbags', marks=FINDING_F2)])
+@pytest.mark.parametrize('name', ['ours', 'rosbags'])
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_gives_a_result_or_a_bag_error_never_another_exception(
@@ -210,7 +206,6 @@ def test_damaged_file_gives_a_result_or_a_bag_error_never_another_exception(
     read_damaged(bags, name, change)
 
 
-@pytest.mark.xfail(strict=False, reason='F1: a damaged chunk index drops its chunk silently')
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_with_crcs_gives_exactly_the_written_messages_or_a_bag_error(
@@ -221,7 +216,6 @@ def test_damaged_file_with_crcs_gives_exactly_the_written_messages_or_a_bag_erro
         assert_is_what_was_written(contents)
 
 
-@pytest.mark.xfail(strict=False, reason='F2/F3: exception or messages lost silently')
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_without_crcs_gives_every_message_or_a_bag_error(
@@ -276,7 +270,6 @@ def _first_chunk_message_log_time(data: bytes) -> int:
         pos += 9 + length
 
 
-@pytest.mark.xfail(strict=True, reason='F1: reported to the lead (bag/reader.py)')
 def test_f1_chunk_index_opcode_zeroed_is_not_a_silent_loss(
         bags: dict[str, tuple[bytes, Path]]) -> None:
     data, target = bags['ours']
@@ -286,19 +279,17 @@ def test_f1_chunk_index_opcode_zeroed_is_not_a_silent_loss(
         contents = read_within_limit(target)
     except BagError:
         return
-    assert_is_what_was_written(contents)  # today: 108 of 120 messages per topic, no error
+    assert_is_what_was_written(contents)  # was: 108 of 120 messages, no error
 
 
-@pytest.mark.xfail(strict=True, reason='F2: reported to the lead (bag/reader.py)')
 def test_f2_log_time_beyond_int64_gives_a_bag_error(bags: dict[str, tuple[bytes, Path]]) -> None:
     data, target = bags['rosbags']
     at = _first_chunk_message_log_time(data) + 7  # most significant byte of the log time
     target.write_bytes(data[:at] + b'\x80' + data[at + 1:])
     with pytest.raises(BagError):
-        read_within_limit(target)  # today: OverflowError from reader._flatten
+        read_within_limit(target)  # was: OverflowError from reader._flatten
 
 
-@pytest.mark.xfail(strict=True, reason='F3: reported to the lead (bag/reader.py)')
 def test_f3_damaged_record_length_is_not_a_silent_loss(
         bags: dict[str, tuple[bytes, Path]]) -> None:
     data, target = bags['rosbags']
@@ -308,5 +299,5 @@ def test_f3_damaged_record_length_is_not_a_silent_loss(
         contents = read_within_limit(target)
     except BagError:
         return
-    # today: fewer messages than the statistics record (and the writer) say, no error
+    # was: fewer messages than the statistics record (and the writer) say, no error
     assert {t: contents[t].count for t in contents.topics} == {'/y': N, '/clock': N}

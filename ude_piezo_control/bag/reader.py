@@ -50,6 +50,7 @@ ProgressCallback = Callable[[int, int], None]
 """Called as ``progress(messages_read, messages_total)`` while reading."""
 
 _PROGRESS_EVERY = 16384
+_INT64_LIMIT = 2**63
 _FOOTER_SIZE = 9 + 20 + len(MAGIC)
 _log = logging.getLogger(__name__)
 
@@ -338,12 +339,14 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
             if USE_FAST_PATH:
                 pieces, reported = _read_chunks_fast(path, handle, summary, by_channel, progress,
                                                      done, total)
+            read: dict[int, int] = {}
             if pieces is not None:
                 for channel_id, parts in pieces.items():
                     acc = by_channel[channel_id]
                     assert acc is not None
                     acc.parts.extend(parts)
-                    done += sum(p.count for p in parts)
+                    read[channel_id] = sum(p.count for p in parts)
+                    done += read[channel_id]
             else:
                 for acc in {id(a): a for a in by_channel.values() if a is not None}.values():
                     acc.begin_lists()
@@ -352,6 +355,11 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
                     acc = by_channel.get(channel.id)
                     if acc is None:
                         continue
+                    if message.log_time >= _INT64_LIMIT or message.publish_time >= _INT64_LIMIT:
+                        raise BagError(path, f'{channel.topic}: a message time of '
+                                       f'{max(message.log_time, message.publish_time)} ns is '
+                                       'beyond 2**63 (a damaged record)')
+                    read[channel.id] = read.get(channel.id, 0) + 1
                     acc.log.append(message.log_time)
                     acc.pub.append(message.publish_time)
                     acc.data.append(message.data)
@@ -362,6 +370,7 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
                         # after a late fast-path fallback: what it already reported, not again
                         if progress is not None and done > reported:
                             progress(done, max(total, done))
+            _check_statistics(path, summary, by_channel, read)
             for record in reader.iter_metadata():
                 metadata[record.name] = dict(record.metadata)
         except BagError:
@@ -370,6 +379,27 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
             raise BagError(path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); '
                            '`ude-piezo bag recover` rewrites the intact chunks') from None
     return done, total
+
+
+def _check_statistics(path: Path, summary: Any, by_channel: Mapping[int, Any],
+                      read: Mapping[int, int]) -> None:
+    """Messages read per channel against the file's statistics record: a damaged chunk index
+    or record length in a file without chunk CRCs would otherwise lose messages silently."""
+    stats = summary.statistics
+    if stats is None:
+        return
+    short = []
+    for channel_id, acc in by_channel.items():
+        if acc is None:
+            continue
+        listed = stats.channel_message_counts.get(channel_id)
+        got = read.get(channel_id, 0)
+        if listed is not None and listed != got:
+            short.append(f'{acc.name} {got} of {listed}')
+    if short:
+        raise BagError(path, 'the chunks hold other message counts than the statistics record '
+                       f'lists ({", ".join(short)}): a damaged file; `ude-piezo bag recover` '
+                       'rewrites the intact chunks')
 
 
 def _rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
