@@ -180,6 +180,11 @@ def test_saturation_is_judged_at_the_given_limits():
     bad = residue(t)
     bad[3] = math.nan
     assert verdict(bad)['stable'] is False
+    # Without a recorded command, saturation is not judged, and the reason says so.
+    y_r = 1e-6 + 1e-6 * np.sin(2 * np.pi * 100.0 * t)
+    m = tracking_metrics(y_r, y_r, y_r - residue(t), None, TS, LIMITS, 0.01)
+    assert m['stable'] is True and m['saturated_samples'] is None
+    assert 'saturation not checked' in m['stable_reason']
 
 
 @pytest.mark.parametrize('steps, f_hz, decided', [

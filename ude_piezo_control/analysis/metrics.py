@@ -19,9 +19,11 @@ window samples that do not fill a block are not judged. The first rule that appl
 1. False if a signal of the run is not finite.
 2. False if the linear loop is unstable: ``linear_stable`` false, i.e. a closed-loop pole of the
    design code at |z| >= 1 at one of the hysteresis slopes ``ude-piezo design`` samples
-   (:func:`~ude_piezo_control.design.linear.linear_stability`). Only when the caller knows
-   the controller (``linear``); otherwise ``linear_stable`` and ``max_abs_pole`` are None.
-   This holds for a window of any length.
+   (:func:`~ude_piezo_control.design.linear.linear_stability`; for references other than a
+   sine or triangle, the slopes of a branch as long as the run's reference extent, rest
+   position 0 m included). Only when the caller knows the controller (``linear``); otherwise
+   ``linear_stable`` and ``max_abs_pole`` are None. This holds for a window of any length;
+   the reason then adds what rules 3 to 7 find in the run itself.
 3. None if the window holds fewer than 10 blocks or lasts less than 10 ms.
 4. False if the command is at or beyond the limits of the input the *plant* receives in any
    judged sample: the amplifier's input saturation (``input_voltage_min_v`` ..
@@ -32,7 +34,8 @@ window samples that do not fill a block are not judged. The first rule that appl
    T_w, exp(beta T_w) > 1.25, together with a rise of the fitted envelope of more than the
    floor (below). Every growth rate beta > ln(1.25) / T_w is resolved (0.89 /s in a 0.25 s
    window).
-6. Limit cycle, for a periodic reference or one constant over the window: each half of the
+6. Limit cycle, for a periodic reference or one constant over the window (peak-to-peak at
+   most half an LSB, e.g. a step's steady state or a held CSV value): each half of the
    judged blocks is folded onto one period (the mean of e per phase of the period; for a
    constant reference, the mean). The fold holds e's periodic part, every harmonic of the
    reference frequency; the rest, e_nh, is e failing to repeat period to period. With e_nh and
@@ -94,7 +97,8 @@ def _rms(x: FloatArray) -> float:
 
 
 def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
-                     measurement_m: FloatArray, command_v: FloatArray, sample_period_s: float,
+                     measurement_m: FloatArray, command_v: FloatArray | None,
+                     sample_period_s: float,
                      voltage_limits_v: tuple[float, float], period_s: float | None = None,
                      frequency_hz: float | None = None, lsb_m: float = 1.2e-9, *,
                      noise_std_m: float = 0.0,
@@ -104,7 +108,9 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
     Parameters
     ----------
     reference_m, reference_model_m, measurement_m, command_v
-        y_r, y_m, y (as measured) and u, one value per sample.
+        y_r, y_m, y (as measured) and u, one value per sample. ``command_v`` None: no command
+        recorded; saturation is not checked (``saturated_samples`` None, and the reason says
+        so).
     voltage_limits_v
         (min, max) of the input the plant receives: the amplifier's input limits
         (``PlantParameters.input_voltage_min_v``/``max_v``), narrowed to the controller's
@@ -129,22 +135,35 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
         ``rms_error_m``, ``max_abs_error_m``, ``rma``, ``rms_ref_error_m``,
         ``max_abs_ref_error_m``, ``stable`` (True, False or None), ``stable_reason``,
         ``linear_stable``, ``max_abs_pole``, ``saturated_samples``, ``window_blocks``,
-        ``block_s``, ``envelope_growth``, ``non_periodic_rms_m``, ``non_periodic_bound_m``,
-        ``frequency_hz``, ``sample_period_s``, ``steps``, ``window_s``, ``window_start_s``.
+        ``block_s``, ``envelope_growth`` (fitted factor over the window),
+        ``non_periodic_rms_m`` (last half), ``non_periodic_first_half_rms_m``,
+        ``non_periodic_bound_m``, ``frequency_hz``, ``sample_period_s``, ``steps``,
+        ``window_s``, ``window_start_s``. Evidence not computed (window too short, signals not
+        finite, reference without a period) is None.
     """
     steps = int(measurement_m.size)
     w = steady_state_window(steps, sample_period_s, period_s)
     sl = slice(w.start, w.stop)
-    yr, ym, y, u = reference_m[sl], reference_model_m[sl], measurement_m[sl], command_v[sl]
+    yr, ym, y = reference_m[sl], reference_model_m[sl], measurement_m[sl]
+    no_command = command_v is None
+    if command_v is None:
+        u = np.zeros(yr.size)
+        voltage_limits_v = (-math.inf, math.inf)
+    else:
+        u = command_v[sl]
     e = ym - y
     er = yr - y
     finite = bool(np.all(np.isfinite(reference_m)) and np.all(np.isfinite(measurement_m))
-                  and np.all(np.isfinite(command_v)) and np.all(np.isfinite(reference_model_m)))
+                  and (no_command or np.all(np.isfinite(command_v)))
+                  and np.all(np.isfinite(reference_model_m)))
     verdict = stability_verdict(e, u, yr, sample_period_s, voltage_limits_v, period_s,
                                 finite=finite, linear=linear, lsb_m=lsb_m,
                                 noise_std_m=noise_std_m)
     if not finite:
         verdict['saturated_samples'] = steps
+    if no_command:
+        verdict['saturated_samples'] = None
+        verdict['stable_reason'] += '; saturation not checked (no command recorded)'
     ptp = float(np.ptp(yr)) if yr.size else math.nan
     max_e = float(np.max(np.abs(e))) if finite else math.inf
     out = {
