@@ -3,6 +3,8 @@
 /**:
   ros__parameters:
     sample_period_s: 1.0e-05
+    input_voltage_min_v: -2.0  # the amplifier's input limits (hardware, as the plant's)
+    input_voltage_max_v: 12.0
 reference_generator:
   ros__parameters:
     waveform: sine

@@ -1,12 +1,16 @@
 # Plant preset 'default' of the simulated P-753 (DESIGN.md 5: an assumption, the paper
 # gives no plant numbers). Hysteresis on the piezo voltage (amplifier output).
+# The amplifier's input limits (hardware) in /**: the plant enforces them, and the controller's
+# command limits must lie within them (it refuses to start otherwise).
+/**:
+  ros__parameters:
+    input_voltage_min_v: -2.0
+    input_voltage_max_v: 12.0
 piezo_plant:
   ros__parameters:
     sample_period_s: 1.0e-05
     input_delay_samples: 1
     amplifier_gain: 10.0
-    input_voltage_min_v: -2.0
-    input_voltage_max_v: 12.0
     resonance_frequency_hz: 2900.0
     damping_ratio: 0.15
     hysteresis_thresholds_v: [0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 24.0, 27.0]

@@ -2,8 +2,11 @@
 
 A YAML file has the layout the ROS nodes read (``node_name: ros__parameters: {...}``) with the
 node names ``piezo_plant``, ``ude_controller`` and ``reference_generator`` (``/**`` applies to
-all three, e.g. for ``sample_period_s``). Unknown node names and unknown parameter names are
-errors, never silently ignored. Overrides name a component and a field:
+all three, e.g. for ``sample_period_s`` and the amplifier's input limits
+``input_voltage_min_v``/``input_voltage_max_v``, which the plant enforces and the controller's
+command limits must lie within; plant and controller must agree on them, or the configuration
+is refused, as the controller node refuses to start). Unknown node names and unknown parameter
+names are errors, never silently ignored. Overrides name a component and a field:
 ``plant.damping_ratio=0.1``, ``controller.error_gain_per_s=1.0e5``,
 ``reference.waveform=triangle`` (the node names work as prefixes too).
 """
@@ -37,6 +40,8 @@ COMPONENTS: dict[str, type[ParameterSet]] = {
 }
 #: Parameters every node has besides its own (ROS's own, or read by the graph tooling).
 COMMON_KEYS = {'use_sim_time'}
+#: The amplifier's input limits: the plant's hardware, known to the controller as well.
+AMPLIFIER_KEYS = ('input_voltage_min_v', 'input_voltage_max_v')
 
 
 class ConfigError(ValueError):
@@ -59,6 +64,13 @@ class RunConfig:
         if len(set(periods.values())) != 1:
             raise ParameterError('sample_period_s', periods,
                                  'must be the same for plant, controller and reference')
+        for name in AMPLIFIER_KEYS:
+            values = {'plant': getattr(self.plant, name),
+                      'controller': getattr(self.controller, name)}
+            if values['plant'] != values['controller']:
+                raise ParameterError(name, values, 'the amplifier limits must be the same for '
+                                     'plant and controller (give them once, in the /** '
+                                     'section of the YAML; with --set, for both)')
 
     @property
     def sample_period_s(self) -> float:

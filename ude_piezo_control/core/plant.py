@@ -15,6 +15,16 @@ fn = 2900 Hz, zeta = 0.15, ten play operators with thresholds 3 (i - 1) V and we
 0.0655 * 0.7^(i-1) um/V on the piezo voltage (= 0.3 (i - 1) V and 0.655 * 0.7^(i-1) um/V
 referred to the amplifier input), a0 = 0.1311 um/V, beta = 1.5e-5 s, amplifier gain 10, sensor
 resolution 1.2 nm (one LSB of a 16-bit +-10 V ADC over 38 um).
+
+Bounds (assumptions about the stage, enforced at start and at run time)
+----------------------------------------------------------------------
+Every value must describe a piezo nanopositioning stage: amplifier gain 0.1 .. 1000 V/V (E-505:
+10); amplifier input limits within +-100 V (E-505: -2 .. 12 V); resonance 10 Hz .. 1 MHz
+(P-753: 2.9 kHz); play-operator thresholds 0 .. 1000 V of piezo voltage; weights and linear
+term at most 10 um/V (here 0.07 and 0.13 um/V); rate coefficient at most 10 ms (here 15 us);
+sensor resolution 0 (none) or 1 fm .. 1 um; sensor noise at most 1 um standard deviation
+(below the 38 um travel by far: a noisier sensor measures nothing). Outside these the model is
+either not a stage or overflows (``sensor_noise_std_m = 1e308``).
 """
 
 from __future__ import annotations
@@ -35,6 +45,10 @@ DEFAULT_WEIGHTS_M_PER_V = tuple(0.0655e-6 * 0.7 ** i for i in range(_N_OPERATORS
 
 #: Noise is drawn in blocks of this many samples, identically by every stepper and kernel.
 NOISE_BLOCK = 4096
+#: Largest magnitude of an amplifier input limit, V (module notes: Bounds).
+AMPLIFIER_INPUT_BOUND_V = 100.0
+#: Smallest nonzero sensor resolution, m: a finer step makes y / step overflow.
+MIN_RESOLUTION_M = 1.0e-15
 
 
 @dataclass(frozen=True)
@@ -48,34 +62,36 @@ class PlantParameters(ParameterSet):
         1, 'Samples between computing a command and the DAC applying it (computation delay)',
         minimum=0, maximum=100, read_only=True)
     amplifier_gain: float = param(
-        10.0, 'Voltage gain of the piezo amplifier (E-505), V/V', minimum=0.0,
-        exclusive_minimum=True, read_only=True)
+        10.0, 'Voltage gain of the piezo amplifier (E-505), V/V', minimum=0.1, maximum=1000.0,
+        read_only=True)
     input_voltage_min_v: float = param(
         -2.0, 'Lower saturation of the amplifier input in volts (hardware limit)',
-        read_only=True)
+        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
     input_voltage_max_v: float = param(
         12.0, 'Upper saturation of the amplifier input in volts (hardware limit)',
-        read_only=True)
+        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
     resonance_frequency_hz: float = param(
-        2900.0, 'First resonance fn of the stage in hertz', minimum=0.0, exclusive_minimum=True)
+        2900.0, 'First resonance fn of the stage in hertz', minimum=10.0, maximum=1.0e6)
     damping_ratio: float = param(
         0.15, 'Damping ratio zeta of the first resonance', minimum=0.0, exclusive_minimum=True,
         maximum=10.0)
     hysteresis_thresholds_v: tuple[float, ...] = param(
         DEFAULT_THRESHOLDS_V, 'Static play-operator thresholds alpha_i on the piezo voltage, V',
-        minimum=0.0)
+        minimum=0.0, maximum=1000.0)
     hysteresis_weights_m_per_v: tuple[float, ...] = param(
         DEFAULT_WEIGHTS_M_PER_V, 'Play-operator weights a_i in metres per piezo volt',
-        minimum=0.0, exclusive_minimum=True)
+        minimum=0.0, exclusive_minimum=True, maximum=1.0e-5)
     hysteresis_linear_gain_m_per_v: float = param(
-        0.1311e-6, 'Linear term a_0 of the PI model in metres per piezo volt', minimum=0.0)
+        0.1311e-6, 'Linear term a_0 of the PI model in metres per piezo volt', minimum=0.0,
+        maximum=1.0e-5)
     hysteresis_rate_coefficient_s: float = param(
         1.5e-5, 'beta of the rate-dependent thresholds r_i = alpha_i + beta |dv/dt|, s',
-        minimum=0.0)
+        minimum=0.0, maximum=1.0e-2)
     sensor_resolution_m: float = param(
-        1.2e-9, 'Quantisation step of the position sensor in metres (0: none)', minimum=0.0)
+        1.2e-9, 'Quantisation step of the position sensor in metres (0: none; else >= 1e-15)',
+        minimum=0.0, maximum=1.0e-6)
     sensor_noise_std_m: float = param(
-        0.0, 'Standard deviation of white sensor noise in metres', minimum=0.0)
+        0.0, 'Standard deviation of white sensor noise in metres', minimum=0.0, maximum=1.0e-6)
     noise_seed: int = param(0, 'Seed of the sensor-noise generator', minimum=0)
 
     def __post_init__(self) -> None:
@@ -83,6 +99,9 @@ class PlantParameters(ParameterSet):
         if self.input_voltage_min_v >= self.input_voltage_max_v:
             raise ParameterError('input_voltage_min_v', self.input_voltage_min_v,
                                  f'must be < input_voltage_max_v = {self.input_voltage_max_v}')
+        if 0.0 < self.sensor_resolution_m < MIN_RESOLUTION_M:
+            raise ParameterError('sensor_resolution_m', self.sensor_resolution_m,
+                                 f'must be 0 (no quantiser) or >= {MIN_RESOLUTION_M!r}')
         self.hysteresis()
 
     def hysteresis(self) -> HysteresisParameters:

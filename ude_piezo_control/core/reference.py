@@ -2,6 +2,13 @@
 
 Every reference is a frozen object called with a time or an array of times; the same call serves
 the offline simulator (whole arrays) and the reference node (one sample at a time).
+
+Bounds of :class:`ReferenceParameters` (assumptions, enforced at start and at run time):
+frequencies 1 mHz .. 1 MHz; amplitudes, offsets and the travel within +-1 mm (no piezo
+nanopositioner travels more); every amplitude at most the travel travel_max_m - travel_min_m,
+and a multisine's amplitudes at most the travel together (beyond it the reference would be
+clipped most of the time, which is not a trajectory); phase within one turn either way;
+times (step, chirp) at most 1e6 s.
 """
 
 from __future__ import annotations
@@ -238,6 +245,10 @@ class Clipped:
 Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled | Clipped
 
 WAVEFORMS = ('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
+#: Bounds of ReferenceParameters (module notes).
+FREQUENCY_MIN_HZ, FREQUENCY_MAX_HZ = 1.0e-3, 1.0e6
+LENGTH_BOUND_M = 1.0e-3
+TIME_MAX_S = 1.0e6
 
 
 @dataclass(frozen=True)
@@ -249,24 +260,30 @@ class ReferenceParameters(ParameterSet):
         exclusive_minimum=True, maximum=1.0e-2, read_only=True)
     waveform: str = param('sine', 'Reference shape', choices=WAVEFORMS)
     frequency_hz: float = param(1100.0, 'Frequency of sine/triangle; chirp start, Hz',
-                                minimum=0.0, exclusive_minimum=True)
-    amplitude_m: float = param(1.0e-6, 'Amplitude in metres')
-    offset_m: float = param(1.0e-6, 'Offset in metres')
-    phase_rad: float = param(-math.pi / 2.0, 'Phase of the sine in radians')
-    step_time_s: float = param(0.0, 'Time of the step, s', minimum=0.0)
-    chirp_stop_hz: float = param(2000.0, 'Final frequency of the chirp, Hz', minimum=0.0,
-                                 exclusive_minimum=True)
+                                minimum=FREQUENCY_MIN_HZ, maximum=FREQUENCY_MAX_HZ)
+    amplitude_m: float = param(1.0e-6, 'Amplitude in metres (|A| at most the travel)',
+                               minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
+    offset_m: float = param(1.0e-6, 'Offset in metres', minimum=-LENGTH_BOUND_M,
+                            maximum=LENGTH_BOUND_M)
+    phase_rad: float = param(-math.pi / 2.0, 'Phase of the sine in radians',
+                             minimum=-2.0 * math.pi, maximum=2.0 * math.pi)
+    step_time_s: float = param(0.0, 'Time of the step, s', minimum=0.0, maximum=TIME_MAX_S)
+    chirp_stop_hz: float = param(2000.0, 'Final frequency of the chirp, Hz',
+                                 minimum=FREQUENCY_MIN_HZ, maximum=FREQUENCY_MAX_HZ)
     chirp_duration_s: float = param(0.5, 'Sweep time of the chirp, s', minimum=0.0,
-                                    exclusive_minimum=True)
+                                    exclusive_minimum=True, maximum=TIME_MAX_S)
     multisine_frequencies_hz: tuple[float, ...] = param(
-        (100.0, 300.0), 'Frequencies of the multisine, Hz', minimum=0.0, exclusive_minimum=True)
+        (100.0, 300.0), 'Frequencies of the multisine, Hz', minimum=FREQUENCY_MIN_HZ,
+        maximum=FREQUENCY_MAX_HZ)
     multisine_amplitudes_m: tuple[float, ...] = param(
-        (1.0e-6, 0.2e-6), 'Amplitudes of the multisine, m')
+        (1.0e-6, 0.2e-6), 'Amplitudes of the multisine, m (sum of |A_i| at most the travel)',
+        minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
     samples_file: str = param('', 'CSV file of (time_s, reference_m) rows for waveform samples')
     travel_min_m: float = param(0.0, 'Lower end of the stage travel: the reference is clipped '
-                                'to it, m')
+                                'to it, m', minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
     travel_max_m: float = param(38.0e-6, 'Upper end of the stage travel (P-753: 38 um): the '
-                                'reference is clipped to it, m')
+                                'reference is clipped to it, m', minimum=-LENGTH_BOUND_M,
+                                maximum=LENGTH_BOUND_M)
 
     def __post_init__(self) -> None:
         self._validate_specs()
@@ -275,6 +292,14 @@ class ReferenceParameters(ParameterSet):
         if self.travel_min_m >= self.travel_max_m:
             raise ParameterError('travel_min_m', self.travel_min_m,
                                  f'must be < travel_max_m = {self.travel_max_m}')
+        travel = self.travel_max_m - self.travel_min_m
+        if abs(self.amplitude_m) > travel:
+            raise ParameterError('amplitude_m', self.amplitude_m,
+                                 f'|amplitude_m| must be <= the travel {travel!r} m '
+                                 '(travel_max_m - travel_min_m)')
+        if sum(abs(a) for a in self.multisine_amplitudes_m) > travel:
+            raise ParameterError('multisine_amplitudes_m', list(self.multisine_amplitudes_m),
+                                 f'the sum of |amplitudes| must be <= the travel {travel!r} m')
 
     def build(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
         """The reference these parameters describe, clipped to the travel."""

@@ -51,12 +51,29 @@ The command u_k is computed from y_k and applied by the DAC one sample later (th
 ``input_delay_samples``); the estimator uses the controller's own u*_k, not a previous sample:
 feeding it "the previous u" would put an extra delay inside the UDE loop and move the
 internal-model zeros off the unit circle.
+
+Bounds (assumptions, enforced at start and at run time)
+-------------------------------------------------------
+Gains stay within some decades of the paper's (Section IV.B): every rate (a, a_m, b_m, k,
+alpha, alpha_n) between 1 rad/s and 1e9 rad/s (three decades below the paper's smallest,
+alpha = 1000 rad/s, to about 3.7 above its largest, k = 2e5 1/s); beta_n between 1 and 1e18
+rad^2/s^2 (the squares of those rates); |b| between 1e-3 and 1e3 m/(V s) (the paper's 0.82
+within three decades); internal-model frequency 1 Hz .. 1 MHz and below Nyquist (lower ones
+make the residues singular). The command limits lie within the amplifier's input limits
+(``input_voltage_min_v`` .. ``input_voltage_max_v``, the same hardware values the plant has,
+within +-100 V), so ``voltage`` never carries a command no real amplifier would accept.
+
+Within the bounds a loop can still be unstable (a gain x20) or blow up numerically (k = 1e9 at
+10 us): :meth:`UDEController.fault` names a non-finite or exploding command or state at the
+sample it happens (|u*| or a state beyond ``EXPLODING_V``), and :class:`DivergenceMonitor`
+the tracking error e_r = r - y beyond a bound for a time.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,8 +81,20 @@ from numpy.typing import NDArray
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
+from .plant import AMPLIFIER_INPUT_BOUND_V
 
 PI = math.pi
+#: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
+RATE_MIN_RAD_S, RATE_MAX_RAD_S = 1.0, 1.0e9
+#: Range of |b|, m/(V s).
+MODEL_GAIN_MIN, MODEL_GAIN_MAX = 1.0e-3, 1.0e3
+#: A command u* or a controller state (both in volts) beyond this has exploded: 4 decades
+#: beyond any amplifier input.
+EXPLODING_V = 1.0e6
+
+
+def _rate(default: float, text: str) -> Any:
+    return param(default, text, minimum=RATE_MIN_RAD_S, maximum=RATE_MAX_RAD_S)
 
 
 @dataclass(frozen=True)
@@ -79,47 +108,67 @@ class ControllerParameters(ParameterSet):
     sample_period_s: float = param(
         1.0e-5, 'Sample period of the controller in seconds', minimum=0.0,
         exclusive_minimum=True, maximum=1.0e-2, read_only=True)
-    model_pole_rad_s: float = param(
-        60000.0 * PI, 'a of the first-order model b/(s+a), rad/s', minimum=0.0,
-        exclusive_minimum=True)
+    model_pole_rad_s: float = _rate(60000.0 * PI, 'a of the first-order model b/(s+a), rad/s')
     model_gain_m_per_v_s: float = param(
-        0.26 * PI, 'b of the first-order model b/(s+a), m/(V s); nonzero, sign of the plant gain')
-    reference_model_pole_rad_s: float = param(
-        50000.0 * PI, 'a_m of the reference model (2), rad/s', minimum=0.0,
-        exclusive_minimum=True)
-    reference_model_gain_rad_s: float = param(
-        50000.0 * PI, 'b_m of the reference model (2), rad/s', minimum=0.0,
-        exclusive_minimum=True)
-    error_gain_per_s: float = param(
-        200000.0, 'k of the error dynamics (3), 1/s', minimum=0.0, exclusive_minimum=True)
-    filter_alpha_rad_s: float = param(
-        1000.0, 'alpha of the UDE filter (10): real pole of D(s), rad/s', minimum=0.0,
-        exclusive_minimum=True)
+        0.26 * PI, 'b of the first-order model b/(s+a), m/(V s); sign of the plant gain, '
+        f'{MODEL_GAIN_MIN:g} <= |b| <= {MODEL_GAIN_MAX:g}', minimum=-MODEL_GAIN_MAX,
+        maximum=MODEL_GAIN_MAX)
+    reference_model_pole_rad_s: float = _rate(
+        50000.0 * PI, 'a_m of the reference model (2), rad/s')
+    reference_model_gain_rad_s: float = _rate(
+        50000.0 * PI, 'b_m of the reference model (2), rad/s')
+    error_gain_per_s: float = _rate(200000.0, 'k of the error dynamics (3), 1/s')
+    filter_alpha_rad_s: float = _rate(
+        1000.0, 'alpha of the UDE filter (10): real pole of D(s), rad/s')
     internal_model_frequency_hz: float = param(
-        1100.0, 'Base frequency f of the internal model, w = 2 pi f (the reference frequency)',
-        minimum=0.0, exclusive_minimum=True)
+        1100.0, 'Base frequency f of the internal model, w = 2 pi f (the reference frequency), '
+        'Hz; every harmonic below Nyquist', minimum=1.0, maximum=1.0e6)
     internal_model_harmonics: tuple[int, ...] = param(
         (1,), 'Harmonic multiples n of the internal model, eq. (10); empty: low-pass G_f',
-        minimum=1)
+        minimum=1, maximum=1000)
     internal_model_alpha_rad_s: tuple[float, ...] = param(
-        (1800.0 * PI,), 'alpha_n of eq. (10), one per harmonic, rad/s', minimum=0.0,
-        exclusive_minimum=True)
+        (1800.0 * PI,), 'alpha_n of eq. (10), one per harmonic, rad/s',
+        minimum=RATE_MIN_RAD_S, maximum=RATE_MAX_RAD_S)
     internal_model_beta_rad2_s2: tuple[float, ...] = param(
-        (810000.0 * PI ** 2,), 'beta_n of eq. (10), one per harmonic, rad^2/s^2', minimum=0.0,
-        exclusive_minimum=True)
-    voltage_min_v: float = param(-2.0, 'Lower limit of the command in volts')
-    voltage_max_v: float = param(12.0, 'Upper limit of the command in volts')
+        (810000.0 * PI ** 2,), 'beta_n of eq. (10), one per harmonic, rad^2/s^2',
+        minimum=RATE_MIN_RAD_S ** 2, maximum=RATE_MAX_RAD_S ** 2)
+    voltage_min_v: float = param(
+        -2.0, 'Lower limit of the command in volts (>= input_voltage_min_v)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V)
+    voltage_max_v: float = param(
+        12.0, 'Upper limit of the command in volts (<= input_voltage_max_v)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V)
+    input_voltage_min_v: float = param(
+        -2.0, 'Lower input limit of the amplifier in volts (hardware, the plant\'s value: '
+        'give it in the /** section of the YAML)', minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
+    input_voltage_max_v: float = param(
+        12.0, 'Upper input limit of the amplifier in volts (hardware, the plant\'s value: '
+        'give it in the /** section of the YAML)', minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
     anti_windup: bool = param(
         True, 'Feed the saturation excess back into the controller states (observer form); '
         'no effect while the command is inside its limits')
 
     def __post_init__(self) -> None:
         self._validate_specs()
-        if self.model_gain_m_per_v_s == 0.0:
-            raise ParameterError('model_gain_m_per_v_s', 0.0, 'must be nonzero')
+        if not abs(self.model_gain_m_per_v_s) >= MODEL_GAIN_MIN:
+            raise ParameterError('model_gain_m_per_v_s', self.model_gain_m_per_v_s,
+                                 f'must be nonzero with |b| >= {MODEL_GAIN_MIN:g}')
         if self.voltage_min_v >= self.voltage_max_v:
             raise ParameterError('voltage_min_v', self.voltage_min_v,
                                  f'must be < voltage_max_v = {self.voltage_max_v}')
+        if self.input_voltage_min_v >= self.input_voltage_max_v:
+            raise ParameterError('input_voltage_min_v', self.input_voltage_min_v,
+                                 f'must be < input_voltage_max_v = {self.input_voltage_max_v}')
+        if self.voltage_min_v < self.input_voltage_min_v:
+            raise ParameterError('voltage_min_v', self.voltage_min_v,
+                                 f'must be >= the amplifier\'s input_voltage_min_v = '
+                                 f'{self.input_voltage_min_v}')
+        if self.voltage_max_v > self.input_voltage_max_v:
+            raise ParameterError('voltage_max_v', self.voltage_max_v,
+                                 f'must be <= the amplifier\'s input_voltage_max_v = '
+                                 f'{self.input_voltage_max_v}')
         n = len(self.internal_model_harmonics)
         for name in ('internal_model_alpha_rad_s', 'internal_model_beta_rad2_s2'):
             if len(getattr(self, name)) != n:
@@ -368,6 +417,29 @@ class UDEController:
         """Controller states followed by the last y_m (for boundedness checks)."""
         return tuple(self._x) + (self._ym,)
 
+    def fault(self) -> str | None:
+        """Why the last sample's command or states cannot be trusted, or None.
+
+        The unsaturated command u* or a controller state (volts) that is not finite or beyond
+        ``EXPLODING_V``: the loop has blown up. Cheap enough for every sample.
+        """
+        u = self.unsaturated_command
+        x = self._x
+        if (-EXPLODING_V < u < EXPLODING_V and math.isfinite(sum(x))
+                and max(x) < EXPLODING_V and min(x) > -EXPLODING_V):
+            return None
+        if not math.isfinite(u):
+            return f'the command u* = {u!r} V is not finite'
+        if not -EXPLODING_V < u < EXPLODING_V:
+            return f'the command u* = {u:.3g} V is beyond +-{EXPLODING_V:g} V (exploding)'
+        for i, v in enumerate(x):
+            if not math.isfinite(v):
+                return f'controller state x[{i}] = {v!r} is not finite'
+            if not -EXPLODING_V < v < EXPLODING_V:
+                return (f'controller state x[{i}] = {v:.3g} V is beyond +-{EXPLODING_V:g} V '
+                        '(exploding)')
+        return 'the controller states do not sum to a finite value'
+
     def update(self, reference_m: float, measurement_m: float) -> float:
         """One sample: read r_k and y_k, return u_k (volts); see the module's equations."""
         d = self.design
@@ -402,3 +474,64 @@ class UDEController:
                                      + p.error_gain_per_s * e + p.model_pole_rad_s * y
                                      - p.model_gain_m_per_v_s * u)
         return cmd
+
+
+@dataclass(frozen=True)
+class ControllerWatchdog(ParameterSet):
+    """The controller node's divergence watchdog and input-rate check (node ``ude_controller``).
+
+    The default bound, 2 um (5 % of the 38 um travel), lies above the start-up transient of
+    every shipped design on the default plant (largest |e_r|: 1.18 um, the tuned 1100 Hz design;
+    the paper's 1100 Hz design undershoots to -0.76 um, |e_r| 0.97 um).
+    """
+
+    divergence_bound_m: float = param(
+        2.0e-6, 'Bound on the tracking error |e_r| = |reference - measurement|, m',
+        minimum=0.0, exclusive_minimum=True, maximum=1.0e-3)
+    divergence_time_s: float = param(
+        5.0e-5, 'Time |e_r| must stay beyond divergence_bound_m (counted in samples of '
+        'sample_period_s, at least one) before the controller goes to safe_voltage_v and '
+        'stays there until re-armed (~/rearm or a parameter change), s', minimum=0.0,
+        maximum=10.0)
+    sample_rate_tolerance: float = param(
+        0.5, 'Wall clock: relative mismatch between the measured arrival period of '
+        'displacement and sample_period_s beyond which ~/fault reports it', minimum=0.01,
+        maximum=100.0)
+
+    def __post_init__(self) -> None:
+        self._validate_specs()
+
+
+class DivergenceMonitor:
+    """Counts consecutive samples with |r - y| beyond a bound; trips after a time.
+
+    ``update(r, y)`` returns True at the sample where e_r = r - y has been beyond
+    ``divergence_bound_m`` for ``samples_needed`` consecutive samples,
+    max(1, ceil(divergence_time_s / T_s)): the trip comes no later than
+    ``divergence_time_s`` after the first sample beyond the bound.
+    """
+
+    def __init__(self, watchdog: ControllerWatchdog, sample_period_s: float) -> None:
+        self.count = 0
+        self.configure(watchdog, sample_period_s)
+
+    def configure(self, watchdog: ControllerWatchdog, sample_period_s: float) -> None:
+        """Take a new bound and time (the count of samples beyond the bound is kept)."""
+        self.bound_m = watchdog.divergence_bound_m
+        self.time_s = watchdog.divergence_time_s
+        self.samples_needed = max(1, math.ceil(watchdog.divergence_time_s / sample_period_s
+                                               - 1e-9))
+
+    def reset(self) -> None:
+        """Forget the samples counted so far."""
+        self.count = 0
+
+    def update(self, reference_m: float, measurement_m: float) -> bool:
+        """One sample; True when the watchdog trips (see the class notes)."""
+        e = reference_m - measurement_m
+        b = self.bound_m
+        if e > b or e < -b:
+            self.count += 1
+            return self.count >= self.samples_needed
+        self.count = 0
+        return False
