@@ -124,3 +124,28 @@ def test_estimate_at_each_internal_model_harmonic_tuned_design(engine):
         assert abs(g - 1.0) < 1e-6  # eq. (10): G_f(j n w) = 1
         eps = abs(cp.model_pole_rad_s + 1j * w) * pp.sensor_resolution_m / abs(u)
         check(e / (g * u), eps, f'harmonic {n} ({n * f:g} Hz), {engine}')
+
+
+@pytest.mark.parametrize('engine', ['compiled', 'python'])
+def test_estimate_satisfies_the_control_law_every_sample(engine):
+    """Eq. (9) is eq. (7) with u_d replaced by its estimate: b u = -a_m y_m + b_m y_r + k e + a y
+    - u_d^. With y_m computed here by python-control (the reference model (2) discretised by
+    first-order hold, as the design states), y the sensor reading, e = y_m - y and u the
+    controller's command, every sample must satisfy it, start-up included; rounding of terms
+    below 1 m/s leaves < 1e-9 m/s. (At the internal-model frequency e is rejected, so the test
+    above cannot see the k e term; this one can: k e ~ 1e-3 m/s here.)
+    """
+    import control as ct
+    from scipy import signal
+
+    pp = PlantParameters()
+    cp = ControllerParameters(internal_model_frequency_hz=1100.0)
+    res = simulate(pp, cp, Sine(1100.0), steps=3000, engine=engine)
+    hm = ct.ss(ct.c2d(paper_loop_of(cp).hm, TS, 'foh'))
+    ym = np.ravel(signal.dlsim((hm.A, hm.B, hm.C, hm.D, TS), res.reference_m)[1])
+    y, r, u = res.measurement_m, res.reference_m, res.unsaturated_command_v
+    a, b, k = cp.model_pole_rad_s, cp.model_gain_m_per_v_s, cp.error_gain_per_s
+    am, bm = cp.reference_model_pole_rad_s, cp.reference_model_gain_rad_s
+    rhs = -am * ym + bm * r + k * (ym - y) + a * y - res.disturbance_estimate
+    np.testing.assert_allclose(b * u, rhs, rtol=0, atol=1e-9)
+    assert np.max(np.abs(k * (ym - y))) > 1e-3  # the k e term is there to be seen
