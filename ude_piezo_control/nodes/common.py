@@ -7,12 +7,23 @@ so the depth only matters in wall-clock mode and for recorders; reliable because
 would stall the lockstep loop (KEEP_LAST never blocks the publisher: a subscriber that falls
 ``depth`` samples behind loses the oldest, which the controller's and the recorder's counters
 reveal). Best effort can be chosen with the ``qos_reliability`` parameter.
+
+A publisher or subscription elsewhere whose QoS cannot match ours (a best-effort sensor-data
+publisher against our reliable subscription) is not silent: :class:`FaultReporter` turns the
+incompatible-QoS event into an error in the log and on ``~/fault`` (std_msgs/String, reliable,
+transient local: a late subscriber gets the last report), naming the topic and both policies.
+
+Parameters keep their declared types: an integer given for a float parameter (``-p k:=100000``
+or a run-time set) is stored as a DOUBLE. ``run_node`` handles SIGINT/SIGTERM itself: the spin
+loop ends, the node's final report is written and published while the context is still up, and
+the process exits 0 (or the node's own exit code), without a traceback.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import signal
 import sys
 from collections import deque
 from dataclasses import dataclass
@@ -93,34 +104,69 @@ def _ros_value(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
+def _is_float_field(default: Any) -> bool:
+    return isinstance(default, float) or (isinstance(default, tuple) and (
+        not default or isinstance(default[0], float)))
+
+
+def _as_declared_type(param: Any, float_names: set[str]) -> Any:
+    """The parameter with integers converted to DOUBLE (arrays: DOUBLE_ARRAY) if declared so."""
+    from rclpy.parameter import Parameter
+
+    if param.name not in float_names:
+        return param
+    t = param.type_
+    if t == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if t == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY,
+                         [float(v) for v in param.value])
+    return param
+
+
+def _keep_declared_types(node: Any, names: set[str]) -> None:
+    # Floats are declared with dynamic typing (module notes); a pre-set callback converts an
+    # integer set later, so the parameter stays DOUBLE.
+    known: set[str] | None = getattr(node, '_ude_float_parameters', None)
+    if known is None:
+        known = set()
+        node._ude_float_parameters = known
+        node.add_pre_set_parameters_callback(
+            lambda params: [_as_declared_type(p, known) for p in params])
+    known.update(names)
+
+
 def declare_component(node: Any, cls: type[ParameterSet]) -> Any:
     """Declare every field of ``cls`` as a ROS parameter and build the validated object.
 
     Raises :class:`ParameterError` (field, value, bound) when the values given at start
-    (``--params-file``, ``-p``, overrides) are invalid.
+    (``--params-file``, ``-p``, overrides) are invalid. Float parameters keep the DOUBLE type
+    whatever number is given (module notes).
     """
+    from rclpy.parameter import Parameter
+
     values = {}
+    floats = {f.name for f, _ in specs(cls) if _is_float_field(f.default)}
+    overrides = node._parameter_overrides  # noqa: SLF001 (rclpy has no public hook)
     for f, spec in specs(cls):
         default = f.default
+        if f.name in overrides:  # -p k:=100000 arrives as an INTEGER: declare it a DOUBLE
+            overrides[f.name] = _as_declared_type(overrides[f.name], floats)
         if isinstance(default, tuple) and not default:
-            from rclpy.parameter import Parameter
             p = node.declare_parameter(f.name, Parameter.Type.DOUBLE_ARRAY,
                                        _descriptor(f.name, default, spec))
         else:
             p = node.declare_parameter(f.name, _ros_value(default),
                                        _descriptor(f.name, default, spec))
         values[f.name] = _from_ros(p.value)
+    _keep_declared_types(node, floats)
     return cls.from_mapping(values)  # type: ignore[attr-defined]
 
 
 def declare_min_subscribers(node: Any, name: str = 'min_subscribers', default: int = 1,
                             what: str = 'the loop topic') -> int:
     """Declare how many matched subscriptions a gated publisher waits for (read-only)."""
-    from rcl_interfaces.msg import ParameterDescriptor
-
-    value = node.declare_parameter(name, default, ParameterDescriptor(
-        description=f'Matched subscriptions of {what} required before its first message '
-                    '(count a recorder that must see sample 0)', read_only=True)).value
+    value = min_subscribers_parameter(name, default, what).declare(node)
     if not isinstance(value, int) or value < 0:
         raise ParameterError(name, value, 'must be an integer >= 0')
     return value
@@ -207,17 +253,131 @@ def set_parameters_result(ok: bool, reason: str = '') -> Any:
     return SetParametersResult(successful=ok, reason=reason)
 
 
+def fault_qos() -> Any:
+    """QoS of ``~/fault``: reliable and transient local, so a late subscriber gets the last."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _enum_name(value: Any) -> str:
+    name = getattr(value, 'name', str(value))
+    for prefix in ('RMW_QOS_POLICY_', 'RMW_QOS_POLICY_KIND_'):
+        if name.startswith(prefix):
+            name = name[len(prefix):]
+    return name
+
+
+def _policy_value(profile: Any, kind: str) -> str:
+    attr = {'RELIABILITY': 'reliability', 'DURABILITY': 'durability',
+            'HISTORY': 'history', 'LIVELINESS': 'liveliness'}.get(kind)
+    if attr is None:
+        return f'another {kind.lower()}'
+    return _enum_name(getattr(profile, attr)).upper()
+
+
+def _endpoint_name(info: Any, peer: str) -> str:
+    # Until the other participant's node names are discovered rmw reports placeholders.
+    if 'UNKNOWN' in info.node_name:
+        return f'a {peer} '
+    return f'{peer} {info.node_namespace.rstrip("/")}/{info.node_name} '
+
+
+class FaultReporter:
+    """A node's ``~/fault`` topic: each report is logged as an error, kept and published.
+
+    Also the incompatible-QoS handler of the node's loop topics (module notes): pass
+    ``subscription_events(topic, qos)`` / ``publisher_events(topic, qos)`` as the
+    ``event_callbacks`` of the subscription or publisher. ``incompatible`` holds the reports
+    by topic; ``starved`` maps each of our subscriptions (by the name it was created with)
+    that met an incompatible publisher to the monotonic time of the first such event.
+    """
+
+    def __init__(self, node: Any) -> None:
+        from std_msgs.msg import String
+
+        self.node = node
+        self.faults: list[str] = []
+        self.publisher = node.create_publisher(String, '~/fault', fault_qos())
+        self._msg = String()
+        self.incompatible: dict[str, str] = {}
+        self.starved: dict[str, int] = {}
+
+    def report(self, reason: str) -> None:
+        """Log ``reason`` as an error, keep it in ``faults`` and publish it on ``~/fault``."""
+        self.faults.append(reason)
+        self.node.get_logger().error(reason)
+        self._msg.data = reason
+        self.publisher.publish(self._msg)
+
+    def clear(self, note: str) -> None:
+        """The fault is over: log ``note`` and publish an empty ``~/fault``."""
+        self.node.get_logger().info(note)
+        self._msg.data = ''
+        self.publisher.publish(self._msg)
+
+    def subscription_events(self, topic: str, qos: Any) -> Any:
+        """Event callbacks of a subscription to ``topic`` with our ``qos``."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        return SubscriptionEventCallbacks(incompatible_qos=lambda info: self._incompatible(
+            topic, qos, 'subscription', info))
+
+    def publisher_events(self, topic: str, qos: Any) -> Any:
+        """Event callbacks of a publisher of ``topic`` with our ``qos``."""
+        from rclpy.event_handler import PublisherEventCallbacks
+
+        return PublisherEventCallbacks(incompatible_qos=lambda info: self._incompatible(
+            topic, qos, 'publisher', info))
+
+    def _incompatible(self, topic: str, qos: Any, role: str, info: Any) -> None:
+        import time
+
+        node = self.node
+        name = node.resolve_topic_name(topic)
+        kind = _enum_name(info.last_policy_kind).upper()
+        ours = _policy_value(qos, kind)
+        if role == 'subscription':
+            others = node.get_publishers_info_by_topic(name)
+            verb, peer, effect = 'requests', 'publisher', 'none of its messages can arrive here'
+        else:
+            others = node.get_subscriptions_info_by_topic(name)
+            verb, peer, effect = 'offers', 'subscription', 'it receives none of our messages'
+        me = node.get_fully_qualified_name()
+        found = [(_endpoint_name(o, peer), _policy_value(o.qos_profile, kind)) for o in others
+                 if _endpoint_name(o, peer) != f'{peer} {me} '
+                 and _policy_value(o.qos_profile, kind) != ours]
+        theirs = ', '.join(f'{who}offers {value}' if role == 'subscription'
+                           else f'{who}requests {value}' for who, value in found) or \
+            f'a {peer} has another {kind.lower()}'
+        reason = (f'incompatible QoS on {name}: our {role} {verb} {kind.lower()} {ours}, '
+                  f'but {theirs}: {effect}')
+        if kind == 'RELIABILITY' and found:
+            reason += (f' (start our nodes with -p qos_reliability:='
+                       f'{found[0][1].lower()}, or make the {peer} {ours})')
+        if role == 'subscription':
+            self.starved.setdefault(topic, time.monotonic_ns())
+        if self.incompatible.get(name) == reason:
+            return
+        self.incompatible[name] = reason
+        self.report(reason)
+
+
 class GatedPublisher:
     """Holds messages back until the publisher has ``min_subscribers`` matched subscriptions.
 
     A sample published before DDS has matched a subscription is lost (VOLATILE durability);
     in lockstep that would stall the loop at its first sample. Once the gate is open,
     ``publish`` *is* the rclpy publisher's own method: no cost per message afterwards.
+    ``faults`` (a :class:`FaultReporter`) reports incompatible QoS of the topic.
     """
 
     def __init__(self, node: Any, msg_type: Any, topic: str, qos: Any,
-                 min_subscribers: int = 1) -> None:
-        self.publisher = node.create_publisher(msg_type, topic, qos)
+                 min_subscribers: int = 1, faults: 'FaultReporter | None' = None) -> None:
+        events = faults.publisher_events(topic, qos) if faults is not None else None
+        self.publisher = node.create_publisher(msg_type, topic, qos, event_callbacks=events)
         self.min_subscribers = min_subscribers
         self.backlog: deque[Any] = deque()
         self._node = node
@@ -263,34 +423,136 @@ HELP_FOOTER = """
 Parameters are ROS parameters: --ros-args --params-file FILE (config/*.yaml) or -p name:=value;
 `ros2 param describe` (or the node's parameter services) lists each with its unit and range.
 ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST when unset: no DDS traffic leaves this
-machine unless you set it (see the README for two machines).
+machine unless you set it (see the README for two machines). Ctrl-C (SIGINT) or SIGTERM ends
+the node with its final report and exit status 0.
 """
 
 
+@dataclass(frozen=True)
+class NodeParameter:
+    """A parameter a node declares besides its components' (for declaring and for --help)."""
+
+    name: str
+    default: Any
+    description: str
+    read_only: bool = True
+
+    def declare(self, node: Any) -> Any:
+        """Declare it on ``node`` and return its value."""
+        from rcl_interfaces.msg import ParameterDescriptor
+
+        overrides = node._parameter_overrides  # noqa: SLF001 (as in declare_component)
+        floats = {self.name} if isinstance(self.default, float) else set()
+        if self.name in overrides:
+            overrides[self.name] = _as_declared_type(overrides[self.name], floats)
+        value = node.declare_parameter(self.name, self.default, ParameterDescriptor(
+            description=self.description, read_only=self.read_only,
+            dynamic_typing=bool(floats))).value
+        _keep_declared_types(node, floats)
+        return value
+
+
+def min_subscribers_parameter(name: str = 'min_subscribers', default: int = 1,
+                              what: str = 'the loop topic') -> NodeParameter:
+    """How many matched subscriptions a gated publisher waits for (read-only)."""
+    return NodeParameter(name, default, f'Matched subscriptions of {what} required before its '
+                         'first message (count a recorder that must see sample 0)')
+
+
+COMMON_PARAMETERS = tuple(NodeParameter(name, default, spec.description)
+                          for name, (default, spec) in COMMON_SPECS.items())
+
+
+def _help_value(value: Any) -> str:
+    if isinstance(value, tuple):
+        return '[' + ', '.join(_help_value(v) for v in value) + ']'
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return repr(value)
+    return repr(value) if isinstance(value, int) else f'{value:.10g}'
+
+
+def parameters_help(components: Sequence[type], extras: Sequence[NodeParameter] = ()) -> str:
+    """The ``--help`` list of a node's parameters: name, default, description with unit, bounds."""
+    rows = []
+    for cls in components:
+        for f, spec in specs(cls):
+            bounds = spec.bound_text()
+            text = spec.description + ('' if bounds == 'no bound' else f' ({bounds})')
+            rows.append((f.name, f.default, text, spec.read_only))
+    for p in tuple(COMMON_PARAMETERS) + tuple(extras):
+        rows.append((p.name, p.default, p.description, p.read_only))
+    out = ['parameters (name = default: description, unit, bounds; [ro]: read-only):']
+    for name, default, text, ro in rows:
+        out.append(f'  {name} = {_help_value(default)}{" [ro]" if ro else ""}')
+        words, line = text.split(), '      '
+        for w in words:
+            if len(line) + len(w) + 1 > 99:
+                out.append(line.rstrip())
+                line = '      '
+            line += w + ' '
+        out.append(line.rstrip())
+    return '\n'.join(out)
+
+
+class _StopRequest:
+    """SIGINT/SIGTERM note the signal and wake the spin (no KeyboardInterrupt anywhere).
+
+    A busy EventsExecutor does not return at its timeout, so the handler (which runs between
+    two callbacks) also calls ``wake``, which completes the future the spin waits for.
+    """
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self.wake: Callable[[], Any] | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.signal = signum
+        if self.wake is not None:
+            self.wake()
+
+
+#: Longest time the spin loop takes to notice a signal, s.
+SIGNAL_POLL_S = 0.2
+
+
 def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
-             help_text: str = '') -> int:
-    """``main()`` of an executable: init, spin an EventsExecutor, destroy, shutdown.
+             help_text: str = '', parameters: str = '') -> int:
+    """``main()`` of an executable: init, spin an EventsExecutor, report, destroy, shutdown.
 
     Invalid start-up parameters end the process with a one-line reason and exit status 2.
-    ``-h``/``--help`` before ``--ros-args`` prints ``help_text`` and exits.
+    ``-h``/``--help`` before ``--ros-args`` prints ``help_text`` and ``parameters`` and exits.
+    SIGINT and SIGTERM end the spin loop; the node's ``final_report`` then runs (and may
+    publish) while the context is still up; the exit status is the node's ``exit_code``.
     """
     args0 = list(sys.argv if argv is None else argv)
     user = args0[1:args0.index('--ros-args')] if '--ros-args' in args0 else args0[1:]
     if '-h' in user or '--help' in user:
         name = os.path.basename(args0[0]) if args0 else 'node'
-        print(f'usage: {name} [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n')
-        print(help_text.strip() + '\n' + HELP_FOOTER)
+        text = (f'usage: {name} [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n\n'
+                + help_text.strip() + '\n\n' + (parameters.strip() + '\n' if parameters else '')
+                + HELP_FOOTER)
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `--help | head`
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    stop = _StopRequest()  # before the slow imports: a signal during start-up is ours too
     ensure_localhost()
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
 
     args = list(sys.argv if argv is None else argv)
     for note in check_params_files(args, KNOWN_NODES):
         sys.stderr.write(f'{os.path.basename(args[0])}: warning: {note}\n')
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
@@ -307,12 +569,13 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
         executor.add_node(node)
         done = Future()
         node.on_finished = lambda: done.done() or done.set_result(True)
+        stop.wake = node.on_finished
         # EventsExecutor.spin() does not return here (rclpy 7.1.6): spin towards a future that
-        # the node completes when its run is over, in slices so Ctrl-C is seen.
-        while rclpy.ok() and not done.done():
-            executor.spin_until_future_complete(done, timeout_sec=0.5)
+        # the node (or a stop signal) completes, in slices.
+        while stop.signal is None and not done.done() and rclpy.ok():
+            executor.spin_until_future_complete(done, timeout_sec=SIGNAL_POLL_S)
         code = int(getattr(node, 'exit_code', 0))
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     finally:
         if node is not None:
@@ -320,8 +583,7 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
             if report is not None:
                 report()
             node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
     return code
 
 

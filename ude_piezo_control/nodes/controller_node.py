@@ -6,16 +6,41 @@ Topics (relative names; SI units):
 - publishes ``voltage`` (std_msgs/Float64, V): the saturated command u_k;
 - publishes ``~/reference_model`` (y_m, m), ``~/tracking_error`` (e = y_m - y, m) and
   ``~/disturbance_estimate`` (the UDE's estimate of u_d, m/s), one per sample, when
-  ``publish_diagnostics`` is true.
+  ``publish_diagnostics`` is true (NaN while the controller is tripped, see below);
+- publishes ``~/bad_inputs`` (std_msgs/UInt64, messages refused so far) and ``~/fault``
+  (std_msgs/String, transient local; an empty string when a fault is over);
+- serves ``~/rearm`` (std_srvs/Trigger): leave the tripped state.
 
 Lockstep: measurements and references are paired in arrival order (the k-th of each), and u_k
 is computed as soon as both are there. Wall-clock: every measurement is answered at once with
-the newest reference (none is computed before the first reference arrives).
+the newest reference (none is computed before the first reference arrives); the arrival period
+of ``displacement`` is measured over windows of about a second and a mismatch with
+``sample_period_s`` beyond ``sample_rate_tolerance`` is reported on ``~/fault``.
 
 Bad input never reaches the controller states (``core.safety``): a non-finite or out-of-range
-measurement makes the node hold its previous command; references are clipped to the travel.
-Counts are published on ``~/bad_inputs`` (std_msgs/UInt64) and logged at a throttled rate; a
-silent plant is reported on ``~/fault`` (std_msgs/String).
+measurement makes the node hold its previous command; references are clipped to the travel,
+non-finite ones replaced by the last valid one. ``~/bad_inputs`` counts refused messages (a
+reference is checked once, when it arrives, however often it is used).
+
+Tripping: a command or state that is not finite or explodes (``UDEController.fault``), or the
+tracking error e_r = r - y beyond ``divergence_bound_m`` for ``divergence_time_s``, is caught
+at the sample it happens: that sample's command is ``safe_voltage_v``, the states are reset,
+the reason (with the sample number) goes to ``~/fault`` and the log, and every later sample is
+answered with ``safe_voltage_v`` until the controller is re-armed by ``~/rearm`` or by any
+accepted parameter change (e.g. a valid gain again); control then restarts from zero states.
+
+Silence: no measurement for ``measurement_timeout_s`` (counted from the start as well) is
+reported (wall clock: once commands have been sent, ``safe_voltage_v`` is published too; in
+lockstep simulated time does not advance without the plant); measurements waiting for a
+reference that does not come are reported as a missing reference. An incompatible QoS on our
+subscriptions is reported on ``~/fault``; in lockstep the node then exits with status 1 if no
+measurement arrives within ``measurement_timeout_s``.
+
+Limits: the command limits ``voltage_min_v``/``voltage_max_v`` must lie within the amplifier's
+input limits ``input_voltage_min_v``/``input_voltage_max_v`` (read-only, the plant's hardware
+values: put them in the ``/**`` section of the YAML the plant reads), and ``safe_voltage_v``
+within the command limits. A params file that gives the plant other amplifier limits than the
+controller's is refused at start.
 """
 
 from __future__ import annotations
@@ -24,14 +49,16 @@ import math
 import sys
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Sequence
 
 from ..core.errors import ParameterError
 from ..core.safety import ControllerSafety
-from ..core.ude import ControllerParameters, UDEController
-from .common import (GatedPublisher, check_overrides, declare_common, declare_component,
-                     declare_min_subscribers, loop_qos, period_ns, run_node,
-                     set_parameters_result, validated_change)
+from ..core.ude import (ControllerParameters, ControllerWatchdog, DivergenceMonitor,
+                        UDEController)
+from .common import (FaultReporter, GatedPublisher, NodeParameter, check_overrides,
+                     declare_common, declare_component, loop_qos, min_subscribers_parameter,
+                     parameters_help, period_ns, run_node, set_parameters_result,
+                     validated_change)
 
 NODE_NAME = 'ude_controller'
 #: The clock check runs at sample CHECK_AT and every CHECK_MASK + 1 samples after it.
@@ -39,6 +66,74 @@ CHECK_AT = 64
 CHECK_MASK = 0xFFFF
 #: Samples of slack between /clock (best effort, depth 1) and our own count.
 CLOCK_TOLERANCE = 4
+#: Wall clock: the arrival period of displacement is measured over windows this long (s) ...
+RATE_WINDOW_S = 1.0
+#: ... holding at least this many samples.
+RATE_MIN_SAMPLES = 20
+#: Bound on references and measurement limits, m (no nanopositioner travels 1 mm).
+LENGTH_BOUND_M = 1.0e-3
+#: Longest timeout accepted, s.
+TIMEOUT_MAX_S = 3600.0
+#: Period of the input watchdog, s (wall time).
+WATCHDOG_PERIOD_S = 0.05
+
+PARAMETERS = (
+    NodeParameter('publish_diagnostics', True,
+                  'Publish y_m, e and the disturbance estimate every sample'),
+    min_subscribers_parameter(what='voltage'),
+    min_subscribers_parameter('min_diagnostics_subscribers', 0, 'each diagnostics topic'),
+)
+
+
+def check_limits(params: ControllerParameters, safety: ControllerSafety) -> None:
+    """Cross-checks of the safety values against the controller's limits (ParameterError).
+
+    ``safe_voltage_v`` within the command limits (which lie within the amplifier's), the
+    measurement and reference ranges within +-1 mm, the timeout at most an hour.
+    """
+    lo, hi = params.voltage_min_v, params.voltage_max_v
+    if not lo <= safety.safe_voltage_v <= hi:
+        raise ParameterError('safe_voltage_v', safety.safe_voltage_v,
+                             f'must lie within the command limits voltage_min_v .. '
+                             f'voltage_max_v = {lo} .. {hi} V')
+    for name in ('measurement_min_m', 'measurement_max_m', 'reference_min_m',
+                 'reference_max_m'):
+        value = getattr(safety, name)
+        if not -LENGTH_BOUND_M <= value <= LENGTH_BOUND_M:
+            raise ParameterError(name, value, f'must be >= {-LENGTH_BOUND_M} and <= '
+                                 f'{LENGTH_BOUND_M}')
+    if safety.measurement_timeout_s > TIMEOUT_MAX_S:
+        raise ParameterError('measurement_timeout_s', safety.measurement_timeout_s,
+                             f'must be <= {TIMEOUT_MAX_S}')
+
+
+def params_file_amplifier(argv: Sequence[str]) -> dict[str, tuple[str, float]]:
+    """Amplifier limits a ``--params-file`` gives the plant: {name: (file, value)}.
+
+    Sections ``piezo_plant`` (any namespace) and ``/**``; later files and sections win, as for
+    the plant itself.
+    """
+    import yaml
+
+    found: dict[str, tuple[str, float]] = {}
+    args = list(argv)
+    for i, a in enumerate(args[:-1]):
+        if a != '--params-file':
+            continue
+        try:
+            with open(args[i + 1]) as fh:
+                doc = yaml.safe_load(fh) or {}
+        except (OSError, yaml.YAMLError):
+            continue  # the node's own loading reports it
+        for section, body in (doc.items() if isinstance(doc, dict) else ()):
+            name = str(section).lstrip('/')
+            if name not in ('**', '*') and name.split('/')[-1] != 'piezo_plant':
+                continue
+            values = body.get('ros__parameters') if isinstance(body, dict) else None
+            for key in ('input_voltage_min_v', 'input_voltage_max_v'):
+                if isinstance(values, dict) and isinstance(values.get(key), (int, float)):
+                    found[key] = (args[i + 1], float(values[key]))
+    return found
 
 
 def _wall_clock() -> Any:
@@ -47,25 +142,35 @@ def _wall_clock() -> Any:
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
-def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
-    """Create the controller node."""
-    from rcl_interfaces.msg import ParameterDescriptor
+def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwargs: Any) -> Any:
+    """Create the controller node (``argv``: the command line, for its ``--params-file``)."""
     from rclpy.node import Node
-    from std_msgs.msg import Float64
+    from std_msgs.msg import Float64, UInt64
+    from std_srvs.srv import Trigger
 
     class ControllerNode(Node):  # type: ignore[misc]
         """The controller; see the module docstring."""
 
         def __init__(self) -> None:
             super().__init__(node_name, **node_kwargs)
+            self.started_ns = time.monotonic_ns()
             self.options = declare_common(self)
             self.params: ControllerParameters = declare_component(self, ControllerParameters)
             self.safety: ControllerSafety = declare_component(self, ControllerSafety)
-            self.diagnostics = bool(self.declare_parameter(
-                'publish_diagnostics', True, ParameterDescriptor(
-                    description='Publish y_m, e and the disturbance estimate every sample',
-                    read_only=True)).value)
+            self.watchdog: ControllerWatchdog = declare_component(self, ControllerWatchdog)
+            check_limits(self.params, self.safety)
+            for key, (path, value) in params_file_amplifier(argv).items():
+                if value != getattr(self.params, key):
+                    raise ParameterError(key, getattr(self.params, key), (
+                        f'the plant gets {key} = {value} from {path}: the amplifier limits '
+                        'must be the same for plant and controller (put them in the /** '
+                        'section)'))
+            self.diagnostics = bool(PARAMETERS[0].declare(self))
             self.controller = UDEController(self.params.discretise())
+            self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
+            self.fault_reporter = FaultReporter(self)
+            self.faults = self.fault_reporter.faults
+            self.pub_fault = self.fault_reporter.publisher
             self._pending: ControllerParameters | None = None
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
             self.samples = 0
@@ -77,44 +182,57 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._ys: deque[float] = deque()
             self._rs: deque[float] = deque()
             self._latest_r: float | None = None
+            self.tripped: str | None = None
+            self.trips: list[tuple[int, str]] = []
+            self._rearm: str | None = None
             qos = loop_qos(self.options.qos_reliability)
             self._u = Float64()
             self._ym = Float64()
             self._e = Float64()
             self._d = Float64()
+            fr = self.fault_reporter
             self.pub_u = GatedPublisher(self, Float64, 'voltage', qos,
-                                        declare_min_subscribers(self, what='voltage'))
-            n_diag = declare_min_subscribers(self, 'min_diagnostics_subscribers', 0,
-                                             'each diagnostics topic')
+                                        PARAMETERS[1].declare(self), fr)
+            n_diag = PARAMETERS[2].declare(self)
+            for name in ('min_subscribers', 'min_diagnostics_subscribers'):
+                value = self.get_parameter(name).value
+                if not isinstance(value, int) or value < 0:
+                    raise ParameterError(name, value, 'must be an integer >= 0')
             if self.diagnostics:
                 self.pub_ym = GatedPublisher(self, Float64, '~/reference_model', qos, n_diag)
                 self.pub_e = GatedPublisher(self, Float64, '~/tracking_error', qos, n_diag)
                 self.pub_d = GatedPublisher(self, Float64, '~/disturbance_estimate', qos, n_diag)
             self.lockstep = self.options.mode == 'lockstep'
-            if self.lockstep:
-                self.sub_y = self.create_subscription(Float64, 'displacement', self._on_y, qos)
-                self.sub_r = self.create_subscription(Float64, 'reference', self._on_r, qos)
-            else:
-                self.sub_y = self.create_subscription(Float64, 'displacement', self._on_y_wall,
-                                                      qos)
-                self.sub_r = self.create_subscription(Float64, 'reference', self._on_r_wall,
-                                                      qos)
+            on_y, on_r = ((self._on_y, self._on_r) if self.lockstep
+                          else (self._on_y_wall, self._on_r_wall))
+            self.sub_y = self.create_subscription(
+                Float64, 'displacement', on_y, qos,
+                event_callbacks=fr.subscription_events('displacement', qos))
+            self.sub_r = self.create_subscription(
+                Float64, 'reference', on_r, qos,
+                event_callbacks=fr.subscription_events('reference', qos))
             self.bad_measurements = 0
             self.bad_references = 0
             self.clipped_references = 0
-            self.faults: list[str] = []
             self._last_valid_r: float | None = None
             self._held = self.safety.safe_voltage_v
-            from std_msgs.msg import String, UInt64
             self.pub_bad = self.create_publisher(UInt64, '~/bad_inputs', 10)
-            self.pub_fault = self.create_publisher(String, '~/fault', 10)
             self._bad_msg = UInt64()
-            self._fault_msg = String()
+            self.commands_sent = 0
             self._silent = False
-            self._last_y_ns: int | None = None
+            self._reference_missing = False
+            self._last_y_ns: int = self.started_ns
+            self._last_r_ns: int = self.started_ns
             self._y_count = 0
             self._y_count_seen = 0
-            self._watchdog = self.create_timer(0.05, self._check_plant, clock=_wall_clock())
+            self._r_count = 0
+            self._r_count_seen = 0
+            self._rate_window: tuple[int, int] | None = None
+            self._rate_mismatch = False
+            self.measured_period_s: float | None = None
+            self._watchdog_timer = self.create_timer(WATCHDOG_PERIOD_S, self._check_inputs,
+                                                     clock=_wall_clock())
+            self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
             self.add_on_set_parameters_callback(self._on_set_parameters)
             check_overrides(self)
 
@@ -132,20 +250,23 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             return False
 
         def _clean_r(self, r: float) -> float:
+            # Called once per arriving reference message (so ~/bad_inputs counts messages).
             s = self.safety
+            if s.reference_min_m <= r <= s.reference_max_m:  # NaN fails
+                self._last_valid_r = r
+                return r
             if not math.isfinite(r):
                 self.bad_references += 1
                 self.get_logger().warning(f'non-finite reference {r!r} ignored',
                                           throttle_duration_sec=1.0)
                 self._publish_bad()
                 return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
-            if r < s.reference_min_m or r > s.reference_max_m:
-                self.clipped_references += 1
-                self.get_logger().warning(
-                    f'reference {r!r} m outside the travel {s.reference_min_m}..'
-                    f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
-                    throttle_duration_sec=1.0)
-                r = min(max(r, s.reference_min_m), s.reference_max_m)
+            self.clipped_references += 1
+            self.get_logger().warning(
+                f'reference {r!r} m outside the travel {s.reference_min_m}..'
+                f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
+                throttle_duration_sec=1.0)
+            r = min(max(r, s.reference_min_m), s.reference_max_m)
             self._last_valid_r = r
             return r
 
@@ -153,36 +274,102 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._bad_msg.data = self.bad_measurements + self.bad_references
             self.pub_bad.publish(self._bad_msg)
 
-        # -- plant watchdog ---------------------------------------------------------------
-        def _check_plant(self) -> None:
-            # Counts, not time stamps, per sample: the watchdog notes when the count moved.
+        # -- watchdog of the inputs (wall time) -------------------------------------------
+        def _check_inputs(self) -> None:
+            # Counts, not time stamps, per sample: the watchdog notes when a count moved.
             now = time.monotonic_ns()
+            timeout = self.safety.measurement_timeout_s
+            if self._r_count != self._r_count_seen:
+                self._r_count_seen = self._r_count
+                self._last_r_ns = now
+                if self._reference_missing:
+                    self._reference_missing = False
+                    self.fault_reporter.clear('reference is back: control resumed')
             if self._y_count != self._y_count_seen:
                 self._y_count_seen = self._y_count
                 self._last_y_ns = now
                 if self._silent:
                     self._silent = False
-                    self.get_logger().info('plant is back: control resumed')
-                    self._fault_msg.data = ''
-                    self.pub_fault.publish(self._fault_msg)
-                return
-            if self._last_y_ns is None:
-                return
+                    self.fault_reporter.clear('plant is back: control resumed')
+                if not self.lockstep:
+                    self._check_rate(now)
+            else:
+                self._rate_window = None  # a gap: start measuring the rate afresh
+            self._check_reference(now, timeout)
+            self._check_qos(now, timeout)
             silent_s = (now - self._last_y_ns) * 1e-9
-            if silent_s <= self.safety.measurement_timeout_s or self._silent:
+            waiting = bool(self._ys) or (not self.lockstep and self._latest_r is None
+                                         and self._y_count > 0)
+            if silent_s <= timeout or self._silent or waiting:
                 return
             self._silent = True
-            reason = f'plant silent for {silent_s:.3f} s (timeout ' \
-                     f'{self.safety.measurement_timeout_s} s)'
-            if not self.lockstep:
+            since = 'since the start' if self._y_count == 0 else 'since the last one'
+            reason = (f'plant silent: no measurement on {self.sub_y.topic_name} for '
+                      f'{silent_s:.3f} s {since} (timeout {timeout} s)')
+            if not self.lockstep and self.commands_sent:
                 self._u.data = self.safety.safe_voltage_v
                 self.pub_u.publish(self._u)
                 reason += f': published the safe voltage {self.safety.safe_voltage_v} V'
-            self.faults.append(reason)
-            self.get_logger().error(reason)
-            self._fault_msg.data = reason
-            self.pub_fault.publish(self._fault_msg)
+            self.fault_reporter.report(reason)
 
+        def _check_reference(self, now: int, timeout: float) -> None:
+            if self._reference_missing:
+                return
+            quiet_s = (now - self._last_r_ns) * 1e-9
+            if quiet_s <= timeout:
+                return
+            if self.lockstep and self._ys:
+                what = (f'{len(self._ys)} measurement(s) wait for their reference: the loop '
+                        'stands still')
+            elif not self.lockstep and self._latest_r is None and self._y_count > 0:
+                what = f'{self._y_count} measurement(s) arrived and were not answered'
+            else:
+                return
+            self._reference_missing = True
+            since = 'since the start' if self._r_count == 0 else 'since the last one'
+            self.fault_reporter.report(
+                f'reference missing: no message on {self.sub_r.topic_name} for {quiet_s:.3f} '
+                f's {since} (timeout {timeout} s); {what}')
+
+        def _check_qos(self, now: int, timeout: float) -> None:
+            # Lockstep: a loop input that meets only incompatible publishers never arrives.
+            if not self.lockstep or self.errors:
+                return
+            counts = {'displacement': self._y_count, 'reference': self._r_count}
+            for topic, since in self.fault_reporter.starved.items():
+                if counts.get(topic) == 0 and (now - since) * 1e-9 > timeout:
+                    self._fail(f'no message on {topic} within measurement_timeout_s = '
+                               f'{timeout} s of an incompatible QoS: stopping; '
+                               + '; '.join(self.fault_reporter.incompatible.values()))
+                    return
+
+        def _check_rate(self, now: int) -> None:
+            if self._rate_window is None:
+                self._rate_window = (now, self._y_count)
+                return
+            t0, n0 = self._rate_window
+            dt, dn = (now - t0) * 1e-9, self._y_count - n0
+            if dt < RATE_WINDOW_S or dn < RATE_MIN_SAMPLES:
+                return
+            self._rate_window = (now, self._y_count)
+            period = dt / dn
+            self.measured_period_s = period
+            ts, tol = self.params.sample_period_s, self.watchdog.sample_rate_tolerance
+            ratio = period / ts
+            off = not 1.0 / (1.0 + tol) <= ratio <= 1.0 + tol
+            if off and not self._rate_mismatch:
+                self._rate_mismatch = True
+                self.fault_reporter.report(
+                    f'sample rate mismatch: {self.sub_y.topic_name} arrives every '
+                    f'{period:.4g} s on average ({dn} samples in {dt:.2f} s), but '
+                    f'sample_period_s = {ts:g} s (ratio {ratio:.3g}, tolerance '
+                    f'{1.0 / (1.0 + tol):.3g} .. {1.0 + tol:.3g}): the discrete controller does '
+                    'not match the plant')
+            elif not off and self._rate_mismatch:
+                self._rate_mismatch = False
+                self.fault_reporter.clear(f'sample rate matches again ({period:.4g} s)')
+
+        # -- samples ----------------------------------------------------------------------
         def _on_y(self, msg: Any) -> None:
             self._y_count += 1
             if self._rs:
@@ -191,10 +378,15 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._ys.append(msg.data)
 
         def _on_r(self, msg: Any) -> None:
+            self._r_count += 1
+            r = msg.data
+            s = self.safety
+            if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
+                r = self._clean_r(r)
             if self._ys:
-                self._compute(msg.data, self._ys.popleft())
+                self._compute(r, self._ys.popleft())
             else:
-                self._rs.append(msg.data)
+                self._rs.append(r)
 
         def _on_y_wall(self, msg: Any) -> None:
             self._y_count += 1
@@ -202,25 +394,41 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._compute(self._latest_r, msg.data)
 
         def _on_r_wall(self, msg: Any) -> None:
-            self._latest_r = msg.data
+            self._r_count += 1
+            self._latest_r = self._clean_r(msg.data)
 
         def _compute(self, r: float, y: float) -> None:
             if self.errors:
                 return
             if self._pending is not None:
                 self._apply_pending()
+            if self._rearm is not None:
+                self._do_rearm()
             if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
                 self._check_clock()
-            c = self.controller
             s = self.safety
-            if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
-                r = self._clean_r(r)
-            self._last_valid_r = r
+            c = self.controller
+            if self.tripped is not None:
+                self._answer_safe()
+                return
             if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
-                self._held = self._u.data = c.update(r, y)
+                u = c.update(r, y)
+                reason = c.fault()
+                if reason is None and self.divergence.update(r, y):
+                    d = self.divergence
+                    reason = (f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
+                              f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
+                              f'({d.count * self.params.sample_period_s:.3g} s; '
+                              f'divergence_time_s = {d.time_s:g} s)')
+                if reason is not None:
+                    self._trip(reason)
+                    self._answer_safe()
+                    return
+                self._held = self._u.data = u
             else:
                 self._u.data = self._held  # the states never see the bad sample
             self.pub_u.publish(self._u)
+            self.commands_sent += 1
             if self.diagnostics:
                 self._ym.data = c.reference_model
                 self._e.data = c.tracking_error
@@ -229,6 +437,50 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.pub_e.publish(self._e)
                 self.pub_d.publish(self._d)
             self.samples += 1
+
+        def _answer_safe(self) -> None:
+            # Tripped: every sample is answered (lockstep needs it) with the safe voltage;
+            # the diagnostics are NaN: the controller computes nothing.
+            self._held = self._u.data = self.safety.safe_voltage_v
+            self.pub_u.publish(self._u)
+            self.commands_sent += 1
+            if self.diagnostics:
+                self._ym.data = self._e.data = self._d.data = math.nan
+                self.pub_ym.publish(self._ym)
+                self.pub_e.publish(self._e)
+                self.pub_d.publish(self._d)
+            self.samples += 1
+
+        def _trip(self, reason: str) -> None:
+            k = self.samples
+            self.tripped = reason
+            self.trips.append((k, reason))
+            self.controller.reset()
+            self.divergence.reset()
+            self.fault_reporter.report(
+                f'{reason} at sample {k}: states reset, publishing the safe voltage '
+                f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)')
+
+        def _do_rearm(self) -> None:
+            why, self._rearm = self._rearm, None
+            if self.tripped is None:
+                return
+            self.tripped = None
+            self.controller.reset()
+            self.divergence.reset()
+            self.fault_reporter.clear(f're-armed by {why} at sample {self.samples}: control '
+                                      'restarts from zero states')
+
+        def _on_rearm(self, request: Any, response: Any) -> Any:
+            if self.tripped is None:
+                response.success = True
+                response.message = 'not tripped: nothing to re-arm'
+                return response
+            self._rearm = '~/rearm'
+            response.success = True
+            response.message = ('re-armed: control restarts at the next sample (it was '
+                                f'tripped by: {self.tripped})')
+            return response
 
         def _check_clock(self) -> None:
             # The plant's /clock says t_k; our own count says k T_s: they disagree when the
@@ -246,27 +498,41 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if now == 0:
                 return  # no /clock (a plant that does not publish one): nothing to compare
             if abs(now - k * self._period_ns) > CLOCK_TOLERANCE * self._period_ns:
-                reason = (f'/clock is at {now} ns at sample {k}, but {k} samples of our '
-                          f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the plant '
-                          'runs with another sample period; stopping')
-                self.errors.append(reason)
-                self.get_logger().error(reason)
-                self.exit_code = 1
-                on_finished = getattr(self, 'on_finished', None)
-                if on_finished is not None:
-                    on_finished()  # the executable ends with status 1 and the reason
+                self._fail(f'/clock is at {now} ns at sample {k}, but {k} samples of our '
+                           f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the '
+                           'plant runs with another sample period; stopping')
 
+        def _fail(self, reason: str) -> None:
+            self.errors.append(reason)
+            self.fault_reporter.report(reason)
+            self.exit_code = 1
+            on_finished = getattr(self, 'on_finished', None)
+            if on_finished is not None:
+                on_finished()  # the executable ends with status 1 and the reason
+
+        # -- parameters -------------------------------------------------------------------
         def _on_set_parameters(self, params: list[Any]) -> Any:
+            names = {p.name for p in params}
             try:
                 new = validated_change(self._pending or self.params, params)
                 if new is not self.params:
                     new.discretise()
                 safety = validated_change(self.safety, params)
+                watchdog = validated_change(self.watchdog, params)
+                check_limits(new, safety)
             except (ParameterError, ValueError) as exc:  # LinAlgError is a ValueError
                 return set_parameters_result(False, str(exc))
             self.safety = safety
+            if watchdog is not self.watchdog:
+                self.watchdog = watchdog
+                self.divergence.configure(watchdog, self.params.sample_period_s)
             if new is not self.params:
                 self._pending = new
+            ours = names & (set(ControllerParameters.__dataclass_fields__)
+                            | set(ControllerSafety.__dataclass_fields__)
+                            | set(ControllerWatchdog.__dataclass_fields__))
+            if ours and self.tripped is not None:
+                self._rearm = 'a parameter change (' + ', '.join(sorted(ours)) + ')'
             return set_parameters_result(True)
 
         def _apply_pending(self) -> None:
@@ -281,14 +547,30 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                                    + ', '.join(f'{k}={v}' for k, v in changed.items()))
 
         def final_report(self) -> None:
-            sys.stderr.write(f'{self.get_name()}: {self.samples} commands computed\n')
+            parts = [f'{self.samples} commands computed']
+            if self.trips:
+                parts.append(f'tripped {len(self.trips)} time(s), first at sample '
+                             f'{self.trips[0][0]}: {self.trips[0][1]}')
+            if self.tripped is not None:
+                parts.append('ended tripped (safe voltage)')
+            bad = self.bad_measurements + self.bad_references
+            if bad:
+                parts.append(f'{bad} bad input message(s)')
+            if self.faults:
+                parts.append(f'{len(self.faults)} fault report(s), last: {self.faults[-1]}')
+            sys.stderr.write(f'{self.get_name()}: ' + '; '.join(parts) + '\n')
 
     return ControllerNode()
 
 
+HELP_PARAMETERS = parameters_help(
+    (ControllerParameters, ControllerSafety, ControllerWatchdog), PARAMETERS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Executable ``controller_node``."""
-    return run_node(make_node, argv, __doc__ or '')
+    args = list(sys.argv if argv is None else argv)
+    return run_node(lambda: make_node(argv=args), argv, __doc__ or '', HELP_PARAMETERS)
 
 
 if __name__ == '__main__':

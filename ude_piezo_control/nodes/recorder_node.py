@@ -15,9 +15,11 @@ import sys
 from typing import Any
 
 from ..topics import LOOP_TOPIC_TYPES
-from .common import declare_common, loop_qos, run_node
+from .common import NodeParameter, declare_common, loop_qos, parameters_help, run_node
 
 NODE_NAME = 'loop_recorder'
+PARAMETERS = (NodeParameter('bag_directory', '', 'Bag directory to create (default: a new '
+                            'runs/run-<time>)'),)
 
 #: The loop's topics as seen from the root namespace, with their types.
 DEFAULT_TOPICS = LOOP_TOPIC_TYPES
@@ -75,15 +77,11 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
                     message_class(type_name), name, cb, qos, raw=True)
 
         def _open_own_bag(self) -> Any:
-            from rcl_interfaces.msg import ParameterDescriptor
-
             from .. import __version__
             from ..bag.writer import BagWriter
             from ..runs import default_bag_dir
 
-            directory = self.declare_parameter('bag_directory', '', ParameterDescriptor(
-                description='Bag directory to create (default: a new runs/run-<time>)',
-                read_only=True)).value or default_bag_dir()
+            directory = PARAMETERS[0].declare(self) or default_bag_dir()
             self.bag_directory = directory
             bag = BagWriter(directory)
             bag.write_run_info({'recorder': self.get_fully_qualified_name()}, __version__)
@@ -126,9 +124,13 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
     return RecorderNode()
 
 
+HELP_PARAMETERS = parameters_help((), PARAMETERS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Executable ``recorder_node``: records the loop into ``bag_directory``."""
-    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv, __doc__ or '')
+    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv, __doc__ or '',
+                    HELP_PARAMETERS)
 
 
 if __name__ == '__main__':

@@ -5,6 +5,12 @@ the offline simulator evaluates it (in blocks of samples, same expression), so t
 sample-exact. A tick that is not one sample after the previous one (a plant with another sample
 period, or a lost tick) is reported as an error and the generator stops: a mismatched loop is
 never run silently. Wall-clock: a timer at 1 / T_s publishes y_r(t - t_0).
+
+Faults (an incompatible QoS on /clock or on ``reference``) are reported on ``~/fault``
+(std_msgs/String, transient local) and in the log; in lockstep a generator whose /clock
+subscription meets only incompatible publishers stops with exit status 1 when no tick arrives
+within ``NO_TICK_TIMEOUT_S``. The amplifier limits of a shared ``/**`` section
+(``input_voltage_min_v``/``input_voltage_max_v``) are accepted and ignored here.
 """
 
 from __future__ import annotations
@@ -17,13 +23,19 @@ import numpy as np
 from ..config import load_samples_csv
 from ..core.errors import ParameterError
 from ..core.reference import Reference, ReferenceParameters
-from .common import (GatedPublisher, check_overrides, declare_common, declare_component,
-                     declare_min_subscribers, loop_qos, period_ns, run_node,
+from .common import (FaultReporter, GatedPublisher, check_overrides, declare_common,
+                     declare_component, declare_min_subscribers, loop_qos,
+                     min_subscribers_parameter, parameters_help, period_ns, run_node,
                      set_parameters_result, validated_change)
 
 NODE_NAME = 'reference_generator'
 BLOCK = 1024
 NO_BLOCK = -2 ** 62  # no block computed yet: every index is outside it
+#: Lockstep: with /clock incompatible (QoS), the generator stops if no tick came for this long.
+NO_TICK_TIMEOUT_S = 1.0
+#: Parameters of a shared /** section that belong to plant and controller.
+SHARED_KEYS = ('use_sim_time', 'input_voltage_min_v', 'input_voltage_max_v')
+PARAMETERS = (min_subscribers_parameter(what='reference'),)
 
 
 def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
@@ -54,16 +66,33 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._values: list[float] = []
             self._msg = Float64()
             qos = loop_qos(self.options.qos_reliability)
+            self.fault_reporter = FaultReporter(self)
+            self.faults = self.fault_reporter.faults
             self.pub = GatedPublisher(self, Float64, 'reference', qos,
-                                      declare_min_subscribers(self, what='reference'))
+                                      declare_min_subscribers(self, what='reference'),
+                                      self.fault_reporter)
             if self.options.mode == 'lockstep':
-                self.sub = self.create_subscription(Clock, '/clock', self._on_clock, qos)
+                self.sub = self.create_subscription(
+                    Clock, '/clock', self._on_clock, qos,
+                    event_callbacks=self.fault_reporter.subscription_events('/clock', qos))
+                self._qos_timer = self.create_timer(0.25, self._check_qos,
+                                                    clock=_steady_clock())
             else:
                 self._t0: int | None = None
                 self._timer = self.create_timer(ts, self._on_tick)
                 self._on_tick()  # r(0) is there before the plant's first sample
             self.add_on_set_parameters_callback(self._on_set_parameters)
-            check_overrides(self)
+            check_overrides(self, SHARED_KEYS)
+
+        def _check_qos(self) -> None:
+            import time
+
+            since = self.fault_reporter.starved.get('/clock')
+            if (since is None or self.last_index is not None or self.finished
+                    or (time.monotonic_ns() - since) * 1e-9 <= NO_TICK_TIMEOUT_S):
+                return
+            self._fail(f'no /clock tick within {NO_TICK_TIMEOUT_S} s of an incompatible QoS: '
+                       'stopping; ' + '; '.join(self.fault_reporter.incompatible.values()))
 
         def value_at(self, k: int) -> float:
             """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
@@ -112,7 +141,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
 
         def _fail(self, reason: str) -> None:
             self.errors.append(reason)
-            self.get_logger().error(reason)
+            self.fault_reporter.report(reason)
             self.finished = True
             self.exit_code = 1
             on_finished = getattr(self, 'on_finished', None)
@@ -131,14 +160,28 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             return set_parameters_result(True)
 
         def final_report(self) -> None:
-            sys.stderr.write(f'{self.get_name()}: {self.published} samples published\n')
+            text = f'{self.get_name()}: {self.published} samples published'
+            if self.repeated_ticks:
+                text += f', {self.repeated_ticks} repeated /clock ticks ignored'
+            if self.errors:
+                text += f'; error: {self.errors[0]}'
+            sys.stderr.write(text + '\n')
 
     return ReferenceNode()
 
 
+def _steady_clock() -> Any:
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+HELP_PARAMETERS = parameters_help((ReferenceParameters,), PARAMETERS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Executable ``reference_node``."""
-    return run_node(make_node, argv, __doc__ or '')
+    return run_node(make_node, argv, __doc__ or '', HELP_PARAMETERS)
 
 
 if __name__ == '__main__':
