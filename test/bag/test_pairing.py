@@ -164,8 +164,14 @@ def test_sample_pairing_checks_the_stamps() -> None:
     assert (p.paired, p.dropped_samples, p.unpaired) == (99, 1, {'/displacement': 1,
                                                                  '/voltage': 0})
     late_start = {'/displacement': ticks, '/voltage': ticks[10:]}  # first 10 not recorded
-    with pytest.raises(PairingError, match=r'/voltage: message 0 .*\+10 samples'):
+    with pytest.raises(PairingError, match=r'/voltage: message \d+ .*\+10 samples.*median \+10'):
         pair_by_sample(late_start, ticks, TS_NS)
+    # A recorder whose /clock queue lags its /reference queue for a while (seen: -5 ticks under
+    # load) is still one message per sample.
+    lagging = ticks.copy()
+    lagging[40:60] -= 5 * TS_NS
+    assert pair_by_sample({'/displacement': ticks, '/reference': lagging}, ticks, TS_NS).paired \
+        == 100
 
 
 # -- run info and metadata.yaml against the data ------------------------------------------------

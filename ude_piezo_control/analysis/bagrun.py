@@ -596,15 +596,17 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
         if run.frequency_source in ('given', 'estimated'):
             m['frequency_hz'] = run.frequency_hz
     else:
-        u = s.get('command_v')
-        neutral = u is None
-        if u is None:
-            u = np.full(run.steps, 0.5 * (limits[0] + limits[1]))
-        m = tracking_metrics(s['reference_m'], s['reference_model_m'], s['measurement_m'], u,
-                             run.sample_period_s, limits, run.period_s, run.frequency_hz,
-                             lsb_m=lsb)
-        if neutral:
-            m['saturated_samples'] = None
+        from ..runs import run_stability_inputs
+
+        if cfg is not None and run.controller == cfg.controller:
+            kw = run_stability_inputs(cfg, s['reference_m'])
+        else:
+            # No run info, or T_s overridden: the recorded design is not the one that ran, so
+            # no linear verdict; the amplifier's limits still hold.
+            kw = {'voltage_limits_v': limits, 'lsb_m': lsb, 'noise_std_m': 0.0, 'linear': None}
+        m = tracking_metrics(s['reference_m'], s['reference_model_m'], s['measurement_m'],
+                             s.get('command_v'), run.sample_period_s,
+                             period_s=run.period_s, frequency_hz=run.frequency_hz, **kw)
     m['preset'] = cfg.preset if cfg is not None else None
     m['waveform'] = cfg.reference.waveform if cfg is not None else None
     m['controller_state_max'] = None

@@ -6,12 +6,15 @@ sample. Two rules, chosen by what the bag is:
 ``sample`` (lockstep bags of this package, recognised by their run info)
     The lockstep protocol publishes exactly one message per loop topic per sample, in sample
     order, from sample 0, over reliable links; message i of every topic is sample i.  The
-    recorder stamps each message with the newest ``/clock`` tick it has seen, which lies within
-    a few ticks of the sample's own (measured: 0 or +1 tick for the controller's outputs in
-    process mode, 0 for ``/reference`` and ``/displacement``).  The rule is checked against the
-    stamps: message i must be stamped within ``-SAMPLE_SLACK .. +SAMPLE_SLACK`` ticks of
-    sample i; a bag that is not (a recorder that started late, messages dropped at the head) is
-    refused rather than paired wrongly.  Topics of unequal length pair over the common prefix:
+    recorder stamps each message with the newest ``/clock`` tick it has seen, which is near the
+    sample's own but not equal to it when the recorder's queues lag one another (measured:
+    mostly 0 or +1 tick, -5 once under load in process mode).  The rule is checked against the
+    stamps: the median over a topic of (stamp - tick of sample i) must lie within
+    ``MEDIAN_SLACK`` ticks, and no message may lie ``MAX_LAG`` ticks (the loop's QoS depth) or
+    more from its sample; a bag that fails (a recorder that started late, messages dropped at
+    the head) is refused rather than paired wrongly.  A message lost in the middle of a topic
+    shifts the later stamps by one tick only, which these checks cannot tell from lag: the
+    recorder's counts against the published counts, checked when the run ends, catch that.  Topics of unequal length pair over the common prefix:
     the samples beyond it (a node killed mid-sample, a truncated file) are *dropped*.
 
 ``log_time`` (every other bag)
@@ -38,7 +41,8 @@ from numpy.typing import NDArray
 
 __all__ = [
     'HOLD_FACTOR',
-    'SAMPLE_SLACK',
+    'MAX_LAG',
+    'MEDIAN_SLACK',
     'STALE_WARNING_FRACTION',
     'PairingError',
     'Pairing',
@@ -48,8 +52,10 @@ __all__ = [
 
 IntArray = NDArray[np.int64]
 
-#: Ticks a lockstep recorder's stamp may differ from the sample's own tick.
-SAMPLE_SLACK = 4
+#: Ticks the median stamp of a lockstep topic may differ from its samples' own ticks.
+MEDIAN_SLACK = 1.0
+#: No stamp may be this many ticks from its sample (the loop's QoS history depth).
+MAX_LAG = 10_000
 #: A reference is held for at most this many of its own median spacings (log-time pairing).
 HOLD_FACTOR = 2.0
 
@@ -137,13 +143,15 @@ def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
             np.round(np.arange(longest) * sample_period_ns).astype(np.int64)
     for topic, log in log_time_ns.items():
         lag = (np.asarray(log, np.int64) - ticks[:log.size]) / sample_period_ns
-        bad = np.flatnonzero(np.abs(lag) > SAMPLE_SLACK)
-        if bad.size:
-            i = int(bad[0])
+        median = float(np.median(lag))
+        bad = np.flatnonzero(np.abs(lag) >= MAX_LAG)
+        if abs(median) > MEDIAN_SLACK or bad.size:
+            i = int(bad[0]) if bad.size else int(np.argmin(np.abs(lag - median)))
             raise PairingError(
                 f'{topic}: message {i} is stamped {int(log[i])} ns, {lag[i]:+.0f} samples from '
-                f'sample {i} (t = {int(ticks[i])} ns): the bag is not one message per topic '
-                'per sample from sample 0 (a recorder started late, or messages lost)')
+                f'sample {i} (t = {int(ticks[i])} ns; median {median:+.1f} samples): the bag is '
+                'not one message per topic per sample from sample 0 (a recorder started late, '
+                'or messages lost)')
     n = min(counts.values())
     index = {t: np.arange(n, dtype=np.int64) for t in log_time_ns}
     unpaired = {t: c - n for t, c in counts.items()}
