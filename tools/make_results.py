@@ -122,7 +122,8 @@ def main() -> int:
     tuned_rms = {f: rows[('tuned-ude', f)]['rms_error_m'] for f in TARGET_RMS_M}
     rma = study.sweep_series(sweep, 'rma')['tuned-ude']
     stab = study.sweep_series(sweep, 'stable')['tuned-ude']
-    band = [(f, v, bool(s)) for f, v, s in zip(sweep['frequencies_hz'], rma, stab)
+    # sweep_series gives 1.0 / 0.0 / nan (undecided): only 1.0 is stable.
+    band = [(f, v, s == 1.0) for f, v, s in zip(sweep['frequencies_hz'], rma, stab)
             if f <= RMA_BAND_HZ]
     rma_bad = [(f, v) for f, v, s in band if not (s and v <= RMA_LIMIT)]
     retuned = []
@@ -131,7 +132,7 @@ def main() -> int:
         retuned = study.run_pool(_retune_task, [f for f, _ in rma_bad], workers=2,
                                  desc='tune()', progress=True)
     presets_ok = all(r['stable'] for r in reports) and all(
-        m[1]['maps']['tuned-ude']['presets_stable'] for m in maps.values())
+        m[1]['maps']['tuned-ude']['presets_stable'] is True for m in maps.values())
     sweep_src = {r['frequency_hz']: r['source'] for r in sweep['rows']
                  if r['controller'] == 'tuned-ude'}
 
@@ -241,9 +242,9 @@ def main() -> int:
     paper_stab = study.sweep_series(sweep, 'stable')['paper-ude']
     tuned_rms_s = study.sweep_series(sweep, 'rms_error_m')['tuned-ude']
     freqs = sweep['frequencies_hz']
-    unst = [f for f, ok in zip(freqs, paper_stab) if not ok]
+    unst = [f for f, ok in zip(freqs, paper_stab) if ok != 1.0]
     worse = [f for f, a, b, ok in zip(freqs, tuned_rms_s, paper_rms, paper_stab)
-             if ok and a > b]
+             if ok == 1.0 and a > b]
     if unst:
         w('The paper\'s gains are unstable with the internal model at '
           + ', '.join(f'{f:g}' for f in unst) + ' Hz.')
@@ -260,15 +261,15 @@ def main() -> int:
         w(f'![robustness map {f} Hz](figures/robustness_{f}hz.png)\n')
         w(code(study.format_map(res)))
     w('A cell is stable when the linear loop is stable over the hysteresis slopes of the '
-      'reference\'s operating range and the nonlinear simulation is stable (finite, no '
-      'saturation, no error growth). The orange box is the target region (zeta 0.05 .. 0.2, '
+      'reference\'s operating range and the nonlinear simulation is stable (the README\'s rule: '
+      'finite, no amplifier saturation, no envelope growth, no limit cycle). The orange box is the target region (zeta 0.05 .. 0.2, '
       'fn +-20 %).\n')
     for f, (_, res, _) in maps.items():
         for name, m in res['maps'].items():
             cells = [c for row in m['cells'] for c in row]
-            n_ok = sum(c['stable'] for c in cells)
+            n_ok = sum(c['stable'] is True for c in cells)
             w(f"- {f} Hz, {LABELS[name]}: stable in {n_ok} of {len(cells)} cells; target "
-              f"region {'all stable' if m['presets_stable'] else 'NOT all stable'}.")
+              f"region {'all stable' if m['presets_stable'] is True else 'NOT all stable'}.")
     w('')
     w('The paper\'s gains need more damping than the presets have (DESIGN.md 5: unstable for '
       'zeta < 0.12; k is the robustness knob). The tuned designs trade some error where the '
