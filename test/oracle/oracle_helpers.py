@@ -194,15 +194,17 @@ def open_loop_controller(sample_period_s: float) -> Any:
     """A ``DiscreteUDE`` whose command is the reference: u_k = r_k exactly.
 
     With k = a_m and b_m = 1 the controller input is v = (k - a_m) y_m + b_m r = r; every state
-    gain and the measurement gain are zero and d_v = 1, so u = r bit for bit. Its limits are
-    wide (+-1e6 V): whatever clipping happens is the plant's amplifier.
+    gain and the measurement gain are zero and d_v = 1, so u = r bit for bit. Its limits (and
+    the amplifier limits it is told of) are the widest allowed, +-100 V: whatever clipping
+    happens inside them is the plant's own amplifier (-2 .. 12 V by default).
     """
     from ude_piezo_control.core.ude import ControllerParameters
 
     f = min(1100.0, 0.1 / sample_period_s)
     p = ControllerParameters(sample_period_s=sample_period_s, internal_model_frequency_hz=f,
                              reference_model_gain_rad_s=1.0, reference_model_pole_rad_s=1.0,
-                             error_gain_per_s=1.0, voltage_min_v=-1e6, voltage_max_v=1e6,
+                             error_gain_per_s=1.0, voltage_min_v=-100.0, voltage_max_v=100.0,
+                             input_voltage_min_v=-100.0, input_voltage_max_v=100.0,
                              anti_windup=False)
     d = p.discretise()
     zero = np.zeros(d.order)
