@@ -1,10 +1,10 @@
 """Parameter sets at their boundaries: a valid set constructs, an invalid one is refused.
 
 Every field of the plant, controller, reference and safety parameter sets is drawn at random.
-The bounds below are written out by hand from the README's parameter tables and the physics (a
-sample period is positive and at most 10 ms, a damping ratio is in (0, 10], a dead time is a whole
-number of samples between 0 and 100, ...); they are *not* read from the code's specs, so a bound
-changed in the code fails here. A valid set must construct and keep the values given; a set
+The bounds below are written out by hand from the documented assumptions (README, the Bounds notes
+of core/plant.py, core/ude.py and core/reference.py: a sample period in (0, 10 ms], a damping
+ratio in (0, 10], a dead time of 0..100 samples, rates within 1..1e9 rad/s, ...); they are *not*
+read from the code's specs, so a bound changed in the code alone fails here. A valid set must construct and keep the values given; a set
 with one invalid field (out of range, not finite, or of the wrong type) must raise
 `ParameterError` naming that field (``name`` or ``name[i]``), never any other exception.
 """
@@ -31,7 +31,11 @@ INF = math.inf
 
 @dataclass(frozen=True)
 class Bound:
-    """The valid values of one field: a float/int interval, a bool, a string or a tuple."""
+    """The valid values of one field: a float/int interval, a bool, a string or a tuple.
+
+    ``gap`` is an open interval inside [low, high] that is not valid either (|b| >= 1e-3, a
+    sensor resolution of 0 or >= 1e-15).
+    """
 
     kind: str  # 'float', 'int', 'bool', 'str', 'floats', 'ints'
     low: float = -INF
@@ -39,67 +43,76 @@ class Bound:
     low_open: bool = False
     high_open: bool = False
     choices: tuple[str, ...] = ()
+    gap: tuple[float, float] | None = None
+
+
+def between(low: float, high: float, kind: str = 'float', **kw: Any) -> Bound:
+    return Bound(kind, low, high, **kw)
 
 
 def positive(high: float = INF) -> Bound:
     return Bound('float', 0.0, high, low_open=True)
 
 
-def nonneg() -> Bound:
-    return Bound('float', 0.0)
-
-
 ANY = Bound('float')
+RATE = between(1.0, 1e9)  # every rate gain, rad/s
+VOLT = between(-100.0, 100.0)  # amplifier input and command limits, V
+HZ = between(1e-3, 1e6)  # reference frequencies
+METRE = between(-1e-3, 1e-3)  # amplitudes, offsets, travel
 
-#: Hand-written bounds (README "Bad input", DESIGN.md 5); the cross-field rules are tested apart.
+#: Hand-written bounds from the documentation (README "Bad input", the Bounds notes of
+#: core/plant.py, core/ude.py, core/reference.py: a piezo stage, gains within decades of the
+#: paper's); the cross-field rules are tested apart.
 PLANT = {
     'sample_period_s': positive(1e-2),
     'input_delay_samples': Bound('int', 0, 100),
-    'amplifier_gain': positive(),
-    'input_voltage_min_v': ANY,
-    'input_voltage_max_v': ANY,
-    'resonance_frequency_hz': positive(),
+    'amplifier_gain': between(0.1, 1000.0),
+    'input_voltage_min_v': VOLT,
+    'input_voltage_max_v': VOLT,
+    'resonance_frequency_hz': between(10.0, 1e6),
     'damping_ratio': positive(10.0),
-    'hysteresis_thresholds_v': Bound('floats', 0.0),
-    'hysteresis_weights_m_per_v': Bound('floats', 0.0, low_open=True),
-    'hysteresis_linear_gain_m_per_v': nonneg(),
-    'hysteresis_rate_coefficient_s': nonneg(),
-    'sensor_resolution_m': nonneg(),
-    'sensor_noise_std_m': nonneg(),
+    'hysteresis_thresholds_v': between(0.0, 1000.0, 'floats'),
+    'hysteresis_weights_m_per_v': Bound('floats', 0.0, 1e-5, low_open=True),
+    'hysteresis_linear_gain_m_per_v': between(0.0, 1e-5),
+    'hysteresis_rate_coefficient_s': between(0.0, 1e-2),
+    'sensor_resolution_m': between(0.0, 1e-6, gap=(0.0, 1e-15)),
+    'sensor_noise_std_m': between(0.0, 1e-6),
     'noise_seed': Bound('int', 0),
 }
 CONTROLLER = {
     'sample_period_s': positive(1e-2),
-    'model_pole_rad_s': positive(),
-    'model_gain_m_per_v_s': ANY,  # any sign, nonzero (cross-field test)
-    'reference_model_pole_rad_s': positive(),
-    'reference_model_gain_rad_s': positive(),
-    'error_gain_per_s': positive(),
-    'filter_alpha_rad_s': positive(),
-    'internal_model_frequency_hz': positive(),
-    'internal_model_harmonics': Bound('ints', 1),
-    'internal_model_alpha_rad_s': Bound('floats', 0.0, low_open=True),
-    'internal_model_beta_rad2_s2': Bound('floats', 0.0, low_open=True),
-    'voltage_min_v': ANY,
-    'voltage_max_v': ANY,
+    'model_pole_rad_s': RATE,
+    'model_gain_m_per_v_s': between(-1e3, 1e3, gap=(-1e-3, 1e-3)),  # either sign
+    'reference_model_pole_rad_s': RATE,
+    'reference_model_gain_rad_s': RATE,
+    'error_gain_per_s': RATE,
+    'filter_alpha_rad_s': RATE,
+    'internal_model_frequency_hz': between(1.0, 1e6),  # and below Nyquist (tested apart)
+    'internal_model_harmonics': Bound('ints', 1, 1000),
+    'internal_model_alpha_rad_s': between(1.0, 1e9, 'floats'),
+    'internal_model_beta_rad2_s2': between(1.0, 1e18, 'floats'),
+    'voltage_min_v': VOLT,
+    'voltage_max_v': VOLT,
+    'input_voltage_min_v': VOLT,
+    'input_voltage_max_v': VOLT,
     'anti_windup': Bound('bool'),
 }
 REFERENCE = {
     'sample_period_s': positive(1e-2),
     'waveform': Bound('str', choices=('sine', 'step', 'triangle', 'multisine', 'chirp',
                                       'samples')),
-    'frequency_hz': positive(),
-    'amplitude_m': ANY,
-    'offset_m': ANY,
-    'phase_rad': ANY,
-    'step_time_s': nonneg(),
-    'chirp_stop_hz': positive(),
-    'chirp_duration_s': positive(),
-    'multisine_frequencies_hz': Bound('floats', 0.0, low_open=True),
-    'multisine_amplitudes_m': Bound('floats'),
+    'frequency_hz': HZ,
+    'amplitude_m': METRE,  # and |A| <= the travel (tested apart)
+    'offset_m': METRE,
+    'phase_rad': between(-2.0 * math.pi, 2.0 * math.pi),
+    'step_time_s': between(0.0, 1e6),
+    'chirp_stop_hz': HZ,
+    'chirp_duration_s': positive(1e6),
+    'multisine_frequencies_hz': between(1e-3, 1e6, 'floats'),
+    'multisine_amplitudes_m': between(-1e-3, 1e-3, 'floats'),
     'samples_file': Bound('str'),
-    'travel_min_m': ANY,
-    'travel_max_m': ANY,
+    'travel_min_m': METRE,
+    'travel_max_m': METRE,
 }
 CONTROLLER_SAFETY = {
     'measurement_min_m': ANY, 'measurement_max_m': ANY, 'reference_min_m': ANY,
@@ -131,6 +144,12 @@ def finite(bound: Bound) -> st.SearchStrategy[float]:
     """Finite floats inside ``bound`` (magnitudes up to 1e12; tiny ones included)."""
     low = max(bound.low, -1e12)
     high = min(bound.high, 1e12)
+    if bound.gap is not None:
+        g0, g1 = bound.gap
+        parts = [st.floats(g1, high, exclude_max=bound.high_open, allow_nan=False)]
+        parts.append(st.floats(low, g0, exclude_min=bound.low_open, allow_nan=False)
+                     if g0 > low or (g0 == low and not bound.low_open) else st.nothing())
+        return st.one_of(parts)
     return st.floats(low, high, exclude_min=bound.low_open and low == bound.low,
                      exclude_max=bound.high_open and high == bound.high,
                      allow_nan=False, allow_infinity=False)
@@ -164,6 +183,9 @@ def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
             options.append(st.text(max_size=10).filter(lambda s: s not in bound.choices))
         return st.one_of(options)
     options.append(st.sampled_from([math.nan, INF, -INF, True, False]))
+    if bound.gap is not None:
+        g0, g1 = bound.gap
+        options.append(st.floats(g0, g1, exclude_min=True, exclude_max=True))
     # Python ints beyond any float: never a valid float; for an int field, outside its bounds
     huge = [h for h in (10**400, -10**400) if bound.kind == 'float'
             or (h > 0 and bound.high < INF) or (h < 0 and bound.low > -INF)]
@@ -173,13 +195,15 @@ def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
             lambda x: not x.is_integer()))
     if bound.low > -INF:
         below = (st.just(bound.low) if bound.low_open else st.nothing())
-        step_below = st.floats(-1e12, bound.low, exclude_max=True, allow_nan=False)
+        step_below = st.floats(min(-1e12, bound.low * 1e3), bound.low, exclude_max=True,
+                               allow_nan=False)
         if bound.kind == 'int':
             step_below = st.integers(-2**40, int(bound.low) - 1)  # type: ignore[assignment]
         options += [below, step_below]
     if bound.high < INF:
         above = (st.just(bound.high) if bound.high_open else st.nothing())
-        step_above = st.floats(bound.high, 1e12, exclude_min=True, allow_nan=False)
+        step_above = st.floats(bound.high, max(1e12, bound.high * 1e3), exclude_min=True,
+                               allow_nan=False)
         if bound.kind == 'int':
             step_above = st.integers(int(bound.high) + 1, 2**40)  # type: ignore[assignment]
         options += [above, step_above]
@@ -213,15 +237,23 @@ def same(a: Any, b: Any) -> bool:
 
 # -- valid sets --------------------------------------------------------------------------------
 
+def ordered(draw: Callable[..., Any], bound: Bound) -> tuple[float, float]:
+    """Two distinct valid values, lower first."""
+    lo, hi = sorted(draw(st.lists(finite(bound), min_size=2, max_size=2, unique=True)))
+    return lo, hi
+
+
 @st.composite
 def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = {name: draw(valid_value(b)) for name, b in PLANT.items()
               if not name.startswith('hysteresis_t') and not name.startswith('hysteresis_w')}
     n = draw(st.integers(0, 5))
-    thresholds = sorted(draw(st.lists(finite(nonneg()), min_size=n, max_size=n)))
-    weights = draw(st.lists(finite(PLANT['hysteresis_weights_m_per_v'].__class__(
-        'float', 0.0, low_open=True)), min_size=n, max_size=n))
-    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+    element = PLANT['hysteresis_thresholds_v']
+    thresholds = sorted(draw(st.lists(finite(Bound('float', element.low, element.high)),
+                                      min_size=n, max_size=n)))
+    weights = draw(st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n,
+                            max_size=n))
+    lo, hi = ordered(draw, VOLT)
     values.update(hysteresis_thresholds_v=tuple(thresholds),
                   hysteresis_weights_m_per_v=tuple(weights),
                   input_voltage_min_v=lo, input_voltage_max_v=hi)
@@ -232,20 +264,23 @@ def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
 def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = {name: draw(valid_value(b)) for name, b in CONTROLLER.items()
               if not name.startswith('internal_model')}
-    assume(values['model_gain_m_per_v_s'] != 0.0)
-    ts = values['sample_period_s'] = draw(st.floats(1e-12, 1e-2, allow_nan=False))
+    ts = values['sample_period_s'] = draw(st.floats(1e-9, 1e-2, allow_nan=False))
     n = draw(st.integers(0, 3))
     harmonics = draw(st.lists(st.integers(1, 9), min_size=n, max_size=n, unique=True))
     top = max(harmonics, default=1)
-    nyquist = 0.5 / ts
+    below_nyquist = 0.5 / ts / top  # every harmonic below Nyquist, and 1 Hz .. 1 MHz
+    assume(below_nyquist > 1.0)
     values['internal_model_frequency_hz'] = draw(st.floats(
-        nyquist / top * 1e-6, nyquist / top, exclude_max=True, allow_nan=False))
+        1.0, min(below_nyquist, 1e6), exclude_max=below_nyquist <= 1e6, allow_nan=False))
     values['internal_model_harmonics'] = tuple(harmonics)
-    pos = finite(positive())
-    values['internal_model_alpha_rad_s'] = tuple(draw(st.lists(pos, min_size=n, max_size=n)))
-    values['internal_model_beta_rad2_s2'] = tuple(draw(st.lists(pos, min_size=n, max_size=n)))
-    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
-    values.update(voltage_min_v=lo, voltage_max_v=hi)
+    values['internal_model_alpha_rad_s'] = tuple(draw(st.lists(finite(RATE), min_size=n,
+                                                               max_size=n)))
+    values['internal_model_beta_rad2_s2'] = tuple(draw(st.lists(
+        finite(between(1.0, 1e18)), min_size=n, max_size=n)))
+    amp_lo, amp_hi = ordered(draw, VOLT)  # the amplifier's input limits
+    lo, hi = ordered(draw, between(amp_lo, amp_hi))  # the command limits within them
+    values.update(voltage_min_v=lo, voltage_max_v=hi, input_voltage_min_v=amp_lo,
+                  input_voltage_max_v=amp_hi)
     return values
 
 
@@ -254,8 +289,15 @@ def reference_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = {name: draw(valid_value(b)) for name, b in REFERENCE.items()}
     if values['waveform'] == 'samples' and not values['samples_file']:
         values['samples_file'] = 'samples.csv'
-    lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
+    lo, hi = ordered(draw, METRE)
+    travel = hi - lo
     values.update(travel_min_m=lo, travel_max_m=hi)
+    # |A| at most the travel, and the multisine's |A_i| together at most the travel
+    values['amplitude_m'] = draw(finite(between(-travel, travel)))
+    shares = draw(st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=4))
+    scale = travel / max(1.0, sum(abs(x) for x in shares))
+    values['multisine_amplitudes_m'] = tuple(x * scale for x in shares)
+    assume(sum(abs(a) for a in values['multisine_amplitudes_m']) <= travel)
     return values
 
 
@@ -345,6 +387,39 @@ def test_an_internal_model_harmonic_at_or_above_nyquist_is_refused(harmonic: int
             ControllerParameters(sample_period_s=ts, internal_model_frequency_hz=freq,
                                  internal_model_harmonics=(harmonic,))
         assert info.value.field == 'internal_model_frequency_hz'
+
+
+@given(data=st.data())
+def test_command_limits_outside_the_amplifier_input_limits_are_refused(
+        data: st.DataObject) -> None:
+    amp_lo, amp_hi = ordered(data.draw, VOLT)
+    lo = data.draw(st.floats(-100.0, amp_lo, exclude_max=True))  # below the amplifier's
+    with pytest.raises(ParameterError) as info:
+        ControllerParameters(input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi,
+                             voltage_min_v=lo, voltage_max_v=amp_hi)
+    assert info.value.field == 'voltage_min_v'
+    hi = data.draw(st.floats(amp_hi, 100.0, exclude_min=True))  # above the amplifier's
+    with pytest.raises(ParameterError) as info:
+        ControllerParameters(input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi,
+                             voltage_min_v=amp_lo, voltage_max_v=hi)
+    assert info.value.field == 'voltage_max_v'
+
+
+@given(data=st.data())
+def test_amplitudes_beyond_the_travel_are_refused(data: st.DataObject) -> None:
+    lo, hi = ordered(data.draw, METRE)
+    travel = hi - lo
+    assume(travel < 1e-3)
+    amplitude = data.draw(st.floats(travel, 1e-3, exclude_min=True))
+    sign = data.draw(st.sampled_from([1.0, -1.0]))
+    with pytest.raises(ParameterError) as info:
+        ReferenceParameters(travel_min_m=lo, travel_max_m=hi, amplitude_m=sign * amplitude)
+    assert info.value.field == 'amplitude_m'
+    with pytest.raises(ParameterError) as info:
+        ReferenceParameters(travel_min_m=lo, travel_max_m=hi, amplitude_m=0.0,
+                            multisine_amplitudes_m=(0.5 * amplitude, -0.5 * amplitude,
+                                                    0.5 * amplitude))
+    assert info.value.field == 'multisine_amplitudes_m'
 
 
 def test_a_zero_model_gain_is_refused() -> None:
