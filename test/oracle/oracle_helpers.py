@@ -85,8 +85,8 @@ def nominal_responses(f_im: float, ts: float, delay: int, fr: float,
     p = ControllerParameters(internal_model_frequency_hz=f_im, sample_period_s=ts)
     b = p.model_gain_m_per_v_s
     plant = PlantModel.first_order(p.model_pole_rad_s, b, ts, delay)
-    start = int(round(_SETTLE_S / ts))
-    steps = start + int(round(max(1.0 / fr, 2e-3) / ts))
+    start = round(_SETTLE_S / ts)
+    steps = start + round(max(1.0 / fr, 2e-3) / ts)
     t = np.arange(steps) * ts
     w = 2.0 * math.pi * fr
     r = _R_AMP_M * np.sin(w * t)
@@ -154,7 +154,7 @@ def paper_loop_of(p: Any) -> PaperLoop:
                       p.reference_model_gain_rad_s, p.error_gain_per_s, p.filter_alpha_rad_s,
                       2.0 * math.pi * p.internal_model_frequency_hz,
                       list(zip(p.internal_model_harmonics, p.internal_model_alpha_rad_s,
-                               p.internal_model_beta_rad2_s2)))
+                               p.internal_model_beta_rad2_s2, strict=True)))
 
 
 def tf_coefficients(sys: Any) -> tuple[FloatArray, FloatArray]:

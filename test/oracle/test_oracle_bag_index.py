@@ -185,7 +185,7 @@ def test_experiment_bag_through_the_indexes(tmp_path):
     # What the loop published: one message per sample on every topic, equal to the offline
     # loop (the README's sample-exact claim), at log time = simulated time k T_s.
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
-    period_ns = int(round(cfg.sample_period_s * 1e9))
+    period_ns = round(cfg.sample_period_s * 1e9)
     signals = {'/reference': core.reference_m, '/displacement': core.measurement_m,
                '/voltage': core.command_v,
                '/ude_controller/reference_model': core.reference_model_m,

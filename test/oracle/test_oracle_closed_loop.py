@@ -30,6 +30,7 @@ Oracles, all built here with python-control from the paper's formulas (`paper_lo
 """
 
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -98,7 +99,7 @@ def test_measured_responses_equal_the_discretised_paper_loop(f_im, delay, engine
             continue  # y/u_d is 0/0 at the notch; see test_notch_depth
         got = measure(p, delay, fr, engine)
         want = discrete_oracle(p, delay, fr)
-        for name, g, x in zip(('y/y_r', 'y/u_d'), got, want):
+        for name, g, x in zip(('y/y_r', 'y/u_d'), got, want, strict=True):
             assert abs(g / x - 1.0) < 1e-9, \
                 f'{name} at {fr:g} Hz (d = {delay}): measured {g:.6g}, expected {x:.6g}'
 
@@ -122,7 +123,7 @@ def test_responses_converge_to_eq22_eq23_at_first_order(f_im, delay):
             row.append((abs(got[0] / hm - 1.0), abs(got[1] / hd - 1.0)))
         devs.append(np.array(row))
     floor = 1e-6
-    for coarse, fine in zip(devs, devs[1:]):
+    for coarse, fine in itertools.pairwise(devs):
         big = coarse > floor
         ratio = fine[big] / coarse[big]
         assert np.all((ratio > 0.35) & (ratio < 0.65)), \

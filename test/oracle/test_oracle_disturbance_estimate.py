@@ -119,7 +119,7 @@ def test_estimate_at_each_internal_model_harmonic_tuned_design(engine):
     omegas = [n * 2.0 * math.pi * f for n in cp.internal_model_harmonics]
     est = sine_coefficients(res.disturbance_estimate[start:], t, omegas)
     true = sine_coefficients(ud[start:], t, omegas)
-    for n, w, e, u in zip(cp.internal_model_harmonics, omegas, est, true):
+    for n, w, e, u in zip(cp.internal_model_harmonics, omegas, est, true, strict=True):
         g = complex(gf(1j * w))
         assert abs(g - 1.0) < 1e-6  # eq. (10): G_f(j n w) = 1
         eps = abs(cp.model_pole_rad_s + 1j * w) * pp.sensor_resolution_m / abs(u)

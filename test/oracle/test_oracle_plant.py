@@ -140,7 +140,7 @@ def published_by_hand(t):
     v = 4.0 * np.sin(2 * np.pi * t)
     rising = np.cos(2 * np.pi * t) > 0
     out = np.zeros_like(t)
-    for r, a in zip(PUB_THRESHOLDS, PUB_WEIGHTS):
+    for r, a in zip(PUB_THRESHOLDS, PUB_WEIGHTS, strict=True):
         w = np.where(rising, np.maximum(v - r, -4.0 + r), np.minimum(v + r, 4.0 - r))
         w = np.where(t <= 0.25, np.maximum(v - r, 0.0), w)
         out += a * w

@@ -186,7 +186,7 @@ def test_readme_closed_loop_figures():
     """
     text = README.read_text(encoding='utf-8')
     within = re.search(rf'y/y_r within ({NUMBER}) dB of b_m.*?y/u_d within ({NUMBER}) dB / '
-                       rf'({NUMBER})° of', text, re.S)
+                       rf'({NUMBER})° of', text, re.DOTALL)
     upto = re.search(rf'departs from eq\. \(23\) by up to ({NUMBER}) dB / ({NUMBER})°', text)
     assert within or upto, 'README no longer states the eq. (22)/(23) figures'
 
@@ -245,8 +245,9 @@ def result_blocks():
 
 
 BLOCKS = result_blocks()
-#: What a comparison looks at: numbers (with the sweep's * for unstable) and verdict words.
-TOKEN = re.compile(rf'{NUMBER}\*?|\bUNST\b|\byes\b|\bNO\b')
+#: What a comparison looks at: numbers (with the sweep's * for unstable and ? for undecided)
+#: and verdict words.
+TOKEN = re.compile(rf'{NUMBER}[*?]?|\bUNST\b|\byes\b|\bNO\b')
 
 
 def formatted(args, result):
@@ -272,10 +273,10 @@ def test_results_block_reproduced(command, block):
     want, got = TOKEN.findall(block), TOKEN.findall(text)
     assert len(want) == len(got), f'{command}: {len(want)} published values, {len(got)} now'
     bad = []
-    for w, g in zip(want, got):
-        if re.fullmatch(rf'{NUMBER}\*?', w) and re.fullmatch(rf'{NUMBER}\*?', g):
-            if w.endswith('*') != g.endswith('*') or not agrees(w.rstrip('*'),
-                                                                float(g.rstrip('*'))):
+    for w, g in zip(want, got, strict=True):
+        if re.fullmatch(rf'{NUMBER}[*?]?', w) and re.fullmatch(rf'{NUMBER}[*?]?', g):
+            mark_w, mark_g = w.lstrip('+-.0123456789eE'), g.lstrip('+-.0123456789eE')
+            if mark_w != mark_g or not agrees(w.rstrip('*?'), float(g.rstrip('*?'))):
                 bad.append((w, g))
         elif w != g:
             bad.append((w, g))
@@ -287,9 +288,10 @@ def test_results_block_reproduced(command, block):
 def run_of(kind, robust_f=None):
     for command, _ in BLOCKS:
         args = normalised(command)
-        if args[0] == kind and (robust_f is None) == ('--robustness' not in args):
-            if robust_f is None or float(args[args.index('--frequency') + 1]) == robust_f:
-                return cli_json(args)
+        if args[0] != kind or (robust_f is None) != ('--robustness' not in args):
+            continue
+        if robust_f is None or float(args[args.index('--frequency') + 1]) == robust_f:
+            return cli_json(args)
     raise AssertionError(f'results.md has no {kind} {robust_f or ""} command')
 
 
@@ -311,17 +313,17 @@ def test_results_targets_table():
     limit, band = float(m.group(1)) / 100, float(m.group(2))
     rows = [r for r in run_of('sweep')['rows']
             if r['controller'] == 'tuned-ude' and r['frequency_hz'] <= band]
-    worst = max(rows, key=lambda r: r['rma'])
+    worst = max(rows, key=lambda r: r['rma'] if r['stable'] else math.inf)  # as make_results
     assert_agrees(m.group(3), worst['rma'] * 100, 'worst RMA')
     assert float(m.group(4)) == worst['frequency_hz']
     listed = re.findall(rf'({NUMBER}) Hz \(({NUMBER}) %\)', m.group(5))
     over = [r for r in rows if not (r['stable'] and r['rma'] <= limit)]
     assert [float(f) for f, _ in listed] == [r['frequency_hz'] for r in over]
-    for (_, v), r in zip(listed, over):
+    for (_, v), r in zip(listed, over, strict=True):
         assert_agrees(v, r['rma'] * 100, f"RMA at {r['frequency_hz']:g} Hz")
     falls = re.search(rf'falls again \(({NUMBER}) % at ({NUMBER}) Hz\)', text)
     if falls:
-        last = [r for r in rows if r['frequency_hz'] == float(falls.group(2))][0]
+        last = next(r for r in rows if r['frequency_hz'] == float(falls.group(2)))
         assert_agrees(falls.group(1), last['rma'] * 100, 'RMA at the end of the band')
 
 
@@ -354,9 +356,10 @@ def test_results_robustness_counts():
     for f, label, n_ok, n_all, region in found:
         m = run_of('sweep', float(f))['maps'][names[label]]
         cells = [c for row in m['cells'] for c in row]
-        assert (int(n_ok), int(n_all)) == (sum(c['stable'] for c in cells), len(cells)), \
-            f'{f} Hz, {label}'
-        assert (region == 'all stable') == bool(m['presets_stable'])
+        # Undecided cells (stable None) are not stable.
+        assert (int(n_ok), int(n_all)) == (sum(c['stable'] is True for c in cells),
+                                           len(cells)), f'{f} Hz, {label}'
+        assert (region == 'all stable') == (m['presets_stable'] is True)
 
 
 def _design_report(task):
@@ -385,7 +388,7 @@ def test_results_tuned_design_margins():
     assert len(rows) >= 2, 'results.md lost its tuned-design table'
     reports = run_pool(_design_report, [(r[0], r[1]) for r in rows], workers=2,
                        progress=False)
-    for (path, preset, stable, gm, pm), (ok, got_gm, got_pm) in zip(rows, reports):
+    for (path, preset, stable, gm, pm), (ok, got_gm, got_pm) in zip(rows, reports, strict=True):
         where = f'{path} on {preset}'
         assert str(ok) == stable, where
         assert_agrees(gm, got_gm, f'{where}: gain margin')

@@ -114,6 +114,6 @@ def test_voltage_step_reaches_displacement_delay_plus_one_samples_later(ros_cont
     assert np.max(np.abs(ys - want)) <= 0.5 * lsb + 1e-15, np.abs(ys - want).max() / lsb
     assert abs(want[K + delay + 1]) > 10 * lsb  # the onset is far above the quantiser
     # /clock: one tick per sample at t_k = k T_s (a re-tick after a stall repeats a value).
-    period_ns = int(round(ts * 1e9))
+    period_ns = round(ts * 1e9)
     assert sorted(set(clocks)) == [k * period_ns for k in range(STEPS)]
     assert math.isclose(period_ns * 1e-9, ts, rel_tol=1e-12)
