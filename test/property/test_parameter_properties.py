@@ -541,3 +541,86 @@ def test_sampled_needs_finite_increasing_times_one_value_each(times: list[float]
     with pytest.raises(ParameterError) as info:
         Sampled(tuple(times), tuple(values))
     assert info.value.field.split('[')[0] in ('times_s', 'values_m')
+
+
+# -- every documented bound, exactly at the bound and one step beyond ------------------------
+
+#: Values other fields need so that a bound of ``field`` is reachable (the cross-field rules:
+#: command limits within the amplifier's, harmonics below Nyquist, amplitudes within the travel).
+CONTEXT: dict[str, dict[str, Any]] = {
+    'controller': {'input_voltage_min_v': -100.0, 'input_voltage_max_v': 100.0,
+                   'sample_period_s': 1e-7, 'internal_model_frequency_hz': 1.0},
+    'reference': {'travel_min_m': -1e-3, 'travel_max_m': 1e-3},
+}
+#: (set, field) whose own bound on that side is cut by a cross-field rule (tested apart).
+UNREACHABLE = {('plant', 'input_voltage_min_v', 'high'), ('plant', 'input_voltage_max_v', 'low'),
+               ('controller', 'voltage_min_v', 'high'), ('controller', 'voltage_max_v', 'low'),
+               ('controller', 'input_voltage_min_v', 'high'),
+               ('controller', 'input_voltage_max_v', 'low'),
+               ('controller', 'voltage_min_v', 'low-context'),
+               ('reference', 'travel_min_m', 'high'), ('reference', 'travel_max_m', 'low'),
+               ('controller_safety', 'measurement_min_m', 'high'),
+               ('controller_safety', 'reference_min_m', 'high')}
+
+
+def boundary_cases() -> list[tuple[str, str, Any, bool]]:
+    """(set, field, value, accepted) at every finite bound of the tables, and beyond it."""
+    cases: list[tuple[str, str, Any, bool]] = []
+    for name, (_, table) in SETS.items():
+        for field, bound in table.items():
+            if bound.kind not in ('float', 'int', 'floats', 'ints'):
+                continue
+            integer = bound.kind in ('int', 'ints')
+            for side, edge, is_open, outward in (('low', bound.low, bound.low_open, -INF),
+                                                 ('high', bound.high, bound.high_open, INF)):
+                if not math.isfinite(edge) or (name, field, side) in UNREACHABLE:
+                    continue
+                beyond = (int(edge) - 1 if outward < 0 else int(edge) + 1) if integer \
+                    else math.nextafter(edge, outward)
+                at = int(edge) if integer else edge
+                if bound.kind in ('floats', 'ints'):
+                    at, beyond = (at,), (beyond,)
+                cases.append((name, field, at, not is_open))
+                cases.append((name, field, beyond, False))
+            if bound.gap is not None:
+                g0, g1 = bound.gap
+                for edge in (g0, g1):
+                    if edge != 0.0 or bound.low < 0.0:
+                        cases.append((name, field, edge, True))
+                cases.append((name, field, math.nextafter(g1, -INF), False))
+                cases.append((name, field, math.nextafter(g0, INF), False))
+    return cases
+
+
+def _context(name: str, field: str, value: Any) -> dict[str, Any]:
+    values = {k: v for k, v in CONTEXT.get(name, {}).items() if k != field}
+    if name == 'controller' and field.startswith('internal_model_'):
+        values.update(internal_model_frequency_hz=1.0, internal_model_harmonics=(1,),
+                      internal_model_alpha_rad_s=(1800.0,), internal_model_beta_rad2_s2=(1e6,))
+        if field == 'internal_model_frequency_hz':
+            del values['internal_model_frequency_hz']
+        elif field == 'internal_model_harmonics':
+            del values['internal_model_harmonics']
+    if name == 'controller' and field.startswith('input_voltage'):
+        values.update(voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
+                      voltage_max_v=min(12.0, value) if 'max' in field else 12.0)
+    if name == 'plant' and field == 'hysteresis_thresholds_v':
+        values['hysteresis_weights_m_per_v'] = (1e-8,)
+    if name == 'plant' and field == 'hysteresis_weights_m_per_v':
+        values['hysteresis_thresholds_v'] = (0.0,)
+    return {**values, field: value}
+
+
+@pytest.mark.parametrize('name,field,value,accepted', boundary_cases(),
+                         ids=lambda x: repr(x)[:40])
+def test_each_documented_bound_is_exactly_where_it_is(name: str, field: str, value: Any,
+                                                      accepted: bool) -> None:
+    cls, _ = SETS[name]
+    values = _context(name, field, value)
+    if accepted:
+        obj = cls(**values)
+        assert same(value, getattr(obj, field))
+    else:
+        with pytest.raises(ParameterError) as info:
+            cls(**values)
+        assert info.value.field.split('[')[0] == field
