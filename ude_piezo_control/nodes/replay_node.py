@@ -153,7 +153,8 @@ class Delivery:
     first_late_after: int | None = None
     leaves: int = 0
     best_effort: int = 0
-    incompatible: list[str] = field(default_factory=list)
+    incompatible: int = 0
+    incompatible_policies: set[str] = field(default_factory=set)
     failure: str | None = None
 
     @property
@@ -180,12 +181,13 @@ class Delivery:
         out = []
         if self.failure is not None:
             out.append(self.failure)
+        if self.incompatible:
+            out.append(f'{self.incompatible} subscription(s) with QoS incompatible with ours '
+                       '(RELIABLE, VOLATILE, KEEP_LAST) got nothing: '
+                       + ', '.join(sorted(self.incompatible_policies)))
         if not self.ever_matched:
-            why = 'no subscription matched'
-            if self.incompatible:
-                why += (' (' + str(len(self.incompatible)) + ' with incompatible QoS: '
-                        + ', '.join(sorted(set(self.incompatible))) + ')')
-            out.append(why)
+            if self.failure is None:
+                out.append('no subscription matched')
         else:
             if self.late_joins:
                 out.append(f'{self.late_joins} subscription(s) matched after the first '
@@ -274,6 +276,9 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
         raise ValueError(f'mode = {mode!r}: must be lockstep, timed or fast')
     if mode == 'timed' and not rate > 0:
         raise ValueError(f'rate = {rate!r}: must be > 0')
+    if mode == 'lockstep' and clock:
+        raise ValueError('clock: in lockstep /clock comes from the live plant; publishing it '
+                         'is for the timed and fast modes')
     if not 1 <= ack_window < LOOP_QOS_DEPTH:
         raise ValueError(f'ack_window = {ack_window!r}: must be in 1..{LOOP_QOS_DEPTH - 1} '
                          '(below the publishers\' history depth)')
@@ -354,7 +359,8 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             from rclpy.qos import qos_policy_name_from_kind
 
             policy = qos_policy_name_from_kind(info.last_policy_kind)
-            d.incompatible.append(policy)
+            d.incompatible = max(d.incompatible, info.total_count)
+            d.incompatible_policies.add(policy)
             self.get_logger().warning(f'{d.name}: a subscription requests QoS incompatible '
                                       f'with ours ({policy}); it will not match')
 
