@@ -29,8 +29,11 @@ the last sample it waits once more, and only then reports done. Without an answe
 What the acknowledgements cannot vouch for is reported as not delivered (:meth:`report`):
 no subscription matched (an empty graph also answers "all acknowledged"); a subscription that
 matched after the first sample (VOLATILE: it missed the earlier ones); one that left before
-acknowledging everything; a best-effort subscription (it never acknowledges). ``/clock`` (with
-``clock``) is paced and reported the same way, but fails the run only if someone subscribed.
+acknowledging everything; a best-effort subscription (it never acknowledges); one whose QoS is
+incompatible with ours (it never matches). ``/clock`` (with ``clock``) is paced and reported
+the same way, but fails the run only if someone subscribed. An acknowledged sample is in the
+subscriber's DDS history: a KEEP_LAST subscriber whose callbacks fall more than its depth
+behind its own reader still loses the oldest unread ones, which no publisher can see.
 
 Acknowledgements travel in answer to the writer's heartbeats, which Fast DDS sends every 3 s
 unless piggybacked, so a replay that waits for them would crawl; :func:`prompt_acknowledgements`
@@ -338,19 +341,23 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             d.matched_now = d.event_count = info.current_count
             if info.current_count > 0:
                 d.ever_matched = True
-            change = info.current_count_change
-            if change > 0 and self.started and not self.finished:
-                if d.published == 0:
-                    d.matched_at_start = info.current_count
-                else:
-                    d.late_joins += change
-                    if d.first_late_after is None:
-                        d.first_late_after = d.published
-                    self.get_logger().warning(
-                        f'{d.name}: a subscription matched after {d.published} samples had '
-                        'gone out; it missed them')
-            elif change < 0 and self.started and not was_settled:
-                d.leaves += -change
+            if not self.started or self.finished:
+                return
+            # Since the previous event: `joined` new matches, of which some may have left again.
+            joined = info.total_count_change
+            left = joined - info.current_count_change
+            if d.published == 0:
+                d.matched_at_start = info.current_count  # nothing missed yet
+                return
+            if joined > 0:
+                d.late_joins += joined
+                if d.first_late_after is None:
+                    d.first_late_after = d.published
+                self.get_logger().warning(
+                    f'{d.name}: a subscription matched after {d.published} samples had '
+                    'gone out; it missed them')
+            if left > 0 and not was_settled:
+                d.leaves += left
                 self.get_logger().warning(
                     f'{d.name}: a subscription left after {d.published} samples had gone out '
                     f'({d.confirmed} confirmed)')
