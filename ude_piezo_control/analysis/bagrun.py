@@ -482,10 +482,10 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     notes.extend(pairing.notes)
     signals: dict[str, FloatArray] = {}
     for name, topic in LOOP_TOPICS.items():
-        data = present.get(topic)
-        if data is None:
+        topic_data = present.get(topic)
+        if topic_data is None:
             continue
-        values = np.asarray(data.values, dtype=np.float64)
+        values = np.asarray(topic_data.values, dtype=np.float64)
         if topic in pairing.index:
             signals[name] = values[pairing.index[topic]]
         elif mode == 'wallclock':
@@ -591,6 +591,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
     if run.mode == 'wallclock':
         from ..runs import build_reference, wallclock_metrics
 
+        assert cfg is not None  # a wall-clock mode comes from the run info
         m = wallclock_metrics(cfg, s, build_reference(cfg))
         m.update(_paired_ref_error(run, float(m['window_s'])))
         if run.frequency_source in ('given', 'estimated'):

@@ -190,8 +190,10 @@ def fig6_figure(runs: Sequence[RecordedRun], *, periods: float = 3.0) -> 'Figure
 
     if not runs:
         raise ValueError('fig6 needs at least one run')
-    fig = Figure(figsize=(WIDTH_IN, ROW_HEIGHT_IN * len(runs)), dpi=DPI, layout='constrained')
-    fig.get_layout_engine().set(h_pad=0.08, w_pad=0.06)
+    from matplotlib.layout_engine import ConstrainedLayoutEngine
+
+    fig = Figure(figsize=(WIDTH_IN, ROW_HEIGHT_IN * len(runs)), dpi=DPI,
+                 layout=ConstrainedLayoutEngine(h_pad=0.08, w_pad=0.06))
     FigureCanvasAgg(fig)
     grid = fig.subplots(len(runs), 4, squeeze=False)
     for run, row in zip(runs, grid):

@@ -333,15 +333,16 @@ def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
     with InProcessGraph(params, mode=mode, domain_id=domain_id, writer=writer,
                         qos_reliability=qos_reliability) as g:
         wall = g.run_until_finished(timeout_s)
-        rec, plant = g.recorder, g.plant
+        rec, plant, ref, ctrl = g.recorder, g.plant, g.reference, g.controller
+        assert rec is not None and plant is not None and ref is not None and ctrl is not None
         if mode == 'lockstep':
             # Let the recorder drain what is already in flight (no new samples come).
             g.spin_until(lambda: not _short(rec.counts, steps, plant.stall_resends), 5.0)
             problems = _check_counts(rec.counts, steps, plant.stall_resends)
         else:
             published = {'/displacement': plant.ticks,
-                         '/reference': g.reference.published,
-                         '/voltage': g.controller.samples}
+                         '/reference': ref.published,
+                         '/voltage': ctrl.samples}
             g.spin_until(lambda: all(rec.counts[t] >= n for t, n in published.items()), 5.0)
             problems = [f'{t}: recorded {rec.counts[t]} of {n} published'
                         for t, n in published.items() if rec.counts[t] != n]
