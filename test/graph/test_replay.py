@@ -8,6 +8,7 @@ path (the moment the writer's unacknowledged samples would die with it) is part 
 Expected payloads come from rosbags' reader, not from ours.
 """
 
+import contextlib
 import os
 import queue
 import re
@@ -260,6 +261,13 @@ class Lines:
             self._drain(0.0 if between is not None else 0.05)
         return True
 
+    def wait_closed(self, timeout_s):
+        """Wait until the child closed the stream (everything it wrote has been read)."""
+        deadline = time.monotonic() + timeout_s
+        while not self._closed and time.monotonic() < deadline:
+            self._drain(0.05)
+        return self._closed
+
     def text(self):
         self._drain(0.0)
         return ''.join(self.lines)
@@ -278,16 +286,18 @@ class Child:
         """Exit status, calling ``between()`` while it runs; fails the test past the deadline."""
         deadline = time.monotonic() + timeout_s
         while self.proc.poll() is None:
-            if time.monotonic() > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0:
                 self.close()
                 pytest.fail(f'{self.proc.args[:3]} still running after {timeout_s} s; '
                             f'stdout: {self.out.text()} stderr: {self.err.text()}')
             if between is not None:
                 between()
             else:
-                time.sleep(0.02)  # polling a child's exit; nothing to spin meanwhile
-        self.out.wait_for('$^', 5.0)  # until the stream closes
-        self.err.wait_for('$^', 5.0)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(timeout=left)
+        self.out.wait_closed(5.0)
+        self.err.wait_closed(5.0)
         return self.proc.returncode
 
     def close(self):
