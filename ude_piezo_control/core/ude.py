@@ -382,11 +382,16 @@ class UDEController:
         self._aw = d.gamma_aw.tolist()
         self.reset()
 
-    def reset(self) -> None:
-        """Zero every state (controller and reference model)."""
+    def reset(self, reference_m: float = 0.0) -> None:
+        """Zero the controller states; the reference model at rest at ``reference_m``.
+
+        ``reference_m`` = 0 (the default) is the start from rest; a restart with the stage
+        elsewhere starts the reference model where the stage is (the previous reference is
+        taken as that value too), so that the first sample sees no jump of y_m.
+        """
         self._x = [0.0] * self.design.order
-        self._ym = 0.0
-        self._r_prev = 0.0
+        self._ym = reference_m
+        self._r_prev = reference_m
         self.reference_model = 0.0
         self.tracking_error = 0.0
         self.disturbance_estimate = 0.0
@@ -493,6 +498,15 @@ class ControllerWatchdog(ParameterSet):
         'sample_period_s, at least one) before the controller goes to safe_voltage_v and '
         'stays there until re-armed (~/rearm or a parameter change), s', minimum=0.0,
         maximum=10.0)
+    divergence_grace_s: float = param(
+        0.01, 'After the start and after a re-arm the watchdog arms once |e_r| is within '
+        'divergence_bound_m, or after this time at the latest (a reference that starts away '
+        'from the stage), s', minimum=0.0, maximum=10.0)
+    rearm_ramp_s: float = param(
+        0.005, 'After a re-arm the reference the controller tracks ramps linearly from the '
+        'measurement (where the stage rests, e.g. offset by hysteresis) to the reference over '
+        'this time, so that control comes back without a step, s (0: no ramp)', minimum=0.0,
+        maximum=10.0)
     sample_rate_tolerance: float = param(
         0.5, 'Wall clock: relative mismatch between the measured arrival period of '
         'displacement and sample_period_s beyond which ~/fault reports it', minimum=0.01,
@@ -502,35 +516,49 @@ class ControllerWatchdog(ParameterSet):
         self._validate_specs()
 
 
+def _samples(time_s: float, sample_period_s: float) -> int:
+    return max(1, math.ceil(time_s / sample_period_s - 1e-9))
+
+
 class DivergenceMonitor:
     """Counts consecutive samples with |r - y| beyond a bound; trips after a time.
 
-    ``update(r, y)`` returns True at the sample where e_r = r - y has been beyond
-    ``divergence_bound_m`` for ``samples_needed`` consecutive samples,
-    max(1, ceil(divergence_time_s / T_s)): the trip comes no later than
-    ``divergence_time_s`` after the first sample beyond the bound.
+    Armed (after construction and :meth:`reset`) at the first sample with |e_r| within
+    ``divergence_bound_m``, or once ``grace_samples`` = max(1, ceil(divergence_grace_s / T_s))
+    samples have gone by. Armed, ``update(r, y)`` returns True at the sample where e_r = r - y
+    has been beyond the bound for ``samples_needed`` = max(1, ceil(divergence_time_s / T_s))
+    consecutive samples: the trip comes no later than ``divergence_time_s`` after the first
+    sample beyond the bound.
     """
 
     def __init__(self, watchdog: ControllerWatchdog, sample_period_s: float) -> None:
-        self.count = 0
         self.configure(watchdog, sample_period_s)
+        self.reset()
 
     def configure(self, watchdog: ControllerWatchdog, sample_period_s: float) -> None:
-        """Take a new bound and time (the count of samples beyond the bound is kept)."""
+        """Take a new bound and times (the samples counted so far are kept)."""
         self.bound_m = watchdog.divergence_bound_m
         self.time_s = watchdog.divergence_time_s
-        self.samples_needed = max(1, math.ceil(watchdog.divergence_time_s / sample_period_s
-                                               - 1e-9))
+        self.samples_needed = _samples(watchdog.divergence_time_s, sample_period_s)
+        self.grace_samples = _samples(watchdog.divergence_grace_s, sample_period_s)
 
     def reset(self) -> None:
-        """Forget the samples counted so far."""
+        """Disarm (see the class notes) and forget the samples counted so far."""
         self.count = 0
+        self.armed = False
+        self.unarmed_samples = 0
 
     def update(self, reference_m: float, measurement_m: float) -> bool:
         """One sample; True when the watchdog trips (see the class notes)."""
         e = reference_m - measurement_m
         b = self.bound_m
-        if e > b or e < -b:
+        beyond = e > b or e < -b
+        if not self.armed:
+            self.unarmed_samples += 1
+            if beyond and self.unarmed_samples <= self.grace_samples:
+                return False
+            self.armed = True
+        if beyond:
             self.count += 1
             return self.count >= self.samples_needed
         self.count = 0

@@ -398,7 +398,11 @@ class GatedPublisher:
             return
         self.backlog.append(_copy(msg))
         if self._timer is None:
-            self._timer = self._node.create_timer(0.002, self._retry)
+            # On the steady clock: with use_sim_time a ROS-time timer waits for /clock to
+            # advance, which in lockstep waits for this very message (a start-up deadlock).
+            from rclpy.clock import Clock, ClockType
+            self._timer = self._node.create_timer(0.002, self._retry,
+                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _retry(self) -> None:
         if self.publisher.get_subscription_count() < self.min_subscribers:
@@ -470,7 +474,7 @@ def _help_value(value: Any) -> str:
         return 'true' if value else 'false'
     if isinstance(value, str):
         return repr(value)
-    return repr(value) if isinstance(value, int) else f'{value:.10g}'
+    return repr(value)
 
 
 def parameters_help(components: Sequence[type], extras: Sequence[NodeParameter] = ()) -> str:

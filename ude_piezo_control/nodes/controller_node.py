@@ -27,7 +27,12 @@ tracking error e_r = r - y beyond ``divergence_bound_m`` for ``divergence_time_s
 at the sample it happens: that sample's command is ``safe_voltage_v``, the states are reset,
 the reason (with the sample number) goes to ``~/fault`` and the log, and every later sample is
 answered with ``safe_voltage_v`` until the controller is re-armed by ``~/rearm`` or by any
-accepted parameter change (e.g. a valid gain again); control then restarts from zero states.
+accepted parameter change (e.g. a valid gain again). Control then restarts from zero states
+with the reference model at the measurement, and the reference it tracks ramps from the
+measurement to the actual reference over ``rearm_ramp_s`` (the stage may rest micrometres
+away, held by its hysteresis: a step back would ring the stage). After the start and after a
+re-arm the divergence watchdog arms once |e_r| is within its bound (or after
+``divergence_grace_s``).
 
 Silence: no measurement for ``measurement_timeout_s`` (counted from the start as well) is
 reported (wall clock: once commands have been sent, ``safe_voltage_v`` is published too; in
@@ -185,6 +190,10 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self.tripped: str | None = None
             self.trips: list[tuple[int, str]] = []
             self._rearm: str | None = None
+            self._last_y = 0.0
+            self._ramp_n = 0  # samples of the re-arm ramp left to start (0: none running)
+            self._ramp_i = 0
+            self._ramp_from = 0.0
             qos = loop_qos(self.options.qos_reliability)
             self._u = Float64()
             self._ym = Float64()
@@ -402,16 +411,21 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 return
             if self._pending is not None:
                 self._apply_pending()
+            s = self.safety
             if self._rearm is not None:
+                if s.measurement_min_m <= y <= s.measurement_max_m:
+                    self._last_y = y  # where the stage is now: the restart starts there
                 self._do_rearm()
             if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
                 self._check_clock()
-            s = self.safety
             c = self.controller
             if self.tripped is not None:
                 self._answer_safe()
                 return
+            if self._ramp_n:
+                r = self._ramped(r)
             if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
+                self._last_y = y
                 u = c.update(r, y)
                 reason = c.fault()
                 if reason is None and self.divergence.update(r, y):
@@ -437,6 +451,13 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self.pub_e.publish(self._e)
                 self.pub_d.publish(self._d)
             self.samples += 1
+
+        def _ramped(self, r: float) -> float:
+            i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from
+            self._ramp_i = i + 1
+            if i + 1 >= n:
+                self._ramp_n = 0
+            return y0 + (r - y0) * (i / n)
 
         def _answer_safe(self) -> None:
             # Tripped: every sample is answered (lockstep needs it) with the safe voltage;
@@ -466,10 +487,15 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             if self.tripped is None:
                 return
             self.tripped = None
-            self.controller.reset()
+            y0 = self._last_y
+            self.controller.reset(y0)
             self.divergence.reset()
-            self.fault_reporter.clear(f're-armed by {why} at sample {self.samples}: control '
-                                      'restarts from zero states')
+            self._ramp_n = round(self.watchdog.rearm_ramp_s / self.params.sample_period_s)
+            self._ramp_i, self._ramp_from = 0, y0
+            self.fault_reporter.clear(
+                f're-armed by {why} at sample {self.samples}: control restarts from zero '
+                f'states, the reference ramped from the measurement {y0:.4g} m over '
+                f'{self._ramp_n} samples')
 
         def _on_rearm(self, request: Any, response: Any) -> Any:
             if self.tripped is None:
