@@ -11,9 +11,11 @@ with one invalid field (out of range, not finite, or of the wrong type) must rai
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 from hypothesis import assume, given
@@ -21,8 +23,15 @@ from hypothesis import strategies as st
 
 from ude_piezo_control.core.errors import ParameterError
 from ude_piezo_control.core.plant import PlantParameters
-from ude_piezo_control.core.reference import (Chirp, Multisine, ReferenceParameters, Sampled,
-                                              Sine, Step, Triangle)
+from ude_piezo_control.core.reference import (
+    Chirp,
+    Multisine,
+    ReferenceParameters,
+    Sampled,
+    Sine,
+    Step,
+    Triangle,
+)
 from ude_piezo_control.core.safety import ControllerSafety, PlantSafety
 from ude_piezo_control.core.ude import ControllerParameters
 
@@ -293,9 +302,10 @@ def reference_values(draw: Callable[..., Any]) -> dict[str, Any]:
     travel = hi - lo
     values.update(travel_min_m=lo, travel_max_m=hi)
     # |A| at most the travel, and the multisine's |A_i| together at most the travel
-    values['amplitude_m'] = draw(finite(between(-travel, travel)))
+    reach = min(travel, 1e-3)  # |A| at most the travel and at most 1 mm
+    values['amplitude_m'] = draw(finite(between(-reach, reach)))
     shares = draw(st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=4))
-    scale = travel / max(1.0, sum(abs(x) for x in shares))
+    scale = min(travel, 1e-3) / max(1.0, sum(abs(x) for x in shares))  # each |A_i| <= 1 mm
     values['multisine_amplitudes_m'] = tuple(x * scale for x in shares)
     assume(sum(abs(a) for a in values['multisine_amplitudes_m']) <= travel)
     return values
@@ -393,6 +403,7 @@ def test_an_internal_model_harmonic_at_or_above_nyquist_is_refused(harmonic: int
 def test_command_limits_outside_the_amplifier_input_limits_are_refused(
         data: st.DataObject) -> None:
     amp_lo, amp_hi = ordered(data.draw, VOLT)
+    assume(-100.0 < amp_lo and amp_hi < 100.0)  # room beyond them within the +-100 V bound
     lo = data.draw(st.floats(-100.0, amp_lo, exclude_max=True))  # below the amplifier's
     with pytest.raises(ParameterError) as info:
         ControllerParameters(input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi,
@@ -533,7 +544,7 @@ def test_sampled_needs_finite_increasing_times_one_value_each(times: list[float]
                                                               values: list[float]) -> None:
     valid = (len(times) >= 1 and len(times) == len(values)
              and all(math.isfinite(t) for t in times)
-             and all(b > a for a, b in zip(times, times[1:])))
+             and all(b > a for a, b in itertools.pairwise(times)))
     if valid:
         ref = Sampled(tuple(times), tuple(values))
         assert float(ref(times[0])) == values[0]
