@@ -43,6 +43,7 @@ bench: reinstall
 	$(PY) bench/ros_loop.py
 	$(PY) bench/wallclock_rate.py
 	$(PY) bench/bags.py
+	$(PY) bench/replay.py
 
 # Regenerates docs/results.md (tables and figures, each with the command that made it).
 results: reinstall

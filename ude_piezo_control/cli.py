@@ -55,13 +55,67 @@ def format_metrics(m: dict[str, Any], title: str) -> str:
         f"{'RMS':24s}{_nm(m['rms_error_m']):>15s}{_nm(m['rms_ref_error_m']):>17s}",
         f"{'max |.|':24s}{_nm(m['max_abs_error_m']):>15s}{_nm(m['max_abs_ref_error_m']):>17s}",
         f"{'RMA (max|e| / p-p y_r)':24s}{rma_text:>15s}",
-        f"{'stable':24s}{'yes' if m['stable'] else 'NO':>15s}",
     ]
+    st = m['stable']
+    lines.append(f"{'stable':24s}{'yes' if st else ('NO' if st is False else 'undecided'):>15s}")
+    if m.get('stable_reason'):
+        lines.append(f"{'  why':24s}{m['stable_reason']}")
+    if m.get('linear_stable') is not None:
+        lines.append(f"{'linear loop':24s}{'stable' if m['linear_stable'] else 'UNSTABLE':>15s}"
+                     f"  max|z| {m['max_abs_pole']:.6f}")
     for key, label in (('steps_per_s', 'steps per second'),
                        ('deadline_misses', 'deadline misses')):
         if key in m:
             lines.append(f'{label:24s}{m[key]:>15.6g}')
     return '\n'.join(lines)
+
+
+#: ROS domains DDS can map to ports (Fast DDS: port 7400 + 250 d + ... must fit in 16 bits).
+DOMAIN_ID_MAX = 232
+#: A parameter YAML larger than this is not one (``/dev/zero`` would be read forever).
+CONFIG_MAX_BYTES = 1 << 20
+
+
+def domain_id_arg(text: str) -> int:
+    """``--domain-id``: an integer 0..232, else one line naming the argument and the range."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer (valid: 0..'
+                                         f'{DOMAIN_ID_MAX})') from None
+    if not 0 <= value <= DOMAIN_ID_MAX:
+        raise argparse.ArgumentTypeError(f'{value} is outside 0..{DOMAIN_ID_MAX} (ROS 2 '
+                                         'recommends 0..101 on Linux)')
+    return value
+
+
+def config_file_arg(text: str) -> str:
+    """``--config``: a regular, readable file of at most 1 MiB."""
+    import os
+    import stat
+
+    try:
+        info = os.stat(text)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f'{text}: {exc.strerror}') from None
+    if not stat.S_ISREG(info.st_mode):
+        raise argparse.ArgumentTypeError(f'{text} is not a regular file (a ROS parameter '
+                                         'YAML is)')
+    if info.st_size > CONFIG_MAX_BYTES:
+        raise argparse.ArgumentTypeError(f'{text} has {info.st_size} bytes; a parameter YAML '
+                                         f'has at most {CONFIG_MAX_BYTES}')
+    return text
+
+
+def positive_seconds_arg(text: str) -> float:
+    """A finite time > 0 in seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number of seconds') from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f'{text} must be a finite number of seconds > 0')
+    return value
 
 
 def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> None:
@@ -70,6 +124,7 @@ def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> Non
     p.add_argument('--preset', default='default', choices=sorted(PRESETS),
                    help='plant preset (default: %(default)s)')
     p.add_argument('--config', action='append', default=[], metavar='FILE',
+                   type=config_file_arg,
                    help='ROS parameter YAML (node_name: ros__parameters: ...); repeatable, '
                         'later files win')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', dest='overrides',
@@ -78,7 +133,8 @@ def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> Non
     p.add_argument('--frequency', type=float, metavar='HZ',
                    help='reference frequency, also the internal-model frequency '
                         '(default: 1100, the paper\'s experiment)')
-    p.add_argument('--duration', type=float, default=default_duration, metavar='S',
+    p.add_argument('--duration', type=positive_seconds_arg, default=default_duration,
+                   metavar='S',
                    help='simulated time in seconds (default: %(default)s)')
     p.add_argument('--json', action='store_true', help='print one JSON object instead of a table')
 
@@ -107,14 +163,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Run the three nodes over ROS topics and print the metrics."""
-    from .nodes.graph import GraphError
+    from .nodes.graph import GraphError, RunInterrupted, stop_on_signals
     from .runs import default_bag_dir, experiment_run
 
     cfg = _config_from(args)
     bag = None if args.no_bag else (args.bag or default_bag_dir())
     try:
-        metrics = experiment_run(cfg, args.duration, mode=args.mode, processes=args.processes,
-                                 bag_dir=bag, domain_id=args.domain_id)
+        with stop_on_signals():
+            metrics = experiment_run(cfg, args.duration, mode=args.mode,
+                                     processes=args.processes, bag_dir=bag,
+                                     domain_id=args.domain_id)
+    except RunInterrupted as exc:
+        counts = ', '.join(f'{k} {v}' for k, v in exc.counts.items()) or 'nothing'
+        where = f'; bag {bag} closed and readable (ude-piezo analyze {bag})' if bag else ''
+        sys.stderr.write(f'ude-piezo experiment: {exc}; recorded: {counts}{where}\n')
+        return exc.exit_status
     except GraphError as exc:
         sys.stderr.write(f'ude-piezo experiment: error: {exc}\n')
         return 1
@@ -252,7 +315,7 @@ def cmd_bag_recover(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """Publish recorded messages into a live graph."""
+    """Publish recorded messages into a live graph; 0 only if every one was acknowledged."""
     import rclpy
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
@@ -260,28 +323,49 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     from .nodes import replay_node
 
+    if not (math.isfinite(args.rate) and args.rate >= 0):
+        raise ValueError(f'--rate {args.rate:g}: must be finite and >= 0 (0: as fast as the '
+                         'subscriptions acknowledge)')
+    for flag, value in (('--ack-timeout', args.ack_timeout),
+                        ('--match-timeout', args.match_timeout)):
+        if value is not None and not value > 0:
+            raise ValueError(f'{flag} {value:g}: must be > 0 s')
     topics = replay_node.topics_from_bag(args.bag, args.topics)
     mode = 'lockstep' if args.lockstep else ('fast' if args.rate == 0 else 'timed')
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=args.domain_id)
     node = None
-    try:
-        node = replay_node.make_node(topics, mode=mode, rate=args.rate, clock=args.clock,
-                                     min_subscribers=args.min_subscribers, context=ctx)
-        done = Future()
-        node.on_finished = lambda: done.done() or done.set_result(True)
-        ex = EventsExecutor(context=ctx)
-        ex.add_node(node)
-        sys.stderr.write(f'replaying {", ".join(t.name for t in topics)} from {args.bag} '
-                         f'({mode}); Ctrl-C stops\n')
-        while not done.done() and ctx.ok():
-            ex.spin_until_future_complete(done, timeout_sec=0.5)
-        node.final_report()
-    finally:
-        if node is not None:
-            node.destroy_node()
-        ctx.try_shutdown()
-    return 0
+    with replay_node.prompt_acknowledgements():
+        ctx = Context()
+        rclpy.init(context=ctx, domain_id=args.domain_id)
+        try:
+            node = replay_node.make_node(
+                topics, mode=mode, rate=args.rate, clock=args.clock,
+                min_subscribers=args.min_subscribers, ack_timeout_s=args.ack_timeout,
+                match_timeout_s=args.match_timeout, context=ctx)
+            done = Future()
+            node.on_finished = lambda: done.done() or done.set_result(True)
+            ex = EventsExecutor(context=ctx)
+            ex.add_node(node)
+            sys.stderr.write(f'replaying {", ".join(t.name for t in topics)} from {args.bag} '
+                             f'({mode}); Ctrl-C stops\n')
+            try:
+                while not done.done() and ctx.ok():
+                    ex.spin_until_future_complete(done, timeout_sec=0.5)
+            except KeyboardInterrupt:
+                pass
+            node.final_report()
+            if not node.finished:
+                sys.stderr.write('ude-piezo replay: interrupted before every message was sent '
+                                 'and acknowledged\n')
+                return 130
+            if not node.ok:
+                bad = [d.name for d in node.deliveries if not d.ok]
+                sys.stderr.write('ude-piezo replay: delivery not confirmed for '
+                                 + (', '.join(bad) or '/clock') + ' (exit status 1)\n')
+            return int(node.exit_code)
+        finally:
+            if node is not None:
+                node.destroy_node()
+            ctx.try_shutdown()
 
 
 def _title(cfg: Any, duration: float, what: str) -> str:
@@ -307,8 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
                            'Simulate the closed loop offline (no ROS) and print the tracking '
                            'metrics over the steady-state window (the second half of the run, '
                            'whole reference periods). Defaults: the paper\'s gains (Section '
-                           'IV.B), the default plant, 1100 Hz, 0.5 s. stable means: all signals '
-                           'finite, no command saturation in the window, and no error growth. '
+                           'IV.B), the default plant, 1100 Hz, 0.5 s. stable: see README (amplifier '
+                           'saturation, envelope growth, limit cycle, linear loop); undecided '
+                           '(null) when the window is too short. '
                            + EPILOG_UNITS))
     _add_run_options(p, 0.5)
     p.add_argument('--engine', choices=['compiled', 'python'], default='compiled',
@@ -333,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--bag', metavar='DIR',
                    help='bag directory to record into (default: a new runs/run-<time>)')
     p.add_argument('--no-bag', action='store_true', help='do not record')
-    p.add_argument('--domain-id', type=int, metavar='N',
+    p.add_argument('--domain-id', type=domain_id_arg, metavar='N',
                    help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
     p.set_defaults(func=cmd_experiment)
 
@@ -391,7 +476,15 @@ def build_parser() -> argparse.ArgumentParser:
                            'driven by a live plant\'s /clock, the messages of sample k at tick '
                            'k (e.g. a recorded /reference into a live controller and plant). '
                            '--rate R: at the recorded times scaled by R (0: as fast as '
-                           'possible). --clock: also publish /clock (timed and fast modes). '
+                           'the subscriptions acknowledge). --clock: also publish /clock '
+                           '(timed and fast modes). Reliable publishers (KEEP_LAST 10000); at '
+                           'most 1000 messages per topic go out beyond the last confirmed '
+                           'acknowledgement, and the command ends once everything is '
+                           'acknowledged. It prints per topic how many were published and '
+                           'whether all were acknowledged; exit status 1 when not (no '
+                           'subscription matched, one matched late or left, a best-effort or '
+                           'QoS-incompatible one, no acknowledgement within --ack-timeout), 130 '
+                           'when interrupted. '
                            'ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST.'))
     p.add_argument('bag', help='bag directory or .mcap file')
     p.add_argument('--topics', nargs='+', metavar='TOPIC',
@@ -402,7 +495,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--clock', action='store_true', help='publish /clock too')
     p.add_argument('--min-subscribers', type=int, default=1, metavar='N',
                    help='matched subscriptions per topic before the first message (default 1)')
-    p.add_argument('--domain-id', type=int, metavar='N', help='ROS_DOMAIN_ID for this run')
+    p.add_argument('--match-timeout', type=float, metavar='S',
+                   help='give up (exit 1) when they have not matched after S s (default: wait)')
+    p.add_argument('--ack-timeout', type=float, default=10.0, metavar='S',
+                   help='give up on a topic (exit 1) when what it sent is not acknowledged '
+                        'within S s (default 10)')
+    p.add_argument('--domain-id', type=domain_id_arg, metavar='N',
+                   help='ROS_DOMAIN_ID for this run (0..232)')
     p.set_defaults(func=cmd_replay)
 
     try:

@@ -60,7 +60,7 @@ def test_simulate_table_and_unstable_preset():
     (['simulate', '--set', 'plant.damping_ratio=-1'], 'damping_ratio'),
     (['simulate', '--set', 'controller.model_gain_m_per_v_s=0'], 'model_gain_m_per_v_s'),
     (['simulate', '--frequency', 'fast'], '--frequency'),
-    (['simulate', '--duration', '-1'], 'duration_s'),
+    (['simulate', '--duration', '-1'], '--duration'),
     (['simulate', '--config', '/nonexistent.yaml'], 'nonexistent.yaml'),
     (['simulate', '--preset', 'soft'], 'soft'),
     (['simulate', '--set', 'plant.sample_period_s=0'], 'sample_period_s'),
