@@ -178,6 +178,25 @@ def _collect(recorder: Any, steps: int) -> dict[str, FloatArray]:
     return out
 
 
+def _clock_resends(ticks: list[int]) -> tuple[int, str | None]:
+    """Re-sent ticks of a lockstep plant's /clock, and a problem if some are not its own.
+
+    A stalled plant repeats its last tick; any other departure from one increasing sequence
+    is a /clock of another publisher (another graph in the same ROS domain), which would
+    otherwise pass for re-sends.
+    """
+    if not ticks:
+        return 0, None
+    t = np.asarray(ticks, dtype=np.int64)
+    steps = np.diff(t)
+    resends = int(np.count_nonzero(steps == 0))
+    backwards = int(np.count_nonzero(steps < 0))
+    if backwards:
+        return resends, (f'/clock went backwards {backwards} time(s): another publisher of '
+                         '/clock shares this ROS domain (give the run its own --domain-id)')
+    return resends, None
+
+
 def _check_counts(counts: dict[str, int], expected: int, resends: int) -> list[str]:
     problems = []
     for topic, n in counts.items():
@@ -455,8 +474,10 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         if mode == 'lockstep':
             while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
                 executor.spin_once(timeout_sec=0.01)
-            resends = max(0, rec.counts['/clock'] - steps)
+            resends, foreign = _clock_resends(rec.times['/clock'])
             problems = _check_counts(rec.counts, steps, resends)
+            if foreign:
+                problems.append(foreign)
         else:
             # Wall clock: the plant publishes exactly `steps` samples; the other counts are
             # the nodes' own (commands answer the measurements they got, late or not).
