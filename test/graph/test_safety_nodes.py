@@ -546,24 +546,33 @@ def test_stalled_lockstep_plant_reports_and_says_so_at_the_end(domain_id):
     assert '50 samples' in err and 'stalled 1 time(s)' in err and 'ended stalled' in err
 
 
-def test_wall_clock_controller_reports_a_sample_rate_mismatch(domain_id):
+def test_wall_clock_controller_reports_a_sample_rate_mismatch_and_counts_messages(domain_id):
     # sample_period_s = 10 us (the default) against displacement arriving at about 200 Hz.
-    from std_msgs.msg import Float64, String
+    # The one reference is NaN: ~/bad_inputs counts that message once, however many
+    # measurements are answered with the replacement (the lower end of the travel).
+    from std_msgs.msg import Float64, String, UInt64
 
     out = Outside(domain_id)
     out.listen('/ude_controller/fault', String, fault_qos())
-    faults = out.got['/ude_controller/fault']
+    out.listen('/ude_controller/bad_inputs', UInt64)
+    out.listen('/voltage')
+    faults, bad = out.got['/ude_controller/fault'], out.got['/ude_controller/bad_inputs']
     proc = start([exe('controller_node'), '--ros-args', '-p', 'mode:=wallclock'], domain_id)
     try:
         y_pub = out.node.create_publisher(Float64, '/displacement', loop_qos())
         r_pub = out.node.create_publisher(Float64, '/reference', loop_qos())
-        assert out.spin_until(lambda: y_pub.get_subscription_count() > 0, 30.0)
-        r_pub.publish(Float64(data=1e-6))
+        assert out.spin_until(lambda: y_pub.get_subscription_count() > 0
+                              and r_pub.get_subscription_count() > 0
+                              and out.subs['/ude_controller/bad_inputs'].get_publisher_count(),
+                              30.0)
+        r_pub.publish(Float64(data=math.nan))
+        assert out.spin_until(lambda: bad, 10.0)
         out.node.create_timer(0.005, lambda: y_pub.publish(Float64(data=1e-6)))
         assert out.spin_until(lambda: any('sample rate mismatch' in f for f in faults), 10.0)
         text = [f for f in faults if 'sample rate mismatch' in f][0]
         period = float(re.search(r'arrives every ([0-9.e+-]+) s', text).group(1))
         assert 0.004 < period < 0.02 and 'sample_period_s = 1e-05 s' in text
+        assert len(out.got['/voltage']) >= 20 and bad == [1]
     finally:
         (code, err), = interrupt({'controller_node': proc}).values()
         out.close()
