@@ -10,3 +10,12 @@ fastread-3c432bd9aa: >-
 fastread-252aa9a7f4: >-
   Equivalent: all sizes equal own[1] exactly when they all equal own[0]; with a single message
   own[1] raises IndexError and read_bag falls back to mcap with the same result.
+hysteresis-558388a743: >-
+  Equivalent: when lower == w[i] the assignment w[i] = lower changes nothing.
+reference-39a75aafeb: >-
+  Default of an example waveform (multisine tones 100 and 300 Hz) that no document states; every
+  shipped config that uses it gives the frequencies explicitly. Not a physical value.
+ude-e037e9533a: >-
+  Default of the divergence watchdog's time (50 us, five samples at 10 us), a choice no document
+  states; doubling it trips the watchdog five samples later. Not a physical value; the node
+  tests that trip the watchdog set their own times.

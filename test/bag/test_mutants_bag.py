@@ -32,3 +32,44 @@ def test_a_one_byte_chunk_size_puts_every_message_in_its_own_chunk(tmp_path: Pat
     assert summary is not None
     assert [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes] == [
         (10 + i, 10 + i) for i in range(5)]
+
+
+def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(
+        tmp_path: Path) -> None:
+    """The documented contract: the first write error is kept; later writes raise it, or return
+    silently with ``defer_errors`` (a recorder callback must not die mid-sample)."""
+    import errno
+
+    from ude_piezo_control.bag.errors import BagError
+
+    bag = BagWriter(tmp_path / 'bag', progress_interval_s=None)
+    bag.add_topic('/y', 'std_msgs/msg/Float64')
+    bag.write('/y', encode_float64(1.0), 10)
+
+    def disk_full(data: object) -> int:
+        raise OSError(errno.ENOSPC, 'No space left on device')
+
+    bag._file.write = disk_full  # type: ignore[method-assign]
+    with pytest.raises(BagError) as first:
+        bag.flush()
+    assert bag.error is first.value
+    with pytest.raises(BagError) as again:
+        bag.write('/y', encode_float64(2.0), 11)
+    assert again.value is first.value
+    bag.defer_errors = True
+    assert bag.write('/y', encode_float64(3.0), 12) is None
+    assert bag.error is first.value
+
+
+@pytest.mark.parametrize('size', [16, 30, 44])
+def test_a_file_too_short_for_a_footer_is_called_truncated(tmp_path: Path, size: int) -> None:
+    """MCAP spec: magic (8) + footer record (1 + 8 + 20) + magic (8) = 45 bytes at least; a
+    shorter file that starts and ends with the magic cannot be finished."""
+    from ude_piezo_control.bag.errors import BagError
+    from ude_piezo_control.bag.mcap_records import MAGIC
+    from ude_piezo_control.bag.reader import read_bag
+
+    path = tmp_path / 'short.mcap'
+    path.write_bytes(MAGIC + b'\x00' * (size - 2 * len(MAGIC)) + MAGIC)
+    with pytest.raises(BagError, match='truncated'):
+        read_bag(path)

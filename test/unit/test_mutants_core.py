@@ -55,3 +55,40 @@ def test_first_sample_without_dac_delay_moves_the_stage_by_gamma_times_h0(
     _, gamma = resonance_zoh(plant.resonance_frequency_hz, plant.damping_ratio, ts)
     assert res.position_m[0] == 0.0
     assert res.position_m[1] == pytest.approx(gamma[0] * h0, rel=1e-9)
+
+
+def test_a_held_input_keeps_every_play_operator_after_a_fast_rise() -> None:
+    """Eq. (31): w_k = w_{k-1} when v_k = v_{k-1}, even though the threshold shrank.
+
+    One operator, r = 1 V, beta such that the rise 0 -> 10 V in one sample adds 2 V: the rise
+    leaves w = 10 - (1 + 2) = 7; holding 10 V keeps 7 (the rate is zero, but no bound acts
+    without motion), so y = a0 10 + a1 7. Treating the hold as a rise would give w = 9.
+    """
+    from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
+
+    ts = 1e-5
+    beta = 2.0 / (10.0 / ts)
+    pi = PrandtlIshlinskii(HysteresisParameters((1.0,), (0.5,), 0.25, beta), ts)
+    y = pi.run([0.0, 10.0, 10.0, 10.0])
+    assert pi.operator_outputs == (7.0,)
+    assert y.tolist() == pytest.approx([0.0, 0.25 * 10 + 0.5 * 7, 0.25 * 10 + 0.5 * 7,
+                                        0.25 * 10 + 0.5 * 7], rel=1e-12)
+
+
+def test_chirp_holds_the_final_frequency_after_its_sweep() -> None:
+    """phi(t) = 2 pi (f0 T + (f1 - f0) T / 2 + f1 (t - T)) for t > T, by hand.
+
+    f0 = 100 Hz, f1 = 200 Hz, T = 10.5 ms: at t = T + 1.25 ms the phase is 1.825 turns.
+    """
+    from ude_piezo_control.core.reference import Chirp
+
+    ref = Chirp(100.0, 200.0, 0.0105, amplitude_m=1.0, offset_m=0.0)
+    t = 0.0105 + 0.00125
+    turns = 100.0 * 0.0105 + 0.5 * 100.0 * 0.0105 + 200.0 * 0.00125
+    assert turns == pytest.approx(1.825)
+    assert float(ref(t)) == pytest.approx(math.sin(2.0 * math.pi * turns), abs=1e-9)
+    # instantaneous frequency after T is f1 (central difference of the phase)
+    h = 1e-7
+    rate = (math.asin(float(ref(t + h))) - math.asin(float(ref(t - h)))) / (2 * h)
+    expected = 2.0 * math.pi * 200.0 * math.cos(2.0 * math.pi * turns)
+    assert rate * math.sqrt(1 - float(ref(t)) ** 2) == pytest.approx(expected, rel=1e-4)
