@@ -94,6 +94,7 @@ class Outside:
         self.executor.add_node(self.node)
         self.got = {}
         self.subs = {}
+        self.clients = {}
 
     def listen(self, topic, msg_type=None, qos=None):
         from std_msgs.msg import Float64
@@ -115,30 +116,63 @@ class Outside:
         assert self.spin_until(future.done, timeout_s), 'no answer from the node'
         return future.result()
 
-    def set_parameters(self, node, atomic=False, **values):
-        from rclpy.parameter import Parameter
+    def call(self, send, tries=4, timeout_s=5.0):
+        """``send()`` again until an answer comes (only for calls that may be repeated).
+
+        A service seen by a new client may not yet see the client's response reader: the
+        first answers can be lost (DDS discovery is not symmetric in time).
+        """
+        for _ in range(tries):
+            future = send()
+            if self.spin_until(future.done, timeout_s):
+                return future.result()
+        raise AssertionError(f'no answer after {tries} tries')
+
+    def parameter_client(self, node):
         from rclpy.parameter_client import AsyncParameterClient
 
-        client = AsyncParameterClient(self.node, node)
-        assert client.wait_for_services(timeout_sec=20.0)
+        from rclpy.parameter import Parameter
+
+        if node not in self.clients:
+            client = AsyncParameterClient(self.node, node)
+            assert client.wait_for_services(timeout_sec=20.0)
+            # Each service its own answer path: warm each up with calls that change nothing
+            # (an undeclared parameter is refused).
+            probe = [Parameter('undeclared_probe', value=1.0)]
+            self.call(lambda: client.get_parameters(['mode']))
+            assert not self.call(lambda: client.set_parameters(probe)).results[0].successful
+            assert not self.call(lambda: client.set_parameters_atomically(probe)).result.successful
+            self.clients[node] = client
+        return self.clients[node]
+
+    def set_parameters(self, node, atomic=False, **values):
+        from rclpy.parameter import Parameter
+
+        client = self.parameter_client(node)
         params = [Parameter(k, value=v) for k, v in values.items()]
         if atomic:
             return [self.wait(client.set_parameters_atomically(params)).result]
         return self.wait(client.set_parameters(params)).results
 
     def get_parameters(self, node, *names):
-        from rclpy.parameter_client import AsyncParameterClient
+        client = self.parameter_client(node)
+        return self.call(lambda: client.get_parameters(list(names))).values
 
-        client = AsyncParameterClient(self.node, node)
-        assert client.wait_for_services(timeout_sec=20.0)
-        return self.wait(client.get_parameters(list(names))).values
+    def trigger_client(self, service):
+        """A Trigger client whose answer path works (warmed up by calls that must be safe)."""
+        from std_srvs.srv import Trigger
+
+        if service not in self.clients:
+            client = self.node.create_client(Trigger, service)
+            assert client.wait_for_service(timeout_sec=20.0)
+            self.call(lambda: client.call_async(Trigger.Request()))
+            self.clients[service] = client
+        return self.clients[service]
 
     def trigger(self, service):
         from std_srvs.srv import Trigger
 
-        client = self.node.create_client(Trigger, service)
-        assert client.wait_for_service(timeout_sec=20.0)
-        return self.wait(client.call_async(Trigger.Request()))
+        return self.wait(self.trigger_client(service).call_async(Trigger.Request()))
 
     def close(self):
         self.node.destroy_node()
@@ -272,6 +306,7 @@ def lockstep_run(tmp_path_factory):
 
     try:
         at_least(1000, 90.0)
+        out.trigger_client('/ude_controller/rearm')  # not tripped: answered, nothing changes
         events['bombs'] = [(node, name, value, field,
                             out.set_parameters(node, **{name: value})[0])
                            for node, name, value, field in BOMBS]
@@ -422,8 +457,11 @@ def test_displacement_comes_to_rest_after_each_trip(lockstep_run):
     m = marks(lockstep_run)
     for k in sorted(m['exploded'] + m['diverged']):
         back = min([b for b in m['rearms'] if b > k] + [y.size])
-        rest = y[back - 100:back]  # the last 1 ms before the re-arm (>= 3 ms after the trip)
-        assert back - k >= 300 and np.ptp(rest) < 0.1e-6, (k, back, np.ptp(rest))
+        # The last 1 ms before the re-arm, >= 2 ms after the trip: the free resonance decays as
+        # exp(-zeta wn t) = exp(-0.15 * 2 pi 2900 Hz * 2 ms) = 0.4 %; 2 % (+20 nm) is allowed.
+        rest = y[back - 100:back]
+        swing = np.ptp(y[k:back])
+        assert back - k >= 300 and np.ptp(rest) < 0.02 * swing + 20e-9, (k, back, np.ptp(rest))
         assert TRAVEL_M[0] - 5e-6 < rest.min() and rest.max() < TRAVEL_M[1] + 5e-6
         print(f'trip at {k}: displacement {y[k:back].min() * 1e6:.2f} .. '
               f'{y[k:back].max() * 1e6:.2f} um while safe, at rest {rest.mean() * 1e6:.2f} um')
@@ -441,7 +479,8 @@ def test_sigint_ends_every_lockstep_executable_cleanly(lockstep_run):
     assert 'samples published' in results['reference_node'][1]
     assert 'bag closed' in results['recorder_node'][1]
     data = read_bag(str(lockstep_run['bag']))  # finished: readable without recovery
-    assert data.topics['/voltage'].count >= lockstep_run['signals']['/voltage'].size
+    # Stopped together, the recorder may close before the last sample in flight reaches it.
+    assert data.topics['/voltage'].count >= lockstep_run['signals']['/voltage'].size - 5
 
 
 # -- executables on their own -----------------------------------------------------------------
@@ -463,7 +502,9 @@ def test_sigint_ends_every_wall_clock_executable_cleanly(tmp_path, domain_id):
                                     'mode:=wallclock', '-p', f'bag_directory:={tmp_path / "b"}'],
                                    domain_id)
     try:
-        assert out.spin_until(lambda: len(out.got['/voltage']) >= 500, 60.0)
+        # The plant's once-a-second report has come through: its publisher reaches us.
+        assert out.spin_until(lambda: len(out.got['/voltage']) >= 500
+                              and out.got['/piezo_plant/deadline_misses'], 60.0)
         reports = len(out.got['/piezo_plant/deadline_misses'])
     finally:
         results = interrupt(procs)
@@ -598,7 +639,8 @@ def test_help_of_every_executable_lists_its_parameters_with_defaults(tmp_path, d
         for exe_name, node in names.items():
             client = out.node.create_client(ListParameters, f'/{node}/list_parameters')
             assert client.wait_for_service(timeout_sec=30.0), node
-            declared[exe_name] = out.wait(client.call_async(ListParameters.Request())).result.names
+            declared[exe_name] = out.call(
+                lambda: client.call_async(ListParameters.Request())).result.names
     finally:
         results = interrupt(procs)
         out.close()
