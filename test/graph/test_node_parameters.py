@@ -51,7 +51,9 @@ def test_yaml_declares_the_paper_100hz_experiment(ros_context):
         assert ref.params.frequency_hz == 100.0
         d = ctrl.describe_parameter('error_gain_per_s')
         assert '1/s' in d.description and not d.read_only
-        assert d.floating_point_range[0].from_value == 0.0
+        # The documented bound of every rate gain: 1 .. 1e9 rad/s (core/ude.py notes).
+        assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (
+            1.0, 1e9)
         assert ctrl.describe_parameter('sample_period_s').read_only
         assert list(ctrl.get_parameter('internal_model_harmonics').value) == [1]
     finally:
@@ -66,8 +68,10 @@ def test_runtime_changes_are_validated(ros_context):
     ctrl = controller_node.make_node(context=ctx)
     plant = plant_node.make_node(context=ctx, parameter_overrides=[])
     try:
-        r = set_param(ctrl, 'error_gain_per_s', 0.0)  # inside ROS's range, but k > 0
-        assert not r.successful and 'error_gain_per_s' in r.reason and '> 0' in r.reason
+        r = set_param(ctrl, 'error_gain_per_s', 0.0)  # below the bound of 1 rad/s
+        assert not r.successful and 'error_gain_per_s' in r.reason
+        r = set_param(ctrl, 'error_gain_per_s', 1e308)  # the red team's value
+        assert not r.successful and 'error_gain_per_s' in r.reason
         r = set_param(ctrl, 'error_gain_per_s', -5.0)  # ROS's own range check
         assert not r.successful
         r = set_param(ctrl, 'voltage_min_v', 20.0)  # invalid together with voltage_max_v
