@@ -89,6 +89,10 @@ COSMETIC_KEYWORDS = {'repr', 'compare', 'hash', 'eq', 'init', 'order', 'kw_only'
 TIMEOUT_FACTOR = 3.0
 TIMEOUT_EXTRA_S = 20.0
 KERNEL_EXTRA_S = 40.0  # a mutated kernel is compiled without numba's cache
+#: One test may take this many times its baseline time (under coverage) plus PER_TEST_EXTRA_S.
+PER_TEST_FACTOR = 5.0
+PER_TEST_EXTRA_S = 30.0
+TEST_TIMEOUT_EXIT = 124
 
 
 # ------------------------------------------------------------------------------------------------
@@ -573,7 +577,40 @@ def select_tests(m: Mutant, by_file: dict[str, dict[int, set[str]]],
     return found
 
 
-def run_mutant(m: Mutant, tests: list[str], timeout_s: float, log_path: Path) -> None:
+class _TestWatchdog:
+    """pytest plugin of a mutant's child: a test running far beyond its baseline time ends the
+    child with a timeout (a mutant that loops forever is caught at its first test, not after
+    the whole selection's time)."""
+
+    def __init__(self, limits: dict[str, float], result_path: Path | None) -> None:
+        import threading
+
+        self.limits = limits
+        self.current: tuple[str, float] | None = None
+        self.lock = threading.Lock()
+        thread = threading.Thread(target=self._watch, daemon=True)
+        thread.start()
+
+    def pytest_runtest_setup(self, item: Any) -> None:
+        with self.lock:
+            self.current = (item.nodeid, time.monotonic() + self.limits.get(
+                item.nodeid, PER_TEST_EXTRA_S))
+
+    def pytest_runtest_teardown(self, item: Any) -> None:
+        with self.lock:
+            self.current = None
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(0.5)
+            with self.lock:
+                current = self.current
+            if current is not None and time.monotonic() > current[1]:
+                os._exit(TEST_TIMEOUT_EXIT)
+
+
+def run_mutant(m: Mutant, tests: list[str], timeout_s: float, log_path: Path,
+               limits: dict[str, float] | None = None) -> None:
     """Run one mutant's tests in a child; sets ``status``, ``killed_by``, ``seconds``."""
     source = m.source  # mutated when collected: edits made to the file since then don't shift it
     if m.file == KERNEL:
@@ -586,14 +623,15 @@ def run_mutant(m: Mutant, tests: list[str], timeout_s: float, log_path: Path) ->
         sys.meta_path.insert(0, _MutantFinder(fullname, ROOT / m.file, source))
         sys.dont_write_bytecode = True
         rec = _Recorder()
-        code = pytest.main(_pytest_args(tests, stop_first=True), plugins=[rec])
+        watchdog = _TestWatchdog(limits or {}, None)
+        code = pytest.main(_pytest_args(tests, stop_first=True), plugins=[rec, watchdog])
         return 0, {'code': int(code), 'failed': rec.failed[:1]}
 
     t0 = time.monotonic()
-    state, _, payload = _fork(run, timeout_s, log_path)
+    state, exit_code, payload = _fork(run, timeout_s, log_path)
     m.seconds = round(time.monotonic() - t0, 2)
     m.tests_run = len(tests)
-    if state == 'timeout':
+    if state == 'timeout' or exit_code == TEST_TIMEOUT_EXIT:
         m.status = 'timeout'
         return
     code = payload.get('code')
@@ -719,6 +757,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--reuse-baseline', action='store_true',
                         help='reuse the coverage map of the last run (while developing tests '
                         'a new test is not in it)')
+    parser.add_argument('--resume-log', type=Path, default=None,
+                        help='take the outcomes of mutants already run from the log of an '
+                        'interrupted run of the same tree (no need to run them again)')
     parser.add_argument('--report-only', action='store_true',
                         help='write the report from the last results.json (e.g. after adding '
                         'justifications)')
@@ -774,6 +815,13 @@ def main(argv: list[str] | None = None) -> int:
           f'{len(failed)} failing (excluded)', flush=True)
     njit = {rel: _njit_ranges(ast.parse((ROOT / rel).read_bytes())) for rel in args.files}
     bad = set(failed)
+    resumed: dict[str, tuple[str, float, int, str]] = {}
+    if args.resume_log is not None:
+        pattern = re.compile(r'^\[\d+/\d+\] (killed|survived|timeout|error)\s+([\d.]+)s (\S+) ')
+        for line in args.resume_log.read_text().splitlines():
+            hit = pattern.match(line)
+            if hit:
+                resumed[hit.group(3)] = (hit.group(1), float(hit.group(2)), 0, '(earlier run)')
     deadline = t_start + args.budget_s
     for i, m in enumerate(mutants):
         if time.monotonic() > deadline:
@@ -782,12 +830,19 @@ def main(argv: list[str] | None = None) -> int:
                        key=lambda t: (durations.get(t, 0.0), t)) + list(args.extra_tests)
         if not tests:
             m.status = 'no tests'
+            print(f'[{i + 1}/{len(mutants)}] no tests         {m.id} {m.file}:{m.line} '
+                  f'{m.operator}', flush=True)
+            continue
+        if m.id in resumed:
+            m.status, m.seconds, m.tests_run, m.killed_by = resumed[m.id]
             continue
         budget = TIMEOUT_FACTOR * sum(durations.get(t, 1.0) for t in tests) + TIMEOUT_EXTRA_S
         if m.file == KERNEL:
             budget += KERNEL_EXTRA_S
         budget += 30.0 * len(args.extra_tests)
-        run_mutant(m, tests, budget, out / 'last-mutant.log')
+        limits = {t: PER_TEST_FACTOR * durations.get(t, 1.0) + PER_TEST_EXTRA_S
+                  + (KERNEL_EXTRA_S if m.file == KERNEL else 0.0) for t in tests}
+        run_mutant(m, tests, budget, out / 'last-mutant.log', limits)
         print(f'[{i + 1}/{len(mutants)}] {m.status:8s} {m.seconds:6.1f}s {m.id} {m.file}:{m.line}'
               f' {m.operator}', flush=True)
     meta = {

@@ -19,3 +19,14 @@ ude-e037e9533a: >-
   Default of the divergence watchdog's time (50 us, five samples at 10 us), a choice no document
   states; doubling it trips the watchdog five samples later. Not a physical value; the node
   tests that trip the watchdog set their own times.
+fastread-51c245b64b: >-
+  Equivalent in result: a run of equal record lengths is then found as a run of period 2 and read
+  through the gather path instead of the strided view (a leftover odd record by the record
+  walk): the same messages in the same order, only slower.
+reader-ee57ca9881: >-
+  Equivalent: the next line returns None unless every piece has the same payload size, so the
+  size of the last piece is that of the first whenever it is used.
+reader-b565edde8d: >-
+  Equivalent in result: 12-byte Float64 payloads then take the slow decode path (same values),
+  and longer ones are read by the vectorised path from their first 8 data bytes, exactly what
+  cdr.decode_float64 reads from them.
