@@ -692,6 +692,9 @@ def write_report(path: Path, mutants: list[Mutant], meta: dict[str, Any]) -> Non
         *([(f'- re-run after new tests: {meta["rerun"]["ids"]} mutants on '
            f'{meta["rerun"]["date"]} with `{meta["rerun"]["command"]}` '
            f'({meta["rerun"]["wall_s"] / 60:.1f} min)')] if 'rerun' in meta else []),
+        (f'- kill rate of the mutants some fast test executes: '
+         f'{_rate(len(dead), len([m for m in ran if m.status != "no tests"]))} (a line no '
+         'fast test executes may be covered by test/graph, test/cli, test/net)'),
         (f'- surviving mutants justified below: '
         f'{sum(m.id in justified for m in ran if m.status in ("survived", "no tests"))}'),
         '',

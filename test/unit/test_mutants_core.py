@@ -92,3 +92,43 @@ def test_chirp_holds_the_final_frequency_after_its_sweep() -> None:
     rate = (math.asin(float(ref(t + h))) - math.asin(float(ref(t - h)))) / (2 * h)
     expected = 2.0 * math.pi * 200.0 * math.cos(2.0 * math.pi * turns)
     assert rate * math.sqrt(1 - float(ref(t)) ** 2) == pytest.approx(expected, rel=1e-4)
+
+
+def test_divergence_monitor_trips_after_the_documented_number_of_samples() -> None:
+    """max(1, ceil(divergence_time_s / T_s)) consecutive samples with |r - y| > bound (class
+    notes): 50 us at 10 us is 5 samples; a sample back within the bound starts the count again;
+    |r - y| equal to the bound is not beyond it."""
+    from ude_piezo_control.core.ude import ControllerWatchdog, DivergenceMonitor
+
+    mon = DivergenceMonitor(ControllerWatchdog(divergence_bound_m=1e-6,
+                                               divergence_time_s=5e-5), 1e-5)
+    assert mon.update(0.0, 0.0) is False
+    assert [mon.update(2e-6, 0.0) for _ in range(4)] == [False] * 4
+    assert mon.update(1e-6, 0.0) is False  # exactly at the bound: the count starts again
+    assert [mon.update(0.0, 2e-6) for _ in range(5)] == [False] * 4 + [True]
+    mon.reset()
+    assert mon.update(0.0, 2e-6) is False
+    for time_s, needed in ((0.0, 1), (4.5e-5, 5), (1e-5, 1), (2.0000001e-5, 3)):
+        mon = DivergenceMonitor(ControllerWatchdog(divergence_bound_m=1e-6,
+                                                   divergence_time_s=time_s), 1e-5)
+        assert mon.update(0.0, 0.0) is False  # within the bound (arms a watchdog with a grace)
+        trips = [mon.update(5e-6, 0.0) for _ in range(needed)]
+        assert trips == [False] * (needed - 1) + [True], time_s
+
+
+def test_retune_with_the_same_order_keeps_the_controller_states() -> None:
+    """UDEController.retune: 'the state vector is kept when the order is unchanged'."""
+    from ude_piezo_control.core.ude import UDEController
+
+    ctrl = UDEController(ControllerParameters().discretise())
+    for k in range(50):
+        ctrl.update(1e-6, 0.5e-6 * (k % 3))
+    before = ctrl.state
+    ctrl.retune(ControllerParameters(error_gain_per_s=150000.0).discretise())
+    assert ctrl.state == before
+    ctrl.retune(ControllerParameters(internal_model_harmonics=(1, 3),
+                                     internal_model_alpha_rad_s=(5000.0, 5000.0),
+                                     internal_model_beta_rad2_s2=(8e6, 8e6)).discretise())
+    assert ctrl.state[0] == before[0]  # the integrator is kept
+    assert ctrl.state[1:-1] == (0.0,) * 4  # the resonators start again
+    assert ctrl.state[-1] == before[-1]  # y_m
