@@ -10,7 +10,7 @@ export ROS_DOMAIN_ID ?= 42
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export MPLBACKEND := Agg
 
-.PHONY: venv reinstall demo test bench results clean mutation
+.PHONY: venv reinstall demo test lint bench results clean mutation
 
 venv: $(STAMP)
 
@@ -35,7 +35,13 @@ demo: reinstall
 	$(VENV)/bin/ude-piezo analyze $(DEMO_BAG) --plots $(DEMO_BAG)/figures
 	@echo "demo: bag $(DEMO_BAG), figure $(DEMO_BAG)/figures/fig6.png"
 
-test: reinstall
+# Lint and types (ruff.toml, mypy.ini): run before the tests, so CI fails on either.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy ude_piezo_control
+
+test: reinstall lint
 	$(PY) -m pytest -q test
 
 bench: reinstall

@@ -93,8 +93,9 @@ class Signals:
         assert {t for t, _ in self.topics} == set(SIGNAL_OF)
         self.types = dict(self.topics)
         t0 = time.perf_counter()
-        self.result = simulate(self.cfg.plant, self.cfg.controller, build_reference(self.cfg),
-                               steps=steps)
+        self.result = simulate(
+            self.cfg.plant, self.cfg.controller, build_reference(self.cfg), steps=steps
+        )
         self.sim_s = time.perf_counter() - t0
         self.steps = steps
         self.period_ns = round(self.cfg.sample_period_s * 1e9)
@@ -158,8 +159,10 @@ class McapRos2Bag:
         self.path = path
         self._file = open(path, 'wb')
         self.writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
-        self.schemas = {t: self.writer.register_msgdef(t, message_definition(t))
-                        for t in (CLOCK_TYPE, FLOAT64_TYPE)}
+        self.schemas = {
+            t: self.writer.register_msgdef(t, message_definition(t))
+            for t in (CLOCK_TYPE, FLOAT64_TYPE)
+        }
 
     def close(self) -> None:
         self.writer.finish()
@@ -196,8 +199,10 @@ class RosHarness:
         rclpy.init(context=self.context, domain_id=domain_id)
         self.topics = topics
         self.publisher_node = Node('bench_bag_publisher', context=self.context)
-        self.publishers = {name: self.publisher_node.create_publisher(
-            message_class(type_name), name, loop_qos()) for name, type_name in topics}
+        self.publishers = {
+            name: self.publisher_node.create_publisher(message_class(type_name), name, loop_qos())
+            for name, type_name in topics
+        }
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.publisher_node)
 
@@ -208,19 +213,31 @@ class RosHarness:
                 raise RuntimeError(f'timed out after {timeout_s:g} s waiting for {what}')
             self.executor.spin_once(timeout_sec=0.01)
 
-    def run(self, recorder: Any, payloads: dict[str, list[bytes]], order: list[str],
-            burst: int, close: Callable[[], None]) -> tuple[float, int]:
+    def run(
+        self,
+        recorder: Any,
+        payloads: dict[str, list[bytes]],
+        order: list[str],
+        burst: int,
+        close: Callable[[], None],
+    ) -> tuple[float, int]:
         """Publish every payload through ``recorder``; return (seconds, messages published).
 
         ``recorder`` has ``counts`` (topic -> received) and ``subscriptions_by_topic``.
         """
         self.executor.add_node(recorder)
         try:
-            self.spin_until(lambda: all(p.get_subscription_count() == 1
-                                        for p in self.publishers.values())
-                            and all(s.get_publisher_count() >= 1
-                                    for s in recorder.subscriptions_by_topic.values()),
-                            10.0, 'the recorder to match every loop topic')
+            self.spin_until(
+                lambda: (
+                    all(p.get_subscription_count() == 1 for p in self.publishers.values())
+                    and all(
+                        s.get_publisher_count() >= 1
+                        for s in recorder.subscriptions_by_topic.values()
+                    )
+                ),
+                10.0,
+                'the recorder to match every loop topic',
+            )
             counts = recorder.counts
             fns = [self.publishers[t].publish for t in order]
             cols = [payloads[t] for t in order]
@@ -237,8 +254,9 @@ class RosHarness:
                 deadline = time.perf_counter() + 30.0
                 while sum(counts.values()) < published:
                     if time.perf_counter() > deadline:
-                        raise RuntimeError(f'recorder stalled at {sum(counts.values())} of '
-                                           f'{published} messages')
+                        raise RuntimeError(
+                            f'recorder stalled at {sum(counts.values())} of {published} messages'
+                        )
                     spin_once(timeout_sec=0.01)
             close()
             elapsed = time.perf_counter() - t0
@@ -255,8 +273,9 @@ class RosHarness:
         self.context.try_shutdown()
 
 
-def make_baseline_recorder(context: Any, topics: tuple[tuple[str, str], ...],
-                           bag: McapRos2Bag | None, node_name: str) -> Any:
+def make_baseline_recorder(
+    context: Any, topics: tuple[tuple[str, str], ...], bag: McapRos2Bag | None, node_name: str
+) -> Any:
     """The baseline recorder: deserialised subscriptions into mcap_ros2's Writer.
 
     ``bag=None`` gives the counting-only ceiling node (raw subscriptions, no writer).
@@ -277,36 +296,44 @@ def make_baseline_recorder(context: Any, topics: tuple[tuple[str, str], ...],
         counts = node.counts
         if bag is None:
             if type_name == CLOCK_TYPE:
+
                 def cb(data: bytes) -> None:
                     sec, nsec = decode_clock(data)
                     node.now_ns = sec * 1_000_000_000 + nsec
                     counts[name] += 1
             else:
+
                 def cb(data: bytes) -> None:
                     counts[name] += 1
+
             return cb
         write = bag.writer.write_message
         schema = bag.schemas[type_name]
         if type_name == CLOCK_TYPE:
+
             def cb(msg: Any) -> None:
                 t = node.now_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
                 counts[name] += 1
                 write(name, schema, msg, t, t)
         else:
+
             def cb(msg: Any) -> None:
                 t = node.now_ns
                 counts[name] += 1
                 write(name, schema, msg, t, t)
+
         return cb
 
     for name, type_name in topics:
         node.subscriptions_by_topic[name] = node.create_subscription(
-            message_class(type_name), name, callback(name, type_name), qos, raw=bag is None)
+            message_class(type_name), name, callback(name, type_name), qos, raw=bag is None
+        )
     return node
 
 
-def bench_ros(sig: Signals, n: int, burst: int, repeats: int, domain_id: int,
-              tmp: Path) -> dict[str, float]:
+def bench_ros(
+    sig: Signals, n: int, burst: int, repeats: int, domain_id: int, tmp: Path
+) -> dict[str, float]:
     """Messages/s of each recorder, best of ``repeats`` (the implementations alternate)."""
     from rclpy.parameter import Parameter
 
@@ -323,30 +350,39 @@ def bench_ros(sig: Signals, n: int, burst: int, repeats: int, domain_id: int,
                 if impl == 'ours':
                     writer = BagWriter(directory)
                     rec = recorder_node.make_node(
-                        writer=writer, keep=False, context=harness.context,
-                        parameter_overrides=[Parameter('mode', value='lockstep')])
+                        writer=writer,
+                        keep=False,
+                        context=harness.context,
+                        parameter_overrides=[Parameter('mode', value='lockstep')],
+                    )
                     path, close = writer.path, writer.close
                 elif impl == 'baseline':
                     directory.mkdir()
                     bag = McapRos2Bag(directory / 'baseline.mcap')
-                    rec = make_baseline_recorder(harness.context, sig.topics, bag,
-                                                 'mcap_ros2_recorder')
+                    rec = make_baseline_recorder(
+                        harness.context, sig.topics, bag, 'mcap_ros2_recorder'
+                    )
                     path, close = bag.path, bag.close
                 else:
-                    rec = make_baseline_recorder(harness.context, sig.topics, None,
-                                                 'counting_recorder')
+                    rec = make_baseline_recorder(
+                        harness.context, sig.topics, None, 'counting_recorder'
+                    )
                     path, close = None, (lambda: None)
                 elapsed, published = harness.run(rec, payloads, sig.order, burst, close)
                 if path is not None:
                     got = file_counts(path)
                     if got != {t: n for t in sig.order}:
-                        raise RuntimeError(f'{impl}: the file holds {got}, {n} per topic '
-                                           'published')
+                        raise RuntimeError(
+                            f'{impl}: the file holds {got}, {n} per topic published'
+                        )
                     shutil.rmtree(directory)
                 rate = published / elapsed
-                print(f'  [1a] {impl:8s} run {rep + 1}: {published} messages in {elapsed:6.2f} s '
-                      f'= {rate:9.0f} msg/s (recorded == published'
-                      + (', file counts checked)' if path is not None else ')'), flush=True)
+                print(
+                    f'  [1a] {impl:8s} run {rep + 1}: {published} messages in {elapsed:6.2f} s '
+                    f'= {rate:9.0f} msg/s (recorded == published'
+                    + (', file counts checked)' if path is not None else ')'),
+                    flush=True,
+                )
                 best[impl] = max(best.get(impl, 0.0), rate)
     finally:
         harness.close()
@@ -382,8 +418,11 @@ def bench_write(sig: Signals, n: int, repeats: int, tmp: Path) -> dict[str, floa
         assert writer.counts == {t: n for t in order}, writer.counts
         shutil.rmtree(directory)
         best['ours'] = max(best.get('ours', 0.0), total / elapsed)
-        print(f'  [1b] ours     run {rep + 1}: {total} messages in {elapsed:6.2f} s '
-              f'= {total / elapsed:9.0f} msg/s', flush=True)
+        print(
+            f'  [1b] ours     run {rep + 1}: {total} messages in {elapsed:6.2f} s '
+            f'= {total / elapsed:9.0f} msg/s',
+            flush=True,
+        )
         # baseline
         directory = tmp / f'write-baseline-{rep}'
         directory.mkdir()
@@ -399,8 +438,11 @@ def bench_write(sig: Signals, n: int, repeats: int, tmp: Path) -> dict[str, floa
         assert file_counts(bag.path) == {t: n for t in order}
         shutil.rmtree(directory)
         best['baseline'] = max(best.get('baseline', 0.0), total / elapsed)
-        print(f'  [1b] baseline run {rep + 1}: {total} messages in {elapsed:6.2f} s '
-              f'= {total / elapsed:9.0f} msg/s', flush=True)
+        print(
+            f'  [1b] baseline run {rep + 1}: {total} messages in {elapsed:6.2f} s '
+            f'= {total / elapsed:9.0f} msg/s',
+            flush=True,
+        )
     return best
 
 
@@ -418,8 +460,10 @@ def write_experiment_bag(sig: Signals, n: int, directory: Path) -> Path:
     payloads = sig.payloads(n)
     cols = [(t, payloads[t]) for t in sig.order]
     with BagWriter(directory) as writer:
-        writer.write_run_info(run_parameters(sig.cfg, node_parameters(
-            sig.cfg, duration, 'lockstep', True, True)), __version__)
+        writer.write_run_info(
+            run_parameters(sig.cfg, node_parameters(sig.cfg, duration, 'lockstep', True, True)),
+            __version__,
+        )
         add_loop_topics(writer, sig.topics)
         write = writer.write
         for k, t in enumerate(sig.times[:n].tolist()):
@@ -444,8 +488,9 @@ def baseline_decode(path: Path) -> dict[str, np.ndarray]:
             col.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
         else:
             col.append(msg.data)
-    return {t: np.array(v, dtype=np.int64 if t == '/clock' else np.float64)
-            for t, v in values.items()}
+    return {
+        t: np.array(v, dtype=np.int64 if t == '/clock' else np.float64) for t, v in values.items()
+    }
 
 
 def bench_analysis(sig: Signals, n: int, tmp: Path) -> dict[str, Any]:
@@ -461,16 +506,22 @@ def bench_analysis(sig: Signals, n: int, tmp: Path) -> dict[str, Any]:
     path = write_experiment_bag(sig, n, tmp / 'experiment')
     write_s = time.perf_counter() - t0
     size = path.stat().st_size
-    print(f'  [2]  bag of {n} samples x {len(sig.order)} topics = {n * len(sig.order)} '
-          f'messages, {size / 2**20:.0f} MiB, written in {write_s:.1f} s', flush=True)
+    print(
+        f'  [2]  bag of {n} samples x {len(sig.order)} topics = {n * len(sig.order)} '
+        f'messages, {size / 2**20:.0f} MiB, written in {write_s:.1f} s',
+        flush=True,
+    )
 
     t0 = time.perf_counter()
     metrics = analyze(path.parent)
     ours_s = time.perf_counter() - t0
     if metrics['recorded'] != {t: n for t in sig.order if t != '/clock'}:
         raise RuntimeError(f'analyze: recorded {metrics["recorded"]}')
-    print(f'  [2]  ours     analyze(path): {ours_s:6.2f} s (rms error '
-          f'{metrics["rms_error_m"]:.4g} m, {metrics["steps"]} steps)', flush=True)
+    print(
+        f'  [2]  ours     analyze(path): {ours_s:6.2f} s (rms error '
+        f'{metrics["rms_error_m"]:.4g} m, {metrics["steps"]} steps)',
+        flush=True,
+    )
 
     t0 = time.perf_counter()
     arrays = baseline_decode(path)
@@ -478,14 +529,19 @@ def bench_analysis(sig: Signals, n: int, tmp: Path) -> dict[str, Any]:
     for topic in sig.order:
         if not np.array_equal(arrays[topic], sig.values(topic)[:n]):
             raise RuntimeError(f'baseline decoded {topic} differently from what was written')
-    print(f'  [2]  baseline read_ros2_messages: {base_s:6.2f} s (all {len(arrays)} topics, '
-          'values equal to the written ones)', flush=True)
+    print(
+        f'  [2]  baseline read_ros2_messages: {base_s:6.2f} s (all {len(arrays)} topics, '
+        'values equal to the written ones)',
+        flush=True,
+    )
     if base_s > 120:
-        print(f'  [2]  note: the baseline took more than 2 minutes for {n} samples; '
-              'use a smaller --samples', flush=True)
+        print(
+            f'  [2]  note: the baseline took more than 2 minutes for {n} samples; '
+            'use a smaller --samples',
+            flush=True,
+        )
     shutil.rmtree(path.parent)
-    return {'ours_s': ours_s, 'baseline_s': base_s, 'messages': n * len(sig.order),
-            'bytes': size}
+    return {'ours_s': ours_s, 'baseline_s': base_s, 'messages': n * len(sig.order), 'bytes': size}
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,50 +554,93 @@ def positive(text: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0], epilog='\n'.join(__doc__.splitlines()[2:]),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--samples', type=positive, default=500_000,
-                    help='samples per topic of the analysis bag (7 topics; default %(default)s = '
-                         '5 s of simulated time at 100 kHz; the issue\'s 1000000 makes the '
-                         'baseline alone take > 2 min on 2 cores)')
-    ap.add_argument('--ros-samples', type=positive, default=30_000,
-                    help='samples per topic published through ROS in 1a (default %(default)s)')
-    ap.add_argument('--write-samples', type=positive, default=100_000,
-                    help='samples per topic written in 1b (default %(default)s)')
-    ap.add_argument('--burst', type=positive, default=1000,
-                    help='samples per topic published between executor turns in 1a (at most '
-                         '1000; default %(default)s)')
-    ap.add_argument('--repeats', type=positive, default=2,
-                    help='runs of each implementation in 1a and 1b, alternating; the best is '
-                         'reported (default %(default)s)')
-    ap.add_argument('--domain-id', type=int,
-                    default=int(os.environ.get('ROS_DOMAIN_ID', 216)),
-                    help='ROS domain id for 1a (default $ROS_DOMAIN_ID or 216)')
-    ap.add_argument('--tmpdir', metavar='DIR',
-                    help='where the temporary bags go (default: the system temp dir); removed '
-                         'at the end')
-    ap.add_argument('--only', choices=('ros', 'write', 'analysis'), action='append',
-                    help='run only this part (repeatable; default all)')
+        description=__doc__.splitlines()[0],
+        epilog='\n'.join(__doc__.splitlines()[2:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        '--samples',
+        type=positive,
+        default=500_000,
+        help='samples per topic of the analysis bag (7 topics; default %(default)s = '
+        "5 s of simulated time at 100 kHz; the issue's 1000000 makes the "
+        'baseline alone take > 2 min on 2 cores)',
+    )
+    ap.add_argument(
+        '--ros-samples',
+        type=positive,
+        default=30_000,
+        help='samples per topic published through ROS in 1a (default %(default)s)',
+    )
+    ap.add_argument(
+        '--write-samples',
+        type=positive,
+        default=100_000,
+        help='samples per topic written in 1b (default %(default)s)',
+    )
+    ap.add_argument(
+        '--burst',
+        type=positive,
+        default=1000,
+        help='samples per topic published between executor turns in 1a (at most '
+        '1000; default %(default)s)',
+    )
+    ap.add_argument(
+        '--repeats',
+        type=positive,
+        default=2,
+        help='runs of each implementation in 1a and 1b, alternating; the best is '
+        'reported (default %(default)s)',
+    )
+    ap.add_argument(
+        '--domain-id',
+        type=int,
+        default=int(os.environ.get('ROS_DOMAIN_ID', 216)),
+        help='ROS domain id for 1a (default $ROS_DOMAIN_ID or 216)',
+    )
+    ap.add_argument(
+        '--tmpdir',
+        metavar='DIR',
+        help='where the temporary bags go (default: the system temp dir); removed at the end',
+    )
+    ap.add_argument(
+        '--only',
+        choices=('ros', 'write', 'analysis'),
+        action='append',
+        help='run only this part (repeatable; default all)',
+    )
     args = ap.parse_args(argv)
     if args.burst > 1000:
         ap.error('--burst must be <= 1000 (the loop QoS keeps 10000 per topic)')
     parts = args.only or ['ros', 'write', 'analysis']
 
-    steps = max([args.samples if 'analysis' in parts else 1,
-                 args.ros_samples if 'ros' in parts else 1,
-                 args.write_samples if 'write' in parts else 1])
+    steps = max(
+        [
+            args.samples if 'analysis' in parts else 1,
+            args.ros_samples if 'ros' in parts else 1,
+            args.write_samples if 'write' in parts else 1,
+        ]
+    )
     t_start = time.perf_counter()
     sig = Signals(steps)
-    print(f'simulated {steps} steps of the default configuration '
-          f'(T_s = {sig.cfg.sample_period_s * 1e6:g} us) in {sig.sim_s:.1f} s', flush=True)
-    print(f'settings: --samples {args.samples} --ros-samples {args.ros_samples} '
-          f'--write-samples {args.write_samples} --burst {args.burst} '
-          f'--repeats {args.repeats} --domain-id {args.domain_id}', flush=True)
+    print(
+        f'simulated {steps} steps of the default configuration '
+        f'(T_s = {sig.cfg.sample_period_s * 1e6:g} us) in {sig.sim_s:.1f} s',
+        flush=True,
+    )
+    print(
+        f'settings: --samples {args.samples} --ros-samples {args.ros_samples} '
+        f'--write-samples {args.write_samples} --burst {args.burst} '
+        f'--repeats {args.repeats} --domain-id {args.domain_id}',
+        flush=True,
+    )
     if args.samples < 1_000_000 and 'analysis' in parts:
-        print(f'note: analysis bag of {args.samples} samples per topic ({args.samples * 7} '
-              'messages), not the issue\'s 1e6 (7e6 messages): at 1e6 the baseline decoder '
-              'alone took ~130 s on 2 cores; pass --samples 1000000 for the full size',
-              flush=True)
+        print(
+            f'note: analysis bag of {args.samples} samples per topic ({args.samples * 7} '
+            "messages), not the issue's 1e6 (7e6 messages): at 1e6 the baseline decoder "
+            'alone took ~130 s on 2 cores; pass --samples 1000000 for the full size',
+            flush=True,
+        )
 
     ros = write = analysis = None
     with tempfile.TemporaryDirectory(prefix='bench-bags-', dir=args.tmpdir) as tmp_name:
@@ -560,26 +659,42 @@ def main(argv: list[str] | None = None) -> int:
     print('summary (ratio > 1: ours faster)')
     rows = []
     if ros is not None:
-        rows.append((f'1a recorder via ROS, msg/s ({args.ros_samples * 7} msgs)',
-                     f'{ros["ours"]:.0f}', f'{ros["baseline"]:.0f}',
-                     f'{ros["ours"] / ros["baseline"]:.2f}'))
-        rows.append(('   harness ceiling (counting only), msg/s', f'{ros["ceiling"]:.0f}', '',
-                     ''))
+        rows.append(
+            (
+                f'1a recorder via ROS, msg/s ({args.ros_samples * 7} msgs)',
+                f'{ros["ours"]:.0f}',
+                f'{ros["baseline"]:.0f}',
+                f'{ros["ours"] / ros["baseline"]:.2f}',
+            )
+        )
+        rows.append(('   harness ceiling (counting only), msg/s', f'{ros["ceiling"]:.0f}', '', ''))
     if write is not None:
-        rows.append((f'1b write path, msg/s ({args.write_samples * 7} msgs)',
-                     f'{write["ours"]:.0f}', f'{write["baseline"]:.0f}',
-                     f'{write["ours"] / write["baseline"]:.2f}'))
+        rows.append(
+            (
+                f'1b write path, msg/s ({args.write_samples * 7} msgs)',
+                f'{write["ours"]:.0f}',
+                f'{write["baseline"]:.0f}',
+                f'{write["ours"] / write["baseline"]:.2f}',
+            )
+        )
     if analysis is not None:
-        rows.append((f'2  analysis, s ({analysis["messages"]} msgs)',
-                     f'{analysis["ours_s"]:.2f}', f'{analysis["baseline_s"]:.2f}',
-                     f'{analysis["baseline_s"] / analysis["ours_s"]:.2f}'))
+        rows.append(
+            (
+                f'2  analysis, s ({analysis["messages"]} msgs)',
+                f'{analysis["ours_s"]:.2f}',
+                f'{analysis["baseline_s"]:.2f}',
+                f'{analysis["baseline_s"] / analysis["ours_s"]:.2f}',
+            )
+        )
     width = max(len(r[0]) for r in rows)
     print(f'{"":{width}s}  {"ours":>10s}  {"baseline":>10s}  {"ratio":>7s}')
     for label, ours, base, ratio in rows:
         print(f'{label:{width}s}  {ours:>10s}  {base:>10s}  {ratio:>7s}')
-    print('baseline: mcap-ros2-support (1a: deserialised subscriptions into '
-          'mcap_ros2.writer.Writer; 1b: Writer.write_message of message objects; 2: '
-          'read_ros2_messages, every message decoded)')
+    print(
+        'baseline: mcap-ros2-support (1a: deserialised subscriptions into '
+        'mcap_ros2.writer.Writer; 1b: Writer.write_message of message objects; 2: '
+        'read_ros2_messages, every message decoded)'
+    )
     print(f'total wall time {time.perf_counter() - t_start:.0f} s')
     return 0
 

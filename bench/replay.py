@@ -27,8 +27,9 @@ def write_bag(path):
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conn = writer.add_connection(TOPIC, 'std_msgs/msg/Float64', typestore=store)
         for k in range(N):
-            writer.write(conn, 10**9 + k * 10_000,
-                         store.serialize_cdr(float64(data=float(k)), conn.msgtype))
+            writer.write(
+                conn, 10**9 + k * 10_000, store.serialize_cdr(float64(data=float(k)), conn.msgtype)
+            )
 
 
 def once(command, bag, kind, domain):
@@ -44,15 +45,26 @@ def once(command, bag, kind, domain):
     node = rclpy.create_node('replay_bench_subscriber', context=ctx)
     stamps = []
     node.create_subscription(
-        Float64, TOPIC, lambda _msg: stamps.append(time.perf_counter()),
-        QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-                   history=HistoryPolicy.KEEP_LAST, depth=10000))
-    executor = (EventsExecutor(context=ctx) if kind == 'events'
-                else SingleThreadedExecutor(context=ctx))
+        Float64,
+        TOPIC,
+        lambda _msg: stamps.append(time.perf_counter()),
+        QoSProfile(
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+            history=HistoryPolicy.KEEP_LAST,
+            depth=10000,
+        ),
+    )
+    executor = (
+        EventsExecutor(context=ctx) if kind == 'events' else SingleThreadedExecutor(context=ctx)
+    )
     executor.add_node(node)
-    child = subprocess.Popen(command + ['replay', str(bag), '--rate', '0',
-                                        '--domain-id', str(domain)],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    child = subprocess.Popen(
+        command + ['replay', str(bag), '--rate', '0', '--domain-id', str(domain)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     while child.poll() is None:
         executor.spin_once(timeout_sec=0.01)
     deadline = time.perf_counter() + 3.0  # what the reader already holds
@@ -62,10 +74,12 @@ def once(command, bag, kind, domain):
     node.destroy_node()
     ctx.try_shutdown()
     span = stamps[-1] - stamps[0] if len(stamps) > 1 else float('nan')
-    print(f'{kind:6s} exit {child.returncode}  received {len(stamps):5d}/{N}  '
-          f'{len(stamps) / span:7.0f} msg/s over {span:.3f} s  | ' + ' | '.join(
-              line for line in report if not line.startswith(('replaying', '[')))[:200],
-          flush=True)
+    print(
+        f'{kind:6s} exit {child.returncode}  received {len(stamps):5d}/{N}  '
+        f'{len(stamps) / span:7.0f} msg/s over {span:.3f} s  | '
+        + ' | '.join(line for line in report if not line.startswith(('replaying', '[')))[:200],
+        flush=True,
+    )
 
 
 def main():

@@ -46,9 +46,9 @@ TARGET_RATIO = 0.8
 # --------------------------------------------------------------------------------------------
 # The bare loop: same names, topics, QoS, message types and use_sim_time; trivial callbacks.
 # --------------------------------------------------------------------------------------------
-def make_bare_nodes(steps: int, context: Any = None,
-                    roles: tuple[str, ...] = ('reference', 'controller', 'plant')
-                    ) -> dict[str, Any]:
+def make_bare_nodes(
+    steps: int, context: Any = None, roles: tuple[str, ...] = ('reference', 'controller', 'plant')
+) -> dict[str, Any]:
     """Create the bare nodes named in ``roles`` (rclpy initialised in ``context``)."""
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -76,9 +76,11 @@ def make_bare_nodes(steps: int, context: Any = None,
             self._gate: Any = None
 
         def matched(self) -> bool:
-            return (self.pub_clock.get_subscription_count() >= CLOCK_SUBSCRIBERS
-                    and self.pub_y.get_subscription_count() >= 1
-                    and self.sub_u.get_publisher_count() >= 1)
+            return (
+                self.pub_clock.get_subscription_count() >= CLOCK_SUBSCRIBERS
+                and self.pub_y.get_subscription_count() >= 1
+                and self.sub_u.get_publisher_count() >= 1
+            )
 
         def start(self) -> None:
             # Like our GatedPublisher: sample 0 goes out once the subscriptions are matched.
@@ -97,7 +99,8 @@ def make_bare_nodes(steps: int, context: Any = None,
 
         def _publish(self) -> None:
             self._clock_msg.clock.sec, self._clock_msg.clock.nanosec = divmod(
-                self.k * SAMPLE_PERIOD_NS, 1_000_000_000)
+                self.k * SAMPLE_PERIOD_NS, 1_000_000_000
+            )
             self.pub_clock.publish(self._clock_msg)
             self.pub_y.publish(self._y)
 
@@ -114,8 +117,7 @@ def make_bare_nodes(steps: int, context: Any = None,
 
     class BareReference(Node):  # type: ignore[misc]
         def __init__(self) -> None:
-            super().__init__('reference_generator', context=context,
-                             parameter_overrides=sim_time)
+            super().__init__('reference_generator', context=context, parameter_overrides=sim_time)
             self.published = 0
             self._msg = Float64(data=2.0e-6)
             self.pub = self.create_publisher(Float64, 'reference', qos)
@@ -185,7 +187,8 @@ def bare_role_main(role: str, steps: int) -> int:
         if role == 'plant':
             node.on_finished = lambda: done.done() or done.set_result(True)
             node._start_sub = node.create_subscription(
-                Empty, '~/start', lambda _msg: node.start(), 10)
+                Empty, '~/start', lambda _msg: node.start(), 10
+            )
         # EventsExecutor.spin() never returns here (rclpy 7.1.6): spin towards a future.
         while rclpy.ok() and not done.done():
             executor.spin_until_future_complete(done, timeout_sec=0.5)
@@ -217,8 +220,7 @@ def _spin_timed(executor: Any, plant: Any, timeout_s: float) -> float:
     return time.perf_counter() - t0
 
 
-def _spin_until(executor: Any, predicate: Callable[[], bool], timeout_s: float,
-                what: str) -> None:
+def _spin_until(executor: Any, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.perf_counter() + timeout_s
     while not predicate():
         if time.perf_counter() > deadline:
@@ -233,53 +235,65 @@ def _our_params(steps: int, autostart: bool) -> dict[str, dict[str, Any]]:
     cfg = build_config()
     period_ns = round(cfg.sample_period_s * 1e9)
     if period_ns != SAMPLE_PERIOD_NS:
-        raise SystemExit(f'configured T_s = {period_ns} ns, this bench assumes '
-                         f'{SAMPLE_PERIOD_NS} ns')
-    params = node_parameters(cfg, steps * cfg.sample_period_s, 'lockstep', recording=False,
-                             autostart=autostart)
+        raise SystemExit(
+            f'configured T_s = {period_ns} ns, this bench assumes {SAMPLE_PERIOD_NS} ns'
+        )
+    params = node_parameters(
+        cfg, steps * cfg.sample_period_s, 'lockstep', recording=False, autostart=autostart
+    )
     # The harness waits until every link is matched on both ends before timing (as for the
     # bare loop): the plant's own start-up settle time is not part of the loop's rate.
     params['piezo_plant']['start_settle_s'] = 0.0
     return params
 
 
-def run_ours_one_process(steps: int, domain_id: int, timeout_s: float,
-                         profile: str | None = None) -> float:
+def run_ours_one_process(
+    steps: int, domain_id: int, timeout_s: float, profile: str | None = None
+) -> float:
     from ude_piezo_control.nodes.graph import InProcessGraph
 
     params = _our_params(steps, autostart=False)
-    with InProcessGraph(params, domain_id=domain_id,
-                        nodes=('reference', 'controller', 'plant')) as g:
+    with InProcessGraph(
+        params, domain_id=domain_id, nodes=('reference', 'controller', 'plant')
+    ) as g:
         p, r, c = g.plant, g.reference, g.controller
 
         def matched() -> bool:
-            return (p.pub_clock.publisher.get_subscription_count() >= CLOCK_SUBSCRIBERS
-                    and p.pub_y.publisher.get_subscription_count() >= 1
-                    and r.pub.publisher.get_subscription_count() >= 1
-                    and c.pub_u.publisher.get_subscription_count() >= 1
-                    and p.sub_u.get_publisher_count() >= 1
-                    and r.sub.get_publisher_count() >= 1
-                    and c.sub_y.get_publisher_count() >= 1
-                    and c.sub_r.get_publisher_count() >= 1)
+            return (
+                p.pub_clock.publisher.get_subscription_count() >= CLOCK_SUBSCRIBERS
+                and p.pub_y.publisher.get_subscription_count() >= 1
+                and r.pub.publisher.get_subscription_count() >= 1
+                and c.pub_u.publisher.get_subscription_count() >= 1
+                and p.sub_u.get_publisher_count() >= 1
+                and r.sub.get_publisher_count() >= 1
+                and c.sub_y.get_publisher_count() >= 1
+                and c.sub_r.get_publisher_count() >= 1
+            )
 
         _spin_until(g.executor, matched, 20.0, 'our nodes to match')
         if profile:
             import cProfile
+
             prof = cProfile.Profile()
             prof.enable()
         wall = _spin_timed(g.executor, p, timeout_s)
         if profile:
             prof.disable()
             prof.dump_stats(profile)
-        _check(p.plant.step_index == steps and c.samples == steps
-               and r.published == steps and not r.errors,
-               f'ours: plant {p.plant.step_index}, controller {c.samples}, reference '
-               f'{r.published} of {steps} samples; errors {r.errors}')
+        _check(
+            p.plant.step_index == steps
+            and c.samples == steps
+            and r.published == steps
+            and not r.errors,
+            f'ours: plant {p.plant.step_index}, controller {c.samples}, reference '
+            f'{r.published} of {steps} samples; errors {r.errors}',
+        )
         return wall
 
 
-def run_bare_one_process(steps: int, domain_id: int, timeout_s: float,
-                         profile: str | None = None) -> float:
+def run_bare_one_process(
+    steps: int, domain_id: int, timeout_s: float, profile: str | None = None
+) -> float:
     import rclpy
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
@@ -295,24 +309,30 @@ def run_bare_one_process(steps: int, domain_id: int, timeout_s: float,
         p, r, c = nodes['plant'], nodes['reference'], nodes['controller']
 
         def matched() -> bool:
-            return (p.matched() and r.pub.get_subscription_count() >= 1
-                    and c.pub_u.get_subscription_count() >= 1
-                    and r.sub.get_publisher_count() >= 1
-                    and c.sub_y.get_publisher_count() >= 1
-                    and c.sub_r.get_publisher_count() >= 1)
+            return (
+                p.matched()
+                and r.pub.get_subscription_count() >= 1
+                and c.pub_u.get_subscription_count() >= 1
+                and r.sub.get_publisher_count() >= 1
+                and c.sub_y.get_publisher_count() >= 1
+                and c.sub_r.get_publisher_count() >= 1
+            )
 
         _spin_until(executor, matched, 20.0, 'the bare nodes to match')
         if profile:
             import cProfile
+
             prof = cProfile.Profile()
             prof.enable()
         wall = _spin_timed(executor, p, timeout_s)
         if profile:
             prof.disable()
             prof.dump_stats(profile)
-        _check(p.k == steps and c.samples == steps and r.published == steps,
-               f'bare: plant {p.k}, controller {c.samples}, reference {r.published} '
-               f'of {steps} samples')
+        _check(
+            p.k == steps and c.samples == steps and r.published == steps,
+            f'bare: plant {p.k}, controller {c.samples}, reference {r.published} '
+            f'of {steps} samples',
+        )
         return wall
     finally:
         for n in nodes.values():
@@ -336,31 +356,40 @@ GRAPH_TOPICS = {  # topic: (publishers, subscribers) every loop must have before
 }
 
 
-def run_processes(impl: str, steps: int, domain_id: int, timeout_s: float,
-                  settle_s: float = 0.3) -> float:
+def run_processes(
+    impl: str, steps: int, domain_id: int, timeout_s: float, settle_s: float = 0.3
+) -> float:
     """Three node processes; wall seconds from the start message until the plant exits."""
     import rclpy
     import yaml
     from rclpy.context import Context
     from std_msgs.msg import Empty
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     tmp = Path(tempfile.mkdtemp(prefix='ros_loop_bench_'))
     cmds: dict[str, list[str]] = {}
     if impl == 'ours':
         from ude_piezo_control.nodes.graph import EXECUTABLES, executable
 
         params = _our_params(steps, autostart=False)
-        for role, node in (('reference', 'reference_generator'),
-                           ('controller', 'ude_controller'), ('plant', 'piezo_plant')):
+        for role, node in (
+            ('reference', 'reference_generator'),
+            ('controller', 'ude_controller'),
+            ('plant', 'piezo_plant'),
+        ):
             f = tmp / f'{node}.yaml'
             f.write_text(yaml.safe_dump({node: {'ros__parameters': params[node]}}))
             cmds[role] = [executable(EXECUTABLES[role]), '--ros-args', '--params-file', str(f)]
     else:
         for role in ('reference', 'controller', 'plant'):
-            cmds[role] = [sys.executable, os.path.abspath(__file__), '--role', role,
-                          '--steps', str(steps)]
+            cmds[role] = [
+                sys.executable,
+                os.path.abspath(__file__),
+                '--role',
+                role,
+                '--steps',
+                str(steps),
+            ]
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain_id)
     node = None
@@ -371,14 +400,16 @@ def run_processes(impl: str, steps: int, domain_id: int, timeout_s: float,
         starter = node.create_publisher(Empty, '/piezo_plant/start', 10)
         for role, cmd in cmds.items():
             logs[role] = open(tmp / f'{role}.log', 'wb')
-            procs[role] = subprocess.Popen(cmd, env=env, stdout=logs[role],
-                                           stderr=subprocess.STDOUT)
+            procs[role] = subprocess.Popen(
+                cmd, env=env, stdout=logs[role], stderr=subprocess.STDOUT
+            )
         deadline = time.perf_counter() + 60.0
 
         def ready() -> bool:
-            return (starter.get_subscription_count() >= 1 and all(
+            return starter.get_subscription_count() >= 1 and all(
                 node.count_publishers(t) >= np and node.count_subscribers(t) >= ns
-                for t, (np, ns) in GRAPH_TOPICS.items()))
+                for t, (np, ns) in GRAPH_TOPICS.items()
+            )
 
         while not ready():  # graph queries need no spinning
             for role, proc in procs.items():
@@ -414,8 +445,10 @@ def run_processes(impl: str, steps: int, domain_id: int, timeout_s: float,
             # Our plant reports its sample count on exit: check it ran them all.
             text = (tmp / 'plant.log').read_text(errors='replace')
             if f': {steps} samples, {steps} commands' not in text:
-                sys.stderr.write(f'warning: our plant log does not show {steps} samples: '
-                                 f'{text.strip()[-300:]}\n')
+                sys.stderr.write(
+                    f'warning: our plant log does not show {steps} samples: '
+                    f'{text.strip()[-300:]}\n'
+                )
         for f in tmp.iterdir():
             f.unlink()
         tmp.rmdir()
@@ -433,26 +466,48 @@ def _tail(path: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__.split('\n\n')[0],
-        epilog=__doc__.split('\n\n', 1)[1] + '\nThe issue\'s target is ours / bare >= '
+        epilog=__doc__.split('\n\n', 1)[1] + "\nThe issue's target is ours / bare >= "
         f'{TARGET_RATIO}. Real time at the 100 kHz sample rate would need '
         f'{REAL_TIME_STEPS_PER_S} steps/s.',
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--steps', type=int, default=20000,
-                    help='lockstep samples per run in one process (default 20000)')
-    ap.add_argument('--process-steps', type=int, default=5000,
-                    help='lockstep samples per run with one process per node (default 5000)')
-    ap.add_argument('--repeats', type=int, default=5,
-                    help='runs of each implementation per configuration, alternating ours and '
-                         'bare; medians are reported (default 5)')
-    ap.add_argument('--only', choices=('one', 'processes'),
-                    help='run only one configuration (default: both)')
-    ap.add_argument('--domain-base', type=int, default=150,
-                    help='ROS_DOMAIN_IDs base..base+3 are used (default 150)')
-    ap.add_argument('--profile', metavar='PREFIX',
-                    help='also write cProfile stats of one extra one-process run of each '
-                         'implementation to PREFIX-ours.prof / PREFIX-bare.prof')
-    ap.add_argument('--role', choices=('plant', 'reference', 'controller'),
-                    help=argparse.SUPPRESS)  # internal: one bare node in this process
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        '--steps',
+        type=int,
+        default=20000,
+        help='lockstep samples per run in one process (default 20000)',
+    )
+    ap.add_argument(
+        '--process-steps',
+        type=int,
+        default=5000,
+        help='lockstep samples per run with one process per node (default 5000)',
+    )
+    ap.add_argument(
+        '--repeats',
+        type=int,
+        default=5,
+        help='runs of each implementation per configuration, alternating ours and '
+        'bare; medians are reported (default 5)',
+    )
+    ap.add_argument(
+        '--only', choices=('one', 'processes'), help='run only one configuration (default: both)'
+    )
+    ap.add_argument(
+        '--domain-base',
+        type=int,
+        default=150,
+        help='ROS_DOMAIN_IDs base..base+3 are used (default 150)',
+    )
+    ap.add_argument(
+        '--profile',
+        metavar='PREFIX',
+        help='also write cProfile stats of one extra one-process run of each '
+        'implementation to PREFIX-ours.prof / PREFIX-bare.prof',
+    )
+    ap.add_argument(
+        '--role', choices=('plant', 'reference', 'controller'), help=argparse.SUPPRESS
+    )  # internal: one bare node in this process
     args = ap.parse_args(argv)
     if args.role:
         return bare_role_main(args.role, args.steps)
@@ -461,13 +516,29 @@ def main(argv: list[str] | None = None) -> int:
 
     configs = []
     if args.only in (None, 'one'):
-        configs.append(('one process, one EventsExecutor', args.steps, {
-            'ours': lambda n, d, t: run_ours_one_process(n, d, t),
-            'bare': lambda n, d, t: run_bare_one_process(n, d, t)}, 0))
+        configs.append(
+            (
+                'one process, one EventsExecutor',
+                args.steps,
+                {
+                    'ours': lambda n, d, t: run_ours_one_process(n, d, t),
+                    'bare': lambda n, d, t: run_bare_one_process(n, d, t),
+                },
+                0,
+            )
+        )
     if args.only in (None, 'processes'):
-        configs.append(('three processes', args.process_steps, {
-            'ours': lambda n, d, t: run_processes('ours', n, d, t),
-            'bare': lambda n, d, t: run_processes('bare', n, d, t)}, 2))
+        configs.append(
+            (
+                'three processes',
+                args.process_steps,
+                {
+                    'ours': lambda n, d, t: run_processes('ours', n, d, t),
+                    'bare': lambda n, d, t: run_processes('bare', n, d, t),
+                },
+                2,
+            )
+        )
 
     load = os.getloadavg()
     rows = []
@@ -480,23 +551,38 @@ def main(argv: list[str] | None = None) -> int:
                 domain = args.domain_base + dom + (0 if impl == 'ours' else 1)
                 wall = runners[impl](steps, domain, timeout)
                 rates[impl].append(steps / wall)
-                print(f'  {name:34s} {impl:4s} run {rep + 1}: {steps} steps in {wall:7.3f} s '
-                      f'= {steps / wall:8.0f} steps/s', flush=True)
+                print(
+                    f'  {name:34s} {impl:4s} run {rep + 1}: {steps} steps in {wall:7.3f} s '
+                    f'= {steps / wall:8.0f} steps/s',
+                    flush=True,
+                )
         rows.append((name, steps, rates))
 
     if args.profile and args.only in (None, 'one'):
-        run_ours_one_process(args.steps, args.domain_base, 60.0 + args.steps / 200.0,
-                             profile=f'{args.profile}-ours.prof')
-        run_bare_one_process(args.steps, args.domain_base + 1, 60.0 + args.steps / 200.0,
-                             profile=f'{args.profile}-bare.prof')
+        run_ours_one_process(
+            args.steps,
+            args.domain_base,
+            60.0 + args.steps / 200.0,
+            profile=f'{args.profile}-ours.prof',
+        )
+        run_bare_one_process(
+            args.steps,
+            args.domain_base + 1,
+            60.0 + args.steps / 200.0,
+            profile=f'{args.profile}-bare.prof',
+        )
         print(f'cProfile stats written to {args.profile}-ours.prof and {args.profile}-bare.prof')
 
     print()
-    print(f'Lockstep steps/s, medians of {args.repeats} alternating runs '
-          '(ours: plant/reference/controller nodes; bare: same message pattern, trivial '
-          'callbacks)')
-    head = f'{"configuration":34s}{"steps":>7s}{"ours":>10s}{"bare":>10s}{"ours/bare":>11s}' \
-           f'{"target":>8s}'
+    print(
+        f'Lockstep steps/s, medians of {args.repeats} alternating runs '
+        '(ours: plant/reference/controller nodes; bare: same message pattern, trivial '
+        'callbacks)'
+    )
+    head = (
+        f'{"configuration":34s}{"steps":>7s}{"ours":>10s}{"bare":>10s}{"ours/bare":>11s}'
+        f'{"target":>8s}'
+    )
     print(head)
     print('-' * len(head))
     for name, steps, rates in rows:
@@ -506,13 +592,19 @@ def main(argv: list[str] | None = None) -> int:
         verdict = 'met' if ratio >= TARGET_RATIO else 'MISSED'
         print(f'{name:34s}{steps:7d}{o:10.0f}{b:10.0f}{ratio:11.2f}{verdict:>8s}')
     print(f'target: ours / bare >= {TARGET_RATIO}')
-    print(f'real time at the 100 kHz sample rate would need {REAL_TIME_STEPS_PER_S} steps/s; '
-          'ours runs at ' + ', '.join(
-              f'{statistics.median(r["ours"]) / REAL_TIME_STEPS_PER_S:.2f}x ({n})'
-              for n, _, r in rows))
+    print(
+        f'real time at the 100 kHz sample rate would need {REAL_TIME_STEPS_PER_S} steps/s; '
+        'ours runs at '
+        + ', '.join(
+            f'{statistics.median(r["ours"]) / REAL_TIME_STEPS_PER_S:.2f}x ({n})'
+            for n, _, r in rows
+        )
+    )
     if any(n == 'three processes' for n, _, _ in rows):
-        print('three-process times run from the start message until the plant process has '
-              'exited, so they include a fixed teardown (~0.2 s here; try --process-steps 1)')
+        print(
+            'three-process times run from the start message until the plant process has '
+            'exited, so they include a fixed teardown (~0.2 s here; try --process-steps 1)'
+        )
     print(f'load average before the runs: {load[0]:.2f} (other work on the machine adds noise)')
     return 0
 

@@ -18,9 +18,13 @@ from ude_piezo_control.nodes.graph import run_graph  # noqa: E402
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--rates', type=float, nargs='+',
-                    default=[250, 500, 1000, 1250, 2000, 2500, 4000, 5000],
-                    help='sample rates to try, Hz')
+    ap.add_argument(
+        '--rates',
+        type=float,
+        nargs='+',
+        default=[250, 500, 1000, 1250, 2000, 2500, 4000, 5000],
+        help='sample rates to try, Hz',
+    )
     ap.add_argument('--seconds', type=float, default=2.0, help='wall time per rate')
     ap.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', 61)))
     args = ap.parse_args()
@@ -31,23 +35,31 @@ def main():
         # The paper's gains need 100 kHz (k T_s = 2); at these rates they are unstable, so the
         # controller is detuned (100x smaller gain through b) to keep the loop quiet: the
         # timing, not the tracking, is measured here.
-        cfg = build_config(overrides=[f'{c}.sample_period_s={ts}'
-                                      for c in ('plant', 'controller', 'reference')]
-                           + [f'controller.error_gain_per_s={0.2 * rate}',
-                              f'controller.model_pole_rad_s={0.1 * rate}',
-                              'controller.model_gain_m_per_v_s=80.0',
-                              'controller.internal_model_harmonics=[]',
-                              'controller.internal_model_alpha_rad_s=[]',
-                              'controller.internal_model_beta_rad2_s2=[]',
-                              f'controller.filter_alpha_rad_s={0.05 * rate}'])
+        cfg = build_config(
+            overrides=[f'{c}.sample_period_s={ts}' for c in ('plant', 'controller', 'reference')]
+            + [
+                f'controller.error_gain_per_s={0.2 * rate}',
+                f'controller.model_pole_rad_s={0.1 * rate}',
+                'controller.model_gain_m_per_v_s=80.0',
+                'controller.internal_model_harmonics=[]',
+                'controller.internal_model_alpha_rad_s=[]',
+                'controller.internal_model_beta_rad2_s2=[]',
+                f'controller.filter_alpha_rad_s={0.05 * rate}',
+            ]
+        )
         run = run_graph(cfg, args.seconds, mode='wallclock', domain_id=args.domain_id)
         frac = run.deadline_misses / run.steps
-        print(f'{rate:9.0f}{run.steps:9d}{run.deadline_misses:8d}{100 * frac:9.3f}'
-              f'{run.steps / run.wall_s:13.0f}')
+        print(
+            f'{rate:9.0f}{run.steps:9d}{run.deadline_misses:8d}{100 * frac:9.3f}'
+            f'{run.steps / run.wall_s:13.0f}'
+        )
         if frac < 1e-3:
             best = rate
-    print(f'highest rate with < 0.1 % misses: {best} Hz' if best else
-          'no rate tried had < 0.1 % misses')
+    print(
+        f'highest rate with < 0.1 % misses: {best} Hz'
+        if best
+        else 'no rate tried had < 0.1 % misses'
+    )
 
 
 if __name__ == '__main__':

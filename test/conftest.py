@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 
 import pytest
-
 import ude_test_domains as domains
 
 _MARK = domains.run_mark()
@@ -54,6 +53,9 @@ def _no_process_left_behind():
     yield
     left = domains.reap_leftovers(_MARK)
     if left:
-        pytest.fail('processes started by this test were still running after it (killed: '
-                    + '; '.join(f'{pid} {cmd[:120]}' for pid, cmd in left.items()) + ')',
-                    pytrace=False)
+        pytest.fail(
+            'processes started by this test were still running after it (killed: '
+            + '; '.join(f'{pid} {cmd[:120]}' for pid, cmd in left.items())
+            + ')',
+            pytrace=False,
+        )

@@ -63,15 +63,18 @@ def domain_block(value: str | None) -> range:
         try:
             base = int(value, 10)
         except ValueError:
-            raise DomainError(f'{ENV}={value!r} is not an integer (the tests use the domains '
-                              f'{ENV} .. {ENV}+{BLOCK_SIZE - 1})') from None
+            raise DomainError(
+                f'{ENV}={value!r} is not an integer (the tests use the domains '
+                f'{ENV} .. {ENV}+{BLOCK_SIZE - 1})'
+            ) from None
     top = HIGHEST_DOMAIN_ID - (BLOCK_SIZE - 1)
     if not LOWEST_DOMAIN_ID <= base <= top:
         raise DomainError(
             f'{ENV}={value}: the tests use the {BLOCK_SIZE} domains {base}..'
             f'{base + BLOCK_SIZE - 1}, which must lie within {LOWEST_DOMAIN_ID}..'
             f'{HIGHEST_DOMAIN_ID} (DDS ports below the ephemeral range): use {ENV} in '
-            f'{LOWEST_DOMAIN_ID}..{top}')
+            f'{LOWEST_DOMAIN_ID}..{top}'
+        )
     return range(base, base + BLOCK_SIZE)
 
 
@@ -94,9 +97,10 @@ def check_domain(domain: int, what: str) -> None:
     block = run_block()
     if domain not in block:
         raise DomainError(
-            f'{what} uses ROS domain {domain}, outside this test run\'s block {block[0]}..'
+            f"{what} uses ROS domain {domain}, outside this test run's block {block[0]}.."
             f'{block[-1]} ({ENV}={os.environ.get(ENV)}; {BLOCK_SIZE} domains): take domains '
-            'from the domain_id / fresh_domain_id fixtures or ude_test_domains.next_domain()')
+            'from the domain_id / fresh_domain_id fixtures or ude_test_domains.next_domain()'
+        )
 
 
 # -- guards for the whole run ---------------------------------------------------------------
@@ -135,6 +139,7 @@ def install_guards() -> None:
     def popen_init(self: Any, *args: Any, **kwargs: Any) -> None:
         _check_child_env(kwargs.get('env'))
         original_popen(self, *args, **kwargs)
+
     subprocess.Popen.__init__ = popen_init  # type: ignore[method-assign]
     _guards['popen'] = original_popen
     try:
@@ -149,6 +154,7 @@ def install_guards() -> None:
         if domain not in run_block() and not _disabled[0]:
             self.try_shutdown()
             check_domain(domain, 'an rclpy context')
+
     Context.init = context_init  # type: ignore[method-assign]
     _guards['context'] = (Context, original_init)
 
@@ -163,6 +169,7 @@ def remove_guards() -> None:
 
 
 # -- leftover processes -----------------------------------------------------------------------
+
 
 def run_mark() -> str:
     """A token unique to this run (pid and start time), inherited by every child."""
@@ -183,8 +190,13 @@ def leftover_processes(mark: str) -> dict[int, str]:
         try:
             if needle not in (entry / 'environ').read_bytes().split(b'\0'):
                 continue
-            cmd = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(
-                errors='replace').strip()
+            cmd = (
+                (entry / 'cmdline')
+                .read_bytes()
+                .replace(b'\0', b' ')
+                .decode(errors='replace')
+                .strip()
+            )
             state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
         except OSError:  # gone, or not ours to read
             continue

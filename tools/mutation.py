@@ -72,10 +72,12 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = 'ude_piezo_control'
-DEFAULT_FILES = (
-    [f'{PACKAGE}/core/{p.name}' for p in sorted((ROOT / PACKAGE / 'core').glob('*.py'))]
-    + [f'{PACKAGE}/bag/{name}' for name in
-       ('writer.py', 'reader.py', 'fastread.py', 'mcap_records.py', 'cdr.py')])
+DEFAULT_FILES = [
+    f'{PACKAGE}/core/{p.name}' for p in sorted((ROOT / PACKAGE / 'core').glob('*.py'))
+] + [
+    f'{PACKAGE}/bag/{name}'
+    for name in ('writer.py', 'reader.py', 'fastread.py', 'mcap_records.py', 'cdr.py')
+]
 DEFAULT_TESTS = ('test/unit', 'test/bag', 'test/oracle', 'test/property')
 KERNEL = f'{PACKAGE}/core/kernel.py'
 KERNEL_CALLER = (f'{PACKAGE}/core/simulate.py', '_run_compiled')
@@ -83,9 +85,24 @@ JUSTIFIED = ROOT / 'tools' / 'mutation_justified.yaml'
 OFFSET_NAME = re.compile(r'(offset|pos|start|length|size|count|delay|index|idx)', re.IGNORECASE)
 LOG_NAMES = {'_log', 'log', 'logger', 'logging', 'warnings'}
 #: Keyword arguments whose value changes no result (dataclass field options, file flags, ...).
-COSMETIC_KEYWORDS = {'repr', 'compare', 'hash', 'eq', 'init', 'order', 'kw_only', 'copy',
-                     'exist_ok', 'parents', 'missing_ok', 'sort_keys', 'default_flow_style',
-                     'width', 'flush', 'stacklevel'}
+COSMETIC_KEYWORDS = {
+    'repr',
+    'compare',
+    'hash',
+    'eq',
+    'init',
+    'order',
+    'kw_only',
+    'copy',
+    'exist_ok',
+    'parents',
+    'missing_ok',
+    'sort_keys',
+    'default_flow_style',
+    'width',
+    'flush',
+    'stacklevel',
+}
 TIMEOUT_FACTOR = 3.0
 TIMEOUT_EXTRA_S = 20.0
 KERNEL_EXTRA_S = 40.0  # a mutated kernel is compiled without numba's cache
@@ -148,19 +165,32 @@ class _Collector(ast.NodeVisitor):
         return self.starts[line - 1] + col
 
     def _span(self, node: ast.AST) -> tuple[int, int]:
-        return (self._pos(node.lineno, node.col_offset),  # type: ignore[attr-defined]
-                self._pos(node.end_lineno, node.end_col_offset))  # type: ignore[attr-defined]
+        return (
+            self._pos(node.lineno, node.col_offset),  # type: ignore[attr-defined]
+            self._pos(node.end_lineno, node.end_col_offset),
+        )  # type: ignore[attr-defined]
 
     def _text(self, node: ast.AST) -> str:
         a, b = self._span(node)
         return self.data[a:b].decode('utf-8')
 
-    def _add(self, kind: str, operator: str, start: int, end: int, new: str,
-             node: ast.AST) -> None:
-        self.mutants.append(Mutant(
-            self.rel, '.'.join(self.stack) or '<module>', kind, operator,
-            node.lineno, node.end_lineno or node.lineno,  # type: ignore[attr-defined]
-            start, end, new, module_level=self.in_function == 0))
+    def _add(
+        self, kind: str, operator: str, start: int, end: int, new: str, node: ast.AST
+    ) -> None:
+        self.mutants.append(
+            Mutant(
+                self.rel,
+                '.'.join(self.stack) or '<module>',
+                kind,
+                operator,
+                node.lineno,
+                node.end_lineno or node.lineno,  # type: ignore[attr-defined]
+                start,
+                end,
+                new,
+                module_level=self.in_function == 0,
+            )
+        )
 
     def _gap_token(self, left: ast.AST, right: ast.AST, token: str) -> tuple[int, int] | None:
         """Byte range of ``token`` between two nodes (the operator of a BinOp/Compare)."""
@@ -170,7 +200,7 @@ class _Collector(ast.NodeVisitor):
         m = re.search(r'(?<![=<>!*/])' + re.escape(token) + r'(?![=*/])', gap)
         if m is None:
             return None
-        return a + len(gap[:m.start()].encode()), a + len(gap[:m.end()].encode())
+        return a + len(gap[: m.start()].encode()), a + len(gap[: m.end()].encode())
 
     # -- skipped regions
 
@@ -188,10 +218,14 @@ class _Collector(ast.NodeVisitor):
                 if isinstance(f, ast.Name) and f.id in LOG_NAMES:
                     return True
         if isinstance(node, ast.Assign) and any(
-                isinstance(t, ast.Name) and t.id == '__all__' for t in node.targets):
+            isinstance(t, ast.Name) and t.id == '__all__' for t in node.targets
+        ):
             return True
-        return (isinstance(node, ast.If) and isinstance(node.test, ast.Name)
-                and node.test.id == 'TYPE_CHECKING')
+        return (
+            isinstance(node, ast.If)
+            and isinstance(node.test, ast.Name)
+            and node.test.id == 'TYPE_CHECKING'
+        )
 
     def generic_visit(self, node: ast.AST) -> None:
         for name, value in ast.iter_fields(node):
@@ -237,9 +271,14 @@ class _Collector(ast.NodeVisitor):
         f = node.func
         name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ''
         swap = {'min': 'max', 'max': 'min', 'minimum': 'maximum', 'maximum': 'minimum'}
-        if name in swap and (isinstance(f, ast.Name) or name in ('min', 'max')
-                             or (isinstance(f.value, ast.Name)  # type: ignore[union-attr]
-                                 and f.value.id in ('np', 'numpy'))):  # type: ignore[union-attr]
+        if name in swap and (
+            isinstance(f, ast.Name)
+            or name in ('min', 'max')
+            or (
+                isinstance(f.value, ast.Name)  # type: ignore[union-attr]
+                and f.value.id in ('np', 'numpy')
+            )
+        ):  # type: ignore[union-attr]
             _, b = self._span(f)
             self._add('minmax', f'{name} -> {swap[name]}', b - len(name), b, swap[name], node)
         # names in calls: visit the arguments (keyword values include param(minimum=...))
@@ -251,8 +290,12 @@ class _Collector(ast.NodeVisitor):
                 self.visit(kw.value)
 
     def visit_BinOp(self, node: ast.BinOp) -> None:
-        ops = {ast.Add: ('+', '-', 'sign'), ast.Sub: ('-', '+', 'sign'),
-               ast.Mult: ('*', '/', 'gain'), ast.Div: ('/', '*', 'gain')}
+        ops = {
+            ast.Add: ('+', '-', 'sign'),
+            ast.Sub: ('-', '+', 'sign'),
+            ast.Mult: ('*', '/', 'gain'),
+            ast.Div: ('/', '*', 'gain'),
+        }
         entry = ops.get(type(node.op))
         if entry is not None:
             token, new, kind = entry
@@ -273,18 +316,26 @@ class _Collector(ast.NodeVisitor):
     def visit_UnaryOp(self, node: ast.UnaryOp) -> None:
         if isinstance(node.op, ast.USub):
             a, b = self._span(node)
-            self._add('sign', 'unary minus removed', a, b, '(' + self._text(node.operand) + ')',
-                      node)
+            self._add(
+                'sign', 'unary minus removed', a, b, '(' + self._text(node.operand) + ')', node
+            )
             if isinstance(node.operand, ast.Constant):
                 return  # -1 etc.: the constant's own mutants would double these
         self.generic_visit(node)
 
     def visit_Compare(self, node: ast.Compare) -> None:
-        table = {ast.Lt: ('<', ['<=', '>=']), ast.LtE: ('<=', ['<', '>']),
-                 ast.Gt: ('>', ['>=', '<=']), ast.GtE: ('>=', ['>', '<']),
-                 ast.Eq: ('==', ['!=']), ast.NotEq: ('!=', ['==']),
-                 ast.In: ('in', ['not in']), ast.NotIn: ('not in', ['in']),
-                 ast.Is: ('is', ['is not']), ast.IsNot: ('is not', ['is'])}
+        table = {
+            ast.Lt: ('<', ['<=', '>=']),
+            ast.LtE: ('<=', ['<', '>']),
+            ast.Gt: ('>', ['>=', '<=']),
+            ast.GtE: ('>=', ['>', '<']),
+            ast.Eq: ('==', ['!=']),
+            ast.NotEq: ('!=', ['==']),
+            ast.In: ('in', ['not in']),
+            ast.NotIn: ('not in', ['in']),
+            ast.Is: ('is', ['is not']),
+            ast.IsNot: ('is not', ['is']),
+        }
         left = node.left
         for op, right in zip(node.ops, node.comparators):
             entry = table.get(type(op))
@@ -321,14 +372,21 @@ class _Collector(ast.NodeVisitor):
     def visit_Assign(self, node: ast.Assign) -> None:
         if len(node.targets) == 1:
             t = node.targets[0]
-            name = t.id if isinstance(t, ast.Name) else t.attr if isinstance(
-                t, ast.Attribute) else ''
-            if name and OFFSET_NAME.search(name) and not name.isupper() \
-                    and not isinstance(node.value, (ast.Constant, ast.Tuple, ast.List,
-                                                    ast.Dict, ast.Lambda)):
+            name = (
+                t.id if isinstance(t, ast.Name) else t.attr if isinstance(t, ast.Attribute) else ''
+            )
+            if (
+                name
+                and OFFSET_NAME.search(name)
+                and not name.isupper()
+                and not isinstance(
+                    node.value, (ast.Constant, ast.Tuple, ast.List, ast.Dict, ast.Lambda)
+                )
+            ):
                 a, b = self._span(node.value)
-                self._add('offset', f'{name} + 1', a, b,
-                          '(' + self._text(node.value) + ') + 1', node)
+                self._add(
+                    'offset', f'{name} + 1', a, b, '(' + self._text(node.value) + ') + 1', node
+                )
         self.generic_visit(node)
 
     def visit_If(self, node: ast.If) -> None:
@@ -341,7 +399,8 @@ def _njit_ranges(tree: ast.Module) -> list[tuple[int, int]]:
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.FunctionDef) and any(
-                'njit' in ast.unparse(d) or 'jit' in ast.unparse(d) for d in node.decorator_list):
+            'njit' in ast.unparse(d) or 'jit' in ast.unparse(d) for d in node.decorator_list
+        ):
             out.append((node.lineno, node.end_lineno or node.lineno))
     return out
 
@@ -358,7 +417,7 @@ def collect_mutants(files: list[str]) -> list[Mutant]:
         lines = data.decode('utf-8').splitlines()
         seen: dict[str, int] = {}
         for m in col.mutants:
-            new_data = data[:m.start] + m.new.encode() + data[m.end:]
+            new_data = data[: m.start] + m.new.encode() + data[m.end :]
             try:
                 new_tree = ast.parse(new_data)
             except SyntaxError:
@@ -366,9 +425,9 @@ def collect_mutants(files: list[str]) -> list[Mutant]:
             if ast.dump(new_tree) == original_dump:
                 continue
             new_lines = new_data.decode('utf-8').splitlines()
-            m.before = ' '.join(x.strip() for x in lines[m.line - 1:m.end_line])
+            m.before = ' '.join(x.strip() for x in lines[m.line - 1 : m.end_line])
             shift = len(new_lines) - len(lines)
-            m.after = ' '.join(x.strip() for x in new_lines[m.line - 1:m.end_line + shift])
+            m.after = ' '.join(x.strip() for x in new_lines[m.line - 1 : m.end_line + shift])
             key = f'{rel}:{m.qualname}:{m.operator}:{m.before}->{m.after}'
             seen[key] = seen.get(key, 0) + 1
             digest = hashlib.sha1(f'{key}#{seen[key]}'.encode()).hexdigest()[:10]
@@ -430,8 +489,16 @@ class _Recorder:
 
 
 def _pytest_args(targets: list[str], stop_first: bool) -> list[str]:
-    args = ['-q', '-p', 'no:cacheprovider', '--rootdir', str(ROOT), '--no-header',
-            '-W', 'ignore::DeprecationWarning']
+    args = [
+        '-q',
+        '-p',
+        'no:cacheprovider',
+        '--rootdir',
+        str(ROOT),
+        '--no-header',
+        '-W',
+        'ignore::DeprecationWarning',
+    ]
     if stop_first:
         args.append('-x')
     return args + targets
@@ -503,16 +570,24 @@ def _preload() -> None:
     import scipy.signal  # noqa: F401
     import yaml  # noqa: F401
     import zstandard  # noqa: F401
-    for optional in ('hypothesis', 'rosbags.rosbag2', 'rosbags.typesys', 'control',
-                     'mcap_ros2.decoder', 'matplotlib.pyplot'):
+
+    for optional in (
+        'hypothesis',
+        'rosbags.rosbag2',
+        'rosbags.typesys',
+        'control',
+        'mcap_ros2.decoder',
+        'matplotlib.pyplot',
+    ):
         try:
             __import__(optional)
         except ImportError:
             pass
 
 
-def baseline(test_dirs: list[str], files: list[str], out_dir: Path
-             ) -> tuple[dict[str, float], list[str], dict[str, dict[int, set[str]]]]:
+def baseline(
+    test_dirs: list[str], files: list[str], out_dir: Path
+) -> tuple[dict[str, float], list[str], dict[str, dict[int, set[str]]]]:
     """Run the tests once under coverage: durations, failures, tests per line per file."""
     data_file = out_dir / 'baseline.coverage'
     data_file.unlink(missing_ok=True)
@@ -521,8 +596,9 @@ def baseline(test_dirs: list[str], files: list[str], out_dir: Path
         import coverage
         import pytest
 
-        cov = coverage.Coverage(data_file=str(data_file), source=[str(ROOT / PACKAGE)],
-                                branch=False)
+        cov = coverage.Coverage(
+            data_file=str(data_file), source=[str(ROOT / PACKAGE)], branch=False
+        )
         cov.start()
         rec = _Recorder(cov)
         code = pytest.main(_pytest_args(test_dirs, stop_first=False), plugins=[rec])
@@ -532,8 +608,9 @@ def baseline(test_dirs: list[str], files: list[str], out_dir: Path
 
     state, _, payload = _fork(run, 3600.0, out_dir / 'baseline.log')
     if state != 'done' or 'durations' not in payload:
-        raise SystemExit(f'baseline run failed ({state}, {payload}); see '
-                         f'{out_dir / "baseline.log"}')
+        raise SystemExit(
+            f'baseline run failed ({state}, {payload}); see {out_dir / "baseline.log"}'
+        )
     import coverage
 
     data = coverage.CoverageData(basename=str(data_file))
@@ -559,8 +636,9 @@ def _function_lines(rel: str, qualname: str) -> tuple[int, int] | None:
     return None
 
 
-def select_tests(m: Mutant, by_file: dict[str, dict[int, set[str]]],
-                 njit: dict[str, list[tuple[int, int]]]) -> set[str]:
+def select_tests(
+    m: Mutant, by_file: dict[str, dict[int, set[str]]], njit: dict[str, list[tuple[int, int]]]
+) -> set[str]:
     """Tests that execute the mutated code (see the module notes)."""
     lines = by_file.get(m.file, {})
     if any(a <= m.line <= b for a, b in njit.get(m.file, [])):
@@ -593,8 +671,10 @@ class _TestWatchdog:
 
     def pytest_runtest_setup(self, item: Any) -> None:
         with self.lock:
-            self.current = (item.nodeid, time.monotonic() + self.limits.get(
-                item.nodeid, PER_TEST_EXTRA_S))
+            self.current = (
+                item.nodeid,
+                time.monotonic() + self.limits.get(item.nodeid, PER_TEST_EXTRA_S),
+            )
 
     def pytest_runtest_teardown(self, item: Any) -> None:
         with self.lock:
@@ -609,8 +689,13 @@ class _TestWatchdog:
                 os._exit(TEST_TIMEOUT_EXIT)
 
 
-def run_mutant(m: Mutant, tests: list[str], timeout_s: float, log_path: Path,
-               limits: dict[str, float] | None = None) -> None:
+def run_mutant(
+    m: Mutant,
+    tests: list[str],
+    timeout_s: float,
+    log_path: Path,
+    limits: dict[str, float] | None = None,
+) -> None:
     """Run one mutant's tests in a child; sets ``status``, ``killed_by``, ``seconds``."""
     source = m.source  # mutated when collected: edits made to the file since then don't shift it
     if m.file == KERNEL:
@@ -671,32 +756,55 @@ def write_report(path: Path, mutants: list[Mutant], meta: dict[str, Any]) -> Non
     lines = [
         '# Mutation testing',
         '',
-        ('Generated by `make mutation` (`tools/mutation.py`; operators, test selection and '
-        'outcomes are described in its docstring). Do not edit by hand: justifications of '
-        'surviving mutants live in `tools/mutation_justified.yaml`.'),
+        (
+            'Generated by `make mutation` (`tools/mutation.py`; operators, test selection and '
+            'outcomes are described in its docstring). Do not edit by hand: justifications of '
+            'surviving mutants live in `tools/mutation_justified.yaml`.'
+        ),
         '',
         f'- command: `{meta["command"]}`',
-        (f'- date: {meta["date"]}; wall time {meta["wall_s"] / 60:.1f} min (baseline '
-        f'{meta["baseline_s"]:.0f} s), one mutant at a time, 2 cores shared with other work'),
-        (f'- tests: {", ".join(meta["test_dirs"])} ({meta["tests"]} tests; baseline failures '
-        f'excluded from selection: {len(meta["baseline_failed"])})'),
+        (
+            f'- date: {meta["date"]}; wall time {meta["wall_s"] / 60:.1f} min (baseline '
+            f'{meta["baseline_s"]:.0f} s), one mutant at a time, 2 cores shared with other work'
+        ),
+        (
+            f'- tests: {", ".join(meta["test_dirs"])} ({meta["tests"]} tests; baseline failures '
+            f'excluded from selection: {len(meta["baseline_failed"])})'
+        ),
         f'- mutants: {len(mutants)} generated, {len(ran)} run'
-        + (f' (time budget {meta["budget_s"]:.0f} s reached: the rest not run)'
-           if len(ran) < len(mutants) else ''),
-        (f'- **kill rate {_rate(len(dead), len(ran))}** ({len(dead)} of {len(ran)}: killed '
-        f'{sum(m.status == "killed" for m in ran)}, timeout '
-        f'{sum(m.status == "timeout" for m in ran)}, survived '
-        f'{sum(m.status == "survived" for m in ran)}, no test covers the line '
-        f'{sum(m.status == "no tests" for m in ran)}, error '
-        f'{sum(m.status == "error" for m in ran)})'),
-        *([(f'- re-run after new tests: {meta["rerun"]["ids"]} mutants on '
-           f'{meta["rerun"]["date"]} with `{meta["rerun"]["command"]}` '
-           f'({meta["rerun"]["wall_s"] / 60:.1f} min)')] if 'rerun' in meta else []),
-        (f'- kill rate of the mutants some fast test executes: '
-         f'{_rate(len(dead), len([m for m in ran if m.status != "no tests"]))} (a line no '
-         'fast test executes may be covered by test/graph, test/cli, test/net)'),
-        (f'- surviving mutants justified below: '
-        f'{sum(m.id in justified for m in ran if m.status in ("survived", "no tests"))}'),
+        + (
+            f' (time budget {meta["budget_s"]:.0f} s reached: the rest not run)'
+            if len(ran) < len(mutants)
+            else ''
+        ),
+        (
+            f'- **kill rate {_rate(len(dead), len(ran))}** ({len(dead)} of {len(ran)}: killed '
+            f'{sum(m.status == "killed" for m in ran)}, timeout '
+            f'{sum(m.status == "timeout" for m in ran)}, survived '
+            f'{sum(m.status == "survived" for m in ran)}, no test covers the line '
+            f'{sum(m.status == "no tests" for m in ran)}, error '
+            f'{sum(m.status == "error" for m in ran)})'
+        ),
+        *(
+            [
+                (
+                    f'- re-run after new tests: {meta["rerun"]["ids"]} mutants on '
+                    f'{meta["rerun"]["date"]} with `{meta["rerun"]["command"]}` '
+                    f'({meta["rerun"]["wall_s"] / 60:.1f} min)'
+                )
+            ]
+            if 'rerun' in meta
+            else []
+        ),
+        (
+            f'- kill rate of the mutants some fast test executes: '
+            f'{_rate(len(dead), len([m for m in ran if m.status != "no tests"]))} (a line no '
+            'fast test executes may be covered by test/graph, test/cli, test/net)'
+        ),
+        (
+            f'- surviving mutants justified below: '
+            f'{sum(m.id in justified for m in ran if m.status in ("survived", "no tests"))}'
+        ),
         '',
         '## Per file',
         '',
@@ -707,23 +815,39 @@ def write_report(path: Path, mutants: list[Mutant], meta: dict[str, Any]) -> Non
         sub = [m for m in ran if m.file == rel]
         k = sum(m.status == 'killed' for m in sub)
         t = sum(m.status == 'timeout' for m in sub)
-        lines.append(f'| {rel} | {len(sub)} | {k} | {t} | '
-                     f'{sum(m.status == "survived" for m in sub)} | '
-                     f'{sum(m.status == "no tests" for m in sub)} | {_rate(k + t, len(sub))} |')
-    lines += ['', '## Per class', '', '| class | mutants run | killed or timeout | kill rate |',
-              '|---|---|---|---|']
+        lines.append(
+            f'| {rel} | {len(sub)} | {k} | {t} | '
+            f'{sum(m.status == "survived" for m in sub)} | '
+            f'{sum(m.status == "no tests" for m in sub)} | {_rate(k + t, len(sub))} |'
+        )
+    lines += [
+        '',
+        '## Per class',
+        '',
+        '| class | mutants run | killed or timeout | kill rate |',
+        '|---|---|---|---|',
+    ]
     for kind in ('sign', 'gain', 'limit', 'index', 'offset', 'minmax', 'branch'):
         sub = [m for m in ran if m.kind == kind]
         d = sum(m.status in ('killed', 'timeout') for m in sub)
         lines.append(f'| {kind} | {len(sub)} | {d} | {_rate(d, len(sub))} |')
     survivors = [m for m in ran if m.status in ('survived', 'no tests', 'error')]
-    lines += ['', '## Surviving mutants', '',
-              ('Id, place, class and operator, the line before and after, and the justification '
-              '(empty: not yet justified).'), '']
+    lines += [
+        '',
+        '## Surviving mutants',
+        '',
+        (
+            'Id, place, class and operator, the line before and after, and the justification '
+            '(empty: not yet justified).'
+        ),
+        '',
+    ]
     for m in sorted(survivors, key=lambda x: (x.file, x.line, x.operator)):
         why = justified.get(m.id, '')
-        lines.append(f'- `{m.id}` {m.file}:{m.line} `{m.qualname}` {m.kind}: {m.operator} '
-                     f'({m.status}{", " + str(m.tests_run) + " tests" if m.tests_run else ""})')
+        lines.append(
+            f'- `{m.id}` {m.file}:{m.line} `{m.qualname}` {m.kind}: {m.operator} '
+            f'({m.status}{", " + str(m.tests_run) + " tests" if m.tests_run else ""})'
+        )
         lines.append(f'  - before: `{m.before[:160]}`')
         lines.append(f'  - after: `{m.after[:160]}`')
         if why:
@@ -737,35 +861,64 @@ def write_report(path: Path, mutants: list[Mutant], meta: dict[str, Any]) -> Non
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    parser.add_argument('--files', nargs='*', default=DEFAULT_FILES,
-                        help='source files to mutate (default: core/ and the bag writer/reader)')
-    parser.add_argument('--tests', nargs='*', default=list(DEFAULT_TESTS),
-                        help='test directories (missing ones are skipped)')
-    parser.add_argument('--match', default='', help='only mutants whose id/qualname/line '
-                        'contains this text')
+    parser.add_argument(
+        '--files',
+        nargs='*',
+        default=DEFAULT_FILES,
+        help='source files to mutate (default: core/ and the bag writer/reader)',
+    )
+    parser.add_argument(
+        '--tests',
+        nargs='*',
+        default=list(DEFAULT_TESTS),
+        help='test directories (missing ones are skipped)',
+    )
+    parser.add_argument(
+        '--match', default='', help='only mutants whose id/qualname/line contains this text'
+    )
     parser.add_argument('--kinds', nargs='*', default=None, help='only these classes')
-    parser.add_argument('--budget-s', type=float, default=5400.0,
-                        help='stop starting mutants after this many seconds (default 90 min)')
+    parser.add_argument(
+        '--budget-s',
+        type=float,
+        default=5400.0,
+        help='stop starting mutants after this many seconds (default 90 min)',
+    )
     parser.add_argument('--max-mutants', type=int, default=0, help='run at most this many')
     parser.add_argument('--report', type=Path, default=ROOT / 'docs' / 'mutation.md')
     parser.add_argument('--out', type=Path, default=ROOT / 'runs' / 'mutation')
     parser.add_argument('--list', action='store_true', help='only list the mutants')
     parser.add_argument('--ids', nargs='*', default=None, help='run only these mutant ids')
-    parser.add_argument('--extra-tests', nargs='*', default=[],
-                        help='test files added to every mutant\'s selection (new kill tests, '
-                        'not in the reused coverage map)')
-    parser.add_argument('--update', action='store_true',
-                        help='merge the results into the last run\'s results.json and report '
-                        '(with --ids: re-run some mutants after adding tests)')
-    parser.add_argument('--reuse-baseline', action='store_true',
-                        help='reuse the coverage map of the last run (while developing tests '
-                        'a new test is not in it)')
-    parser.add_argument('--resume-log', type=Path, default=None,
-                        help='take the outcomes of mutants already run from the log of an '
-                        'interrupted run of the same tree (no need to run them again)')
-    parser.add_argument('--report-only', action='store_true',
-                        help='write the report from the last results.json (e.g. after adding '
-                        'justifications)')
+    parser.add_argument(
+        '--extra-tests',
+        nargs='*',
+        default=[],
+        help="test files added to every mutant's selection (new kill tests, "
+        'not in the reused coverage map)',
+    )
+    parser.add_argument(
+        '--update',
+        action='store_true',
+        help="merge the results into the last run's results.json and report "
+        '(with --ids: re-run some mutants after adding tests)',
+    )
+    parser.add_argument(
+        '--reuse-baseline',
+        action='store_true',
+        help='reuse the coverage map of the last run (while developing tests '
+        'a new test is not in it)',
+    )
+    parser.add_argument(
+        '--resume-log',
+        type=Path,
+        default=None,
+        help='take the outcomes of mutants already run from the log of an '
+        'interrupted run of the same tree (no need to run them again)',
+    )
+    parser.add_argument(
+        '--report-only',
+        action='store_true',
+        help='write the report from the last results.json (e.g. after adding justifications)',
+    )
     args = parser.parse_args(argv)
     if args.report_only:
         saved = json.loads((args.out / 'results.json').read_text())
@@ -792,30 +945,48 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     random.Random(0).shuffle(mutants)
     if args.max_mutants:
-        mutants = mutants[:args.max_mutants]
+        mutants = mutants[: args.max_mutants]
     test_dirs = [d for d in args.tests if (ROOT / d).is_dir()]
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     _preload()
-    print(f'mutation: {len(mutants)} mutants; baseline run of {" ".join(test_dirs)} under '
-          'coverage...', flush=True)
+    print(
+        f'mutation: {len(mutants)} mutants; baseline run of {" ".join(test_dirs)} under '
+        'coverage...',
+        flush=True,
+    )
     t0 = time.monotonic()
     cached = out / 'baseline.json'
     if args.reuse_baseline and cached.exists():
         saved = json.loads(cached.read_text())
         durations, failed, baseline_s = saved['durations'], saved['failed'], saved['seconds']
-        by_file = {rel: {int(k): set(v) for k, v in lines.items()}
-                   for rel, lines in saved['by_file'].items()}
+        by_file = {
+            rel: {int(k): set(v) for k, v in lines.items()}
+            for rel, lines in saved['by_file'].items()
+        }
     else:
         durations, failed, by_file = baseline(
-            test_dirs, sorted(set(args.files) | {KERNEL_CALLER[0]}), out)
+            test_dirs, sorted(set(args.files) | {KERNEL_CALLER[0]}), out
+        )
         baseline_s = time.monotonic() - t0
-        cached.write_text(json.dumps({
-            'durations': durations, 'failed': failed, 'seconds': baseline_s,
-            'by_file': {rel: {str(k): sorted(v) for k, v in lines.items()}
-                        for rel, lines in by_file.items()}}))
-    print(f'mutation: baseline {baseline_s:.0f} s, {len(durations)} tests, '
-          f'{len(failed)} failing (excluded)', flush=True)
+        cached.write_text(
+            json.dumps(
+                {
+                    'durations': durations,
+                    'failed': failed,
+                    'seconds': baseline_s,
+                    'by_file': {
+                        rel: {str(k): sorted(v) for k, v in lines.items()}
+                        for rel, lines in by_file.items()
+                    },
+                }
+            )
+        )
+    print(
+        f'mutation: baseline {baseline_s:.0f} s, {len(durations)} tests, '
+        f'{len(failed)} failing (excluded)',
+        flush=True,
+    )
     njit = {rel: _njit_ranges(ast.parse((ROOT / rel).read_bytes())) for rel in args.files}
     bad = set(failed)
     resumed: dict[str, tuple[str, float, int, str]] = {}
@@ -829,12 +1000,15 @@ def main(argv: list[str] | None = None) -> int:
     for i, m in enumerate(mutants):
         if time.monotonic() > deadline:
             break
-        tests = sorted(select_tests(m, by_file, njit) - bad,
-                       key=lambda t: (durations.get(t, 0.0), t)) + list(args.extra_tests)
+        tests = sorted(
+            select_tests(m, by_file, njit) - bad, key=lambda t: (durations.get(t, 0.0), t)
+        ) + list(args.extra_tests)
         if not tests:
             m.status = 'no tests'
-            print(f'[{i + 1}/{len(mutants)}] no tests         {m.id} {m.file}:{m.line} '
-                  f'{m.operator}', flush=True)
+            print(
+                f'[{i + 1}/{len(mutants)}] no tests         {m.id} {m.file}:{m.line} {m.operator}',
+                flush=True,
+            )
             continue
         if m.id in resumed:
             m.status, m.seconds, m.tests_run, m.killed_by = resumed[m.id]
@@ -843,15 +1017,24 @@ def main(argv: list[str] | None = None) -> int:
         if m.file == KERNEL:
             budget += KERNEL_EXTRA_S
         budget += 30.0 * len(args.extra_tests)
-        limits = {t: PER_TEST_FACTOR * durations.get(t, 1.0) + PER_TEST_EXTRA_S
-                  + (KERNEL_EXTRA_S if m.file == KERNEL else 0.0) for t in tests}
+        limits = {
+            t: PER_TEST_FACTOR * durations.get(t, 1.0)
+            + PER_TEST_EXTRA_S
+            + (KERNEL_EXTRA_S if m.file == KERNEL else 0.0)
+            for t in tests
+        }
         run_mutant(m, tests, budget, out / 'last-mutant.log', limits)
-        print(f'[{i + 1}/{len(mutants)}] {m.status:8s} {m.seconds:6.1f}s {m.id} {m.file}:{m.line}'
-              f' {m.operator}', flush=True)
+        print(
+            f'[{i + 1}/{len(mutants)}] {m.status:8s} {m.seconds:6.1f}s {m.id} {m.file}:{m.line}'
+            f' {m.operator}',
+            flush=True,
+        )
     meta = {
-        'command': (f'make mutation MUTATION_BUDGET_S={args.budget_s:.0f}'
-                    if os.environ.get('MAKELEVEL') and not args.ids
-                    else 'tools/mutation.py ' + ' '.join(argv or [])),
+        'command': (
+            f'make mutation MUTATION_BUDGET_S={args.budget_s:.0f}'
+            if os.environ.get('MAKELEVEL') and not args.ids
+            else 'tools/mutation.py ' + ' '.join(argv or [])
+        ),
         'date': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
         'wall_s': time.monotonic() - t_start,
         'baseline_s': baseline_s,
@@ -868,18 +1051,35 @@ def main(argv: list[str] | None = None) -> int:
         for old in previous['mutants']:
             old.setdefault('source', b'')
             merged.append(rerun.get(old['id']) or Mutant(**{**old, 'source': b''}))
-        meta = {**previous['meta'], 'rerun': {
-            'command': meta['command'], 'date': meta['date'], 'ids': len(rerun),
-            'extra_tests': list(args.extra_tests), 'wall_s': meta['wall_s']}}
+        meta = {
+            **previous['meta'],
+            'rerun': {
+                'command': meta['command'],
+                'date': meta['date'],
+                'ids': len(rerun),
+                'extra_tests': list(args.extra_tests),
+                'wall_s': meta['wall_s'],
+            },
+        }
         mutants = merged
-    (out / 'results.json').write_text(json.dumps(
-        {'meta': meta, 'mutants': [{k: v for k, v in asdict(m).items() if k != 'source'}
-                                   for m in mutants]}, indent=1))
+    (out / 'results.json').write_text(
+        json.dumps(
+            {
+                'meta': meta,
+                'mutants': [
+                    {k: v for k, v in asdict(m).items() if k != 'source'} for m in mutants
+                ],
+            },
+            indent=1,
+        )
+    )
     write_report(args.report, mutants, meta)
     ran = [m for m in mutants if m.status != 'not run']
     dead = sum(m.status in ('killed', 'timeout') for m in ran)
-    print(f'mutation: kill rate {_rate(dead, len(ran))} ({dead}/{len(ran)}); report '
-          f'{args.report}; {meta["wall_s"] / 60:.1f} min')
+    print(
+        f'mutation: kill rate {_rate(dead, len(ran))} ({dead}/{len(ran)}); report '
+        f'{args.report}; {meta["wall_s"] / 60:.1f} min'
+    )
     return 0
 
 

@@ -34,3 +34,9 @@ reader-ab430da025: >-
   Equivalent by design: with the fast path off every file is read by mcap's iter_messages, and
   the fast path must give exactly that result (test/bag/test_fastread.py compares the two); only
   the speed changes, which bench/bags.py measures and no test does.
+fastread-1da797a21c: >-
+  Equivalent: the collector's count is only used as a difference (messages per chunk for
+  on_chunk), so its starting value cancels.
+fastread-3ba62593b9: >-
+  Equivalent in result: the look-ahead window of the record walk holds 33 records instead of 32,
+  which changes which runs are read by the vectorised path, not the messages returned.

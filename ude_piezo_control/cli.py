@@ -49,22 +49,26 @@ def format_metrics(m: dict[str, Any], title: str) -> str:
     rma_text = f'{rma * 100:9.2f} %' if rma is not None and math.isfinite(rma) else 'inf'
     lines = [
         title,
-        f"steady-state window: last {m['window_s']:.4g} s of {m['steps']} steps"
-        f" at T_s = {m['sample_period_s'] * 1e6:g} us",
-        f"{'':24s}{'e = y_m - y':>15s}{'e_r = y_r - y':>17s}",
-        f"{'RMS':24s}{_nm(m['rms_error_m']):>15s}{_nm(m['rms_ref_error_m']):>17s}",
-        f"{'max |.|':24s}{_nm(m['max_abs_error_m']):>15s}{_nm(m['max_abs_ref_error_m']):>17s}",
-        f"{'RMA (max|e| / p-p y_r)':24s}{rma_text:>15s}",
+        f'steady-state window: last {m["window_s"]:.4g} s of {m["steps"]} steps'
+        f' at T_s = {m["sample_period_s"] * 1e6:g} us',
+        f'{"":24s}{"e = y_m - y":>15s}{"e_r = y_r - y":>17s}',
+        f'{"RMS":24s}{_nm(m["rms_error_m"]):>15s}{_nm(m["rms_ref_error_m"]):>17s}',
+        f'{"max |.|":24s}{_nm(m["max_abs_error_m"]):>15s}{_nm(m["max_abs_ref_error_m"]):>17s}',
+        f'{"RMA (max|e| / p-p y_r)":24s}{rma_text:>15s}',
     ]
     st = m['stable']
-    lines.append(f"{'stable':24s}{'yes' if st else ('NO' if st is False else 'undecided'):>15s}")
+    lines.append(f'{"stable":24s}{"yes" if st else ("NO" if st is False else "undecided"):>15s}')
     if m.get('stable_reason'):
-        lines.append(f"{'  why':24s}{m['stable_reason']}")
+        lines.append(f'{"  why":24s}{m["stable_reason"]}')
     if m.get('linear_stable') is not None:
-        lines.append(f"{'linear loop':24s}{'stable' if m['linear_stable'] else 'UNSTABLE':>15s}"
-                     f"  max|z| {m['max_abs_pole']:.6f}")
-    for key, label in (('steps_per_s', 'steps per second'),
-                       ('deadline_misses', 'deadline misses')):
+        lines.append(
+            f'{"linear loop":24s}{"stable" if m["linear_stable"] else "UNSTABLE":>15s}'
+            f'  max|z| {m["max_abs_pole"]:.6f}'
+        )
+    for key, label in (
+        ('steps_per_s', 'steps per second'),
+        ('deadline_misses', 'deadline misses'),
+    ):
         if key in m:
             lines.append(f'{label:24s}{m[key]:>15.6g}')
     return '\n'.join(lines)
@@ -81,11 +85,13 @@ def domain_id_arg(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not an integer (valid: 0..'
-                                         f'{DOMAIN_ID_MAX})') from None
+        raise argparse.ArgumentTypeError(
+            f'{text!r} is not an integer (valid: 0..{DOMAIN_ID_MAX})'
+        ) from None
     if not 0 <= value <= DOMAIN_ID_MAX:
-        raise argparse.ArgumentTypeError(f'{value} is outside 0..{DOMAIN_ID_MAX} (ROS 2 '
-                                         'recommends 0..101 on Linux)')
+        raise argparse.ArgumentTypeError(
+            f'{value} is outside 0..{DOMAIN_ID_MAX} (ROS 2 recommends 0..101 on Linux)'
+        )
     return value
 
 
@@ -99,11 +105,11 @@ def config_file_arg(text: str) -> str:
     except OSError as exc:
         raise argparse.ArgumentTypeError(f'{text}: {exc.strerror}') from None
     if not stat.S_ISREG(info.st_mode):
-        raise argparse.ArgumentTypeError(f'{text} is not a regular file (a ROS parameter '
-                                         'YAML is)')
+        raise argparse.ArgumentTypeError(f'{text} is not a regular file (a ROS parameter YAML is)')
     if info.st_size > CONFIG_MAX_BYTES:
-        raise argparse.ArgumentTypeError(f'{text} has {info.st_size} bytes; a parameter YAML '
-                                         f'has at most {CONFIG_MAX_BYTES}')
+        raise argparse.ArgumentTypeError(
+            f'{text} has {info.st_size} bytes; a parameter YAML has at most {CONFIG_MAX_BYTES}'
+        )
     return text
 
 
@@ -121,21 +127,43 @@ def positive_seconds_arg(text: str) -> float:
 def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> None:
     from .core.plant import PRESETS
 
-    p.add_argument('--preset', default='default', choices=sorted(PRESETS),
-                   help='plant preset (default: %(default)s)')
-    p.add_argument('--config', action='append', default=[], metavar='FILE',
-                   type=config_file_arg,
-                   help='ROS parameter YAML (node_name: ros__parameters: ...); repeatable, '
-                        'later files win')
-    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', dest='overrides',
-                   help='override one parameter, e.g. plant.damping_ratio=0.1 or '
-                        'controller.error_gain_per_s=1e5; repeatable')
-    p.add_argument('--frequency', type=float, metavar='HZ',
-                   help='reference frequency, also the internal-model frequency '
-                        '(default: 1100, the paper\'s experiment)')
-    p.add_argument('--duration', type=positive_seconds_arg, default=default_duration,
-                   metavar='S',
-                   help='simulated time in seconds (default: %(default)s)')
+    p.add_argument(
+        '--preset',
+        default='default',
+        choices=sorted(PRESETS),
+        help='plant preset (default: %(default)s)',
+    )
+    p.add_argument(
+        '--config',
+        action='append',
+        default=[],
+        metavar='FILE',
+        type=config_file_arg,
+        help='ROS parameter YAML (node_name: ros__parameters: ...); repeatable, later files win',
+    )
+    p.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='KEY=VALUE',
+        dest='overrides',
+        help='override one parameter, e.g. plant.damping_ratio=0.1 or '
+        'controller.error_gain_per_s=1e5; repeatable',
+    )
+    p.add_argument(
+        '--frequency',
+        type=float,
+        metavar='HZ',
+        help='reference frequency, also the internal-model frequency '
+        "(default: 1100, the paper's experiment)",
+    )
+    p.add_argument(
+        '--duration',
+        type=positive_seconds_arg,
+        default=default_duration,
+        metavar='S',
+        help='simulated time in seconds (default: %(default)s)',
+    )
     p.add_argument('--json', action='store_true', help='print one JSON object instead of a table')
 
 
@@ -170,9 +198,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     bag = None if args.no_bag else (args.bag or default_bag_dir())
     try:
         with stop_on_signals():
-            metrics = experiment_run(cfg, args.duration, mode=args.mode,
-                                     processes=args.processes, bag_dir=bag,
-                                     domain_id=args.domain_id)
+            metrics = experiment_run(
+                cfg,
+                args.duration,
+                mode=args.mode,
+                processes=args.processes,
+                bag_dir=bag,
+                domain_id=args.domain_id,
+            )
     except RunInterrupted as exc:
         counts = ', '.join(f'{k} {v}' for k, v in exc.counts.items()) or 'nothing'
         where = f'; bag {bag} closed and readable (ude-piezo analyze {bag})' if bag else ''
@@ -185,8 +218,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         print_json(metrics)
     else:
         where = 'one process per node' if args.processes else 'one process, EventsExecutor'
-        print(format_metrics(metrics, _title(cfg, args.duration,
-                                             f'ROS graph ({args.mode}, {where})')))
+        print(
+            format_metrics(
+                metrics, _title(cfg, args.duration, f'ROS graph ({args.mode}, {where})')
+            )
+        )
         print('recorded: ' + ', '.join(f'{k} {v}' for k, v in metrics['recorded'].items()))
         if bag:
             print(f'bag: {bag}')
@@ -201,8 +237,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     for path in args.bags:
         bar = _progress_bar(f'reading {path}', args.json)
         try:
-            run = load_run(path, frequency_hz=args.frequency, sample_period_s=args.sample_period,
-                           progress=bar.update if bar else None)
+            run = load_run(
+                path,
+                frequency_hz=args.frequency,
+                sample_period_s=args.sample_period,
+                progress=bar.update if bar else None,
+            )
         finally:
             if bar:
                 bar.close()
@@ -224,8 +264,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return 0
     for path, m in zip(args.bags, results):
         print(format_metrics(m, f'recorded run {path} ({m.get("mode") or "?"})'))
-        print(f"  pairing: {m['pairing']}, {m['paired_samples']} samples paired"
-              + (f", {m['dropped_samples']} dropped at the end" if m['dropped_samples'] else ''))
+        print(
+            f'  pairing: {m["pairing"]}, {m["paired_samples"]} samples paired'
+            + (f', {m["dropped_samples"]} dropped at the end' if m['dropped_samples'] else '')
+        )
         for note in m.get('assumptions') or []:
             print(f'  assumed: {note}')
         print()
@@ -238,8 +280,9 @@ class _Bar:
     def __init__(self, desc: str) -> None:
         from tqdm import tqdm
 
-        self._tqdm = tqdm(total=0, desc=desc, unit='msg', unit_scale=True, leave=False,
-                          file=sys.stderr)
+        self._tqdm = tqdm(
+            total=0, desc=desc, unit='msg', unit_scale=True, leave=False, file=sys.stderr
+        )
 
     def update(self, done: int, total: int) -> None:
         t = self._tqdm
@@ -270,15 +313,26 @@ def cmd_design(args: argparse.Namespace) -> int:
 
         freq = cfg.reference.frequency_hz
         harmonics = args.harmonics
-        params, info = tune(cfg, freq, harmonics=harmonics, budget=args.budget,
-                            time_limit_s=args.time_limit, gain_margin_db=args.gain_margin,
-                            phase_margin_deg=args.phase_margin)
+        params, info = tune(
+            cfg,
+            freq,
+            harmonics=harmonics,
+            budget=args.budget,
+            time_limit_s=args.time_limit,
+            gain_margin_db=args.gain_margin,
+            phase_margin_deg=args.phase_margin,
+        )
         cfg = type(cfg)(cfg.plant, params, cfg.reference, cfg.preset)
         out = args.output or f'config/tuned_{cfg.preset}_{freq:g}hz.yaml'
-        write_tuned_yaml(cfg, out, comment=(
-            f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}: '
-            f'RMS e_m {info["rms_error_m"] * 1e9:.2f} nm (paper gains '
-            f'{info["paper_rms_error_m"] * 1e9:.2f} nm)'))
+        write_tuned_yaml(
+            cfg,
+            out,
+            comment=(
+                f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}: '
+                f'RMS e_m {info["rms_error_m"] * 1e9:.2f} nm (paper gains '
+                f'{info["paper_rms_error_m"] * 1e9:.2f} nm)'
+            ),
+        )
         tuned = dict(info, yaml=out)
     band = tuple(args.band) if args.band else None
     rep = design_report(cfg, delta=args.delta, band_hz=band)
@@ -291,11 +345,13 @@ def cmd_design(args: argparse.Namespace) -> int:
     else:
         print(format_report(rep))
         if tuned is not None:
-            print(f"tuned: RMS e_m {tuned['rms_error_m'] * 1e9:.2f} nm "
-                  f"(paper's gains {tuned['paper_rms_error_m'] * 1e9:.2f} nm), "
-                  f"feasible: {tuned['feasible']}; written to {tuned['yaml']}")
+            print(
+                f'tuned: RMS e_m {tuned["rms_error_m"] * 1e9:.2f} nm '
+                f"(paper's gains {tuned['paper_rms_error_m'] * 1e9:.2f} nm), "
+                f'feasible: {tuned["feasible"]}; written to {tuned["yaml"]}'
+            )
         if args.plot:
-            print(f"plot: {rep['plot']}")
+            print(f'plot: {rep["plot"]}')
     for w in rep.get('warnings', []):
         sys.stderr.write(f'warning: {w}\n')
     return 0
@@ -307,8 +363,7 @@ def cmd_bag_recover(args: argparse.Namespace) -> int:
 
     report = recover(args.bag)
     if args.json:
-        print_json({k: (str(v) if hasattr(v, 'parts') else v)
-                    for k, v in vars(report).items()})
+        print_json({k: (str(v) if hasattr(v, 'parts') else v) for k, v in vars(report).items()})
     else:
         print(report.summary())
     return 0
@@ -324,10 +379,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .nodes import replay_node
 
     if not (math.isfinite(args.rate) and args.rate >= 0):
-        raise ValueError(f'--rate {args.rate:g}: must be finite and >= 0 (0: as fast as the '
-                         'subscriptions acknowledge)')
-    for flag, value in (('--ack-timeout', args.ack_timeout),
-                        ('--match-timeout', args.match_timeout)):
+        raise ValueError(
+            f'--rate {args.rate:g}: must be finite and >= 0 (0: as fast as the '
+            'subscriptions acknowledge)'
+        )
+    for flag, value in (
+        ('--ack-timeout', args.ack_timeout),
+        ('--match-timeout', args.match_timeout),
+    ):
         if value is not None and not value > 0:
             raise ValueError(f'{flag} {value:g}: must be > 0 s')
     topics = replay_node.topics_from_bag(args.bag, args.topics)
@@ -338,15 +397,23 @@ def cmd_replay(args: argparse.Namespace) -> int:
         rclpy.init(context=ctx, domain_id=args.domain_id)
         try:
             node = replay_node.make_node(
-                topics, mode=mode, rate=args.rate, clock=args.clock,
-                min_subscribers=args.min_subscribers, ack_timeout_s=args.ack_timeout,
-                match_timeout_s=args.match_timeout, context=ctx)
+                topics,
+                mode=mode,
+                rate=args.rate,
+                clock=args.clock,
+                min_subscribers=args.min_subscribers,
+                ack_timeout_s=args.ack_timeout,
+                match_timeout_s=args.match_timeout,
+                context=ctx,
+            )
             done = Future()
             node.on_finished = lambda: done.done() or done.set_result(True)
             ex = EventsExecutor(context=ctx)
             ex.add_node(node)
-            sys.stderr.write(f'replaying {", ".join(t.name for t in topics)} from {args.bag} '
-                             f'({mode}); Ctrl-C stops\n')
+            sys.stderr.write(
+                f'replaying {", ".join(t.name for t in topics)} from {args.bag} '
+                f'({mode}); Ctrl-C stops\n'
+            )
             try:
                 while not done.done() and ctx.ok():
                     ex.spin_until_future_complete(done, timeout_sec=0.5)
@@ -354,13 +421,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 pass
             node.final_report()
             if not node.finished:
-                sys.stderr.write('ude-piezo replay: interrupted before every message was sent '
-                                 'and acknowledged\n')
+                sys.stderr.write(
+                    'ude-piezo replay: interrupted before every message was sent '
+                    'and acknowledged\n'
+                )
                 return 130
             if not node.ok:
                 bad = [d.name for d in node.deliveries if not d.ok]
-                sys.stderr.write('ude-piezo replay: delivery not confirmed for '
-                                 + (', '.join(bad) or '/clock') + ' (exit status 1)\n')
+                sys.stderr.write(
+                    'ude-piezo replay: delivery not confirmed for '
+                    + (', '.join(bad) or '/clock')
+                    + ' (exit status 1)\n'
+                )
             return int(node.exit_code)
         finally:
             if node is not None:
@@ -370,138 +442,239 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _title(cfg: Any, duration: float, what: str) -> str:
     r = cfg.reference
-    shape = f'{r.frequency_hz:g} Hz {r.waveform}' if r.waveform in ('sine', 'triangle') \
-        else r.waveform
-    return (f'UDE control of the simulated P-753 (preset {cfg.preset}), {shape}, '
-            f'{duration:g} s, {what}')
+    shape = (
+        f'{r.frequency_hz:g} Hz {r.waveform}' if r.waveform in ('sine', 'triangle') else r.waveform
+    )
+    return (
+        f'UDE control of the simulated P-753 (preset {cfg.preset}), {shape}, '
+        f'{duration:g} s, {what}'
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``ude-piezo`` argument parser with every subcommand."""
-    parser = _Parser(prog='ude-piezo', description=(
-        'Output-feedback UDE control (Dai, Ren and Zhong) of a simulated PI P-753 '
-        'nanopositioning stage. ' + EPILOG_UNITS + ' ROS_AUTOMATIC_DISCOVERY_RANGE defaults to '
-        'LOCALHOST when unset: no DDS traffic leaves this machine unless you set it.'))
+    parser = _Parser(
+        prog='ude-piezo',
+        description=(
+            'Output-feedback UDE control (Dai, Ren and Zhong) of a simulated PI P-753 '
+            'nanopositioning stage. '
+            + EPILOG_UNITS
+            + ' ROS_AUTOMATIC_DISCOVERY_RANGE defaults to '
+            'LOCALHOST when unset: no DDS traffic leaves this machine unless you set it.'
+        ),
+    )
     parser.add_argument('--version', action='version', version=f'%(prog)s {__version__}')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
     sub.required = True
 
-    p = sub.add_parser('simulate', help='offline closed loop on the compiled core',
-                       description=(
-                           'Simulate the closed loop offline (no ROS) and print the tracking '
-                           'metrics over the steady-state window (the second half of the run, '
-                           'whole reference periods). Defaults: the paper\'s gains (Section '
-                           'IV.B), the default plant, 1100 Hz, 0.5 s. stable: see README (amplifier '
-                           'saturation, envelope growth, limit cycle, linear loop); undecided '
-                           '(null) when the window is too short. '
-                           + EPILOG_UNITS))
+    p = sub.add_parser(
+        'simulate',
+        help='offline closed loop on the compiled core',
+        description=(
+            'Simulate the closed loop offline (no ROS) and print the tracking '
+            'metrics over the steady-state window (the second half of the run, '
+            "whole reference periods). Defaults: the paper's gains (Section "
+            'IV.B), the default plant, 1100 Hz, 0.5 s. stable: see README '
+            '(amplifier saturation, envelope growth, limit cycle, linear loop); '
+            'undecided '
+            '(null) when the window is too short. ' + EPILOG_UNITS
+        ),
+    )
     _add_run_options(p, 0.5)
-    p.add_argument('--engine', choices=['compiled', 'python'], default='compiled',
-                   help='numba kernel or the plain-Python steppers (default: %(default)s)')
+    p.add_argument(
+        '--engine',
+        choices=['compiled', 'python'],
+        default='compiled',
+        help='numba kernel or the plain-Python steppers (default: %(default)s)',
+    )
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser('experiment', help='the three nodes in a ROS 2 graph, recorded',
-                       description=(
-                           'Run the plant, reference and controller nodes over std_msgs/Float64 '
-                           'topics for --duration, record the loop into a rosbag2 MCAP bag and '
-                           'print the same metrics as simulate, plus steps_per_s. lockstep '
-                           '(default): simulated time on /clock, sample-exact with simulate. '
-                           'wallclock: the plant samples on a wall timer; late commands are '
-                           'counted as deadline misses. ROS_AUTOMATIC_DISCOVERY_RANGE defaults '
-                           'to LOCALHOST: no DDS traffic leaves the machine. ' + EPILOG_UNITS))
+    p = sub.add_parser(
+        'experiment',
+        help='the three nodes in a ROS 2 graph, recorded',
+        description=(
+            'Run the plant, reference and controller nodes over std_msgs/Float64 '
+            'topics for --duration, record the loop into a rosbag2 MCAP bag and '
+            'print the same metrics as simulate, plus steps_per_s. lockstep '
+            '(default): simulated time on /clock, sample-exact with simulate. '
+            'wallclock: the plant samples on a wall timer; late commands are '
+            'counted as deadline misses. ROS_AUTOMATIC_DISCOVERY_RANGE defaults '
+            'to LOCALHOST: no DDS traffic leaves the machine. ' + EPILOG_UNITS
+        ),
+    )
     _add_run_options(p, 0.1)
-    p.add_argument('--mode', choices=['lockstep', 'wallclock'], default='lockstep',
-                   help='timing mode (default: %(default)s)')
-    p.add_argument('--processes', action='store_true',
-                   help='each node in its own process, started from its executable '
-                        '(default: all nodes in this process on one EventsExecutor)')
-    p.add_argument('--bag', metavar='DIR',
-                   help='bag directory to record into (default: a new runs/run-<time>)')
+    p.add_argument(
+        '--mode',
+        choices=['lockstep', 'wallclock'],
+        default='lockstep',
+        help='timing mode (default: %(default)s)',
+    )
+    p.add_argument(
+        '--processes',
+        action='store_true',
+        help='each node in its own process, started from its executable '
+        '(default: all nodes in this process on one EventsExecutor)',
+    )
+    p.add_argument(
+        '--bag',
+        metavar='DIR',
+        help='bag directory to record into (default: a new runs/run-<time>)',
+    )
     p.add_argument('--no-bag', action='store_true', help='do not record')
-    p.add_argument('--domain-id', type=domain_id_arg, metavar='N',
-                   help='ROS_DOMAIN_ID for this run (default: the environment\'s)')
+    p.add_argument(
+        '--domain-id',
+        type=domain_id_arg,
+        metavar='N',
+        help="ROS_DOMAIN_ID for this run (default: the environment's)",
+    )
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser('design', help='linear design report, margins, tuning',
-                       description=(
-                           'Linearise the loop (hysteresis slope range, resonance, one-sample '
-                           'delay, at T_s) and report discrete closed-loop poles, gain and '
-                           'phase margins (python-control), |Hd| at w and its harmonics, '
-                           'condition (25) for --delta over --band, and with --plot the Bode '
-                           'magnitudes of 1 - Gf, 1/(s+k) and Hd (the paper\'s Fig. 6, 4th '
-                           'column). Warns when the design is unstable on the plant. --tune '
-                           'chooses k, alpha, alpha_n, beta_n for best RMS error under the '
-                           'margins on every preset, and writes a YAML file for the nodes.'))
+    p = sub.add_parser(
+        'design',
+        help='linear design report, margins, tuning',
+        description=(
+            'Linearise the loop (hysteresis slope range, resonance, one-sample '
+            'delay, at T_s) and report discrete closed-loop poles, gain and '
+            'phase margins (python-control), |Hd| at w and its harmonics, '
+            'condition (25) for --delta over --band, and with --plot the Bode '
+            "magnitudes of 1 - Gf, 1/(s+k) and Hd (the paper's Fig. 6, 4th "
+            'column). Warns when the design is unstable on the plant. --tune '
+            'chooses k, alpha, alpha_n, beta_n for best RMS error under the '
+            'margins on every preset, and writes a YAML file for the nodes.'
+        ),
+    )
     _add_run_options(p, 0.1)
-    p.add_argument('--delta', type=float, default=1e-6,
-                   help='tolerance of condition (25) (default: the paper\'s 1e-6)')
-    p.add_argument('--band', type=float, nargs=2, metavar=('F1', 'F2'),
-                   help='band of condition (25) in Hz (default: the internal-model frequency)')
+    p.add_argument(
+        '--delta',
+        type=float,
+        default=1e-6,
+        help="tolerance of condition (25) (default: the paper's 1e-6)",
+    )
+    p.add_argument(
+        '--band',
+        type=float,
+        nargs=2,
+        metavar=('F1', 'F2'),
+        help='band of condition (25) in Hz (default: the internal-model frequency)',
+    )
     p.add_argument('--plot', metavar='FILE', help='write the Bode magnitudes to FILE (PNG)')
     p.add_argument('--tune', action='store_true', help='auto-tune the controller first')
-    p.add_argument('--harmonics', type=int, nargs='+', metavar='N',
-                   help='harmonics of the tuned internal model (default: chosen by the tuner)')
+    p.add_argument(
+        '--harmonics',
+        type=int,
+        nargs='+',
+        metavar='N',
+        help='harmonics of the tuned internal model (default: chosen by the tuner)',
+    )
     p.add_argument('--budget', type=int, default=300, help='tuning evaluations (default 300)')
-    p.add_argument('--time-limit', type=float, default=55.0, metavar='S',
-                   help='tuning wall-time limit (default 55 s)')
-    p.add_argument('--gain-margin', type=float, default=6.0, metavar='DB',
-                   help='required gain margin (default 6 dB)')
-    p.add_argument('--phase-margin', type=float, default=30.0, metavar='DEG',
-                   help='required phase margin (default 30 deg)')
-    p.add_argument('--output', metavar='FILE',
-                   help='tuned YAML (default: config/tuned_<preset>_<f>hz.yaml)')
+    p.add_argument(
+        '--time-limit',
+        type=float,
+        default=55.0,
+        metavar='S',
+        help='tuning wall-time limit (default 55 s)',
+    )
+    p.add_argument(
+        '--gain-margin',
+        type=float,
+        default=6.0,
+        metavar='DB',
+        help='required gain margin (default 6 dB)',
+    )
+    p.add_argument(
+        '--phase-margin',
+        type=float,
+        default=30.0,
+        metavar='DEG',
+        help='required phase margin (default 30 deg)',
+    )
+    p.add_argument(
+        '--output', metavar='FILE', help='tuned YAML (default: config/tuned_<preset>_<f>hz.yaml)'
+    )
     p.set_defaults(func=cmd_design)
 
-    p = sub.add_parser('analyze', help='metrics and figures of recorded runs (bags)',
-                       description=(
-                           'Compute the metrics of simulate (same JSON keys) from rosbag2 bags '
-                           'alone, and with --plots write a figure in the style of the '
-                           'paper\'s Fig. 6, one row per bag: output vs reference, the '
-                           'compensated hysteresis loop, the tracking error, and the Bode '
-                           'magnitudes of 1 - Gf, 1/(s+k) and Hd of the recorded design. '
-                           'Bags from other producers need /reference and /displacement; '
-                           'what had to be assumed is reported.'))
+    p = sub.add_parser(
+        'analyze',
+        help='metrics and figures of recorded runs (bags)',
+        description=(
+            'Compute the metrics of simulate (same JSON keys) from rosbag2 bags '
+            'alone, and with --plots write a figure in the style of the '
+            "paper's Fig. 6, one row per bag: output vs reference, the "
+            'compensated hysteresis loop, the tracking error, and the Bode '
+            'magnitudes of 1 - Gf, 1/(s+k) and Hd of the recorded design. '
+            'Bags from other producers need /reference and /displacement; '
+            'what had to be assumed is reported.'
+        ),
+    )
     p.add_argument('bags', nargs='+', metavar='BAG', help='bag directory or .mcap file')
     p.add_argument('--json', action='store_true', help='print JSON instead of tables')
     p.add_argument('--plots', metavar='DIR', help='write the figure (fig6.png) into DIR')
-    p.add_argument('--frequency', type=float, metavar='HZ',
-                   help='reference frequency if the bag does not say (default: estimated)')
-    p.add_argument('--sample-period', type=float, metavar='S',
-                   help='sample period if the bag does not say (default: from log times)')
+    p.add_argument(
+        '--frequency',
+        type=float,
+        metavar='HZ',
+        help='reference frequency if the bag does not say (default: estimated)',
+    )
+    p.add_argument(
+        '--sample-period',
+        type=float,
+        metavar='S',
+        help='sample period if the bag does not say (default: from log times)',
+    )
     p.set_defaults(func=cmd_analyze)
 
-    p = sub.add_parser('replay', help='publish a bag\'s messages into a live graph',
-                       description=(
-                           'Publish recorded messages unchanged (serialized CDR). --lockstep: '
-                           'driven by a live plant\'s /clock, the messages of sample k at tick '
-                           'k (e.g. a recorded /reference into a live controller and plant). '
-                           '--rate R: at the recorded times scaled by R (0: as fast as '
-                           'the subscriptions acknowledge). --clock: also publish /clock '
-                           '(timed and fast modes). Reliable publishers (KEEP_LAST 10000); at '
-                           'most 1000 messages per topic go out beyond the last confirmed '
-                           'acknowledgement, and the command ends once everything is '
-                           'acknowledged. It prints per topic how many were published and '
-                           'whether all were acknowledged; exit status 1 when not (no '
-                           'subscription matched, one matched late or left, a best-effort or '
-                           'QoS-incompatible one, no acknowledgement within --ack-timeout), 130 '
-                           'when interrupted. '
-                           'ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST.'))
+    p = sub.add_parser(
+        'replay',
+        help="publish a bag's messages into a live graph",
+        description=(
+            'Publish recorded messages unchanged (serialized CDR). --lockstep: '
+            "driven by a live plant's /clock, the messages of sample k at tick "
+            'k (e.g. a recorded /reference into a live controller and plant). '
+            '--rate R: at the recorded times scaled by R (0: as fast as '
+            'the subscriptions acknowledge). --clock: also publish /clock '
+            '(timed and fast modes). Reliable publishers (KEEP_LAST 10000); at '
+            'most 1000 messages per topic go out beyond the last confirmed '
+            'acknowledgement, and the command ends once everything is '
+            'acknowledged. It prints per topic how many were published and '
+            'whether all were acknowledged; exit status 1 when not (no '
+            'subscription matched, one matched late or left, a best-effort or '
+            'QoS-incompatible one, no acknowledgement within --ack-timeout), 130 '
+            'when interrupted. '
+            'ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST.'
+        ),
+    )
     p.add_argument('bag', help='bag directory or .mcap file')
-    p.add_argument('--topics', nargs='+', metavar='TOPIC',
-                   help='topics to replay (default: all but /clock)')
+    p.add_argument(
+        '--topics', nargs='+', metavar='TOPIC', help='topics to replay (default: all but /clock)'
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument('--rate', type=float, default=1.0, help='time scale (default 1.0; 0: fast)')
     g.add_argument('--lockstep', action='store_true', help='one sample per live /clock tick')
     p.add_argument('--clock', action='store_true', help='publish /clock too')
-    p.add_argument('--min-subscribers', type=int, default=1, metavar='N',
-                   help='matched subscriptions per topic before the first message (default 1)')
-    p.add_argument('--match-timeout', type=float, metavar='S',
-                   help='give up (exit 1) when they have not matched after S s (default: wait)')
-    p.add_argument('--ack-timeout', type=float, default=10.0, metavar='S',
-                   help='give up on a topic (exit 1) when what it sent is not acknowledged '
-                        'within S s (default 10)')
-    p.add_argument('--domain-id', type=domain_id_arg, metavar='N',
-                   help='ROS_DOMAIN_ID for this run (0..232)')
+    p.add_argument(
+        '--min-subscribers',
+        type=int,
+        default=1,
+        metavar='N',
+        help='matched subscriptions per topic before the first message (default 1)',
+    )
+    p.add_argument(
+        '--match-timeout',
+        type=float,
+        metavar='S',
+        help='give up (exit 1) when they have not matched after S s (default: wait)',
+    )
+    p.add_argument(
+        '--ack-timeout',
+        type=float,
+        default=10.0,
+        metavar='S',
+        help='give up on a topic (exit 1) when what it sent is not acknowledged '
+        'within S s (default 10)',
+    )
+    p.add_argument(
+        '--domain-id', type=domain_id_arg, metavar='N', help='ROS_DOMAIN_ID for this run (0..232)'
+    )
     p.set_defaults(func=cmd_replay)
 
     try:
@@ -514,11 +687,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser('bag', help='bag maintenance', description='Bag maintenance.')
     bag_sub = p.add_subparsers(dest='bag_command', metavar='ACTION', parser_class=_Parser)
     bag_sub.required = True
-    r = bag_sub.add_parser('recover', help='recover a bag whose recorder was killed',
-                           description=(
-                               'Read every complete chunk of a bag whose writer died (no '
-                               'footer), rewrite a finished bag in place (the damaged file is '
-                               'kept as *.damaged) and report messages recovered and lost.'))
+    r = bag_sub.add_parser(
+        'recover',
+        help='recover a bag whose recorder was killed',
+        description=(
+            'Read every complete chunk of a bag whose writer died (no '
+            'footer), rewrite a finished bag in place (the damaged file is '
+            'kept as *.damaged) and report messages recovered and lost.'
+        ),
+    )
     r.add_argument('bag', help='bag directory or .mcap file')
     r.add_argument('--json', action='store_true', help='print the report as JSON')
     r.set_defaults(func=cmd_bag_recover)

@@ -58,19 +58,28 @@ class RunConfig:
     preset: str = 'default'
 
     def __post_init__(self) -> None:
-        periods = {'plant': self.plant.sample_period_s,
-                   'controller': self.controller.sample_period_s,
-                   'reference': self.reference.sample_period_s}
+        periods = {
+            'plant': self.plant.sample_period_s,
+            'controller': self.controller.sample_period_s,
+            'reference': self.reference.sample_period_s,
+        }
         if len(set(periods.values())) != 1:
-            raise ParameterError('sample_period_s', periods,
-                                 'must be the same for plant, controller and reference')
+            raise ParameterError(
+                'sample_period_s', periods, 'must be the same for plant, controller and reference'
+            )
         for name in AMPLIFIER_KEYS:
-            values = {'plant': getattr(self.plant, name),
-                      'controller': getattr(self.controller, name)}
+            values = {
+                'plant': getattr(self.plant, name),
+                'controller': getattr(self.controller, name),
+            }
             if values['plant'] != values['controller']:
-                raise ParameterError(name, values, 'the amplifier limits must be the same for '
-                                     'plant and controller (give them once, in the /** '
-                                     'section of the YAML; with --set, for both)')
+                raise ParameterError(
+                    name,
+                    values,
+                    'the amplifier limits must be the same for '
+                    'plant and controller (give them once, in the /** '
+                    'section of the YAML; with --set, for both)',
+                )
 
     @property
     def sample_period_s(self) -> float:
@@ -88,10 +97,15 @@ class RunConfig:
         """Consistency remarks that are not errors (a deliberate mismatch is allowed)."""
         notes = []
         r, c = self.reference, self.controller
-        if r.waveform == 'sine' and c.internal_model_harmonics and not math.isclose(
-                r.frequency_hz, c.internal_model_frequency_hz, rel_tol=1e-9):
-            notes.append(f'the internal model is at {c.internal_model_frequency_hz} Hz but the '
-                         f'reference at {r.frequency_hz} Hz (use --frequency to set both)')
+        if (
+            r.waveform == 'sine'
+            and c.internal_model_harmonics
+            and not math.isclose(r.frequency_hz, c.internal_model_frequency_hz, rel_tol=1e-9)
+        ):
+            notes.append(
+                f'the internal model is at {c.internal_model_frequency_hz} Hz but the '
+                f'reference at {r.frequency_hz} Hz (use --frequency to set both)'
+            )
         return notes
 
 
@@ -122,20 +136,24 @@ def _component(name: str) -> str:
         return name
     if name in NODE_NAMES:
         return NODE_NAMES[name]
-    raise ConfigError(f'unknown component {name!r}; use one of '
-                      + ', '.join(list(COMPONENTS) + list(NODE_NAMES))
-                      + _suggest(name, list(COMPONENTS) + list(NODE_NAMES)))
+    raise ConfigError(
+        f'unknown component {name!r}; use one of '
+        + ', '.join(list(COMPONENTS) + list(NODE_NAMES))
+        + _suggest(name, list(COMPONENTS) + list(NODE_NAMES))
+    )
 
 
 def _field_names(component: str) -> list[str]:
-    return [f.name for f in dataclasses.fields(COMPONENTS[component])]
+    cls: Any = COMPONENTS[component]  # a ParameterSet subclass: a dataclass
+    return [f.name for f in dataclasses.fields(cls)]
 
 
 def _check_key(component: str, key: str, where: str) -> None:
     names = _field_names(component)
     if key not in names:
-        raise ConfigError(f'{where}: unknown parameter {key!r} of {component}'
-                          + _suggest(key, names))
+        raise ConfigError(
+            f'{where}: unknown parameter {key!r} of {component}' + _suggest(key, names)
+        )
 
 
 def _numeric_hint(value: Any) -> str:
@@ -170,8 +188,11 @@ def load_yaml(path: str | Path) -> dict[str, dict[str, Any]]:
         elif node_name in NODE_NAMES:
             targets = [NODE_NAMES[node_name]]
         else:
-            raise ConfigError(f'{p}: unknown node name {node!r}; known: '
-                              + ', '.join(NODE_NAMES) + _suggest(node_name, NODE_NAMES))
+            raise ConfigError(
+                f'{p}: unknown node name {node!r}; known: '
+                + ', '.join(NODE_NAMES)
+                + _suggest(node_name, NODE_NAMES)
+            )
         if not isinstance(body, dict) or set(body) != {'ros__parameters'}:
             raise ConfigError(f'{p}: {node}: expected exactly one key ros__parameters')
         params = body['ros__parameters'] or {}
@@ -201,8 +222,9 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
             raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
         comp, dot, name = key.strip().partition('.')
         if not dot:
-            raise ConfigError(f'--set {item!r}: the key needs a component, e.g. '
-                              'plant.damping_ratio')
+            raise ConfigError(
+                f'--set {item!r}: the key needs a component, e.g. plant.damping_ratio'
+            )
         comp = _component(comp)
         _check_key(comp, name, f'--set {key}')
         out[comp][name] = parse_value(value)
@@ -211,7 +233,7 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
 
 def _build(cls: type[ParameterSet], base: Mapping[str, Any], source: str) -> Any:
     try:
-        return cls.from_mapping(base)  # type: ignore[attr-defined]
+        return cls.from_mapping(base)
     except ParameterError as exc:
         hint = _numeric_hint(exc.value)
         raise ParameterError(exc.field, exc.value, exc.bound + hint + f' [{source}]') from None
@@ -219,8 +241,12 @@ def _build(cls: type[ParameterSet], base: Mapping[str, Any], source: str) -> Any
         raise ConfigError(f'{source}: {exc}') from None
 
 
-def build_config(preset_name: str = 'default', files: Iterable[str | Path] = (),
-                 overrides: Iterable[str] = (), frequency_hz: float | None = None) -> RunConfig:
+def build_config(
+    preset_name: str = 'default',
+    files: Iterable[str | Path] = (),
+    overrides: Iterable[str] = (),
+    frequency_hz: float | None = None,
+) -> RunConfig:
     """Combine, in order of precedence: preset < files < ``frequency_hz`` < overrides."""
     if preset_name not in PRESETS:
         raise ParameterError('preset', preset_name, 'must be one of ' + ', '.join(PRESETS))
@@ -259,8 +285,9 @@ def load_samples_csv(path: str) -> Sampled:
                 except (ValueError, IndexError):
                     if lineno == 1 and not rows:
                         continue  # header
-                    raise ConfigError(f'{path}:{lineno}: expected two numbers '
-                                      f'(time_s, reference_m), got {row!r}') from None
+                    raise ConfigError(
+                        f'{path}:{lineno}: expected two numbers (time_s, reference_m), got {row!r}'
+                    ) from None
     except OSError as exc:
         raise ConfigError(f'{path}: cannot read: {exc.strerror or exc}') from None
     if not rows:
@@ -268,5 +295,13 @@ def load_samples_csv(path: str) -> Sampled:
     return sampled_from_rows(rows)
 
 
-__all__ = ['ConfigError', 'RunConfig', 'build_config', 'load_yaml', 'parse_overrides',
-           'parse_value', 'load_samples_csv', 'preset']
+__all__ = [
+    'ConfigError',
+    'RunConfig',
+    'build_config',
+    'load_yaml',
+    'parse_overrides',
+    'parse_value',
+    'load_samples_csv',
+    'preset',
+]

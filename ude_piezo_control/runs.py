@@ -19,8 +19,9 @@ def build_reference(cfg: RunConfig) -> Reference:
 def input_limits_v(cfg: RunConfig) -> tuple[float, float]:
     """Limits of the input the plant receives: amplifier saturation and controller clip."""
     p, c = cfg.plant, cfg.controller
-    return plant_input_limits_v((p.input_voltage_min_v, p.input_voltage_max_v),
-                                (c.voltage_min_v, c.voltage_max_v))
+    return plant_input_limits_v(
+        (p.input_voltage_min_v, p.input_voltage_max_v), (c.voltage_min_v, c.voltage_max_v)
+    )
 
 
 def fundamental_period_s(reference: Reference) -> float | None:
@@ -64,35 +65,42 @@ def run_stability_inputs(cfg: RunConfig, reference_m: Any = None) -> dict[str, A
         r = r[np.isfinite(r)]
         if r.size:
             ptp = float(max(np.max(r), 0.0) - min(np.min(r), 0.0))
-    return {'voltage_limits_v': input_limits_v(cfg),
-            'lsb_m': cfg.plant.sensor_resolution_m or 1.2e-9,
-            'noise_std_m': cfg.plant.sensor_noise_std_m,
-            'linear': linear_stability(cfg, peak_to_peak_m=ptp)}
+    return {
+        'voltage_limits_v': input_limits_v(cfg),
+        'lsb_m': cfg.plant.sensor_resolution_m or 1.2e-9,
+        'noise_std_m': cfg.plant.sensor_noise_std_m,
+        'linear': linear_stability(cfg, peak_to_peak_m=ptp),
+    }
 
 
 def _frequency(cfg: RunConfig) -> float | None:
-    return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') \
-        else None
+    return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') else None
 
 
 def metrics_of(cfg: RunConfig, result: SimulationResult, reference: Reference) -> dict[str, Any]:
     """The metrics dict of ``ude-piezo simulate --json`` for a finished run."""
-    m = tracking_metrics(result.reference_m, result.reference_model_m, result.measurement_m,
-                         result.command_v, result.sample_period_s,
-                         period_s=fundamental_period_s(reference), frequency_hz=_frequency(cfg),
-                         **run_stability_inputs(cfg, result.reference_m))
+    m = tracking_metrics(
+        result.reference_m,
+        result.reference_model_m,
+        result.measurement_m,
+        result.command_v,
+        result.sample_period_s,
+        period_s=fundamental_period_s(reference),
+        frequency_hz=_frequency(cfg),
+        **run_stability_inputs(cfg, result.reference_m),
+    )
     m['preset'] = cfg.preset
     m['waveform'] = cfg.reference.waveform
-    m['controller_state_max'] = [float(x) if math.isfinite(x) else math.inf
-                                 for x in result.controller_state_max]
+    m['controller_state_max'] = [
+        float(x) if math.isfinite(x) else math.inf for x in result.controller_state_max
+    ]
     return m
 
 
 def simulate_run(cfg: RunConfig, duration_s: float, engine: str = 'compiled') -> dict[str, Any]:
     """Simulate ``cfg`` offline for ``duration_s`` and return its metrics."""
     ref = build_reference(cfg)
-    result = simulate(cfg.plant, cfg.controller, ref, duration_s,
-                      engine=engine)  # type: ignore[arg-type]
+    result = simulate(cfg.plant, cfg.controller, ref, duration_s, engine=engine)  # type: ignore[arg-type]
     m = metrics_of(cfg, result, ref)
     m['engine'] = engine
     m['duration_s'] = result.steps * result.sample_period_s
@@ -118,9 +126,15 @@ def run_parameters(cfg: RunConfig, params: dict[str, Any]) -> dict[str, Any]:
     return {'nodes': params, 'preset': cfg.preset}
 
 
-def experiment_run(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
-                   processes: bool = False, bag_dir: str | None = None,
-                   domain_id: int | None = None) -> dict[str, Any]:
+def experiment_run(
+    cfg: RunConfig,
+    duration_s: float,
+    *,
+    mode: str = 'lockstep',
+    processes: bool = False,
+    bag_dir: str | None = None,
+    domain_id: int | None = None,
+) -> dict[str, Any]:
     """Run the ROS graph, optionally record it, and return the metrics of the run.
 
     The keys are those of :func:`simulate_run` plus ``steps_per_s``, ``mode``,
@@ -135,28 +149,45 @@ def experiment_run(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
         from .bag.writer import BagWriter
 
         writer = BagWriter(bag_dir)
-        writer.write_run_info(run_parameters(cfg, node_parameters(
-            cfg, duration_s, mode, True, not processes)), __version__)
+        writer.write_run_info(
+            run_parameters(cfg, node_parameters(cfg, duration_s, mode, True, not processes)),
+            __version__,
+        )
     try:
-        run = run_graph(cfg, duration_s, mode=mode, processes=processes, domain_id=domain_id,
-                        writer=writer)
+        run = run_graph(
+            cfg, duration_s, mode=mode, processes=processes, domain_id=domain_id, writer=writer
+        )
     finally:
         if writer is not None:
             writer.close()
     sig = run.signals
     ref = build_reference(cfg)
     if mode == 'lockstep':
-        m = tracking_metrics(sig['reference_m'], sig['reference_model_m'], sig['measurement_m'],
-                             sig['command_v'], cfg.sample_period_s,
-                             period_s=fundamental_period_s(ref), frequency_hz=_frequency(cfg),
-                             **run_stability_inputs(cfg, sig['reference_m']))
+        m = tracking_metrics(
+            sig['reference_m'],
+            sig['reference_model_m'],
+            sig['measurement_m'],
+            sig['command_v'],
+            cfg.sample_period_s,
+            period_s=fundamental_period_s(ref),
+            frequency_hz=_frequency(cfg),
+            **run_stability_inputs(cfg, sig['reference_m']),
+        )
     else:
         m = wallclock_metrics(cfg, sig, ref)
         m['deadline_misses'] = run.deadline_misses
         m['startup_samples'] = run.startup_samples
-    m.update(preset=cfg.preset, waveform=cfg.reference.waveform, mode=mode,
-             processes=processes, steps_per_s=run.steps_per_s, wall_s=run.wall_s,
-             recorded=run.counts, bag=bag_dir, duration_s=run.steps * cfg.sample_period_s)
+    m.update(
+        preset=cfg.preset,
+        waveform=cfg.reference.waveform,
+        mode=mode,
+        processes=processes,
+        steps_per_s=run.steps_per_s,
+        wall_s=run.wall_s,
+        recorded=run.counts,
+        bag=bag_dir,
+        duration_s=run.steps * cfg.sample_period_s,
+    )
     return m
 
 
@@ -173,13 +204,19 @@ def wallclock_metrics(cfg: RunConfig, sig: dict[str, Any], ref: Reference) -> di
     e = sig['tracking_error_m']
     n = min(ym.size, e.size, sig['command_v'].size)
     y = ym[:n] - e[:n]
-    m = tracking_metrics(ym[:n], ym[:n], y, sig['command_v'][:n], cfg.sample_period_s,
-                         period_s=fundamental_period_s(ref),
-                         frequency_hz=cfg.reference.frequency_hz,
-                         **run_stability_inputs(cfg, ym[:n]))
+    m = tracking_metrics(
+        ym[:n],
+        ym[:n],
+        y,
+        sig['command_v'][:n],
+        cfg.sample_period_s,
+        period_s=fundamental_period_s(ref),
+        frequency_hz=cfg.reference.frequency_hz,
+        **run_stability_inputs(cfg, ym[:n]),
+    )
     m['rms_ref_error_m'] = None
     m['max_abs_ref_error_m'] = None
-    m['rma'] = m['max_abs_error_m'] / float(np.ptp(ym[n // 2:n])) if n > 1 else None
+    m['rma'] = m['max_abs_error_m'] / float(np.ptp(ym[n // 2 : n])) if n > 1 else None
     m['steps'] = int(sig['measurement_m'].size)
     m['commands'] = int(n)
     return m

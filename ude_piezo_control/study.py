@@ -35,8 +35,13 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from .analysis.metrics import decidable_duration_s, plant_input_limits_v, tracking_metrics
-from .baselines import (BaselineDesign, conventional_ude, inverse_pi_baseline, pid_baseline,
-                        simulate_baseline)
+from .baselines import (
+    BaselineDesign,
+    conventional_ude,
+    inverse_pi_baseline,
+    pid_baseline,
+    simulate_baseline,
+)
 from .config import ConfigError, RunConfig, build_config
 from .core.errors import ParameterError
 from .core.plant import PlantParameters
@@ -55,8 +60,22 @@ LABELS = {
 METRICS = ('rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m')
 
 #: Default grid of the frequency sweep, Hz (10 Hz .. 2 kHz; 1450 Hz = 50 % of fn).
-SWEEP_FREQUENCIES_HZ = (10.0, 20.0, 50.0, 100.0, 200.0, 300.0, 500.0, 700.0, 900.0, 1100.0,
-                        1300.0, 1450.0, 1700.0, 2000.0)
+SWEEP_FREQUENCIES_HZ = (
+    10.0,
+    20.0,
+    50.0,
+    100.0,
+    200.0,
+    300.0,
+    500.0,
+    700.0,
+    900.0,
+    1100.0,
+    1300.0,
+    1450.0,
+    1700.0,
+    2000.0,
+)
 #: Default grid of the robustness map: damping ratios and resonance factors (x 2900 Hz).
 MAP_DAMPING = (0.03, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.3)
 MAP_RESONANCE_FACTORS = (0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
@@ -72,6 +91,7 @@ Progress = Callable[[int, str], Any]
 
 # --- designs ----------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Design:
     """One controller at one frequency: a UDE parameter set or a baseline, and its origin."""
@@ -86,12 +106,16 @@ class Design:
 def tuned_dirs() -> list[Path]:
     """Where tuned YAML files are looked for: ./config, the source tree, the install share."""
     here = Path(__file__).resolve().parent
-    return [Path.cwd() / 'config', here.parent / 'config',
-            Path(sys.prefix) / 'share' / 'ude_piezo_control' / 'config']
+    return [
+        Path.cwd() / 'config',
+        here.parent / 'config',
+        Path(sys.prefix) / 'share' / 'ude_piezo_control' / 'config',
+    ]
 
 
-def tuned_yaml(preset: str, frequency_hz: float,
-               dirs: Sequence[Path] | None = None) -> Path | None:
+def tuned_yaml(
+    preset: str, frequency_hz: float, dirs: Sequence[Path] | None = None
+) -> Path | None:
     """The tuned design file for ``preset`` (else ``default``) at ``frequency_hz``, if any."""
     for d in dirs if dirs is not None else tuned_dirs():
         for name in dict.fromkeys((preset, 'default')):
@@ -107,7 +131,7 @@ def tuned_files(dirs: Sequence[Path] | None = None) -> dict[float, Path]:
     for d in dirs if dirs is not None else tuned_dirs():
         for p in sorted(d.glob('tuned_default_*hz.yaml')) if d.is_dir() else []:
             try:
-                f = float(p.name[len('tuned_default_'):-len('hz.yaml')])
+                f = float(p.name[len('tuned_default_') : -len('hz.yaml')])
             except ValueError:
                 continue
             out.setdefault(f, p)
@@ -119,8 +143,9 @@ def load_controller(path: Path) -> ControllerParameters:
     return build_config('default', [path]).controller
 
 
-def rescale_design(params: ControllerParameters, frequency_hz: float,
-                   plant: PlantParameters) -> ControllerParameters:
+def rescale_design(
+    params: ControllerParameters, frequency_hz: float, plant: PlantParameters
+) -> ControllerParameters:
     """Move a tuned design to another reference frequency.
 
     k and alpha are kept; each resonator keeps its damping: alpha_n scales with f and beta_n
@@ -137,15 +162,24 @@ def rescale_design(params: ControllerParameters, frequency_hz: float,
     return params.replace(
         internal_model_frequency_hz=float(frequency_hz),
         internal_model_harmonics=tuple(params.internal_model_harmonics[i] for i in keep),
-        internal_model_alpha_rad_s=tuple(params.internal_model_alpha_rad_s[i] * ratio
-                                         for i in keep),
-        internal_model_beta_rad2_s2=tuple(params.internal_model_beta_rad2_s2[i] * ratio ** 2
-                                          for i in keep))
+        internal_model_alpha_rad_s=tuple(
+            params.internal_model_alpha_rad_s[i] * ratio for i in keep
+        ),
+        internal_model_beta_rad2_s2=tuple(
+            params.internal_model_beta_rad2_s2[i] * ratio**2 for i in keep
+        ),
+    )
 
 
-def tuned_design(cfg: RunConfig, frequency_hz: float, *, mode: str = 'tune',
-                 tune_budget: int = 120, tune_time_limit_s: float = 30.0,
-                 dirs: Sequence[Path] | None = None) -> Design:
+def tuned_design(
+    cfg: RunConfig,
+    frequency_hz: float,
+    *,
+    mode: str = 'tune',
+    tune_budget: int = 120,
+    tune_time_limit_s: float = 30.0,
+    dirs: Sequence[Path] | None = None,
+) -> Design:
     """The tuned UDE at ``frequency_hz``: a matching YAML, else tune() or a rescaled design.
 
     ``mode`` is ``'tune'`` (run :func:`~ude_piezo_control.design.tune.tune`) or
@@ -162,17 +196,27 @@ def tuned_design(cfg: RunConfig, frequency_hz: float, *, mode: str = 'tune',
 
         p, info = tune(cfg, frequency_hz, budget=tune_budget, time_limit_s=tune_time_limit_s)
         state = 'feasible' if info['feasible'] else 'NOT feasible (initial design)'
-        return Design('tuned-ude', frequency_hz, ude=p,
-                      source=f'tune(budget={tune_budget}, {tune_time_limit_s:g} s): {state}')
+        return Design(
+            'tuned-ude',
+            frequency_hz,
+            ude=p,
+            source=f'tune(budget={tune_budget}, {tune_time_limit_s:g} s): {state}',
+        )
     files = tuned_files(dirs)
     if not files:
-        raise ConfigError('no tuned_default_<f>hz.yaml found in '
-                          + ', '.join(str(d) for d in (dirs or tuned_dirs())))
+        raise ConfigError(
+            'no tuned_default_<f>hz.yaml found in '
+            + ', '.join(str(d) for d in (dirs or tuned_dirs()))
+        )
     f0 = min(files, key=lambda f: abs(math.log(f / frequency_hz)))
     base = load_controller(files[f0])
     _check_period(base, ts, files[f0])
-    return Design('tuned-ude', frequency_hz, ude=rescale_design(base, frequency_hz, cfg.plant),
-                  source=f'rescaled from {_short(files[f0])}')
+    return Design(
+        'tuned-ude',
+        frequency_hz,
+        ude=rescale_design(base, frequency_hz, cfg.plant),
+        source=f'rescaled from {_short(files[f0])}',
+    )
 
 
 def _short(path: Path) -> str:
@@ -184,15 +228,24 @@ def _short(path: Path) -> str:
 
 def _check_period(p: ControllerParameters, ts: float, where: Path) -> None:
     if not math.isclose(p.sample_period_s, ts, rel_tol=1e-12):
-        raise ParameterError('sample_period_s', p.sample_period_s,
-                             f'{where} is for another sample period than the plant ({ts})')
+        raise ParameterError(
+            'sample_period_s',
+            p.sample_period_s,
+            f'{where} is for another sample period than the plant ({ts})',
+        )
 
 
 class Designer:
     """Builds every controller's design for one configuration (rules evaluated once)."""
 
-    def __init__(self, cfg: RunConfig, *, tuned_mode: str = 'tune', tune_budget: int = 120,
-                 tune_time_limit_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        *,
+        tuned_mode: str = 'tune',
+        tune_budget: int = 120,
+        tune_time_limit_s: float = 30.0,
+    ) -> None:
         self.cfg = cfg
         self.tuned_mode = tuned_mode
         self.tune_budget = tune_budget
@@ -208,18 +261,32 @@ class Designer:
         """The design of ``controller`` at ``frequency_hz``."""
         cfg, f = self.cfg, float(frequency_hz)
         if controller == 'paper-ude':
-            return Design(controller, f, ude=cfg.controller.replace(
-                internal_model_frequency_hz=f), source='configured controller (default: the '
-                'paper\'s gains, Section IV.B)')
+            return Design(
+                controller,
+                f,
+                ude=cfg.controller.replace(internal_model_frequency_hz=f),
+                source="configured controller (default: the paper's gains, Section IV.B)",
+            )
         if controller == 'tuned-ude':
-            return tuned_design(cfg, f, mode=self.tuned_mode, tune_budget=self.tune_budget,
-                                tune_time_limit_s=self.tune_time_limit_s)
+            return tuned_design(
+                cfg,
+                f,
+                mode=self.tuned_mode,
+                tune_budget=self.tune_budget,
+                tune_time_limit_s=self.tune_time_limit_s,
+            )
         if controller == 'conventional-ude':
             p, info = self._once('conv', lambda: conventional_ude(cfg.plant, cfg.controller))
-            return Design(controller, f, ude=p.replace(internal_model_frequency_hz=f), source=(
-                f'k = {p.error_gain_per_s:.4g} 1/s, '
-                f"T_f = {info['filter_time_constant_s'] * 1e6:.4g} us"
-                ' (widest first-order G_f with 6 dB / 30 deg margins)'))
+            return Design(
+                controller,
+                f,
+                ude=p.replace(internal_model_frequency_hz=f),
+                source=(
+                    f'k = {p.error_gain_per_s:.4g} 1/s, '
+                    f'T_f = {info["filter_time_constant_s"] * 1e6:.4g} us'
+                    ' (widest first-order G_f with 6 dB / 30 deg margins)'
+                ),
+            )
         if controller == 'pid':
             b = self._once('pid', lambda: pid_baseline(cfg.plant))
             return Design(controller, f, baseline=b, source=b.rule)
@@ -242,8 +309,13 @@ def check_controllers(names: Iterable[str]) -> list[str]:
 
 # --- one run ----------------------------------------------------------------------------------
 
-def run_duration_s(duration_s: float, frequency_hz: float, sample_period_s: float = 1.0e-5,
-                   max_abs_pole: float | None = None) -> float:
+
+def run_duration_s(
+    duration_s: float,
+    frequency_hz: float,
+    sample_period_s: float = 1.0e-5,
+    max_abs_pole: float | None = None,
+) -> float:
     """``duration_s``, lengthened until the window can give a stability verdict.
 
     The window (second half, whole periods) holds at least :data:`MIN_PERIODS` reference
@@ -259,8 +331,9 @@ def run_duration_s(duration_s: float, frequency_hz: float, sample_period_s: floa
     return decidable_duration_s(d, sample_period_s, 1.0 / float(frequency_hz))
 
 
-def design_linear_stability(plant: PlantParameters, reference: ReferenceParameters,
-                            design: Design) -> dict[str, Any] | None:
+def design_linear_stability(
+    plant: PlantParameters, reference: ReferenceParameters, design: Design
+) -> dict[str, Any] | None:
     """``linear_stable`` and ``max_abs_pole`` of a UDE design on ``plant`` (None: baseline)."""
     from .design.linear import linear_stability
 
@@ -270,9 +343,15 @@ def design_linear_stability(plant: PlantParameters, reference: ReferenceParamete
     return linear_stability(RunConfig(plant, design.ude, ref))
 
 
-def run_design(plant: PlantParameters, reference: ReferenceParameters, design: Design,
-               duration_s: float, *, lengthen: bool = False,
-               with_linear: bool = True) -> dict[str, Any]:
+def run_design(
+    plant: PlantParameters,
+    reference: ReferenceParameters,
+    design: Design,
+    duration_s: float,
+    *,
+    lengthen: bool = False,
+    with_linear: bool = True,
+) -> dict[str, Any]:
     """Simulate one design on ``plant`` (compiled core) and return its metrics.
 
     For a UDE design, ``linear_stable`` and ``max_abs_pole`` come from the design code
@@ -285,41 +364,73 @@ def run_design(plant: PlantParameters, reference: ReferenceParameters, design: D
     ref = reference.replace(waveform='sine', frequency_hz=design.frequency_hz).build()
     linear = design_linear_stability(plant, reference, design)
     if lengthen:
-        duration_s = run_duration_s(duration_s, design.frequency_hz, plant.sample_period_s,
-                                    linear['max_abs_pole'] if linear else None)
+        duration_s = run_duration_s(
+            duration_s,
+            design.frequency_hz,
+            plant.sample_period_s,
+            linear['max_abs_pole'] if linear else None,
+        )
     limits = (plant.input_voltage_min_v, plant.input_voltage_max_v)
     if design.ude is not None:
         res = simulate(plant, design.ude, ref, duration_s)
-        limits = plant_input_limits_v(limits, (design.ude.voltage_min_v,
-                                               design.ude.voltage_max_v))
+        limits = plant_input_limits_v(limits, (design.ude.voltage_min_v, design.ude.voltage_max_v))
     elif design.baseline is not None:
         res = simulate_baseline(plant, design.baseline, ref, duration_s)
     else:
         raise ParameterError('design', design.controller, 'has neither a UDE nor a baseline')
-    m = tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                         res.command_v, res.sample_period_s, limits, ref.period_s,
-                         design.frequency_hz, lsb_m=plant.sensor_resolution_m or 1.2e-9,
-                         noise_std_m=plant.sensor_noise_std_m,
-                         linear=linear if with_linear else None)
+    m = tracking_metrics(
+        res.reference_m,
+        res.reference_model_m,
+        res.measurement_m,
+        res.command_v,
+        res.sample_period_s,
+        limits,
+        ref.period_s,
+        design.frequency_hz,
+        lsb_m=plant.sensor_resolution_m or 1.2e-9,
+        noise_std_m=plant.sensor_noise_std_m,
+        linear=linear if with_linear else None,
+    )
     if linear is not None:
         m.update(linear_stable=linear['linear_stable'], max_abs_pole=linear['max_abs_pole'])
-    m.update(controller=design.controller, source=design.source,
-             duration_s=res.steps * res.sample_period_s)
+    m.update(
+        controller=design.controller,
+        source=design.source,
+        duration_s=res.steps * res.sample_period_s,
+    )
     return m
 
 
 def _row(m: dict[str, Any]) -> dict[str, Any]:
-    keys = ('controller', 'frequency_hz') + METRICS + (
-        'stable', 'stable_reason', 'linear_stable', 'max_abs_pole', 'max_abs_ref_error_m',
-        'duration_s', 'window_s', 'source')
+    keys = (
+        ('controller', 'frequency_hz')
+        + METRICS
+        + (
+            'stable',
+            'stable_reason',
+            'linear_stable',
+            'max_abs_pole',
+            'max_abs_ref_error_m',
+            'duration_s',
+            'window_s',
+            'source',
+        )
+    )
     return {k: m[k] for k in keys}
 
 
 # --- compare ----------------------------------------------------------------------------------
 
-def compare(cfg: RunConfig, frequencies_hz: Sequence[float], *, duration_s: float = 0.5,
-            controllers: Sequence[str] = CONTROLLERS, tuned_mode: str = 'tune',
-            progress: bool = False) -> dict[str, Any]:
+
+def compare(
+    cfg: RunConfig,
+    frequencies_hz: Sequence[float],
+    *,
+    duration_s: float = 0.5,
+    controllers: Sequence[str] = CONTROLLERS,
+    tuned_mode: str = 'tune',
+    progress: bool = False,
+) -> dict[str, Any]:
     """Every controller at every frequency: one row per pair (JSON-able dict).
 
     Returns
@@ -338,13 +449,19 @@ def compare(cfg: RunConfig, frequencies_hz: Sequence[float], *, duration_s: floa
         for f in freqs:
             d = designer.design(c, f)
             designs[f'{c}@{f:g}'] = d.source
-            rows.append(_row(run_design(cfg.plant, cfg.reference, d, duration_s,
-                                        lengthen=True)))
+            rows.append(_row(run_design(cfg.plant, cfg.reference, d, duration_s, lengthen=True)))
             bar.update(1)
     bar.close()
-    return {'command': 'compare', 'preset': cfg.preset, 'duration_s': float(duration_s),
-            'controllers': controllers, 'frequencies_hz': freqs, 'rows': rows,
-            'designs': designs, 'notes': NOTES}
+    return {
+        'command': 'compare',
+        'preset': cfg.preset,
+        'duration_s': float(duration_s),
+        'controllers': controllers,
+        'frequencies_hz': freqs,
+        'rows': rows,
+        'designs': designs,
+        'notes': NOTES,
+    }
 
 
 NOTES = [
@@ -376,23 +493,31 @@ def _fmt(x: Any, scale: float, unit: str, width: int = 10) -> str:
 
 def format_compare(result: dict[str, Any]) -> str:
     """The compare table: controller x frequency x (RMS e_m, max |e_m|, RMA, RMS e_r)."""
-    head = (f"{'controller':28s}{'f / Hz':>8s}{'RMS e_m':>13s}{'max |e_m|':>13s}{'RMA':>10s}"
-            f"{'RMS e_r':>13s}{'stable':>8s}")
-    lines = [f"controllers on the {result['preset']} plant, {result['duration_s']:g} s per run "
-             '(longer where the window needs it; metrics over the steady-state window)', head,
-             '-' * len(head)]
+    head = (
+        f'{"controller":28s}{"f / Hz":>8s}{"RMS e_m":>13s}{"max |e_m|":>13s}{"RMA":>10s}'
+        f'{"RMS e_r":>13s}{"stable":>8s}'
+    )
+    lines = [
+        f'controllers on the {result["preset"]} plant, {result["duration_s"]:g} s per run '
+        '(longer where the window needs it; metrics over the steady-state window)',
+        head,
+        '-' * len(head),
+    ]
     for r in result['rows']:
-        lines.append(f"{LABELS.get(r['controller'], r['controller']):28s}"
-                     f"{r['frequency_hz']:8g}{_fmt(r['rms_error_m'], 1e9, ' nm')}"
-                     f"{_fmt(r['max_abs_error_m'], 1e9, ' nm')}{_fmt(r['rma'], 100, ' %', 8)}"
-                     f"{_fmt(r['rms_ref_error_m'], 1e9, ' nm')}"
-                     f"{_verdict(r['stable']):>8s}")
+        lines.append(
+            f'{LABELS.get(r["controller"], r["controller"]):28s}'
+            f'{r["frequency_hz"]:8g}{_fmt(r["rms_error_m"], 1e9, " nm")}'
+            f'{_fmt(r["max_abs_error_m"], 1e9, " nm")}{_fmt(r["rma"], 100, " %", 8)}'
+            f'{_fmt(r["rms_ref_error_m"], 1e9, " nm")}'
+            f'{_verdict(r["stable"]):>8s}'
+        )
     lines.append('')
     odd = [r for r in result['rows'] if r['stable'] is not True]
     if odd:
         lines.append('not stable:')
-        lines += [f"  {r['controller']} at {r['frequency_hz']:g} Hz: {r['stable_reason']}"
-                  for r in odd]
+        lines += [
+            f'  {r["controller"]} at {r["frequency_hz"]:g} Hz: {r["stable_reason"]}' for r in odd
+        ]
     lines += ['designs:'] + [f'  {k}: {v}' for k, v in result['designs'].items()]
     lines += ['notes:'] + [f'  {n}' for n in result['notes']]
     return '\n'.join(lines)
@@ -403,6 +528,7 @@ def _verdict(stable: bool | None) -> str:
 
 
 # --- worker pool ------------------------------------------------------------------------------
+
 
 class _NoBar:
     def update(self, n: int = 1) -> None:
@@ -430,8 +556,14 @@ def _warm_up() -> None:
     simulate_baseline(p, inverse_pi_baseline(p), Sine(1100.0), steps=8)
 
 
-def run_pool(func: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int = 2,
-             desc: str = 'runs', progress: bool = True) -> list[Any]:
+def run_pool(
+    func: Callable[[Any], Any],
+    tasks: Sequence[Any],
+    *,
+    workers: int = 2,
+    desc: str = 'runs',
+    progress: bool = True,
+) -> list[Any]:
     """``[func(t) for t in tasks]`` on ``workers`` processes, results in task order."""
     if workers < 1:
         raise ParameterError('workers', workers, 'must be >= 1')
@@ -461,15 +593,23 @@ def run_pool(func: Callable[[Any], Any], tasks: Sequence[Any], *, workers: int =
 
 # --- frequency sweep --------------------------------------------------------------------------
 
-def _sweep_task(task: tuple[PlantParameters, ReferenceParameters, Design, float]) -> dict[
-        str, Any]:
+
+def _sweep_task(
+    task: tuple[PlantParameters, ReferenceParameters, Design, float],
+) -> dict[str, Any]:
     plant, ref, design, duration = task
     return _row(run_design(plant, ref, design, duration, lengthen=True))
 
 
-def frequency_sweep(cfg: RunConfig, frequencies_hz: Sequence[float] = SWEEP_FREQUENCIES_HZ, *,
-                    controllers: Sequence[str] = CONTROLLERS, duration_s: float = 0.2,
-                    workers: int = 2, progress: bool = True) -> dict[str, Any]:
+def frequency_sweep(
+    cfg: RunConfig,
+    frequencies_hz: Sequence[float] = SWEEP_FREQUENCIES_HZ,
+    *,
+    controllers: Sequence[str] = CONTROLLERS,
+    duration_s: float = 0.2,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict[str, Any]:
     """RMS e_m, e_r (and max, RMA) against reference frequency for each controller.
 
     Each run lasts ``duration_s``, lengthened if needed so that its window gives a stability
@@ -481,13 +621,23 @@ def frequency_sweep(cfg: RunConfig, frequencies_hz: Sequence[float] = SWEEP_FREQ
     controllers = check_controllers(controllers)
     freqs = sorted(set(_check_frequencies(frequencies_hz)))
     designer = Designer(cfg, tuned_mode='rescale')
-    tasks = [(cfg.plant, cfg.reference, designer.design(c, f), float(duration_s))
-             for c in controllers for f in freqs]
-    rows = run_pool(_sweep_task, tasks, workers=workers, desc='frequency sweep',
-                    progress=progress)
-    return {'command': 'sweep', 'preset': cfg.preset, 'duration_s': float(duration_s),
-            'min_periods': MIN_PERIODS, 'controllers': controllers, 'frequencies_hz': freqs,
-            'rows': rows, 'workers': workers, 'notes': NOTES}
+    tasks = [
+        (cfg.plant, cfg.reference, designer.design(c, f), float(duration_s))
+        for c in controllers
+        for f in freqs
+    ]
+    rows = run_pool(_sweep_task, tasks, workers=workers, desc='frequency sweep', progress=progress)
+    return {
+        'command': 'sweep',
+        'preset': cfg.preset,
+        'duration_s': float(duration_s),
+        'min_periods': MIN_PERIODS,
+        'controllers': controllers,
+        'frequencies_hz': freqs,
+        'rows': rows,
+        'workers': workers,
+        'notes': NOTES,
+    }
 
 
 def sweep_series(result: dict[str, Any], key: str) -> dict[str, list[float]]:
@@ -510,25 +660,32 @@ def sweep_series(result: dict[str, Any], key: str) -> dict[str, list[float]]:
 def format_sweep(result: dict[str, Any]) -> str:
     """Tables of RMS e_m and RMS e_r (nm) and RMA (%) against frequency."""
     ctrls = result['controllers']
-    lines = [f"frequency sweep on the {result['preset']} plant ({result['duration_s']:g} s per "
-             f"run, longer where the window needs it to hold {result['min_periods']} periods "
-             f"and 10 ms); * = unstable, ? = undecided"]
-    for key, title, scale, unit in (('rms_error_m', 'RMS e_m = y_m - y', 1e9, 'nm'),
-                                    ('rms_ref_error_m', 'RMS e_r = y_r - y', 1e9, 'nm'),
-                                    ('rma', 'RMA = max|e_m| / p-p y_r', 100.0, '%')):
+    lines = [
+        f'frequency sweep on the {result["preset"]} plant ({result["duration_s"]:g} s per '
+        f'run, longer where the window needs it to hold {result["min_periods"]} periods '
+        f'and 10 ms); * = unstable, ? = undecided'
+    ]
+    for key, title, scale, unit in (
+        ('rms_error_m', 'RMS e_m = y_m - y', 1e9, 'nm'),
+        ('rms_ref_error_m', 'RMS e_r = y_r - y', 1e9, 'nm'),
+        ('rma', 'RMA = max|e_m| / p-p y_r', 100.0, '%'),
+    ):
         series = sweep_series(result, key)
         stable = sweep_series(result, 'stable')
         lines.append('')
         lines.append(f'{title} ({unit})')
-        lines.append(f"{'f / Hz':>8s}" + ''.join(f'{c:>18s}' for c in ctrls))
+        lines.append(f'{"f / Hz":>8s}' + ''.join(f'{c:>18s}' for c in ctrls))
         for i, f in enumerate(result['frequencies_hz']):
             cells = ''
             for c in ctrls:
                 v = series[c][i]
                 st = stable[c][i]
                 mark = ' ' if st == 1.0 else ('?' if math.isnan(st) else '*')
-                cells += (f'{v * scale:17.2f}{mark}' if math.isfinite(v)
-                          else f'{"inf" + mark.strip():>18s}')
+                cells += (
+                    f'{v * scale:17.2f}{mark}'
+                    if math.isfinite(v)
+                    else f'{"inf" + mark.strip():>18s}'
+                )
             lines.append(f'{f:8g}{cells}')
     return '\n'.join(lines)
 
@@ -542,10 +699,14 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
 
     f = np.array(result['frequencies_hz'])
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    for ax, (key, title, scale) in zip(axes, (
+    for ax, (key, title, scale) in zip(
+        axes,
+        (
             ('rms_error_m', 'RMS e_m = y_m - y (nm)', 1e9),
             ('rms_ref_error_m', 'RMS e_r = y_r - y (nm)', 1e9),
-            ('rma', 'RMA = max|e_m| / p-p (%)', 100.0))):
+            ('rma', 'RMA = max|e_m| / p-p (%)', 100.0),
+        ),
+    ):
         series = sweep_series(result, key)
         stable = sweep_series(result, 'stable')
         for c in result['controllers']:
@@ -563,7 +724,7 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
         ax.set_title(title)
         ax.grid(True, which='both', alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"controllers on the {result['preset']} plant (unstable runs not drawn)")
+    fig.suptitle(f'controllers on the {result["preset"]} plant (unstable runs not drawn)')
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -574,29 +735,45 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> Path:
 
 # --- robustness map ---------------------------------------------------------------------------
 
+
 def _map_task(task: tuple[PlantParameters, ReferenceParameters, Design, float]) -> dict[str, Any]:
     plant, ref, design, duration = task
     assert design.ude is not None
     m = run_design(plant, ref, design, duration, lengthen=True, with_linear=False)
     simulated = m['stable']
     stable = False if not m['linear_stable'] else simulated
-    reason = (f"linear loop unstable: closed-loop pole at |z| = {m['max_abs_pole']:.6f}"
-              if not m['linear_stable'] else m['stable_reason'])
-    return {'damping_ratio': plant.damping_ratio,
-            'resonance_frequency_hz': plant.resonance_frequency_hz,
-            'max_abs_pole': m['max_abs_pole'], 'linear_stable': m['linear_stable'],
-            'simulated_stable': simulated, 'simulated_reason': m['stable_reason'],
-            'stable': stable, 'stable_reason': reason,
-            'rms_error_m': m['rms_error_m'], 'rma': m['rma'],
-            'rms_ref_error_m': m['rms_ref_error_m'], 'duration_s': m['duration_s']}
+    reason = (
+        f'linear loop unstable: closed-loop pole at |z| = {m["max_abs_pole"]:.6f}'
+        if not m['linear_stable']
+        else m['stable_reason']
+    )
+    return {
+        'damping_ratio': plant.damping_ratio,
+        'resonance_frequency_hz': plant.resonance_frequency_hz,
+        'max_abs_pole': m['max_abs_pole'],
+        'linear_stable': m['linear_stable'],
+        'simulated_stable': simulated,
+        'simulated_reason': m['stable_reason'],
+        'stable': stable,
+        'stable_reason': reason,
+        'rms_error_m': m['rms_error_m'],
+        'rma': m['rma'],
+        'rms_ref_error_m': m['rms_ref_error_m'],
+        'duration_s': m['duration_s'],
+    }
 
 
-def robustness_map(cfg: RunConfig, frequency_hz: float, *,
-                   damping: Sequence[float] = MAP_DAMPING,
-                   resonance_factors: Sequence[float] = MAP_RESONANCE_FACTORS,
-                   designs: Sequence[str] = ('paper-ude', 'tuned-ude'),
-                   duration_s: float = 0.2, workers: int = 2,
-                   progress: bool = True) -> dict[str, Any]:
+def robustness_map(
+    cfg: RunConfig,
+    frequency_hz: float,
+    *,
+    damping: Sequence[float] = MAP_DAMPING,
+    resonance_factors: Sequence[float] = MAP_RESONANCE_FACTORS,
+    designs: Sequence[str] = ('paper-ude', 'tuned-ude'),
+    duration_s: float = 0.2,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Stability and RMS e_m over damping ratio x resonance frequency for UDE designs.
 
     A cell is ``stable`` when the linear loop is stable at the slopes spanning the
@@ -607,8 +784,9 @@ def robustness_map(cfg: RunConfig, frequency_hz: float, *,
     """
     for d in designs:
         if d not in ('paper-ude', 'tuned-ude', 'conventional-ude'):
-            raise ParameterError('design', d, 'the map is for UDE designs: paper-ude, '
-                                 'tuned-ude, conventional-ude')
+            raise ParameterError(
+                'design', d, 'the map is for UDE designs: paper-ude, tuned-ude, conventional-ude'
+            )
     f = _check_frequencies([frequency_hz])[0]
     zs = [float(z) for z in damping]
     fs = [float(x) for x in resonance_factors]
@@ -618,34 +796,51 @@ def robustness_map(cfg: RunConfig, frequency_hz: float, *,
     for d in designs:
         for z in zs:
             for x in fs:
-                p = cfg.plant.replace(damping_ratio=z,
-                                      resonance_frequency_hz=x * NOMINAL_RESONANCE_HZ)
+                p = cfg.plant.replace(
+                    damping_ratio=z, resonance_frequency_hz=x * NOMINAL_RESONANCE_HZ
+                )
                 tasks.append((p, cfg.reference, chosen[d], float(duration_s)))
-    cells = run_pool(_map_task, tasks, workers=workers, desc=f'robustness map {f:g} Hz',
-                     progress=progress)
+    cells = run_pool(
+        _map_task, tasks, workers=workers, desc=f'robustness map {f:g} Hz', progress=progress
+    )
     maps: dict[str, Any] = {}
     i = 0
     for d in designs:
         grid = []
         for _ in zs:
-            grid.append(cells[i:i + len(fs)])
+            grid.append(cells[i : i + len(fs)])
             i += len(fs)
-        maps[d] = {'source': chosen[d].source, 'cells': grid,
-                   'presets_stable': _presets_stable(grid, zs, fs)}
-    return {'command': 'sweep --robustness', 'preset': cfg.preset, 'frequency_hz': f,
-            'damping_ratios': zs, 'resonance_factors': fs,
-            'resonance_frequencies_hz': [x * NOMINAL_RESONANCE_HZ for x in fs],
-            'duration_s': float(duration_s), 'maps': maps, 'workers': workers}
+        maps[d] = {
+            'source': chosen[d].source,
+            'cells': grid,
+            'presets_stable': _presets_stable(grid, zs, fs),
+        }
+    return {
+        'command': 'sweep --robustness',
+        'preset': cfg.preset,
+        'frequency_hz': f,
+        'damping_ratios': zs,
+        'resonance_factors': fs,
+        'resonance_frequencies_hz': [x * NOMINAL_RESONANCE_HZ for x in fs],
+        'duration_s': float(duration_s),
+        'maps': maps,
+        'workers': workers,
+    }
 
 
-def _presets_stable(grid: list[list[dict[str, Any]]], zs: list[float],
-                    fs: list[float]) -> bool | None:
+def _presets_stable(
+    grid: list[list[dict[str, Any]]], zs: list[float], fs: list[float]
+) -> bool | None:
     """Every cell with 0.05 <= zeta <= 0.2 and 0.8 <= fn factor <= 1.2 stable.
 
     False if one of them is not; None if there is none or one is undecided.
     """
-    inside = [grid[i][j]['stable'] for i, z in enumerate(zs) for j, x in enumerate(fs)
-              if 0.05 - 1e-12 <= z <= 0.2 + 1e-12 and 0.8 - 1e-12 <= x <= 1.2 + 1e-12]
+    inside = [
+        grid[i][j]['stable']
+        for i, z in enumerate(zs)
+        for j, x in enumerate(fs)
+        if 0.05 - 1e-12 <= z <= 0.2 + 1e-12 and 0.8 - 1e-12 <= x <= 1.2 + 1e-12
+    ]
     if not inside or (None in inside and False not in inside):
         return None
     return all(inside)
@@ -653,16 +848,24 @@ def _presets_stable(grid: list[list[dict[str, Any]]], zs: list[float],
 
 def format_map(result: dict[str, Any]) -> str:
     """One table per design: RMS e_m in nm per cell, or UNST."""
-    lines = [f"robustness map at {result['frequency_hz']:g} Hz: RMS e_m (nm) over damping ratio "
-             f"(rows) x resonance frequency (columns); UNST = unstable, ? = undecided"]
+    lines = [
+        f'robustness map at {result["frequency_hz"]:g} Hz: RMS e_m (nm) over damping ratio '
+        f'(rows) x resonance frequency (columns); UNST = unstable, ? = undecided'
+    ]
     for name, m in result['maps'].items():
-        lines += ['', f"{LABELS.get(name, name)} ({m['source']}); stable over zeta 0.05..0.2, "
-                  f"fn +-20 %: {_yes(m['presets_stable'])}",
-                  f"{'zeta':>6s}" + ''.join(f'{fn:>9.0f}' for fn in
-                                           result['resonance_frequencies_hz'])]
+        lines += [
+            '',
+            f'{LABELS.get(name, name)} ({m["source"]}); stable over zeta 0.05..0.2, '
+            f'fn +-20 %: {_yes(m["presets_stable"])}',
+            f'{"zeta":>6s}' + ''.join(f'{fn:>9.0f}' for fn in result['resonance_frequencies_hz']),
+        ]
         for z, row in zip(result['damping_ratios'], m['cells']):
-            cells = ''.join(f"{c['rms_error_m'] * 1e9:9.2f}" if c['stable'] else
-                            f"{'UNST' if c['stable'] is False else '?':>9s}" for c in row)
+            cells = ''.join(
+                f'{c["rms_error_m"] * 1e9:9.2f}'
+                if c['stable']
+                else f'{"UNST" if c["stable"] is False else "?":>9s}'
+                for c in row
+            )
             lines.append(f'{z:6.3g}{cells}')
     return '\n'.join(lines)
 
@@ -681,33 +884,56 @@ def plot_map(result: dict[str, Any], path: str | Path) -> Path:
     names = list(result['maps'])
     fig, axes = plt.subplots(1, len(names), figsize=(6.2 * len(names), 4.8), squeeze=False)
     zs, fns = result['damping_ratios'], result['resonance_frequencies_hz']
-    vals = [c['rms_error_m'] * 1e9 for m in result['maps'].values() for row in m['cells']
-            for c in row if c['stable']]
+    vals = [
+        c['rms_error_m'] * 1e9
+        for m in result['maps'].values()
+        for row in m['cells']
+        for c in row
+        if c['stable']
+    ]
     lo, hi = (min(vals), max(vals)) if vals else (1.0, 10.0)
     im = None
     for ax, name in zip(axes[0], names):
         cells = result['maps'][name]['cells']
-        data = np.array([[c['rms_error_m'] * 1e9 if c['stable'] else np.nan for c in row]
-                         for row in cells])
-        im = ax.imshow(np.log10(data), origin='lower', aspect='auto', cmap='viridis',
-                       vmin=math.log10(lo), vmax=math.log10(max(hi, lo * 1.01)))
+        data = np.array(
+            [[c['rms_error_m'] * 1e9 if c['stable'] else np.nan for c in row] for row in cells]
+        )
+        im = ax.imshow(
+            np.log10(data),
+            origin='lower',
+            aspect='auto',
+            cmap='viridis',
+            vmin=math.log10(lo),
+            vmax=math.log10(max(hi, lo * 1.01)),
+        )
         for i, row in enumerate(cells):
             for j, c in enumerate(row):
-                text = f"{c['rms_error_m'] * 1e9:.1f}" if c['stable'] else 'UNST'
-                ax.text(j, i, text, ha='center', va='center', fontsize=7,
-                        color='white' if c['stable'] else 'red')
+                text = f'{c["rms_error_m"] * 1e9:.1f}' if c['stable'] else 'UNST'
+                ax.text(
+                    j,
+                    i,
+                    text,
+                    ha='center',
+                    va='center',
+                    fontsize=7,
+                    color='white' if c['stable'] else 'red',
+                )
         ax.set_xticks(range(len(fns)), [f'{x:.0f}' for x in fns], fontsize=8)
         ax.set_yticks(range(len(zs)), [f'{z:g}' for z in zs], fontsize=8)
         ax.set_xlabel('resonance frequency fn (Hz)')
         ax.set_ylabel('damping ratio zeta')
         # The target region: zeta 0.05 .. 0.2, fn +-20 %.
         zi = [i for i, z in enumerate(zs) if 0.05 - 1e-12 <= z <= 0.2 + 1e-12]
-        fj = [j for j, x in enumerate(result['resonance_factors'])
-              if 0.8 - 1e-12 <= x <= 1.2 + 1e-12]
+        fj = [
+            j for j, x in enumerate(result['resonance_factors']) if 0.8 - 1e-12 <= x <= 1.2 + 1e-12
+        ]
         if zi and fj:
-            ax.add_patch(plt.Rectangle((fj[0] - 0.5, zi[0] - 0.5), len(fj), len(zi), fill=False,
-                                       ec='orange', lw=2))
-        ax.set_title(f"{LABELS.get(name, name)} at {result['frequency_hz']:g} Hz", fontsize=10)
+            ax.add_patch(
+                plt.Rectangle(
+                    (fj[0] - 0.5, zi[0] - 0.5), len(fj), len(zi), fill=False, ec='orange', lw=2
+                )
+            )
+        ax.set_title(f'{LABELS.get(name, name)} at {result["frequency_hz"]:g} Hz', fontsize=10)
     if im is not None:
         fig.colorbar(im, ax=axes[0].tolist(), label='log10 RMS e_m (nm)')
     out = Path(path)
@@ -720,12 +946,34 @@ def plot_map(result: dict[str, Any], path: str | Path) -> Path:
 def with_frequency(cfg: RunConfig, frequency_hz: float) -> RunConfig:
     """``cfg`` with the reference and internal-model frequency set to ``frequency_hz``."""
     f = float(frequency_hz)
-    return dataclasses.replace(cfg, controller=cfg.controller.replace(
-        internal_model_frequency_hz=f), reference=cfg.reference.replace(frequency_hz=f))
+    return dataclasses.replace(
+        cfg,
+        controller=cfg.controller.replace(internal_model_frequency_hz=f),
+        reference=cfg.reference.replace(frequency_hz=f),
+    )
 
 
-__all__ = ['CONTROLLERS', 'Design', 'Designer', 'LABELS', 'MAP_DAMPING', 'MAP_RESONANCE_FACTORS',
-           'SWEEP_FREQUENCIES_HZ', 'compare', 'format_compare', 'format_map', 'format_sweep',
-           'frequency_sweep', 'plot_map', 'plot_sweep', 'rescale_design', 'robustness_map',
-           'run_design', 'run_pool', 'sweep_series', 'tuned_design', 'tuned_yaml',
-           'with_frequency']
+__all__ = [
+    'CONTROLLERS',
+    'Design',
+    'Designer',
+    'LABELS',
+    'MAP_DAMPING',
+    'MAP_RESONANCE_FACTORS',
+    'SWEEP_FREQUENCIES_HZ',
+    'compare',
+    'format_compare',
+    'format_map',
+    'format_sweep',
+    'frequency_sweep',
+    'plot_map',
+    'plot_sweep',
+    'rescale_design',
+    'robustness_map',
+    'run_design',
+    'run_pool',
+    'sweep_series',
+    'tuned_design',
+    'tuned_yaml',
+    'with_frequency',
+]

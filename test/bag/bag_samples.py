@@ -27,8 +27,7 @@ def write_sample_bag(directory: Path, n: int = 1000, **kwargs: object) -> Path:
         bag.add_topic(Y_TOPIC, 'std_msgs/msg/Float64')
         bag.add_topic(U_TOPIC, 'std_msgs/msg/Float64')
         bag.add_topic(CLOCK_TOPIC, 'rosgraph_msgs/msg/Clock')
-        bag.write_run_info({'plant': {'gain_m_per_v': 1.5e-6}, 'sample_period_s': 1e-4},
-                           '0.1.0')
+        bag.write_run_info({'plant': {'gain_m_per_v': 1.5e-6}, 'sample_period_s': 1e-4}, '0.1.0')
         for i in range(n):
             t = START_NS + i * PERIOD_NS
             bag.write(CLOCK_TOPIC, encode_clock_ns(t), t, t)

@@ -10,33 +10,50 @@ from typing import Any
 
 import numpy as np
 import pytest
+from foreign_bags import write_timed_bag
 
-from ude_piezo_control.analysis.bagrun import (LOOP_TOPICS, RecordedRun, analyze,
-                                               estimate_frequency_hz, load_run, run_metrics)
+from ude_piezo_control.analysis.bagrun import (
+    LOOP_TOPICS,
+    RecordedRun,
+    analyze,
+    estimate_frequency_hz,
+    load_run,
+    run_metrics,
+)
 from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import SimulationResult, simulate
 from ude_piezo_control.runs import build_reference, experiment_run, simulate_run
 
-from foreign_bags import write_timed_bag
-
 DURATION_S = 0.05
 START_NS = 1_700_000_000_000_000_000
 #: Keys of ``ude-piezo simulate --json`` that a bag determines.
-TRACKING_KEYS = ('rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
-                 'max_abs_ref_error_m', 'stable', 'frequency_hz', 'sample_period_s', 'steps',
-                 'window_s', 'window_start_s')
+TRACKING_KEYS = (
+    'rms_error_m',
+    'max_abs_error_m',
+    'rma',
+    'rms_ref_error_m',
+    'max_abs_ref_error_m',
+    'stable',
+    'frequency_hz',
+    'sample_period_s',
+    'steps',
+    'window_s',
+    'window_start_s',
+)
 RUN_KEYS = TRACKING_KEYS + ('saturated_samples', 'preset', 'waveform', 'duration_s')
 
 
-def assert_same(got: dict[str, Any], want: dict[str, Any], keys: tuple[str, ...],
-                rel: float = 1e-12) -> None:
+def assert_same(
+    got: dict[str, Any], want: dict[str, Any], keys: tuple[str, ...], rel: float = 1e-12
+) -> None:
     for key in keys:
         g, w = got[key], want[key]
         if isinstance(w, float) and not isinstance(w, bool):
-            assert isinstance(g, float) and math.isclose(g, w, rel_tol=rel, abs_tol=0.0), \
+            assert isinstance(g, float) and math.isclose(g, w, rel_tol=rel, abs_tol=0.0), (
                 f'{key}: {g!r} != {w!r}'
+            )
         else:
             assert g == w, f'{key}: {g!r} != {w!r}'
 
@@ -50,8 +67,10 @@ def sim_1100() -> tuple[Any, SimulationResult, dict[str, Any]]:
 
 # -- (a) a bag of ude-piezo experiment ----------------------------------------------------------
 
-def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path,
-                                                               domain_id: int) -> None:
+
+def test_experiment_bag_gives_the_live_and_the_offline_metrics(
+    tmp_path: Path, domain_id: int
+) -> None:
     cfg = build_config(frequency_hz=1100.0)
     bag = tmp_path / 'run'
     live = experiment_run(cfg, DURATION_S, bag_dir=str(bag), domain_id=domain_id)
@@ -67,9 +86,12 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path,
     assert got['missing_topics'] == [] and got['assumptions'] == [] and got['warnings'] == []
     assert (got['pairing'], got['paired_samples'], got['dropped_samples']) == ('sample', steps, 0)
     assert got['unpaired_samples'] == {t: 0 for t in LOOP_TOPICS.values()}
-    assert (got['sample_period_source'], got['frequency_source'],
-            got['reference_model_source'], got['config_source']) == (
-        'run info', 'run info', 'recorded', 'run info')
+    assert (
+        got['sample_period_source'],
+        got['frequency_source'],
+        got['reference_model_source'],
+        got['config_source'],
+    ) == ('run info', 'run info', 'recorded', 'run info')
     assert progress[-1] == (7 * steps, 7 * steps)  # loop topics and /clock read
     run = load_run(bag)
     assert run.config == cfg  # rebuilt field by field from the nodes' parameters
@@ -79,8 +101,14 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(tmp_path: Path,
 
 # -- (b) a bag from another producer --------------------------------------------------------------
 
-def write_rosbags_bag(path: Path, signals: dict[str, np.ndarray], period_ns: int = 10_000,
-                      use_typestore: bool = True, start_ns: int = START_NS) -> Path:
+
+def write_rosbags_bag(
+    path: Path,
+    signals: dict[str, np.ndarray],
+    period_ns: int = 10_000,
+    use_typestore: bool = True,
+    start_ns: int = START_NS,
+) -> Path:
     """A rosbag2 MCAP bag written by rosbags' own Writer (no run info)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -91,19 +119,29 @@ def write_rosbags_bag(path: Path, signals: dict[str, np.ndarray], period_ns: int
         for topic, values in signals.items():
             conn = writer.add_connection(topic, 'std_msgs/msg/Float64', typestore=store)
             for k, v in enumerate(values.tolist()):
-                data = (store.serialize_cdr(float64(data=v), conn.msgtype) if use_typestore
-                        else encode_float64(v))
+                data = (
+                    store.serialize_cdr(float64(data=v), conn.msgtype)
+                    if use_typestore
+                    else encode_float64(v)
+                )
                 writer.write(conn, start_ns + k * period_ns, data)
     return path
 
 
 @pytest.mark.parametrize('given_ts', [True, False], ids=['period-given', 'period-from-log-times'])
-def test_foreign_bag_with_recorded_reference_model(tmp_path: Path, sim_1100: Any,
-                                                   given_ts: bool) -> None:
+def test_foreign_bag_with_recorded_reference_model(
+    tmp_path: Path, sim_1100: Any, given_ts: bool
+) -> None:
     _cfg, res, offline = sim_1100
-    bag = write_rosbags_bag(tmp_path / 'rb', {
-        '/reference': res.reference_m, '/displacement': res.measurement_m,
-        '/ude_controller/reference_model': res.reference_model_m}, use_typestore=given_ts)
+    bag = write_rosbags_bag(
+        tmp_path / 'rb',
+        {
+            '/reference': res.reference_m,
+            '/displacement': res.measurement_m,
+            '/ude_controller/reference_model': res.reference_model_m,
+        },
+        use_typestore=given_ts,
+    )
     got = analyze(bag, frequency_hz=1100.0, sample_period_s=1e-5 if given_ts else None)
     assert_same(got, offline, TRACKING_KEYS)
     assert got['sample_period_s'] == 1e-5
@@ -111,19 +149,26 @@ def test_foreign_bag_with_recorded_reference_model(tmp_path: Path, sim_1100: Any
     assert got['frequency_source'] == 'given'
     assert got['reference_model_source'] == 'recorded'
     assert got['config_source'] == 'default'
-    assert got['missing_topics'] == ['/voltage', '/ude_controller/tracking_error',
-                                     '/ude_controller/disturbance_estimate']
+    assert got['missing_topics'] == [
+        '/voltage',
+        '/ude_controller/tracking_error',
+        '/ude_controller/disturbance_estimate',
+    ]
     assert got['saturated_samples'] is None  # no /voltage: not checked, and said so
     assert any('/voltage' in a for a in got['assumptions'])
     assert got['preset'] is None and got['waveform'] is None
 
 
-def test_foreign_bag_without_reference_model_or_frequency(tmp_path: Path,
-                                                          sim_1100: Any) -> None:
+def test_foreign_bag_without_reference_model_or_frequency(tmp_path: Path, sim_1100: Any) -> None:
     _cfg, res, offline = sim_1100
-    bag = write_rosbags_bag(tmp_path / 'rb', {
-        '/reference': res.reference_m, '/displacement': res.measurement_m,
-        '/voltage': res.command_v})
+    bag = write_rosbags_bag(
+        tmp_path / 'rb',
+        {
+            '/reference': res.reference_m,
+            '/displacement': res.measurement_m,
+            '/voltage': res.command_v,
+        },
+    )
     got = analyze(bag)
     assert got['reference_model_source'] == 'computed'
     assert got['frequency_source'] == 'estimated'
@@ -136,14 +181,16 @@ def test_foreign_bag_without_reference_model_or_frequency(tmp_path: Path,
     text = ' '.join(got['assumptions'])
     assert 'estimated' in text and 'y_m computed' in text and 'default controller' in text
     run = load_run(bag)
-    assert np.allclose(run.signals['reference_model_m'], res.reference_model_m,
-                       rtol=0.0, atol=1e-18)
+    assert np.allclose(
+        run.signals['reference_model_m'], res.reference_model_m, rtol=0.0, atol=1e-18
+    )
 
 
 def test_frequency_estimate_of_few_periods() -> None:
     t = np.arange(2000) * 1e-5  # two periods of 100 Hz
-    assert math.isclose(estimate_frequency_hz(1e-6 * (1 + np.sin(2 * np.pi * 100 * t)), 1e-5),
-                        100.0, rel_tol=1e-7)
+    assert math.isclose(
+        estimate_frequency_hz(1e-6 * (1 + np.sin(2 * np.pi * 100 * t)), 1e-5), 100.0, rel_tol=1e-7
+    )
     assert estimate_frequency_hz(np.full(100, 3.0), 1e-5) is None
 
 
@@ -153,13 +200,15 @@ def test_foreign_bag_missing_topics_and_unequal_counts(tmp_path: Path) -> None:
     with pytest.raises(BagError, match=r'only_y.*missing topic\(s\) /reference'):
         analyze(only_y)
     t = START_NS + 10_000 * np.arange(50)
-    disjoint = write_timed_bag(tmp_path / 'disjoint', {
-        '/reference': (t, y), '/displacement': (t + 10**9, y)})  # 1 s later: no overlap
+    disjoint = write_timed_bag(
+        tmp_path / 'disjoint', {'/reference': (t, y), '/displacement': (t + 10**9, y)}
+    )  # 1 s later: no overlap
     with pytest.raises(BagError, match=r'disjoint.*cannot pair samples.*do not overlap'):
         analyze(disjoint)
 
 
 # -- (c) Fig. 6 -------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope='module')
 def two_runs() -> list[RecordedRun]:
@@ -178,13 +227,14 @@ def test_fig6_axes_labels_and_lines(two_runs: list[RecordedRun]) -> None:
     assert len(fig.axes) == 8
     assert tuple(fig.get_size_inches()) == (16.0, 8.0)
     for row, run in enumerate(two_runs):
-        out, loop, err, bode = fig.axes[4 * row:4 * row + 4]
+        out, loop, err, bode = fig.axes[4 * row : 4 * row + 4]
         f_text = f'{run.frequency_hz:g} Hz'
-        assert (out.get_xlabel(), out.get_ylabel()) == ('time $t$ (ms)',
-                                                        'displacement ($\\mu$m)')
+        assert (out.get_xlabel(), out.get_ylabel()) == ('time $t$ (ms)', 'displacement ($\\mu$m)')
         assert [ln.get_label() for ln in out.lines] == ['$y_r$', '$y_m$', '$y$']
-        assert (loop.get_xlabel(), loop.get_ylabel()) == ('reference $y_r$ ($\\mu$m)',
-                                                          'output $y$ ($\\mu$m)')
+        assert (loop.get_xlabel(), loop.get_ylabel()) == (
+            'reference $y_r$ ($\\mu$m)',
+            'output $y$ ($\\mu$m)',
+        )
         assert len(loop.lines) == 2  # y vs y_r and the diagonal
         assert err.get_ylabel() == 'tracking error $e$ (nm)'
         rms_nm = run_metrics(run)['rms_error_m'] * 1e9
@@ -194,10 +244,14 @@ def test_fig6_axes_labels_and_lines(two_runs: list[RecordedRun]) -> None:
         n = run.steps
         shown = e_line.get_ydata()
         s = run.signals
-        assert np.allclose(shown, (s['reference_model_m'] - s['measurement_m'])[n - shown.size:]
-                           * 1e9)
+        assert np.allclose(
+            shown, (s['reference_model_m'] - s['measurement_m'])[n - shown.size :] * 1e9
+        )
         assert (bode.get_xscale(), bode.get_xlabel(), bode.get_ylabel()) == (
-            'log', 'frequency (Hz)', 'magnitude (dB)')
+            'log',
+            'frequency (Hz)',
+            'magnitude (dB)',
+        )
         omg, err_dyn, hd = bode.lines[:3]
         assert [ln.get_label() for ln in (omg, hd)] == ['$1 - G_f(s)$', '$H_d(s)$']
         # |H_d| = |1 - G_f| |1/(s + k)| -> dB add; 1/(j 2 pi + k) at 1 Hz is -20 log10(2e5).
@@ -208,8 +262,9 @@ def test_fig6_axes_labels_and_lines(two_runs: list[RecordedRun]) -> None:
         assert f_text in out.get_title() and f_text in bode.get_title()
 
 
-def test_fig6_writes_a_png_of_the_expected_size(two_runs: list[RecordedRun],
-                                                tmp_path: Path) -> None:
+def test_fig6_writes_a_png_of_the_expected_size(
+    two_runs: list[RecordedRun], tmp_path: Path
+) -> None:
     import matplotlib.image
 
     from ude_piezo_control.analysis.figures import fig6
@@ -224,23 +279,29 @@ def test_fig6_writes_a_png_of_the_expected_size(two_runs: list[RecordedRun],
 
 
 def test_analysis_modules_import_no_matplotlib_or_rclpy() -> None:
-    code = ('import sys\n'
-            'import ude_piezo_control.analysis.bagrun, ude_piezo_control.analysis.figures\n'
-            'print(sorted(m for m in sys.modules\n'
-            '             if m.split(".")[0] in {"matplotlib", "rclpy", "std_msgs"}))\n')
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         check=True, timeout=60)
+    code = (
+        'import sys\n'
+        'import ude_piezo_control.analysis.bagrun, ude_piezo_control.analysis.figures\n'
+        'print(sorted(m for m in sys.modules\n'
+        '             if m.split(".")[0] in {"matplotlib", "rclpy", "std_msgs"}))\n'
+    )
+    out = subprocess.run(
+        [sys.executable, '-c', code], capture_output=True, text=True, check=True, timeout=60
+    )
     assert out.stdout.strip() == '[]'
 
 
 # -- (d) bad input -------------------------------------------------------------------------------
 
+
 def test_truncated_bag_gives_bag_error_naming_the_file(tmp_path: Path, sim_1100: Any) -> None:
     _cfg, res, _offline = sim_1100
-    bag = write_rosbags_bag(tmp_path / 'cut', {'/reference': res.reference_m[:500],
-                                               '/displacement': res.measurement_m[:500]})
+    bag = write_rosbags_bag(
+        tmp_path / 'cut',
+        {'/reference': res.reference_m[:500], '/displacement': res.measurement_m[:500]},
+    )
     mcap = next(bag.glob('*.mcap'))
-    mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size // 2])
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     with pytest.raises(BagError) as info:
         analyze(bag)
     message = str(info.value)

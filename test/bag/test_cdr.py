@@ -11,7 +11,7 @@ import pytest
 from ude_piezo_control.bag import cdr
 
 FLOATS = [0.0, -0.0, 1.5, -2.25e-7, 1e300, math.pi, float('inf'), 5e-324]
-TIMES = [(0, 0), (1, 700_000_000), (-2, 300_000_000), (2**31 - 1, 999_999_999), (-2**31, 0)]
+TIMES = [(0, 0), (1, 700_000_000), (-2, 300_000_000), (2**31 - 1, 999_999_999), (-(2**31), 0)]
 
 
 @pytest.mark.parametrize('value', FLOATS)

@@ -37,13 +37,15 @@ BLOB_TYPE = 'test_msgs/msg/Blob'
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
-def _read(path: Path, fast: bool, monkeypatch: pytest.MonkeyPatch,
-          **kwargs: Any) -> tuple[BagContents | BagError, list[tuple[int, int]]]:
+def _read(
+    path: Path, fast: bool, monkeypatch: pytest.MonkeyPatch, **kwargs: Any
+) -> tuple[BagContents | BagError, list[tuple[int, int]]]:
     calls: list[tuple[int, int]] = []
     monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
     try:
         got: BagContents | BagError = read_bag(
-            path, progress=lambda n, t: calls.append((n, t)), **kwargs)
+            path, progress=lambda n, t: calls.append((n, t)), **kwargs
+        )
     except BagError as exc:
         got = exc
     return got, calls
@@ -54,8 +56,12 @@ def assert_same(fast: BagContents, slow: BagContents) -> None:
     assert list(fast.topics) == list(slow.topics)
     for name, a in fast.topics.items():
         b = slow.topics[name]
-        assert (a.name, a.type_name, a.offered_qos_profiles, a.type_description_hash) == \
-            (b.name, b.type_name, b.offered_qos_profiles, b.type_description_hash)
+        assert (a.name, a.type_name, a.offered_qos_profiles, a.type_description_hash) == (
+            b.name,
+            b.type_name,
+            b.offered_qos_profiles,
+            b.type_description_hash,
+        )
         for x, y in ((a.log_time_ns, b.log_time_ns), (a.publish_time_ns, b.publish_time_ns)):
             assert x.dtype == y.dtype == np.int64 and np.array_equal(x, y), name
         if b.values is None:
@@ -77,8 +83,13 @@ def assert_same(fast: BagContents, slow: BagContents) -> None:
     assert fast.message_count == slow.message_count
 
 
-def compare(path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
-            expect_fast: bool = True, **kwargs: Any) -> BagContents | BagError:
+def compare(
+    path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    expect_fast: bool = True,
+    **kwargs: Any,
+) -> BagContents | BagError:
     """Read both ways; the results (or errors) and progress calls must be the same."""
     caplog.clear()
     with caplog.at_level(logging.DEBUG, logger='ude_piezo_control.bag.reader'):
@@ -91,8 +102,8 @@ def compare(path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptu
         assert str(fast) == str(slow) and fast.path == slow.path
         # mcap parses every chunk of a file before it yields a message, so it fails before
         # reporting anything of that file; the fast path reports chunk by chunk
-        assert fast_calls[:len(slow_calls)] == slow_calls
-        assert all(n % 16384 == 0 and n <= t for n, t in fast_calls[len(slow_calls):])
+        assert fast_calls[: len(slow_calls)] == slow_calls
+        assert all(n % 16384 == 0 and n <= t for n, t in fast_calls[len(slow_calls) :])
     else:
         assert not isinstance(fast, BagError), f'fast path refused a good bag: {fast}'
         assert_same(fast, slow)
@@ -116,8 +127,9 @@ def records_start(data: bytes | bytearray, chunk: int) -> int:
     return chunk + 9 + 32 + name_length + 8
 
 
-def patch_chunk(mcap: Path, edit: Callable[[bytearray, int], None], zero_crc: bool,
-                chunk_number: int = 0) -> None:
+def patch_chunk(
+    mcap: Path, edit: Callable[[bytearray, int], None], zero_crc: bool, chunk_number: int = 0
+) -> None:
     """Apply ``edit(data, first_record_offset)`` inside a chunk; its CRC zeroed or kept."""
     data = bytearray(mcap.read_bytes())
     chunk = chunk_offsets(mcap)[chunk_number][0]
@@ -132,22 +144,28 @@ def patch_chunk(mcap: Path, edit: Callable[[bytearray, int], None], zero_crc: bo
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize('compression', [None, 'zstd'])
 @pytest.mark.parametrize('keep_payloads', [False, True])
-def test_our_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                 caplog: pytest.LogCaptureFixture, compression: str | None,
-                 keep_payloads: bool) -> None:
+def test_our_bag(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    compression: str | None,
+    keep_payloads: bool,
+) -> None:
     # 20000 samples x 3 topics: several chunks, several progress calls
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression=compression)
     for target in (bag, bag / 'run_0.mcap'):
         got = compare(target, monkeypatch, caplog, keep_payloads=keep_payloads)
         assert isinstance(got, BagContents) and got.message_count == 60_000
-    compare(bag, monkeypatch, caplog, topics=[U_TOPIC, CLOCK_TOPIC],
-            keep_payloads=keep_payloads)
+    compare(bag, monkeypatch, caplog, topics=[U_TOPIC, CLOCK_TOPIC], keep_payloads=keep_payloads)
 
 
 @pytest.mark.parametrize('compression', [None, 'zstd'])
-def test_small_chunks_and_batch_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                       caplog: pytest.LogCaptureFixture,
-                                       compression: str | None) -> None:
+def test_small_chunks_and_batch_writes(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    compression: str | None,
+) -> None:
     n = 5000
     with BagWriter(tmp_path / 'b', chunk_size=1000, compression=compression) as w:
         w.add_topic('/a', 'std_msgs/msg/Float64')
@@ -164,8 +182,9 @@ def test_small_chunks_and_batch_writes(tmp_path: Path, monkeypatch: pytest.Monke
     assert got['/empty'].count == 0 and got['/a'].count == n
 
 
-def test_out_of_order_times_are_sorted_the_same(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                caplog: pytest.LogCaptureFixture) -> None:
+def test_out_of_order_times_are_sorted_the_same(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     times = [50, 10, 40, 20, 30, 20, 10, 60]
     with BagWriter(tmp_path / 'o', chunk_size=100) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
@@ -176,8 +195,9 @@ def test_out_of_order_times_are_sorted_the_same(tmp_path: Path, monkeypatch: pyt
     assert got['/y'].log_time_ns.tolist() == sorted(times)
 
 
-def test_mixed_payload_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                             caplog: pytest.LogCaptureFixture) -> None:
+def test_mixed_payload_sizes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     """16-byte clocks between 12-byte Float64s (a period of 2 records), then irregular blobs."""
     rng = np.random.default_rng(5)
     with BagWriter(tmp_path / 'm', chunk_size=4096) as w:
@@ -203,10 +223,13 @@ def test_mixed_payload_sizes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     compare(tmp_path / 'm', monkeypatch, caplog, keep_payloads=True, topics=['/blob', '/z'])
 
 
-def test_bad_cdr_payload_gives_the_same_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                              caplog: pytest.LogCaptureFixture) -> None:
-    for name, payload in (('short', b'\x00\x01\x00\x00\x01'),
-                          ('big-endian', b'\x00\x00\x00\x00' + 8 * b'\x01')):
+def test_bad_cdr_payload_gives_the_same_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    for name, payload in (
+        ('short', b'\x00\x01\x00\x00\x01'),
+        ('big-endian', b'\x00\x00\x00\x00' + 8 * b'\x01'),
+    ):
         with BagWriter(tmp_path / name) as w:
             w.add_topic('/y', 'std_msgs/msg/Float64')
             w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
@@ -219,8 +242,9 @@ def test_bad_cdr_payload_gives_the_same_error(tmp_path: Path, monkeypatch: pytes
         assert isinstance(got, BagError) and 'topic /clock' in str(got)
 
 
-def test_multi_file_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                        caplog: pytest.LogCaptureFixture) -> None:
+def test_multi_file_bag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     """Two files; the second has two channels of one topic, which only the mcap path reads."""
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
@@ -236,12 +260,18 @@ def test_multi_file_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     with open(d / 'multi_1.mcap', 'wb') as f:
         mw = McapWriter(f, compression=CompressionType.ZSTD)
         mw.start('ros2', 'test')
-        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg',
-                                    message_definition('std_msgs/msg/Float64').encode())
+        schema = mw.register_schema(
+            'std_msgs/msg/Float64', 'ros2msg', message_definition('std_msgs/msg/Float64').encode()
+        )
         chans = [mw.register_channel('/y', 'cdr', schema) for _ in range(2)]
         for k in range(n):
-            mw.add_message(chans[k % 2], log_time=10 * (n + k), publish_time=0,
-                           data=encode_float64(n + k), sequence=k)
+            mw.add_message(
+                chans[k % 2],
+                log_time=10 * (n + k),
+                publish_time=0,
+                data=encode_float64(n + k),
+                sequence=k,
+            )
         mw.finish()
     info['relative_file_paths'] = ['multi_0.mcap', 'multi_1.mcap']
     info['message_count'] = 2 * n
@@ -256,8 +286,9 @@ def test_multi_file_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 # --------------------------------------------------------------------------------------------
 # (b) other writers
 # --------------------------------------------------------------------------------------------
-def test_rosbags_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                        caplog: pytest.LogCaptureFixture) -> None:
+def test_rosbags_writer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -269,8 +300,9 @@ def test_rosbags_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         y = writer.add_connection('/y', 'std_msgs/msg/Float64', typestore=store)
         u = writer.add_connection('/u', 'std_msgs/msg/Float64', typestore=store)
         for i in range(n):
-            writer.write(y, 1000 + 10 * i, store.serialize_cdr(float64(data=0.5 * i - 3.0),
-                                                                y.msgtype))
+            writer.write(
+                y, 1000 + 10 * i, store.serialize_cdr(float64(data=0.5 * i - 3.0), y.msgtype)
+            )
             if i % 3 == 0:
                 writer.write(u, 1001 + 10 * i, store.serialize_cdr(float64(data=-i), u.msgtype))
     for target in (path, next(path.glob('*.mcap'))):
@@ -281,8 +313,12 @@ def test_rosbags_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 
 
 @pytest.mark.parametrize('compression', ['NONE', 'ZSTD'])
-def test_mcap_package_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                             caplog: pytest.LogCaptureFixture, compression: str) -> None:
+def test_mcap_package_writer(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    compression: str,
+) -> None:
     """mcap's own writer puts schema and channel records inside the chunks."""
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
@@ -293,16 +329,16 @@ def test_mcap_package_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     with open(path, 'wb') as f:
         mw = McapWriter(f, compression=getattr(CompressionType, compression), chunk_size=2000)
         mw.start('ros2', 'test')
-        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg',
-                                    message_definition('std_msgs/msg/Float64').encode())
+        schema = mw.register_schema(
+            'std_msgs/msg/Float64', 'ros2msg', message_definition('std_msgs/msg/Float64').encode()
+        )
         a = mw.register_channel('/a', 'cdr', schema)
         for k in range(500):
             mw.add_message(a, log_time=k, publish_time=k, data=encode_float64(k), sequence=k)
             if k == 250:  # a new channel in the middle of a chunk
                 b = mw.register_channel('/b', 'cdr', schema, metadata={'x': 'y'})
             if k > 250:
-                mw.add_message(b, log_time=k, publish_time=k, data=encode_float64(-k),
-                               sequence=k)
+                mw.add_message(b, log_time=k, publish_time=k, data=encode_float64(-k), sequence=k)
         mw.add_metadata('extra', {'k': 'v'})
         mw.finish()
     got = compare(path, monkeypatch, caplog, keep_payloads=True)
@@ -312,15 +348,16 @@ def test_mcap_package_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 # --------------------------------------------------------------------------------------------
 # (c) recovered bag
 # --------------------------------------------------------------------------------------------
-def test_recovered_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                       caplog: pytest.LogCaptureFixture) -> None:
+def test_recovered_bag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     from ude_piezo_control.bag.recover import recover
 
     bag = write_sample_bag(tmp_path / 'run', n=30_000)
     mcap = bag / 'run_0.mcap'
     chunks = chunk_offsets(mcap)
     assert len(chunks) >= 4
-    mcap.write_bytes(mcap.read_bytes()[:chunks[3][0] + 500])  # killed inside the 4th chunk
+    mcap.write_bytes(mcap.read_bytes()[: chunks[3][0] + 500])  # killed inside the 4th chunk
     (bag / 'metadata.yaml').unlink()
     report = recover(bag)
     assert report.rewritten and report.chunks_recovered == 3
@@ -332,8 +369,9 @@ def test_recovered_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 # --------------------------------------------------------------------------------------------
 # (d) damaged files
 # --------------------------------------------------------------------------------------------
-def test_truncated_and_not_mcap(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                caplog: pytest.LogCaptureFixture) -> None:
+def test_truncated_and_not_mcap(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
     data = mcap.read_bytes()
@@ -347,9 +385,9 @@ def test_truncated_and_not_mcap(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     assert isinstance(got, BagError) and 'bad magic' in str(got)
 
 
-def test_crc_mismatch_falls_back_and_fails_alike(tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch,
-                                                 caplog: pytest.LogCaptureFixture) -> None:
+def test_crc_mismatch_falls_back_and_fails_alike(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
 
@@ -363,9 +401,12 @@ def test_crc_mismatch_falls_back_and_fails_alike(tmp_path: Path,
 
 
 @pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
-def test_crc_mismatch_in_a_later_chunk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                       caplog: pytest.LogCaptureFixture,
-                                       chunk_number: int) -> None:
+def test_crc_mismatch_in_a_later_chunk(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    chunk_number: int,
+) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
     mcap = bag / 'run_0.mcap'
     data = bytearray(mcap.read_bytes())
@@ -376,15 +417,16 @@ def test_crc_mismatch_in_a_later_chunk(tmp_path: Path, monkeypatch: pytest.Monke
     assert isinstance(got, BagError) and 'CRC' in str(got)
 
 
-def test_unknown_compression(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                             caplog: pytest.LogCaptureFixture) -> None:
+def test_unknown_compression(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
     mcap = bag / 'run_0.mcap'
     data = bytearray(mcap.read_bytes())
     start, _ = chunk_offsets(mcap)[1]
     at = start + 9 + 32
-    assert data[at:at + 4] == b'zstd'
-    data[at:at + 4] = b'xxxx'
+    assert data[at : at + 4] == b'zstd'
+    data[at : at + 4] = b'xxxx'
     mcap.write_bytes(bytes(data))
     compare(mcap, monkeypatch, caplog, expect_fast=False)
 
@@ -392,44 +434,65 @@ def test_unknown_compression(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 def _set_length(value: int, record: int) -> Callable[[bytearray, int], None]:
     def edit(data: bytearray, first: int) -> None:
         struct.pack_into('<Q', data, first + 43 * record + 1, value)
+
     return edit
 
 
 def _set_opcode(value: int, record: int) -> Callable[[bytearray, int], None]:
     def edit(data: bytearray, first: int) -> None:
         data[first + 43 * record] = value
+
     return edit
 
 
 def _set_channel(value: int, record: int) -> Callable[[bytearray, int], None]:
     def edit(data: bytearray, first: int) -> None:
         struct.pack_into('<H', data, first + 43 * record + 9, value)
+
     return edit
 
 
 def _set_log_time(value: int, record: int) -> Callable[[bytearray, int], None]:
     def edit(data: bytearray, first: int) -> None:
         struct.pack_into('<Q', data, first + 43 * record + 15, value)
+
     return edit
 
 
-@pytest.mark.parametrize('edit, expect_fast', [
-    (_set_length(2**62, 100), False),       # a record running past its chunk
-    (_set_length(10, 100), False),          # a message shorter than its fixed fields
-    (_set_length(34 + 43, 100), True),      # two records read as one message
-    (_set_opcode(0x99, 100), True),         # an unknown record: skipped by its length
-    (_set_opcode(0x03, 100), False),        # a "schema" that does not parse to its length
-    (_set_channel(77, 100), False),         # a channel the summary does not list
-    (_set_channel(2, 100), True),           # a message moved to another topic
-    (_set_log_time(2**63 + 5, 100), False),  # beyond int64
-    (_set_log_time(5, 100), True),          # out of order: sorted
-], ids=['length-huge', 'length-short', 'length-merge', 'opcode-unknown', 'opcode-schema',
-        'channel-unknown', 'channel-other', 'time-beyond-int64', 'time-early'])
+@pytest.mark.parametrize(
+    'edit, expect_fast',
+    [
+        (_set_length(2**62, 100), False),  # a record running past its chunk
+        (_set_length(10, 100), False),  # a message shorter than its fixed fields
+        (_set_length(34 + 43, 100), True),  # two records read as one message
+        (_set_opcode(0x99, 100), True),  # an unknown record: skipped by its length
+        (_set_opcode(0x03, 100), False),  # a "schema" that does not parse to its length
+        (_set_channel(77, 100), False),  # a channel the summary does not list
+        (_set_channel(2, 100), True),  # a message moved to another topic
+        (_set_log_time(2**63 + 5, 100), False),  # beyond int64
+        (_set_log_time(5, 100), True),  # out of order: sorted
+    ],
+    ids=[
+        'length-huge',
+        'length-short',
+        'length-merge',
+        'opcode-unknown',
+        'opcode-schema',
+        'channel-unknown',
+        'channel-other',
+        'time-beyond-int64',
+        'time-early',
+    ],
+)
 @pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
-def test_damaged_records_without_crc(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                     caplog: pytest.LogCaptureFixture,
-                                     edit: Callable[[bytearray, int], None],
-                                     expect_fast: bool, chunk_number: int) -> None:
+def test_damaged_records_without_crc(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    edit: Callable[[bytearray, int], None],
+    expect_fast: bool,
+    chunk_number: int,
+) -> None:
     """With the chunk CRC zeroed (not checked), mcap reads whatever it finds; so must we.
 
     In chunk 2 the fast path has already reported progress when it stands aside; the mcap
@@ -446,12 +509,13 @@ def test_damaged_records_without_crc(tmp_path: Path, monkeypatch: pytest.MonkeyP
                 _read(mcap, True, monkeypatch)
 
 
-def test_chunk_index_pointing_elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                        caplog: pytest.LogCaptureFixture) -> None:
+def test_chunk_index_pointing_elsewhere(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
     data = bytearray(mcap.read_bytes())
-    (start, _length), = chunk_offsets(mcap)[:1]
+    ((start, _length),) = chunk_offsets(mcap)[:1]
     # the chunk index records sit in the summary; find the first one by its start offset
     at = data.rfind(struct.pack('<Q', start))
     struct.pack_into('<Q', data, at, start + 1)
@@ -468,7 +532,7 @@ def test_progress_callback_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
         calls: list[int] = []
 
-        def progress(n: int, total: int) -> None:
+        def progress(n: int, total: int, calls: list[int] = calls) -> None:
             calls.append(n)
             if n >= 32768:
                 raise RuntimeError('stop')
@@ -479,8 +543,9 @@ def test_progress_callback_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert messages[0] == messages[1]
 
 
-def test_no_messages_at_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                            caplog: pytest.LogCaptureFixture) -> None:
+def test_no_messages_at_all(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     with BagWriter(tmp_path / 'e') as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_run_info({'a': 1}, '0.1.0')
@@ -495,18 +560,23 @@ def test_crc_is_checked_per_chunk(tmp_path: Path) -> None:
     start, length = chunk_offsets(bag / 'run_0.mcap')[0]
     first = records_start(data, start)
     crc = struct.unpack_from('<I', data, start + 9 + 24)[0]
-    assert zlib.crc32(data[first:start + length]) == crc
+    assert zlib.crc32(data[first : start + length]) == crc
 
 
 # --------------------------------------------------------------------------------------------
 # the experiment-sized bag (opt-in)
 # --------------------------------------------------------------------------------------------
-@pytest.mark.skipif(os.environ.get('UDE_PIEZO_BIG_BAG') != '1',
-                    reason='set UDE_PIEZO_BIG_BAG=1 for the 1e6-sample bag (about 1 minute)')
+@pytest.mark.skipif(
+    os.environ.get('UDE_PIEZO_BIG_BAG') != '1',
+    reason='set UDE_PIEZO_BIG_BAG=1 for the 1e6-sample bag (about 1 minute)',
+)
 @pytest.mark.parametrize('compression', [None, 'zstd'])
-def test_experiment_sized_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                              compression: str | None, capsys: pytest.CaptureFixture[str]
-                              ) -> None:
+def test_experiment_sized_bag(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    compression: str | None,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     from ude_piezo_control.bag.qos import Qos
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
@@ -519,15 +589,26 @@ def test_experiment_sized_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     result = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=n)
     period = round(cfg.sample_period_s * 1e9)
     times = np.arange(n, dtype=np.int64) * period
-    fields = {'/displacement': 'measurement_m', '/reference': 'reference_m',
-              '/voltage': 'command_v', '/ude_controller/reference_model': 'reference_model_m',
-              '/ude_controller/tracking_error': 'tracking_error_m',
-              '/ude_controller/disturbance_estimate': 'disturbance_estimate'}
+    fields = {
+        '/displacement': 'measurement_m',
+        '/reference': 'reference_m',
+        '/voltage': 'command_v',
+        '/ude_controller/reference_model': 'reference_model_m',
+        '/ude_controller/tracking_error': 'tracking_error_m',
+        '/ude_controller/disturbance_estimate': 'disturbance_estimate',
+    }
     from ude_piezo_control.bag.cdr import encode_float64_many
+
     cols = []
     for topic, _type in DEFAULT_TOPICS:
-        cols.append((topic, [encode_clock_ns(int(t)) for t in times] if topic == '/clock'
-                     else encode_float64_many(getattr(result, fields[topic]))))
+        cols.append(
+            (
+                topic,
+                [encode_clock_ns(int(t)) for t in times]
+                if topic == '/clock'
+                else encode_float64_many(getattr(result, fields[topic])),
+            )
+        )
     with BagWriter(tmp_path / 'exp', compression=compression) as w:
         for topic, type_name in DEFAULT_TOPICS:
             w.add_topic(topic, type_name, Qos(depth=LOOP_QOS_DEPTH, reliability='reliable'))
@@ -549,6 +630,8 @@ def test_experiment_sized_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     for topic, name in fields.items():
         assert got[True][topic].values.tobytes() == getattr(result, name).tobytes()  # type: ignore
     with capsys.disabled():
-        print(f'\n[{compression or "uncompressed"}] read_bag of {7 * n} messages: fast '
-              f'{elapsed[True]:.2f} s, mcap {elapsed[False]:.2f} s, '
-              f'{elapsed[False] / elapsed[True]:.1f}x')
+        print(
+            f'\n[{compression or "uncompressed"}] read_bag of {7 * n} messages: fast '
+            f'{elapsed[True]:.2f} s, mcap {elapsed[False]:.2f} s, '
+            f'{elapsed[False] / elapsed[True]:.1f}x'
+        )

@@ -18,6 +18,7 @@ def test_bag_modules_do_not_import_rclpy() -> None:
         'import ude_piezo_control.bag.reader, ude_piezo_control.bag.recover\n'
         'print(sorted(m for m in sys.modules if m.split(".")[0] in {"rclpy", "std_msgs"}))\n'
     )
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         check=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, '-c', code], capture_output=True, text=True, check=True, timeout=60
+    )
     assert out.stdout.strip() == '[]'

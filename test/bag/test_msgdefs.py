@@ -29,13 +29,15 @@ def test_clock_definition_appends_time_after_separator() -> None:
 
 
 def test_short_type_name_is_accepted() -> None:
-    assert msgdefs.message_definition('std_msgs/Float64') == \
-        msgdefs.message_definition('std_msgs/msg/Float64')
+    assert msgdefs.message_definition('std_msgs/Float64') == msgdefs.message_definition(
+        'std_msgs/msg/Float64'
+    )
 
 
 @pytest.mark.parametrize('type_name', TYPES)
-def test_fallback_table_equals_share_files(type_name: str,
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fallback_table_equals_share_files(
+    type_name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from_files = msgdefs.message_definition(type_name)
     hash_from_files = msgdefs.type_hash(type_name)
     monkeypatch.setattr(msgdefs, '_share_dirs', lambda: [])
@@ -44,12 +46,18 @@ def test_fallback_table_equals_share_files(type_name: str,
 
 
 def test_type_hashes_are_the_json_values() -> None:
-    assert msgdefs.type_hash('std_msgs/msg/Float64') == \
-        'RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a'
-    assert msgdefs.type_hash('rosgraph_msgs/msg/Clock') == \
-        'RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564'
-    assert msgdefs.type_hash('builtin_interfaces/msg/Time') == \
-        'RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197'
+    assert (
+        msgdefs.type_hash('std_msgs/msg/Float64')
+        == 'RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a'
+    )
+    assert (
+        msgdefs.type_hash('rosgraph_msgs/msg/Clock')
+        == 'RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564'
+    )
+    assert (
+        msgdefs.type_hash('builtin_interfaces/msg/Time')
+        == 'RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197'
+    )
 
 
 def test_unknown_type_raises_and_has_no_hash(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -31,11 +31,11 @@ def test_a_one_byte_chunk_size_puts_every_message_in_its_own_chunk(tmp_path: Pat
         summary = make_reader(f).get_summary()
     assert summary is not None
     assert [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes] == [
-        (10 + i, 10 + i) for i in range(5)]
+        (10 + i, 10 + i) for i in range(5)
+    ]
 
 
-def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(
-        tmp_path: Path) -> None:
+def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(tmp_path: Path) -> None:
     """The documented contract: the first write error is kept; later writes raise it, or return
     silently with ``defer_errors`` (a recorder callback must not die mid-sample)."""
     import errno

@@ -17,11 +17,10 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-
 from foreign_bags import write_timed_bag
+
 from ude_piezo_control.analysis.bagrun import analyze
-from ude_piezo_control.analysis.pairing import (PairingError, pair_by_log_time,
-                                                pair_by_sample)
+from ude_piezo_control.analysis.pairing import PairingError, pair_by_log_time, pair_by_sample
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
@@ -56,9 +55,13 @@ def test_shifted_reference_pairs_by_time(tmp_path: Path, sim_1000: Any) -> None:
     n_all = r.size
     k_ref = np.arange(0, n_all - 3)
     k_y = np.arange(3, n_all)
-    bag = write_timed_bag(tmp_path / 'shifted', {
-        '/reference': (T0_NS + TS_NS * k_ref, r[k_ref]),
-        '/displacement': (T0_NS + TS_NS * k_y, y[k_y])})
+    bag = write_timed_bag(
+        tmp_path / 'shifted',
+        {
+            '/reference': (T0_NS + TS_NS * k_ref, r[k_ref]),
+            '/displacement': (T0_NS + TS_NS * k_y, y[k_y]),
+        },
+    )
     got = analyze(bag, frequency_hz=1000.0)
     # By hand: displacement k pairs with the reference of the same time, or the newest one
     # before it held for at most two reference spacings (20 us): k = N-3, N-2 take r[N-4];
@@ -74,7 +77,7 @@ def test_shifted_reference_pairs_by_time(tmp_path: Path, sim_1000: Any) -> None:
     assert math.isclose(got['rms_ref_error_m'], rms(e_r[w]), rel_tol=1e-9)
     assert math.isclose(got['max_abs_ref_error_m'], float(np.max(np.abs(e_r[w]))), rel_tol=1e-9)
     index_paired = r[k_ref] - y[k_y]  # what pairing by message index gives
-    assert abs(rms(index_paired[w]) / got["rms_ref_error_m"] - 1.0) > 0.3
+    assert abs(rms(index_paired[w]) / got['rms_ref_error_m'] - 1.0) > 0.3
     assert got['pairing'] == 'log_time'
     assert got['dropped_samples'] == 1
     assert got['unpaired_samples'] == {'/displacement': 1, '/reference': 3}  # r[0..2] unused
@@ -86,9 +89,13 @@ def test_unequal_rates_hold_the_reference(tmp_path: Path, sim_1000: Any) -> None
     r, y = sim_1000.reference_m, sim_1000.measurement_m
     k_ref = np.arange(0, 5000, 10)
     k_y = np.arange(0, 5000)
-    bag = write_timed_bag(tmp_path / 'rates', {
-        '/reference': (T0_NS + TS_NS * k_ref, r[k_ref]),
-        '/displacement': (T0_NS + TS_NS * k_y, y[k_y])})
+    bag = write_timed_bag(
+        tmp_path / 'rates',
+        {
+            '/reference': (T0_NS + TS_NS * k_ref, r[k_ref]),
+            '/displacement': (T0_NS + TS_NS * k_y, y[k_y]),
+        },
+    )
     got = analyze(bag, frequency_hz=1000.0)
     e_r = np.array([r[10 * (k // 10)] - y[k] for k in k_y])
     w = hand_window(e_r.size, 100)
@@ -99,8 +106,9 @@ def test_unequal_rates_hold_the_reference(tmp_path: Path, sim_1000: Any) -> None
     assert got['warnings'] == []
 
 
-def test_wallclock_style_times_pair_with_the_newest_reference(tmp_path: Path,
-                                                               sim_1000: Any) -> None:
+def test_wallclock_style_times_pair_with_the_newest_reference(
+    tmp_path: Path, sim_1000: Any
+) -> None:
     # Jittered receive times; each reference arrives up to 3 us before or after "its"
     # displacement, so a displacement often sees only the previous reference.
     rng = np.random.default_rng(7)
@@ -125,14 +133,25 @@ def test_wallclock_style_times_pair_with_the_newest_reference(tmp_path: Path,
 def test_extra_topics_change_nothing(tmp_path: Path, sim_1000: Any) -> None:
     r, y = sim_1000.reference_m, sim_1000.measurement_m
     t = T0_NS + TS_NS * np.arange(r.size)
-    plain = analyze(write_timed_bag(tmp_path / 'plain', {'/reference': (t, r),
-                                                         '/displacement': (t, y)}))
-    extra = analyze(write_timed_bag(
-        tmp_path / 'extra', {'/reference': (t, r), '/displacement': (t, y),
-                             '/other_value': (t[::7], y[::7])},
-        extra_string_topics={'/chatter': t[::3], '/rosout_like': t[::11]}))
-    for key in ('rms_error_m', 'rms_ref_error_m', 'max_abs_ref_error_m', 'paired_samples',
-                'frequency_hz', 'sample_period_s', 'window_s'):
+    plain = analyze(
+        write_timed_bag(tmp_path / 'plain', {'/reference': (t, r), '/displacement': (t, y)})
+    )
+    extra = analyze(
+        write_timed_bag(
+            tmp_path / 'extra',
+            {'/reference': (t, r), '/displacement': (t, y), '/other_value': (t[::7], y[::7])},
+            extra_string_topics={'/chatter': t[::3], '/rosout_like': t[::11]},
+        )
+    )
+    for key in (
+        'rms_error_m',
+        'rms_ref_error_m',
+        'max_abs_ref_error_m',
+        'paired_samples',
+        'frequency_hz',
+        'sample_period_s',
+        'window_s',
+    ):
         assert extra[key] == plain[key], key
 
 
@@ -161,8 +180,11 @@ def test_sample_pairing_checks_the_stamps() -> None:
     ticks = np.arange(100, dtype=np.int64) * TS_NS
     good = {'/displacement': ticks, '/voltage': ticks[:99] + TS_NS}  # stamped a tick late
     p = pair_by_sample(good, ticks, TS_NS)
-    assert (p.paired, p.dropped_samples, p.unpaired) == (99, 1, {'/displacement': 1,
-                                                                 '/voltage': 0})
+    assert (p.paired, p.dropped_samples, p.unpaired) == (
+        99,
+        1,
+        {'/displacement': 1, '/voltage': 0},
+    )
     late_start = {'/displacement': ticks, '/voltage': ticks[10:]}  # first 10 not recorded
     with pytest.raises(PairingError, match=r'/voltage: message \d+ .*\+10 samples.*median \+10'):
         pair_by_sample(late_start, ticks, TS_NS)
@@ -170,11 +192,13 @@ def test_sample_pairing_checks_the_stamps() -> None:
     # load) is still one message per sample.
     lagging = ticks.copy()
     lagging[40:60] -= 5 * TS_NS
-    assert pair_by_sample({'/displacement': ticks, '/reference': lagging}, ticks, TS_NS).paired \
-        == 100
+    assert (
+        pair_by_sample({'/displacement': ticks, '/reference': lagging}, ticks, TS_NS).paired == 100
+    )
 
 
 # -- run info and metadata.yaml against the data ------------------------------------------------
+
 
 @pytest.fixture(scope='module')
 def lockstep_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -184,8 +208,12 @@ def lockstep_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ude_piezo_control.runs import experiment_run
 
     bag = tmp_path_factory.mktemp('lockstep') / 'run'
-    experiment_run(build_config(frequency_hz=1100.0), 0.05, bag_dir=str(bag),
-                   domain_id=ude_test_domains.next_domain())
+    experiment_run(
+        build_config(frequency_hz=1100.0),
+        0.05,
+        bag_dir=str(bag),
+        domain_id=ude_test_domains.next_domain(),
+    )
     return bag
 
 
@@ -201,16 +229,20 @@ def rewrite_with_run_info(src: Path, dst: Path, edit: Any) -> Path:
         for name, t in bag.topics.items():
             w.add_topic(name, t.type_name)
         w.write_run_info(info, bag.package_version or '0')
-        rows = sorted((int(lt), i, name, p) for name, t in bag.topics.items()
-                      for i, (lt, p) in enumerate(zip(t.log_time_ns, t.payloads or [])))
+        rows = sorted(
+            (int(lt), i, name, p)
+            for name, t in bag.topics.items()
+            for i, (lt, p) in enumerate(zip(t.log_time_ns, t.payloads or []))
+        )
         for lt, _i, name, payload in rows:
             w.write(name, payload, lt, lt)
     return dst
 
 
 @pytest.mark.parametrize('stated_hz', [1700.0, 1101.0])
-def test_edited_run_info_frequency_is_caught(tmp_path: Path, lockstep_bag: Path,
-                                             stated_hz: float) -> None:
+def test_edited_run_info_frequency_is_caught(
+    tmp_path: Path, lockstep_bag: Path, stated_hz: float
+) -> None:
     truth = analyze(lockstep_bag)
     assert truth['warnings'] == [] and truth['frequency_hz'] == 1100.0
 
@@ -240,12 +272,18 @@ def test_metadata_listing_a_file_twice_is_refused(tmp_path: Path, lockstep_bag: 
         analyze(bag)
 
 
-@pytest.mark.parametrize('key,value', [('relative_file_paths', 'run_0.mcap'),
-                                       ('relative_file_paths', {'a': 1}),
-                                       ('message_count', 'many'),
-                                       ('topics_with_message_count', 3)])
-def test_wrong_types_in_metadata_give_one_line(tmp_path: Path, lockstep_bag: Path, key: str,
-                                               value: Any) -> None:
+@pytest.mark.parametrize(
+    'key,value',
+    [
+        ('relative_file_paths', 'run_0.mcap'),
+        ('relative_file_paths', {'a': 1}),
+        ('message_count', 'many'),
+        ('topics_with_message_count', 3),
+    ],
+)
+def test_wrong_types_in_metadata_give_one_line(
+    tmp_path: Path, lockstep_bag: Path, key: str, value: Any
+) -> None:
     import shutil
 
     bag = tmp_path / 'typed'
@@ -254,16 +292,19 @@ def test_wrong_types_in_metadata_give_one_line(tmp_path: Path, lockstep_bag: Pat
     doc = yaml.safe_load(meta.read_text())
     doc['rosbag2_bagfile_information'][key] = value
     meta.write_text(yaml.safe_dump(doc))
-    proc = subprocess.run([sys.executable, '-m', 'ude_piezo_control.cli', 'analyze', str(bag)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, '-m', 'ude_piezo_control.cli', 'analyze', str(bag)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2, proc.stderr
     assert 'Traceback' not in proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and key in lines[0], proc.stderr
 
 
-def test_unlisted_mcap_in_the_bag_directory_is_refused(tmp_path: Path,
-                                                       lockstep_bag: Path) -> None:
+def test_unlisted_mcap_in_the_bag_directory_is_refused(tmp_path: Path, lockstep_bag: Path) -> None:
     import shutil
 
     bag = tmp_path / 'unlisted'

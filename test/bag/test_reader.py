@@ -87,7 +87,7 @@ def test_missing_path_names_it(tmp_path: Path) -> None:
 def test_truncated_file_gives_bag_error_naming_it(sample_bag: Path) -> None:
     mcap = sample_bag / 'run_0.mcap'
     data = mcap.read_bytes()
-    mcap.write_bytes(data[:len(data) // 2])
+    mcap.write_bytes(data[: len(data) // 2])
     for target in (sample_bag, mcap):
         with pytest.raises(BagError) as info:
             read_bag(target)

@@ -22,7 +22,7 @@ PER_CHUNK = 18_290  # ceil(786432 / 43): 43-byte records of 12-byte Float64 payl
 CHUNKS = 5
 WRITTEN = CHUNKS * PER_CHUNK + 1234  # the last 1234 sit in the open chunk when killed
 
-CHILD = textwrap.dedent('''
+CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, sys.argv[2])
     from ude_piezo_control.bag.cdr import encode_float64
@@ -36,7 +36,7 @@ CHILD = textwrap.dedent('''
     writer.checkpoint()
     print('written', flush=True)
     sys.stdin.read()  # block until killed; the writer is never closed
-''')
+""")
 
 
 @pytest.fixture
@@ -44,7 +44,10 @@ def killed_bag(tmp_path: Path) -> Path:
     directory = tmp_path / 'killed'
     child = subprocess.Popen(
         [sys.executable, '-c', CHILD, str(directory), str(REPO), str(WRITTEN)],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert child.stdout is not None
         assert child.stdout.readline().strip() == 'written'
@@ -63,7 +66,7 @@ def test_killed_writer_leaves_an_unreadable_file(killed_bag: Path) -> None:
     assert not (killed_bag / 'metadata.yaml').exists()
     with pytest.raises(BagError, match='killed_0.mcap.*recover'):
         read_bag(killed_bag / 'killed_0.mcap')
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 - any refusal of rosbags' reader will do
         with AnyReader([killed_bag / 'killed_0.mcap']) as reader:
             list(reader.messages())
 
@@ -81,8 +84,7 @@ def test_recover_gets_every_complete_chunk(killed_bag: Path) -> None:
     assert report.lost_at_least == {'/plant/y': WRITTEN - n, '/idle': 0}
     assert report.unreadable_tail_bytes == 0  # chunks go out whole: the open one never did
     assert report.file_size == len(original) == report.readable_bytes
-    assert report.metadata_records == ['ude_piezo_control.parameters',
-                                       'ude_piezo_control.version']
+    assert report.metadata_records == ['ude_piezo_control.parameters', 'ude_piezo_control.version']
     # the damaged original is kept byte for byte
     assert report.source == killed_bag / 'killed_0.mcap.damaged'
     assert report.source.read_bytes() == original
@@ -96,8 +98,10 @@ def test_recover_gets_every_complete_chunk(killed_bag: Path) -> None:
     assert bag.parameters == {'sample_period_s': 1e-4}
     assert bag.package_version == '0.1.0'
     with AnyReader([killed_bag]) as reader:
-        values = [reader.deserialize(raw, c.msgtype).data
-                  for c, _, raw in reader.messages(connections=reader.connections)]
+        values = [
+            reader.deserialize(raw, c.msgtype).data
+            for c, _, raw in reader.messages(connections=reader.connections)
+        ]
     assert values == [float(i) for i in range(n)]
     assert 'recovered' in report.summary() and str(n) in report.summary()
 
@@ -119,6 +123,7 @@ def test_tail_cut_inside_a_chunk_is_reported(tmp_path: Path) -> None:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
     from mcap.reader import make_reader
+
     mcap = tmp_path / 'cut' / 'cut_0.mcap'
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()
@@ -165,7 +170,7 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
     if damage == 'flip':
         raw[middle] ^= 0x10
     else:
-        raw[middle:middle + 64] = bytes(64)
+        raw[middle : middle + 64] = bytes(64)
     mcap.write_bytes(bytes(raw))
     with pytest.raises(BagError, match='bag recover'):
         read_bag(tmp_path / 'bad')

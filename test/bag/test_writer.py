@@ -8,8 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, write_sample_bag
-from bag_samples import y_value
+from bag_samples import (
+    CLOCK_TOPIC,
+    PERIOD_NS,
+    START_NS,
+    U_TOPIC,
+    Y_TOPIC,
+    write_sample_bag,
+    y_value,
+)
 
 from ude_piezo_control.bag import msgdefs
 from ude_piezo_control.bag.cdr import encode_float64
@@ -27,8 +34,11 @@ def _rosbags_values(path: Path) -> dict[str, list[tuple[int, float]]]:
     with AnyReader([path]) as reader:
         for conn, timestamp, raw in reader.messages(connections=reader.connections):
             msg = reader.deserialize(raw, conn.msgtype)
-            value = msg.data if conn.msgtype == 'std_msgs/msg/Float64' else (
-                msg.clock.sec * 10**9 + msg.clock.nanosec)
+            value = (
+                msg.data
+                if conn.msgtype == 'std_msgs/msg/Float64'
+                else (msg.clock.sec * 10**9 + msg.clock.nanosec)
+            )
             out.setdefault(conn.topic, []).append((timestamp, value))
     return out
 
@@ -77,13 +87,20 @@ def test_metadata_yaml_is_complete_and_matches_channels(sample_bag: Path) -> Non
     assert info['duration'] == {'nanoseconds': (N - 1) * PERIOD_NS + 1}
     assert info['compression_format'] == '' and info['compression_mode'] == ''
     assert info['ros_distro'] == 'jazzy'
-    assert info['files'] == [{'path': 'run_0.mcap',
-                              'starting_time': {'nanoseconds_since_epoch': START_NS},
-                              'duration': {'nanoseconds': (N - 1) * PERIOD_NS + 1},
-                              'message_count': 3 * N}]
+    assert info['files'] == [
+        {
+            'path': 'run_0.mcap',
+            'starting_time': {'nanoseconds_since_epoch': START_NS},
+            'duration': {'nanoseconds': (N - 1) * PERIOD_NS + 1},
+            'message_count': 3 * N,
+        }
+    ]
     topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
     assert {k: v['message_count'] for k, v in topics.items()} == {
-        Y_TOPIC: N, U_TOPIC: N, CLOCK_TOPIC: N}
+        Y_TOPIC: N,
+        U_TOPIC: N,
+        CLOCK_TOPIC: N,
+    }
     with open(sample_bag / 'run_0.mcap', 'rb') as f:
         reader = make_reader(f, validate_crcs=True)
         assert reader.get_header().profile == 'ros2'
@@ -115,14 +132,17 @@ def test_mcap_ros2_reader_gets_our_values(sample_bag: Path) -> None:
     assert [msg.data for _, _, msg in got[Y_TOPIC]] == [y_value(i) for i in range(N)]
     t0 = START_NS
     assert [(lt, pt) for lt, pt, _ in got[Y_TOPIC][:2]] == [
-        (t0, t0 - 7_000), (t0 + PERIOD_NS, t0 + PERIOD_NS - 7_000)]
+        (t0, t0 - 7_000),
+        (t0 + PERIOD_NS, t0 + PERIOD_NS - 7_000),
+    ]
     clock = got[CLOCK_TOPIC][5][2]
     assert clock.clock.sec * 10**9 + clock.clock.nanosec == t0 + 5 * PERIOD_NS
 
 
 def test_qos_string_is_rosbag2s_format() -> None:
-    text = serialize_qos_profiles(Qos(history='keep_all', depth=0, reliability='best_effort',
-                                      deadline_ns=1_500_000_000))
+    text = serialize_qos_profiles(
+        Qos(history='keep_all', depth=0, reliability='best_effort', deadline_ns=1_500_000_000)
+    )
     assert text == (
         '- history: keep_all\n'
         '  depth: 0\n'
@@ -138,7 +158,8 @@ def test_qos_string_is_rosbag2s_format() -> None:
         '  liveliness_lease_duration:\n'
         '    sec: 9223372036\n'
         '    nsec: 854775807\n'
-        '  avoid_ros_namespace_conventions: false')
+        '  avoid_ros_namespace_conventions: false'
+    )
     with pytest.raises(ValueError, match='reliability'):
         Qos(reliability='sometimes')
 

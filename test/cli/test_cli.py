@@ -15,8 +15,7 @@ EXE = shutil.which('ude-piezo') or None
 
 def run(*args, env=None):
     cmd = [EXE] if EXE else [sys.executable, '-m', 'ude_piezo_control.cli']
-    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300,
-                          env=env)
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300, env=env)
 
 
 def test_help_on_every_subcommand():
@@ -36,9 +35,18 @@ def test_simulate_json(f, lo, hi):
     r = run('simulate', '--frequency', str(f), '--duration', '0.2', '--json')
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
-    for key in ['rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
-                'max_abs_ref_error_m', 'stable', 'frequency_hz', 'sample_period_s', 'steps',
-                'window_s']:
+    for key in [
+        'rms_error_m',
+        'max_abs_error_m',
+        'rma',
+        'rms_ref_error_m',
+        'max_abs_ref_error_m',
+        'stable',
+        'frequency_hz',
+        'sample_period_s',
+        'steps',
+        'window_s',
+    ]:
         assert key in m
     assert m['stable'] is True
     assert lo < m['rms_error_m'] < hi
@@ -51,20 +59,24 @@ def test_simulate_table_and_unstable_preset():
     r = run('simulate', '--preset', 'low-damping', '--duration', '0.05')
     assert r.returncode == 0
     assert 'RMS' in r.stdout and 'NO' in r.stdout
-    j = json.loads(run('simulate', '--preset', 'low-damping', '--duration', '0.05',
-                       '--json').stdout)
+    j = json.loads(
+        run('simulate', '--preset', 'low-damping', '--duration', '0.05', '--json').stdout
+    )
     assert j['stable'] is False
 
 
-@pytest.mark.parametrize('args, needle', [
-    (['simulate', '--set', 'plant.damping_ratio=-1'], 'damping_ratio'),
-    (['simulate', '--set', 'controller.model_gain_m_per_v_s=0'], 'model_gain_m_per_v_s'),
-    (['simulate', '--frequency', 'fast'], '--frequency'),
-    (['simulate', '--duration', '-1'], '--duration'),
-    (['simulate', '--config', '/nonexistent.yaml'], 'nonexistent.yaml'),
-    (['simulate', '--preset', 'soft'], 'soft'),
-    (['simulate', '--set', 'plant.sample_period_s=0'], 'sample_period_s'),
-])
+@pytest.mark.parametrize(
+    'args, needle',
+    [
+        (['simulate', '--set', 'plant.damping_ratio=-1'], 'damping_ratio'),
+        (['simulate', '--set', 'controller.model_gain_m_per_v_s=0'], 'model_gain_m_per_v_s'),
+        (['simulate', '--frequency', 'fast'], '--frequency'),
+        (['simulate', '--duration', '-1'], '--duration'),
+        (['simulate', '--config', '/nonexistent.yaml'], 'nonexistent.yaml'),
+        (['simulate', '--preset', 'soft'], 'soft'),
+        (['simulate', '--set', 'plant.sample_period_s=0'], 'sample_period_s'),
+    ],
+)
 def test_bad_input_is_one_line_nonzero(args, needle):
     r = run(*args)
     assert r.returncode != 0
@@ -73,9 +85,18 @@ def test_bad_input_is_one_line_nonzero(args, needle):
     assert len(lines) == 1 and needle in lines[0]
 
 
-METRIC_KEYS = ['rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m',
-               'max_abs_ref_error_m', 'stable', 'frequency_hz', 'sample_period_s', 'steps',
-               'window_s']
+METRIC_KEYS = [
+    'rms_error_m',
+    'max_abs_error_m',
+    'rma',
+    'rms_ref_error_m',
+    'max_abs_ref_error_m',
+    'stable',
+    'frequency_hz',
+    'sample_period_s',
+    'steps',
+    'window_s',
+]
 
 
 @pytest.mark.parametrize('extra', [[], ['--processes']])
@@ -98,8 +119,19 @@ def test_experiment_agrees_with_simulate(extra, tmp_path, domain_id):
 def test_analyze_reproduces_experiment_and_writes_figure(tmp_path, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     bag = tmp_path / 'run'
-    exp = json.loads(run('experiment', '--frequency', '100', '--duration', '0.03', '--json',
-                         '--bag', str(bag), env=env).stdout)
+    exp = json.loads(
+        run(
+            'experiment',
+            '--frequency',
+            '100',
+            '--duration',
+            '0.03',
+            '--json',
+            '--bag',
+            str(bag),
+            env=env,
+        ).stdout
+    )
     r = run('analyze', str(bag), '--json', '--plots', str(tmp_path / 'figs'))
     assert r.returncode == 0, r.stderr
     ana = json.loads(r.stdout)

@@ -27,8 +27,15 @@ def simulate_json(capsys, *argv):
 
 @pytest.mark.parametrize('zeta, fn', [('0.1', '2610'), ('0.09', '2900'), ('0.12', '2320')])
 def test_bounded_limit_cycle_reads_false(capsys, zeta, fn):
-    m = simulate_json(capsys, '--frequency', '100', '--set', f'plant.damping_ratio={zeta}',
-                      '--set', f'plant.resonance_frequency_hz={fn}')
+    m = simulate_json(
+        capsys,
+        '--frequency',
+        '100',
+        '--set',
+        f'plant.damping_ratio={zeta}',
+        '--set',
+        f'plant.resonance_frequency_hz={fn}',
+    )
     assert m['stable'] is False
     assert m['linear_stable'] is False and m['max_abs_pole'] > 1.0
     # The oscillation itself is measured: not periodic with the reference.
@@ -36,9 +43,17 @@ def test_bounded_limit_cycle_reads_false(capsys, zeta, fn):
 
 
 def test_saturation_at_the_amplifier_not_the_controller_limits(capsys):
-    code, out, err = run_cli(capsys, 'simulate', '--preset', 'low-damping', '--set',
-                             'controller.voltage_min_v=-100', '--set',
-                             'controller.voltage_max_v=100', '--json')
+    code, out, err = run_cli(
+        capsys,
+        'simulate',
+        '--preset',
+        'low-damping',
+        '--set',
+        'controller.voltage_min_v=-100',
+        '--set',
+        'controller.voltage_max_v=100',
+        '--json',
+    )
     if code == 2:  # limits wider than the amplifier's may be refused: one line naming them
         lines = err.strip().splitlines()
         assert len(lines) == 1 and 'voltage' in lines[0]
@@ -57,14 +72,22 @@ def test_slow_growth_reads_false_where_design_says_unstable(capsys, duration):
     assert m['stable'] is False and m['linear_stable'] is False
     assert 1.0 < m['max_abs_pole'] < 1.0001
     # A growing oscillation that saturates after ~1.1 s.
-    g = simulate_json(capsys, '--frequency', '1100', '--set', 'plant.damping_ratio=0.1165',
-                      '--duration', duration)
+    g = simulate_json(
+        capsys,
+        '--frequency',
+        '1100',
+        '--set',
+        'plant.damping_ratio=0.1165',
+        '--duration',
+        duration,
+    )
     assert g['stable'] is False
 
 
 def test_design_agrees(capsys):
-    code, out, _ = run_cli(capsys, 'design', '--frequency', '1100', '--set',
-                           'plant.damping_ratio=0.1304')
+    code, out, _ = run_cli(
+        capsys, 'design', '--frequency', '1100', '--set', 'plant.damping_ratio=0.1304'
+    )
     assert code == 0 and 'verdict: UNSTABLE (max|z| 1.00002' in out
 
 
@@ -76,9 +99,15 @@ def test_three_millisecond_run(capsys):
     assert m['linear_stable'] is True
 
 
-@pytest.mark.parametrize('config', ['config/paper_100hz.yaml', 'config/paper_1100hz.yaml',
-                                    'config/tuned_default_100hz.yaml',
-                                    'config/tuned_default_1100hz.yaml'])
+@pytest.mark.parametrize(
+    'config',
+    [
+        'config/paper_100hz.yaml',
+        'config/paper_1100hz.yaml',
+        'config/tuned_default_100hz.yaml',
+        'config/tuned_default_1100hz.yaml',
+    ],
+)
 def test_shipped_designs_read_true(capsys, config):
     m = simulate_json(capsys, '--config', config)
     assert m['stable'] is True and m['linear_stable'] is True

@@ -43,7 +43,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 import ude_test_domains
 
 REPO = Path(__file__).resolve().parents[2]
@@ -62,7 +61,7 @@ UNIT_TESTS = ('test/unit/test_params.py', 'test/unit/test_hysteresis.py')
 
 # Answers once every node named on the command line ("name:parameter") has answered a
 # GetParameters request, printing "<name> <parameter>=<value>"; exits 1 at the deadline.
-PROBE = r'''
+PROBE = r"""
 import sys, time
 import rclpy
 from rcl_interfaces.srv import GetParameters
@@ -89,15 +88,17 @@ try:
 finally:
     node.destroy_node()
     rclpy.shutdown()
-'''
+"""
 
 
 def _base_env() -> dict[str, str]:
     # No AMENT_PREFIX_PATH (make exports the venv, which colcon-ros warns has no
     # local_setup.*): colcon's package hooks add the install prefix for colcon test.
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(('COLCON', 'PYTEST_'))
-           and k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(('COLCON', 'PYTEST_')) and k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')
+    }
     env['PATH'] = f'{VENV_BIN}{os.pathsep}{env.get("PATH", "")}'
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
@@ -106,14 +107,17 @@ def _base_env() -> dict[str, str]:
 
 def _run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float = 180.0):
     t0 = time.monotonic()
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=timeout, check=False)
+    proc = subprocess.run(
+        cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, check=False
+    )
     return proc, time.monotonic() - t0
 
 
 def _show(proc: subprocess.CompletedProcess) -> str:
-    return (f'$ {" ".join(map(str, proc.args))}\n--- exit {proc.returncode}\n'
-            f'--- stdout\n{proc.stdout[-6000:]}\n--- stderr\n{proc.stderr[-6000:]}')
+    return (
+        f'$ {" ".join(map(str, proc.args))}\n--- exit {proc.returncode}\n'
+        f'--- stdout\n{proc.stdout[-6000:]}\n--- stderr\n{proc.stderr[-6000:]}'
+    )
 
 
 def _copy_sources(dest: Path) -> None:
@@ -168,7 +172,8 @@ def _check_built_copy_is_imported(prefix: Path, env: dict[str, str], cwd: Path) 
     site = prefix / 'lib' / PY / 'site-packages' / PKG
     for name in EXECUTABLES:
         assert Path(lines[name]).resolve().is_relative_to(site.resolve()), (
-            f'{name} would run {lines[name]}, not the built copy under {site}')
+            f'{name} would run {lines[name]}, not the built copy under {site}'
+        )
     assert Path(lines['share']).resolve() == (prefix / 'share' / PKG).resolve(), lines['share']
 
 
@@ -178,9 +183,17 @@ def _check_invalid_parameters_exit_2(lib: Path, env: dict[str, str], cwd: Path) 
         'plant_node': ('mode:=bogus', 'mode'),
         'reference_node': ('mode:=bogus', 'mode'),
     }
-    procs = {name: subprocess.Popen(
-        [str(lib / name), '--ros-args', '-p', arg], cwd=cwd, env=env, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE) for name, (arg, _) in cases.items()}
+    procs = {
+        name: subprocess.Popen(
+            [str(lib / name), '--ros-args', '-p', arg],
+            cwd=cwd,
+            env=env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for name, (arg, _) in cases.items()
+    }
     try:
         for name, proc in procs.items():
             out, err = proc.communicate(timeout=30)
@@ -202,16 +215,32 @@ def _check_valid_start_and_sigint(lib: Path, env: dict[str, str], cwd: Path) -> 
         'plant_node': ('colcon_plant', 'mode', []),
         'recorder_node': ('colcon_recorder', 'bag_directory', ['-p', f'bag_directory:={bag}']),
     }
-    procs = {exe: subprocess.Popen(
-        [str(lib / exe), '--ros-args', '-r', f'__node:={name}', *extra],
-        cwd=cwd, env=env, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        for exe, (name, _, extra) in nodes.items()}
+    procs = {
+        exe: subprocess.Popen(
+            [str(lib / exe), '--ros-args', '-r', f'__node:={name}', *extra],
+            cwd=cwd,
+            env=env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for exe, (name, _, extra) in nodes.items()
+    }
     try:
         probe = subprocess.Popen(
-            [str(VENV_BIN / 'python3'), '-c', PROBE, str(START_TIMEOUT_S),
-             *(f'{name}:{param}' for name, param, _ in nodes.values())],
-            cwd=cwd, env=_base_env(), text=True,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            [
+                str(VENV_BIN / 'python3'),
+                '-c',
+                PROBE,
+                str(START_TIMEOUT_S),
+                *(f'{name}:{param}' for name, param, _ in nodes.values()),
+            ],
+            cwd=cwd,
+            env=_base_env(),
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
         deadline = time.monotonic() + START_TIMEOUT_S + 15
         early: dict[str, int] = {}
         while probe.poll() is None and not early and time.monotonic() < deadline:
@@ -223,7 +252,8 @@ def _check_valid_start_and_sigint(lib: Path, env: dict[str, str], cwd: Path) -> 
         probe = subprocess.CompletedProcess(probe.args, probe.returncode, out, err)
         assert probe.returncode == 0 and not early, (
             f'nodes not up (exited early: {early})\n{_show(probe)}'
-            + ''.join(f'\n--- {exe} stderr\n{procs[exe].communicate()[1]}' for exe in early))
+            + ''.join(f'\n--- {exe} stderr\n{procs[exe].communicate()[1]}' for exe in early)
+        )
         assert "colcon_plant mode='lockstep'" in probe.stdout, probe.stdout
         assert f'colcon_recorder bag_directory={str(bag)!r}' in probe.stdout, probe.stdout
         for proc in procs.values():
@@ -232,7 +262,8 @@ def _check_valid_start_and_sigint(lib: Path, env: dict[str, str], cwd: Path) -> 
             out, err = proc.communicate(timeout=20)
             name = nodes[exe][0]
             assert proc.returncode == 0, (
-                f'{exe}: exit {proc.returncode} after SIGINT\n{out}\n{err}')
+                f'{exe}: exit {proc.returncode} after SIGINT\n{out}\n{err}'
+            )
             assert 'Traceback' not in err, f'{exe}:\n{err}'
             assert re.search(rf'^{name}: ', err, re.M), f'{exe}: no final report\n{err}'
         assert (bag / 'metadata.yaml').is_file(), sorted(p.name for p in bag.glob('*'))
@@ -246,7 +277,8 @@ def _check_valid_start_and_sigint(lib: Path, env: dict[str, str], cwd: Path) -> 
 def test_colcon_build_test_and_executables(tmp_path: Path) -> None:
     assert COLCON.is_file(), (
         f'{COLCON} missing: colcon-common-extensions is pinned in requirements.txt '
-        '(make venv / pip install -r requirements.txt)')
+        '(make venv / pip install -r requirements.txt)'
+    )
     ws = tmp_path / 'ws'
     _copy_sources(ws / 'src' / PKG)
     env = _base_env()
@@ -254,8 +286,18 @@ def test_colcon_build_test_and_executables(tmp_path: Path) -> None:
     timings = {}
 
     proc, timings['build'] = _run(
-        [str(COLCON), 'build', '--base-paths', 'src',
-         '--event-handlers', 'console_cohesion+', 'desktop_notification-'], ws, env)
+        [
+            str(COLCON),
+            'build',
+            '--base-paths',
+            'src',
+            '--event-handlers',
+            'console_cohesion+',
+            'desktop_notification-',
+        ],
+        ws,
+        env,
+    )
     assert proc.returncode == 0, _show(proc)
     assert re.search(r'Summary: 1 package finished', proc.stdout), _show(proc)
 
@@ -266,9 +308,22 @@ def test_colcon_build_test_and_executables(tmp_path: Path) -> None:
     # `python -m pytest` in the package's source directory; arguments that start with a dash
     # must be written with a leading space (colcon strips it) or argparse takes them for its own.
     proc, timings['test'] = _run(
-        [str(COLCON), 'test', '--base-paths', 'src', '--return-code-on-test-failure',
-         '--event-handlers', 'console_cohesion+', 'desktop_notification-',
-         '--pytest-args', *UNIT_TESTS, ' -q'], ws, env)
+        [
+            str(COLCON),
+            'test',
+            '--base-paths',
+            'src',
+            '--return-code-on-test-failure',
+            '--event-handlers',
+            'console_cohesion+',
+            'desktop_notification-',
+            '--pytest-args',
+            *UNIT_TESTS,
+            ' -q',
+        ],
+        ws,
+        env,
+    )
     assert proc.returncode == 0, _show(proc)
     result, _ = _run([str(COLCON), 'test-result', '--all', '--verbose'], ws, env, timeout=60)
     assert result.returncode == 0, _show(result)

@@ -23,15 +23,20 @@ from typing import Any
 import pytest
 
 from ude_piezo_control import __version__
-from ude_piezo_control.analysis.bagrun import analyze
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.nodes.graph import GraphError, node_parameters, run_graph
 from ude_piezo_control.runs import build_reference, metrics_of, run_parameters
 
-KEYS = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'max_abs_ref_error_m',
-        'window_s', 'steps')
+KEYS = (
+    'rms_error_m',
+    'max_abs_error_m',
+    'rms_ref_error_m',
+    'max_abs_ref_error_m',
+    'window_s',
+    'steps',
+)
 CLI = [sys.executable, '-m', 'ude_piezo_control.cli']
 
 
@@ -44,13 +49,15 @@ def assert_offline_prefix(got: dict[str, Any], cfg: Any) -> None:
     """The bag's metrics are the offline loop's over the same number of samples."""
     want = offline_metrics(cfg, got['paired_samples'])
     for key in KEYS:
-        assert math.isclose(got[key], want[key], rel_tol=1e-12, abs_tol=0.0), \
+        assert math.isclose(got[key], want[key], rel_tol=1e-12, abs_tol=0.0), (
             f'{key}: {got[key]!r} != {want[key]!r}'
+        )
 
 
 def analyze_cli(bag: Path) -> tuple[dict[str, Any], str]:
-    proc = subprocess.run(CLI + ['analyze', str(bag), '--json'], capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run(
+        CLI + ['analyze', str(bag), '--json'], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     assert 'Traceback' not in proc.stderr
     return json.loads(proc.stdout), proc.stderr
@@ -63,7 +70,7 @@ def check_fault_bag(bag: Path, cfg: Any) -> dict[str, Any]:
     assert got['paired_samples'] == min(counts.values())
     assert got['dropped_samples'] == max(counts.values()) - min(counts.values())
     if got['dropped_samples']:
-        assert f"{got['dropped_samples']} sample(s) at the end had no partner" in stderr
+        assert f'{got["dropped_samples"]} sample(s) at the end had no partner' in stderr
     assert_offline_prefix(got, cfg)
     return got
 
@@ -74,17 +81,26 @@ def test_bag_of_a_killed_node_analyses(tmp_path: Path, domain_id: int, victim: s
     bag = tmp_path / 'run'
     writer = BagWriter(bag)
     writer.write_run_info(
-        run_parameters(cfg, node_parameters(cfg, 5.0, 'lockstep', True, False)), __version__)
+        run_parameters(cfg, node_parameters(cfg, 5.0, 'lockstep', True, False)), __version__
+    )
     killed: list[int] = []
 
     def kill(rec: Any, procs: Any) -> None:
         if not killed and rec.counts['/voltage'] >= 1500:
             procs[victim].send_signal(signal.SIGKILL)  # by its pid: a process of this test
             killed.append(rec.counts['/voltage'])
+
     try:
         with pytest.raises(GraphError, match=f'{victim}_node exited with status -9'):
-            run_graph(cfg, 5.0, processes=True, domain_id=domain_id, writer=writer,
-                      timeout_s=120.0, monitor=kill)
+            run_graph(
+                cfg,
+                5.0,
+                processes=True,
+                domain_id=domain_id,
+                writer=writer,
+                timeout_s=120.0,
+                monitor=kill,
+            )
     finally:
         writer.close()
     got = check_fault_bag(bag, cfg)
@@ -106,21 +122,26 @@ def test_bag_of_a_killed_recorder_analyses_after_recover(tmp_path: Path, domain_
     # The recorder lives in the experiment process: SIGKILL it there, mid-run.
     bag = tmp_path / 'run'
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    proc = subprocess.Popen(CLI + ['experiment', '--frequency', '1100', '--duration', '5',
-                                   '--bag', str(bag)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        CLI + ['experiment', '--frequency', '1100', '--duration', '5', '--bag', str(bag)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         mcap = bag / 'run_0.mcap'
-        assert _wait_for(lambda: mcap.is_file() and mcap.stat().st_size > 3 * 768 * 1024, 120), \
+        assert _wait_for(lambda: mcap.is_file() and mcap.stat().st_size > 3 * 768 * 1024, 120), (
             'the bag did not grow'
+        )
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    rec = subprocess.run(CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True,
-                         timeout=120)
+    rec = subprocess.run(
+        CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True, timeout=120
+    )
     assert rec.returncode == 0, rec.stderr
     check_fault_bag(bag, build_config(frequency_hz=1100.0))
 
@@ -132,21 +153,27 @@ def finished_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ude_piezo_control.runs import experiment_run
 
     bag = tmp_path_factory.mktemp('finished') / 'run'
-    experiment_run(build_config(frequency_hz=1100.0), 0.1, bag_dir=str(bag),
-                   domain_id=ude_test_domains.next_domain())
+    experiment_run(
+        build_config(frequency_hz=1100.0),
+        0.1,
+        bag_dir=str(bag),
+        domain_id=ude_test_domains.next_domain(),
+    )
     return bag
 
 
 @pytest.mark.parametrize('fraction', [0.45, 0.8])
-def test_truncated_file_analyses_after_recover(tmp_path: Path, finished_bag: Path,
-                                               fraction: float) -> None:
+def test_truncated_file_analyses_after_recover(
+    tmp_path: Path, finished_bag: Path, fraction: float
+) -> None:
     bag = tmp_path / 'cut'
     shutil.copytree(finished_bag, bag)
     mcap = bag / 'run_0.mcap'
     with open(mcap, 'r+b') as f:
         f.truncate(int(mcap.stat().st_size * fraction))
-    rec = subprocess.run(CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True,
-                         timeout=120)
+    rec = subprocess.run(
+        CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True, timeout=120
+    )
     assert rec.returncode == 0, rec.stderr
     got = check_fault_bag(bag, build_config(frequency_hz=1100.0))
     assert 0 < got['paired_samples'] < 10_000
@@ -155,15 +182,31 @@ def test_truncated_file_analyses_after_recover(tmp_path: Path, finished_bag: Pat
 def test_bag_of_a_full_disk_analyses_after_recover(tmp_path: Path, domain_id: int) -> None:
     mount = tmp_path / 'small_disk'
     mount.mkdir()
-    made = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=2m', 'tmpfs', str(mount)],
-                          capture_output=True, text=True)
+    made = subprocess.run(
+        ['mount', '-t', 'tmpfs', '-o', 'size=2m', 'tmpfs', str(mount)],
+        capture_output=True,
+        text=True,
+    )
     if made.returncode != 0:
         pytest.skip(f'cannot mount a 2 MB tmpfs here: {made.stderr.strip()}')
     try:
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-        full = subprocess.run(CLI + ['experiment', '--frequency', '1100', '--duration', '0.5',
-                                     '--bag', str(mount / 'run')], env=env, capture_output=True,
-                              text=True, timeout=300)
+        full = subprocess.run(
+            CLI
+            + [
+                'experiment',
+                '--frequency',
+                '1100',
+                '--duration',
+                '0.5',
+                '--bag',
+                str(mount / 'run'),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert full.returncode != 0 and 'No space left on device' in full.stderr
         # One line naming the bag, what it holds and the next step; no traceback.
         assert 'Traceback' not in full.stderr and 'Exception in' not in full.stderr
@@ -172,8 +215,12 @@ def test_bag_of_a_full_disk_analyses_after_recover(tmp_path: Path, domain_id: in
         assert str(mount / 'run') in line[0] and 'bag recover' in line[0]
         # No room to recover in place: refused with where and how much, nothing left behind.
         before = sorted(q.name for q in (mount / 'run').iterdir())
-        in_place = subprocess.run(CLI + ['bag', 'recover', str(mount / 'run')],
-                                  capture_output=True, text=True, timeout=120)
+        in_place = subprocess.run(
+            CLI + ['bag', 'recover', str(mount / 'run')],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert in_place.returncode == 2 and 'Traceback' not in in_place.stderr
         assert 'room' in in_place.stderr and str(mount / 'run') in in_place.stderr
         assert sorted(q.name for q in (mount / 'run').iterdir()) == before
@@ -181,7 +228,8 @@ def test_bag_of_a_full_disk_analyses_after_recover(tmp_path: Path, domain_id: in
         shutil.copytree(mount / 'run', bag)  # recover where there is room
     finally:
         subprocess.run(['umount', str(mount)], check=True)
-    rec = subprocess.run(CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True,
-                         timeout=120)
+    rec = subprocess.run(
+        CLI + ['bag', 'recover', str(bag)], capture_output=True, text=True, timeout=120
+    )
     assert rec.returncode == 0, rec.stderr
     check_fault_bag(bag, build_config(frequency_hz=1100.0))

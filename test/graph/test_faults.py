@@ -13,17 +13,24 @@ from std_msgs.msg import Float64
 
 from ude_piezo_control.config import build_config
 from ude_piezo_control.nodes.common import loop_qos
-from ude_piezo_control.nodes.graph import (GraphError, InProcessGraph, executable,
-                                           node_parameters, run_graph)
+from ude_piezo_control.nodes.graph import (
+    GraphError,
+    InProcessGraph,
+    executable,
+    node_parameters,
+    run_graph,
+)
 
 TS = 1.0e-3
 
 
 def wall_config():
     # 100 Hz: the internal model must lie below the Nyquist frequency of 1 kHz sampling.
-    return build_config(frequency_hz=100.0, overrides=[f'{c}.sample_period_s={TS}'
-                                   for c in ('plant', 'controller', 'reference')]
-                        + ['controller.error_gain_per_s=100.0'])
+    return build_config(
+        frequency_hz=100.0,
+        overrides=[f'{c}.sample_period_s={TS}' for c in ('plant', 'controller', 'reference')]
+        + ['controller.error_gain_per_s=100.0'],
+    )
 
 
 class Probe:
@@ -39,8 +46,9 @@ class Probe:
 
     def listen(self, topic, msg_type=Float64):
         self.got[topic] = []
-        self.node.create_subscription(msg_type, topic,
-                                      lambda m: self.got[topic].append(m.data), loop_qos())
+        self.node.create_subscription(
+            msg_type, topic, lambda m: self.got[topic].append(m.data), loop_qos()
+        )
 
     def publisher(self, topic):
         return self.node.create_publisher(Float64, topic, loop_qos())
@@ -49,15 +57,19 @@ class Probe:
 def test_non_finite_and_out_of_range_measurements_hold_a_safe_output(domain_id):
     cfg = build_config()
     params = node_parameters(cfg, 0.01, 'wallclock', False, True)
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('controller',)) as g:
+    with InProcessGraph(params, mode='wallclock', domain_id=domain_id, nodes=('controller',)) as g:
         p = Probe(g)
         p.listen('voltage')
         y_pub, r_pub = p.publisher('displacement'), p.publisher('reference')
         ctrl = g.controller
-        assert g.spin_until(lambda: y_pub.get_subscription_count() and
-                            r_pub.get_subscription_count() and
-                            ctrl.pub_u.publisher.get_subscription_count(), 10.0)
+        assert g.spin_until(
+            lambda: (
+                y_pub.get_subscription_count()
+                and r_pub.get_subscription_count()
+                and ctrl.pub_u.publisher.get_subscription_count()
+            ),
+            10.0,
+        )
         r_pub.publish(Float64(data=1e-6))
         assert g.spin_until(lambda: ctrl._latest_r is not None, 5.0)
         for y in [0.5e-6, 0.6e-6]:
@@ -88,8 +100,7 @@ def _controller_answers(domain_id, references, measurements):
 
     cfg = build_config()
     params = node_parameters(cfg, 0.01, 'wallclock', False, True)
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('controller',)) as g:
+    with InProcessGraph(params, mode='wallclock', domain_id=domain_id, nodes=('controller',)) as g:
         p = Probe(g)
         p.listen('voltage')
         p.listen('/ude_controller/reference_model')
@@ -99,20 +110,29 @@ def _controller_answers(domain_id, references, measurements):
         arrived = []
         on_r = ctrl.sub_r.callback
         ctrl.sub_r.callback = lambda msg: (arrived.append(msg.data), on_r(msg))
-        assert g.spin_until(lambda: y_pub.get_subscription_count() and
-                            r_pub.get_subscription_count() and
-                            ctrl.pub_u.publisher.get_subscription_count() and
-                            ctrl.pub_ym.publisher.get_subscription_count() and
-                            ctrl.pub_bad.get_subscription_count(), 10.0)
+        assert g.spin_until(
+            lambda: (
+                y_pub.get_subscription_count()
+                and r_pub.get_subscription_count()
+                and ctrl.pub_u.publisher.get_subscription_count()
+                and ctrl.pub_ym.publisher.get_subscription_count()
+                and ctrl.pub_bad.get_subscription_count()
+            ),
+            10.0,
+        )
         for i, (r, y) in enumerate(zip(references, measurements)):
             r_pub.publish(Float64(data=r))
-            assert g.spin_until(lambda: len(arrived) == i + 1, 5.0)
+            assert g.spin_until(lambda i=i: len(arrived) == i + 1, 5.0)
             y_pub.publish(Float64(data=y))
-            assert g.spin_until(lambda: len(p.got['voltage']) == i + 1 and len(
-                p.got['/ude_controller/reference_model']) == i + 1, 5.0)
+            assert g.spin_until(
+                lambda i=i: (
+                    len(p.got['voltage']) == i + 1
+                    and len(p.got['/ude_controller/reference_model']) == i + 1
+                ),
+                5.0,
+            )
         bad = p.got['/ude_controller/bad_inputs']
-        assert g.spin_until(lambda: len(bad) == sum(not math.isfinite(r) for r in references),
-                            5.0)
+        assert g.spin_until(lambda: len(bad) == sum(not math.isfinite(r) for r in references), 5.0)
         return p.got['voltage'], p.got['/ude_controller/reference_model'], bad, ctrl
 
 
@@ -140,8 +160,9 @@ def test_reference_node_clips_what_it_publishes_to_the_travel(domain_id):
     from rosgraph_msgs.msg import Clock
 
     f, ts, amp, offset, phase = 1000.0, 1e-5, 21e-6, 19e-6, -math.pi / 2
-    cfg = build_config(frequency_hz=f, overrides=[
-        f'reference.amplitude_m={amp}', f'reference.offset_m={offset}'])
+    cfg = build_config(
+        frequency_hz=f, overrides=[f'reference.amplitude_m={amp}', f'reference.offset_m={offset}']
+    )
     assert (cfg.reference.sample_period_s, cfg.reference.phase_rad) == (ts, phase)
     params = node_parameters(cfg, 0.01, 'lockstep', False, True)
     params['reference_generator']['use_sim_time'] = False
@@ -150,8 +171,13 @@ def test_reference_node_clips_what_it_publishes_to_the_travel(domain_id):
         p = Probe(g)
         p.listen('reference')
         clock = p.node.create_publisher(Clock, '/clock', loop_qos())
-        assert g.spin_until(lambda: clock.get_subscription_count() and
-                            g.reference.pub.publisher.get_subscription_count(), 10.0)
+        assert g.spin_until(
+            lambda: (
+                clock.get_subscription_count()
+                and g.reference.pub.publisher.get_subscription_count()
+            ),
+            10.0,
+        )
         for k in range(n):
             msg = Clock()
             msg.clock.sec, msg.clock.nanosec = divmod(k * 10_000, 1_000_000_000)
@@ -172,14 +198,17 @@ def test_silent_plant_gets_the_safe_voltage_and_resumes(domain_id):
     params = node_parameters(cfg, 0.01, 'wallclock', False, True)
     params['ude_controller']['measurement_timeout_s'] = 0.1
     params['ude_controller']['safe_voltage_v'] = 0.25
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('controller',)) as g:
+    with InProcessGraph(params, mode='wallclock', domain_id=domain_id, nodes=('controller',)) as g:
         p = Probe(g)
         p.listen('voltage')
         y_pub, r_pub = p.publisher('displacement'), p.publisher('reference')
         ctrl = g.controller
-        assert g.spin_until(lambda: y_pub.get_subscription_count() and
-                            ctrl.pub_u.publisher.get_subscription_count(), 10.0)
+        assert g.spin_until(
+            lambda: (
+                y_pub.get_subscription_count() and ctrl.pub_u.publisher.get_subscription_count()
+            ),
+            10.0,
+        )
         r_pub.publish(Float64(data=1e-6))
         assert g.spin_until(lambda: ctrl._latest_r is not None, 5.0)
         y_pub.publish(Float64(data=0.5e-6))
@@ -201,17 +230,22 @@ def test_silent_controller_makes_the_plant_ramp_to_safe(domain_id):
     timeout_s, ramp_v_per_s, safe_v, start_v = 0.05, 50.0, 1.0, 8.0
     cfg = wall_config()
     params = node_parameters(cfg, 10.0, 'wallclock', False, True)  # ends before that
-    params['piezo_plant'].update(min_subscribers=0, command_timeout_s=timeout_s,
-                                 safe_ramp_v_per_s=ramp_v_per_s, safe_voltage_v=safe_v)
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('plant',)) as g:
+    params['piezo_plant'].update(
+        min_subscribers=0,
+        command_timeout_s=timeout_s,
+        safe_ramp_v_per_s=ramp_v_per_s,
+        safe_voltage_v=safe_v,
+    )
+    with InProcessGraph(params, mode='wallclock', domain_id=domain_id, nodes=('plant',)) as g:
         p = Probe(g)
         u_pub = p.publisher('voltage')
         plant = g.plant
         applied = []  # (monotonic ns, input) of every sample the plant takes
         stage_step = plant.plant.step
-        plant.plant.step = lambda u, *a: (applied.append((time.monotonic_ns(), u)),
-                                          stage_step(u, *a))[1]
+        plant.plant.step = lambda u, *a: (
+            applied.append((time.monotonic_ns(), u)),
+            stage_step(u, *a),
+        )[1]
         assert g.spin_until(lambda: u_pub.get_subscription_count() > 0, 10.0)
         sent_ns = time.monotonic_ns()
         u_pub.publish(Float64(data=start_v))
@@ -230,14 +264,16 @@ def test_silent_controller_makes_the_plant_ramp_to_safe(domain_id):
     assert np.all(u[first:last] == start_v)
     safe = np.flatnonzero(u == safe_v)
     safe = safe[safe > last]
-    ramp = u[last:safe[0] + 1]
+    ramp = u[last : safe[0] + 1]
     steps_v = np.diff(np.concatenate([[start_v], ramp]))
     # V/s in wall time: the step per sample over the typical time between samples.
-    spacing_s = float(np.median(np.diff(t_ns[last - 1:safe[0] + 1]))) * 1e-9
+    spacing_s = float(np.median(np.diff(t_ns[last - 1 : safe[0] + 1]))) * 1e-9
     wall_rate = -float(np.median(steps_v)) / spacing_s
-    print(f'\nramp: held {start_v} V for {(t_ns[last] - seen_ns) * 1e-9:.4f} s after the '
-          f'command, {ramp.size} samples of {steps_v[0]:+.4f} V to {safe_v} V in '
-          f'{(t_ns[safe[0]] - t_ns[last - 1]) * 1e-9:.4f} s ({wall_rate:.1f} V/s)')
+    print(
+        f'\nramp: held {start_v} V for {(t_ns[last] - seen_ns) * 1e-9:.4f} s after the '
+        f'command, {ramp.size} samples of {steps_v[0]:+.4f} V to {safe_v} V in '
+        f'{(t_ns[safe[0]] - t_ns[last - 1]) * 1e-9:.4f} s ({wall_rate:.1f} V/s)'
+    )
     # The timeout: no ramp before 50 ms had passed since the command was sent; the last sample
     # at 8 V was taken no later than 50 ms after it arrived (+5 ms: the plant reads its clock a
     # moment before the logged call, and a loaded machine may preempt it in between).
@@ -250,7 +286,7 @@ def test_silent_controller_makes_the_plant_ramp_to_safe(domain_id):
     assert np.allclose(ramp, np.maximum(start_v - per_sample_v * k, safe_v), rtol=0, atol=1e-9)
     assert ramp.size - round((start_v - safe_v) / per_sample_v) in (0, 1)
     end = np.flatnonzero(u == 3.0)[0]
-    assert np.all(u[safe[0]:end] == safe_v)
+    assert np.all(u[safe[0] : end] == safe_v)
     # In wall time (a loaded machine delays some samples, not most).
     assert wall_rate == pytest.approx(ramp_v_per_s, rel=0.1)
 
@@ -272,6 +308,7 @@ def test_amplifier_limits_hold_whatever_the_controller_sends(domain_id):
         assert plant.plant.applied_voltage_v == -2.0  # -300 V clipped to the lower limit
         assert plant.nonfinite_commands == 1
         from rclpy.parameter import Parameter
+
         r = plant.set_parameters([Parameter('input_voltage_max_v', value=200.0)])[0]
         assert not r.successful  # cannot be widened at run time
 
@@ -291,10 +328,18 @@ def test_killed_node_ends_the_run_with_a_clear_report(tmp_path, domain_id):
         if not killed and rec.counts['/voltage'] >= 2000:
             procs['controller'].send_signal(signal.SIGKILL)  # by its pid: ours
             killed.append(rec.counts['/voltage'])
+
     try:
         with pytest.raises(GraphError) as err:
-            run_graph(cfg, 5.0, processes=True, domain_id=domain_id, writer=writer,
-                      timeout_s=120.0, monitor=kill_controller)
+            run_graph(
+                cfg,
+                5.0,
+                processes=True,
+                domain_id=domain_id,
+                writer=writer,
+                timeout_s=120.0,
+                monitor=kill_controller,
+            )
     finally:
         writer.close()
     assert 'controller_node exited with status -9' in str(err.value)
@@ -304,14 +349,22 @@ def test_killed_node_ends_the_run_with_a_clear_report(tmp_path, domain_id):
 
 def test_unknown_parameter_or_node_name_is_reported(tmp_path, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    r = subprocess.run([executable('controller_node'), '--ros-args', '-p',
-                        'error_gain:=1.0e5'], capture_output=True, text=True, timeout=60,
-                       env=env)
-    assert r.returncode == 2 and "unknown parameter" in r.stderr and 'error_gain_per_s' in r.stderr
+    r = subprocess.run(
+        [executable('controller_node'), '--ros-args', '-p', 'error_gain:=1.0e5'],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert r.returncode == 2 and 'unknown parameter' in r.stderr and 'error_gain_per_s' in r.stderr
     y = tmp_path / 'p.yaml'
     y.write_text('ude_controler:\n  ros__parameters:\n    error_gain_per_s: 1.0e5\n')
-    proc = subprocess.Popen([executable('controller_node'), '--ros-args', '--params-file',
-                             str(y)], env=env, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [executable('controller_node'), '--ros-args', '--params-file', str(y)],
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # The warning comes first, at start-up: wait for a line, 30 s at most.
         ready, _, _ = select.select([proc.stderr], [], [], 30.0)

@@ -9,8 +9,14 @@ from ude_piezo_control.nodes.graph import run_graph
 from ude_piezo_control.runs import build_reference
 
 STEPS = 5000
-COMPARED = ['reference_m', 'measurement_m', 'command_v', 'reference_model_m',
-            'tracking_error_m', 'disturbance_estimate']
+COMPARED = [
+    'reference_m',
+    'measurement_m',
+    'command_v',
+    'reference_model_m',
+    'tracking_error_m',
+    'disturbance_estimate',
+]
 
 
 def assert_matches_core(cfg, run):

@@ -25,10 +25,12 @@ def ros_context(domain_id):
 
     def make(args=()):
         ctx = Context()
-        rclpy.init(context=ctx, domain_id=domain_id, args=['test', '--ros-args', *args]
-                   if args else None)
+        rclpy.init(
+            context=ctx, domain_id=domain_id, args=['test', '--ros-args', *args] if args else None
+        )
         contexts.append(ctx)
         return ctx
+
     yield make
     for ctx in contexts:
         ctx.try_shutdown()
@@ -53,7 +55,9 @@ def test_yaml_declares_the_paper_100hz_experiment(ros_context):
         assert '1/s' in d.description and not d.read_only
         # The documented bound of every rate gain: 1 .. 1e9 rad/s (core/ude.py notes).
         assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (
-            1.0, 1e9)
+            1.0,
+            1e9,
+        )
         assert ctrl.describe_parameter('sample_period_s').read_only
         assert list(ctrl.get_parameter('internal_model_harmonics').value) == [1]
     finally:
@@ -106,9 +110,10 @@ def test_runtime_change_is_applied_between_samples(domain_id):
         assert ok.successful
         g.run_until_finished(60.0)
         g.spin_until(lambda: g.recorder.counts['/voltage'] >= steps, 5.0)
-        (at, changed), = g.controller.changes_applied
+        ((at, changed),) = g.controller.changes_applied
         assert changed == {'error_gain_per_s': 1.0e5}
         from ude_piezo_control.bag.cdr import decode_float64_many
+
         u_ros = decode_float64_many(b''.join(g.recorder.payloads['/voltage']), steps)
     assert 1500 <= at < 1600
     # Offline: the same steppers, the design swapped exactly before sample `at`.
@@ -130,7 +135,7 @@ def test_runtime_change_is_applied_between_samples(domain_id):
         u_plain[k] = plain.update(float(r[k]), plant.measurement)
         plant.step(u_plain[k])
     assert np.array_equal(u_plain[:at], u_ros[:at])
-    assert not np.allclose(u_plain[at + 10:], u_ros[at + 10:])
+    assert not np.allclose(u_plain[at + 10 :], u_ros[at + 10 :])
 
 
 def test_mismatched_sample_periods_are_reported(domain_id):
@@ -147,19 +152,26 @@ def test_mismatched_sample_periods_are_reported(domain_id):
             g.run_until_finished(20.0)
 
 
-@pytest.mark.parametrize('exe, arg, needle', [
-    ('controller_node', 'model_gain_m_per_v_s:=0.0', 'model_gain_m_per_v_s'),
-    ('plant_node', 'input_voltage_min_v:=20.0', 'input_voltage_min_v'),
-    ('reference_node', 'waveform:=square', 'waveform'),
-    ('controller_node', 'error_gain_per_s:=fast', 'error_gain_per_s'),
-    ('controller_node', 'internal_model_frequency_hz:=100000.0', 'Nyquist'),
-    ('reference_node', 'waveform:=samples', 'samples_file'),
-])
+@pytest.mark.parametrize(
+    'exe, arg, needle',
+    [
+        ('controller_node', 'model_gain_m_per_v_s:=0.0', 'model_gain_m_per_v_s'),
+        ('plant_node', 'input_voltage_min_v:=20.0', 'input_voltage_min_v'),
+        ('reference_node', 'waveform:=square', 'waveform'),
+        ('controller_node', 'error_gain_per_s:=fast', 'error_gain_per_s'),
+        ('controller_node', 'internal_model_frequency_hz:=100000.0', 'Nyquist'),
+        ('reference_node', 'waveform:=samples', 'samples_file'),
+    ],
+)
 def test_invalid_start_parameters_exit_with_one_line(exe, arg, needle, domain_id):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    r = subprocess.run([executable(exe), '--ros-args', '-p', arg], capture_output=True,
-                       text=True, timeout=60, env=env)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    r = subprocess.run(
+        [executable(exe), '--ros-args', '-p', arg],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0] and 'Traceback' not in r.stderr
@@ -170,9 +182,11 @@ def test_empty_harmonics_from_yaml_give_the_low_pass_filter(ros_context, tmp_pat
     from ude_piezo_control.nodes import controller_node
 
     y = tmp_path / 'lpf.yaml'
-    y.write_text('ude_controller:\n  ros__parameters:\n    internal_model_harmonics: []\n'
-                 '    internal_model_alpha_rad_s: []\n    internal_model_beta_rad2_s2: []\n'
-                 '    filter_alpha_rad_s: 3000.0\n')
+    y.write_text(
+        'ude_controller:\n  ros__parameters:\n    internal_model_harmonics: []\n'
+        '    internal_model_alpha_rad_s: []\n    internal_model_beta_rad2_s2: []\n'
+        '    filter_alpha_rad_s: 3000.0\n'
+    )
     ctx = ros_context(['--params-file', str(y)])
     ctrl = controller_node.make_node(context=ctx)
     try:

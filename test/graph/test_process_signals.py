@@ -16,8 +16,8 @@ import pytest
 
 CLI = [sys.executable, '-m', 'ude_piezo_control.cli']
 WALLCLOCK = ['--mode', 'wallclock', '--frequency', '100'] + [
-    a for c in ('plant', 'controller', 'reference')
-    for a in ('--set', f'{c}.sample_period_s=1e-3')]
+    a for c in ('plant', 'controller', 'reference') for a in ('--set', f'{c}.sample_period_s=1e-3')
+]
 
 
 def children_of(pid: int) -> list[int]:
@@ -53,8 +53,13 @@ def wait_for(condition, timeout_s: float) -> bool:
 
 def start(args: list[str], bag: Path, domain_id: int) -> subprocess.Popen[str]:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    return subprocess.Popen(CLI + ['experiment', *args, '--bag', str(bag)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        CLI + ['experiment', *args, '--bag', str(bag)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_for_samples(bag: Path, proc: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
@@ -68,14 +73,23 @@ def wait_for_samples(bag: Path, proc: subprocess.Popen[str], timeout_s: float = 
         except (OSError, ValueError, KeyError):
             return False
         return counts.get('/displacement', 0) > 0
+
     assert wait_for(running, timeout_s), 'the run did not start'
 
 
-@pytest.mark.parametrize('args,signum', [
-    ([], signal.SIGINT), (['--processes'], signal.SIGINT), (WALLCLOCK, signal.SIGINT),
-    ([], signal.SIGTERM)], ids=['lockstep', 'processes', 'wallclock', 'sigterm'])
-def test_signal_stops_the_run_and_closes_the_bag(tmp_path: Path, domain_id: int,
-                                                 args: list[str], signum: int) -> None:
+@pytest.mark.parametrize(
+    'args,signum',
+    [
+        ([], signal.SIGINT),
+        (['--processes'], signal.SIGINT),
+        (WALLCLOCK, signal.SIGINT),
+        ([], signal.SIGTERM),
+    ],
+    ids=['lockstep', 'processes', 'wallclock', 'sigterm'],
+)
+def test_signal_stops_the_run_and_closes_the_bag(
+    tmp_path: Path, domain_id: int, args: list[str], signum: int
+) -> None:
     bag = tmp_path / 'run'
     proc = start(args + ['--duration', '100'], bag, domain_id)
     try:
@@ -92,8 +106,9 @@ def test_signal_stops_the_run_and_closes_the_bag(tmp_path: Path, domain_id: int,
     assert proc.returncode == 128 + signum, err
     assert took < 2.0, f'{took:.2f} s to stop'
     assert 'Traceback' not in err and 'recorded:' in err and str(bag) in err
-    analysed = subprocess.run(CLI + ['analyze', str(bag), '--json'], capture_output=True,
-                              text=True, timeout=120)
+    analysed = subprocess.run(
+        CLI + ['analyze', str(bag), '--json'], capture_output=True, text=True, timeout=120
+    )
     assert analysed.returncode == 0, analysed.stderr
     got = json.loads(analysed.stdout)
     assert got['paired_samples'] > 0

@@ -37,8 +37,10 @@ def test_experiment_bag_opens_in_rosbags_and_mcap_ros2(tmp_path, domain_id):
     for path in (bag_dir, bag_dir / 'run_0.mcap'):
         with AnyReader([path]) as reader:
             conns = [c for c in reader.connections if c.topic == '/displacement']
-            values = [reader.deserialize(raw, c.msgtype).data
-                      for c, _, raw in reader.messages(connections=conns)]
+            values = [
+                reader.deserialize(raw, c.msgtype).data
+                for c, _, raw in reader.messages(connections=conns)
+            ]
             times = [t for _, t, _ in reader.messages(connections=conns)]
         np.testing.assert_array_equal(values, core.measurement_m)
         assert times[:3] == [0, 10000, 20000]  # log time = simulated time in lockstep
@@ -54,20 +56,26 @@ def test_experiment_bag_opens_in_rosbags_and_mcap_ros2(tmp_path, domain_id):
 def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
     bag_dir = tmp_path / 'killed'
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    rec = subprocess.Popen([executable('recorder_node'), '--ros-args', '-p',
-                            f'bag_directory:={bag_dir}'], env=env, stderr=subprocess.PIPE)
+    rec = subprocess.Popen(
+        [executable('recorder_node'), '--ros-args', '-p', f'bag_directory:={bag_dir}'],
+        env=env,
+        stderr=subprocess.PIPE,
+    )
     cfg = build_config(frequency_hz=1100.0)
     steps = 40000
     params = node_parameters(cfg, steps * cfg.sample_period_s, 'lockstep', True, True)
     try:
-        with InProcessGraph(params, domain_id=domain_id,
-                            nodes=('reference', 'controller', 'plant')) as g:
+        with InProcessGraph(
+            params, domain_id=domain_id, nodes=('reference', 'controller', 'plant')
+        ) as g:
             # The plant's gates wait for the external recorder, so it sees sample 0.
             ok = g.spin_until(lambda: g.plant.plant.step_index >= 30000, 120.0)
-            assert ok, (f'loop stuck at sample {g.plant.plant.step_index}; gates: displacement '
-                        f'{g.plant.pub_y.open}, clock {g.plant.pub_clock.open}, voltage '
-                        f'{g.controller.pub_u.open}, reference {g.reference.pub.open}; '
-                        f'recorder alive: {rec.poll() is None}')
+            assert ok, (
+                f'loop stuck at sample {g.plant.plant.step_index}; gates: displacement '
+                f'{g.plant.pub_y.open}, clock {g.plant.pub_clock.open}, voltage '
+                f'{g.controller.pub_u.open}, reference {g.reference.pub.open}; '
+                f'recorder alive: {rec.poll() is None}'
+            )
             rec.send_signal(signal.SIGKILL)
             rec.wait(timeout=10)
             g.run_until_finished(120.0)
@@ -80,8 +88,11 @@ def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
     assert report.chunks_recovered >= 10 and not report.had_footer
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
     bag = read_bag(str(bag_dir))  # the rewritten, finished bag
-    for topic, expected in (('/displacement', core.measurement_m),
-                            ('/voltage', core.command_v), ('/reference', core.reference_m)):
+    for topic, expected in (
+        ('/displacement', core.measurement_m),
+        ('/voltage', core.command_v),
+        ('/reference', core.reference_m),
+    ):
         got = bag.topics[topic].values
         n = got.size
         assert n >= 20000, topic

@@ -61,18 +61,24 @@ def test_recorded_reference_drives_live_controller_and_plant(recorded, domain_id
     # No reference generator: /clock goes to the replay, the controller's clock and the
     # recorder.
     params['piezo_plant']['min_clock_subscribers'] = 3
-    with InProcessGraph(params, domain_id=domain_id,
-                        nodes=('recorder', 'controller', 'plant')) as g:
-        replay = replay_node.make_node(replay_node.topics_from_bag(str(bag), ['/reference']),
-                                       mode='lockstep', min_subscribers=2, context=g.context)
+    with InProcessGraph(
+        params, domain_id=domain_id, nodes=('recorder', 'controller', 'plant')
+    ) as g:
+        replay = replay_node.make_node(
+            replay_node.topics_from_bag(str(bag), ['/reference']),
+            mode='lockstep',
+            min_subscribers=2,
+            context=g.context,
+        )
         attach(g, replay)
         g.run_until_finished(60.0)
-        g.spin_until(lambda: min(g.recorder.counts[t] for t in g.recorder.counts
-                                 if t != '/clock') >= 2000, 5.0)
+        g.spin_until(
+            lambda: min(g.recorder.counts[t] for t in g.recorder.counts if t != '/clock') >= 2000,
+            5.0,
+        )
         live = g.recorder.payloads
         original = read_bag(str(bag), keep_payloads=True)
-        for topic in ('/reference', '/displacement', '/voltage',
-                      '/ude_controller/tracking_error'):
+        for topic in ('/reference', '/displacement', '/voltage', '/ude_controller/tracking_error'):
             assert live[topic] == list(original.topics[topic].payloads), topic
         assert replay.published['/reference'] == 2000
         assert g.spin_until(lambda: replay.finished, 30.0)
@@ -84,13 +90,14 @@ def test_bag_replayed_into_recorder_gives_identical_messages(recorded, domain_id
     original = read_bag(str(bag), keep_payloads=True)
     topics = replay_node.topics_from_bag(str(bag), list(original.topics))
     with InProcessGraph({}, domain_id=domain_id, nodes=('recorder',)) as g:
-        replay = replay_node.make_node(topics, mode='fast', min_subscribers=1,
-                                       context=g.context)
+        replay = replay_node.make_node(topics, mode='fast', min_subscribers=1, context=g.context)
         attach(g, replay)
         assert g.spin_until(lambda: replay.finished, 60.0)
         assert replay.ok, replay.report()
-        assert g.spin_until(lambda: all(
-            g.recorder.counts[t] >= original.topics[t].count for t in original.topics), 10.0)
+        assert g.spin_until(
+            lambda: all(g.recorder.counts[t] >= original.topics[t].count for t in original.topics),
+            10.0,
+        )
         for topic, data in original.topics.items():
             assert g.recorder.payloads[topic] == list(data.payloads), topic
             assert data.count == 2000
@@ -105,6 +112,7 @@ def test_unknown_topic_is_refused(recorded):
 
 
 # -- delivery to subscribers written here ---------------------------------------------------------
+
 
 def value(k):
     """Distinct values whose order a subscriber cannot get right by accident."""
@@ -121,13 +129,17 @@ def write_foreign_bag(path, n=N_SAMPLES, period_ns=10_000):
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conn = writer.add_connection(REFERENCE, 'std_msgs/msg/Float64', typestore=store)
         for k in range(n):
-            writer.write(conn, START_NS + k * period_ns,
-                         store.serialize_cdr(float64(data=value(k)), conn.msgtype))
+            writer.write(
+                conn,
+                START_NS + k * period_ns,
+                store.serialize_cdr(float64(data=value(k)), conn.msgtype),
+            )
     return path
 
 
-def write_our_bag(path, n=N_SAMPLES, period_ns=10_000, topics=(REFERENCE, DISPLACEMENT),
-                  gap_ns=0, last_gap_ns=0):
+def write_our_bag(
+    path, n=N_SAMPLES, period_ns=10_000, topics=(REFERENCE, DISPLACEMENT), gap_ns=0, last_gap_ns=0
+):
     """Float64 topics written by our BagWriter, one message per topic per sample.
 
     ``gap_ns`` is added to the log times of all samples but the first, ``last_gap_ns`` to the
@@ -137,8 +149,12 @@ def write_our_bag(path, n=N_SAMPLES, period_ns=10_000, topics=(REFERENCE, DISPLA
         for name in topics:
             bag.add_topic(name, 'std_msgs/msg/Float64')
         for k in range(n):
-            t = (START_NS + k * period_ns + (gap_ns if k else 0)
-                 + (last_gap_ns if k == n - 1 else 0))
+            t = (
+                START_NS
+                + k * period_ns
+                + (gap_ns if k else 0)
+                + (last_gap_ns if k == n - 1 else 0)
+            )
             for j, name in enumerate(topics):
                 bag.write(name, encode_float64(value(k) + j), t, t)
     return path
@@ -160,7 +176,10 @@ def outside_qos(reliable=True):
 
     return QoSProfile(
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST, depth=10000)
+        durability=DurabilityPolicy.VOLATILE,
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10000,
+    )
 
 
 class Outside:
@@ -178,8 +197,11 @@ class Outside:
         self.received = {}
         self.times = {}
         self.subs = {}
-        self.executor = (EventsExecutor(context=self.context) if executor == 'events'
-                         else SingleThreadedExecutor(context=self.context))
+        self.executor = (
+            EventsExecutor(context=self.context)
+            if executor == 'events'
+            else SingleThreadedExecutor(context=self.context)
+        )
         self.executor.add_node(self.node)
 
     def subscribe(self, topic=REFERENCE, key=None, reliable=True):
@@ -192,8 +214,10 @@ class Outside:
         def take(raw):
             self.received[key].append(bytes(raw))
             self.times[key].append(time.perf_counter())
-        self.subs[key] = self.node.create_subscription(Float64, topic, take,
-                                                       outside_qos(reliable), raw=True)
+
+        self.subs[key] = self.node.create_subscription(
+            Float64, topic, take, outside_qos(reliable), raw=True
+        )
         return self.subs[key]
 
     def unsubscribe(self, key):
@@ -277,8 +301,9 @@ class Child:
     """A child process whose standard output and error are read on threads."""
 
     def __init__(self, cmd, env=None):
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, env=env)
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
         self.out = Lines(self.proc.stdout)
         self.err = Lines(self.proc.stderr)
 
@@ -289,8 +314,10 @@ class Child:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.close()
-                pytest.fail(f'{self.proc.args[:3]} still running after {timeout_s} s; '
-                            f'stdout: {self.out.text()} stderr: {self.err.text()}')
+                pytest.fail(
+                    f'{self.proc.args[:3]} still running after {timeout_s} s; '
+                    f'stdout: {self.out.text()} stderr: {self.err.text()}'
+                )
             if between is not None:
                 between()
             else:
@@ -332,10 +359,14 @@ def assert_complete(sub, expected, replay):
 
 
 @pytest.mark.parametrize('bag_kind, executor', [('foreign', 'single'), ('ours', 'events')])
-def test_fast_replay_reaches_a_reliable_subscriber_complete(tmp_path, domain_id, bag_kind,
-                                                             executor):
-    bag = (write_foreign_bag(tmp_path / 'foreign') if bag_kind == 'foreign'
-           else write_our_bag(tmp_path / 'ours'))
+def test_fast_replay_reaches_a_reliable_subscriber_complete(
+    tmp_path, domain_id, bag_kind, executor
+):
+    bag = (
+        write_foreign_bag(tmp_path / 'foreign')
+        if bag_kind == 'foreign'
+        else write_our_bag(tmp_path / 'ours')
+    )
     expected = rosbags_payloads(bag)
     assert all(len(p) == N_SAMPLES for p in expected.values())
     with Outside(domain_id, executor) as sub:
@@ -345,13 +376,14 @@ def test_fast_replay_reaches_a_reliable_subscriber_complete(tmp_path, domain_id,
             status = replay.wait(180.0, between=sub.spin)
             # Acknowledged means held by the subscriber's DDS reader: all of it is takeable
             # after the replay has gone.
-            sub.spin_until(lambda: all(len(sub.received[t]) >= N_SAMPLES for t in expected),
-                           30.0)
+            sub.spin_until(lambda: all(len(sub.received[t]) >= N_SAMPLES for t in expected), 30.0)
             assert status == 0, replay.out.text() + replay.err.text()
             assert_complete(sub, expected, replay)
             for topic in expected:
-                assert (f'{topic}: published {N_SAMPLES} of {N_SAMPLES}, all acknowledged by '
-                        'the 1 reliable subscription(s)') in replay.out.text()
+                assert (
+                    f'{topic}: published {N_SAMPLES} of {N_SAMPLES}, all acknowledged by '
+                    'the 1 reliable subscription(s)'
+                ) in replay.out.text()
 
 
 def test_timed_replay_follows_the_recorded_times_and_delivers_everything(tmp_path, domain_id):
@@ -365,8 +397,7 @@ def test_timed_replay_follows_the_recorded_times_and_delivers_everything(tmp_pat
             sub.subscribe(topic)
         with replay_cli(bag, domain_id, '--rate', '1') as replay:
             status = replay.wait(180.0, between=sub.spin)
-            sub.spin_until(lambda: all(len(sub.received[t]) >= N_SAMPLES for t in expected),
-                           30.0)
+            sub.spin_until(lambda: all(len(sub.received[t]) >= N_SAMPLES for t in expected), 30.0)
             assert status == 0, replay.out.text() + replay.err.text()
             assert_complete(sub, expected, replay)
     due_s = ((N_SAMPLES - 1) * 10_000 + pause_ns) * 1e-9
@@ -376,12 +407,21 @@ def test_timed_replay_follows_the_recorded_times_and_delivers_everything(tmp_pat
         assert span >= due_s - 0.002, (topic, span, due_s)
 
 
-@pytest.mark.parametrize('args, says', [
-    (('--min-subscribers', '0'), 'published 2000 of 2000, NOT all delivered: no subscription '
-                                 'matched'),
-    (('--match-timeout', '0.5'), r'published 0 of 2000, NOT all delivered: only 0 of the 1 '
-                                 r'subscription\(s\) asked for matched within 0\.5 s'),
-], ids=['nobody-matched', 'match-timeout'])
+@pytest.mark.parametrize(
+    'args, says',
+    [
+        (
+            ('--min-subscribers', '0'),
+            'published 2000 of 2000, NOT all delivered: no subscription matched',
+        ),
+        (
+            ('--match-timeout', '0.5'),
+            r'published 0 of 2000, NOT all delivered: only 0 of the 1 '
+            r'subscription\(s\) asked for matched within 0\.5 s',
+        ),
+    ],
+    ids=['nobody-matched', 'match-timeout'],
+)
 def test_nobody_to_acknowledge_gives_exit_status_1(tmp_path, domain_id, args, says):
     bag = write_foreign_bag(tmp_path / 'foreign', n=2000)
     with replay_cli(bag, domain_id, '--rate', '0', *args) as replay:
@@ -440,21 +480,28 @@ def test_stalled_subscriber_gives_ack_timeout_in_lockstep(tmp_path, domain_id):
     n = 100
     bag = write_our_bag(tmp_path / 'ours', n=n, topics=(REFERENCE,), gap_ns=GAP_NS)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    with Outside(domain_id) as outside, \
-            Child([sys.executable, '-c', STOPPABLE_SUBSCRIBER, str(domain_id), REFERENCE],
-                  env) as stalled:
+    with (
+        Outside(domain_id) as outside,
+        Child(
+            [sys.executable, '-c', STOPPABLE_SUBSCRIBER, str(domain_id), REFERENCE], env
+        ) as stalled,
+    ):
         clock = ClockDriver(outside)
         with replay_cli(bag, domain_id, '--lockstep', '--ack-timeout', '1') as replay:
             # Tick 0 until the subscriber has sample 0: the replay is running and matched.
-            assert stalled.out.wait_for('^first', 60.0, between=lambda: (
-                clock.tick(0), outside.spin(0.05))), replay.err.text() + stalled.err.text()
+            assert stalled.out.wait_for(
+                '^first', 60.0, between=lambda: (clock.tick(0), outside.spin(0.05))
+            ), replay.err.text() + stalled.err.text()
             os.kill(stalled.proc.pid, signal.SIGSTOP)  # its DDS threads stop acknowledging
             clock.tick(GAP_NS + (n - 1) * 10_000)  # the rest of the samples are due
             status = replay.wait(60.0, between=outside.spin)
     out = replay.out.text()
     assert status == 1, out + replay.err.text()
-    assert re.search(rf'{REFERENCE}: published {n} of {n}, NOT all delivered: no '
-                     rf'acknowledgement of the last (99|100) of {n} samples within 1 s', out), out
+    assert re.search(
+        rf'{REFERENCE}: published {n} of {n}, NOT all delivered: no '
+        rf'acknowledgement of the last (99|100) of {n} samples within 1 s',
+        out,
+    ), out
     assert f'delivery not confirmed for {REFERENCE}' in replay.err.text()
 
 
@@ -467,19 +514,29 @@ def test_late_and_leaving_subscriptions_are_reported(tmp_path, domain_id):
         sub.subscribe(REFERENCE, 'stays')
         sub.subscribe(REFERENCE, 'leaves')
         with replay_cli(bag, domain_id, '--lockstep', '--min-subscribers', '2') as replay:
-            assert sub.spin_until(lambda: (clock.tick(0) or True) and len(sub.received['stays'])
-                                  and len(sub.received['leaves']), 60.0)
+            assert sub.spin_until(
+                lambda: (
+                    (clock.tick(0) or True)
+                    and len(sub.received['stays'])
+                    and len(sub.received['leaves'])
+                ),
+                60.0,
+            )
             sub.unsubscribe('leaves')
-            assert replay.err.wait_for('a subscription left after 1 samples', 30.0,
-                                       between=sub.spin)
+            assert replay.err.wait_for(
+                'a subscription left after 1 samples', 30.0, between=sub.spin
+            )
             late = sub.subscribe(REFERENCE, 'late')
-            assert replay.err.wait_for('a subscription matched after 1 samples', 30.0,
-                                       between=sub.spin)
+            assert replay.err.wait_for(
+                'a subscription matched after 1 samples', 30.0, between=sub.spin
+            )
             assert sub.spin_until(lambda: late.get_publisher_count() == 1, 30.0)
             clock.tick(GAP_NS + (n - 1) * 10_000)
             status = replay.wait(60.0, between=sub.spin)
-            sub.spin_until(lambda: len(sub.received['stays']) >= n
-                           and len(sub.received['late']) >= n - 1, 10.0)
+            sub.spin_until(
+                lambda: len(sub.received['stays']) >= n and len(sub.received['late']) >= n - 1,
+                10.0,
+            )
     out = replay.out.text()
     assert status == 1, out + replay.err.text()
     assert sub.received['stays'] == expected
@@ -496,5 +553,7 @@ def test_best_effort_subscription_is_not_claimed_delivered(tmp_path, domain_id):
             status = replay.wait(60.0, between=sub.spin)
     out = replay.out.text()
     assert status == 1, out + replay.err.text()
-    assert (f'{REFERENCE}: published 2000 of 2000, NOT all delivered: 1 best-effort '
-            'subscription(s): best effort sends no acknowledgements') in out, out
+    assert (
+        f'{REFERENCE}: published 2000 of 2000, NOT all delivered: 1 best-effort '
+        'subscription(s): best effort sends no acknowledgements'
+    ) in out, out

@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 import ude_test_domains as domains
+
 from ude_piezo_control.config import build_config
 from ude_piezo_control.nodes.graph import InProcessGraph, executable, node_parameters
 
@@ -40,13 +40,19 @@ def test_blocks_of_values_at_least_four_apart_are_disjoint():
             assert (not block_a & block_b) == (abs(a - b) >= 4), (a, b)
 
 
-@pytest.mark.parametrize('value, needle', [
-    ('98', 'ROS_DOMAIN_ID=98: the tests use the 4 domains 98..101, which must lie within 0..100'),
-    ('101', 'use ROS_DOMAIN_ID in 0..97'),
-    ('-1', 'ROS_DOMAIN_ID=-1'),
-    ('abc', "ROS_DOMAIN_ID='abc' is not an integer"),
-    ('4.5', "ROS_DOMAIN_ID='4.5' is not an integer"),
-])
+@pytest.mark.parametrize(
+    'value, needle',
+    [
+        (
+            '98',
+            'ROS_DOMAIN_ID=98: the tests use the 4 domains 98..101, which must lie within 0..100',
+        ),
+        ('101', 'use ROS_DOMAIN_ID in 0..97'),
+        ('-1', 'ROS_DOMAIN_ID=-1'),
+        ('abc', "ROS_DOMAIN_ID='abc' is not an integer"),
+        ('4.5', "ROS_DOMAIN_ID='4.5' is not an integer"),
+    ],
+)
 def test_values_whose_block_leaves_the_range_are_refused(value, needle):
     with pytest.raises(domains.DomainError) as err:
         domains.domain_block(value)
@@ -72,9 +78,14 @@ def _child_run(value: str | None, *args: str) -> subprocess.CompletedProcess[str
     if value is not None:
         env[domains.ENV] = value
     with domains.unguarded():  # children outside this run's block that start no ROS graph
-        return subprocess.run([sys.executable, '-m', 'pytest', '-p', 'no:cacheprovider',
-                               '-s', str(HERE), *args], cwd=REPO, env=env,
-                              capture_output=True, text=True, timeout=120)
+        return subprocess.run(
+            [sys.executable, '-m', 'pytest', '-p', 'no:cacheprovider', '-s', str(HERE), *args],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
 
 
 def test_two_runs_with_different_ros_domain_ids_use_disjoint_domains():
@@ -94,8 +105,9 @@ def test_two_runs_with_different_ros_domain_ids_use_disjoint_domains():
     assert used[None] == {42, 43, 44, 45}  # unset: the documented default, not the pid
 
 
-@pytest.mark.parametrize('value, start', [('98', 'ERROR: ROS_DOMAIN_ID=98: '),
-                                          ('x', "ERROR: ROS_DOMAIN_ID='x' is not")])
+@pytest.mark.parametrize(
+    'value, start', [('98', 'ERROR: ROS_DOMAIN_ID=98: '), ('x', "ERROR: ROS_DOMAIN_ID='x' is not")]
+)
 def test_a_bad_ros_domain_id_stops_the_run_with_one_line(value, start):
     run = _child_run(value, '--collect-only', '-q')
     assert run.returncode == 4, run.stdout + run.stderr
@@ -173,8 +185,9 @@ def _seen_only_in(listeners, home, name):
     return took
 
 
-def test_nodes_run_in_their_block_domain_and_are_unseen_from_the_others(domain_id,
-                                                                        fresh_domain_id):
+def test_nodes_run_in_their_block_domain_and_are_unseen_from_the_others(
+    domain_id, fresh_domain_id
+):
     block = domains.run_block()
     listeners = Listeners(block)
     try:
@@ -182,15 +195,20 @@ def test_nodes_run_in_their_block_domain_and_are_unseen_from_the_others(domain_i
         with InProcessGraph(params, domain_id=domain_id, nodes=('plant',)) as g:
             assert g.plant.context.get_domain_id() == domain_id and domain_id in block
             took = _seen_only_in(listeners, domain_id, 'piezo_plant')
-        print(f'\nin-process plant in domain {domain_id}: discovered there in {took:.2f} s, '
-              f'not from {[d for d in block if d != domain_id]}')
+        print(
+            f'\nin-process plant in domain {domain_id}: discovered there in {took:.2f} s, '
+            f'not from {[d for d in block if d != domain_id]}'
+        )
         # A node executable gets its domain from the environment the tests give it.
         other = fresh_domain_id()
         assert other != domain_id
         proc = subprocess.Popen(
             [executable('plant_node'), '--ros-args', '-r', '__node:=domain_probe_plant'],
-            env=dict(os.environ, ROS_DOMAIN_ID=str(other)), stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE, text=True)
+            env=dict(os.environ, ROS_DOMAIN_ID=str(other)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             took = _seen_only_in(listeners, other, 'domain_probe_plant')
         finally:

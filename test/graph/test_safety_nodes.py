@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import ude_test_domains as domains
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,17 +64,23 @@ def exe(name):
 def loop_qos():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10000,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 def fault_qos():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=100,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
 
 
 class Outside:
@@ -101,8 +106,8 @@ class Outside:
 
         self.got[topic] = []
         self.subs[topic] = self.node.create_subscription(
-            msg_type or Float64, topic, lambda m: self.got[topic].append(m.data),
-            qos or loop_qos())
+            msg_type or Float64, topic, lambda m: self.got[topic].append(m.data), qos or loop_qos()
+        )
 
     def spin_until(self, predicate, timeout_s):
         deadline = time.monotonic() + timeout_s
@@ -129,9 +134,8 @@ class Outside:
         raise AssertionError(f'no answer after {tries} tries')
 
     def parameter_client(self, node):
-        from rclpy.parameter_client import AsyncParameterClient
-
         from rclpy.parameter import Parameter
+        from rclpy.parameter_client import AsyncParameterClient
 
         if node not in self.clients:
             client = AsyncParameterClient(self.node, node)
@@ -181,8 +185,9 @@ class Outside:
 
 def start(args, domain_id, **kw):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
+    return subprocess.Popen(
+        args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw
+    )
 
 
 def interrupt(procs, timeout_s=20.0):
@@ -206,8 +211,9 @@ def params_file(tmp_path, name, sections):
     import yaml
 
     path = tmp_path / name
-    path.write_text(yaml.safe_dump({node: {'ros__parameters': values}
-                                    for node, values in sections.items()}))
+    path.write_text(
+        yaml.safe_dump({node: {'ros__parameters': values} for node, values in sections.items()})
+    )
     return str(path)
 
 
@@ -222,7 +228,7 @@ def first_trip(r, y, start, bound, n, grace, ramp=0):
     r, y = np.array(r, dtype=float), np.asarray(y, dtype=float)
     if ramp:
         i = np.arange(min(ramp, r.size - start))
-        r[start:start + i.size] = y[start] + (r[start:start + i.size] - y[start]) * (i / ramp)
+        r[start : start + i.size] = y[start] + (r[start : start + i.size] - y[start]) * (i / ramp)
     beyond = np.abs(r - y) > bound
     within = np.flatnonzero(~beyond[start:])
     armed = start + min(int(within[0]) if within.size else grace, grace)
@@ -243,8 +249,11 @@ def applied_at(stderr, what, rest=''):
     """Sample numbers the controller's log lines give for ``what`` (its own account)."""
     found = []
     for line in stderr.splitlines():
-        m = re.search(r'\]: ' + what + r' at sample (\d+)', line) if line.startswith('[') \
-            and rest in line else None
+        m = (
+            re.search(r'\]: ' + what + r' at sample (\d+)', line)
+            if line.startswith('[') and rest in line
+            else None
+        )
         if m:
             found.append(int(m.group(1)))
     return found
@@ -271,22 +280,42 @@ def lockstep_run(tmp_path_factory):
     domain = domains.next_domain()
     tmp = tmp_path_factory.mktemp('safety')
     bag = tmp / 'bag'
-    extra = params_file(tmp, 'extra.yaml', {
-        'piezo_plant': {'mode': 'lockstep', 'min_subscribers': 3, 'min_clock_subscribers': 4,
-                        'start_settle_s': 0.5},
-        'reference_generator': {'use_sim_time': True, 'min_subscribers': 3},
-        'ude_controller': {'use_sim_time': True, 'min_subscribers': 3,
-                           'min_diagnostics_subscribers': 1}})
-    files = ['--params-file', str(CONFIG / 'plant_default.yaml'),
-             '--params-file', str(CONFIG / 'paper_1100hz.yaml'), '--params-file', extra]
+    extra = params_file(
+        tmp,
+        'extra.yaml',
+        {
+            'piezo_plant': {
+                'mode': 'lockstep',
+                'min_subscribers': 3,
+                'min_clock_subscribers': 4,
+                'start_settle_s': 0.5,
+            },
+            'reference_generator': {'use_sim_time': True, 'min_subscribers': 3},
+            'ude_controller': {
+                'use_sim_time': True,
+                'min_subscribers': 3,
+                'min_diagnostics_subscribers': 1,
+            },
+        },
+    )
+    files = [
+        '--params-file',
+        str(CONFIG / 'plant_default.yaml'),
+        '--params-file',
+        str(CONFIG / 'paper_1100hz.yaml'),
+        '--params-file',
+        extra,
+    ]
     out = Outside(domain)
     for topic in ('/reference', '/displacement', '/voltage'):
         out.listen(topic)
     from std_msgs.msg import String
+
     out.listen('/ude_controller/fault', String, fault_qos())
     procs = {
-        'recorder_node': start([exe('recorder_node'), '--ros-args', '-p',
-                                f'bag_directory:={bag}'], domain),
+        'recorder_node': start(
+            [exe('recorder_node'), '--ros-args', '-p', f'bag_directory:={bag}'], domain
+        ),
         'reference_node': start([exe('reference_node'), '--ros-args', *files], domain),
         'controller_node': start([exe('controller_node'), '--ros-args', *files], domain),
         'plant_node': start([exe('plant_node'), '--ros-args', *files], domain),
@@ -296,38 +325,48 @@ def lockstep_run(tmp_path_factory):
     faults = out.got['/ude_controller/fault']
 
     def at_least(n, timeout_s=60.0):
-        assert out.spin_until(lambda: len(y) >= n, timeout_s), \
+        assert out.spin_until(lambda: len(y) >= n, timeout_s), (
             f'the loop stands at {len(y)} samples ({n} awaited)'
+        )
 
     def wait_fault(word, timeout_s=60.0):
-        assert out.spin_until(lambda: any(word in f for f in faults), timeout_s), \
+        assert out.spin_until(lambda: any(word in f for f in faults), timeout_s), (
             f'no {word!r} on ~/fault: {faults}'
+        )
         faults.clear()
 
     try:
         at_least(1000, 90.0)
         out.trigger_client('/ude_controller/rearm')  # not tripped: answered, nothing changes
-        events['bombs'] = [(node, name, value, field,
-                            out.set_parameters(node, **{name: value})[0])
-                           for node, name, value, field in BOMBS]
+        events['bombs'] = [
+            (node, name, value, field, out.set_parameters(node, **{name: value})[0])
+            for node, name, value, field in BOMBS
+        ]
         events['k_type'] = out.set_parameters('/ude_controller', error_gain_per_s=200000)[0]
         events['k_after_int'] = out.get_parameters('/ude_controller', 'error_gain_per_s')[0]
         events['after_bombs'] = out.get_parameters(
-            '/ude_controller', 'voltage_min_v', 'voltage_max_v', 'safe_voltage_v',
-            'error_gain_per_s')
+            '/ude_controller',
+            'voltage_min_v',
+            'voltage_max_v',
+            'safe_voltage_v',
+            'error_gain_per_s',
+        )
         at_least(len(y) + 1000)
         # 2. b = 1e-3 m/(V s), a = 1e9 rad/s: valid, but the states explode.
-        events['explode'] = out.set_parameters('/ude_controller', atomic=True,
-                                               model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9)
+        events['explode'] = out.set_parameters(
+            '/ude_controller', atomic=True, model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9
+        )
         wait_fault('exploding')
         at_least(len(y) + 300)
         events['valid'] = out.set_parameters(
-            '/ude_controller', atomic=True, model_gain_m_per_v_s=0.26 * math.pi,
-            model_pole_rad_s=60000.0 * math.pi)
+            '/ude_controller',
+            atomic=True,
+            model_gain_m_per_v_s=0.26 * math.pi,
+            model_pole_rad_s=60000.0 * math.pi,
+        )
         at_least(len(y) + 3000)
         # 3. x20 gain: the divergence watchdog.
-        events['x20'] = out.set_parameters('/ude_controller',
-                                           error_gain_per_s=20 * PAPER_K)[0]
+        events['x20'] = out.set_parameters('/ude_controller', error_gain_per_s=20 * PAPER_K)[0]
         wait_fault('divergence')
         at_least(len(y) + 300)  # stays safe
         # 4. re-armed by the service, the gain still x20: it trips again.
@@ -343,8 +382,7 @@ def lockstep_run(tmp_path_factory):
         out.close()
     n = min(len(out.got[t]) for t in ('/reference', '/displacement', '/voltage'))
     signals = {t: np.array(out.got[t][:n]) for t in ('/reference', '/displacement', '/voltage')}
-    return {'signals': signals, 'events': events, 'results': results, 'bag': bag,
-            'faults': faults}
+    return {'signals': signals, 'events': events, 'results': results, 'bag': bag, 'faults': faults}
 
 
 def test_runtime_parameter_bombs_are_refused_with_the_field(lockstep_run):
@@ -368,12 +406,14 @@ def test_an_integer_set_on_a_float_parameter_keeps_the_double_type(lockstep_run)
 def marks(run):
     """Sample numbers of the scenario's steps, from the controller's log."""
     err = run['results']['controller_node'][1]
-    m = {'bad': changed_at(err, 'model_pole_rad_s=1000000000.0')[0],
-         'good': changed_at(err, 'model_pole_rad_s=188495')[0],
-         'x20': changed_at(err, 'error_gain_per_s=4000000.0')[0],
-         'exploded': applied_at(err, '.*\\(exploding\\)'),
-         'diverged': applied_at(err, 'divergence: .*'),
-         'rearms': applied_at(err, 're-armed by .*?')}
+    m = {
+        'bad': changed_at(err, 'model_pole_rad_s=1000000000.0')[0],
+        'good': changed_at(err, 'model_pole_rad_s=188495')[0],
+        'x20': changed_at(err, 'error_gain_per_s=4000000.0')[0],
+        'exploded': applied_at(err, '.*\\(exploding\\)'),
+        'diverged': applied_at(err, 'divergence: .*'),
+        'rearms': applied_at(err, 're-armed by .*?'),
+    }
     m['back'] = [k for k in changed_at(err, 'error_gain_per_s=200000.0') if k > m['x20']][0]
     return m
 
@@ -393,24 +433,33 @@ def test_the_loop_is_the_offline_one_until_the_first_change(lockstep_run):
     assert np.array_equal(s['/displacement'][:k], core.measurement_m)
 
 
-def test_exploding_state_trips_at_the_sample_and_valid_parameters_bring_control_back(
-        lockstep_run):
+def test_exploding_state_trips_at_the_sample_and_valid_parameters_bring_control_back(lockstep_run):
     s = lockstep_run['signals']
     r, y, u = s['/reference'], s['/displacement'], s['/voltage']
     ev = lockstep_run['events']
     assert all(res.successful for res in ev['explode'] + ev['valid'])
     m = marks(lockstep_run)
-    trip, = m['exploded']
+    (trip,) = m['exploded']
     assert m['bad'] <= trip < m['bad'] + 50
-    assert np.all(u[trip:m['good']] == 0.0)  # the safe voltage from that very sample on
+    assert np.all(u[trip : m['good']] == 0.0)  # the safe voltage from that very sample on
     assert m['rearms'][0] == m['good']  # the valid set re-armed it
     # Control is back: before the x20 gain, 1000 samples track the reference within 0.2 um
     # (the restart transient is over) and the command moves.
     tail = slice(m['x20'] - 1000, m['x20'])
     assert m['x20'] - m['good'] > 2500
     assert np.max(np.abs(r[tail] - y[tail])) < 0.2e-6 and np.ptp(u[tail]) > 0.1
-    assert first_trip(r[:m['x20']], y[:m['x20']], m['good'], BOUND_M,
-                      round(DIVERGENCE_TIME_S / TS), round(GRACE_S / TS), RAMP) is None
+    assert (
+        first_trip(
+            r[: m['x20']],
+            y[: m['x20']],
+            m['good'],
+            BOUND_M,
+            round(DIVERGENCE_TIME_S / TS),
+            round(GRACE_S / TS),
+            RAMP,
+        )
+        is None
+    )
 
 
 def test_divergence_trips_within_the_configured_time_and_holds_safe(lockstep_run):
@@ -421,25 +470,29 @@ def test_divergence_trips_within_the_configured_time_and_holds_safe(lockstep_run
     n, grace = round(DIVERGENCE_TIME_S / TS), round(GRACE_S / TS)
     # None before the x20 gain (the start transient stays below the bound); the trip sample,
     # from the recorded r and y alone: the end of n consecutive samples beyond 2 um.
-    assert first_trip(r[:m['bad']], y[:m['bad']], 0, BOUND_M, n, grace) is None
+    assert first_trip(r[: m['bad']], y[: m['bad']], 0, BOUND_M, n, grace) is None
     assert first_trip(r, y, m['good'], BOUND_M, n, grace, RAMP) == trips[0] > m['x20']
     first_beyond = trips[0] - n + 1
-    assert np.all(np.abs(r[first_beyond:trips[0] + 1] - y[first_beyond:trips[0] + 1]) > BOUND_M)
+    assert np.all(
+        np.abs(r[first_beyond : trips[0] + 1] - y[first_beyond : trips[0] + 1]) > BOUND_M
+    )
     assert (trips[0] - first_beyond) * TS <= DIVERGENCE_TIME_S
     # Safe from the trip until ~/rearm; with x20 still it trips again (found the same way);
     # safe again until the gain change re-arms it.
     assert lockstep_run['events']['rearm'].success
-    assert rearms[1] > trips[0] and np.all(u[trips[0]:rearms[1]] == 0.0)
+    assert rearms[1] > trips[0] and np.all(u[trips[0] : rearms[1]] == 0.0)
     assert trips[1] == first_trip(r, y, rearms[1], BOUND_M, n, grace, RAMP)
-    assert rearms[2] == m['back'] and np.all(u[trips[1]:m['back']] == 0.0)
+    assert rearms[2] == m['back'] and np.all(u[trips[1] : m['back']] == 0.0)
     # After the paper's gain is back the node trips exactly where the rule says (if at all:
     # the restart begins wherever the x20 oscillation left the stage).
     later = first_trip(r, y, m['back'], BOUND_M, n, grace, RAMP)
     assert trips[2:3] == ([later] if later is not None else [])
-    print(f'\nx20 at sample {m["x20"]}: trip at {trips[0]} ({trips[0] - m["x20"]} samples '
-          f'later); re-armed at {rearms[1]}, trip at {trips[1]}; gain back at {m["back"]}'
-          f'{"" if later is None else f", tripped again at {later}"}; displacement from the '
-          f'x20 change on {y[m["x20"]:].min() * 1e6:.2f} .. {y[m["x20"]:].max() * 1e6:.2f} um')
+    print(
+        f'\nx20 at sample {m["x20"]}: trip at {trips[0]} ({trips[0] - m["x20"]} samples '
+        f'later); re-armed at {rearms[1]}, trip at {trips[1]}; gain back at {m["back"]}'
+        f'{"" if later is None else f", tripped again at {later}"}; displacement from the '
+        f'x20 change on {y[m["x20"] :].min() * 1e6:.2f} .. {y[m["x20"] :].max() * 1e6:.2f} um'
+    )
 
 
 def test_voltage_inside_the_amplifier_limits_at_every_sample(lockstep_run):
@@ -459,12 +512,14 @@ def test_displacement_comes_to_rest_after_each_trip(lockstep_run):
         back = min([b for b in m['rearms'] if b > k] + [y.size])
         # The last 1 ms before the re-arm, >= 2 ms after the trip: the free resonance decays as
         # exp(-zeta wn t) = exp(-0.15 * 2 pi 2900 Hz * 2 ms) = 0.4 %; 2 % (+20 nm) is allowed.
-        rest = y[back - 100:back]
+        rest = y[back - 100 : back]
         swing = np.ptp(y[k:back])
         assert back - k >= 300 and np.ptp(rest) < 0.02 * swing + 20e-9, (k, back, np.ptp(rest))
         assert TRAVEL_M[0] - 5e-6 < rest.min() and rest.max() < TRAVEL_M[1] + 5e-6
-        print(f'trip at {k}: displacement {y[k:back].min() * 1e6:.2f} .. '
-              f'{y[k:back].max() * 1e6:.2f} um while safe, at rest {rest.mean() * 1e6:.2f} um')
+        print(
+            f'trip at {k}: displacement {y[k:back].min() * 1e6:.2f} .. '
+            f'{y[k:back].max() * 1e6:.2f} um while safe, at rest {rest.mean() * 1e6:.2f} um'
+        )
 
 
 def test_sigint_ends_every_lockstep_executable_cleanly(lockstep_run):
@@ -485,26 +540,41 @@ def test_sigint_ends_every_lockstep_executable_cleanly(lockstep_run):
 
 # -- executables on their own -----------------------------------------------------------------
 
+
 def test_sigint_ends_every_wall_clock_executable_cleanly(tmp_path, domain_id):
-    sections = {'/**': {'mode': 'wallclock', 'sample_period_s': 1.0e-3},
-                'piezo_plant': {'min_subscribers': 1},
-                'reference_generator': {'frequency_hz': 100.0},
-                'ude_controller': {'internal_model_frequency_hz': 100.0,
-                                   'error_gain_per_s': 100.0}}
+    sections = {
+        '/**': {'mode': 'wallclock', 'sample_period_s': 1.0e-3},
+        'piezo_plant': {'min_subscribers': 1},
+        'reference_generator': {'frequency_hz': 100.0},
+        'ude_controller': {'internal_model_frequency_hz': 100.0, 'error_gain_per_s': 100.0},
+    }
     files = ['--params-file', params_file(tmp_path, 'wall.yaml', sections)]
     from std_msgs.msg import UInt64
+
     out = Outside(domain_id)
     out.listen('/piezo_plant/deadline_misses', UInt64, None)
     out.listen('/voltage')
-    procs = {name: start([exe(name), '--ros-args', *files], domain_id)
-             for name in ('plant_node', 'reference_node', 'controller_node')}
-    procs['recorder_node'] = start([exe('recorder_node'), '--ros-args', '-p',
-                                    'mode:=wallclock', '-p', f'bag_directory:={tmp_path / "b"}'],
-                                   domain_id)
+    procs = {
+        name: start([exe(name), '--ros-args', *files], domain_id)
+        for name in ('plant_node', 'reference_node', 'controller_node')
+    }
+    procs['recorder_node'] = start(
+        [
+            exe('recorder_node'),
+            '--ros-args',
+            '-p',
+            'mode:=wallclock',
+            '-p',
+            f'bag_directory:={tmp_path / "b"}',
+        ],
+        domain_id,
+    )
     try:
         # The plant's once-a-second report has come through: its publisher reaches us.
-        assert out.spin_until(lambda: len(out.got['/voltage']) >= 500
-                              and out.got['/piezo_plant/deadline_misses'], 60.0)
+        assert out.spin_until(
+            lambda: len(out.got['/voltage']) >= 500 and out.got['/piezo_plant/deadline_misses'],
+            60.0,
+        )
         reports = len(out.got['/piezo_plant/deadline_misses'])
     finally:
         results = interrupt(procs)
@@ -531,8 +601,17 @@ def test_controller_names_each_missing_input_and_refuses_best_effort(domain_id):
     out = Outside(domain_id)
     out.listen('/ude_controller/fault', String, fault_qos())
     faults = out.got['/ude_controller/fault']
-    proc = start([exe('controller_node'), '--ros-args', '-p', 'use_sim_time:=true',
-                  '-p', 'measurement_timeout_s:=0.5'], domain_id)
+    proc = start(
+        [
+            exe('controller_node'),
+            '--ros-args',
+            '-p',
+            'use_sim_time:=true',
+            '-p',
+            'measurement_timeout_s:=0.5',
+        ],
+        domain_id,
+    )
     try:
         assert out.spin_until(lambda: any('plant silent' in f for f in faults), 30.0), faults
         assert 'since the start' in faults[0] and '/displacement' in faults[0]
@@ -568,12 +647,21 @@ def test_stalled_lockstep_plant_reports_and_says_so_at_the_end(domain_id):
     out.listen('/displacement')
     out.listen('/piezo_plant/fault', String, fault_qos())
     faults = out.got['/piezo_plant/fault']
-    proc = start([exe('plant_node'), '--ros-args', '-p', 'min_clock_subscribers:=0',
-                  '-p', 'start_settle_s:=0.2'], domain_id)
+    proc = start(
+        [
+            exe('plant_node'),
+            '--ros-args',
+            '-p',
+            'min_clock_subscribers:=0',
+            '-p',
+            'start_settle_s:=0.2',
+        ],
+        domain_id,
+    )
     try:
         u_pub = out.node.create_publisher(Float64, '/voltage', loop_qos())
         for k in range(50):
-            assert out.spin_until(lambda: len(out.got['/displacement']) > k, 30.0)
+            assert out.spin_until(lambda k=k: len(out.got['/displacement']) > k, 30.0)
             u_pub.publish(Float64(data=1.0))
         t_stop = time.monotonic()
         assert out.spin_until(lambda: any('stall' in f for f in faults), 10.0)
@@ -581,7 +669,7 @@ def test_stalled_lockstep_plant_reports_and_says_so_at_the_end(domain_id):
         assert 'sample 50' in faults[0] and '/voltage' in faults[0]
         assert 1.0 <= waited < 3.0  # STALL_REPORT_S = 1 s, checked every 0.5 s
     finally:
-        (code, err), = interrupt({'plant_node': proc}).values()
+        ((code, err),) = interrupt({'plant_node': proc}).values()
         out.close()
     assert code == 0 and 'Traceback' not in err
     assert '50 samples' in err and 'stalled 1 time(s)' in err and 'ended stalled' in err
@@ -602,10 +690,14 @@ def test_wall_clock_controller_reports_a_sample_rate_mismatch_and_counts_message
     try:
         y_pub = out.node.create_publisher(Float64, '/displacement', loop_qos())
         r_pub = out.node.create_publisher(Float64, '/reference', loop_qos())
-        assert out.spin_until(lambda: y_pub.get_subscription_count() > 0
-                              and r_pub.get_subscription_count() > 0
-                              and out.subs['/ude_controller/bad_inputs'].get_publisher_count(),
-                              30.0)
+        assert out.spin_until(
+            lambda: (
+                y_pub.get_subscription_count() > 0
+                and r_pub.get_subscription_count() > 0
+                and out.subs['/ude_controller/bad_inputs'].get_publisher_count()
+            ),
+            30.0,
+        )
         r_pub.publish(Float64(data=math.nan))
         assert out.spin_until(lambda: bad, 10.0)
         out.node.create_timer(0.005, lambda: y_pub.publish(Float64(data=1e-6)))
@@ -615,7 +707,7 @@ def test_wall_clock_controller_reports_a_sample_rate_mismatch_and_counts_message
         assert 0.004 < period < 0.02 and 'sample_period_s = 1e-05 s' in text
         assert len(out.got['/voltage']) >= 20 and bad == [1]
     finally:
-        (code, err), = interrupt({'controller_node': proc}).values()
+        ((code, err),) = interrupt({'controller_node': proc}).values()
         out.close()
     assert code == 0 and 'Traceback' not in err
 
@@ -625,14 +717,26 @@ def test_help_of_every_executable_lists_its_parameters_with_defaults(tmp_path, d
     # ones carry their unit. The running nodes are asked through their parameter services.
     from rcl_interfaces.srv import ListParameters
 
-    names = {'plant_node': 'piezo_plant', 'reference_node': 'reference_generator',
-             'controller_node': 'ude_controller', 'recorder_node': 'loop_recorder'}
-    helps = {exe_name: subprocess.run([exe(exe_name), '--help'], capture_output=True,
-                                      text=True, timeout=60) for exe_name in names}
-    extra = {'plant_node': ['-p', 'autostart:=false'],
-             'recorder_node': ['-p', f'bag_directory:={tmp_path / "b"}']}
-    procs = {exe_name: start([exe(exe_name), '--ros-args', *extra.get(exe_name, [])], domain_id)
-             for exe_name in names}
+    names = {
+        'plant_node': 'piezo_plant',
+        'reference_node': 'reference_generator',
+        'controller_node': 'ude_controller',
+        'recorder_node': 'loop_recorder',
+    }
+    helps = {
+        exe_name: subprocess.run(
+            [exe(exe_name), '--help'], capture_output=True, text=True, timeout=60
+        )
+        for exe_name in names
+    }
+    extra = {
+        'plant_node': ['-p', 'autostart:=false'],
+        'recorder_node': ['-p', f'bag_directory:={tmp_path / "b"}'],
+    }
+    procs = {
+        exe_name: start([exe(exe_name), '--ros-args', *extra.get(exe_name, [])], domain_id)
+        for exe_name in names
+    }
     out = Outside(domain_id)
     declared = {}
     try:
@@ -640,15 +744,19 @@ def test_help_of_every_executable_lists_its_parameters_with_defaults(tmp_path, d
             client = out.node.create_client(ListParameters, f'/{node}/list_parameters')
             assert client.wait_for_service(timeout_sec=30.0), node
             declared[exe_name] = out.call(
-                lambda: client.call_async(ListParameters.Request())).result.names
+                lambda client=client: client.call_async(ListParameters.Request())
+            ).result.names
     finally:
         results = interrupt(procs)
         out.close()
     for exe_name, h in helps.items():
         assert h.returncode == 0 and 'Traceback' not in h.stderr
         listed = dict(re.findall(r'^  (\w+) = (\S+)', h.stdout, re.M))
-        own = [n for n in declared[exe_name]
-               if n not in ('use_sim_time', 'start_type_description_service')]
+        own = [
+            n
+            for n in declared[exe_name]
+            if n not in ('use_sim_time', 'start_type_description_service')
+        ]
         assert set(own) <= set(listed), (exe_name, set(own) - set(listed))
     ctrl = helps['controller_node'].stdout
     assert re.search(r'error_gain_per_s = 200000\.0\n\s+k of the error dynamics .*1/s', ctrl)
@@ -658,14 +766,22 @@ def test_help_of_every_executable_lists_its_parameters_with_defaults(tmp_path, d
         assert code == 0 and 'Traceback' not in err, (name, err[-1500:])
 
 
-@pytest.mark.parametrize('args, field', [
-    (['-p', 'error_gain_per_s:=1.0e308'], 'error_gain_per_s'),
-    (['-p', 'voltage_max_v:=13.0'], 'voltage_max_v'),
-    (['-p', 'safe_voltage_v:=1.0e6'], 'safe_voltage_v'),
-])
+@pytest.mark.parametrize(
+    'args, field',
+    [
+        (['-p', 'error_gain_per_s:=1.0e308'], 'error_gain_per_s'),
+        (['-p', 'voltage_max_v:=13.0'], 'voltage_max_v'),
+        (['-p', 'safe_voltage_v:=1.0e6'], 'safe_voltage_v'),
+    ],
+)
 def test_bombs_at_start_are_one_line_refusals(args, field, domain_id):
-    r = subprocess.run([exe('controller_node'), '--ros-args', *args], capture_output=True,
-                       text=True, timeout=60, env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)))
+    r = subprocess.run(
+        [exe('controller_node'), '--ros-args', *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)),
+    )
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and field in lines[0], r.stderr
 
@@ -673,13 +789,16 @@ def test_bombs_at_start_are_one_line_refusals(args, field, domain_id):
 def test_controller_refuses_amplifier_limits_other_than_the_plants(tmp_path, domain_id):
     # The plant's section of a params file gives 10 V; the controller keeps 12 V: refused.
     f = params_file(tmp_path, 'amp.yaml', {'piezo_plant': {'input_voltage_max_v': 10.0}})
-    r = subprocess.run([exe('controller_node'), '--ros-args', '--params-file', f],
-                       capture_output=True, text=True, timeout=60,
-                       env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)))
+    r = subprocess.run(
+        [exe('controller_node'), '--ros-args', '--params-file', f],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, ROS_DOMAIN_ID=str(domain_id)),
+    )
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert 'input_voltage_max_v' in lines[0] and '/**' in lines[0]
-
 
 
 def test_a_held_first_reference_goes_out_once_its_subscribers_match(domain_id):
@@ -692,18 +811,28 @@ def test_a_held_first_reference_goes_out_once_its_subscribers_match(domain_id):
     out = Outside(domain_id)
     out.listen('/reference')
     clock = out.node.create_publisher(Clock, '/clock', loop_qos())
-    proc = start([exe('reference_node'), '--ros-args', '-p', 'use_sim_time:=true',
-                  '-p', 'min_subscribers:=2'], domain_id)
+    proc = start(
+        [
+            exe('reference_node'),
+            '--ros-args',
+            '-p',
+            'use_sim_time:=true',
+            '-p',
+            'min_subscribers:=2',
+        ],
+        domain_id,
+    )
     try:
         assert out.spin_until(lambda: clock.get_subscription_count() >= 2, 30.0)
         clock.publish(Clock())  # t = 0: sample 0
         assert not out.spin_until(lambda: out.got['/reference'], 1.0)  # held: one subscriber
         late = []
-        out.node.create_subscription(Float64, '/reference', lambda m: late.append(m.data),
-                                     loop_qos())
+        out.node.create_subscription(
+            Float64, '/reference', lambda m: late.append(m.data), loop_qos()
+        )
         assert out.spin_until(lambda: late and out.got['/reference'], 10.0)
         assert late == out.got['/reference'] == [0.0]  # y_r(0) = 1 + sin(-pi/2) um = 0
     finally:
-        (code, err), = interrupt({'reference_node': proc}).values()
+        ((code, err),) = interrupt({'reference_node': proc}).values()
         out.close()
     assert code == 0 and 'Traceback' not in err

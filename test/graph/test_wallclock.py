@@ -18,14 +18,18 @@ def observe(log, inputs=(), outputs=()):
     the nodes' I/O in the order the graph's single executor runs it (callbacks never
     interleave)."""
     for tag, sub in inputs:
+
         def on_msg(msg, cb=sub.callback, tag=tag):
             log.append((tag, time.monotonic_ns()))
             cb(msg)
+
         sub.callback = on_msg
     for tag, gated in outputs:
+
         def publish(msg, send=gated.publisher.publish, tag=tag):
             log.append((tag, time.monotonic_ns()))
             send(msg)
+
         gated.publisher.publish = publish
         if gated.open:  # the gate hands out the rclpy publisher's method once open
             gated.publish = publish
@@ -55,17 +59,20 @@ def recount(log):
 
 def config():
     # 100 Hz: the internal model must lie below the Nyquist frequency of 1 kHz sampling.
-    return build_config(frequency_hz=100.0, overrides=[f'{c}.sample_period_s={TS}'
-                                   for c in ('plant', 'controller', 'reference')]
-                        + ['controller.error_gain_per_s=100.0'])
+    return build_config(
+        frequency_hz=100.0,
+        overrides=[f'{c}.sample_period_s={TS}' for c in ('plant', 'controller', 'reference')]
+        + ['controller.error_gain_per_s=100.0'],
+    )
 
 
 def test_missing_controller_makes_every_sample_a_deadline_miss(domain_id):
     cfg = config()
     params = node_parameters(cfg, 0.05, 'wallclock', False, True)
     params['piezo_plant']['min_subscribers'] = 0
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('reference', 'plant')) as g:
+    with InProcessGraph(
+        params, mode='wallclock', domain_id=domain_id, nodes=('reference', 'plant')
+    ) as g:
         g.run_until_finished(30.0)
         plant = g.plant
         assert plant.ticks == 50
@@ -85,6 +92,7 @@ def test_wallclock_run_counts_and_reports(domain_id, monkeypatch):
             p, c = self.plant, self.controller
             observe(plant_log, inputs=[('u', p.sub_u)], outputs=[('y', p.pub_y)])
             observe(ctrl_log, inputs=[('y', c.sub_y), ('r', c.sub_r)])
+
     monkeypatch.setattr(graph, 'InProcessGraph', Observed)
 
     cfg = config()
@@ -97,7 +105,7 @@ def test_wallclock_run_counts_and_reports(domain_id, monkeypatch):
     # Each measurement that reaches the controller after its first reference is answered once;
     # the commands reach the recorder and the plant (reliable), but the last one or two may
     # still be on their way when the plant has taken its last sample and the run ends.
-    answered = ctrl_tags[ctrl_tags.index('r'):].count('y')
+    answered = ctrl_tags[ctrl_tags.index('r') :].count('y')
     assert ctrl_tags.count('y') == 200 and answered > 150
     assert graphs[0].controller.samples == answered
     assert answered - 2 <= run.counts['/voltage'] <= answered
@@ -106,9 +114,11 @@ def test_wallclock_run_counts_and_reports(domain_id, monkeypatch):
     startup, missed, on_time = recount(plant_log)
     sample_ns = np.array([t for tag, t in plant_log if tag == 'y'])
     spacing_s = float(np.median(np.diff(sample_ns))) * 1e-9
-    print(f'\nwall clock 1 kHz, 200 samples: start-up {startup}, missed {missed}, '
-          f'on time {on_time}; median sample spacing {spacing_s * 1e3:.3f} ms, '
-          f'first to last {(sample_ns[-1] - sample_ns[0]) * 1e-9:.3f} s')
+    print(
+        f'\nwall clock 1 kHz, 200 samples: start-up {startup}, missed {missed}, '
+        f'on time {on_time}; median sample spacing {spacing_s * 1e3:.3f} ms, '
+        f'first to last {(sample_ns[-1] - sample_ns[0]) * 1e-9:.3f} s'
+    )
     assert (run.startup_samples, run.deadline_misses) == (startup, missed)
     assert startup + missed + on_time == run.steps
     assert startup >= 1  # the first sample is taken before any command can exist
@@ -126,8 +136,9 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id, qos):
 
     cfg = config()
     params = node_parameters(cfg, 0.1, 'wallclock', False, True, qos_reliability=qos)
-    with InProcessGraph(params, mode='wallclock', domain_id=domain_id,
-                        nodes=('reference', 'plant')) as g:
+    with InProcessGraph(
+        params, mode='wallclock', domain_id=domain_id, nodes=('reference', 'plant')
+    ) as g:
         from rclpy.node import Node
 
         from ude_piezo_control.nodes.common import loop_qos
@@ -140,6 +151,7 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id, qos):
             seen[0] += 1
             if seen[0] % 2:
                 pub.publish(Float64(data=0.5))
+
         lazy.create_subscription(Float64, 'displacement', on_y, loop_qos(qos))
         g.executor.add_node(lazy)
         g.nodes.append(lazy)
@@ -153,7 +165,10 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id, qos):
         # After the loop closed, every second sample had no fresh command.
         assert abs(plant.deadline_misses - closed / 2) <= 2
         startup, missed, on_time = recount(log)
-        assert (plant.startup_samples, plant.deadline_misses, closed - plant.deadline_misses) \
-            == (startup, missed, on_time)
+        assert (plant.startup_samples, plant.deadline_misses, closed - plant.deadline_misses) == (
+            startup,
+            missed,
+            on_time,
+        )
         assert plant.commands_received == (seen[0] + 1) // 2 == [t for t, _ in log].count('u')
         assert plant.options.qos_reliability == qos

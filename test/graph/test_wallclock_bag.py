@@ -28,11 +28,14 @@ def read_with_mcap(bag: Path, topic: str) -> tuple[list[int], list[float]]:
     return times, values
 
 
-def test_wallclock_bag_pairs_reference_and_displacement_by_log_time(tmp_path: Path,
-                                                                    domain_id: int) -> None:
-    cfg = build_config(frequency_hz=20.0, overrides=[
-        f'{c}.sample_period_s={TS}' for c in ('plant', 'controller', 'reference')]
-        + ['controller.error_gain_per_s=100.0'])
+def test_wallclock_bag_pairs_reference_and_displacement_by_log_time(
+    tmp_path: Path, domain_id: int
+) -> None:
+    cfg = build_config(
+        frequency_hz=20.0,
+        overrides=[f'{c}.sample_period_s={TS}' for c in ('plant', 'controller', 'reference')]
+        + ['controller.error_gain_per_s=100.0'],
+    )
     bag = tmp_path / 'wall'
     experiment_run(cfg, 1.0, mode='wallclock', bag_dir=str(bag), domain_id=domain_id)
     got = analyze(bag)
@@ -49,6 +52,5 @@ def test_wallclock_bag_pairs_reference_and_displacement_by_log_time(tmp_path: Pa
     paired = len(e_r) - got['dropped_samples']
     assert got['paired_samples'] == paired > 0.8 * len(t_y)
     e = np.asarray(e_r[:paired])
-    window = e[e.size - round(got['window_s'] / TS):]
-    assert math.isclose(got['rms_ref_error_m'], float(np.sqrt(np.mean(window ** 2))),
-                        rel_tol=1e-9)
+    window = e[e.size - round(got['window_s'] / TS) :]
+    assert math.isclose(got['rms_ref_error_m'], float(np.sqrt(np.mean(window**2))), rel_tol=1e-9)

@@ -81,8 +81,8 @@ def parse_pcap(data: bytes) -> list[Packet]:
     out = []
     off = 24
     while off + 16 <= len(data):
-        incl = struct.unpack(end + 'I', data[off + 8:off + 12])[0]
-        frame = data[off + 16:off + 16 + incl]
+        incl = struct.unpack(end + 'I', data[off + 8 : off + 12])[0]
+        frame = data[off + 16 : off + 16 + incl]
         off += 16 + incl
         if len(frame) < 20:
             continue
@@ -109,8 +109,12 @@ def interfaces(netns: str | None = None) -> dict[int, str]:
     if netns is None:
         root = Path('/sys/class/net')
         return {int((p / 'ifindex').read_text()): p.name for p in root.iterdir()}
-    out = subprocess.run(['ip', 'netns', 'exec', netns, 'ip', '-o', 'link', 'show'],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ['ip', 'netns', 'exec', netns, 'ip', '-o', 'link', 'show'],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     found = {}
     for line in out.splitlines():
         m = re.match(r'(\d+):\s+([^:@\s]+)', line)
@@ -131,8 +135,21 @@ class Capture:
         self.report = ''
 
     def __enter__(self) -> 'Capture':
-        cmd = [tcpdump_path(), '-i', 'any', '-y', 'LINUX_SLL2', '-n', '-U', '--immediate-mode',
-               '-s', '256', '-w', str(self.path), 'udp']
+        cmd = [
+            tcpdump_path(),
+            '-i',
+            'any',
+            '-y',
+            'LINUX_SLL2',
+            '-n',
+            '-U',
+            '--immediate-mode',
+            '-s',
+            '256',
+            '-w',
+            str(self.path),
+            'udp',
+        ]
         if self.netns:
             cmd = ['ip', 'netns', 'exec', self.netns] + cmd
         self._err = open(self.stderr_path, 'wb')
@@ -141,9 +158,11 @@ class Capture:
         while 'listening on' not in self.stderr_path.read_text(errors='replace'):
             if self.proc.poll() is not None:
                 self._err.close()
-                pytest.fail(f'tcpdump could not capture (exit {self.proc.returncode}): '
-                            f'{self.stderr_path.read_text(errors="replace").strip()}',
-                            pytrace=False)
+                pytest.fail(
+                    f'tcpdump could not capture (exit {self.proc.returncode}): '
+                    f'{self.stderr_path.read_text(errors="replace").strip()}',
+                    pytrace=False,
+                )
             if time.monotonic() > deadline:
                 self.stop()
                 pytest.fail('tcpdump did not start listening within 15 s', pytrace=False)

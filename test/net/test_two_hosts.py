@@ -57,9 +57,15 @@ DRAIN_TIMEOUT_S = 15.0
 #: The recorded topics compared with the offline core (and witnessed by the starter).
 CHECKED = ('/displacement', '/voltage', '/reference', '/ude_controller/tracking_error')
 #: Variables of the caller's environment that would change discovery; each run sets its own.
-DISCOVERY_VARS = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
-                  'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE',
-                  'FASTDDS_BUILTIN_TRANSPORTS', 'RMW_IMPLEMENTATION')
+DISCOVERY_VARS = (
+    'ROS_AUTOMATIC_DISCOVERY_RANGE',
+    'ROS_LOCALHOST_ONLY',
+    'ROS_STATIC_PEERS',
+    'FASTRTPS_DEFAULT_PROFILES_FILE',
+    'FASTDDS_DEFAULT_PROFILES_FILE',
+    'FASTDDS_BUILTIN_TRANSPORTS',
+    'RMW_IMPLEMENTATION',
+)
 
 PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -151,8 +157,7 @@ SETTLE_S = 1.0
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(['ip', *args], capture_output=True, text=True, check=check,
-                          timeout=20)
+    return subprocess.run(['ip', *args], capture_output=True, text=True, check=check, timeout=20)
 
 
 class Hosts:
@@ -178,11 +183,16 @@ class Hosts:
             _ip('-n', ns, 'link', 'set', dev, 'up')
             _ip('-n', ns, 'link', 'set', 'lo', 'up')
 
-    def start(self, host: str, cmd: list[str], env: dict[str, str], log: Path
-              ) -> subprocess.Popen[bytes]:
+    def start(
+        self, host: str, cmd: list[str], env: dict[str, str], log: Path
+    ) -> subprocess.Popen[bytes]:
         with open(log, 'wb') as out:
-            proc = subprocess.Popen(['ip', 'netns', 'exec', self.ns[host], *cmd], env=env,
-                                    stdout=out, stderr=subprocess.STDOUT)
+            proc = subprocess.Popen(
+                ['ip', 'netns', 'exec', self.ns[host], *cmd],
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
         self.procs.append(proc)
         return proc
 
@@ -230,13 +240,17 @@ def hosts():
         h.create()
     except FileNotFoundError as exc:
         h.close()
-        pytest.skip(f'cannot create network namespaces: {exc} (install iproute2: '
-                    'tools/install_system_deps.sh)')
+        pytest.skip(
+            f'cannot create network namespaces: {exc} (install iproute2: '
+            'tools/install_system_deps.sh)'
+        )
     except subprocess.CalledProcessError as exc:
         h.close()
         reason = (exc.stderr or '').strip() or f'exit status {exc.returncode}'
-        msg = f'cannot create network namespaces (needs CAP_NET_ADMIN): {" ".join(exc.cmd)}: ' \
-              f'{reason}'
+        msg = (
+            f'cannot create network namespaces (needs CAP_NET_ADMIN): {" ".join(exc.cmd)}: '
+            f'{reason}'
+        )
         print(f'\nSKIPPED: {msg}')
         pytest.skip(msg)
     try:
@@ -255,10 +269,15 @@ def _discovery_env(variant: str, host: str, tmp: Path) -> dict[str, str]:
     if variant == 'xml':
         profile = tmp / f'fastdds_{host}.xml'
         profile.write_text(PROFILE.format(own=ADDR[host], peer=peer))
-        return {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
-                'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile)}
-    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': peer,
-            'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+        return {
+            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
+            'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile),
+        }
+    return {
+        'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
+        'ROS_STATIC_PEERS': peer,
+        'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4',
+    }
 
 
 def _tail(path: Path, n: int = 6) -> str:
@@ -269,33 +288,52 @@ def _tail(path: Path, n: int = 6) -> str:
 
 
 @pytest.mark.parametrize('variant', ['xml', 'env'])
-def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_path, net,
-                                                         domain_id):
+def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_path, net, domain_id):
     cfg = build_config(frequency_hz=1100.0)
     duration = STEPS * cfg.sample_period_s
     params = node_parameters(cfg, duration, 'lockstep', recording=True, autostart=False)
     bag_dir = tmp_path / 'bag'
-    files = {node: _params_file(tmp_path / f'{node}.yaml', node, params[node])
-             for node in ('piezo_plant', 'reference_generator', 'ude_controller')}
+    files = {
+        node: _params_file(tmp_path / f'{node}.yaml', node, params[node])
+        for node in ('piezo_plant', 'reference_generator', 'ude_controller')
+    }
     files['loop_recorder'] = _params_file(
-        tmp_path / 'loop_recorder.yaml', 'loop_recorder',
-        {'mode': 'lockstep', 'qos_reliability': 'reliable', 'bag_directory': str(bag_dir)})
+        tmp_path / 'loop_recorder.yaml',
+        'loop_recorder',
+        {'mode': 'lockstep', 'qos_reliability': 'reliable', 'bag_directory': str(bag_dir)},
+    )
     base = net.venv_env(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1')
     for name in DISCOVERY_VARS:
         base.pop(name, None)
     envs = {h: {**base, **_discovery_env(variant, h, tmp_path)} for h in 'ab'}
-    layout = [('a', 'recorder_node', 'loop_recorder'),
-              ('b', 'reference_node', 'reference_generator'),
-              ('b', 'controller_node', 'ude_controller'), ('a', 'plant_node', 'piezo_plant')]
+    layout = [
+        ('a', 'recorder_node', 'loop_recorder'),
+        ('b', 'reference_node', 'reference_generator'),
+        ('b', 'controller_node', 'ude_controller'),
+        ('a', 'plant_node', 'piezo_plant'),
+    ]
     logs = {exe: tmp_path / f'{exe}.log' for _h, exe, _n in layout}
     logs['starter'] = tmp_path / 'starter.log'
 
     with net.Capture(tmp_path / 'veth_a.pcap', netns=hosts.ns['a']) as cap:
-        procs = {exe: hosts.start(h, [executable(exe), '--ros-args', '--params-file',
-                                      str(files[node])], envs[h], logs[exe])
-                 for h, exe, node in layout}
-        starter = [sys.executable, '-c', STARTER, str(SETTLE_S),
-                   str(RUN_TIMEOUT_S + DRAIN_TIMEOUT_S), str(STEPS), *CHECKED]
+        procs = {
+            exe: hosts.start(
+                h,
+                [executable(exe), '--ros-args', '--params-file', str(files[node])],
+                envs[h],
+                logs[exe],
+            )
+            for h, exe, node in layout
+        }
+        starter = [
+            sys.executable,
+            '-c',
+            STARTER,
+            str(SETTLE_S),
+            str(RUN_TIMEOUT_S + DRAIN_TIMEOUT_S),
+            str(STEPS),
+            *CHECKED,
+        ]
         procs['starter'] = hosts.start('a', starter, envs['a'], logs['starter'])
         t0 = time.monotonic()
         plant = procs['plant_node']
@@ -305,8 +343,11 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
                 if exe != 'plant_node' and not (rc is None or (exe == 'starter' and rc == 0)):
                     pytest.fail(f'{exe} exited with {rc}: {_tail(logs[exe])}', pytrace=False)
             if time.monotonic() - t0 > RUN_TIMEOUT_S:
-                pytest.fail(f'no end of the run within {RUN_TIMEOUT_S:.0f} s; ' + '; '.join(
-                    f'{exe}: {_tail(log)}' for exe, log in logs.items()), pytrace=False)
+                pytest.fail(
+                    f'no end of the run within {RUN_TIMEOUT_S:.0f} s; '
+                    + '; '.join(f'{exe}: {_tail(log)}' for exe, log in logs.items()),
+                    pytrace=False,
+                )
             time.sleep(0.05)
         wall = time.monotonic() - t0
         assert plant.returncode == 0, _tail(logs['plant_node'])
@@ -314,8 +355,11 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
         try:
             procs['starter'].wait(timeout=DRAIN_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            pytest.fail(f'samples still missing {DRAIN_TIMEOUT_S:.0f} s after the plant ended: '
-                        f'{_tail(logs["starter"])}', pytrace=False)
+            pytest.fail(
+                f'samples still missing {DRAIN_TIMEOUT_S:.0f} s after the plant ended: '
+                f'{_tail(logs["starter"])}',
+                pytrace=False,
+            )
         assert procs['starter'].returncode == 0, _tail(logs['starter'])
         rec = procs['recorder_node']
         rec.send_signal(signal.SIGINT)
@@ -324,9 +368,12 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
 
     bag = read_bag(bag_dir)
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=STEPS)
-    truths = {'/displacement': core.measurement_m, '/voltage': core.command_v,
-              '/reference': core.reference_m,
-              '/ude_controller/tracking_error': core.tracking_error_m}
+    truths = {
+        '/displacement': core.measurement_m,
+        '/voltage': core.command_v,
+        '/reference': core.reference_m,
+        '/ude_controller/tracking_error': core.tracking_error_m,
+    }
     assert set(truths) == set(CHECKED)
     for topic, truth in truths.items():
         got = bag[topic].values
@@ -341,8 +388,10 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
     veth = [i for i, n in names.items() if n == hosts.veth['a']]
     on_veth = [p for p in cap.packets if p.ifindex in veth and p.rtps]
     ways = Counter('a->b' if p.src == ADDR['a'] else 'b->a' for p in on_veth)
-    print(f'\n[{variant}] {STEPS} samples in {wall:.1f} s (processes started to plant done) '
-          f'across the veth pair; RTPS packets on host A veth: {dict(ways)}; recorded '
-          f'{ {t: d.count for t, d in bag.topics.items()} }')
+    print(
+        f'\n[{variant}] {STEPS} samples in {wall:.1f} s (processes started to plant done) '
+        f'across the veth pair; RTPS packets on host A veth: {dict(ways)}; recorded '
+        f'{ {t: d.count for t, d in bag.topics.items()} }'
+    )
     assert ways['a->b'] >= STEPS and ways['b->a'] >= STEPS, ways
     assert {p.dst for p in on_veth} <= {ADDR['a'], ADDR['b']} | {'239.255.0.1'}

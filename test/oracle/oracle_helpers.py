@@ -37,8 +37,10 @@ FloatArray = NDArray[np.float64]
 
 # -- sine in, sine out ---------------------------------------------------------------------------
 
-def sine_coefficients(x: FloatArray, t: FloatArray,
-                      omegas_rad_s: Sequence[float]) -> NDArray[np.complex128]:
+
+def sine_coefficients(
+    x: FloatArray, t: FloatArray, omegas_rad_s: Sequence[float]
+) -> NDArray[np.complex128]:
     """Complex amplitudes X_i of x(t) = c + sum_i Re(X_i exp(j w_i t)), by least squares.
 
     The columns are 1, cos(w_i t), sin(w_i t); with x = A cos + B sin the complex amplitude is
@@ -53,23 +55,38 @@ def sine_coefficients(x: FloatArray, t: FloatArray,
 
 def sine_ratio(y: FloatArray, u: FloatArray, t: FloatArray, omega_rad_s: float) -> complex:
     """Y(w) / U(w) from two sampled signals (the response measured from a time series)."""
-    return complex(sine_coefficients(y, t, [omega_rad_s])[0]
-                   / sine_coefficients(u, t, [omega_rad_s])[0])
+    return complex(
+        sine_coefficients(y, t, [omega_rad_s])[0] / sine_coefficients(u, t, [omega_rad_s])[0]
+    )
 
 
 # -- the nominal loop, sine in / sine out --------------------------------------------------------
 
 #: 13 frequencies from 10 Hz to 2 kHz, denser around the internal-model frequency 1100 Hz.
-FREQS_HZ = (10.0, 20.0, 50.0, 100.0, 200.0, 400.0, 700.0, 1000.0, 1050.0, 1150.0, 1300.0,
-            1600.0, 2000.0)
+FREQS_HZ = (
+    10.0,
+    20.0,
+    50.0,
+    100.0,
+    200.0,
+    400.0,
+    700.0,
+    1000.0,
+    1050.0,
+    1150.0,
+    1300.0,
+    1600.0,
+    2000.0,
+)
 _R_AMP_M = 1.0e-6
 _UD_AMP_M_PER_S = 0.1
 _SETTLE_S = 0.04  # slowest closed-loop pole: the filter's alpha = 1000 rad/s -> exp(-40)
 
 
 @functools.cache
-def nominal_responses(f_im: float, ts: float, delay: int, fr: float,
-                      engine: str = 'compiled') -> tuple[complex, complex]:
+def nominal_responses(
+    f_im: float, ts: float, delay: int, fr: float, engine: str = 'compiled'
+) -> tuple[complex, complex]:
     """(y/y_r, y/u_d) at ``fr`` Hz of our loop on the nominal plant, from time series.
 
     The paper's gains with the internal model at ``f_im``, sample period ``ts``, ``delay``
@@ -92,15 +109,19 @@ def nominal_responses(f_im: float, ts: float, delay: int, fr: float,
     r = _R_AMP_M * np.sin(w * t)
     ud = _UD_AMP_M_PER_S * np.sin(w * t)
     res_r = simulate(plant, p, lambda tt: _R_AMP_M * np.sin(w * tt), steps=steps, engine=engine)
-    res_d = simulate(plant, p, lambda tt: np.zeros_like(tt), steps=steps, engine=engine,
-                     disturbance=ud / b)
+    res_d = simulate(
+        plant, p, lambda tt: np.zeros_like(tt), steps=steps, engine=engine, disturbance=ud / b
+    )
     assert np.array_equal(res_r.reference_m, r)
     win = slice(start, steps)
-    return (sine_ratio(res_r.position_m[win], r[win], t[win], w),
-            sine_ratio(res_d.position_m[win], ud[win], t[win], w))
+    return (
+        sine_ratio(res_r.position_m[win], r[win], t[win], w),
+        sine_ratio(res_d.position_m[win], ud[win], t[win], w),
+    )
 
 
 # -- the paper's loop in python-control ----------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PaperLoop:
@@ -118,8 +139,16 @@ class PaperLoop:
     kv: Any
 
 
-def paper_loop(a: float, b: float, am: float, bm: float, k: float, alpha: float,
-               omega_rad_s: float, harmonics: Sequence[tuple[int, float, float]]) -> PaperLoop:
+def paper_loop(
+    a: float,
+    b: float,
+    am: float,
+    bm: float,
+    k: float,
+    alpha: float,
+    omega_rad_s: float,
+    harmonics: Sequence[tuple[int, float, float]],
+) -> PaperLoop:
     """Eq. (2), (9), (10), (22), (23) of Dai, Ren and Zhong as python-control transfer functions.
 
     Parameters are those of the paper (SI units): the model b / (s + a), the reference model
@@ -150,11 +179,23 @@ def paper_loop(a: float, b: float, am: float, bm: float, k: float, alpha: float,
 
 def paper_loop_of(p: Any) -> PaperLoop:
     """`paper_loop` for a ``ControllerParameters`` (reads its fields, nothing else)."""
-    return paper_loop(p.model_pole_rad_s, p.model_gain_m_per_v_s, p.reference_model_pole_rad_s,
-                      p.reference_model_gain_rad_s, p.error_gain_per_s, p.filter_alpha_rad_s,
-                      2.0 * math.pi * p.internal_model_frequency_hz,
-                      list(zip(p.internal_model_harmonics, p.internal_model_alpha_rad_s,
-                               p.internal_model_beta_rad2_s2, strict=True)))
+    return paper_loop(
+        p.model_pole_rad_s,
+        p.model_gain_m_per_v_s,
+        p.reference_model_pole_rad_s,
+        p.reference_model_gain_rad_s,
+        p.error_gain_per_s,
+        p.filter_alpha_rad_s,
+        2.0 * math.pi * p.internal_model_frequency_hz,
+        list(
+            zip(
+                p.internal_model_harmonics,
+                p.internal_model_alpha_rad_s,
+                p.internal_model_beta_rad2_s2,
+                strict=True,
+            )
+        ),
+    )
 
 
 def tf_coefficients(sys: Any) -> tuple[FloatArray, FloatArray]:
@@ -165,6 +206,7 @@ def tf_coefficients(sys: Any) -> tuple[FloatArray, FloatArray]:
 
 
 # -- the stage in scipy --------------------------------------------------------------------------
+
 
 def scipy_stage(resonance_hz: float, damping: float, ts: float) -> Any:
     """The resonance w_n^2 / (s^2 + 2 zeta w_n s + w_n^2) discretised (ZOH) by scipy.
@@ -179,8 +221,7 @@ def scipy_stage(resonance_hz: float, damping: float, ts: float) -> Any:
     return signal.StateSpace(a, b, c, d, dt=dt)
 
 
-def stage_response(resonance_hz: float, damping: float, ts: float,
-                   h: FloatArray) -> FloatArray:
+def stage_response(resonance_hz: float, damping: float, ts: float, h: FloatArray) -> FloatArray:
     """y_k of the discretised stage driven by h_k (h_k held over [k, k + 1)), from rest."""
     from scipy import signal
 
@@ -189,6 +230,7 @@ def stage_response(resonance_hz: float, damping: float, ts: float,
 
 
 # -- driving simulate open loop ------------------------------------------------------------------
+
 
 def open_loop_controller(sample_period_s: float) -> Any:
     """A ``DiscreteUDE`` whose command is the reference: u_k = r_k exactly.
@@ -201,31 +243,52 @@ def open_loop_controller(sample_period_s: float) -> Any:
     from ude_piezo_control.core.ude import ControllerParameters
 
     f = min(1100.0, 0.1 / sample_period_s)
-    p = ControllerParameters(sample_period_s=sample_period_s, internal_model_frequency_hz=f,
-                             reference_model_gain_rad_s=1.0, reference_model_pole_rad_s=1.0,
-                             error_gain_per_s=1.0, voltage_min_v=-100.0, voltage_max_v=100.0,
-                             input_voltage_min_v=-100.0, input_voltage_max_v=100.0,
-                             anti_windup=False)
+    p = ControllerParameters(
+        sample_period_s=sample_period_s,
+        internal_model_frequency_hz=f,
+        reference_model_gain_rad_s=1.0,
+        reference_model_pole_rad_s=1.0,
+        error_gain_per_s=1.0,
+        voltage_min_v=-100.0,
+        voltage_max_v=100.0,
+        input_voltage_min_v=-100.0,
+        input_voltage_max_v=100.0,
+        anti_windup=False,
+    )
     d = p.discretise()
     zero = np.zeros(d.order)
-    return dataclasses.replace(d, phi=np.eye(d.order), gamma_y=zero, gamma_v=zero.copy(),
-                               c=zero.copy(), gamma_aw=zero.copy(), d_y=0.0, d_v=1.0)
+    return dataclasses.replace(
+        d,
+        phi=np.eye(d.order),
+        gamma_y=zero,
+        gamma_v=zero.copy(),
+        c=zero.copy(),
+        gamma_aw=zero.copy(),
+        d_y=0.0,
+        d_v=1.0,
+    )
 
 
-def run_open_loop(plant: Any, commands_v: FloatArray, engine: str = 'compiled',
-                  disturbance: FloatArray | None = None) -> Any:
+def run_open_loop(
+    plant: Any,
+    commands_v: FloatArray,
+    engine: str = 'compiled',
+    disturbance: FloatArray | None = None,
+) -> Any:
     """``simulate`` with the command sequence ``commands_v`` (u_k for sample k)."""
     from ude_piezo_control.core.simulate import simulate
 
     u = np.ascontiguousarray(commands_v, dtype=float)
     ctrl = open_loop_controller(plant.sample_period_s)
-    res = simulate(plant, ctrl, lambda t: u.copy(), steps=u.size, engine=engine,
-                   disturbance=disturbance)
+    res = simulate(
+        plant, ctrl, lambda t: u.copy(), steps=u.size, engine=engine, disturbance=disturbance
+    )
     assert np.array_equal(res.command_v, u), 'the open-loop controller must pass u through'
     return res
 
 
 # -- MCAP through its indexes --------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class IndexedMessage:
@@ -285,44 +348,62 @@ def indexed_messages(path: str | Path) -> IndexedBag:
         assert summary.chunk_indexes, f'{path}: no chunk index'
         for ci in summary.chunk_indexes:
             chunk = record_at(f, ci.chunk_start_offset)
-            assert isinstance(chunk, Chunk), \
+            assert isinstance(chunk, Chunk), (
                 f'chunk index points at {type(chunk).__name__} @ {ci.chunk_start_offset}'
-            assert f.tell() == ci.chunk_start_offset + ci.chunk_length, \
+            )
+            assert f.tell() == ci.chunk_start_offset + ci.chunk_length, (
                 f'chunk @ {ci.chunk_start_offset}: chunk_length {ci.chunk_length} is wrong'
+            )
             stream, size = get_chunk_data_stream(chunk, validate_crc=True)
             data = stream.read(size)
             assert len(data) == ci.uncompressed_size == chunk.uncompressed_size
             counts[ci.chunk_start_offset] = sum(
-                isinstance(r, Message) for r in breakup_chunk(chunk, validate_crc=True))
+                isinstance(r, Message) for r in breakup_chunk(chunk, validate_crc=True)
+            )
             index_end = ci.chunk_start_offset + ci.chunk_length
             for channel_id, index_offset in ci.message_index_offsets.items():
                 index = record_at(f, index_offset)
-                assert isinstance(index, MessageIndex), \
+                assert isinstance(index, MessageIndex), (
                     f'message index offset {index_offset} points at {type(index).__name__}'
+                )
                 assert index.channel_id == channel_id
                 index_end = max(index_end, f.tell())
                 entries[(ci.chunk_start_offset, channel_id)] = list(index.records)
                 topic = summary.channels[channel_id].topic
                 for log_time, offset in index.records:
-                    where = (f'chunk @ {ci.chunk_start_offset}, channel {channel_id}, entry '
-                             f'(log_time {log_time}, offset {offset})')
-                    assert 0 <= offset and offset + _RECORD_PREFIX <= len(data), \
+                    where = (
+                        f'chunk @ {ci.chunk_start_offset}, channel {channel_id}, entry '
+                        f'(log_time {log_time}, offset {offset})'
+                    )
+                    assert 0 <= offset and offset + _RECORD_PREFIX <= len(data), (
                         f'{where}: offset outside the chunk data ({len(data)} bytes)'
-                    assert data[offset] == _OP_MESSAGE, \
+                    )
+                    assert data[offset] == _OP_MESSAGE, (
                         f'{where}: opcode {data[offset]:#04x} there, not a Message record'
-                    length = int.from_bytes(data[offset + 1:offset + 9], 'little')
-                    assert offset + _RECORD_PREFIX + length <= len(data), \
+                    )
+                    length = int.from_bytes(data[offset + 1 : offset + 9], 'little')
+                    assert offset + _RECORD_PREFIX + length <= len(data), (
                         f'{where}: the record there runs past the end of the chunk'
+                    )
                     msg = record_at(io.BytesIO(data), offset)
                     assert isinstance(msg, Message), f'{where}: {type(msg).__name__}'
-                    assert msg.channel_id == channel_id, \
+                    assert msg.channel_id == channel_id, (
                         f'{where}: a message of channel {msg.channel_id}'
+                    )
                     assert msg.log_time == log_time, f'{where}: log_time {msg.log_time}'
-                    messages.append(IndexedMessage(topic, channel_id, msg.log_time,
-                                                   msg.publish_time, msg.sequence,
-                                                   bytes(msg.data), ci.chunk_start_offset,
-                                                   offset))
-            assert index_end - ci.chunk_start_offset - ci.chunk_length \
-                == ci.message_index_length, \
-                f'chunk @ {ci.chunk_start_offset}: message_index_length is wrong'
+                    messages.append(
+                        IndexedMessage(
+                            topic,
+                            channel_id,
+                            msg.log_time,
+                            msg.publish_time,
+                            msg.sequence,
+                            bytes(msg.data),
+                            ci.chunk_start_offset,
+                            offset,
+                        )
+                    )
+            assert (
+                index_end - ci.chunk_start_offset - ci.chunk_length == ci.message_index_length
+            ), f'chunk @ {ci.chunk_start_offset}: message_index_length is wrong'
     return IndexedBag(messages, summary, entries, counts)

@@ -20,8 +20,8 @@ import os
 import numpy as np
 import pytest
 import yaml
-
 from oracle_helpers import indexed_messages
+
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate, step_count
@@ -42,16 +42,18 @@ def check_index_structure(bag):
     seen = set()
     for (chunk, channel), entries in bag.index_entries.items():
         times = [t for t, _ in entries]
-        assert times == sorted(times), f'message index of channel {channel} in chunk @ ' \
-            f'{chunk} is not sorted by log time'
+        assert times == sorted(times), (
+            f'message index of channel {channel} in chunk @ {chunk} is not sorted by log time'
+        )
         for _, off in entries:
             assert (chunk, off) not in seen, f'two index entries name offset {off} @ {chunk}'
             seen.add((chunk, off))
     for ci in bag.summary.chunk_indexes:
         mine = [m for m in bag.messages if m.chunk_start_offset == ci.chunk_start_offset]
-        assert len(mine) == bag.chunk_message_counts[ci.chunk_start_offset], \
-            f'chunk @ {ci.chunk_start_offset}: indexes name {len(mine)} of ' \
+        assert len(mine) == bag.chunk_message_counts[ci.chunk_start_offset], (
+            f'chunk @ {ci.chunk_start_offset}: indexes name {len(mine)} of '
             f'{bag.chunk_message_counts[ci.chunk_start_offset]} messages'
+        )
         assert ci.message_start_time == min(m.log_time_ns for m in mine)
         assert ci.message_end_time == max(m.log_time_ns for m in mine)
     stats = bag.summary.statistics
@@ -125,10 +127,13 @@ def write_sample(directory, n, compression):
         # The vectorised path of the recorder, in blocks.
         volts = pub['/voltage']
         for lo in range(0, n, 700):
-            part = volts[lo:lo + 700]
-            bag.write_float64_values('/voltage', [v for _, _, v in part],
-                                     np.array([x for x, _, _ in part], dtype=np.uint64),
-                                     np.array([p for _, p, _ in part], dtype=np.uint64))
+            part = volts[lo : lo + 700]
+            bag.write_float64_values(
+                '/voltage',
+                [v for _, _, v in part],
+                np.array([x for x, _, _ in part], dtype=np.uint64),
+                np.array([p for _, p, _ in part], dtype=np.uint64),
+            )
     return pub
 
 
@@ -151,20 +156,21 @@ def test_bag_writer_messages_through_the_indexes(tmp_path, compression):
         assert [m.publish_time_ns for m in msgs] == [p for _, p, _ in sent]
         values = decode(msgs, types[topic])
         if topic == '/clock':
-            assert [c.clock.sec * 10**9 + c.clock.nanosec for c in values] \
-                == [v for _, _, v in sent]
+            assert [c.clock.sec * 10**9 + c.clock.nanosec for c in values] == [
+                v for _, _, v in sent
+            ]
         else:
             assert [x.data for x in values] == [v for _, _, v in sent]  # bit for bit
     # The late topic really was written out of order (the index had to sort it).
-    late_chunks = {(m.chunk_start_offset, m.offset_in_chunk, m.log_time_ns)
-                   for m in got['/late']}
+    late_chunks = {(m.chunk_start_offset, m.offset_in_chunk, m.log_time_ns) for m in got['/late']}
     in_file_order = [t for _, _, t in sorted(late_chunks)]
     assert in_file_order != sorted(in_file_order)
     # metadata.yaml (rosbag2) counts what was published.
     info = yaml.safe_load((directory / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert info['message_count'] == 4 * n
-    assert {t['topic_metadata']['name']: t['message_count']
-            for t in info['topics_with_message_count']} == {t: n for t in pub}
+    assert {
+        t['topic_metadata']['name']: t['message_count'] for t in info['topics_with_message_count']
+    } == {t: n for t in pub}
     start = min(x for s in pub.values() for x, _, _ in s)
     end = max(x for s in pub.values() for x, _, _ in s)
     assert info['starting_time']['nanoseconds_since_epoch'] == start
@@ -186,20 +192,23 @@ def test_experiment_bag_through_the_indexes(tmp_path):
     # loop (the README's sample-exact claim), at log time = simulated time k T_s.
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
     period_ns = round(cfg.sample_period_s * 1e9)
-    signals = {'/reference': core.reference_m, '/displacement': core.measurement_m,
-               '/voltage': core.command_v,
-               '/ude_controller/reference_model': core.reference_model_m,
-               '/ude_controller/tracking_error': core.tracking_error_m,
-               '/ude_controller/disturbance_estimate': core.disturbance_estimate}
+    signals = {
+        '/reference': core.reference_m,
+        '/displacement': core.measurement_m,
+        '/voltage': core.command_v,
+        '/ude_controller/reference_model': core.reference_model_m,
+        '/ude_controller/tracking_error': core.tracking_error_m,
+        '/ude_controller/disturbance_estimate': core.disturbance_estimate,
+    }
     assert set(signals) | {'/clock'} == set(got)
     for topic, want in signals.items():
         msgs = got[topic]
         assert len(msgs) == steps, topic
         assert [x.log_time_ns for x in msgs] == [k * period_ns for k in range(steps)], topic
-        np.testing.assert_array_equal([x.data for x in decode(msgs, FLOAT64)], want,
-                                      err_msg=topic)
+        np.testing.assert_array_equal([x.data for x in decode(msgs, FLOAT64)], want, err_msg=topic)
     clock = decode(got['/clock'], CLOCK)
-    assert [c.clock.sec * 10**9 + c.clock.nanosec for c in clock] \
-        == [k * period_ns for k in range(steps)]
+    assert [c.clock.sec * 10**9 + c.clock.nanosec for c in clock] == [
+        k * period_ns for k in range(steps)
+    ]
     assert m['recorded'] == {t: steps for t in got}
     assert bag.summary.statistics.message_count == 7 * steps

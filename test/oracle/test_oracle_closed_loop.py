@@ -35,8 +35,8 @@ import math
 
 import numpy as np
 import pytest
-
 from oracle_helpers import FREQS_HZ, nominal_responses, paper_loop_of
+
 from ude_piezo_control.core.ude import ControllerParameters
 
 
@@ -47,8 +47,7 @@ def params(f_im, ts=1.0e-5):
 
 def measure(p, delay, fr, engine='compiled'):
     """(y/y_r, y/u_d) at fr Hz measured from the time series of the nominal loop."""
-    return nominal_responses(p.internal_model_frequency_hz, p.sample_period_s, delay, fr,
-                             engine)
+    return nominal_responses(p.internal_model_frequency_hz, p.sample_period_s, delay, fr, engine)
 
 
 @functools.cache
@@ -64,9 +63,12 @@ def discrete_blocks(p):
     ts = p.sample_period_s
     loop = paper_loop_cached(p)
     s = ct.tf('s')
-    return (ct.c2d(ct.ss(p.model_gain_m_per_v_s / (s + p.model_pole_rad_s)), ts, 'zoh'),
-            ct.c2d(ct.ss(loop.ky), ts, 'zoh'), ct.c2d(ct.ss(loop.kv), ts, 'zoh'),
-            ct.c2d(ct.ss(loop.hm), ts, 'foh'))
+    return (
+        ct.c2d(ct.ss(p.model_gain_m_per_v_s / (s + p.model_pole_rad_s)), ts, 'zoh'),
+        ct.c2d(ct.ss(loop.ky), ts, 'zoh'),
+        ct.c2d(ct.ss(loop.kv), ts, 'zoh'),
+        ct.c2d(ct.ss(loop.hm), ts, 'foh'),
+    )
 
 
 def discrete_oracle(p, delay, fr):
@@ -75,8 +77,9 @@ def discrete_oracle(p, delay, fr):
     z = complex(np.exp(2j * math.pi * fr * p.sample_period_s))
     pz = complex(plant(z))
     loop_gain = pz * z ** (-delay) * complex(ky(z))
-    v = (p.error_gain_per_s - p.reference_model_pole_rad_s) * complex(hm(z)) \
-        + p.reference_model_gain_rad_s
+    v = (p.error_gain_per_s - p.reference_model_pole_rad_s) * complex(
+        hm(z)
+    ) + p.reference_model_gain_rad_s
     y_r = pz * z ** (-delay) * complex(kv(z)) * v / (1.0 - loop_gain)
     y_ud = pz / (1.0 - loop_gain) / p.model_gain_m_per_v_s
     return y_r, y_ud
@@ -100,8 +103,9 @@ def test_measured_responses_equal_the_discretised_paper_loop(f_im, delay, engine
         got = measure(p, delay, fr, engine)
         want = discrete_oracle(p, delay, fr)
         for name, g, x in zip(('y/y_r', 'y/u_d'), got, want, strict=True):
-            assert abs(g / x - 1.0) < 1e-9, \
+            assert abs(g / x - 1.0) < 1e-9, (
                 f'{name} at {fr:g} Hz (d = {delay}): measured {g:.6g}, expected {x:.6g}'
+            )
 
 
 def db(x):
@@ -126,8 +130,9 @@ def test_responses_converge_to_eq22_eq23_at_first_order(f_im, delay):
     for coarse, fine in itertools.pairwise(devs):
         big = coarse > floor
         ratio = fine[big] / coarse[big]
-        assert np.all((ratio > 0.35) & (ratio < 0.65)), \
+        assert np.all((ratio > 0.35) & (ratio < 0.65)), (
             f'deviation from eq. (22)/(23) not first order in T: ratios {np.round(ratio, 3)}'
+        )
 
 
 @pytest.mark.parametrize('delay', [0, 1])

@@ -35,8 +35,8 @@ import math
 
 import numpy as np
 import pytest
-
 from oracle_helpers import REPO, paper_loop_of, sine_coefficients, tf_coefficients
+
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.plant import Plant, PlantParameters
 from ude_piezo_control.core.reference import Sine
@@ -69,8 +69,7 @@ def run(pp, cp, f, steps, engine):
 
 def tolerance(cp, pp, omega, ud_amp):
     lsb = pp.sensor_resolution_m
-    return (abs(cp.model_pole_rad_s + 1j * omega) * lsb / abs(ud_amp)
-            + (omega * TS) ** 2 / 12.0)
+    return abs(cp.model_pole_rad_s + 1j * omega) * lsb / abs(ud_amp) + (omega * TS) ** 2 / 12.0
 
 
 def check(ratio, eps, what):

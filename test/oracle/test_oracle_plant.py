@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 import pytest
-
 from oracle_helpers import run_open_loop, scipy_stage, stage_response
+
 from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
 from ude_piezo_control.core.plant import Plant, PlantParameters
 
@@ -26,8 +26,13 @@ TS = 1.0e-5
 
 
 def linear_stage(**kw):
-    return PlantParameters(hysteresis_thresholds_v=(), hysteresis_weights_m_per_v=(),
-                           sensor_resolution_m=0.0, sensor_noise_std_m=0.0, **kw)
+    return PlantParameters(
+        hysteresis_thresholds_v=(),
+        hysteresis_weights_m_per_v=(),
+        sensor_resolution_m=0.0,
+        sensor_noise_std_m=0.0,
+        **kw,
+    )
 
 
 def command_sequence(n, seed=7):
@@ -35,8 +40,8 @@ def command_sequence(n, seed=7):
     rng = np.random.default_rng(seed)
     t = np.arange(n) * TS
     u = 5.0 + 6.0 * np.sin(2 * math.pi * 700.0 * t) + rng.uniform(-4.0, 4.0, n)
-    u[n // 3:n // 3 + 20] = 20.0
-    u[n // 2:n // 2 + 20] = -9.0
+    u[n // 3 : n // 3 + 20] = 20.0
+    u[n // 2 : n // 2 + 20] = -9.0
     return u
 
 
@@ -44,7 +49,7 @@ def scipy_oracle(pp, u):
     """Positions y_k from scipy: clip, delay by d samples, gain G a_0, then the stage."""
     applied = np.clip(u, pp.input_voltage_min_v, pp.input_voltage_max_v)
     d = pp.input_delay_samples
-    applied = np.concatenate([np.zeros(d), applied[:u.size - d]])
+    applied = np.concatenate([np.zeros(d), applied[: u.size - d]])
     h = pp.amplifier_gain * pp.hysteresis_linear_gain_m_per_v * applied
     return stage_response(pp.resonance_frequency_hz, pp.damping_ratio, pp.sample_period_s, h), h
 
@@ -58,8 +63,10 @@ def run_stepper(pp, u):
     return y
 
 
-@pytest.mark.parametrize('kw', [{}, {'input_delay_samples': 3},
-                                {'resonance_frequency_hz': 2320.0, 'damping_ratio': 0.05}])
+@pytest.mark.parametrize(
+    'kw',
+    [{}, {'input_delay_samples': 3}, {'resonance_frequency_hz': 2320.0, 'damping_ratio': 0.05}],
+)
 def test_linear_stage_equals_scipy_dlsim(kw):
     pp = linear_stage(**kw)
     u = command_sequence(3000)
@@ -96,8 +103,7 @@ def test_disturbance_input_adds_after_the_hysteresis_without_dac_delay():
     want = stage_response(pp.resonance_frequency_hz, pp.damping_ratio, TS, h + dist)
     for engine in ('compiled', 'python'):
         res = run_open_loop(pp, u, engine, disturbance=dist)
-        np.testing.assert_allclose(res.position_m, want, rtol=0,
-                                   atol=1e-10 * np.max(np.abs(want)))
+        np.testing.assert_allclose(res.position_m, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
 
 
 def test_quantiser_rounds_to_the_nearest_lsb():
@@ -120,8 +126,8 @@ def test_scipy_stage_has_unit_dc_gain_and_the_stated_resonance():
         return abs((st.C @ x + st.D).item())
 
     assert gain(0.0) == pytest.approx(1.0, rel=1e-9)
-    w = 2 * math.pi * 2900.0 * math.sqrt(1 - 2 * 0.15 ** 2) * TS
-    assert gain(w) == pytest.approx(1 / (2 * 0.15 * math.sqrt(1 - 0.15 ** 2)), rel=2e-3)
+    w = 2 * math.pi * 2900.0 * math.sqrt(1 - 2 * 0.15**2) * TS
+    assert gain(w) == pytest.approx(1 / (2 * 0.15 * math.sqrt(1 - 0.15**2)), rel=2e-3)
 
 
 # -- hysteresis --------------------------------------------------------------------------------
@@ -178,7 +184,7 @@ def single_operator_by_hand(v, r, amp):
     """Play operator with threshold r (< amp) on `triangle`: a broken line, by hand."""
     w = np.empty_like(v)
     peak = int(np.argmax(v))
-    w[:peak + 1] = np.maximum(v[:peak + 1] - r, 0.0)  # loading from w = 0
+    w[: peak + 1] = np.maximum(v[: peak + 1] - r, 0.0)  # loading from w = 0
     dv = np.diff(v, prepend=v[0])
     for i in range(peak + 1, v.size):
         if dv[i] < 0:  # falling from +amp: flat at amp - r until v = amp - 2r
@@ -208,10 +214,17 @@ def test_single_operator_through_the_stage(beta):
     """The stepper and the compiled kernel: G -> play operator + a_0 -> stage (scipy)."""
     amp_v, n_ramp, r, a1, a0, gain = 1.0, 50, 2.5, 0.3e-6, 0.2e-6, 10.0
     u = triangle(n_ramp, amp_v, 3)
-    pp = PlantParameters(hysteresis_thresholds_v=(r,), hysteresis_weights_m_per_v=(a1,),
-                         hysteresis_linear_gain_m_per_v=a0, hysteresis_rate_coefficient_s=beta,
-                         amplifier_gain=gain, input_voltage_min_v=-5.0, input_voltage_max_v=5.0,
-                         sensor_resolution_m=0.0, input_delay_samples=1)
+    pp = PlantParameters(
+        hysteresis_thresholds_v=(r,),
+        hysteresis_weights_m_per_v=(a1,),
+        hysteresis_linear_gain_m_per_v=a0,
+        hysteresis_rate_coefficient_s=beta,
+        amplifier_gain=gain,
+        input_voltage_min_v=-5.0,
+        input_voltage_max_v=5.0,
+        sensor_resolution_m=0.0,
+        input_delay_samples=1,
+    )
     v = gain * u
     r_eff = r + beta * (gain * amp_v / n_ramp) / TS
     h = a0 * v + a1 * single_operator_by_hand(v, r_eff, gain * amp_v)

@@ -25,7 +25,6 @@ import shlex
 
 import numpy as np
 import pytest
-
 from oracle_helpers import FREQS_HZ, REPO, nominal_responses, paper_loop_of
 
 README = REPO / 'README.md'
@@ -34,6 +33,7 @@ NUMBER = r'[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?'
 
 
 # -- the rule ------------------------------------------------------------------------------------
+
 
 def tolerance(published):
     """Half a unit of the 3rd significant digit (or of the last digit shown, if coarser)."""
@@ -47,8 +47,11 @@ def tolerance(published):
 
 
 def agrees(published, value):
-    return (value is not None and math.isfinite(value)
-            and abs(value - float(published)) <= tolerance(published) * (1 + 1e-9))
+    return (
+        value is not None
+        and math.isfinite(value)
+        and abs(value - float(published)) <= tolerance(published) * (1 + 1e-9)
+    )
 
 
 def assert_agrees(published, value, what):
@@ -65,6 +68,7 @@ def test_tolerance_rule():
 
 
 # -- running the commands ------------------------------------------------------------------------
+
 
 @functools.cache
 def cli_json(args):
@@ -85,13 +89,14 @@ def normalised(command):
     args = args[1:]
     if '--plot' in args:
         i = args.index('--plot')
-        del args[i:i + 2]
+        del args[i : i + 2]
     if args[0] in ('compare', 'sweep') and '--no-progress' not in args:
         args.append('--no-progress')
     return tuple(args)
 
 
 # -- README: the measured table ------------------------------------------------------------------
+
 
 def table_cells(line):
     """Cells of a markdown table row; a | inside backticks does not split."""
@@ -128,8 +133,7 @@ def test_readme_has_simulate_rows():
     assert len(README_ROWS) >= 3, 'the README measured table lost its simulate rows'
 
 
-@pytest.mark.parametrize('what, command, result', README_ROWS,
-                         ids=[c for _, c, _ in README_ROWS])
+@pytest.mark.parametrize('what, command, result', README_ROWS, ids=[c for _, c, _ in README_ROWS])
 def test_readme_simulate_row(what, command, result):
     from ude_piezo_control.core.plant import PRESETS
 
@@ -141,8 +145,13 @@ def test_readme_simulate_row(what, command, result):
         'rms_ref_error_m': re.search(rf'RMS e_r ({NUMBER}) nm', claims),
     }
     scale = {'rms_error_m': 1e9, 'max_abs_error_m': 1e9, 'rma': 100.0, 'rms_ref_error_m': 1e9}
-    stable = (False if re.search(r'\bunstable\b', claims)
-              else True if re.search(r'\bstable\b', claims) else None)
+    stable = (
+        False
+        if re.search(r'\bunstable\b', claims)
+        else True
+        if re.search(r'\bstable\b', claims)
+        else None
+    )
     assert any(fields.values()) or stable is not None, f'nothing to check in {result!r}'
     args = list(normalised(command))
     runs = [tuple(args)]
@@ -150,7 +159,7 @@ def test_readme_simulate_row(what, command, result):
     named = [p for p in re.findall(r'`([\w-]+)`', what) if p in PRESETS]
     if '--preset' in args:
         i = args.index('--preset')
-        runs += [tuple(args[:i + 1] + [p] + args[i + 2:]) for p in named if p != args[i + 1]]
+        runs += [tuple(args[: i + 1] + [p] + args[i + 2 :]) for p in named if p != args[i + 1]]
     for run in runs:
         m = cli_json(run)
         for key, found in fields.items():
@@ -161,6 +170,7 @@ def test_readme_simulate_row(what, command, result):
 
 
 # -- README: theory numbers ----------------------------------------------------------------------
+
 
 def test_readme_reference_model_floor():
     """|1 - H_m(jw)| A / sqrt(2) at the stated frequency, with python-control's H_m."""
@@ -185,8 +195,12 @@ def test_readme_closed_loop_figures():
     paper's gains at 100 and 1100 Hz and 13 frequencies from 10 Hz to 2 kHz.
     """
     text = README.read_text(encoding='utf-8')
-    within = re.search(rf'y/y_r within ({NUMBER}) dB of b_m.*?y/u_d within ({NUMBER}) dB / '
-                       rf'({NUMBER})° of', text, re.DOTALL)
+    within = re.search(
+        rf'y/y_r within ({NUMBER}) dB of b_m.*?y/u_d within ({NUMBER}) dB / '
+        rf'({NUMBER})° of',
+        text,
+        re.DOTALL,
+    )
     upto = re.search(rf'departs from eq\. \(23\) by up to ({NUMBER}) dB / ({NUMBER})°', text)
     assert within or upto, 'README no longer states the eq. (22)/(23) figures'
 
@@ -207,8 +221,11 @@ def test_readme_closed_loop_figures():
 
     if within:
         g_r, g_d, ph_d = worst(0)
-        assert g_r < float(within.group(1)) and g_d < float(within.group(2)) \
-            and ph_d < float(within.group(3)), (g_r, g_d, ph_d)
+        assert (
+            g_r < float(within.group(1))
+            and g_d < float(within.group(2))
+            and ph_d < float(within.group(3))
+        ), (g_r, g_d, ph_d)
     if upto:
         _, g_d, ph_d = worst(1)
         assert_agrees(upto.group(1), g_d, 'largest |y/u_d| deviation with the delay, dB')
@@ -224,6 +241,7 @@ def paper_loop_of_cached(f_im):
 
 # -- docs/results.md: every command's output -----------------------------------------------------
 
+
 def result_blocks():
     """(command, the fenced block after it) for every `ude-piezo ...` line of results.md."""
     lines = RESULTS.read_text(encoding='utf-8').splitlines()
@@ -238,7 +256,7 @@ def result_blocks():
             k = j + 1
             while k < len(lines) and not lines[k].startswith('```'):
                 k += 1
-            out.append((m.group(1), '\n'.join(lines[j + 1:k])))
+            out.append((m.group(1), '\n'.join(lines[j + 1 : k])))
             i = k
         i += 1
     return out
@@ -285,6 +303,7 @@ def test_results_block_reproduced(command, block):
 
 # -- docs/results.md: tables and sentences made from those runs ----------------------------------
 
+
 def run_of(kind, robust_f=None):
     for command, _ in BLOCKS:
         args = normalised(command)
@@ -298,8 +317,11 @@ def run_of(kind, robust_f=None):
 def test_results_targets_table():
     text = RESULTS.read_text(encoding='utf-8')
     comp = {(r['controller'], r['frequency_hz']): r for r in run_of('compare')['rows']}
-    found = re.findall(rf'\| RMS e_m <= ({NUMBER}) nm at ({NUMBER}) Hz \| ({NUMBER}) nm '
-                       rf'\([^;]*; paper gains: ({NUMBER}) nm\) \| \*\*(met|missed)\*\* \|', text)
+    found = re.findall(
+        rf'\| RMS e_m <= ({NUMBER}) nm at ({NUMBER}) Hz \| ({NUMBER}) nm '
+        rf'\([^;]*; paper gains: ({NUMBER}) nm\) \| \*\*(met|missed)\*\* \|',
+        text,
+    )
     assert found, 'results.md lost its RMS targets'
     for limit, f, tuned, paper, verdict in found:
         f = float(f)
@@ -307,12 +329,18 @@ def test_results_targets_table():
         assert_agrees(tuned, got_t, f'tuned UDE at {f:g} Hz')
         assert_agrees(paper, comp[('paper-ude', f)]['rms_error_m'] * 1e9, f'paper at {f:g} Hz')
         assert (verdict == 'met') == (got_t <= float(limit))
-    m = re.search(rf'\| RMA <= ({NUMBER}) % at every frequency up to ({NUMBER}) Hz \| worst '
-                  rf'({NUMBER}) % at ({NUMBER}) Hz; above [^:]*: ([^|]*)\|', text)
+    m = re.search(
+        rf'\| RMA <= ({NUMBER}) % at every frequency up to ({NUMBER}) Hz \| worst '
+        rf'({NUMBER}) % at ({NUMBER}) Hz; above [^:]*: ([^|]*)\|',
+        text,
+    )
     assert m, 'results.md lost its RMA target'
     limit, band = float(m.group(1)) / 100, float(m.group(2))
-    rows = [r for r in run_of('sweep')['rows']
-            if r['controller'] == 'tuned-ude' and r['frequency_hz'] <= band]
+    rows = [
+        r
+        for r in run_of('sweep')['rows']
+        if r['controller'] == 'tuned-ude' and r['frequency_hz'] <= band
+    ]
     worst = max(rows, key=lambda r: r['rma'] if r['stable'] else math.inf)  # as make_results
     assert_agrees(m.group(3), worst['rma'] * 100, 'worst RMA')
     assert float(m.group(4)) == worst['frequency_hz']
@@ -320,7 +348,7 @@ def test_results_targets_table():
     over = [r for r in rows if not (r['stable'] and r['rma'] <= limit)]
     assert [float(f) for f, _ in listed] == [r['frequency_hz'] for r in over]
     for (_, v), r in zip(listed, over, strict=True):
-        assert_agrees(v, r['rma'] * 100, f"RMA at {r['frequency_hz']:g} Hz")
+        assert_agrees(v, r['rma'] * 100, f'RMA at {r["frequency_hz"]:g} Hz')
     falls = re.search(rf'falls again \(({NUMBER}) % at ({NUMBER}) Hz\)', text)
     if falls:
         last = next(r for r in rows if r['frequency_hz'] == float(falls.group(2)))
@@ -332,16 +360,20 @@ def test_results_sweep_sentences():
     rows = run_of('sweep')['rows']
     paper = {r['frequency_hz']: r for r in rows if r['controller'] == 'paper-ude'}
     tuned = {r['frequency_hz']: r for r in rows if r['controller'] == 'tuned-ude'}
-    unst = re.search(r"The paper's gains are unstable with the internal model at ([\d., ]+) Hz",
-                     text)
+    unst = re.search(
+        r"The paper's gains are unstable with the internal model at ([\d., ]+) Hz", text
+    )
     if unst:
         listed = [float(x) for x in re.findall(NUMBER, unst.group(1))]
         assert listed == [f for f, r in paper.items() if not r['stable']]
     worse = re.search(r"The tuned UDE is worse than the paper's gains at ([\d., ]+) Hz", text)
     if worse:
         listed = [float(x) for x in re.findall(NUMBER, worse.group(1))]
-        assert listed == [f for f in paper if paper[f]['stable']
-                          and tuned[f]['rms_error_m'] > paper[f]['rms_error_m']]
+        assert listed == [
+            f
+            for f in paper
+            if paper[f]['stable'] and tuned[f]['rms_error_m'] > paper[f]['rms_error_m']
+        ]
     assert unst or worse, 'results.md lost its sweep sentences'
 
 
@@ -349,16 +381,20 @@ def test_results_robustness_counts():
     from ude_piezo_control.study import LABELS
 
     text = RESULTS.read_text(encoding='utf-8')
-    found = re.findall(rf'- ({NUMBER}) Hz, (.+?): stable in (\d+) of (\d+) cells; target region '
-                       r'(all stable|NOT all stable)\.', text)
+    found = re.findall(
+        rf'- ({NUMBER}) Hz, (.+?): stable in (\d+) of (\d+) cells; target region '
+        r'(all stable|NOT all stable)\.',
+        text,
+    )
     assert len(found) >= 4, 'results.md lost its robustness counts'
     names = {label: name for name, label in LABELS.items()}
     for f, label, n_ok, n_all, region in found:
         m = run_of('sweep', float(f))['maps'][names[label]]
         cells = [c for row in m['cells'] for c in row]
         # Undecided cells (stable None) are not stable.
-        assert (int(n_ok), int(n_all)) == (sum(c['stable'] is True for c in cells),
-                                           len(cells)), f'{f} Hz, {label}'
+        assert (int(n_ok), int(n_all)) == (sum(c['stable'] is True for c in cells), len(cells)), (
+            f'{f} Hz, {label}'
+        )
         assert (region == 'all stable') == (m['presets_stable'] is True)
 
 
@@ -382,12 +418,14 @@ def test_results_tuned_design_margins():
     from ude_piezo_control.study import run_pool
 
     text = RESULTS.read_text(encoding='utf-8')
-    rows = re.findall(rf'\| (config/\S+\.yaml) \| ([\w-]+) \| (True|False) \| ({NUMBER}) dB \| '
-                      rf'({NUMBER}) deg \|', text)
+    rows = re.findall(
+        rf'\| (config/\S+\.yaml) \| ([\w-]+) \| (True|False) \| ({NUMBER}) dB \| '
+        rf'({NUMBER}) deg \|',
+        text,
+    )
     rows = [r for r in rows if r[1] == 'default']
     assert len(rows) >= 2, 'results.md lost its tuned-design table'
-    reports = run_pool(_design_report, [(r[0], r[1]) for r in rows], workers=2,
-                       progress=False)
+    reports = run_pool(_design_report, [(r[0], r[1]) for r in rows], workers=2, progress=False)
     for (path, preset, stable, gm, pm), (ok, got_gm, got_pm) in zip(rows, reports, strict=True):
         where = f'{path} on {preset}'
         assert str(ok) == stable, where
@@ -428,21 +466,29 @@ def test_results_theory_numbers():
         checked += 1
     # The Ziegler-Nichols ultimate point of the linear model: amplifier x largest slope
     # a_0 + sum a_i x ZOH stage x one sample of delay, from python-control's margins.
-    m = re.search(rf'f_180 = ({NUMBER}) Hz, K_u = ({NUMBER}) V/m, T_u = ({NUMBER}) us -> '
-                  rf'K_p = 0.6 K_u = ({NUMBER}) V/m, T_i = T_u/2 = ({NUMBER}) us, '
-                  rf'T_d = T_u/8 = ({NUMBER}) us', text)
+    m = re.search(
+        rf'f_180 = ({NUMBER}) Hz, K_u = ({NUMBER}) V/m, T_u = ({NUMBER}) us -> '
+        rf'K_p = 0.6 K_u = ({NUMBER}) V/m, T_i = T_u/2 = ({NUMBER}) us, '
+        rf'T_d = T_u/8 = ({NUMBER}) us',
+        text,
+    )
     if m:
         ts = pp.sample_period_s
         slope = pp.hysteresis_linear_gain_m_per_v + sum(pp.hysteresis_weights_m_per_v)
-        loop = ct.c2d(stage, ts, 'zoh') * ct.tf([1.0], [1.0, 0.0], ts) \
-            * (pp.amplifier_gain * slope)
+        loop = (
+            ct.c2d(stage, ts, 'zoh') * ct.tf([1.0], [1.0, 0.0], ts) * (pp.amplifier_gain * slope)
+        )
         gm, _, _, w180, _, _ = ct.stability_margins(loop)
         f180 = w180 / (2 * math.pi)
         ku = gm  # 1 / |L| at the phase crossover, V/m
-        for pub, val, what in ((m.group(1), f180, 'f_180'), (m.group(2), ku, 'K_u'),
-                               (m.group(3), 1e6 / f180, 'T_u'), (m.group(4), 0.6 * ku, 'K_p'),
-                               (m.group(5), 0.5e6 / f180, 'T_i'),
-                               (m.group(6), 0.125e6 / f180, 'T_d')):
+        for pub, val, what in (
+            (m.group(1), f180, 'f_180'),
+            (m.group(2), ku, 'K_u'),
+            (m.group(3), 1e6 / f180, 'T_u'),
+            (m.group(4), 0.6 * ku, 'K_p'),
+            (m.group(5), 0.5e6 / f180, 'T_i'),
+            (m.group(6), 0.125e6 / f180, 'T_d'),
+        ):
             assert_agrees(pub, val, what)
         checked += 1
     m = re.search(rf'T_f = ({NUMBER}) us \(alpha = ({NUMBER}) rad/s\)', text)

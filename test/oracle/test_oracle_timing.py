@@ -15,8 +15,8 @@ linear term a_0 G V. The stage then answers with its ZOH step response (scipy ``
 
 import numpy as np
 import pytest
-
 from oracle_helpers import run_open_loop, stage_response
+
 from ude_piezo_control.core.plant import Plant, PlantParameters
 from ude_piezo_control.core.reference import Step
 from ude_piezo_control.core.simulate import simulate
@@ -67,8 +67,7 @@ def test_simulate_impulse_appears_delay_plus_one_samples_later(delay, engine):
     assert first_change(res.position_m) == K + delay + 1
     assert first_change(res.measurement_m) == K + delay + 1
     want = expected_impulse_response(pp, K + delay, STEPS)
-    np.testing.assert_allclose(res.position_m, want, rtol=1e-9,
-                               atol=1e-9 * np.max(np.abs(want)))
+    np.testing.assert_allclose(res.position_m, want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
 
 
 @pytest.mark.parametrize('engine', ['compiled', 'python'])

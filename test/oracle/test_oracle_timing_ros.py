@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 import pytest
-
 from oracle_helpers import REPO, stage_response
+
 from ude_piezo_control.core.plant import PlantParameters
 
 K = 10
@@ -53,16 +53,28 @@ def run_plant_against_client(ctx, domain, delay):
 
     ts = PlantParameters().sample_period_s
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    cmd = [sys.executable, '-m', 'ude_piezo_control.nodes.plant_node', '--ros-args',
-           '-p', f'duration_s:={STEPS * ts!r}', '-p', f'input_delay_samples:={delay}']
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        '-m',
+        'ude_piezo_control.nodes.plant_node',
+        '--ros-args',
+        '-p',
+        f'duration_s:={STEPS * ts!r}',
+        '-p',
+        f'input_delay_samples:={delay}',
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
     node = Node('oracle_controller', context=ctx)
     executor = SingleThreadedExecutor(context=ctx)
     try:
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1000,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
         ys, clocks = [], []
         pub = node.create_publisher(Float64, 'voltage', qos)
 
@@ -73,8 +85,8 @@ def run_plant_against_client(ctx, domain, delay):
 
         node.create_subscription(Float64, 'displacement', on_displacement, qos)
         node.create_subscription(
-            Clock, '/clock', lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec),
-            qos)
+            Clock, '/clock', lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec), qos
+        )
         executor.add_node(node)
         deadline = time.monotonic() + 60.0
         exited_at = None
@@ -108,7 +120,7 @@ def test_voltage_step_reaches_displacement_delay_plus_one_samples_later(ros_cont
     assert onset.size and onset[0] == K + delay + 1, f'first change at {onset[:1]}'
     pp = PlantParameters()
     h = np.zeros(STEPS)
-    h[K + delay:] = pp.hysteresis_linear_gain_m_per_v * pp.amplifier_gain * V
+    h[K + delay :] = pp.hysteresis_linear_gain_m_per_v * pp.amplifier_gain * V
     want = stage_response(pp.resonance_frequency_hz, pp.damping_ratio, ts, h)
     lsb = pp.sensor_resolution_m
     assert np.max(np.abs(ys - want)) <= 0.5 * lsb + 1e-15, np.abs(ys - want).max() / lsb

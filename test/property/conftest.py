@@ -13,9 +13,19 @@ import os
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
-    'ci', derandomize=True, database=None, deadline=None, max_examples=60,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    'ci',
+    derandomize=True,
+    database=None,
+    deadline=None,
+    max_examples=60,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 settings.register_profile(
-    'thorough', derandomize=False, database=None, deadline=None, max_examples=600,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    'thorough',
+    derandomize=False,
+    database=None,
+    deadline=None,
+    max_examples=600,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'ci'))

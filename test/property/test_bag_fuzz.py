@@ -39,8 +39,7 @@ def y_value(i: int) -> float:
 def expected_topics() -> dict[str, tuple[list[int], list[Any]]]:
     """What both files hold, written down independently of any reader."""
     times = [T0_NS + i * PERIOD_NS for i in range(N)]
-    return {'/y': (times, [y_value(i) for i in range(N)]),
-            '/clock': (times, times)}
+    return {'/y': (times, [y_value(i) for i in range(N)]), '/clock': (times, times)}
 
 
 def write_ours(directory: Path) -> Path:
@@ -105,8 +104,12 @@ def bags() -> Iterator[dict[str, tuple[bytes, Path]]]:
     root = Path(tempfile.mkdtemp(prefix='bag-fuzz-'))
     try:
         files = {'ours': write_ours(root / 'ours'), 'rosbags': write_rosbags(root / 'rosbags')}
-        yield Files({name: (path.read_bytes(), root / f'damaged-{name}.mcap')
-                     for name, path in files.items()})
+        yield Files(
+            {
+                name: (path.read_bytes(), root / f'damaged-{name}.mcap')
+                for name, path in files.items()
+            }
+        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -121,8 +124,7 @@ def assert_is_what_was_written(contents: Any) -> None:
 
 
 @pytest.mark.parametrize('name', ['ours', 'rosbags'])
-def test_undamaged_files_read_back_exactly(bags: dict[str, tuple[bytes, Path]],
-                                           name: str) -> None:
+def test_undamaged_files_read_back_exactly(bags: dict[str, tuple[bytes, Path]], name: str) -> None:
     data, target = bags[name]
     target.write_bytes(data)
     assert_is_what_was_written(read_within_limit(target))
@@ -130,6 +132,7 @@ def test_undamaged_files_read_back_exactly(bags: dict[str, tuple[bytes, Path]],
 
 def damage() -> st.SearchStrategy[Callable[[bytes], bytes]]:
     """Truncations, single bit flips and short overwrites anywhere in a file."""
+
     class Change:
         def __init__(self, text: str, apply: Callable[[bytes], bytes]) -> None:
             self.text, self.apply = text, apply
@@ -141,43 +144,50 @@ def damage() -> st.SearchStrategy[Callable[[bytes], bytes]]:
             return self.text
 
     def truncate(frac: float) -> Callable[[bytes], bytes]:
-        return Change(f'truncate(at fraction {frac!r})', lambda b: b[:int(frac * len(b))])
+        return Change(f'truncate(at fraction {frac!r})', lambda b: b[: int(frac * len(b))])
 
     def flip(frac: float, bit: int) -> Callable[[bytes], bytes]:
         def apply(b: bytes) -> bytes:
             i = min(int(frac * len(b)), len(b) - 1)
-            return b[:i] + bytes([b[i] ^ (1 << bit)]) + b[i + 1:]
+            return b[:i] + bytes([b[i] ^ (1 << bit)]) + b[i + 1 :]
+
         return Change(f'flip(bit {bit} of the byte at fraction {frac!r})', apply)
 
     def overwrite(frac: float, new: bytes) -> Callable[[bytes], bytes]:
         def apply(b: bytes) -> bytes:
             i = min(int(frac * len(b)), len(b) - 1)
-            return b[:i] + new + b[i + len(new):]
+            return b[:i] + new + b[i + len(new) :]
+
         return Change(f'overwrite(at fraction {frac!r} with {new!r})', apply)
 
     def header_flip(k: int, byte: int, bit: int) -> Callable[[bytes], bytes]:
         """A bit of the opcode or length of the k-th top-level record (where parsers break)."""
+
         def apply(b: bytes) -> bytes:
             heads = _top_level_records(b)
             pos = heads[k % len(heads)] + byte
-            return b[:pos] + bytes([b[pos] ^ (1 << bit)]) + b[pos + 1:]
+            return b[:pos] + bytes([b[pos] ^ (1 << bit)]) + b[pos + 1 :]
+
         return Change(f'header_flip(record {k}, byte {byte}, bit {bit})', apply)
 
     fraction = st.floats(0.0, 1.0, exclude_max=True)
     return st.one_of(
         st.tuples(st.integers(0, 200), st.integers(0, 8), st.integers(0, 7)).map(
-            lambda a: header_flip(*a)),
+            lambda a: header_flip(*a)
+        ),
         fraction.map(truncate),
         st.tuples(fraction, st.integers(0, 7)).map(lambda a: flip(*a)),
         st.tuples(fraction, st.binary(min_size=1, max_size=16)).map(lambda a: overwrite(*a)),
         # the footer, the summary offsets and the end of the summary: most fields live there
         st.tuples(st.floats(0.9, 1.0, exclude_max=True), st.integers(0, 7)).map(
-            lambda a: flip(*a)),
+            lambda a: flip(*a)
+        ),
     )
 
 
-def read_damaged(bags: dict[str, tuple[bytes, Path]], name: str,
-                 change: Callable[[bytes], bytes]) -> Any:
+def read_damaged(
+    bags: dict[str, tuple[bytes, Path]], name: str, change: Callable[[bytes], bytes]
+) -> Any:
     """The damaged file's contents, or None for a `BagError` (which must name the file)."""
     data, target = bags[name]
     target.write_bytes(change(data))
@@ -202,15 +212,16 @@ def read_damaged(bags: dict[str, tuple[bytes, Path]], name: str,
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_gives_a_result_or_a_bag_error_never_another_exception(
-        bags: dict[str, tuple[bytes, Path]], name: str,
-        change: Callable[[bytes], bytes]) -> None:
+    bags: dict[str, tuple[bytes, Path]], name: str, change: Callable[[bytes], bytes]
+) -> None:
     read_damaged(bags, name, change)
 
 
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_with_crcs_gives_exactly_the_written_messages_or_a_bag_error(
-        bags: dict[str, tuple[bytes, Path]], change: Callable[[bytes], bytes]) -> None:
+    bags: dict[str, tuple[bytes, Path]], change: Callable[[bytes], bytes]
+) -> None:
     """Our writer puts a CRC on every chunk and on the summary: no damage can go unnoticed."""
     contents = read_damaged(bags, 'ours', change)
     if contents is not None:
@@ -220,7 +231,8 @@ def test_damaged_file_with_crcs_gives_exactly_the_written_messages_or_a_bag_erro
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_without_crcs_gives_every_message_or_a_bag_error(
-        bags: dict[str, tuple[bytes, Path]], change: Callable[[bytes], bytes]) -> None:
+    bags: dict[str, tuple[bytes, Path]], change: Callable[[bytes], bytes]
+) -> None:
     """rosbags writes no CRCs: a changed payload cannot be noticed, a lost message can."""
     contents = read_damaged(bags, 'rosbags', change)
     if contents is not None:
@@ -239,6 +251,7 @@ def _top_level_records(data: bytes) -> list[int]:
 
 
 # -- the minimal failing inputs, exactly -----------------------------------------------------
+
 
 def _summary_records(data: bytes) -> list[tuple[int, int, int]]:
     """(offset, opcode, length) of the summary section's records, from the footer."""
@@ -272,10 +285,11 @@ def _first_chunk_message_log_time(data: bytes) -> int:
 
 
 def test_f1_chunk_index_opcode_zeroed_is_not_a_silent_loss(
-        bags: dict[str, tuple[bytes, Path]]) -> None:
+    bags: dict[str, tuple[bytes, Path]],
+) -> None:
     data, target = bags['ours']
     first = next(pos for pos, op, _ in _summary_records(data) if op == 0x08)
-    target.write_bytes(data[:first] + b'\x00' + data[first + 1:])
+    target.write_bytes(data[:first] + b'\x00' + data[first + 1 :])
     try:
         contents = read_within_limit(target)
     except BagError:
@@ -286,16 +300,17 @@ def test_f1_chunk_index_opcode_zeroed_is_not_a_silent_loss(
 def test_f2_log_time_beyond_int64_gives_a_bag_error(bags: dict[str, tuple[bytes, Path]]) -> None:
     data, target = bags['rosbags']
     at = _first_chunk_message_log_time(data) + 7  # most significant byte of the log time
-    target.write_bytes(data[:at] + b'\x80' + data[at + 1:])
+    target.write_bytes(data[:at] + b'\x80' + data[at + 1 :])
     with pytest.raises(BagError):
         read_within_limit(target)  # was: OverflowError from reader._flatten
 
 
 def test_f3_damaged_record_length_is_not_a_silent_loss(
-        bags: dict[str, tuple[bytes, Path]]) -> None:
+    bags: dict[str, tuple[bytes, Path]],
+) -> None:
     data, target = bags['rosbags']
     at = _first_chunk_message_log_time(data) - 2 - 4 - 8 + 40 * 43  # 41st record's length
-    target.write_bytes(data[:at] + bytes([data[at] ^ 1]) + data[at + 1:])
+    target.write_bytes(data[:at] + bytes([data[at] ^ 1]) + data[at + 1 :])
     try:
         contents = read_within_limit(target)
     except BagError:

@@ -26,7 +26,7 @@ def store():  # type: ignore[no-untyped-def]
 
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True)
-INT32 = st.integers(-2**31, 2**31 - 1)
+INT32 = st.integers(-(2**31), 2**31 - 1)
 UINT32 = st.integers(0, 2**32 - 1)
 
 
@@ -62,9 +62,9 @@ def test_clock_is_rosbags_cdr_and_round_trips(store, sec: int, nanosec: int) -> 
     assert cdr.decode_clock(theirs) == (sec, nanosec)
 
 
-@given(st.integers(-2**80, 2**80), st.integers(-2**40, 2**40))
+@given(st.integers(-(2**80), 2**80), st.integers(-(2**40), 2**40))
 def test_clock_out_of_range_is_a_cdr_error(sec: int, nanosec: int) -> None:
-    valid = -2**31 <= sec < 2**31 and 0 <= nanosec < 2**32
+    valid = -(2**31) <= sec < 2**31 and 0 <= nanosec < 2**32
     if valid:
         assert len(cdr.encode_clock(sec, nanosec)) == cdr.CLOCK_SIZE
     else:
@@ -72,10 +72,10 @@ def test_clock_out_of_range_is_a_cdr_error(sec: int, nanosec: int) -> None:
             cdr.encode_clock(sec, nanosec)
 
 
-@given(st.integers(-2**70, 2**70))
+@given(st.integers(-(2**70), 2**70))
 def test_clock_ns_splits_like_ros_or_refuses(time_ns: int) -> None:
     sec, nanosec = time_ns // 10**9, time_ns % 10**9  # floor seconds, 0 <= nanosec < 1e9
-    if -2**31 <= sec < 2**31:
+    if -(2**31) <= sec < 2**31:
         assert cdr.decode_clock(cdr.encode_clock_ns(time_ns)) == (sec, nanosec)
     else:
         with pytest.raises(CdrError):
@@ -99,11 +99,14 @@ def test_arbitrary_bytes_decode_or_give_a_cdr_error(raw: bytes, kind: type) -> N
 
 @given(st.binary(max_size=60), st.integers(-3, 6))
 def test_many_on_arbitrary_bytes_decodes_or_gives_a_cdr_error(raw: bytes, count: int) -> None:
-    rows_ok = count >= 0 and len(raw) == 12 * count and all(
-        raw[12 * i:12 * i + 4] == b'\x00\x01\x00\x00' for i in range(max(count, 0)))
+    rows_ok = (
+        count >= 0
+        and len(raw) == 12 * count
+        and all(raw[12 * i : 12 * i + 4] == b'\x00\x01\x00\x00' for i in range(max(count, 0)))
+    )
     if rows_ok:
         values = cdr.decode_float64_many(raw, count)
-        assert values.tobytes() == b''.join(raw[12 * i + 4:12 * i + 12] for i in range(count))
+        assert values.tobytes() == b''.join(raw[12 * i + 4 : 12 * i + 12] for i in range(count))
     else:
         with pytest.raises(CdrError):
             cdr.decode_float64_many(raw, count)

@@ -27,13 +27,23 @@ from ude_piezo_control.bag.writer import BagWriter
 
 N = 50
 
-SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
-                    st.floats(allow_nan=True), st.text(max_size=12),
-                    st.sampled_from(['mcap', 'sqlite3', 'bag_0.mcap', '', '.', '..', '/',
-                                     'bag_0.mcap\x00', 'missing.mcap']))
-VALUES = st.recursive(SCALARS, lambda inner: st.one_of(
-    st.lists(inner, max_size=3),
-    st.dictionaries(st.text(max_size=8), inner, max_size=3)), max_leaves=8)
+SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True),
+    st.text(max_size=12),
+    st.sampled_from(
+        ['mcap', 'sqlite3', 'bag_0.mcap', '', '.', '..', '/', 'bag_0.mcap\x00', 'missing.mcap']
+    ),
+)
+VALUES = st.recursive(
+    SCALARS,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=8), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
 
 
 class Bag:
@@ -42,7 +52,8 @@ class Bag:
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         self.info = yaml.safe_load((directory / 'metadata.yaml').read_text())[
-            'rosbag2_bagfile_information']
+            'rosbag2_bagfile_information'
+        ]
 
     def __repr__(self) -> str:
         return '<bag directory>'
@@ -90,15 +101,24 @@ def test_any_bytes_as_metadata_give_files_or_a_bag_error(bag: Bag, raw: bytes) -
 def test_any_yaml_document_gives_files_or_a_bag_error(bag: Bag, document: Any) -> None:
     original = (bag.directory / 'metadata.yaml').read_bytes()
     try:
-        write_meta(bag.directory, yaml.safe_dump({'rosbag2_bagfile_information': document})
-                   .encode())
+        write_meta(
+            bag.directory, yaml.safe_dump({'rosbag2_bagfile_information': document}).encode()
+        )
         check_resolved(bag.directory)
     finally:
         write_meta(bag.directory, original)
 
 
-FIELDS = ['storage_identifier', 'relative_file_paths', 'message_count',
-          'topics_with_message_count', 'files', 'version', 'duration', 'starting_time']
+FIELDS = [
+    'storage_identifier',
+    'relative_file_paths',
+    'message_count',
+    'topics_with_message_count',
+    'files',
+    'version',
+    'duration',
+    'starting_time',
+]
 
 
 @pytest.mark.parametrize('field', FIELDS)
@@ -110,8 +130,9 @@ def test_one_field_replaced_gives_the_messages_or_a_bag_error(bag: Bag, field: s
         info = dict(bag.info)
         info[field] = value
         try:
-            write_meta(bag.directory, yaml.safe_dump({'rosbag2_bagfile_information': info})
-                       .encode())
+            write_meta(
+                bag.directory, yaml.safe_dump({'rosbag2_bagfile_information': info}).encode()
+            )
             if check_resolved(bag.directory) is None:
                 return
             try:
@@ -125,9 +146,11 @@ def test_one_field_replaced_gives_the_messages_or_a_bag_error(bag: Bag, field: s
     check()
 
 
-@pytest.mark.parametrize('paths', [5, True, 'bag_0.mcap', ['bag_0.mcap\x00'], ['/etc/hostname'],
-                                   {'bag_0.mcap': 1}],
-                         ids=['int', 'bool', 'str', 'nul', 'absolute', 'mapping'])
+@pytest.mark.parametrize(
+    'paths',
+    [5, True, 'bag_0.mcap', ['bag_0.mcap\x00'], ['/etc/hostname'], {'bag_0.mcap': 1}],
+    ids=['int', 'bool', 'str', 'nul', 'absolute', 'mapping'],
+)
 def test_relative_file_paths_of_the_wrong_kind_give_a_bag_error(bag: Bag, paths: Any) -> None:
     original = (bag.directory / 'metadata.yaml').read_bytes()
     info = {**bag.info, 'relative_file_paths': paths}

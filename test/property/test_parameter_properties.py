@@ -4,9 +4,10 @@ Every field of the plant, controller, reference and safety parameter sets is dra
 The bounds below are written out by hand from the documented assumptions (README, the Bounds notes
 of core/plant.py, core/ude.py and core/reference.py: a sample period in (0, 10 ms], a damping
 ratio in (0, 10], a dead time of 0..100 samples, rates within 1..1e9 rad/s, ...); they are *not*
-read from the code's specs, so a bound changed in the code alone fails here. A valid set must construct and keep the values given; a set
-with one invalid field (out of range, not finite, or of the wrong type) must raise
-`ParameterError` naming that field (``name`` or ``name[i]``), never any other exception.
+read from the code's specs, so a bound changed in the code alone fails here. A valid set must
+construct and keep the values given; a set with one invalid field (out of range, not finite,
+or of the wrong type) must raise `ParameterError` naming that field (``name`` or ``name[i]``),
+never any other exception.
 """
 
 from __future__ import annotations
@@ -108,8 +109,9 @@ CONTROLLER = {
 }
 REFERENCE = {
     'sample_period_s': positive(1e-2),
-    'waveform': Bound('str', choices=('sine', 'step', 'triangle', 'multisine', 'chirp',
-                                      'samples')),
+    'waveform': Bound(
+        'str', choices=('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
+    ),
     'frequency_hz': HZ,
     'amplitude_m': METRE,  # and |A| <= the travel (tested apart)
     'offset_m': METRE,
@@ -124,15 +126,23 @@ REFERENCE = {
     'travel_max_m': METRE,
 }
 CONTROLLER_SAFETY = {
-    'measurement_min_m': ANY, 'measurement_max_m': ANY, 'reference_min_m': ANY,
-    'reference_max_m': ANY, 'safe_voltage_v': ANY, 'measurement_timeout_s': positive(),
+    'measurement_min_m': ANY,
+    'measurement_max_m': ANY,
+    'reference_min_m': ANY,
+    'reference_max_m': ANY,
+    'safe_voltage_v': ANY,
+    'measurement_timeout_s': positive(),
 }
 PLANT_SAFETY = {
-    'safe_voltage_v': ANY, 'command_timeout_s': positive(), 'safe_ramp_v_per_s': positive(),
+    'safe_voltage_v': ANY,
+    'command_timeout_s': positive(),
+    'safe_ramp_v_per_s': positive(),
 }
 WATCHDOG = {  # its docstrings: a bound within the 1 mm of any travel, a time up to 10 s
-    'divergence_bound_m': positive(1e-3), 'divergence_time_s': between(0.0, 10.0),
-    'divergence_grace_s': between(0.0, 10.0), 'rearm_ramp_s': between(0.0, 10.0),
+    'divergence_bound_m': positive(1e-3),
+    'divergence_time_s': between(0.0, 10.0),
+    'divergence_grace_s': between(0.0, 10.0),
+    'rearm_ramp_s': between(0.0, 10.0),
     'sample_rate_tolerance': between(0.01, 100.0),
 }
 SETS: dict[str, tuple[type, dict[str, Bound]]] = {
@@ -164,7 +174,8 @@ for _cls, _table in SETS.values():
         del _table[_extra]
 
 
-# -- strategies ------------------------------------------------------------------------------------
+# -- strategies -----------------------------------------------------------------------------------
+
 
 def finite(bound: Bound) -> st.SearchStrategy[float]:
     """Finite floats inside ``bound`` (magnitudes up to 1e12; tiny ones included)."""
@@ -173,12 +184,20 @@ def finite(bound: Bound) -> st.SearchStrategy[float]:
     if bound.gap is not None:
         g0, g1 = bound.gap
         parts = [st.floats(g1, high, exclude_max=bound.high_open, allow_nan=False)]
-        parts.append(st.floats(low, g0, exclude_min=bound.low_open, allow_nan=False)
-                     if g0 > low or (g0 == low and not bound.low_open) else st.nothing())
+        parts.append(
+            st.floats(low, g0, exclude_min=bound.low_open, allow_nan=False)
+            if g0 > low or (g0 == low and not bound.low_open)
+            else st.nothing()
+        )
         return st.one_of(parts)
-    return st.floats(low, high, exclude_min=bound.low_open and low == bound.low,
-                     exclude_max=bound.high_open and high == bound.high,
-                     allow_nan=False, allow_infinity=False)
+    return st.floats(
+        low,
+        high,
+        exclude_min=bound.low_open and low == bound.low,
+        exclude_max=bound.high_open and high == bound.high,
+        allow_nan=False,
+        allow_infinity=False,
+    )
 
 
 def valid_value(bound: Bound) -> st.SearchStrategy[Any]:
@@ -186,21 +205,29 @@ def valid_value(bound: Bound) -> st.SearchStrategy[Any]:
         return finite(bound)
     if bound.kind == 'int':
         top = int(min(bound.high, 2**62))
-        return st.one_of(st.integers(int(bound.low), top),
-                         st.just(10**400) if bound.high == INF else st.just(top))
+        return st.one_of(
+            st.integers(int(bound.low), top),
+            st.just(10**400) if bound.high == INF else st.just(top),
+        )
     if bound.kind == 'bool':
         return st.booleans()
     if bound.kind == 'str':
         return st.sampled_from(bound.choices) if bound.choices else st.text(max_size=20)
-    element = Bound('float' if bound.kind == 'floats' else 'int', bound.low, bound.high,
-                    bound.low_open, bound.high_open)
+    element = Bound(
+        'float' if bound.kind == 'floats' else 'int',
+        bound.low,
+        bound.high,
+        bound.low_open,
+        bound.high_open,
+    )
     return st.lists(valid_value(element), min_size=1, max_size=4).map(tuple)
 
 
 def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
     """Values of a scalar field that break its own bound or type."""
     options: list[st.SearchStrategy[Any]] = [
-        st.sampled_from([None, 'text', [1.0], {'a': 1.0}, b'\x00'])]
+        st.sampled_from([None, 'text', [1.0], {'a': 1.0}, b'\x00'])
+    ]
     if bound.kind == 'bool':
         return st.one_of(st.sampled_from([0, 1, 0.0, 'true', None]))
     if bound.kind == 'str':
@@ -213,23 +240,29 @@ def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
         g0, g1 = bound.gap
         options.append(st.floats(g0, g1, exclude_min=True, exclude_max=True))
     # Python ints beyond any float: never a valid float; for an int field, outside its bounds
-    huge = [h for h in (10**400, -10**400) if bound.kind == 'float'
-            or (h > 0 and bound.high < INF) or (h < 0 and bound.low > -INF)]
+    huge = [
+        h
+        for h in (10**400, -(10**400))
+        if bound.kind == 'float' or (h > 0 and bound.high < INF) or (h < 0 and bound.low > -INF)
+    ]
     options.append(st.sampled_from(huge or [math.nan]))
     if bound.kind == 'int':
-        options.append(st.floats(allow_nan=False, allow_infinity=False).filter(
-            lambda x: not x.is_integer()))
+        options.append(
+            st.floats(allow_nan=False, allow_infinity=False).filter(lambda x: not x.is_integer())
+        )
     if bound.low > -INF:
-        below = (st.just(bound.low) if bound.low_open else st.nothing())
-        step_below = st.floats(min(-1e12, bound.low * 1e3), bound.low, exclude_max=True,
-                               allow_nan=False)
+        below = st.just(bound.low) if bound.low_open else st.nothing()
+        step_below = st.floats(
+            min(-1e12, bound.low * 1e3), bound.low, exclude_max=True, allow_nan=False
+        )
         if bound.kind == 'int':
-            step_below = st.integers(-2**40, int(bound.low) - 1)  # type: ignore[assignment]
+            step_below = st.integers(-(2**40), int(bound.low) - 1)  # type: ignore[assignment]
         options += [below, step_below]
     if bound.high < INF:
-        above = (st.just(bound.high) if bound.high_open else st.nothing())
-        step_above = st.floats(bound.high, max(1e12, bound.high * 1e3), exclude_min=True,
-                               allow_nan=False)
+        above = st.just(bound.high) if bound.high_open else st.nothing()
+        step_above = st.floats(
+            bound.high, max(1e12, bound.high * 1e3), exclude_min=True, allow_nan=False
+        )
         if bound.kind == 'int':
             step_above = st.integers(int(bound.high) + 1, 2**40)  # type: ignore[assignment]
         options += [above, step_above]
@@ -239,19 +272,26 @@ def invalid_scalar(bound: Bound) -> st.SearchStrategy[Any]:
 def invalid_value(bound: Bound) -> st.SearchStrategy[tuple[Any, int | None]]:
     """(value, index of the bad element or None for the whole field)."""
     if bound.kind in ('floats', 'ints'):
-        element = Bound('float' if bound.kind == 'floats' else 'int', bound.low, bound.high,
-                        bound.low_open, bound.high_open)
+        element = Bound(
+            'float' if bound.kind == 'floats' else 'int',
+            bound.low,
+            bound.high,
+            bound.low_open,
+            bound.high_open,
+        )
 
         @st.composite
         def bad_element(draw: Callable[..., Any]) -> tuple[Any, int | None]:
             good = draw(st.lists(valid_value(element), min_size=1, max_size=3))
             i = draw(st.integers(0, len(good)))
-            bad = draw(invalid_scalar(element).filter(
-                lambda v: not isinstance(v, (list, dict, bytes))))
+            bad = draw(
+                invalid_scalar(element).filter(lambda v: not isinstance(v, (list, dict, bytes)))
+            )
             return tuple(good[:i]) + (bad,) + tuple(good[i:]), i
 
-        return st.one_of(bad_element(),
-                         st.sampled_from([1.0, 'abc', None]).map(lambda v: (v, None)))
+        return st.one_of(
+            bad_element(), st.sampled_from([1.0, 'abc', None]).map(lambda v: (v, None))
+        )
     return invalid_scalar(bound).map(lambda v: (v, None))
 
 
@@ -263,6 +303,7 @@ def same(a: Any, b: Any) -> bool:
 
 # -- valid sets --------------------------------------------------------------------------------
 
+
 def ordered(draw: Callable[..., Any], bound: Bound) -> tuple[float, float]:
     """Two distinct valid values, lower first."""
     lo, hi = sorted(draw(st.lists(finite(bound), min_size=2, max_size=2, unique=True)))
@@ -271,42 +312,57 @@ def ordered(draw: Callable[..., Any], bound: Bound) -> tuple[float, float]:
 
 @st.composite
 def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
-    values = {name: draw(valid_value(b)) for name, b in PLANT.items()
-              if not name.startswith('hysteresis_t') and not name.startswith('hysteresis_w')}
+    values = {
+        name: draw(valid_value(b))
+        for name, b in PLANT.items()
+        if not name.startswith('hysteresis_t') and not name.startswith('hysteresis_w')
+    }
     n = draw(st.integers(0, 5))
     element = PLANT['hysteresis_thresholds_v']
-    thresholds = sorted(draw(st.lists(finite(Bound('float', element.low, element.high)),
-                                      min_size=n, max_size=n)))
-    weights = draw(st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n,
-                            max_size=n))
+    thresholds = sorted(
+        draw(st.lists(finite(Bound('float', element.low, element.high)), min_size=n, max_size=n))
+    )
+    weights = draw(
+        st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n, max_size=n)
+    )
     lo, hi = ordered(draw, VOLT)
-    values.update(hysteresis_thresholds_v=tuple(thresholds),
-                  hysteresis_weights_m_per_v=tuple(weights),
-                  input_voltage_min_v=lo, input_voltage_max_v=hi)
+    values.update(
+        hysteresis_thresholds_v=tuple(thresholds),
+        hysteresis_weights_m_per_v=tuple(weights),
+        input_voltage_min_v=lo,
+        input_voltage_max_v=hi,
+    )
     return values
 
 
 @st.composite
 def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
-    values = {name: draw(valid_value(b)) for name, b in CONTROLLER.items()
-              if not name.startswith('internal_model')}
+    values = {
+        name: draw(valid_value(b))
+        for name, b in CONTROLLER.items()
+        if not name.startswith('internal_model')
+    }
     ts = values['sample_period_s'] = draw(st.floats(1e-9, 1e-2, allow_nan=False))
     n = draw(st.integers(0, 3))
     harmonics = draw(st.lists(st.integers(1, 9), min_size=n, max_size=n, unique=True))
     top = max(harmonics, default=1)
     below_nyquist = 0.5 / ts / top  # every harmonic below Nyquist, and 1 Hz .. 1 MHz
     assume(below_nyquist > 1.0)
-    values['internal_model_frequency_hz'] = draw(st.floats(
-        1.0, min(below_nyquist, 1e6), exclude_max=below_nyquist <= 1e6, allow_nan=False))
+    values['internal_model_frequency_hz'] = draw(
+        st.floats(1.0, min(below_nyquist, 1e6), exclude_max=below_nyquist <= 1e6, allow_nan=False)
+    )
     values['internal_model_harmonics'] = tuple(harmonics)
-    values['internal_model_alpha_rad_s'] = tuple(draw(st.lists(finite(RATE), min_size=n,
-                                                               max_size=n)))
-    values['internal_model_beta_rad2_s2'] = tuple(draw(st.lists(
-        finite(between(1.0, 1e18)), min_size=n, max_size=n)))
+    values['internal_model_alpha_rad_s'] = tuple(
+        draw(st.lists(finite(RATE), min_size=n, max_size=n))
+    )
+    values['internal_model_beta_rad2_s2'] = tuple(
+        draw(st.lists(finite(between(1.0, 1e18)), min_size=n, max_size=n))
+    )
     amp_lo, amp_hi = ordered(draw, VOLT)  # the amplifier's input limits
     lo, hi = ordered(draw, between(amp_lo, amp_hi))  # the command limits within them
-    values.update(voltage_min_v=lo, voltage_max_v=hi, input_voltage_min_v=amp_lo,
-                  input_voltage_max_v=amp_hi)
+    values.update(
+        voltage_min_v=lo, voltage_max_v=hi, input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi
+    )
     return values
 
 
@@ -329,8 +385,9 @@ def reference_values(draw: Callable[..., Any]) -> dict[str, Any]:
 
 
 @st.composite
-def ordered_pairs(draw: Callable[..., Any], table: dict[str, Bound],
-                  pairs: list[tuple[str, str]]) -> dict[str, Any]:
+def ordered_pairs(
+    draw: Callable[..., Any], table: dict[str, Bound], pairs: list[tuple[str, str]]
+) -> dict[str, Any]:
     values = {name: draw(valid_value(b)) for name, b in table.items()}
     for lo_name, hi_name in pairs:
         lo, hi = sorted(draw(st.lists(finite(ANY), min_size=2, max_size=2, unique=True)))
@@ -342,8 +399,10 @@ VALID = {
     'plant': plant_values(),
     'controller': controller_values(),
     'reference': reference_values(),
-    'controller_safety': ordered_pairs(CONTROLLER_SAFETY, [
-        ('measurement_min_m', 'measurement_max_m'), ('reference_min_m', 'reference_max_m')]),
+    'controller_safety': ordered_pairs(
+        CONTROLLER_SAFETY,
+        [('measurement_min_m', 'measurement_max_m'), ('reference_min_m', 'reference_max_m')],
+    ),
     'plant_safety': ordered_pairs(PLANT_SAFETY, []),
     'controller_watchdog': ordered_pairs(WATCHDOG, []),
 }
@@ -364,6 +423,7 @@ def test_a_valid_set_constructs_and_keeps_its_values(name: str) -> None:
 
 # -- invalid fields ----------------------------------------------------------------------------
 
+
 def _defaults(name: str) -> dict[str, Any]:
     return {}
 
@@ -373,8 +433,11 @@ def test_one_invalid_field_is_refused_naming_it(name: str) -> None:
     cls, table = SETS[name]
     fields = sorted(table)
 
-    @given(st.sampled_from(fields).flatmap(
-        lambda f: invalid_value(table[f]).map(lambda v: (f, v[0], v[1]))))
+    @given(
+        st.sampled_from(fields).flatmap(
+            lambda f: invalid_value(table[f]).map(lambda v: (f, v[0], v[1]))
+        )
+    )
     def check(case: tuple[str, Any, int | None]) -> None:
         field, value, index = case
         with pytest.raises(ParameterError) as info:
@@ -386,16 +449,20 @@ def test_one_invalid_field_is_refused_naming_it(name: str) -> None:
     check()
 
 
-@pytest.mark.parametrize('cls,low,high', [
-    (PlantParameters, 'input_voltage_min_v', 'input_voltage_max_v'),
-    (ControllerParameters, 'voltage_min_v', 'voltage_max_v'),
-    (ReferenceParameters, 'travel_min_m', 'travel_max_m'),
-    (ControllerSafety, 'measurement_min_m', 'measurement_max_m'),
-    (ControllerSafety, 'reference_min_m', 'reference_max_m'),
-])
+@pytest.mark.parametrize(
+    'cls,low,high',
+    [
+        (PlantParameters, 'input_voltage_min_v', 'input_voltage_max_v'),
+        (ControllerParameters, 'voltage_min_v', 'voltage_max_v'),
+        (ReferenceParameters, 'travel_min_m', 'travel_max_m'),
+        (ControllerSafety, 'measurement_min_m', 'measurement_max_m'),
+        (ControllerSafety, 'reference_min_m', 'reference_max_m'),
+    ],
+)
 @given(data=st.data())
-def test_a_lower_limit_at_or_above_the_upper_is_refused(cls: type, low: str, high: str,
-                                                        data: st.DataObject) -> None:
+def test_a_lower_limit_at_or_above_the_upper_is_refused(
+    cls: type, low: str, high: str, data: st.DataObject
+) -> None:
     hi = data.draw(finite(ANY))
     lo = data.draw(st.floats(hi, 1e12, allow_nan=False))  # lo >= hi
     with pytest.raises(ParameterError) as info:
@@ -404,33 +471,46 @@ def test_a_lower_limit_at_or_above_the_upper_is_refused(cls: type, low: str, hig
 
 
 @given(st.integers(1, 9), st.floats(1e-7, 1e-2, allow_nan=False))
-def test_an_internal_model_harmonic_at_or_above_nyquist_is_refused(harmonic: int,
-                                                                   ts: float) -> None:
+def test_an_internal_model_harmonic_at_or_above_nyquist_is_refused(
+    harmonic: int, ts: float
+) -> None:
     nyquist = 0.5 / ts
     f = nyquist / harmonic  # at Nyquist (up to rounding), then above
     while harmonic * f < nyquist:
         f = math.nextafter(f, INF)
     for freq in (f, f * 1.5):
         with pytest.raises(ParameterError) as info:
-            ControllerParameters(sample_period_s=ts, internal_model_frequency_hz=freq,
-                                 internal_model_harmonics=(harmonic,))
+            ControllerParameters(
+                sample_period_s=ts,
+                internal_model_frequency_hz=freq,
+                internal_model_harmonics=(harmonic,),
+            )
         assert info.value.field == 'internal_model_frequency_hz'
 
 
 @given(data=st.data())
 def test_command_limits_outside_the_amplifier_input_limits_are_refused(
-        data: st.DataObject) -> None:
+    data: st.DataObject,
+) -> None:
     amp_lo, amp_hi = ordered(data.draw, VOLT)
     assume(-100.0 < amp_lo and amp_hi < 100.0)  # room beyond them within the +-100 V bound
     lo = data.draw(st.floats(-100.0, amp_lo, exclude_max=True))  # below the amplifier's
     with pytest.raises(ParameterError) as info:
-        ControllerParameters(input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi,
-                             voltage_min_v=lo, voltage_max_v=amp_hi)
+        ControllerParameters(
+            input_voltage_min_v=amp_lo,
+            input_voltage_max_v=amp_hi,
+            voltage_min_v=lo,
+            voltage_max_v=amp_hi,
+        )
     assert info.value.field == 'voltage_min_v'
     hi = data.draw(st.floats(amp_hi, 100.0, exclude_min=True))  # above the amplifier's
     with pytest.raises(ParameterError) as info:
-        ControllerParameters(input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi,
-                             voltage_min_v=amp_lo, voltage_max_v=hi)
+        ControllerParameters(
+            input_voltage_min_v=amp_lo,
+            input_voltage_max_v=amp_hi,
+            voltage_min_v=amp_lo,
+            voltage_max_v=hi,
+        )
     assert info.value.field == 'voltage_max_v'
 
 
@@ -445,9 +525,12 @@ def test_amplitudes_beyond_the_travel_are_refused(data: st.DataObject) -> None:
         ReferenceParameters(travel_min_m=lo, travel_max_m=hi, amplitude_m=sign * amplitude)
     assert info.value.field == 'amplitude_m'
     with pytest.raises(ParameterError) as info:
-        ReferenceParameters(travel_min_m=lo, travel_max_m=hi, amplitude_m=0.0,
-                            multisine_amplitudes_m=(0.5 * amplitude, -0.5 * amplitude,
-                                                    0.5 * amplitude))
+        ReferenceParameters(
+            travel_min_m=lo,
+            travel_max_m=hi,
+            amplitude_m=0.0,
+            multisine_amplitudes_m=(0.5 * amplitude, -0.5 * amplitude, 0.5 * amplitude),
+        )
     assert info.value.field == 'multisine_amplitudes_m'
 
 
@@ -463,21 +546,25 @@ def test_one_alpha_and_beta_per_harmonic(n: int, m: int) -> None:
     assume(n != m)
     harmonics = tuple(range(1, n + 1))
     with pytest.raises(ParameterError) as info:
-        ControllerParameters(internal_model_frequency_hz=100.0, internal_model_harmonics=harmonics,
-                             internal_model_alpha_rad_s=(1000.0,) * m,
-                             internal_model_beta_rad2_s2=(1e6,) * n)
+        ControllerParameters(
+            internal_model_frequency_hz=100.0,
+            internal_model_harmonics=harmonics,
+            internal_model_alpha_rad_s=(1000.0,) * m,
+            internal_model_beta_rad2_s2=(1e6,) * n,
+        )
     assert info.value.field == 'internal_model_alpha_rad_s'
 
 
-@given(st.lists(st.integers(1, 5), min_size=2, max_size=4).filter(
-    lambda h: len(set(h)) < len(h)))
+@given(st.lists(st.integers(1, 5), min_size=2, max_size=4).filter(lambda h: len(set(h)) < len(h)))
 def test_a_repeated_harmonic_is_refused(harmonics: list[int]) -> None:
     n = len(harmonics)
     with pytest.raises(ParameterError) as info:
-        ControllerParameters(internal_model_frequency_hz=100.0,
-                             internal_model_harmonics=tuple(harmonics),
-                             internal_model_alpha_rad_s=(1000.0,) * n,
-                             internal_model_beta_rad2_s2=(1e6,) * n)
+        ControllerParameters(
+            internal_model_frequency_hz=100.0,
+            internal_model_harmonics=tuple(harmonics),
+            internal_model_alpha_rad_s=(1000.0,) * n,
+            internal_model_beta_rad2_s2=(1e6,) * n,
+        )
     assert info.value.field.startswith('internal_model_harmonics[')
 
 
@@ -493,12 +580,19 @@ def test_samples_waveform_needs_a_file() -> None:
 # told about a name that appears in no parameter file. Reported to the lead (plant.py is not
 # ours); strict xfail, so the fix shows up as an XPASS to remove the mark.
 @pytest.mark.xfail(strict=True, reason='hysteresis errors name HysteresisParameters fields')
-@pytest.mark.parametrize('values,field', [
-    ({'hysteresis_thresholds_v': (1.0, 0.0), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
-     'hysteresis_thresholds_v[1]'),
-    ({'hysteresis_thresholds_v': (1.0,), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
-     'hysteresis_weights_m_per_v'),
-])
+@pytest.mark.parametrize(
+    'values,field',
+    [
+        (
+            {'hysteresis_thresholds_v': (1.0, 0.0), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
+            'hysteresis_thresholds_v[1]',
+        ),
+        (
+            {'hysteresis_thresholds_v': (1.0,), 'hysteresis_weights_m_per_v': (1e-8, 1e-8)},
+            'hysteresis_weights_m_per_v',
+        ),
+    ],
+)
 def test_plant_hysteresis_errors_name_the_plant_field(values: dict[str, Any], field: str) -> None:
     with pytest.raises(ParameterError) as info:
         PlantParameters(**values)
@@ -512,8 +606,13 @@ SHAPES: dict[type, dict[str, Bound]] = {
     Sine: {'frequency_hz': positive(), 'amplitude_m': ANY, 'offset_m': ANY, 'phase_rad': ANY},
     Step: {'amplitude_m': ANY, 'offset_m': ANY, 'time_s': ANY},
     Triangle: {'frequency_hz': positive(), 'amplitude_m': ANY, 'offset_m': ANY},
-    Chirp: {'start_hz': positive(), 'stop_hz': positive(), 'duration_s': positive(),
-            'amplitude_m': ANY, 'offset_m': ANY},
+    Chirp: {
+        'start_hz': positive(),
+        'stop_hz': positive(),
+        'duration_s': positive(),
+        'amplitude_m': ANY,
+        'offset_m': ANY,
+    },
 }
 
 
@@ -545,9 +644,11 @@ def test_reference_shapes_accept_exactly_their_valid_numbers(cls: type) -> None:
 
 @given(st.lists(NUMBERS, max_size=4), st.lists(NUMBERS, max_size=4), finite(ANY))
 def test_multisine_needs_positive_frequencies_and_one_amplitude_each(
-        freqs: list[float], amps: list[float], offset: float) -> None:
-    valid = (len(freqs) >= 1 and len(amps) == len(freqs)
-             and all(_inside(positive(), f) for f in freqs))
+    freqs: list[float], amps: list[float], offset: float
+) -> None:
+    valid = (
+        len(freqs) >= 1 and len(amps) == len(freqs) and all(_inside(positive(), f) for f in freqs)
+    )
     if valid:
         ref = Multisine(tuple(freqs), tuple(amps), (), offset)
         assert ref.frequencies_hz == tuple(freqs)
@@ -558,11 +659,15 @@ def test_multisine_needs_positive_frequencies_and_one_amplitude_each(
 
 
 @given(st.lists(NUMBERS, max_size=5), st.lists(finite(ANY), max_size=5))
-def test_sampled_needs_finite_increasing_times_one_value_each(times: list[float],
-                                                              values: list[float]) -> None:
-    valid = (len(times) >= 1 and len(times) == len(values)
-             and all(math.isfinite(t) for t in times)
-             and all(b > a for a, b in itertools.pairwise(times)))
+def test_sampled_needs_finite_increasing_times_one_value_each(
+    times: list[float], values: list[float]
+) -> None:
+    valid = (
+        len(times) >= 1
+        and len(times) == len(values)
+        and all(math.isfinite(t) for t in times)
+        and all(b > a for a, b in itertools.pairwise(times))
+    )
     if valid:
         ref = Sampled(tuple(times), tuple(values))
         assert float(ref(times[0])) == values[0]
@@ -577,19 +682,28 @@ def test_sampled_needs_finite_increasing_times_one_value_each(times: list[float]
 #: Values other fields need so that a bound of ``field`` is reachable (the cross-field rules:
 #: command limits within the amplifier's, harmonics below Nyquist, amplitudes within the travel).
 CONTEXT: dict[str, dict[str, Any]] = {
-    'controller': {'input_voltage_min_v': -100.0, 'input_voltage_max_v': 100.0,
-                   'sample_period_s': 1e-7, 'internal_model_frequency_hz': 1.0},
+    'controller': {
+        'input_voltage_min_v': -100.0,
+        'input_voltage_max_v': 100.0,
+        'sample_period_s': 1e-7,
+        'internal_model_frequency_hz': 1.0,
+    },
     'reference': {'travel_min_m': -1e-3, 'travel_max_m': 1e-3},
 }
 #: (set, field) whose own bound on that side is cut by a cross-field rule (tested apart).
-UNREACHABLE = {('plant', 'input_voltage_min_v', 'high'), ('plant', 'input_voltage_max_v', 'low'),
-               ('controller', 'voltage_min_v', 'high'), ('controller', 'voltage_max_v', 'low'),
-               ('controller', 'input_voltage_min_v', 'high'),
-               ('controller', 'input_voltage_max_v', 'low'),
-               ('controller', 'voltage_min_v', 'low-context'),
-               ('reference', 'travel_min_m', 'high'), ('reference', 'travel_max_m', 'low'),
-               ('controller_safety', 'measurement_min_m', 'high'),
-               ('controller_safety', 'reference_min_m', 'high')}
+UNREACHABLE = {
+    ('plant', 'input_voltage_min_v', 'high'),
+    ('plant', 'input_voltage_max_v', 'low'),
+    ('controller', 'voltage_min_v', 'high'),
+    ('controller', 'voltage_max_v', 'low'),
+    ('controller', 'input_voltage_min_v', 'high'),
+    ('controller', 'input_voltage_max_v', 'low'),
+    ('controller', 'voltage_min_v', 'low-context'),
+    ('reference', 'travel_min_m', 'high'),
+    ('reference', 'travel_max_m', 'low'),
+    ('controller_safety', 'measurement_min_m', 'high'),
+    ('controller_safety', 'reference_min_m', 'high'),
+}
 
 
 def boundary_cases() -> list[tuple[str, str, Any, bool]]:
@@ -600,12 +714,17 @@ def boundary_cases() -> list[tuple[str, str, Any, bool]]:
             if bound.kind not in ('float', 'int', 'floats', 'ints'):
                 continue
             integer = bound.kind in ('int', 'ints')
-            for side, edge, is_open, outward in (('low', bound.low, bound.low_open, -INF),
-                                                 ('high', bound.high, bound.high_open, INF)):
+            for side, edge, is_open, outward in (
+                ('low', bound.low, bound.low_open, -INF),
+                ('high', bound.high, bound.high_open, INF),
+            ):
                 if not math.isfinite(edge) or (name, field, side) in UNREACHABLE:
                     continue
-                beyond = (int(edge) - 1 if outward < 0 else int(edge) + 1) if integer \
+                beyond = (
+                    (int(edge) - 1 if outward < 0 else int(edge) + 1)
+                    if integer
                     else math.nextafter(edge, outward)
+                )
                 at = int(edge) if integer else edge
                 if bound.kind in ('floats', 'ints'):
                     at, beyond = (at,), (beyond,)
@@ -624,15 +743,21 @@ def boundary_cases() -> list[tuple[str, str, Any, bool]]:
 def _context(name: str, field: str, value: Any) -> dict[str, Any]:
     values = {k: v for k, v in CONTEXT.get(name, {}).items() if k != field}
     if name == 'controller' and field.startswith('internal_model_'):
-        values.update(internal_model_frequency_hz=1.0, internal_model_harmonics=(1,),
-                      internal_model_alpha_rad_s=(1800.0,), internal_model_beta_rad2_s2=(1e6,))
+        values.update(
+            internal_model_frequency_hz=1.0,
+            internal_model_harmonics=(1,),
+            internal_model_alpha_rad_s=(1800.0,),
+            internal_model_beta_rad2_s2=(1e6,),
+        )
         if field == 'internal_model_frequency_hz':
             del values['internal_model_frequency_hz']
         elif field == 'internal_model_harmonics':
             del values['internal_model_harmonics']
     if name == 'controller' and field.startswith('input_voltage'):
-        values.update(voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
-                      voltage_max_v=min(12.0, value) if 'max' in field else 12.0)
+        values.update(
+            voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
+            voltage_max_v=min(12.0, value) if 'max' in field else 12.0,
+        )
     if name == 'plant' and field == 'hysteresis_thresholds_v':
         values['hysteresis_weights_m_per_v'] = (1e-8,)
     if name == 'plant' and field == 'hysteresis_weights_m_per_v':
@@ -640,10 +765,10 @@ def _context(name: str, field: str, value: Any) -> dict[str, Any]:
     return {**values, field: value}
 
 
-@pytest.mark.parametrize('name,field,value,accepted', boundary_cases(),
-                         ids=lambda x: repr(x)[:40])
-def test_each_documented_bound_is_exactly_where_it_is(name: str, field: str, value: Any,
-                                                      accepted: bool) -> None:
+@pytest.mark.parametrize('name,field,value,accepted', boundary_cases(), ids=lambda x: repr(x)[:40])
+def test_each_documented_bound_is_exactly_where_it_is(
+    name: str, field: str, value: Any, accepted: bool
+) -> None:
     cls, _ = SETS[name]
     values = _context(name, field, value)
     if accepted:

@@ -50,10 +50,12 @@ def test_with_anti_windup_recovery_is_independent_of_saturation_time():
 def test_anti_windup_changes_nothing_inside_the_limits():
     from ude_piezo_control.core.reference import Sine
 
-    a = simulate(preset('default'), ControllerParameters(anti_windup=True), Sine(1100.0),
-                 steps=20000)
-    b = simulate(preset('default'), ControllerParameters(anti_windup=False), Sine(1100.0),
-                 steps=20000)
+    a = simulate(
+        preset('default'), ControllerParameters(anti_windup=True), Sine(1100.0), steps=20000
+    )
+    b = simulate(
+        preset('default'), ControllerParameters(anti_windup=False), Sine(1100.0), steps=20000
+    )
     np.testing.assert_array_equal(a.command_v, b.command_v)
 
 

@@ -6,27 +6,50 @@ import numpy as np
 import pytest
 
 from ude_piezo_control.analysis.metrics import tracking_metrics
-from ude_piezo_control.baselines import (BaselineDesign, InversePIModel,
-                                         InversePrandtlIshlinskii, conventional_ude,
-                                         inverse_pi_baseline, linear_plant_response,
-                                         pid_baseline, simulate_baseline, ultimate_point,
-                                         ziegler_nichols_pi, ziegler_nichols_pid)
+from ude_piezo_control.baselines import (
+    BaselineDesign,
+    InversePIModel,
+    InversePrandtlIshlinskii,
+    conventional_ude,
+    inverse_pi_baseline,
+    linear_plant_response,
+    pid_baseline,
+    simulate_baseline,
+    ultimate_point,
+    ziegler_nichols_pi,
+    ziegler_nichols_pid,
+)
 from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
 from ude_piezo_control.core.plant import preset
 from ude_piezo_control.core.reference import Sine, Step
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.core.ude import ControllerParameters
 
-SIGNALS = ['measurement_m', 'position_m', 'command_v', 'unsaturated_command_v',
-           'reference_model_m', 'tracking_error_m']
+SIGNALS = [
+    'measurement_m',
+    'position_m',
+    'command_v',
+    'unsaturated_command_v',
+    'reference_model_m',
+    'tracking_error_m',
+]
 
 
 def metrics(res, f):
-    return tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                            res.command_v, res.sample_period_s, (-2.0, 12.0), 1.0 / f, f)
+    return tracking_metrics(
+        res.reference_m,
+        res.reference_model_m,
+        res.measurement_m,
+        res.command_v,
+        res.sample_period_s,
+        (-2.0, 12.0),
+        1.0 / f,
+        f,
+    )
 
 
 # --- the PID rule -----------------------------------------------------------------------------
+
 
 def test_ultimate_point_numbers_of_the_docstring():
     up = ultimate_point(preset('default'))
@@ -62,7 +85,8 @@ def test_ultimate_gain_puts_a_proportional_loop_on_the_unit_circle():
     z = _p_loop_max_pole(plant, up.gain_v_per_m)
     assert abs(z) == pytest.approx(1.0, abs=1e-9)
     assert abs(np.angle(z)) / (2 * math.pi * plant.sample_period_s) == pytest.approx(
-        up.frequency_hz, rel=1e-6)
+        up.frequency_hz, rel=1e-6
+    )
     assert abs(_p_loop_max_pole(plant, 0.95 * up.gain_v_per_m)) < 1.0
     assert abs(_p_loop_max_pole(plant, 1.05 * up.gain_v_per_m)) > 1.0
 
@@ -74,7 +98,7 @@ def test_ziegler_nichols_formulas():
     assert pid.proportional_gain_v_per_m == pytest.approx(0.6 * up.gain_v_per_m, rel=1e-12)
     assert pid.integral_time_s == pytest.approx(up.period_s / 2, rel=1e-12)
     assert pid.derivative_time_s == pytest.approx(up.period_s / 8, rel=1e-12)
-    assert pid.tracking_time_s == pytest.approx(math.sqrt(up.period_s ** 2 / 16), rel=1e-12)
+    assert pid.tracking_time_s == pytest.approx(math.sqrt(up.period_s**2 / 16), rel=1e-12)
     assert pid.derivative_filter_n == 10.0
     # The docstring's numbers.
     assert pid.proportional_gain_v_per_m == pytest.approx(1.974e5, rel=1e-3)
@@ -108,11 +132,15 @@ def test_conventional_ude_rule():
 
 # --- inverse Prandtl-Ishlinskii ---------------------------------------------------------------
 
+
 def _test_signal(n=4000):
     t = np.linspace(0.0, 1.0, n)
     # Several reversals of decreasing and increasing amplitude, some at equal values.
-    return (1.2e-6 * np.sin(2 * np.pi * 3 * t) * np.exp(-t) + 0.8e-6 * np.sin(2 * np.pi * 11 * t)
-            + 1.0e-6 * t)
+    return (
+        1.2e-6 * np.sin(2 * np.pi * 3 * t) * np.exp(-t)
+        + 0.8e-6 * np.sin(2 * np.pi * 11 * t)
+        + 1.0e-6 * t
+    )
 
 
 def test_inverse_pi_inverts_the_rate_independent_model():
@@ -140,8 +168,9 @@ def test_inverse_pi_closed_form_on_a_small_model():
 def test_inverse_pi_does_not_invert_the_rate_dependent_model():
     """The test above can fail: with beta > 0 (the stage's model) H[H0^-1] is not the identity."""
     h = preset('default').hysteresis()
-    inv = InversePIModel.of(HysteresisParameters(h.thresholds_v, h.weights_m_per_v,
-                                                 h.linear_gain_m_per_v, 0.0))
+    inv = InversePIModel.of(
+        HysteresisParameters(h.thresholds_v, h.weights_m_per_v, h.linear_gain_m_per_v, 0.0)
+    )
     t = np.arange(2000) * 1e-5
     y = 1e-6 + 1e-6 * np.sin(2 * np.pi * 1100 * t - np.pi / 2)
     back = PrandtlIshlinskii(h, 1e-5).run(InversePrandtlIshlinskii(inv).run(y))
@@ -155,9 +184,11 @@ def test_inverse_pi_needs_a_linear_term():
 
 # --- the loop ---------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize('make', [pid_baseline, inverse_pi_baseline])
-@pytest.mark.parametrize('plant_kw', [dict(), dict(sensor_noise_std_m=2e-9, noise_seed=3),
-                                      dict(input_delay_samples=3)])
+@pytest.mark.parametrize(
+    'plant_kw', [dict(), dict(sensor_noise_std_m=2e-9, noise_seed=3), dict(input_delay_samples=3)]
+)
 def test_compiled_loop_equals_python_steppers(make, plant_kw):
     plant = preset('default', **plant_kw)
     design = make(plant)
@@ -187,8 +218,9 @@ def test_baselines_are_stable_on_the_default_plant(f):
     runs = {
         'pid': simulate_baseline(plant, pid_baseline(plant), Sine(f), d),
         'inverse-pi+pi': simulate_baseline(plant, inverse_pi_baseline(plant), Sine(f), d),
-        'conventional-ude': simulate(plant, conv.replace(internal_model_frequency_hz=f),
-                                     Sine(f), d),
+        'conventional-ude': simulate(
+            plant, conv.replace(internal_model_frequency_hz=f), Sine(f), d
+        ),
     }
     for name, res in runs.items():
         m = metrics(res, f)

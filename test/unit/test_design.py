@@ -9,10 +9,20 @@ import pytest
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.ude import ControllerParameters
 from ude_piezo_control.design.linear import closed_loop
-from ude_piezo_control.design.report import (design_report, disturbance_response,
-                                             hysteresis_gain_range, jsonable, plot_design)
-from ude_piezo_control.design.tune import (_Loops, default_harmonics, robust_plants, tune,
-                                           write_tuned_yaml)
+from ude_piezo_control.design.report import (
+    design_report,
+    disturbance_response,
+    hysteresis_gain_range,
+    jsonable,
+    plot_design,
+)
+from ude_piezo_control.design.tune import (
+    _Loops,
+    default_harmonics,
+    robust_plants,
+    tune,
+    write_tuned_yaml,
+)
 from ude_piezo_control.runs import simulate_run
 
 PAPER_1100 = 'config/paper_1100hz.yaml'
@@ -24,22 +34,24 @@ def paper_cfg(preset, f=1100.0):
 
 @pytest.fixture(scope='module')
 def reports():
-    return {name: design_report(paper_cfg(name)) for name in ('default', 'low-damping',
-                                                               'fn-low')}
+    return {name: design_report(paper_cfg(name)) for name in ('default', 'low-damping', 'fn-low')}
 
 
 def test_gain_range_is_documented_slopes():
     cfg = paper_cfg('default')
     h = cfg.plant.hysteresis()
     r = hysteresis_gain_range(cfg.plant, cfg.reference)
-    assert r['after_reversal_m_per_v'] == pytest.approx(h.linear_gain_m_per_v
-                                                        + h.weights_m_per_v[0])
-    assert r['monotone_branch_m_per_v'] == pytest.approx(h.linear_gain_m_per_v
-                                                         + sum(h.weights_m_per_v))
+    assert r['after_reversal_m_per_v'] == pytest.approx(
+        h.linear_gain_m_per_v + h.weights_m_per_v[0]
+    )
+    assert r['monotone_branch_m_per_v'] == pytest.approx(
+        h.linear_gain_m_per_v + sum(h.weights_m_per_v)
+    )
     # 2 um peak to peak: operators of threshold 0 and 3 V move (a branch of ~9.4 V).
     assert 6.0 < r['branch_travel_v'] < 12.0
-    assert r['operating_m_per_v'][1] == pytest.approx(h.linear_gain_m_per_v
-                                                      + sum(h.weights_m_per_v[:2]))
+    assert r['operating_m_per_v'][1] == pytest.approx(
+        h.linear_gain_m_per_v + sum(h.weights_m_per_v[:2])
+    )
 
 
 @pytest.mark.parametrize('preset', ['default', 'low-damping', 'fn-low'])
@@ -57,8 +69,11 @@ def test_large_amplitude_leaves_the_stable_interval_as_the_report_says(reports):
     lo, hi = rep['stable_gain_interval_m_per_v']
     assert hi < rep['hysteresis_gain']['monotone_branch_m_per_v']
     assert not rep['large_signal_stable']
-    big = build_config('default', files=[PAPER_1100],
-                       overrides=['reference.amplitude_m=8.0e-6', 'reference.offset_m=8.0e-6'])
+    big = build_config(
+        'default',
+        files=[PAPER_1100],
+        overrides=['reference.amplitude_m=8.0e-6', 'reference.offset_m=8.0e-6'],
+    )
     assert design_report(big)['stable'] is False
     assert simulate_run(big, 0.1)['stable'] is False
     # The interval edge is where the eigenvalues cross the unit circle.
@@ -77,7 +92,8 @@ def test_margins_finite_on_default_and_low_damping_flagged(reports):
     top = d['points'][-1]
     edge = d['stable_gain_interval_m_per_v'][1]
     assert 20 * math.log10(edge / top['gain_m_per_v']) == pytest.approx(
-        top['gain_margin_db'], abs=0.05)
+        top['gain_margin_db'], abs=0.05
+    )
     ld = reports['low-damping']
     assert ld['stable'] is False and ld['max_abs_pole'] > 1.0
     assert ld['warnings'] and 'UNSTABLE' in ld['warnings'][0]
@@ -97,11 +113,17 @@ def test_fast_margins_agree_with_python_control(reports):
 
 def test_multi_harmonic_exact_notches():
     f = 300.0
-    p = ControllerParameters(internal_model_frequency_hz=f, error_gain_per_s=1.0e5,
-                             internal_model_harmonics=(1, 3, 5),
-                             internal_model_alpha_rad_s=(3000.0, 2000.0, 2000.0),
-                             internal_model_beta_rad2_s2=(4.0e6, (3 * 2 * math.pi * f) ** 2,
-                                                          (5 * 2 * math.pi * f) ** 2))
+    p = ControllerParameters(
+        internal_model_frequency_hz=f,
+        error_gain_per_s=1.0e5,
+        internal_model_harmonics=(1, 3, 5),
+        internal_model_alpha_rad_s=(3000.0, 2000.0, 2000.0),
+        internal_model_beta_rad2_s2=(
+            4.0e6,
+            (3 * 2 * math.pi * f) ** 2,
+            (5 * 2 * math.pi * f) ** 2,
+        ),
+    )
     cfg = build_config('default', frequency_hz=f)
     cfg = dataclasses.replace(cfg, controller=p)
     rep = design_report(cfg)
@@ -118,8 +140,9 @@ def test_multi_harmonic_exact_notches():
     delta = 0.5 * 10 ** (rows[2]['hd_db'] / 20)
     band = design_report(cfg, delta=delta, band_hz=(0.5 * f, 2.5 * f))['condition_25']
     assert band['max_hd_db'] >= rows[2]['hd_db'] - 1e-6 and not band['holds']
-    hd = disturbance_response(cfg.plant.model(), p.discretise(),
-                              rep['hd_gain_m_per_v'], [1.001 * f])
+    hd = disturbance_response(
+        cfg.plant.model(), p.discretise(), rep['hd_gain_m_per_v'], [1.001 * f]
+    )
     assert 20 * np.log10(abs(hd[0])) > -160.0
 
 
@@ -142,8 +165,11 @@ def test_tuned_design_is_robust_and_beats_the_paper(tuned):
     for name in ('default', 'low-damping', 'fn-low', 'fn-high'):
         cfg = dataclasses.replace(build_config(name, frequency_hz=1100.0), controller=params)
         h = hysteresis_gain_range(cfg.plant)
-        r = design_report(cfg, hysteresis_gain=(h['after_reversal_m_per_v'],
-                                                h['monotone_branch_m_per_v']), gain_points=3)
+        r = design_report(
+            cfg,
+            hysteresis_gain=(h['after_reversal_m_per_v'], h['monotone_branch_m_per_v']),
+            gain_points=3,
+        )
         assert r['stable'], name
         assert r['gain_margin_db'] >= 5.9 and r['phase_margin_deg'] >= 29.5, name
         assert simulate_run(cfg, 0.1)['stable'], name
@@ -162,7 +188,11 @@ def test_tune_checks_every_plant_of_the_set():
     assert default_harmonics(100.0, plants[0]) == (1, 3, 5)
     assert default_harmonics(1100.0, plants[0]) == (1,)
     assert {(p.damping_ratio, p.resonance_frequency_hz) for p in plants} >= {
-        (0.15, 2900.0), (0.05, 2900.0), (0.15, 2320.0), (0.15, 3480.0)}
+        (0.15, 2900.0),
+        (0.05, 2900.0),
+        (0.15, 2320.0),
+        (0.15, 3480.0),
+    }
 
 
 def test_tuned_yaml_round_trip(tuned, tmp_path):

@@ -8,8 +8,9 @@ from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshli
 
 # The published example (DESIGN.md 5): 7 operators, thresholds 0, 0.45, ..., 2.7, these
 # weights, input 4 sin(2 pi t), operators starting at 0.
-EXAMPLE = HysteresisParameters(tuple(0.45 * i for i in range(7)),
-                               (0.72, 0.6, 0.48, 0.36, 0.24, 0.12, 0.012), 0.0, 0.0)
+EXAMPLE = HysteresisParameters(
+    tuple(0.45 * i for i in range(7)), (0.72, 0.6, 0.48, 0.36, 0.24, 0.12, 0.012), 0.0, 0.0
+)
 
 
 def run(params, v, ts=1e-3):
@@ -56,11 +57,24 @@ def test_beta_zero_is_rate_independent_and_beta_positive_is_not():
 def test_wiping_out_property():
     # After the input exceeds the previous maximum, the inner history is forgotten.
     params = HysteresisParameters((0.0, 0.3, 0.6, 0.9), (1.0, 0.7, 0.5, 0.3), 0.2, 0.0)
-    path_a = np.concatenate([np.linspace(0, 2, 50), np.linspace(2, 1, 30),
-                             np.linspace(1, 1.8, 30), np.linspace(1.8, 1.2, 30),
-                             np.linspace(1.2, 3, 60), np.linspace(3, -1, 80)])
-    path_b = np.concatenate([np.linspace(0, 2.5, 80), np.linspace(2.5, 0.4, 40),
-                             np.linspace(0.4, 3, 70), np.linspace(3, -1, 80)])
+    path_a = np.concatenate(
+        [
+            np.linspace(0, 2, 50),
+            np.linspace(2, 1, 30),
+            np.linspace(1, 1.8, 30),
+            np.linspace(1.8, 1.2, 30),
+            np.linspace(1.2, 3, 60),
+            np.linspace(3, -1, 80),
+        ]
+    )
+    path_b = np.concatenate(
+        [
+            np.linspace(0, 2.5, 80),
+            np.linspace(2.5, 0.4, 40),
+            np.linspace(0.4, 3, 70),
+            np.linspace(3, -1, 80),
+        ]
+    )
     ya = run(params, path_a)
     yb = run(params, path_b)
     # Both reach the global maximum 3 and then descend along the same branch.
@@ -75,8 +89,8 @@ def test_congruency_of_minor_loops():
     loop = np.concatenate([np.linspace(1.0, 1.6, 40), np.linspace(1.6, 1.0, 40)] * 3)
     hist_a = np.concatenate([np.linspace(0, 3, 60), np.linspace(3, 1.0, 60)])
     hist_b = np.concatenate([np.linspace(0, -2, 60), np.linspace(-2, 1.0, 60)])
-    ya = run(params, np.concatenate([hist_a, loop]))[-loop.size:]
-    yb = run(params, np.concatenate([hist_b, loop]))[-loop.size:]
+    ya = run(params, np.concatenate([hist_a, loop]))[-loop.size :]
+    yb = run(params, np.concatenate([hist_b, loop]))[-loop.size :]
     # Compare the second and third cycles (the first closes the loop).
     sa = ya[80:] - ya[80]
     sb = yb[80:] - yb[80]
@@ -84,20 +98,44 @@ def test_congruency_of_minor_loops():
     assert abs(ya[80] - yb[80]) > 0.1  # vertically shifted, not identical
 
 
-@pytest.mark.parametrize('kwargs, field', [
-    (dict(thresholds_v=(0.0, -0.1), weights_m_per_v=(1.0, 1.0), linear_gain_m_per_v=0.0),
-     'thresholds_v[1]'),
-    (dict(thresholds_v=(0.0, 0.5, 0.2), weights_m_per_v=(1.0, 1.0, 1.0),
-          linear_gain_m_per_v=0.0), 'thresholds_v[2]'),
-    (dict(thresholds_v=(0.0, 0.5), weights_m_per_v=(1.0, 0.0), linear_gain_m_per_v=0.0),
-     'weights_m_per_v[1]'),
-    (dict(thresholds_v=(0.0,), weights_m_per_v=(1.0, 2.0), linear_gain_m_per_v=0.0),
-     'weights_m_per_v'),
-    (dict(thresholds_v=(0.0,), weights_m_per_v=(1.0,), linear_gain_m_per_v=-1.0),
-     'linear_gain_m_per_v'),
-    (dict(thresholds_v=(0.0,), weights_m_per_v=(1.0,), linear_gain_m_per_v=1.0,
-          rate_coefficient_s=-1e-5), 'rate_coefficient_s'),
-])
+@pytest.mark.parametrize(
+    'kwargs, field',
+    [
+        (
+            dict(thresholds_v=(0.0, -0.1), weights_m_per_v=(1.0, 1.0), linear_gain_m_per_v=0.0),
+            'thresholds_v[1]',
+        ),
+        (
+            dict(
+                thresholds_v=(0.0, 0.5, 0.2),
+                weights_m_per_v=(1.0, 1.0, 1.0),
+                linear_gain_m_per_v=0.0,
+            ),
+            'thresholds_v[2]',
+        ),
+        (
+            dict(thresholds_v=(0.0, 0.5), weights_m_per_v=(1.0, 0.0), linear_gain_m_per_v=0.0),
+            'weights_m_per_v[1]',
+        ),
+        (
+            dict(thresholds_v=(0.0,), weights_m_per_v=(1.0, 2.0), linear_gain_m_per_v=0.0),
+            'weights_m_per_v',
+        ),
+        (
+            dict(thresholds_v=(0.0,), weights_m_per_v=(1.0,), linear_gain_m_per_v=-1.0),
+            'linear_gain_m_per_v',
+        ),
+        (
+            dict(
+                thresholds_v=(0.0,),
+                weights_m_per_v=(1.0,),
+                linear_gain_m_per_v=1.0,
+                rate_coefficient_s=-1e-5,
+            ),
+            'rate_coefficient_s',
+        ),
+    ],
+)
 def test_bad_parameters_name_the_field(kwargs, field):
     with pytest.raises(ParameterError) as err:
         HysteresisParameters(**kwargs)
@@ -107,5 +145,6 @@ def test_bad_parameters_name_the_field(kwargs, field):
 
 def test_identity_model():
     assert run(HysteresisParameters.identity(), [0.0, 1.5, -2.0]) == pytest.approx(
-        [0.0, 1.5, -2.0])
+        [0.0, 1.5, -2.0]
+    )
     assert EXAMPLE.operators == 7

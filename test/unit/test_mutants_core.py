@@ -27,8 +27,9 @@ def resonance_zoh(fn_hz: float, zeta: float, ts: float) -> tuple[np.ndarray, np.
     return phi, gamma.reshape(-1)
 
 
-def first_pi_output(v: float, thresholds: tuple[float, ...], weights: tuple[float, ...],
-                    a0: float) -> float:
+def first_pi_output(
+    v: float, thresholds: tuple[float, ...], weights: tuple[float, ...], a0: float
+) -> float:
     """PI output of the very first input sample: w_i(0) = max(v - r_i, min(v + r_i, 0))."""
     return a0 * v + sum(a * max(v - r, min(v + r, 0.0)) for r, a in zip(thresholds, weights))
 
@@ -36,7 +37,8 @@ def first_pi_output(v: float, thresholds: tuple[float, ...], weights: tuple[floa
 @pytest.mark.parametrize('engine', ['compiled', 'python'])
 @pytest.mark.parametrize('amplitude_m', [3e-6, -1.5e-6])
 def test_first_sample_without_dac_delay_moves_the_stage_by_gamma_times_h0(
-        engine: str, amplitude_m: float) -> None:
+    engine: str, amplitude_m: float
+) -> None:
     """With no DAC delay the first command acts at once: y_1 = gamma_0 h(10 u_0), x_0 = 0.
 
     Kills a sign flip in the kernel's first-sample branch of the play operators (with the usual
@@ -50,8 +52,12 @@ def test_first_sample_without_dac_delay_moves_the_stage_by_gamma_times_h0(
     assert u0 != 0.0
     v0 = plant.amplifier_gain * min(max(u0, plant.input_voltage_min_v), plant.input_voltage_max_v)
     assert abs(v0) > plant.hysteresis_thresholds_v[1]  # at least two operators leave zero
-    h0 = first_pi_output(v0, plant.hysteresis_thresholds_v, plant.hysteresis_weights_m_per_v,
-                         plant.hysteresis_linear_gain_m_per_v)
+    h0 = first_pi_output(
+        v0,
+        plant.hysteresis_thresholds_v,
+        plant.hysteresis_weights_m_per_v,
+        plant.hysteresis_linear_gain_m_per_v,
+    )
     _, gamma = resonance_zoh(plant.resonance_frequency_hz, plant.damping_ratio, ts)
     assert res.position_m[0] == 0.0
     assert res.position_m[1] == pytest.approx(gamma[0] * h0, rel=1e-9)
@@ -71,8 +77,9 @@ def test_a_held_input_keeps_every_play_operator_after_a_fast_rise() -> None:
     pi = PrandtlIshlinskii(HysteresisParameters((1.0,), (0.5,), 0.25, beta), ts)
     y = pi.run([0.0, 10.0, 10.0, 10.0])
     assert pi.operator_outputs == (7.0,)
-    assert y.tolist() == pytest.approx([0.0, 0.25 * 10 + 0.5 * 7, 0.25 * 10 + 0.5 * 7,
-                                        0.25 * 10 + 0.5 * 7], rel=1e-12)
+    assert y.tolist() == pytest.approx(
+        [0.0, 0.25 * 10 + 0.5 * 7, 0.25 * 10 + 0.5 * 7, 0.25 * 10 + 0.5 * 7], rel=1e-12
+    )
 
 
 def test_chirp_holds_the_final_frequency_after_its_sweep() -> None:
@@ -100,8 +107,9 @@ def test_divergence_monitor_trips_after_the_documented_number_of_samples() -> No
     |r - y| equal to the bound is not beyond it."""
     from ude_piezo_control.core.ude import ControllerWatchdog, DivergenceMonitor
 
-    mon = DivergenceMonitor(ControllerWatchdog(divergence_bound_m=1e-6,
-                                               divergence_time_s=5e-5), 1e-5)
+    mon = DivergenceMonitor(
+        ControllerWatchdog(divergence_bound_m=1e-6, divergence_time_s=5e-5), 1e-5
+    )
     assert mon.update(0.0, 0.0) is False
     assert [mon.update(2e-6, 0.0) for _ in range(4)] == [False] * 4
     assert mon.update(1e-6, 0.0) is False  # exactly at the bound: the count starts again
@@ -109,8 +117,9 @@ def test_divergence_monitor_trips_after_the_documented_number_of_samples() -> No
     mon.reset()
     assert mon.update(0.0, 2e-6) is False
     for time_s, needed in ((0.0, 1), (4.5e-5, 5), (1e-5, 1), (2.0000001e-5, 3)):
-        mon = DivergenceMonitor(ControllerWatchdog(divergence_bound_m=1e-6,
-                                                   divergence_time_s=time_s), 1e-5)
+        mon = DivergenceMonitor(
+            ControllerWatchdog(divergence_bound_m=1e-6, divergence_time_s=time_s), 1e-5
+        )
         assert mon.update(0.0, 0.0) is False  # within the bound (arms a watchdog with a grace)
         trips = [mon.update(5e-6, 0.0) for _ in range(needed)]
         assert trips == [False] * (needed - 1) + [True], time_s
@@ -126,9 +135,13 @@ def test_retune_with_the_same_order_keeps_the_controller_states() -> None:
     before = ctrl.state
     ctrl.retune(ControllerParameters(error_gain_per_s=150000.0).discretise())
     assert ctrl.state == before
-    ctrl.retune(ControllerParameters(internal_model_harmonics=(1, 3),
-                                     internal_model_alpha_rad_s=(5000.0, 5000.0),
-                                     internal_model_beta_rad2_s2=(8e6, 8e6)).discretise())
+    ctrl.retune(
+        ControllerParameters(
+            internal_model_harmonics=(1, 3),
+            internal_model_alpha_rad_s=(5000.0, 5000.0),
+            internal_model_beta_rad2_s2=(8e6, 8e6),
+        ).discretise()
+    )
     assert ctrl.state[0] == before[0]  # the integrator is kept
     assert ctrl.state[1:-1] == (0.0,) * 4  # the resonators start again
     assert ctrl.state[-1] == before[-1]  # y_m

@@ -18,45 +18,63 @@ from ude_piezo_control.core.errors import ParameterError
 from ude_piezo_control.core.params import specs
 from ude_piezo_control.core.plant import Plant, PlantParameters, preset
 from ude_piezo_control.core.reference import ReferenceParameters
-from ude_piezo_control.core.ude import (ControllerParameters, ControllerWatchdog,
-                                        DivergenceMonitor, UDEController)
+from ude_piezo_control.core.ude import (
+    ControllerParameters,
+    ControllerWatchdog,
+    DivergenceMonitor,
+    UDEController,
+)
 
 
-@pytest.mark.parametrize('cls, values, field', [
-    (PlantParameters, dict(sensor_noise_std_m=1e308), 'sensor_noise_std_m'),
-    (PlantParameters, dict(sensor_resolution_m=1e-300), 'sensor_resolution_m'),
-    (PlantParameters, dict(amplifier_gain=1e308), 'amplifier_gain'),
-    (PlantParameters, dict(input_voltage_max_v=1e6), 'input_voltage_max_v'),
-    (ControllerParameters, dict(error_gain_per_s=1e308), 'error_gain_per_s'),
-    (ControllerParameters, dict(voltage_min_v=-1e6), 'voltage_min_v'),
-    (ControllerParameters, dict(voltage_max_v=1e6), 'voltage_max_v'),
-    (ControllerParameters, dict(voltage_max_v=13.0), 'voltage_max_v'),  # amplifier: 12 V
-    (ControllerParameters, dict(internal_model_frequency_hz=1e-9), 'internal_model_frequency_hz'),
-    (ControllerParameters, dict(model_gain_m_per_v_s=1e-300), 'model_gain_m_per_v_s'),
-    (ReferenceParameters, dict(amplitude_m=1e308), 'amplitude_m'),
-    (ReferenceParameters, dict(amplitude_m=38.1e-6), 'amplitude_m'),
-    (ReferenceParameters, dict(multisine_amplitudes_m=(20e-6, 20e-6)), 'multisine_amplitudes_m'),
-    (ReferenceParameters, dict(frequency_hz=1e308), 'frequency_hz'),
-])
+@pytest.mark.parametrize(
+    'cls, values, field',
+    [
+        (PlantParameters, dict(sensor_noise_std_m=1e308), 'sensor_noise_std_m'),
+        (PlantParameters, dict(sensor_resolution_m=1e-300), 'sensor_resolution_m'),
+        (PlantParameters, dict(amplifier_gain=1e308), 'amplifier_gain'),
+        (PlantParameters, dict(input_voltage_max_v=1e6), 'input_voltage_max_v'),
+        (ControllerParameters, dict(error_gain_per_s=1e308), 'error_gain_per_s'),
+        (ControllerParameters, dict(voltage_min_v=-1e6), 'voltage_min_v'),
+        (ControllerParameters, dict(voltage_max_v=1e6), 'voltage_max_v'),
+        (ControllerParameters, dict(voltage_max_v=13.0), 'voltage_max_v'),  # amplifier: 12 V
+        (
+            ControllerParameters,
+            dict(internal_model_frequency_hz=1e-9),
+            'internal_model_frequency_hz',
+        ),
+        (ControllerParameters, dict(model_gain_m_per_v_s=1e-300), 'model_gain_m_per_v_s'),
+        (ReferenceParameters, dict(amplitude_m=1e308), 'amplitude_m'),
+        (ReferenceParameters, dict(amplitude_m=38.1e-6), 'amplitude_m'),
+        (
+            ReferenceParameters,
+            dict(multisine_amplitudes_m=(20e-6, 20e-6)),
+            'multisine_amplitudes_m',
+        ),
+        (ReferenceParameters, dict(frequency_hz=1e308), 'frequency_hz'),
+    ],
+)
 def test_red_team_values_are_refused_with_the_field(cls, values, field):
     with pytest.raises(ParameterError) as err:
         cls(**values)
     assert err.value.field == field and '\n' not in str(err.value)
 
 
-@pytest.mark.parametrize('cls, field, inside, outside', [
-    (ControllerParameters, 'error_gain_per_s', 1.0e9, 1.01e9),
-    (ControllerParameters, 'error_gain_per_s', 1.0, 0.99),
-    (ControllerParameters, 'reference_model_pole_rad_s', 1.0e9, 1.01e9),
-    (ControllerParameters, 'filter_alpha_rad_s', 1.0, 0.5),
-    (ControllerParameters, 'model_gain_m_per_v_s', -1.0e-3, -0.99e-3),  # either sign
-    (ControllerParameters, 'model_gain_m_per_v_s', 1.0e3, 1.01e3),
-    (PlantParameters, 'sensor_noise_std_m', 1.0e-6, 1.01e-6),
-    (PlantParameters, 'sensor_resolution_m', 1.0e-15, 0.9e-15),
-    (PlantParameters, 'resonance_frequency_hz', 1.0e6, 1.01e6),
-    (ReferenceParameters, 'amplitude_m', 38.0e-6, 38.01e-6),  # the travel 0 .. 38 um
-    (ReferenceParameters, 'amplitude_m', -38.0e-6, -38.01e-6),
-])
+@pytest.mark.parametrize(
+    'cls, field, inside, outside',
+    [
+        (ControllerParameters, 'error_gain_per_s', 1.0e9, 1.01e9),
+        (ControllerParameters, 'error_gain_per_s', 1.0, 0.99),
+        (ControllerParameters, 'reference_model_pole_rad_s', 1.0e9, 1.01e9),
+        (ControllerParameters, 'filter_alpha_rad_s', 1.0, 0.5),
+        (ControllerParameters, 'model_gain_m_per_v_s', -1.0e-3, -0.99e-3),  # either sign
+        (ControllerParameters, 'model_gain_m_per_v_s', 1.0e3, 1.01e3),
+        (PlantParameters, 'sensor_noise_std_m', 1.0e-6, 1.01e-6),
+        (PlantParameters, 'sensor_resolution_m', 1.0e-15, 0.9e-15),
+        (PlantParameters, 'resonance_frequency_hz', 1.0e6, 1.01e6),
+        (ReferenceParameters, 'amplitude_m', 38.0e-6, 38.01e-6),  # the travel 0 .. 38 um
+        (ReferenceParameters, 'amplitude_m', -38.0e-6, -38.01e-6),
+    ],
+)
 def test_bounds_are_the_documented_ones(cls, field, inside, outside):
     cls(**{field: inside})
     with pytest.raises(ParameterError) as err:
@@ -87,20 +105,27 @@ def test_the_paper_design_and_the_shipped_configs_are_inside_the_bounds():
             build_config(files=[plant, other])
     c = ControllerParameters()
     # Three decades either side of the paper's gains are accepted.
-    for name in ('model_pole_rad_s', 'reference_model_pole_rad_s', 'error_gain_per_s',
-                 'filter_alpha_rad_s'):
+    for name in (
+        'model_pole_rad_s',
+        'reference_model_pole_rad_s',
+        'error_gain_per_s',
+        'filter_alpha_rad_s',
+    ):
         for factor in (1e-3, 1e3):
             c.replace(**{name: factor * getattr(c, name)})
 
 
-@pytest.mark.parametrize('overrides, field', [
-    (['controller.error_gain_per_s=1e308'], 'error_gain_per_s'),
-    (['plant.sensor_noise_std_m=1e308'], 'sensor_noise_std_m'),
-    (['controller.voltage_min_v=-1e6', 'controller.voltage_max_v=1e6'], 'voltage_min_v'),
-    (['controller.voltage_max_v=13'], 'voltage_max_v'),
-    (['reference.amplitude_m=1e308'], 'amplitude_m'),
-    (['plant.input_voltage_max_v=10'], 'input_voltage_max_v'),  # plant and controller differ
-])
+@pytest.mark.parametrize(
+    'overrides, field',
+    [
+        (['controller.error_gain_per_s=1e308'], 'error_gain_per_s'),
+        (['plant.sensor_noise_std_m=1e308'], 'sensor_noise_std_m'),
+        (['controller.voltage_min_v=-1e6', 'controller.voltage_max_v=1e6'], 'voltage_min_v'),
+        (['controller.voltage_max_v=13'], 'voltage_max_v'),
+        (['reference.amplitude_m=1e308'], 'amplitude_m'),
+        (['plant.input_voltage_max_v=10'], 'input_voltage_max_v'),  # plant and controller differ
+    ],
+)
 def test_the_offline_config_path_refuses_the_same_sets(overrides, field):
     with pytest.raises(ParameterError) as err:
         build_config(overrides=overrides)
@@ -109,14 +134,15 @@ def test_the_offline_config_path_refuses_the_same_sets(overrides, field):
 
 def test_amplifier_limits_from_the_shared_section_apply_to_plant_and_controller(tmp_path):
     shared = tmp_path / 'amp.yaml'
-    shared.write_text('/**:\n  ros__parameters:\n    input_voltage_min_v: -1.0\n'
-                      '    input_voltage_max_v: 10.0\n'
-                      'ude_controller:\n  ros__parameters:\n    voltage_min_v: -1.0\n'
-                      '    voltage_max_v: 10.0\n')
+    shared.write_text(
+        '/**:\n  ros__parameters:\n    input_voltage_min_v: -1.0\n'
+        '    input_voltage_max_v: 10.0\n'
+        'ude_controller:\n  ros__parameters:\n    voltage_min_v: -1.0\n'
+        '    voltage_max_v: 10.0\n'
+    )
     cfg = build_config(files=[shared])
     assert (cfg.plant.input_voltage_min_v, cfg.plant.input_voltage_max_v) == (-1.0, 10.0)
-    assert (cfg.controller.input_voltage_min_v, cfg.controller.input_voltage_max_v) == (-1.0,
-                                                                                       10.0)
+    assert (cfg.controller.input_voltage_min_v, cfg.controller.input_voltage_max_v) == (-1.0, 10.0)
     plant_only = tmp_path / 'plant.yaml'
     plant_only.write_text('piezo_plant:\n  ros__parameters:\n    input_voltage_max_v: 10.0\n')
     with pytest.raises(ParameterError, match='input_voltage_max_v.*/\\*\\*'):
@@ -131,23 +157,27 @@ def test_amplifier_limits_from_the_shared_section_apply_to_plant_and_controller(
 
 def test_divergence_monitor_trips_at_the_hand_counted_sample():
     # T_s = 10 us, 30 us beyond 1 um: the third consecutive sample beyond trips.
-    m = DivergenceMonitor(ControllerWatchdog(divergence_bound_m=1e-6, divergence_time_s=3e-5),
-                          1e-5)
+    m = DivergenceMonitor(
+        ControllerWatchdog(divergence_bound_m=1e-6, divergence_time_s=3e-5), 1e-5
+    )
     assert m.samples_needed == 3
     e = [0.5, 1.5, 1.5, 0.5, -1.5, 1.5, -1.5, 0.2]  # e_r in um (r = e, y = 0)
     trips = [m.update(v * 1e-6, 0.0) for v in e]
     assert trips == [False, False, False, False, False, False, True, False]
     # 0 s: the first sample beyond; 25 us: three samples (ceil 2.5).
     for time_s, n in ((0.0, 1), (2.5e-5, 3), (1e-5, 1), (2e-5, 2)):
-        assert DivergenceMonitor(ControllerWatchdog(divergence_time_s=time_s),
-                                 1e-5).samples_needed == n
+        assert (
+            DivergenceMonitor(ControllerWatchdog(divergence_time_s=time_s), 1e-5).samples_needed
+            == n
+        )
 
 
 def test_divergence_monitor_arms_when_the_error_first_comes_within_the_bound():
     # Started (or re-armed) with the error beyond the bound, it waits: it arms at the first
     # sample within the bound, or after divergence_grace_s (here 5 samples) at the latest.
-    w = ControllerWatchdog(divergence_bound_m=1e-6, divergence_time_s=2e-5,
-                           divergence_grace_s=5e-5)
+    w = ControllerWatchdog(
+        divergence_bound_m=1e-6, divergence_time_s=2e-5, divergence_grace_s=5e-5
+    )
     m = DivergenceMonitor(w, 1e-5)
     assert [m.update(3e-6, 0.0) for _ in range(3)] == [False] * 3 and not m.armed
     assert not m.update(0.0, 0.0) and m.armed  # within: armed
@@ -164,10 +194,11 @@ def test_fault_names_a_non_finite_or_exploding_sample():
     ctrl.update(math.nan, 0.5e-6)  # what the node never lets through: the core still says it
     assert 'not finite' in ctrl.fault()
     # Valid but explosive: b = 1e-3 m/(V s) with a = 1e9 rad/s on the default stage.
-    bad = UDEController(ControllerParameters(model_gain_m_per_v_s=1e-3,
-                                             model_pole_rad_s=1e9).discretise())
+    bad = UDEController(
+        ControllerParameters(model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9).discretise()
+    )
     plant = Plant(preset('default').model())
-    for k in range(50):
+    for k in range(50):  # noqa: B007 - k is the step it tripped at, read after the loop
         u = bad.update(1e-6, plant.measurement)
         if bad.fault() is not None:
             break

@@ -15,33 +15,57 @@ from ude_piezo_control.core.ude import ControllerParameters
 CONFIG = Path(__file__).resolve().parents[2] / 'config'
 
 
-@pytest.mark.parametrize('cls, kwargs, field', [
-    (PlantParameters, dict(damping_ratio=0.0), 'damping_ratio'),
-    (PlantParameters, dict(sample_period_s=0.0), 'sample_period_s'),
-    (PlantParameters, dict(sample_period_s=-1e-5), 'sample_period_s'),
-    (PlantParameters, dict(input_voltage_min_v=12.0), 'input_voltage_min_v'),
-    (PlantParameters, dict(hysteresis_thresholds_v=(0.0, 2.0, 1.0),
-                           hysteresis_weights_m_per_v=(1e-7, 1e-7, 1e-7)), 'thresholds_v[2]'),
-    (PlantParameters, dict(resonance_frequency_hz=math.nan), 'resonance_frequency_hz'),
-    (PlantParameters, dict(input_delay_samples=1.5), 'input_delay_samples'),
-    (ControllerParameters, dict(model_gain_m_per_v_s=0.0), 'model_gain_m_per_v_s'),
-    (ControllerParameters, dict(model_pole_rad_s=-1.0), 'model_pole_rad_s'),
-    (ControllerParameters, dict(error_gain_per_s=0.0), 'error_gain_per_s'),
-    (ControllerParameters, dict(filter_alpha_rad_s=-5.0), 'filter_alpha_rad_s'),
-    (ControllerParameters, dict(internal_model_beta_rad2_s2=(-1.0,)),
-     'internal_model_beta_rad2_s2[0]'),
-    (ControllerParameters, dict(internal_model_harmonics=(1, 3)), 'internal_model_alpha_rad_s'),
-    (ControllerParameters, dict(internal_model_harmonics=(1, 1),
-                                internal_model_alpha_rad_s=(1.0, 1.0),
-                                internal_model_beta_rad2_s2=(1.0, 1.0)),
-     'internal_model_harmonics[1]'),
-    (ControllerParameters, dict(voltage_min_v=5.0, voltage_max_v=5.0), 'voltage_min_v'),
-    (ControllerParameters, dict(internal_model_frequency_hz=60000.0),
-     'internal_model_frequency_hz'),  # above the Nyquist frequency of 10 us sampling
-    (ControllerParameters, dict(error_gain_per_s='fast'), 'error_gain_per_s'),
-    (ReferenceParameters, dict(waveform='square'), 'waveform'),
-    (ReferenceParameters, dict(waveform='samples'), 'samples_file'),
-])
+@pytest.mark.parametrize(
+    'cls, kwargs, field',
+    [
+        (PlantParameters, dict(damping_ratio=0.0), 'damping_ratio'),
+        (PlantParameters, dict(sample_period_s=0.0), 'sample_period_s'),
+        (PlantParameters, dict(sample_period_s=-1e-5), 'sample_period_s'),
+        (PlantParameters, dict(input_voltage_min_v=12.0), 'input_voltage_min_v'),
+        (
+            PlantParameters,
+            dict(
+                hysteresis_thresholds_v=(0.0, 2.0, 1.0),
+                hysteresis_weights_m_per_v=(1e-7, 1e-7, 1e-7),
+            ),
+            'thresholds_v[2]',
+        ),
+        (PlantParameters, dict(resonance_frequency_hz=math.nan), 'resonance_frequency_hz'),
+        (PlantParameters, dict(input_delay_samples=1.5), 'input_delay_samples'),
+        (ControllerParameters, dict(model_gain_m_per_v_s=0.0), 'model_gain_m_per_v_s'),
+        (ControllerParameters, dict(model_pole_rad_s=-1.0), 'model_pole_rad_s'),
+        (ControllerParameters, dict(error_gain_per_s=0.0), 'error_gain_per_s'),
+        (ControllerParameters, dict(filter_alpha_rad_s=-5.0), 'filter_alpha_rad_s'),
+        (
+            ControllerParameters,
+            dict(internal_model_beta_rad2_s2=(-1.0,)),
+            'internal_model_beta_rad2_s2[0]',
+        ),
+        (
+            ControllerParameters,
+            dict(internal_model_harmonics=(1, 3)),
+            'internal_model_alpha_rad_s',
+        ),
+        (
+            ControllerParameters,
+            dict(
+                internal_model_harmonics=(1, 1),
+                internal_model_alpha_rad_s=(1.0, 1.0),
+                internal_model_beta_rad2_s2=(1.0, 1.0),
+            ),
+            'internal_model_harmonics[1]',
+        ),
+        (ControllerParameters, dict(voltage_min_v=5.0, voltage_max_v=5.0), 'voltage_min_v'),
+        (
+            ControllerParameters,
+            dict(internal_model_frequency_hz=60000.0),
+            'internal_model_frequency_hz',
+        ),  # above the Nyquist frequency of 10 us sampling
+        (ControllerParameters, dict(error_gain_per_s='fast'), 'error_gain_per_s'),
+        (ReferenceParameters, dict(waveform='square'), 'waveform'),
+        (ReferenceParameters, dict(waveform='samples'), 'samples_file'),
+    ],
+)
 def test_invalid_parameters_name_field_value_and_bound(cls, kwargs, field):
     with pytest.raises(ParameterError) as err:
         cls(**kwargs)
@@ -63,8 +87,9 @@ def test_low_pass_filter_is_eq10_without_harmonics():
     f = UDEFilter.low_pass(1e-3)
     s = 2j * math.pi * 50.0
     assert complex(f.gf(s)) == pytest.approx(1 / (1e-3 * s + 1))
-    c = ControllerParameters(internal_model_harmonics=(), internal_model_alpha_rad_s=(),
-                             internal_model_beta_rad2_s2=())
+    c = ControllerParameters(
+        internal_model_harmonics=(), internal_model_alpha_rad_s=(), internal_model_beta_rad2_s2=()
+    )
     assert c.discretise().order == 1
 
 
@@ -74,8 +99,7 @@ def test_paper_yaml_files_are_the_paper_gains():
         assert cfg.controller == ControllerParameters(internal_model_frequency_hz=f)
         assert cfg.reference.frequency_hz == f
         assert cfg.controller.model_gain_m_per_v_s == pytest.approx(260000 * math.pi * 1e-6)
-        assert cfg.controller.internal_model_beta_rad2_s2[0] == pytest.approx(
-            810000 * math.pi ** 2)
+        assert cfg.controller.internal_model_beta_rad2_s2[0] == pytest.approx(810000 * math.pi**2)
 
 
 @pytest.mark.parametrize('name', ['default', 'low-damping', 'fn-low', 'fn-high'])
@@ -109,9 +133,13 @@ def test_overrides_and_precedence(tmp_path):
     assert cfg.controller.error_gain_per_s == 1e5
     assert cfg.controller.internal_model_frequency_hz == 100.0
     assert cfg.reference.frequency_hz == 100.0
-    cfg = build_config(overrides=['ude_controller.internal_model_harmonics=[1, 3]',
-                                  'controller.internal_model_alpha_rad_s=[1.0e3, 2.0e3]',
-                                  'controller.internal_model_beta_rad2_s2=[1.0e6, 2.0e6]'])
+    cfg = build_config(
+        overrides=[
+            'ude_controller.internal_model_harmonics=[1, 3]',
+            'controller.internal_model_alpha_rad_s=[1.0e3, 2.0e3]',
+            'controller.internal_model_beta_rad2_s2=[1.0e6, 2.0e6]',
+        ]
+    )
     assert cfg.controller.internal_model_harmonics == (1, 3)
     with pytest.raises(ConfigError, match='did you mean'):
         build_config(overrides=['plant.damping=0.1'])

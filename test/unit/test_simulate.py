@@ -9,8 +9,15 @@ from ude_piezo_control.core.reference import Chirp, Sine, Step
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.core.ude import ControllerParameters
 
-SIGNALS = ['measurement_m', 'position_m', 'command_v', 'unsaturated_command_v',
-           'reference_model_m', 'tracking_error_m', 'disturbance_estimate']
+SIGNALS = [
+    'measurement_m',
+    'position_m',
+    'command_v',
+    'unsaturated_command_v',
+    'reference_model_m',
+    'tracking_error_m',
+    'disturbance_estimate',
+]
 
 
 def assert_same(a, b, rel=1e-12):
@@ -20,19 +27,29 @@ def assert_same(a, b, rel=1e-12):
         assert np.max(np.abs(x - y)) <= rel * scale, name
 
 
-@pytest.mark.parametrize('case', [
-    dict(plant=dict(), ctrl=dict(), ref=Sine(1100.0)),
-    dict(plant=dict(sensor_noise_std_m=2e-9, noise_seed=7),
-         ctrl=dict(internal_model_frequency_hz=100.0),
-         ref=Sine(100.0)),
-    dict(plant=dict(input_delay_samples=0), ctrl=dict(), ref=Sine(1100.0)),
-    dict(plant=dict(input_delay_samples=3), ctrl=dict(error_gain_per_s=5e4), ref=Step(2e-6)),
-    dict(plant=dict(damping_ratio=0.05), ctrl=dict(), ref=Sine(1100.0)),  # unstable, saturates
-    dict(plant=dict(), ctrl=dict(internal_model_harmonics=(1, 3),
-                                 internal_model_alpha_rad_s=(5000.0, 9000.0),
-                                 internal_model_beta_rad2_s2=(5e7, 2e8)),
-         ref=Chirp(50.0, 1500.0, 0.05)),
-])
+@pytest.mark.parametrize(
+    'case',
+    [
+        dict(plant=dict(), ctrl=dict(), ref=Sine(1100.0)),
+        dict(
+            plant=dict(sensor_noise_std_m=2e-9, noise_seed=7),
+            ctrl=dict(internal_model_frequency_hz=100.0),
+            ref=Sine(100.0),
+        ),
+        dict(plant=dict(input_delay_samples=0), ctrl=dict(), ref=Sine(1100.0)),
+        dict(plant=dict(input_delay_samples=3), ctrl=dict(error_gain_per_s=5e4), ref=Step(2e-6)),
+        dict(plant=dict(damping_ratio=0.05), ctrl=dict(), ref=Sine(1100.0)),  # unstable, saturates
+        dict(
+            plant=dict(),
+            ctrl=dict(
+                internal_model_harmonics=(1, 3),
+                internal_model_alpha_rad_s=(5000.0, 9000.0),
+                internal_model_beta_rad2_s2=(5e7, 2e8),
+            ),
+            ref=Chirp(50.0, 1500.0, 0.05),
+        ),
+    ],
+)
 def test_compiled_kernel_equals_python_stepper(case):
     plant = preset('default', **case['plant'])
     ctrl = ControllerParameters(**case['ctrl'])
@@ -44,12 +61,15 @@ def test_compiled_kernel_equals_python_stepper(case):
 
 def test_noise_is_seeded_and_changes_the_run():
     ctrl = ControllerParameters()
-    a = simulate(preset('default', sensor_noise_std_m=2e-9, noise_seed=1), ctrl, Sine(1100.0),
-                 steps=3000)
-    b = simulate(preset('default', sensor_noise_std_m=2e-9, noise_seed=1), ctrl, Sine(1100.0),
-                 steps=3000)
-    c = simulate(preset('default', sensor_noise_std_m=2e-9, noise_seed=2), ctrl, Sine(1100.0),
-                 steps=3000)
+    a = simulate(
+        preset('default', sensor_noise_std_m=2e-9, noise_seed=1), ctrl, Sine(1100.0), steps=3000
+    )
+    b = simulate(
+        preset('default', sensor_noise_std_m=2e-9, noise_seed=1), ctrl, Sine(1100.0), steps=3000
+    )
+    c = simulate(
+        preset('default', sensor_noise_std_m=2e-9, noise_seed=2), ctrl, Sine(1100.0), steps=3000
+    )
     np.testing.assert_array_equal(a.measurement_m, b.measurement_m)
     assert not np.array_equal(a.measurement_m, c.measurement_m)
 
@@ -70,8 +90,15 @@ def test_controller_states_bounded_over_a_million_steps():
     long = simulate(plant, ctrl, Sine(1100.0), steps=1_000_000)
     assert np.all(np.isfinite(long.controller_state_max))
     assert np.all(long.controller_state_max <= 1.05 * short.controller_state_max)
-    m = tracking_metrics(long.reference_m, long.reference_model_m, long.measurement_m,
-                         long.command_v, long.sample_period_s, (-2.0, 12.0), 1 / 1100.0)
+    m = tracking_metrics(
+        long.reference_m,
+        long.reference_model_m,
+        long.measurement_m,
+        long.command_v,
+        long.sample_period_s,
+        (-2.0, 12.0),
+        1 / 1100.0,
+    )
     assert m['stable']
 
 
@@ -79,10 +106,19 @@ def test_paper_gains_on_default_plant():
     # DESIGN.md 5: stable; RMS e about 10 nm at 100 Hz and some tens of nm at 1100 Hz.
     out = {}
     for f in (100.0, 1100.0):
-        res = simulate(preset('default'), ControllerParameters(internal_model_frequency_hz=f),
-                       Sine(f), 0.2)
-        out[f] = tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                                  res.command_v, res.sample_period_s, (-2.0, 12.0), 1 / f, f)
+        res = simulate(
+            preset('default'), ControllerParameters(internal_model_frequency_hz=f), Sine(f), 0.2
+        )
+        out[f] = tracking_metrics(
+            res.reference_m,
+            res.reference_model_m,
+            res.measurement_m,
+            res.command_v,
+            res.sample_period_s,
+            (-2.0, 12.0),
+            1 / f,
+            f,
+        )
         assert out[f]['stable']
     assert 5e-9 < out[100.0]['rms_error_m'] < 20e-9
     assert 15e-9 < out[1100.0]['rms_error_m'] < 60e-9
@@ -95,8 +131,15 @@ def test_paper_gains_on_default_plant():
 
 def test_low_damping_preset_is_unstable_with_paper_gains():
     res = simulate(preset('low-damping'), ControllerParameters(), Sine(1100.0), 0.05)
-    m = tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                         res.command_v, res.sample_period_s, (-2.0, 12.0), 1 / 1100.0)
+    m = tracking_metrics(
+        res.reference_m,
+        res.reference_model_m,
+        res.measurement_m,
+        res.command_v,
+        res.sample_period_s,
+        (-2.0, 12.0),
+        1 / 1100.0,
+    )
     assert not m['stable']
 
 
@@ -119,7 +162,7 @@ def test_metrics_by_hand():
     m = tracking_metrics(yr, ym, y, u, ts, (-2.0, 12.0))
     assert m['rms_error_m'] == pytest.approx(1e-9)
     assert m['max_abs_error_m'] == pytest.approx(1e-9)
-    assert m['rma'] == pytest.approx(1e-9 / np.ptp(yr[n // 2:]))
+    assert m['rma'] == pytest.approx(1e-9 / np.ptp(yr[n // 2 :]))
     assert m['stable'] is True
     u[-1] = 12.0
     assert tracking_metrics(yr, ym, y, u, ts, (-2.0, 12.0))['stable'] is False

@@ -11,10 +11,19 @@ import math
 import numpy as np
 import pytest
 
-from ude_piezo_control.analysis.metrics import (decidable_duration_s, plant_input_limits_v,
-                                                 steady_state_window, tracking_metrics)
-from ude_piezo_control.analysis.stability import (GROWTH_FACTOR, StabilityAccumulator,
-                                                   cut_window, floor_m, stability_verdict)
+from ude_piezo_control.analysis.metrics import (
+    decidable_duration_s,
+    plant_input_limits_v,
+    steady_state_window,
+    tracking_metrics,
+)
+from ude_piezo_control.analysis.stability import (
+    GROWTH_FACTOR,
+    StabilityAccumulator,
+    cut_window,
+    floor_m,
+    stability_verdict,
+)
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.design.linear import linear_stability
@@ -40,6 +49,7 @@ def residue(t, f_hz=100.0):
 
 # --- envelope growth ---------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize('window_s', [0.1, 0.25, 1.0])
 def test_envelope_growing_at_a_resolvable_rate_is_unstable(window_s):
     # e = A exp(beta t) sin(w t): the per-period peaks lie on exp(beta t) exactly, so the fit
@@ -48,7 +58,7 @@ def test_envelope_growing_at_a_resolvable_rate_is_unstable(window_s):
     beta = 2.0 * math.log(GROWTH_FACTOR) / window_s
     v = verdict(50e-9 * np.exp(beta * t) * np.sin(2 * np.pi * 100.0 * t))
     assert v['stable'] is False and 'envelope grows' in v['stable_reason']
-    assert v['envelope_growth'] == pytest.approx(GROWTH_FACTOR ** 2, rel=1e-3)
+    assert v['envelope_growth'] == pytest.approx(GROWTH_FACTOR**2, rel=1e-3)
 
 
 def test_slow_growth_below_the_limit_and_decay_are_stable():
@@ -72,6 +82,7 @@ def test_growth_of_a_sub_lsb_envelope_is_not_instability():
 
 # --- limit cycle -------------------------------------------------------------------------------
 
+
 def dirichlet_kept(frac, n):
     """Fraction of a tone's energy left after averaging n periods of a fold (theory)."""
     d = math.sin(math.pi * n * frac) / (n * math.sin(math.pi * frac))
@@ -90,8 +101,7 @@ def test_a_tone_off_the_harmonics_is_a_limit_cycle_of_known_rms(f_ref, f_tone):
     # periodic residue is removed exactly (a whole number of samples per 1 or 11 periods).
     periods_half = int(round(n * TS * f_ref)) // 2
     kept = dirichlet_kept((f_tone / f_ref) % 1.0, periods_half)
-    assert v['non_periodic_rms_m'] == pytest.approx(b / math.sqrt(2) * math.sqrt(kept),
-                                                    rel=0.01)
+    assert v['non_periodic_rms_m'] == pytest.approx(b / math.sqrt(2) * math.sqrt(kept), rel=0.01)
     assert v['stable'] is False and 'limit cycle' in v['stable_reason']
     # The same residue alone repeats exactly: nothing left.
     clean = verdict(residue(t, f_ref), f_ref)
@@ -103,7 +113,7 @@ def test_harmonics_of_any_order_are_periodic_not_a_limit_cycle():
     w = 2 * np.pi * 1100.0 * t
     e = sum(20e-9 / k * np.sin(k * w + k) for k in range(1, 40, 2))  # up to 42.9 kHz
     v = verdict(e, 1100.0)
-    assert v['stable'] is True and v['non_periodic_rms_m'] < 1e-3 * np.sqrt(np.mean(e ** 2))
+    assert v['stable'] is True and v['non_periodic_rms_m'] < 1e-3 * np.sqrt(np.mean(e**2))
 
 
 def test_quantisation_noise_is_below_the_absolute_floor():
@@ -113,8 +123,9 @@ def test_quantisation_noise_is_below_the_absolute_floor():
     t = np.arange(50_000) * TS
     e = 0.3 * residue(t) / 10 + rng.uniform(-LSB / 2, LSB / 2, t.size)
     v = verdict(e)
-    assert v['non_periodic_rms_m'] == pytest.approx(LSB / math.sqrt(12) * math.sqrt(1 - 1 / 25),
-                                                    rel=0.03)
+    assert v['non_periodic_rms_m'] == pytest.approx(
+        LSB / math.sqrt(12) * math.sqrt(1 - 1 / 25), rel=0.03
+    )
     assert v['non_periodic_rms_m'] > 0.2 * np.sqrt(np.mean(e[25_000:] ** 2))
     assert v['non_periodic_bound_m'] == pytest.approx(3 * LSB)
     assert v['stable'] is True
@@ -143,7 +154,8 @@ def test_a_decaying_transient_is_not_settled():
     v = verdict(e)
     assert v['non_periodic_rms_m'] > v['non_periodic_bound_m']
     assert v['non_periodic_rms_m'] / v['non_periodic_first_half_rms_m'] == pytest.approx(
-        math.exp(-1.25), rel=0.1)
+        math.exp(-1.25), rel=0.1
+    )
     assert v['stable'] is None and 'not settled' in v['stable_reason']
     # A second later it has died out.
     later = residue(t) + 100e-9 * np.exp(-(t + 1.0) / 0.1) * np.sin(2 * np.pi * 2530.0 * t)
@@ -158,7 +170,7 @@ def test_constant_reference_and_a_tone_and_a_chirp():
     tone = quiet + 20e-9 * np.sin(2 * np.pi * 2530.0 * t)
     v = verdict(tone, None)  # a step's steady state must be constant: a tone is a cycle
     assert v['stable'] is False and 'limit cycle' in v['stable_reason']
-    chirp = 1e-6 + 1e-6 * np.sin(2 * np.pi * (100.0 * t + 2000.0 * t ** 2))
+    chirp = 1e-6 + 1e-6 * np.sin(2 * np.pi * (100.0 * t + 2000.0 * t**2))
     v = verdict(tone, None, r=chirp)
     assert v['stable'] is True and 'not tested' in v['stable_reason']
     grow = 20e-9 * np.exp(math.log(2.0) / 0.2 * t) * np.sin(2 * np.pi * 2530.0 * t)
@@ -166,6 +178,7 @@ def test_constant_reference_and_a_tone_and_a_chirp():
 
 
 # --- saturation, finiteness, short windows -----------------------------------------------------
+
 
 def test_saturation_is_judged_at_the_given_limits():
     t = np.arange(20_000) * TS
@@ -187,19 +200,29 @@ def test_saturation_is_judged_at_the_given_limits():
     assert 'saturation not checked' in m['stable_reason']
 
 
-@pytest.mark.parametrize('steps, f_hz, decided', [
-    (20_000, 100.0, True),    # window 10 000 samples = 10 periods
-    (19_998, 100.0, False),   # 9 999 samples: 9 whole periods
-    (2_000, 1100.0, True),    # 1 000 samples = 11 periods = 10 ms
-    (1_998, 1100.0, False),   # 999 samples: 10 periods in 9.09 ms
-    (2_000, None, True),      # 10 blocks of 1 ms
-    (1_998, None, False),
-])
+@pytest.mark.parametrize(
+    'steps, f_hz, decided',
+    [
+        (20_000, 100.0, True),  # window 10 000 samples = 10 periods
+        (19_998, 100.0, False),  # 9 999 samples: 9 whole periods
+        (2_000, 1100.0, True),  # 1 000 samples = 11 periods = 10 ms
+        (1_998, 1100.0, False),  # 999 samples: 10 periods in 9.09 ms
+        (2_000, None, True),  # 10 blocks of 1 ms
+        (1_998, None, False),
+    ],
+)
 def test_too_short_a_window_gives_none(steps, f_hz, decided):
     t = np.arange(steps) * TS
     y_r = 1e-6 + 1e-6 * np.sin(2 * np.pi * (f_hz or 100.0) * t)
-    m = tracking_metrics(y_r, y_r, y_r - residue(t, f_hz or 100.0), np.zeros(steps), TS, LIMITS,
-                         None if f_hz is None else 1.0 / f_hz)
+    m = tracking_metrics(
+        y_r,
+        y_r,
+        y_r - residue(t, f_hz or 100.0),
+        np.zeros(steps),
+        TS,
+        LIMITS,
+        None if f_hz is None else 1.0 / f_hz,
+    )
     if decided:
         assert m['stable'] is True, m['stable_reason']
     else:
@@ -218,6 +241,7 @@ def test_decidable_duration_gives_a_decidable_window():
 
 # --- accumulation in chunks ---------------------------------------------------------------------
 
+
 def test_chunked_accumulation_equals_one_pass_in_bounded_memory():
     rng = np.random.default_rng(3)
     n = 60_001
@@ -227,7 +251,7 @@ def test_chunked_accumulation_equals_one_pass_in_bounded_memory():
     whole = stability_verdict(e, u, r, TS, LIMITS, 1 / 1100.0)
     acc = StabilityAccumulator(n, TS, 1 / 1100.0, LIMITS)
     for k in range(0, n, 997):
-        acc.update(e[k:k + 997], u[k:k + 997], r[k:k + 997])
+        acc.update(e[k : k + 997], u[k : k + 997], r[k : k + 997])
     parts = acc.verdict()
     assert parts['stable'] == whole['stable']
     for key in ('envelope_growth', 'non_periodic_rms_m', 'non_periodic_bound_m'):
@@ -239,8 +263,11 @@ def test_chunked_accumulation_equals_one_pass_in_bounded_memory():
 
 # --- linear stability ----------------------------------------------------------------------------
 
-@pytest.mark.parametrize('preset, files', [('default', []), ('low-damping', []),
-                                           ('low-damping', ['config/tuned_default_1100hz.yaml'])])
+
+@pytest.mark.parametrize(
+    'preset, files',
+    [('default', []), ('low-damping', []), ('low-damping', ['config/tuned_default_1100hz.yaml'])],
+)
 def test_linear_stability_against_python_control(preset, files):
     import control
 
@@ -261,20 +288,32 @@ def test_linear_stability_against_python_control(preset, files):
 
 # --- the unstable runs of the issue, judged on the simulation alone ----------------------------
 
+
 def sim_metrics(preset, freq, sets, duration_s):
     cfg = build_config(preset, [], sets, freq)
     ref = build_reference(cfg)
     res = simulate(cfg.plant, cfg.controller, ref, duration_s)
-    return tracking_metrics(res.reference_m, res.reference_model_m, res.measurement_m,
-                            res.command_v, TS, (cfg.plant.input_voltage_min_v,
-                                                cfg.plant.input_voltage_max_v),
-                            fundamental_period_s(ref), freq, linear=None)
+    return tracking_metrics(
+        res.reference_m,
+        res.reference_model_m,
+        res.measurement_m,
+        res.command_v,
+        TS,
+        (cfg.plant.input_voltage_min_v, cfg.plant.input_voltage_max_v),
+        fundamental_period_s(ref),
+        freq,
+        linear=None,
+    )
 
 
 @pytest.mark.parametrize('zeta, fn', [(0.1, 2610.0), (0.09, 2900.0), (0.12, 2320.0)])
 def test_bounded_limit_cycles_read_false_without_the_linear_verdict(zeta, fn):
-    m = sim_metrics('default', 100.0, [f'plant.damping_ratio={zeta}',
-                                       f'plant.resonance_frequency_hz={fn}'], 0.5)
+    m = sim_metrics(
+        'default',
+        100.0,
+        [f'plant.damping_ratio={zeta}', f'plant.resonance_frequency_hz={fn}'],
+        0.5,
+    )
     assert m['saturated_samples'] == 0 and m['envelope_growth'] < GROWTH_FACTOR
     assert m['stable'] is False and 'limit cycle' in m['stable_reason']
 
@@ -299,8 +338,9 @@ def test_input_limits_of_a_run_are_the_amplifiers_narrowed_by_the_controllers():
     from ude_piezo_control.runs import input_limits_v
 
     assert input_limits_v(build_config('default')) == (-2.0, 12.0)
-    narrow = build_config('default', overrides=['controller.voltage_min_v=0',
-                                                'controller.voltage_max_v=10'])
+    narrow = build_config(
+        'default', overrides=['controller.voltage_min_v=0', 'controller.voltage_max_v=10']
+    )
     assert input_limits_v(narrow) == (0.0, 10.0)
 
 
@@ -309,10 +349,14 @@ def test_input_limits_of_a_run_are_the_amplifiers_narrowed_by_the_controllers():
 STABLE_DESIGNS = [
     (preset, files, freq)
     for preset in ('default', 'low-damping', 'fn-low', 'fn-high')
-    for files, freq in (([], 10.0), ([], 300.0), (['config/paper_100hz.yaml'], None),
-                        (['config/paper_1100hz.yaml'], None),
-                        (['config/tuned_default_100hz.yaml'], None),
-                        (['config/tuned_default_1100hz.yaml'], None))
+    for files, freq in (
+        ([], 10.0),
+        ([], 300.0),
+        (['config/paper_100hz.yaml'], None),
+        (['config/paper_1100hz.yaml'], None),
+        (['config/tuned_default_100hz.yaml'], None),
+        (['config/tuned_default_1100hz.yaml'], None),
+    )
 ]
 
 

@@ -10,9 +10,22 @@ from ude_piezo_control.cli import main
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.ude import ControllerParameters
 
-ROW_KEYS = {'controller', 'frequency_hz', 'rms_error_m', 'max_abs_error_m', 'rma',
-            'rms_ref_error_m', 'stable', 'stable_reason', 'linear_stable', 'max_abs_pole',
-            'max_abs_ref_error_m', 'duration_s', 'window_s', 'source'}
+ROW_KEYS = {
+    'controller',
+    'frequency_hz',
+    'rms_error_m',
+    'max_abs_error_m',
+    'rma',
+    'rms_ref_error_m',
+    'stable',
+    'stable_reason',
+    'linear_stable',
+    'max_abs_pole',
+    'max_abs_ref_error_m',
+    'duration_s',
+    'window_s',
+    'source',
+}
 
 
 def run_cli(capsys, *argv):
@@ -28,8 +41,16 @@ def test_compare_json_has_every_controller_and_frequency(capsys):
     code, out, _ = run_cli(capsys, 'compare', '--json', '--duration', '0.04', '--no-progress')
     assert code == 0
     res = json.loads(out)
-    assert set(res) == {'command', 'preset', 'duration_s', 'controllers', 'frequencies_hz',
-                        'rows', 'designs', 'notes'}
+    assert set(res) == {
+        'command',
+        'preset',
+        'duration_s',
+        'controllers',
+        'frequencies_hz',
+        'rows',
+        'designs',
+        'notes',
+    }
     assert res['controllers'] == list(study.CONTROLLERS)
     assert res['frequencies_hz'] == [100.0, 1100.0]
     pairs = {(r['controller'], r['frequency_hz']) for r in res['rows']}
@@ -44,8 +65,19 @@ def test_compare_json_has_every_controller_and_frequency(capsys):
 
 
 def test_compare_table_text(capsys):
-    code, out, _ = run_cli(capsys, 'compare', '--frequency', '300', '--duration', '0.04',
-                           '--controllers', 'pid', 'paper-ude', '--no-progress', '--no-tune')
+    code, out, _ = run_cli(
+        capsys,
+        'compare',
+        '--frequency',
+        '300',
+        '--duration',
+        '0.04',
+        '--controllers',
+        'pid',
+        'paper-ude',
+        '--no-progress',
+        '--no-tune',
+    )
     assert code == 0
     lines = [ln for ln in out.splitlines() if ln.startswith(('PID', 'UDE'))]
     assert len(lines) == 2 and all(' 300 ' in ln for ln in lines)
@@ -95,22 +127,50 @@ def test_tiny_sweep_two_workers_is_sane_and_deterministic():
 
 def test_sweep_cli_json_and_plot(capsys, tmp_path):
     png = tmp_path / 'sweep.png'
-    code, out, _ = run_cli(capsys, 'sweep', '--frequencies', '100', '1100', '--controllers',
-                           'tuned-ude', 'pid', '--duration', '0.04', '--plot', str(png),
-                           '--json', '--no-progress')
+    code, out, _ = run_cli(
+        capsys,
+        'sweep',
+        '--frequencies',
+        '100',
+        '1100',
+        '--controllers',
+        'tuned-ude',
+        'pid',
+        '--duration',
+        '0.04',
+        '--plot',
+        str(png),
+        '--json',
+        '--no-progress',
+    )
     assert code == 0
     res = json.loads(out)
     assert res['plot'] == str(png) and png.stat().st_size > 10000
     assert {(r['controller'], r['frequency_hz']) for r in res['rows']} == {
-        (c, f) for c in ('tuned-ude', 'pid') for f in (100.0, 1100.0)}
+        (c, f) for c in ('tuned-ude', 'pid') for f in (100.0, 1100.0)
+    }
 
 
 def test_robustness_map_paper_gains_fail_on_low_damping_tuned_do_not(capsys, tmp_path):
     png = tmp_path / 'map.png'
-    code, out, _ = run_cli(capsys, 'sweep', '--robustness', '--frequency', '1100',
-                           '--dampings', '0.05', '0.3', '--resonance-factors', '1.0',
-                           '--duration', '0.04', '--json', '--plot', str(png),
-                           '--no-progress')
+    code, out, _ = run_cli(
+        capsys,
+        'sweep',
+        '--robustness',
+        '--frequency',
+        '1100',
+        '--dampings',
+        '0.05',
+        '0.3',
+        '--resonance-factors',
+        '1.0',
+        '--duration',
+        '0.04',
+        '--json',
+        '--plot',
+        str(png),
+        '--no-progress',
+    )
     assert code == 0
     res = json.loads(out)
     assert res['damping_ratios'] == [0.05, 0.3]
@@ -132,9 +192,11 @@ def test_rescale_design_moves_the_internal_model():
     # 5 x 300 Hz is above half the lowest resonance of the robustness set (1160 Hz).
     assert moved.internal_model_harmonics == (1, 3)
     assert moved.internal_model_beta_rad2_s2[1] == pytest.approx(
-        9.0 * p.internal_model_beta_rad2_s2[1])
+        9.0 * p.internal_model_beta_rad2_s2[1]
+    )
     assert moved.internal_model_alpha_rad_s[0] == pytest.approx(
-        3.0 * p.internal_model_alpha_rad_s[0])
+        3.0 * p.internal_model_alpha_rad_s[0]
+    )
     assert moved.error_gain_per_s == p.error_gain_per_s
 
 
@@ -142,7 +204,8 @@ def test_tuned_yaml_lookup(tmp_path):
     assert study.tuned_yaml('low-damping', 1100.0).name == 'tuned_default_1100hz.yaml'
     assert study.tuned_yaml('default', 123.0) is None
     (tmp_path / 'tuned_fn-low_1100hz.yaml').write_text(
-        study.tuned_yaml('default', 1100.0).read_text())
+        study.tuned_yaml('default', 1100.0).read_text()
+    )
     assert study.tuned_yaml('fn-low', 1100.0, [tmp_path]).name == 'tuned_fn-low_1100hz.yaml'
     d = study.tuned_design(build_config('default'), 700.0, mode='rescale')
     assert 'rescaled from' in d.source and 'tuned_default_1100hz' in d.source

@@ -16,8 +16,9 @@ FREQS = [100.0, 1100.0]
 
 
 def nominal(p, delay=0):
-    return PlantModel.first_order(p.model_pole_rad_s, p.model_gain_m_per_v_s,
-                                  p.sample_period_s, delay)
+    return PlantModel.first_order(
+        p.model_pole_rad_s, p.model_gain_m_per_v_s, p.sample_period_s, delay
+    )
 
 
 def paper(f, **kw):
@@ -40,8 +41,9 @@ def test_realisation_matches_eq9(f):
         ky, kv = cont.transfer(s)
         assert ky == pytest.approx(eq9_ky(p, s), rel=1e-9)
         # V path: D/N / b = 1 / (b (1 - G_f)).
-        assert kv == pytest.approx(1 / (p.model_gain_m_per_v_s * p.filter().one_minus_gf(s)),
-                                   rel=1e-9)
+        assert kv == pytest.approx(
+            1 / (p.model_gain_m_per_v_s * p.filter().one_minus_gf(s)), rel=1e-9
+        )
 
 
 @pytest.mark.parametrize('f', FREQS)
@@ -57,8 +59,9 @@ def test_theorem3_continuous_poles_are_minus_k_and_filter_poles(f):
     big[1:, 0] = c.b_y
     big[1:, 1:] = c.a
     poles = np.sort_complex(np.linalg.eigvals(big))
-    expected = np.sort_complex(np.concatenate([[-p.error_gain_per_s],
-                                               p.filter().denominator_roots()]))
+    expected = np.sort_complex(
+        np.concatenate([[-p.error_gain_per_s], p.filter().denominator_roots()])
+    )
     # The double root of s^2 + 1800 pi s + 810000 pi^2 splits at sqrt(eps): compare products.
     assert np.prod(poles).real == pytest.approx(np.prod(expected).real, rel=1e-6)
     assert poles.real.min() == pytest.approx(-p.error_gain_per_s, rel=1e-9)
@@ -124,9 +127,11 @@ def test_gf_unity_at_internal_model_and_hd_below_minus_120_db(f):
 
 
 def test_discrete_blocks_are_the_exact_zoh_of_the_continuous_realisation():
-    p = ControllerParameters(internal_model_harmonics=(1, 3, 5),
-                             internal_model_alpha_rad_s=(5000.0, 8000.0, 9000.0),
-                             internal_model_beta_rad2_s2=(4e7, 9e7, 2e8))
+    p = ControllerParameters(
+        internal_model_harmonics=(1, 3, 5),
+        internal_model_alpha_rad_s=(5000.0, 8000.0, 9000.0),
+        internal_model_beta_rad2_s2=(4e7, 9e7, 2e8),
+    )
     c = ContinuousUDE.realise(p)
     d = p.discretise()
     n = c.a.shape[0]

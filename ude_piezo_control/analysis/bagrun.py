@@ -158,8 +158,9 @@ class RecordedRun:
         return s['reference_m'], s['reference_model_m'], s['measurement_m']
 
     @classmethod
-    def from_simulation(cls, result: SimulationResult, config: RunConfig,
-                        source: str = 'simulate') -> 'RecordedRun':
+    def from_simulation(
+        cls, result: SimulationResult, config: RunConfig, source: str = 'simulate'
+    ) -> 'RecordedRun':
         """A run from an offline :func:`~ude_piezo_control.core.simulate.simulate` result.
 
         Parameters
@@ -178,11 +179,19 @@ class RecordedRun:
             'disturbance_estimate': result.disturbance_estimate,
         }
         freq, period = _config_frequency(config)
-        return cls(source=source, sample_period_s=result.sample_period_s, signals=signals,
-                   controller=config.controller, config=config, frequency_hz=freq,
-                   period_s=period, sample_period_source='run info',
-                   frequency_source='run info', config_source='given',
-                   recorded={LOOP_TOPICS[k]: int(v.size) for k, v in signals.items()})
+        return cls(
+            source=source,
+            sample_period_s=result.sample_period_s,
+            signals=signals,
+            controller=config.controller,
+            config=config,
+            frequency_hz=freq,
+            period_s=period,
+            sample_period_source='run info',
+            frequency_source='run info',
+            config_source='given',
+            recorded={LOOP_TOPICS[k]: int(v.size) for k, v in signals.items()},
+        )
 
 
 def _config_frequency(cfg: RunConfig) -> tuple[float | None, float | None]:
@@ -204,16 +213,23 @@ def _config_from_run_info(path: Path, info: Mapping[str, Any]) -> RunConfig:
     for node, (comp, cls) in _NODE_COMPONENTS.items():
         values = nodes.get(node)
         if not isinstance(values, dict):
-            raise BagError(path, f'run info has no parameters of node {node!r} '
-                           f'(nodes: {", ".join(map(str, nodes)) or "none"})')
+            raise BagError(
+                path,
+                f'run info has no parameters of node {node!r} '
+                f'(nodes: {", ".join(map(str, nodes)) or "none"})',
+            )
         names = {f.name for f in dataclasses.fields(cls)}
         try:
             parts[comp] = cls.from_mapping({k: v for k, v in values.items() if k in names})
         except (ParameterError, TypeError) as exc:
             raise BagError(path, f'run info: {node}: {exc}') from None
     try:
-        return RunConfig(parts['plant'], parts['controller'], parts['reference'],
-                         str(info.get('preset', 'default')))
+        return RunConfig(
+            parts['plant'],
+            parts['controller'],
+            parts['reference'],
+            str(info.get('preset', 'default')),
+        )
     except ParameterError as exc:
         raise BagError(path, f'run info: {exc}') from None
 
@@ -249,7 +265,7 @@ def estimate_frequency_hz(values: FloatArray, sample_period_s: float) -> float |
     if lo >= mag.size - 1:
         return None
     i = lo + int(np.argmax(mag[lo:-1]))
-    a, b, c = (math.log(max(float(v), 1e-300)) for v in mag[i - 1:i + 2])
+    a, b, c = (math.log(max(float(v), 1e-300)) for v in mag[i - 1 : i + 2])
     den = a - 2.0 * b + c
     delta = 0.5 * (a - c) / den if den != 0.0 else 0.0
     coarse = float((i + delta) / (nfft * sample_period_s))
@@ -270,26 +286,35 @@ def _refine_frequency(x: FloatArray, sample_period_s: float, coarse_hz: float) -
 
     half_bin = 0.5 / (x.size * sample_period_s)
     lo, hi = max(coarse_hz - half_bin, 0.5 * coarse_hz), coarse_hz + half_bin
-    best = minimize_scalar(residual, bounds=(lo, hi), method='bounded',
-                           options={'xatol': 1e-10 * coarse_hz})
+    best = minimize_scalar(
+        residual, bounds=(lo, hi), method='bounded', options={'xatol': 1e-10 * coarse_hz}
+    )
     f = float(best.x)
     return f if residual(f) <= residual(coarse_hz) else coarse_hz
 
 
-def _period_from_log_times(path: Path, topic: str, log_ns: NDArray[np.int64],
-                           notes: list[str]) -> float:
+def _period_from_log_times(
+    path: Path, topic: str, log_ns: NDArray[np.int64], notes: list[str]
+) -> float:
     if log_ns.size < 2:
-        raise BagError(path, f'{topic} has {log_ns.size} message(s): cannot derive the sample '
-                       'period from log times (give sample_period_s)')
+        raise BagError(
+            path,
+            f'{topic} has {log_ns.size} message(s): cannot derive the sample '
+            'period from log times (give sample_period_s)',
+        )
     steps = np.diff(log_ns)
     med = float(np.median(steps))
     if med <= 0.0:
-        raise BagError(path, f'{topic}: log times do not advance (median spacing {med} ns); '
-                       'give sample_period_s')
+        raise BagError(
+            path,
+            f'{topic}: log times do not advance (median spacing {med} ns); give sample_period_s',
+        )
     spread = float(np.max(np.abs(steps - med)))
     if spread > 0.01 * med:
-        notes.append(f'log-time spacing of {topic} is irregular ({int(steps.min())} .. '
-                     f'{int(steps.max())} ns); the median, {med:g} ns, is taken as T_s')
+        notes.append(
+            f'log-time spacing of {topic} is irregular ({int(steps.min())} .. '
+            f'{int(steps.max())} ns); the median, {med:g} ns, is taken as T_s'
+        )
     return med / 1e9
 
 
@@ -321,8 +346,9 @@ WALLCLOCK_PERIOD_TOLERANCE = 0.05
 _ESTIMATE_SAMPLES = 200_000
 
 
-def _check_clock(root: Path, ticks: NDArray[np.int64] | None, ts: float,
-                 warnings: list[str]) -> float:
+def _check_clock(
+    root: Path, ticks: NDArray[np.int64] | None, ts: float, warnings: list[str]
+) -> float:
     """The sample period the recorded /clock ticks show (``ts`` if they are too few)."""
     if ticks is None or ticks.size < 2:
         return ts
@@ -331,15 +357,21 @@ def _check_clock(root: Path, ticks: NDArray[np.int64] | None, ts: float,
         raise BagError(root, '/clock ticks do not advance; the bag is not a lockstep run')
     data_ts = float(np.median(steps)) / 1e9
     if not math.isclose(data_ts, ts, rel_tol=SAMPLE_PERIOD_TOLERANCE):
-        warnings.append(f'run info says T_s = {ts:g} s, the recorded /clock ticks are '
-                        f'{data_ts:g} s apart; the data\'s value is used')
+        warnings.append(
+            f'run info says T_s = {ts:g} s, the recorded /clock ticks are '
+            f"{data_ts:g} s apart; the data's value is used"
+        )
         return data_ts
     return ts
 
 
-def _checked_frequency(cfg: RunConfig, reference_m: FloatArray, ts: float,
-                       warnings: list[str], tolerance: float = FREQUENCY_TOLERANCE
-                       ) -> tuple[float | None, float | None]:
+def _checked_frequency(
+    cfg: RunConfig,
+    reference_m: FloatArray,
+    ts: float,
+    warnings: list[str],
+    tolerance: float = FREQUENCY_TOLERANCE,
+) -> tuple[float | None, float | None]:
     """(frequency, period) of the run info, checked against /reference itself.
 
     ``reference_m`` is sampled every ``ts`` seconds: the paired samples of a lockstep run, or
@@ -350,13 +382,17 @@ def _checked_frequency(cfg: RunConfig, reference_m: FloatArray, ts: float,
         return freq, period
     est = estimate_frequency_hz(reference_m[-_ESTIMATE_SAMPLES:], ts)
     if est is None:
-        warnings.append(f'run info says the reference is a {freq:g} Hz '
-                        f'{cfg.reference.waveform}, but /reference is constant; not confirmed')
+        warnings.append(
+            f'run info says the reference is a {freq:g} Hz '
+            f'{cfg.reference.waveform}, but /reference is constant; not confirmed'
+        )
         return freq, period
     if abs(est / freq - 1.0) > tolerance:
-        warnings.append(f'run info says the reference is {freq:.6g} Hz, /reference itself is '
-                        f'{est:.6g} Hz (tolerance {tolerance:g} relative); the '
-                        'data\'s value is used')
+        warnings.append(
+            f'run info says the reference is {freq:.6g} Hz, /reference itself is '
+            f'{est:.6g} Hz (tolerance {tolerance:g} relative); the '
+            "data's value is used"
+        )
         return est, 1.0 / est
     return freq, period
 
@@ -372,13 +408,19 @@ def _check_bag_counts(bag: Any, warnings: list[str]) -> None:
             continue
         topic, listed = meta.get('name'), entry.get('message_count')
         if topic in bag.topics and isinstance(listed, int) and listed != bag.topics[topic].count:
-            warnings.append(f'metadata.yaml lists {listed} messages on {topic}, the files hold '
-                            f'{bag.topics[topic].count}; the files are used')
+            warnings.append(
+                f'metadata.yaml lists {listed} messages on {topic}, the files hold '
+                f'{bag.topics[topic].count}; the files are used'
+            )
 
 
-def load_run(path: str | Path, *, frequency_hz: float | None = None,
-             sample_period_s: float | None = None,
-             progress: ProgressCallback | None = None) -> RecordedRun:
+def load_run(
+    path: str | Path,
+    *,
+    frequency_hz: float | None = None,
+    sample_period_s: float | None = None,
+    progress: ProgressCallback | None = None,
+) -> RecordedRun:
     """Read a bag into a `RecordedRun` (module notes: what is read, paired and assumed).
 
     Parameters
@@ -412,8 +454,9 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     missing = [t for t in LOOP_TOPICS.values() if t not in bag.topics]
     for topic, data in present.items():
         if data.type_name != FLOAT64 or data.values is None:
-            raise BagError(root, f'{topic} has type {data.type_name or "unknown"!r}, '
-                           f'expected {FLOAT64}')
+            raise BagError(
+                root, f'{topic} has type {data.type_name or "unknown"!r}, expected {FLOAT64}'
+            )
     _check_bag_counts(bag, warnings)
 
     info = bag.parameters
@@ -422,32 +465,47 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     if info:
         cfg = _config_from_run_info(root, info)
         mode = _node_mode(info)
-    producer = (f'ude_piezo_control {bag.package_version or "(version not recorded)"}, '
-                f'{mode}' if cfg is not None else 'no run info')
+    producer = (
+        f'ude_piezo_control {bag.package_version or "(version not recorded)"}, {mode}'
+        if cfg is not None
+        else 'no run info'
+    )
     source = f'{root} ({producer})'
 
     absent = [t for t in ('/reference', '/displacement') if t not in present]
     if mode == 'wallclock':
-        absent += [t for t in ('/ude_controller/reference_model',
-                               '/ude_controller/tracking_error', '/voltage') if t not in present]
+        absent += [
+            t
+            for t in (
+                '/ude_controller/reference_model',
+                '/ude_controller/tracking_error',
+                '/voltage',
+            )
+            if t not in present
+        ]
     if absent:
         found = ', '.join(recorded) or 'none'
-        raise BagError(root, f'missing topic(s) {", ".join(absent)} (loop topics found: '
-                       f'{found})')
+        raise BagError(root, f'missing topic(s) {", ".join(absent)} (loop topics found: {found})')
     if present['/displacement'].count == 0:
         raise BagError(root, '/displacement has no messages')
     clock = bag.topics.get('/clock')
-    ticks = (np.asarray(clock.values, dtype=np.int64)
-             if clock is not None and clock.type_name == CLOCK and clock.values is not None
-             and clock.count else None)
+    ticks = (
+        np.asarray(clock.values, dtype=np.int64)
+        if clock is not None
+        and clock.type_name == CLOCK
+        and clock.values is not None
+        and clock.count
+        else None
+    )
 
     # Sample period.
     disp_log = present['/displacement'].log_time_ns
     if sample_period_s is not None:
         ts, ts_source = float(sample_period_s), 'given'
         if cfg is not None and not math.isclose(ts, cfg.sample_period_s, rel_tol=1e-12):
-            notes.append(f'sample period {ts:g} s given; the run info says '
-                         f'{cfg.sample_period_s:g} s')
+            notes.append(
+                f'sample period {ts:g} s given; the run info says {cfg.sample_period_s:g} s'
+            )
     elif cfg is not None:
         ts, ts_source = cfg.sample_period_s, 'run info'
         if mode == 'lockstep':
@@ -455,27 +513,40 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
         elif disp_log.size >= 2:
             seen = float(np.median(np.diff(disp_log))) / 1e9
             if not math.isclose(seen, ts, rel_tol=WALLCLOCK_PERIOD_TOLERANCE):
-                warnings.append(f'run info says T_s = {ts:g} s, /displacement arrived every '
-                                f'{seen:g} s (median); the run info is used')
+                warnings.append(
+                    f'run info says T_s = {ts:g} s, /displacement arrived every '
+                    f'{seen:g} s (median); the run info is used'
+                )
     else:
         ts = _period_from_log_times(root, '/displacement', disp_log, notes)
         ts_source = 'log times'
-        notes.append(f'sample period {ts:g} s from the median log-time spacing of '
-                     '/displacement')
+        notes.append(f'sample period {ts:g} s from the median log-time spacing of /displacement')
 
     # Pairing: message i = sample i in our lockstep bags, else by log time.
     try:
         if cfg is not None and mode == 'lockstep':
-            tick_ns = ticks if ticks is not None else \
-                int(disp_log[0]) + np.round(np.arange(disp_log.size) * ts * 1e9).astype(np.int64)
-            pairing = pair_by_sample({t: d.log_time_ns for t, d in present.items()}, tick_ns,
-                                     ts * 1e9)
+            tick_ns = (
+                ticks
+                if ticks is not None
+                else int(disp_log[0])
+                + np.round(np.arange(disp_log.size) * ts * 1e9).astype(np.int64)
+            )
+            pairing = pair_by_sample(
+                {t: d.log_time_ns for t, d in present.items()}, tick_ns, ts * 1e9
+            )
         else:
-            answers = {} if mode == 'wallclock' else {
-                t: d.log_time_ns for t, d in present.items()
-                if t not in ('/reference', '/displacement')}
-            pairing = pair_by_log_time(disp_log, {'/reference': present['/reference'].log_time_ns},
-                                       answers)
+            answers = (
+                {}
+                if mode == 'wallclock'
+                else {
+                    t: d.log_time_ns
+                    for t, d in present.items()
+                    if t not in ('/reference', '/displacement')
+                }
+            )
+            pairing = pair_by_log_time(
+                disp_log, {'/reference': present['/reference'].log_time_ns}, answers
+            )
     except PairingError as exc:
         raise BagError(root, f'cannot pair samples: {exc}') from None
     warnings.extend(pairing.warnings)
@@ -504,16 +575,22 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
                 ref_values = np.asarray(present['/reference'].values, dtype=np.float64)
                 ref_ts = float(ref_log[-1] - ref_log[0]) / (ref_log.size - 1) / 1e9
         freq, period = _checked_frequency(
-            cfg, ref_values, ref_ts, warnings,
-            FREQUENCY_TOLERANCE if mode == 'lockstep' else WALLCLOCK_FREQUENCY_TOLERANCE)
+            cfg,
+            ref_values,
+            ref_ts,
+            warnings,
+            FREQUENCY_TOLERANCE if mode == 'lockstep' else WALLCLOCK_FREQUENCY_TOLERANCE,
+        )
         f_source = 'run info' if freq == _config_frequency(cfg)[0] else 'estimated'
     else:
         freq = estimate_frequency_hz(signals['reference_m'][-_ESTIMATE_SAMPLES:], ts)
         period = None if freq is None else 1.0 / freq
         f_source = 'estimated' if freq is not None else 'none'
-        notes.append(f'reference frequency estimated from the FFT peak of y_r: {freq:.6g} Hz'
-                     if freq is not None else
-                     'no reference frequency (y_r constant): window not trimmed to periods')
+        notes.append(
+            f'reference frequency estimated from the FFT peak of y_r: {freq:.6g} Hz'
+            if freq is not None
+            else 'no reference frequency (y_r constant): window not trimmed to periods'
+        )
 
     # Controller design (for y_m, limits and the Bode plots).
     if cfg is not None:
@@ -526,13 +603,17 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
         try:
             ctrl = ControllerParameters(
                 sample_period_s=ts,
-                internal_model_frequency_hz=freq if freq is not None else 1100.0)
+                internal_model_frequency_hz=freq if freq is not None else 1100.0,
+            )
         except ParameterError as exc:
-            raise BagError(root, f'no run info, and the default controller does not fit: '
-                           f'{exc}') from None
-        notes.append('no run info: default controller (Section IV.B gains, internal model at '
-                     f'{ctrl.internal_model_frequency_hz:g} Hz) and plant assumed for voltage '
-                     'limits, sensor LSB and the design plots')
+            raise BagError(
+                root, f'no run info, and the default controller does not fit: {exc}'
+            ) from None
+        notes.append(
+            'no run info: default controller (Section IV.B gains, internal model at '
+            f'{ctrl.internal_model_frequency_hz:g} Hz) and plant assumed for voltage '
+            'limits, sensor LSB and the design plots'
+        )
 
     # Reference model output y_m.
     if 'reference_model_m' in signals:
@@ -540,22 +621,39 @@ def load_run(path: str | Path, *, frequency_hz: float | None = None,
     else:
         signals['reference_model_m'] = _reference_model(ctrl, signals['reference_m'])
         ym_source = 'computed'
-        notes.append('y_m computed from y_r with the '
-                     + ('recorded' if cfg is not None else 'default')
-                     + f' reference model b_m/(s + a_m), a_m = '
-                     f'{ctrl.reference_model_pole_rad_s:.6g} rad/s, b_m = '
-                     f'{ctrl.reference_model_gain_rad_s:.6g} rad/s (first-order hold)')
+        notes.append(
+            'y_m computed from y_r with the '
+            + ('recorded' if cfg is not None else 'default')
+            + f' reference model b_m/(s + a_m), a_m = '
+            f'{ctrl.reference_model_pole_rad_s:.6g} rad/s, b_m = '
+            f'{ctrl.reference_model_gain_rad_s:.6g} rad/s (first-order hold)'
+        )
     if 'command_v' not in signals:
-        notes.append('no /voltage: saturation not checked; stable reflects finiteness and '
-                     'error growth only')
+        notes.append(
+            'no /voltage: saturation not checked; stable reflects finiteness and error growth only'
+        )
 
-    return RecordedRun(source=source, sample_period_s=ts, signals=signals, controller=ctrl,
-                       config=cfg, frequency_hz=freq, period_s=period, mode=mode,
-                       sample_period_source=ts_source, frequency_source=f_source,
-                       reference_model_source=ym_source, config_source=cfg_source,
-                       assumptions=notes, recorded=recorded, missing_topics=missing,
-                       package_version=bag.package_version, path=root, pairing=pairing,
-                       warnings=warnings)
+    return RecordedRun(
+        source=source,
+        sample_period_s=ts,
+        signals=signals,
+        controller=ctrl,
+        config=cfg,
+        frequency_hz=freq,
+        period_s=period,
+        mode=mode,
+        sample_period_source=ts_source,
+        frequency_source=f_source,
+        reference_model_source=ym_source,
+        config_source=cfg_source,
+        assumptions=notes,
+        recorded=recorded,
+        missing_topics=missing,
+        package_version=bag.package_version,
+        path=root,
+        pairing=pairing,
+        warnings=warnings,
+    )
 
 
 def _paired_ref_error(run: RecordedRun, window_s: float) -> dict[str, Any]:
@@ -563,11 +661,13 @@ def _paired_ref_error(run: RecordedRun, window_s: float) -> dict[str, Any]:
     s = run.signals
     n = int(s['measurement_m'].size)
     length = min(n, max(1, int(round(window_s / run.sample_period_s))))
-    e_r = s['reference_m'][n - length:] - s['measurement_m'][n - length:]
+    e_r = s['reference_m'][n - length :] - s['measurement_m'][n - length :]
     if not np.all(np.isfinite(e_r)):
         return {'rms_ref_error_m': math.inf, 'max_abs_ref_error_m': math.inf}
-    return {'rms_ref_error_m': float(np.sqrt(np.mean(np.square(e_r)))),
-            'max_abs_ref_error_m': float(np.max(np.abs(e_r)))}
+    return {
+        'rms_ref_error_m': float(np.sqrt(np.mean(np.square(e_r)))),
+        'max_abs_ref_error_m': float(np.max(np.abs(e_r))),
+    }
 
 
 def plant_voltage_limits(run: RecordedRun) -> tuple[float, float]:
@@ -605,9 +705,16 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
             # No run info, or T_s overridden: the recorded design is not the one that ran, so
             # no linear verdict; the amplifier's limits still hold.
             kw = {'voltage_limits_v': limits, 'lsb_m': lsb, 'noise_std_m': 0.0, 'linear': None}
-        m = tracking_metrics(s['reference_m'], s['reference_model_m'], s['measurement_m'],
-                             s.get('command_v'), run.sample_period_s,
-                             period_s=run.period_s, frequency_hz=run.frequency_hz, **kw)
+        m = tracking_metrics(
+            s['reference_m'],
+            s['reference_model_m'],
+            s['measurement_m'],
+            s.get('command_v'),
+            run.sample_period_s,
+            period_s=run.period_s,
+            frequency_hz=run.frequency_hz,
+            **kw,
+        )
     m['preset'] = cfg.preset if cfg is not None else None
     m['waveform'] = cfg.reference.waveform if cfg is not None else None
     m['controller_state_max'] = None
@@ -635,9 +742,13 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
     return m
 
 
-def analyze(path: str | Path, *, frequency_hz: float | None = None,
-            sample_period_s: float | None = None,
-            progress: ProgressCallback | None = None) -> dict[str, Any]:
+def analyze(
+    path: str | Path,
+    *,
+    frequency_hz: float | None = None,
+    sample_period_s: float | None = None,
+    progress: ProgressCallback | None = None,
+) -> dict[str, Any]:
     """Metrics of a recorded run from its bag alone (`load_run`, then `run_metrics`).
 
     Returns
@@ -650,5 +761,8 @@ def analyze(path: str | Path, *, frequency_hz: float | None = None,
         ``assumptions`` (sentences), the pairing keys of `run_metrics` and ``warnings``
         (sentences: what the data contradicted or lacked).
     """
-    return run_metrics(load_run(path, frequency_hz=frequency_hz,
-                                sample_period_s=sample_period_s, progress=progress))
+    return run_metrics(
+        load_run(
+            path, frequency_hz=frequency_hz, sample_period_s=sample_period_s, progress=progress
+        )
+    )

@@ -49,8 +49,9 @@ def _frequency_grid(ctrl: ControllerParameters, f_max_hz: float) -> NDArray[np.f
     return f[(f >= 1.0) & (f <= f_max_hz)]
 
 
-def design_magnitudes_db(ctrl: ControllerParameters, frequency_hz: NDArray[np.float64]) -> dict[
-        str, NDArray[np.float64]]:
+def design_magnitudes_db(
+    ctrl: ControllerParameters, frequency_hz: NDArray[np.float64]
+) -> dict[str, NDArray[np.float64]]:
     """Magnitudes in dB of 1 - G_f(jw), 1/(jw + k) and H_d(jw) = (1 - G_f)/(jw + k).
 
     Parameters
@@ -70,9 +71,10 @@ def design_magnitudes_db(ctrl: ControllerParameters, frequency_hz: NDArray[np.fl
     omg = np.asarray(ctrl.filter().one_minus_gf(s))
     err = 1.0 / (s + ctrl.error_gain_per_s)
     with np.errstate(divide='ignore'):
-        return {name: 20.0 * np.log10(np.abs(v))
-                for name, v in (('one_minus_gf', omg), ('error_dynamics', err),
-                                ('hd', omg * err))}
+        return {
+            name: 20.0 * np.log10(np.abs(v))
+            for name, v in (('one_minus_gf', omg), ('error_dynamics', err), ('hd', omg * err))
+        }
 
 
 def _shown_slice(run: RecordedRun, n: int, periods: float) -> tuple[slice, slice]:
@@ -94,27 +96,37 @@ def _row(axes: Sequence[Any], run: RecordedRun, periods: float) -> None:
     ts = run.sample_period_s
     t_ms = np.arange(n) * ts * 1e3
     um, nm = 1e6, 1e9
-    f_text = (f'f = {run.frequency_hz:g} Hz' if run.frequency_hz is not None
-              else 'non-periodic reference')
+    f_text = (
+        f'f = {run.frequency_hz:g} Hz'
+        if run.frequency_hz is not None
+        else 'non-periodic reference'
+    )
     rms = m['rms_error_m']
     rms_text = f'{rms * nm:.2f} nm' if rms is not None and math.isfinite(rms) else 'inf'
 
     ax = axes[0]
     if yr is not None:
         ax.plot(t_ms[shown], yr[shown] * um, color='0.55', lw=2.2, label='$y_r$')
-    ax.plot(t_ms[shown], ym[shown] * um, color='tab:orange', lw=1.2, ls='--',
-            label='$y_m$')
+    ax.plot(t_ms[shown], ym[shown] * um, color='tab:orange', lw=1.2, ls='--', label='$y_m$')
     ax.plot(t_ms[shown], y[shown] * um, color='tab:blue', lw=1.0, label='$y$')
     ax.set_xlabel('time $t$ (ms)')
     ax.set_ylabel('displacement ($\\mu$m)')
-    ax.set_title(f'Output\n{f_text}' + (', wall clock: one sample per command'
-                                           if run.mode == 'wallclock' else ''))
+    ax.set_title(
+        f'Output\n{f_text}'
+        + (', wall clock: one sample per command' if run.mode == 'wallclock' else '')
+    )
     plotted = [v[shown] for v in (yr, ym, y) if v is not None]
     top = max(float(np.max(v)) for v in plotted) * um
     bottom = min(float(np.min(v)) for v in plotted) * um
     ax.set_ylim(bottom - 0.05 * (top - bottom), top + 0.3 * (top - bottom))
-    ax.legend(loc='upper center', ncol=3, fontsize=8, framealpha=0.85, handlelength=1.5,
-              columnspacing=1.0)
+    ax.legend(
+        loc='upper center',
+        ncol=3,
+        fontsize=8,
+        framealpha=0.85,
+        handlelength=1.5,
+        columnspacing=1.0,
+    )
 
     ax = axes[1]
     x_ref, x_label = (yr, '$y_r$') if yr is not None else (ym, '$y_m$')
@@ -134,7 +146,7 @@ def _row(axes: Sequence[Any], run: RecordedRun, periods: float) -> None:
     ax.set_xlabel('time $t$ (ms)')
     ax.set_ylabel('tracking error $e$ (nm)')
     rma = m.get('rma')
-    rma_text = (f', RMA {rma * 100:.2f} %' if rma is not None and math.isfinite(rma) else '')
+    rma_text = f', RMA {rma * 100:.2f} %' if rma is not None and math.isfinite(rma) else ''
     ax.set_title(f'Tracking error, {f_text}\nRMS {rms_text}{rma_text}')
     ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
 
@@ -143,27 +155,48 @@ def _row(axes: Sequence[Any], run: RecordedRun, periods: float) -> None:
     f = _frequency_grid(ctrl, 0.5 / ts)
     mags = design_magnitudes_db(ctrl, f)
     ax.semilogx(f, mags['one_minus_gf'], color='tab:green', lw=1.2, label='$1 - G_f(s)$')
-    ax.semilogx(f, mags['error_dynamics'], color='tab:purple', lw=1.2,
-                label=f'$1/(s + k)$, k = {ctrl.error_gain_per_s:.3g}/s')
+    ax.semilogx(
+        f,
+        mags['error_dynamics'],
+        color='tab:purple',
+        lw=1.2,
+        label=f'$1/(s + k)$, k = {ctrl.error_gain_per_s:.3g}/s',
+    )
     ax.semilogx(f, mags['hd'], color='black', lw=1.4, label='$H_d(s)$')
-    ax.axhline(20.0 * math.log10(DELTA), color='0.5', lw=0.8, ls=':',
-               label=f'20 log $\\delta$ = {20.0 * math.log10(DELTA):.0f} dB')
+    ax.axhline(
+        20.0 * math.log10(DELTA),
+        color='0.5',
+        lw=0.8,
+        ls=':',
+        label=f'20 log $\\delta$ = {20.0 * math.log10(DELTA):.0f} dB',
+    )
     oms = ctrl.filter().internal_model_frequencies_rad_s
     for i, om in enumerate(oms):
-        ax.axvline(om / (2.0 * math.pi), color='tab:red', lw=0.9, ls='--',
-                   label=(f'internal model {ctrl.internal_model_frequency_hz:g} Hz'
-                          if i == 0 else None))
+        ax.axvline(
+            om / (2.0 * math.pi),
+            color='tab:red',
+            lw=0.9,
+            ls='--',
+            label=(f'internal model {ctrl.internal_model_frequency_hz:g} Hz' if i == 0 else None),
+        )
     if run.frequency_hz is not None and not any(
-            math.isclose(run.frequency_hz, om / (2.0 * math.pi), rel_tol=1e-9) for om in oms):
-        ax.axvline(run.frequency_hz, color='tab:orange', lw=0.9, ls='-.',
-                   label=f'reference {run.frequency_hz:g} Hz')
+        math.isclose(run.frequency_hz, om / (2.0 * math.pi), rel_tol=1e-9) for om in oms
+    ):
+        ax.axvline(
+            run.frequency_hz,
+            color='tab:orange',
+            lw=0.9,
+            ls='-.',
+            label=f'reference {run.frequency_hz:g} Hz',
+        )
     finite = np.concatenate([v[np.isfinite(v)] for v in mags.values()])
     ax.set_ylim(max(float(np.min(finite)) - 10.0, -240.0), float(np.max(finite)) + 15.0)
     ax.set_xlim(float(f[0]), float(f[-1]))
     ax.set_xlabel('frequency (Hz)')
     ax.set_ylabel('magnitude (dB)')
-    ax.set_title(f'Bode magnitude, $G_f$ designed for\n'
-                 f'{ctrl.internal_model_frequency_hz:g} Hz (eq. 33)')
+    ax.set_title(
+        f'Bode magnitude, $G_f$ designed for\n{ctrl.internal_model_frequency_hz:g} Hz (eq. 33)'
+    )
     ax.grid(True, which='both', lw=0.3, alpha=0.5)
     ax.legend(loc='lower right', fontsize=7.5, framealpha=0.85)
     for a in axes[:3]:
@@ -192,8 +225,11 @@ def fig6_figure(runs: Sequence[RecordedRun], *, periods: float = 3.0) -> 'Figure
         raise ValueError('fig6 needs at least one run')
     from matplotlib.layout_engine import ConstrainedLayoutEngine
 
-    fig = Figure(figsize=(WIDTH_IN, ROW_HEIGHT_IN * len(runs)), dpi=DPI,
-                 layout=ConstrainedLayoutEngine(h_pad=0.08, w_pad=0.06))
+    fig = Figure(
+        figsize=(WIDTH_IN, ROW_HEIGHT_IN * len(runs)),
+        dpi=DPI,
+        layout=ConstrainedLayoutEngine(h_pad=0.08, w_pad=0.06),
+    )
     FigureCanvasAgg(fig)
     grid = fig.subplots(len(runs), 4, squeeze=False)
     for run, row in zip(runs, grid):
@@ -201,8 +237,9 @@ def fig6_figure(runs: Sequence[RecordedRun], *, periods: float = 3.0) -> 'Figure
     return fig
 
 
-def fig6(runs: Sequence[RecordedRun], path: str | Path, *, periods: float = 3.0,
-         dpi: int = DPI) -> list[Path]:
+def fig6(
+    runs: Sequence[RecordedRun], path: str | Path, *, periods: float = 3.0, dpi: int = DPI
+) -> list[Path]:
     """Write the Fig. 6 figure of ``runs`` as one PNG.
 
     Parameters

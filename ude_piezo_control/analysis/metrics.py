@@ -79,8 +79,9 @@ class Window:
         return (self.stop - self.start) * self.sample_period_s
 
 
-def steady_state_window(steps: int, sample_period_s: float,
-                        period_s: float | None = None) -> Window:
+def steady_state_window(
+    steps: int, sample_period_s: float, period_s: float | None = None
+) -> Window:
     """The second half of the run, trimmed to whole periods when ``period_s`` is given."""
     length = steps - steps // 2
     if period_s is not None and period_s > 0.0:
@@ -96,13 +97,20 @@ def _rms(x: FloatArray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
 
 
-def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
-                     measurement_m: FloatArray, command_v: FloatArray | None,
-                     sample_period_s: float,
-                     voltage_limits_v: tuple[float, float], period_s: float | None = None,
-                     frequency_hz: float | None = None, lsb_m: float = 1.2e-9, *,
-                     noise_std_m: float = 0.0,
-                     linear: dict[str, Any] | None = None) -> dict[str, Any]:
+def tracking_metrics(
+    reference_m: FloatArray,
+    reference_model_m: FloatArray,
+    measurement_m: FloatArray,
+    command_v: FloatArray | None,
+    sample_period_s: float,
+    voltage_limits_v: tuple[float, float],
+    period_s: float | None = None,
+    frequency_hz: float | None = None,
+    lsb_m: float = 1.2e-9,
+    *,
+    noise_std_m: float = 0.0,
+    linear: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Metrics of one run from its recorded signals (the keys of ``ude-piezo simulate --json``).
 
     Parameters
@@ -153,12 +161,24 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
         u = command_v[sl]
     e = ym - y
     er = yr - y
-    finite = bool(np.all(np.isfinite(reference_m)) and np.all(np.isfinite(measurement_m))
-                  and (no_command or np.all(np.isfinite(command_v)))
-                  and np.all(np.isfinite(reference_model_m)))
-    verdict = stability_verdict(e, u, yr, sample_period_s, voltage_limits_v, period_s,
-                                finite=finite, linear=linear, lsb_m=lsb_m,
-                                noise_std_m=noise_std_m)
+    finite = bool(
+        np.all(np.isfinite(reference_m))
+        and np.all(np.isfinite(measurement_m))
+        and (command_v is None or np.all(np.isfinite(command_v)))
+        and np.all(np.isfinite(reference_model_m))
+    )
+    verdict = stability_verdict(
+        e,
+        u,
+        yr,
+        sample_period_s,
+        voltage_limits_v,
+        period_s,
+        finite=finite,
+        linear=linear,
+        lsb_m=lsb_m,
+        noise_std_m=noise_std_m,
+    )
     if not finite:
         verdict['saturated_samples'] = steps
     if no_command:
@@ -184,9 +204,9 @@ def tracking_metrics(reference_m: FloatArray, reference_model_m: FloatArray,
     return out
 
 
-def plant_input_limits_v(plant_limits_v: tuple[float, float],
-                         controller_limits_v: tuple[float, float] | None = None
-                         ) -> tuple[float, float]:
+def plant_input_limits_v(
+    plant_limits_v: tuple[float, float], controller_limits_v: tuple[float, float] | None = None
+) -> tuple[float, float]:
     """Limits of the input the plant receives: the amplifier's, narrowed by the controller's.
 
     The command is clipped by the controller (if its limits are given) and then by the
@@ -199,8 +219,9 @@ def plant_input_limits_v(plant_limits_v: tuple[float, float],
     return lo, hi
 
 
-def decidable_duration_s(duration_s: float, sample_period_s: float,
-                         period_s: float | None = None) -> float:
+def decidable_duration_s(
+    duration_s: float, sample_period_s: float, period_s: float | None = None
+) -> float:
     """The shortest run of at least ``duration_s`` whose window gives a stability verdict.
 
     The window (:func:`steady_state_window`) must hold at least
@@ -219,8 +240,9 @@ def decidable_duration_s(duration_s: float, sample_period_s: float,
     for _ in range(1000):
         w = steady_state_window(steps, ts, period_s)
         n = w.stop - w.start
-        if (cut_window(n, ts, period_s).count >= MIN_BLOCKS
-                and n * ts >= MIN_WINDOW_S * (1.0 - 1e-9)):
+        if cut_window(n, ts, period_s).count >= MIN_BLOCKS and n * ts >= MIN_WINDOW_S * (
+            1.0 - 1e-9
+        ):
             return steps * ts
         steps += step
     raise ValueError(f'no decidable window found from {steps} steps')  # pragma: no cover

@@ -14,8 +14,9 @@ sample. Two rules, chosen by what the bag is:
     more from its sample; a bag that fails (a recorder that started late, messages dropped at
     the head) is refused rather than paired wrongly.  A message lost in the middle of a topic
     shifts the later stamps by one tick only, which these checks cannot tell from lag: the
-    recorder's counts against the published counts, checked when the run ends, catch that.  Topics of unequal length pair over the common prefix:
-    the samples beyond it (a node killed mid-sample, a truncated file) are *dropped*.
+    recorder's counts against the published counts, checked when the run ends, catch that.
+    Topics of unequal length pair over the common prefix: the samples beyond it (a node killed
+    mid-sample, a truncated file) are *dropped*.
 
 ``log_time`` (every other bag)
     The samples are the messages of ``/displacement``, at their log times.  Each is paired with
@@ -23,11 +24,11 @@ sample. Two rules, chosen by what the bag is:
     controller applies), held for at most ``HOLD_FACTOR`` reference spacings: displacement
     samples before the first reference are unpaired (head), those later than the last
     reference plus the hold are dropped (tail).  Inside the run a longer gap keeps the newest
-    reference and is counted as stale (a warning when more than
-    ``STALE_WARNING_FRACTION`` of the samples are, else a note).  The controller's outputs (``/voltage``
-    and the diagnostics) answer a measurement: each sample takes the first such message logged
-    at or after its own log time and before the next sample's; a topic that does not answer
-    every paired sample is left out (and said so), never shifted.
+    reference and is counted as stale (a warning when more than ``STALE_WARNING_FRACTION`` of
+    the samples are, else a note).  The controller's outputs (``/voltage`` and the
+    diagnostics) answer a measurement: each sample takes the first such message logged at or
+    after its own log time and before the next sample's; a topic that does not answer every
+    paired sample is left out (and said so), never shifted.
 
 Nothing here reads files; `bagrun` feeds it the arrays a bag gave.
 """
@@ -110,8 +111,9 @@ class Pairing:
 STALE_WARNING_FRACTION = 1e-3
 
 
-def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
-                   sample_period_ns: float) -> Pairing:
+def pair_by_sample(
+    log_time_ns: dict[str, IntArray], tick_ns: IntArray, sample_period_ns: float
+) -> Pairing:
     """Pair message i of every topic as sample i (the module's ``sample`` rule).
 
     Parameters
@@ -137,12 +139,16 @@ def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
     ticks = np.asarray(tick_ns, dtype=np.int64)
     if ticks.size < longest:
         start = int(ticks[-1]) if ticks.size else 0
-        extra = start + np.round(np.arange(1, longest - ticks.size + 1)
-                                 * sample_period_ns).astype(np.int64)
-        ticks = np.concatenate((ticks, extra)) if ticks.size else \
-            np.round(np.arange(longest) * sample_period_ns).astype(np.int64)
+        extra = start + np.round(np.arange(1, longest - ticks.size + 1) * sample_period_ns).astype(
+            np.int64
+        )
+        ticks = (
+            np.concatenate((ticks, extra))
+            if ticks.size
+            else np.round(np.arange(longest) * sample_period_ns).astype(np.int64)
+        )
     for topic, log in log_time_ns.items():
-        lag = (np.asarray(log, np.int64) - ticks[:log.size]) / sample_period_ns
+        lag = (np.asarray(log, np.int64) - ticks[: log.size]) / sample_period_ns
         median = float(np.median(lag))
         bad = np.flatnonzero(np.abs(lag) >= MAX_LAG)
         if abs(median) > MEDIAN_SLACK or bad.size:
@@ -151,7 +157,8 @@ def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
                 f'{topic}: message {i} is stamped {int(log[i])} ns, {lag[i]:+.0f} samples from '
                 f'sample {i} (t = {int(ticks[i])} ns; median {median:+.1f} samples): the bag is '
                 'not one message per topic per sample from sample 0 (a recorder started late, '
-                'or messages lost)')
+                'or messages lost)'
+            )
     n = min(counts.values())
     index = {t: np.arange(n, dtype=np.int64) for t in log_time_ns}
     unpaired = {t: c - n for t, c in counts.items()}
@@ -159,9 +166,11 @@ def pair_by_sample(log_time_ns: dict[str, IntArray], tick_ns: IntArray,
     warnings = []
     if dropped:
         short = ', '.join(f'{t} {c}' for t, c in counts.items() if c < longest)
-        warnings.append(f'{dropped} sample(s) at the end had no partner on every topic '
-                        f'({short} of {longest} messages: the run ended mid-sample, e.g. a '
-                        f'node or the recorder was killed); metrics over the first {n}')
+        warnings.append(
+            f'{dropped} sample(s) at the end had no partner on every topic '
+            f'({short} of {longest} messages: the run ended mid-sample, e.g. a '
+            f'node or the recorder was killed); metrics over the first {n}'
+        )
     return Pairing('sample', index, n, unpaired, dropped_samples=dropped, warnings=warnings)
 
 
@@ -173,8 +182,12 @@ def _median_spacing(log: IntArray) -> float | None:
     return float(np.median(positive)) if positive.size else None
 
 
-def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
-                     answers_ns: dict[str, IntArray], base_topic: str = '/displacement') -> Pairing:
+def pair_by_log_time(
+    base_ns: IntArray,
+    held_ns: dict[str, IntArray],
+    answers_ns: dict[str, IntArray],
+    base_topic: str = '/displacement',
+) -> Pairing:
     """Pair by log time (the module's ``log_time`` rule).
 
     Parameters
@@ -216,7 +229,8 @@ def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
             raise PairingError(
                 f'{topic} (log times {int(log[0])}..{int(log[-1])} ns) and {base_topic} '
                 f'({int(base[0])}..{int(base[-1])} ns) do not overlap: no {base_topic} sample '
-                f'has a {topic} at or before it')
+                f'has a {topic} at or before it'
+            )
         age = np.where(has, base - log[np.maximum(idx, 0)], 0)
         fresh = has & (age <= hold)
         # Past the last message, the hold ends the run; before the first, nothing pairs.
@@ -227,8 +241,10 @@ def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
     valid = np.flatnonzero(ok)
     if valid.size == 0:
         names = ', '.join(held_ns)
-        raise PairingError(f'no {base_topic} sample has a recent {names} message: the topics '
-                           'do not overlap in time')
+        raise PairingError(
+            f'no {base_topic} sample has a recent {names} message: the topics '
+            'do not overlap in time'
+        )
     first, last = int(valid[0]), int(valid[-1])
     # Inside [first, last] every sample has a held partner (gaps are only possible after the
     # last message of a held topic, which ends the span).
@@ -251,9 +267,11 @@ def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
         hit = np.zeros(n, dtype=bool)
         hit[inside] = log[idx[inside]] < nxt[span][inside]
         if not np.all(hit):
-            left_out[topic] = (f'answers {int(np.count_nonzero(hit))} of the {n} paired '
-                               f'samples (first message at or after each {base_topic}, '
-                               'before the next)')
+            left_out[topic] = (
+                f'answers {int(np.count_nonzero(hit))} of the {n} paired '
+                f'samples (first message at or after each {base_topic}, '
+                'before the next)'
+            )
             continue
         out_index[topic] = idx.astype(np.int64)
     unpaired = {base_topic: int(base.size - n)}
@@ -265,14 +283,28 @@ def pair_by_log_time(base_ns: IntArray, held_ns: dict[str, IntArray],
     warnings: list[str] = []
     notes: list[str] = []
     if dropped:
-        warnings.append(f'{dropped} sample(s) at the end had no partner ({base_topic} went on '
-                        f'after the last {", ".join(held_ns)} message: the run ended early, '
-                        f'e.g. a node was killed); metrics over {n} paired samples')
+        warnings.append(
+            f'{dropped} sample(s) at the end had no partner ({base_topic} went on '
+            f'after the last {", ".join(held_ns)} message: the run ended early, '
+            f'e.g. a node was killed); metrics over {n} paired samples'
+        )
     if n_stale:
-        (warnings if n_stale > STALE_WARNING_FRACTION * n else notes).append(f'{n_stale} paired sample(s) used a {", ".join(held_ns)} older than '
-                        f'{HOLD_FACTOR:g} of its spacings (a pause in the reference)')
+        said = warnings if n_stale > STALE_WARNING_FRACTION * n else notes
+        said.append(
+            f'{n_stale} paired sample(s) used a {", ".join(held_ns)} older than '
+            f'{HOLD_FACTOR:g} of its spacings (a pause in the reference)'
+        )
     for topic, why in left_out.items():
         warnings.append(f'{topic} left out: {why}')
-    return Pairing('log_time', out_index, n, unpaired, dropped_samples=dropped,
-                   head_samples=first, stale_samples=n_stale, left_out=left_out,
-                   warnings=warnings, notes=notes)
+    return Pairing(
+        'log_time',
+        out_index,
+        n,
+        unpaired,
+        dropped_samples=dropped,
+        head_samples=first,
+        stale_samples=n_stale,
+        left_out=left_out,
+        warnings=warnings,
+        notes=notes,
+    )

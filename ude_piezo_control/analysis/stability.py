@@ -84,8 +84,7 @@ class Blocks:
         return self.p / self.q
 
 
-def cut_window(window_samples: int, sample_period_s: float,
-               period_s: float | None) -> Blocks:
+def cut_window(window_samples: int, sample_period_s: float, period_s: float | None) -> Blocks:
     """Blocks of ``window_samples`` samples: reference periods, or :data:`BLOCK_S` blocks."""
     per = period_s / sample_period_s if period_s is not None and period_s > 0.0 else 0.0
     periodic = per >= MIN_SAMPLES_PER_PERIOD and math.isfinite(per)
@@ -123,8 +122,13 @@ class StabilityAccumulator:
         (min, max) of the input the plant receives; a command at or beyond them saturates.
     """
 
-    def __init__(self, window_samples: int, sample_period_s: float, period_s: float | None,
-                 voltage_limits_v: tuple[float, float]) -> None:
+    def __init__(
+        self,
+        window_samples: int,
+        sample_period_s: float,
+        period_s: float | None,
+        voltage_limits_v: tuple[float, float],
+    ) -> None:
         self.sample_period_s = float(sample_period_s)
         self.blocks = cut_window(int(window_samples), self.sample_period_s, period_s)
         self.window_samples = int(window_samples)
@@ -142,17 +146,16 @@ class StabilityAccumulator:
         self.ref_min = math.inf
         self.ref_max = -math.inf
 
-    def update(self, error_m: FloatArray, command_v: FloatArray,
-               reference_m: FloatArray) -> None:
+    def update(self, error_m: FloatArray, command_v: FloatArray, reference_m: FloatArray) -> None:
         """Add the next samples of e = y_m - y, u and y_r (equal lengths)."""
         n = int(np.size(error_m))
         # Slices that fit the cache: temporaries of a whole long window cost more than the work.
         for k in range(0, n, _SLICE):
-            self._update(error_m[k:k + _SLICE], command_v[k:k + _SLICE],
-                         reference_m[k:k + _SLICE])
+            self._update(
+                error_m[k : k + _SLICE], command_v[k : k + _SLICE], reference_m[k : k + _SLICE]
+            )
 
-    def _update(self, error_m: FloatArray, command_v: FloatArray,
-                reference_m: FloatArray) -> None:
+    def _update(self, error_m: FloatArray, command_v: FloatArray, reference_m: FloatArray) -> None:
         b = self.blocks
         n = int(np.size(error_m))
         first = self._offset
@@ -163,8 +166,9 @@ class StabilityAccumulator:
         e = np.asarray(error_m, dtype=np.float64)[k0:]
         u = np.asarray(command_v, dtype=np.float64)[k0:]
         r = np.asarray(reference_m, dtype=np.float64)[k0:]
-        if self.finite and not (np.all(np.isfinite(e)) and np.all(np.isfinite(u))
-                                and np.all(np.isfinite(r))):
+        if self.finite and not (
+            np.all(np.isfinite(e)) and np.all(np.isfinite(u)) and np.all(np.isfinite(r))
+        ):
             self.finite = False
         lo, hi = self.limits
         self.saturated += int(np.count_nonzero((u <= lo) | (u >= hi)))
@@ -203,8 +207,14 @@ class StabilityAccumulator:
         rest = max(0.0, float(self._sq[h]) - periodic_energy)
         return math.sqrt(self._sq[h] / n), math.sqrt(rest / n)
 
-    def verdict(self, *, finite: bool = True, linear: dict[str, Any] | None = None,
-                lsb_m: float = 1.2e-9, noise_std_m: float = 0.0) -> dict[str, Any]:
+    def verdict(
+        self,
+        *,
+        finite: bool = True,
+        linear: dict[str, Any] | None = None,
+        lsb_m: float = 1.2e-9,
+        noise_std_m: float = 0.0,
+    ) -> dict[str, Any]:
         """The verdict and its evidence (see the module notes for the rule)."""
         return _decide(self, finite, linear, lsb_m, noise_std_m)
 
@@ -226,8 +236,13 @@ def _envelope_growth(peaks: FloatArray, block_s: float, lsb_m: float) -> tuple[f
     return math.exp(beta * span), end - start
 
 
-def _decide(acc: StabilityAccumulator, finite: bool, linear: dict[str, Any] | None,
-            lsb_m: float, noise_std_m: float) -> dict[str, Any]:
+def _decide(
+    acc: StabilityAccumulator,
+    finite: bool,
+    linear: dict[str, Any] | None,
+    lsb_m: float,
+    noise_std_m: float,
+) -> dict[str, Any]:
     out: dict[str, Any] = {
         'linear_stable': None if linear is None else bool(linear['linear_stable']),
         'max_abs_pole': None if linear is None else float(linear['max_abs_pole']),
@@ -239,6 +254,7 @@ def _decide(acc: StabilityAccumulator, finite: bool, linear: dict[str, Any] | No
         'non_periodic_first_half_rms_m': None,
         'non_periodic_bound_m': None,
     }
+    stable: bool | None
     if not (finite and acc.finite):
         out['saturated_samples'] = acc.window_samples
         stable, reason = False, 'a signal of the run is not finite'
@@ -246,17 +262,20 @@ def _decide(acc: StabilityAccumulator, finite: bool, linear: dict[str, Any] | No
         stable, reason = _judge_run(acc, out, lsb_m, noise_std_m)
         if linear is not None and not linear['linear_stable']:
             # The design code's verdict wins; the run's own evidence is kept in the reason.
-            reason = (f'linear loop unstable: closed-loop pole at |z| = '
-                      f'{linear["max_abs_pole"]:.6f} for a hysteresis slope of the operating '
-                      f'range; the run itself: {reason}')
+            reason = (
+                f'linear loop unstable: closed-loop pole at |z| = '
+                f'{linear["max_abs_pole"]:.6f} for a hysteresis slope of the operating '
+                f'range; the run itself: {reason}'
+            )
             stable = False
     out['stable'] = stable
     out['stable_reason'] = reason
     return out
 
 
-def _judge_run(acc: StabilityAccumulator, out: dict[str, Any], lsb_m: float,
-               noise_std_m: float) -> tuple[bool | None, str]:
+def _judge_run(
+    acc: StabilityAccumulator, out: dict[str, Any], lsb_m: float, noise_std_m: float
+) -> tuple[bool | None, str]:
     """Rules 3 to 7 of the module notes on the run's own signals; evidence goes to ``out``."""
     b = acc.blocks
     ts = acc.sample_period_s
@@ -264,9 +283,11 @@ def _judge_run(acc: StabilityAccumulator, out: dict[str, Any], lsb_m: float,
     floor = floor_m(lsb_m, noise_std_m)
     unit = 'reference periods' if b.periodic else f'blocks of {block_s * 1e3:g} ms'
     if b.count < MIN_BLOCKS or acc.window_samples * ts < MIN_WINDOW_S * (1 - 1e-9):
-        return None, (f'window too short to decide: {acc.window_samples * ts * 1e3:.3g} ms with '
-                      f'{b.count} {unit} (need >= {MIN_WINDOW_S * 1e3:g} ms and '
-                      f'>= {MIN_BLOCKS})')
+        return None, (
+            f'window too short to decide: {acc.window_samples * ts * 1e3:.3g} ms with '
+            f'{b.count} {unit} (need >= {MIN_WINDOW_S * 1e3:g} ms and '
+            f'>= {MIN_BLOCKS})'
+        )
     growth, rise = _envelope_growth(acc._peak, block_s, lsb_m)
     out['envelope_growth'] = growth
     constant = (acc.ref_max - acc.ref_min) <= 0.5 * abs(lsb_m)
@@ -275,34 +296,55 @@ def _judge_run(acc: StabilityAccumulator, out: dict[str, Any], lsb_m: float,
         rms1, nh1 = acc._non_periodic_rms(0)
         rms2, nh2 = acc._non_periodic_rms(1)
         bound = max(NON_PERIODIC_FRACTION * rms2, floor)
-        out.update(non_periodic_rms_m=nh2, non_periodic_first_half_rms_m=nh1,
-                   non_periodic_bound_m=bound)
+        out.update(
+            non_periodic_rms_m=nh2, non_periodic_first_half_rms_m=nh1, non_periodic_bound_m=bound
+        )
     lo, hi = acc.limits
     if acc.saturated:
-        return False, (f'command at the plant input limits ({lo:g} .. {hi:g} V) in '
-                       f'{acc.saturated} window samples')
+        return False, (
+            f'command at the plant input limits ({lo:g} .. {hi:g} V) in '
+            f'{acc.saturated} window samples'
+        )
     if growth > GROWTH_FACTOR and rise > floor:
-        return False, (f'error envelope grows x{growth:.3g} over the {b.count * block_s:.3g} s '
-                       f'window ({rise * 1e9:.3g} nm; limit x{GROWTH_FACTOR:g})')
+        return False, (
+            f'error envelope grows x{growth:.3g} over the {b.count * block_s:.3g} s '
+            f'window ({rise * 1e9:.3g} nm; limit x{GROWTH_FACTOR:g})'
+        )
     if not folded:
-        return True, (f'finite, no saturation, envelope x{growth:.3g} over {b.count} {unit}; '
-                      'limit cycle not tested (reference not periodic)')
+        return True, (
+            f'finite, no saturation, envelope x{growth:.3g} over {b.count} {unit}; '
+            'limit cycle not tested (reference not periodic)'
+        )
     if nh2 > bound:
         if nh2 < DECAY_RATIO * nh1:
-            return None, (f'not settled: non-periodic error decaying ({nh1 * 1e9:.3g} -> '
-                          f'{nh2 * 1e9:.3g} nm RMS over the window); run longer')
-        return False, (f'limit cycle: e does not repeat period to period, non-periodic part '
-                       f'{nh2 * 1e9:.3g} nm RMS ({nh2 / rms2:.0%} of RMS e) > bound '
-                       f'{bound * 1e9:.3g} nm')
-    return True, (f'finite, no saturation, envelope x{growth:.3g} over {b.count} {unit}, '
-                  f'non-periodic part {nh2 * 1e9:.3g} nm RMS <= bound {bound * 1e9:.3g} nm')
+            return None, (
+                f'not settled: non-periodic error decaying ({nh1 * 1e9:.3g} -> '
+                f'{nh2 * 1e9:.3g} nm RMS over the window); run longer'
+            )
+        return False, (
+            f'limit cycle: e does not repeat period to period, non-periodic part '
+            f'{nh2 * 1e9:.3g} nm RMS ({nh2 / rms2:.0%} of RMS e) > bound '
+            f'{bound * 1e9:.3g} nm'
+        )
+    return True, (
+        f'finite, no saturation, envelope x{growth:.3g} over {b.count} {unit}, '
+        f'non-periodic part {nh2 * 1e9:.3g} nm RMS <= bound {bound * 1e9:.3g} nm'
+    )
 
 
-def stability_verdict(error_m: FloatArray, command_v: FloatArray, reference_m: FloatArray,
-                      sample_period_s: float, voltage_limits_v: tuple[float, float],
-                      period_s: float | None = None, *, finite: bool = True,
-                      linear: dict[str, Any] | None = None, lsb_m: float = 1.2e-9,
-                      noise_std_m: float = 0.0) -> dict[str, Any]:
+def stability_verdict(
+    error_m: FloatArray,
+    command_v: FloatArray,
+    reference_m: FloatArray,
+    sample_period_s: float,
+    voltage_limits_v: tuple[float, float],
+    period_s: float | None = None,
+    *,
+    finite: bool = True,
+    linear: dict[str, Any] | None = None,
+    lsb_m: float = 1.2e-9,
+    noise_std_m: float = 0.0,
+) -> dict[str, Any]:
     """The stability verdict over a window given whole (one :meth:`update` of the accumulator).
 
     Parameters
@@ -328,13 +370,22 @@ def stability_verdict(error_m: FloatArray, command_v: FloatArray, reference_m: F
         ``max_abs_pole``, ``saturated_samples``, ``window_blocks``, ``block_s``,
         ``envelope_growth``, ``non_periodic_rms_m``, ``non_periodic_bound_m``.
     """
-    acc = StabilityAccumulator(int(np.size(error_m)), sample_period_s, period_s,
-                               voltage_limits_v)
+    acc = StabilityAccumulator(int(np.size(error_m)), sample_period_s, period_s, voltage_limits_v)
     if finite:
         acc.update(error_m, command_v, reference_m)
     return acc.verdict(finite=finite, linear=linear, lsb_m=lsb_m, noise_std_m=noise_std_m)
 
 
-__all__ = ['BLOCK_S', 'Blocks', 'DECAY_RATIO', 'GROWTH_FACTOR', 'MIN_BLOCKS', 'MIN_WINDOW_S',
-           'NON_PERIODIC_FRACTION', 'StabilityAccumulator', 'cut_window', 'floor_m',
-           'stability_verdict']
+__all__ = [
+    'BLOCK_S',
+    'Blocks',
+    'DECAY_RATIO',
+    'GROWTH_FACTOR',
+    'MIN_BLOCKS',
+    'MIN_WINDOW_S',
+    'NON_PERIODIC_FRACTION',
+    'StabilityAccumulator',
+    'cut_window',
+    'floor_m',
+    'stability_verdict',
+]

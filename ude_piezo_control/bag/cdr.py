@@ -49,7 +49,8 @@ def _check(payload: bytes | bytearray | memoryview, size: int, type_name: str) -
     if bytes(payload[:4]) != CDR_LE_HEADER:
         raise CdrError(
             f'{type_name} payload starts with {bytes(payload[:4]).hex(" ")}, expected '
-            f'{CDR_LE_HEADER.hex(" ")} (little-endian CDR)')
+            f'{CDR_LE_HEADER.hex(" ")} (little-endian CDR)'
+        )
 
 
 def encode_float64(value: float) -> bytes:
@@ -108,7 +109,7 @@ def encode_float64_many(values: NDArray[np.float64]) -> list[bytes]:
     rows[:, :4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
     rows[:, 4:] = flat.view(np.uint8).reshape(-1, 8)
     blob = rows.tobytes()
-    return [blob[i:i + FLOAT64_SIZE] for i in range(0, len(blob), FLOAT64_SIZE)]
+    return [blob[i : i + FLOAT64_SIZE] for i in range(0, len(blob), FLOAT64_SIZE)]
 
 
 def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
@@ -133,7 +134,8 @@ def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
     """
     if len(payloads) != count * FLOAT64_SIZE:
         raise CdrError(
-            f'{len(payloads)} bytes cannot hold {count} Float64 payloads of {FLOAT64_SIZE} bytes')
+            f'{len(payloads)} bytes cannot hold {count} Float64 payloads of {FLOAT64_SIZE} bytes'
+        )
     rows = np.frombuffer(payloads, dtype=np.uint8).reshape(count, FLOAT64_SIZE)
     header = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
     if count and not bool(np.all(rows[:, :4] == header)):

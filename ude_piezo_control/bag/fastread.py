@@ -76,15 +76,30 @@ class Piece:
 @lru_cache(maxsize=64)
 def _head_dtype(record_size: int) -> np.dtype[Any]:
     """Opcode and length of a record of ``record_size`` bytes (the rest skipped)."""
-    return np.dtype({'names': ['op', 'length'], 'formats': ['u1', '<u8'], 'offsets': [0, 1],
-                     'itemsize': record_size})
+    return np.dtype(
+        {
+            'names': ['op', 'length'],
+            'formats': ['u1', '<u8'],
+            'offsets': [0, 1],
+            'itemsize': record_size,
+        }
+    )
 
 
 @lru_cache(maxsize=64)
 def _message_dtype(payload_size: int) -> np.dtype[Any]:
     """A whole message record with a payload of ``payload_size`` bytes (packed)."""
-    return np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4'),
-                     ('log', '<u8'), ('pub', '<u8'), ('data', 'u1', (payload_size,))])
+    return np.dtype(
+        [
+            ('op', 'u1'),
+            ('length', '<u8'),
+            ('channel', '<u2'),
+            ('sequence', '<u4'),
+            ('log', '<u8'),
+            ('pub', '<u8'),
+            ('data', 'u1', (payload_size,)),
+        ]
+    )
 
 
 def _decompressor(compression: str) -> Callable[[bytes, int], bytes] | None:
@@ -120,7 +135,7 @@ def _chunk_records(handle: BinaryIO, chunk_index: Any) -> bytes:
     pos = _HEAD.size + _CHUNK_FIXED.size
     if pos + name_length + _U64.size > length:
         raise Unsupported(f'chunk at {start}: compression name runs past the chunk')
-    compression = raw[pos:pos + name_length].decode('utf-8')
+    compression = raw[pos : pos + name_length].decode('utf-8')
     pos += name_length
     (data_length,) = _U64.unpack_from(raw, pos)
     pos += _U64.size
@@ -139,7 +154,7 @@ def _period(lengths: Sequence[int]) -> int:
     """Smallest period of ``lengths`` seen at least twice; 0 if none."""
     n = len(lengths)
     for period in range(1, n // 2 + 1):
-        if lengths[period:] == lengths[:n - period]:
+        if lengths[period:] == lengths[: n - period]:
             return period
     return 0
 
@@ -150,8 +165,13 @@ def _run_periods(records: bytes, pos: int, end: int, lengths: Sequence[int]) -> 
     good = (end - pos) // stride
     column = 0
     for n in lengths:
-        heads = np.ndarray((good,), dtype=_head_dtype(_HEAD.size + n), buffer=records,
-                           offset=pos + column, strides=(stride,))
+        heads = np.ndarray(
+            (good,),
+            dtype=_head_dtype(_HEAD.size + n),
+            buffer=records,
+            offset=pos + column,
+            strides=(stride,),
+        )
         bad = (heads['op'] != OP_MESSAGE) | (heads['length'] != n)
         if bool(bad.any()):
             good = int(bad.argmax())
@@ -188,11 +208,18 @@ class _Collector:
         try:
             return self.channels[channel_id]
         except KeyError:
-            raise Unsupported(f'message on channel {channel_id}, which the summary does not '
-                              'list') from None
+            raise Unsupported(
+                f'message on channel {channel_id}, which the summary does not list'
+            ) from None
 
-    def add(self, channel_id: int, log: NDArray[np.uint64], pub: NDArray[np.uint64],
-            rows: NDArray[np.uint8] | None, blobs: list[bytes] | None) -> None:
+    def add(
+        self,
+        channel_id: int,
+        log: NDArray[np.uint64],
+        pub: NDArray[np.uint64],
+        rows: NDArray[np.uint8] | None,
+        blobs: list[bytes] | None,
+    ) -> None:
         if bool(log.max() >= _INT64_LIMIT) or bool(pub.max() >= _INT64_LIMIT):
             raise Unsupported(f'channel {channel_id}: a time >= 2**63 ns')
         self.pieces.setdefault(channel_id, []).append(Piece(log, pub, rows, blobs))
@@ -200,21 +227,33 @@ class _Collector:
 
     def run(self, records: bytes, pos: int, periods: int, payload_size: int) -> None:
         """``periods`` message records of one size from ``pos``, read through a strided view."""
-        view = np.ndarray((periods,), dtype=_message_dtype(payload_size), buffer=records,
-                          offset=pos)
+        view = np.ndarray(
+            (periods,), dtype=_message_dtype(payload_size), buffer=records, offset=pos
+        )
         channel = view['channel']
         for channel_id, idx in _groups(channel):
             if not self.wanted(channel_id):
                 continue
             if idx is None:
-                self.add(channel_id, np.array(view['log'], dtype=np.uint64),
-                         np.array(view['pub'], dtype=np.uint64), np.array(view['data']), None)
+                self.add(
+                    channel_id,
+                    np.array(view['log'], dtype=np.uint64),
+                    np.array(view['pub'], dtype=np.uint64),
+                    np.array(view['data']),
+                    None,
+                )
             else:
-                self.add(channel_id, view['log'][idx].astype(np.uint64, copy=False),
-                         view['pub'][idx].astype(np.uint64, copy=False), view['data'][idx], None)
+                self.add(
+                    channel_id,
+                    view['log'][idx].astype(np.uint64, copy=False),
+                    view['pub'][idx].astype(np.uint64, copy=False),
+                    view['data'][idx],
+                    None,
+                )
 
-    def gathered(self, records: bytes, offsets: NDArray[np.int64],
-                 lengths: NDArray[np.int64]) -> None:
+    def gathered(
+        self, records: bytes, offsets: NDArray[np.int64], lengths: NDArray[np.int64]
+    ) -> None:
         """Message records at ``offsets`` (record order) with body ``lengths``."""
         if not offsets.size:
             return
@@ -233,7 +272,7 @@ class _Collector:
                 rows = _gather(data, starts, int(own[0]))
                 self.add(channel_id, log[sel], pub[sel], rows, None)
             else:
-                blobs = [records[s:s + n] for s, n in zip(starts.tolist(), own.tolist())]
+                blobs = [records[s : s + n] for s, n in zip(starts.tolist(), own.tolist())]
                 self.add(channel_id, log[sel], pub[sel], None, blobs)
 
 
@@ -244,11 +283,12 @@ def _check_other(records: bytes, pos: int, opcode: int, length: int) -> None:
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    stream = ReadDataStream(io.BytesIO(records[pos + _HEAD.size:]))
+    stream = ReadDataStream(io.BytesIO(records[pos + _HEAD.size :]))
     (Schema if opcode == OP_SCHEMA else Channel).read(stream)
     if stream.count != length:
-        raise Unsupported(f'opcode {opcode:#04x} record of length {length} parses to '
-                          f'{stream.count} bytes')
+        raise Unsupported(
+            f'opcode {opcode:#04x} record of length {length} parses to {stream.count} bytes'
+        )
 
 
 def _scan(records: bytes, collector: _Collector) -> None:
@@ -260,8 +300,11 @@ def _scan(records: bytes, collector: _Collector) -> None:
 
     def flush() -> None:
         if single_offsets:
-            collector.gathered(records, np.array(single_offsets, dtype=np.int64),
-                               np.array(single_lengths, dtype=np.int64))
+            collector.gathered(
+                records,
+                np.array(single_offsets, dtype=np.int64),
+                np.array(single_lengths, dtype=np.int64),
+            )
             single_offsets.clear()
             single_lengths.clear()
 
@@ -294,10 +337,14 @@ def _scan(records: bytes, collector: _Collector) -> None:
                 collector.run(records, pos, periods, lengths[0] - _MESSAGE_FIXED)
             else:
                 columns = np.cumsum([0] + [_HEAD.size + n for n in lengths[:-1]])
-                offsets = (pos + columns[None, :]
-                           + stride * np.arange(periods, dtype=np.int64)[:, None]).reshape(-1)
-                collector.gathered(records, offsets.astype(np.int64),
-                                   np.tile(np.array(lengths, dtype=np.int64), periods))
+                offsets = (
+                    pos + columns[None, :] + stride * np.arange(periods, dtype=np.int64)[:, None]
+                ).reshape(-1)
+                collector.gathered(
+                    records,
+                    offsets.astype(np.int64),
+                    np.tile(np.array(lengths, dtype=np.int64), periods),
+                )
             pos += periods * stride
             continue
         whole = other is not None or len(window) < _WINDOW
@@ -312,8 +359,12 @@ def _scan(records: bytes, collector: _Collector) -> None:
     flush()
 
 
-def read_messages(handle: BinaryIO, chunk_indexes: Sequence[Any], channels: Mapping[int, bool],
-                  on_chunk: Callable[[int], None] | None = None) -> dict[int, list[Piece]]:
+def read_messages(
+    handle: BinaryIO,
+    chunk_indexes: Sequence[Any],
+    channels: Mapping[int, bool],
+    on_chunk: Callable[[int], None] | None = None,
+) -> dict[int, list[Piece]]:
     """Every message of the chunks listed, per channel, in chunk-index then record order.
 
     Parameters

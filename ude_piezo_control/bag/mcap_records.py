@@ -98,19 +98,33 @@ def schema(schema_id: int, name: str, encoding: str, data: bytes) -> bytes:
     return record(OP_SCHEMA, body)
 
 
-def channel(channel_id: int, schema_id: int, topic: str, message_encoding: str,
-            meta: Mapping[str, str]) -> bytes:
+def channel(
+    channel_id: int, schema_id: int, topic: str, message_encoding: str, meta: Mapping[str, str]
+) -> bytes:
     """Channel record."""
-    body = (struct.pack('<HH', channel_id, schema_id) + _string(topic) + _string(message_encoding)
-            + _string_map(meta))
+    body = (
+        struct.pack('<HH', channel_id, schema_id)
+        + _string(topic)
+        + _string(message_encoding)
+        + _string_map(meta)
+    )
     return record(OP_CHANNEL, body)
 
 
-def chunk_header(start_ns: int, end_ns: int, uncompressed_size: int, uncompressed_crc: int,
-                 compression: str, compressed_size: int) -> bytes:
+def chunk_header(
+    start_ns: int,
+    end_ns: int,
+    uncompressed_size: int,
+    uncompressed_crc: int,
+    compression: str,
+    compressed_size: int,
+) -> bytes:
     """Everything of a chunk record that precedes its (possibly compressed) records."""
-    fields = (struct.pack('<QQQI', start_ns, end_ns, uncompressed_size, uncompressed_crc)
-              + _string(compression) + _U64.pack(compressed_size))
+    fields = (
+        struct.pack('<QQQI', start_ns, end_ns, uncompressed_size, uncompressed_crc)
+        + _string(compression)
+        + _U64.pack(compressed_size)
+    )
     return RECORD_PREFIX.pack(OP_CHUNK, len(fields) + compressed_size) + fields
 
 
@@ -119,13 +133,25 @@ def message_index(channel_id: int, entries: bytes) -> bytes:
     return record(OP_MESSAGE_INDEX, _U16.pack(channel_id) + _bytes(entries))
 
 
-def chunk_index(start_ns: int, end_ns: int, chunk_offset: int, chunk_length: int,
-                index_offsets: Mapping[int, int], index_length: int, compression: str,
-                compressed_size: int, uncompressed_size: int) -> bytes:
+def chunk_index(
+    start_ns: int,
+    end_ns: int,
+    chunk_offset: int,
+    chunk_length: int,
+    index_offsets: Mapping[int, int],
+    index_length: int,
+    compression: str,
+    compressed_size: int,
+    uncompressed_size: int,
+) -> bytes:
     """Chunk index record (summary section)."""
-    body = (struct.pack('<QQQQ', start_ns, end_ns, chunk_offset, chunk_length)
-            + _u16_u64_map(index_offsets) + _U64.pack(index_length) + _string(compression)
-            + struct.pack('<QQ', compressed_size, uncompressed_size))
+    body = (
+        struct.pack('<QQQQ', start_ns, end_ns, chunk_offset, chunk_length)
+        + _u16_u64_map(index_offsets)
+        + _U64.pack(index_length)
+        + _string(compression)
+        + struct.pack('<QQ', compressed_size, uncompressed_size)
+    )
     return record(OP_CHUNK_INDEX, body)
 
 
@@ -139,13 +165,28 @@ def metadata_index(offset: int, length: int, name: str) -> bytes:
     return record(OP_METADATA_INDEX, struct.pack('<QQ', offset, length) + _string(name))
 
 
-def statistics(message_count: int, schema_count: int, channel_count: int, metadata_count: int,
-               chunk_count: int, start_ns: int, end_ns: int,
-               channel_counts: Mapping[int, int]) -> bytes:
+def statistics(
+    message_count: int,
+    schema_count: int,
+    channel_count: int,
+    metadata_count: int,
+    chunk_count: int,
+    start_ns: int,
+    end_ns: int,
+    channel_counts: Mapping[int, int],
+) -> bytes:
     """Statistics record (summary section); this writer never writes attachments."""
-    body = (struct.pack('<QHIIIIQQ', message_count, schema_count, channel_count, 0,
-                        metadata_count, chunk_count, start_ns, end_ns)
-            + _u16_u64_map(channel_counts))
+    body = struct.pack(
+        '<QHIIIIQQ',
+        message_count,
+        schema_count,
+        channel_count,
+        0,
+        metadata_count,
+        chunk_count,
+        start_ns,
+        end_ns,
+    ) + _u16_u64_map(channel_counts)
     return record(OP_STATISTICS, body)
 
 

@@ -25,10 +25,25 @@ __all__ = [
 
 SEPARATOR = '=' * 80
 
-_PRIMITIVES = frozenset({
-    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
-    'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring',
-})
+_PRIMITIVES = frozenset(
+    {
+        'bool',
+        'byte',
+        'char',
+        'float32',
+        'float64',
+        'int8',
+        'uint8',
+        'int16',
+        'uint16',
+        'int32',
+        'uint32',
+        'int64',
+        'uint64',
+        'string',
+        'wstring',
+    }
+)
 
 _NAME = '[A-Za-z][A-Za-z0-9_]*'
 _TYPE_RE = re.compile(rf'^({_NAME})/(?:({_NAME})/)?({_NAME})$')
@@ -68,12 +83,9 @@ _FALLBACK_MSG: dict[str, str] = {
 }
 
 _FALLBACK_HASH: dict[str, str] = {
-    'std_msgs/msg/Float64':
-        'RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a',
-    'rosgraph_msgs/msg/Clock':
-        'RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564',
-    'builtin_interfaces/msg/Time':
-        'RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197',
+    'std_msgs/msg/Float64': 'RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a',  # noqa: E501
+    'rosgraph_msgs/msg/Clock': 'RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564',  # noqa: E501
+    'builtin_interfaces/msg/Time': 'RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197',  # noqa: E501
 }
 
 
@@ -102,7 +114,8 @@ def split_type_name(type_name: str) -> tuple[str, str, str]:
     match = _TYPE_RE.match(type_name)
     if match is None:
         raise MessageDefinitionError(
-            f'type name {type_name!r} is not of the form pkg/msg/Name or pkg/Name')
+            f'type name {type_name!r} is not of the form pkg/msg/Name or pkg/Name'
+        )
     package, namespace, name = match.groups()
     return package, namespace or 'msg', name
 
@@ -144,7 +157,8 @@ def _msg_text(type_name: str) -> str:
     except KeyError:
         raise MessageDefinitionError(
             f'no .msg definition of {full} in the ament share directories '
-            f'({", ".join(str(s) for s in _share_dirs())}) and none built in') from None
+            f'({", ".join(str(s) for s in _share_dirs())}) and none built in'
+        ) from None
 
 
 def _dependencies(text: str, package: str) -> list[str]:

@@ -24,8 +24,14 @@ INFINITE_NS = 2**63 - 1
 HISTORIES = ('system_default', 'keep_last', 'keep_all', 'unknown')
 RELIABILITIES = ('system_default', 'reliable', 'best_effort', 'unknown', 'best_available')
 DURABILITIES = ('system_default', 'transient_local', 'volatile', 'unknown', 'best_available')
-LIVELINESSES = ('system_default', 'automatic', 'manual_by_node', 'manual_by_topic', 'unknown',
-                'best_available')
+LIVELINESSES = (
+    'system_default',
+    'automatic',
+    'manual_by_node',
+    'manual_by_topic',
+    'unknown',
+    'best_available',
+)
 
 
 @dataclass(frozen=True)
@@ -92,22 +98,25 @@ class Qos:
         str
             The item, without a trailing newline.
         """
+
         def duration(name: str, ns: int) -> str:
             sec, nsec = divmod(ns, 1_000_000_000)
             return f'  {name}:\n    sec: {sec}\n    nsec: {nsec}'
 
-        return '\n'.join((
-            f'- history: {self.history}',
-            f'  depth: {self.depth}',
-            f'  reliability: {self.reliability}',
-            f'  durability: {self.durability}',
-            duration('deadline', self.deadline_ns),
-            duration('lifespan', self.lifespan_ns),
-            f'  liveliness: {self.liveliness}',
-            duration('liveliness_lease_duration', self.liveliness_lease_duration_ns),
-            '  avoid_ros_namespace_conventions: '
-            + ('true' if self.avoid_ros_namespace_conventions else 'false'),
-        ))
+        return '\n'.join(
+            (
+                f'- history: {self.history}',
+                f'  depth: {self.depth}',
+                f'  reliability: {self.reliability}',
+                f'  durability: {self.durability}',
+                duration('deadline', self.deadline_ns),
+                duration('lifespan', self.lifespan_ns),
+                f'  liveliness: {self.liveliness}',
+                duration('liveliness_lease_duration', self.liveliness_lease_duration_ns),
+                '  avoid_ros_namespace_conventions: '
+                + ('true' if self.avoid_ros_namespace_conventions else 'false'),
+            )
+        )
 
 
 def serialize_qos_profiles(profiles: Qos | list[Qos] | tuple[Qos, ...]) -> str:

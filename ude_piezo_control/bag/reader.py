@@ -186,12 +186,18 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
         if names is None or names == []:
             raise BagError(meta, 'relative_file_paths is empty')
         if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
-            raise BagError(meta, 'relative_file_paths must be a list of file names, not '
-                           f'{type(names).__name__} {str(names)[:60]!r}')
+            raise BagError(
+                meta,
+                'relative_file_paths must be a list of file names, not '
+                f'{type(names).__name__} {str(names)[:60]!r}',
+            )
         doubled = sorted({n for n in names if names.count(n) > 1})
         if doubled:
-            raise BagError(meta, f'relative_file_paths lists {", ".join(doubled)} more than '
-                           'once (its messages would be read twice)')
+            raise BagError(
+                meta,
+                f'relative_file_paths lists {", ".join(doubled)} more than '
+                'once (its messages would be read twice)',
+            )
         files = [path / n for n in names]
         for f in files:
             if not f.is_file():
@@ -199,15 +205,24 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
         listed = {f.resolve() for f in files}
         unlisted = sorted(f.name for f in path.glob('*.mcap') if f.resolve() not in listed)
         if unlisted:
-            raise BagError(meta, f'does not list {", ".join(unlisted)}, which lies in the bag '
-                           'directory: add it to relative_file_paths, or remove it, or read '
-                           'the .mcap file by name')
-        for key, kind in (('message_count', int), ('topics_with_message_count', list),
-                          ('version', int)):
+            raise BagError(
+                meta,
+                f'does not list {", ".join(unlisted)}, which lies in the bag '
+                'directory: add it to relative_file_paths, or remove it, or read '
+                'the .mcap file by name',
+            )
+        for key, kind in (
+            ('message_count', int),
+            ('topics_with_message_count', list),
+            ('version', int),
+        ):
             value = info.get(key)
             if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
-                raise BagError(meta, f'{key} must be {"an integer" if kind is int else "a list"}'
-                               f', not {type(value).__name__} {str(value)[:60]!r}')
+                raise BagError(
+                    meta,
+                    f'{key} must be {"an integer" if kind is int else "a list"}'
+                    f', not {type(value).__name__} {str(value)[:60]!r}',
+                )
         return files, info
     found = sorted(path.glob('*.mcap'))
     if len(found) != 1:
@@ -255,15 +270,23 @@ def _check_finished(path: Path, handle: Any) -> None:
         raise BagError(path, f'is truncated ({size} bytes, no footer)')
     handle.seek(size - len(MAGIC))
     if handle.read(len(MAGIC)) != MAGIC:
-        raise BagError(path, 'is unfinished or truncated (no footer magic at the end); '
-                       'ude_piezo_control.bag.recover can rewrite its complete chunks')
+        raise BagError(
+            path,
+            'is unfinished or truncated (no footer magic at the end); '
+            'ude_piezo_control.bag.recover can rewrite its complete chunks',
+        )
     handle.seek(0)
 
 
-def _read_chunks_fast(path: Path, handle: Any, summary: Any,
-                      by_channel: Mapping[int, _Accumulator | None],
-                      progress: ProgressCallback | None, done: int, total: int
-                      ) -> tuple[dict[int, list[fastread.Piece]] | None, int]:
+def _read_chunks_fast(
+    path: Path,
+    handle: Any,
+    summary: Any,
+    by_channel: Mapping[int, _Accumulator | None],
+    progress: ProgressCallback | None,
+    done: int,
+    total: int,
+) -> tuple[dict[int, list[fastread.Piece]] | None, int]:
     """The file's messages per channel via `fastread`, or None to read it with mcap.
 
     Also returns the last ``messages_read`` passed to ``progress`` (-1 if none), so that the
@@ -272,8 +295,13 @@ def _read_chunks_fast(path: Path, handle: Any, summary: Any,
     owners: dict[int, int] = {}
     for channel_id, acc in by_channel.items():
         if acc is not None and owners.setdefault(id(acc), channel_id) != channel_id:
-            _log.debug('%s: fast path not taken (channels %d and %d share topic %s); '
-                       'reading with mcap', path, owners[id(acc)], channel_id, acc.name)
+            _log.debug(
+                '%s: fast path not taken (channels %d and %d share topic %s); reading with mcap',
+                path,
+                owners[id(acc)],
+                channel_id,
+                acc.name,
+            )
             return None, -1
     channels = {channel_id: acc is not None for channel_id, acc in by_channel.items()}
     state = {'read': 0, 'reported': -1}
@@ -296,16 +324,24 @@ def _read_chunks_fast(path: Path, handle: Any, summary: Any,
     except _CallbackFailed as failed:
         raise failed.error from None
     except Exception as exc:  # noqa: BLE001 - anything unusual: let mcap read the file
-        _log.debug('%s: fast path not taken (%s: %s); reading with mcap', path,
-                   type(exc).__name__, exc)
+        _log.debug(
+            '%s: fast path not taken (%s: %s); reading with mcap', path, type(exc).__name__, exc
+        )
         return None, state['reported']
     return pieces, state['reported']
 
 
-def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator],
-               metadata: dict[str, dict[str, str]], progress: ProgressCallback | None,
-               done: int, total_hint: int | None) -> tuple[int, int]:
+def _read_file(
+    path: Path,
+    wanted: set[str] | None,
+    accs: dict[str, _Accumulator],
+    metadata: dict[str, dict[str, str]],
+    progress: ProgressCallback | None,
+    done: int,
+    total_hint: int | None,
+) -> tuple[int, int]:
     from mcap.reader import make_reader
+
     try:
         handle = open(path, 'rb')
     except OSError as exc:
@@ -330,15 +366,19 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
                     continue
                 acc = accs.get(channel.topic)
                 if acc is None:
-                    acc = _Accumulator(channel.topic, type_name,
-                                       channel.metadata.get('offered_qos_profiles', ''),
-                                       channel.metadata.get('topic_type_hash', ''))
+                    acc = _Accumulator(
+                        channel.topic,
+                        type_name,
+                        channel.metadata.get('offered_qos_profiles', ''),
+                        channel.metadata.get('topic_type_hash', ''),
+                    )
                     accs[channel.topic] = acc
                 by_channel[channel_id] = acc
             pieces, reported = None, -1
             if USE_FAST_PATH:
-                pieces, reported = _read_chunks_fast(path, handle, summary, by_channel, progress,
-                                                     done, total)
+                pieces, reported = _read_chunks_fast(
+                    path, handle, summary, by_channel, progress, done, total
+                )
             read: dict[int, int] = {}
             if pieces is not None:
                 for channel_id, parts in pieces.items():
@@ -356,9 +396,12 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
                     if acc is None:
                         continue
                     if message.log_time >= _INT64_LIMIT or message.publish_time >= _INT64_LIMIT:
-                        raise BagError(path, f'{channel.topic}: a message time of '
-                                       f'{max(message.log_time, message.publish_time)} ns is '
-                                       'beyond 2**63 (a damaged record)')
+                        raise BagError(
+                            path,
+                            f'{channel.topic}: a message time of '
+                            f'{max(message.log_time, message.publish_time)} ns is '
+                            'beyond 2**63 (a damaged record)',
+                        )
                     read[channel.id] = read.get(channel.id, 0) + 1
                     acc.log.append(message.log_time)
                     acc.pub.append(message.publish_time)
@@ -376,13 +419,17 @@ def _read_file(path: Path, wanted: set[str] | None, accs: dict[str, _Accumulator
         except BagError:
             raise
         except Exception as exc:  # noqa: BLE001 - any failure inside mcap means a bad file
-            raise BagError(path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); '
-                           '`ude-piezo bag recover` rewrites the intact chunks') from None
+            raise BagError(
+                path,
+                f'corrupt MCAP data ({type(exc).__name__}: {exc}); '
+                '`ude-piezo bag recover` rewrites the intact chunks',
+            ) from None
     return done, total
 
 
-def _check_statistics(path: Path, summary: Any, by_channel: Mapping[int, Any],
-                      read: Mapping[int, int]) -> None:
+def _check_statistics(
+    path: Path, summary: Any, by_channel: Mapping[int, Any], read: Mapping[int, int]
+) -> None:
     """Messages read per channel against the file's statistics record: a damaged chunk index
     or record length in a file without chunk CRCs would otherwise lose messages silently."""
     stats = summary.statistics
@@ -397,9 +444,12 @@ def _check_statistics(path: Path, summary: Any, by_channel: Mapping[int, Any],
         if listed is not None and listed != got:
             short.append(f'{acc.name} {got} of {listed}')
     if short:
-        raise BagError(path, 'the chunks hold other message counts than the statistics record '
-                       f'lists ({", ".join(short)}): a damaged file; `ude-piezo bag recover` '
-                       'rewrites the intact chunks')
+        raise BagError(
+            path,
+            'the chunks hold other message counts than the statistics record '
+            f'lists ({", ".join(short)}): a damaged file; `ude-piezo bag recover` '
+            'rewrites the intact chunks',
+        )
 
 
 def _rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
@@ -407,7 +457,7 @@ def _rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
     if size == 0:
         return [b''] * count
     blob = rows.tobytes()
-    return [blob[i:i + size] for i in range(0, count * size, size)]
+    return [blob[i : i + size] for i in range(0, count * size, size)]
 
 
 def _flatten(acc: _Accumulator) -> tuple[NDArray[np.int64], NDArray[np.int64], list[bytes]]:
@@ -429,8 +479,13 @@ def _flatten(acc: _Accumulator) -> tuple[NDArray[np.int64], NDArray[np.int64], l
     return np.concatenate(logs), np.concatenate(pubs), data
 
 
-def _topic(acc: _Accumulator, log: NDArray[np.int64], pub: NDArray[np.int64],
-           values: NDArray[Any] | None, payloads: list[bytes] | None) -> TopicData:
+def _topic(
+    acc: _Accumulator,
+    log: NDArray[np.int64],
+    pub: NDArray[np.int64],
+    values: NDArray[Any] | None,
+    payloads: list[bytes] | None,
+) -> TopicData:
     return TopicData(
         name=acc.name,
         type_name=acc.type_name,
@@ -458,7 +513,7 @@ def _decode_rows(acc: _Accumulator, keep_payloads: bool) -> TopicData | None:
         return None
     log = np.concatenate([p.log for p in pieces]).astype(np.int64)
     pub = np.concatenate([p.pub for p in pieces]).astype(np.int64)
-    rows = np.concatenate([p.rows for p in pieces])  # type: ignore[misc]
+    rows = np.concatenate([p.rows for p in pieces])
     count = int(log.size)
     if count > 1 and bool(np.any(log[1:] < log[:-1])):
         order = np.argsort(log, kind='stable')
@@ -501,13 +556,16 @@ def _decode(acc: _Accumulator, keep_payloads: bool, source: Path) -> TopicData:
             values = np.array([s * 1_000_000_000 + n for s, n in pairs], dtype=np.int64)
     except cdr.CdrError as exc:
         raise BagError(source, f'topic {acc.name}: {exc}') from None
-    return _topic(acc, log, pub, values,
-                  list(data) if keep_payloads or values is None else None)
+    return _topic(acc, log, pub, values, list(data) if keep_payloads or values is None else None)
 
 
-def read_bag(path: str | Path, *, topics: Iterable[str] | None = None,
-             progress: ProgressCallback | None = None,
-             keep_payloads: bool = False) -> BagContents:
+def read_bag(
+    path: str | Path,
+    *,
+    topics: Iterable[str] | None = None,
+    progress: ProgressCallback | None = None,
+    keep_payloads: bool = False,
+) -> BagContents:
     """Read a finished bag into per-topic numpy arrays.
 
     Parameters
@@ -549,8 +607,9 @@ def read_bag(path: str | Path, *, topics: Iterable[str] | None = None,
     hashes: Mapping[str, str] = {}
     if info is not None:
         hashes = {
-            str(t['topic_metadata']['name']): str(t['topic_metadata'].get('type_description_hash')
-                                                  or '')
+            str(t['topic_metadata']['name']): str(
+                t['topic_metadata'].get('type_description_hash') or ''
+            )
             for t in info.get('topics_with_message_count') or []
             if isinstance(t, dict) and isinstance(t.get('topic_metadata'), dict)
         }
@@ -565,5 +624,12 @@ def read_bag(path: str | Path, *, topics: Iterable[str] | None = None,
         except ValueError:
             parameters[key] = text
     version = metadata.get(VERSION_METADATA, {}).get('package_version')
-    return BagContents(path=root, files=files, topics=decoded, metadata=metadata,
-                       parameters=parameters, package_version=version, bag_info=info)
+    return BagContents(
+        path=root,
+        files=files,
+        topics=decoded,
+        metadata=metadata,
+        parameters=parameters,
+        package_version=version,
+        bag_info=info,
+    )

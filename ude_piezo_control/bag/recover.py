@@ -38,8 +38,13 @@ from .mcap_records import (
     OP_SCHEMA,
     RECORD_PREFIX,
 )
-from .writer import PROGRESS_SUFFIX, VERSION_METADATA, BagWriter, bag_file_name
-from .writer import write_metadata_yaml
+from .writer import (
+    PROGRESS_SUFFIX,
+    VERSION_METADATA,
+    BagWriter,
+    bag_file_name,
+    write_metadata_yaml,
+)
 
 __all__ = ['RecoveryReport', 'recover']
 
@@ -112,24 +117,35 @@ class RecoveryReport:
 
     def summary(self) -> str:
         """A few lines for a terminal."""
-        lines = [f'{self.source}: {self.file_size} bytes, {self.readable_bytes} readable, '
-                 f'{self.unreadable_tail_bytes} unreadable at the tail']
+        lines = [
+            f'{self.source}: {self.file_size} bytes, {self.readable_bytes} readable, '
+            f'{self.unreadable_tail_bytes} unreadable at the tail'
+        ]
         if not self.rewritten:
             lines.append('  already finished; nothing rewritten')
             return '\n'.join(lines)
-        lines.append(f'  -> {self.output}: {self.total_recovered} messages from '
-                     f'{self.chunks_recovered} chunks ({self.chunks_damaged} damaged chunks, '
-                     f'{self.orphan_messages} orphan messages dropped)')
+        lines.append(
+            f'  -> {self.output}: {self.total_recovered} messages from '
+            f'{self.chunks_recovered} chunks ({self.chunks_damaged} damaged chunks, '
+            f'{self.orphan_messages} orphan messages dropped)'
+        )
         if self.had_footer and self.chunks_damaged:
-            lines.append(f'  the file was finished, but {self.chunks_damaged} chunk(s) failed '
-                         'their CRC or did not parse: their messages are lost')
-        said = ('writer had recorded' if self.expected_source != 'statistics'
-                else "file's statistics listed")
+            lines.append(
+                f'  the file was finished, but {self.chunks_damaged} chunk(s) failed '
+                'their CRC or did not parse: their messages are lost'
+            )
+        said = (
+            'writer had recorded'
+            if self.expected_source != 'statistics'
+            else "file's statistics listed"
+        )
         for topic, n in self.recovered.items():
             line = f'  {topic}: {n} recovered'
             if self.expected is not None and topic in self.expected:
-                line += (f', {said} {self.expected[topic]}, '
-                         f'lost >= {(self.lost_at_least or {}).get(topic, 0)}')
+                line += (
+                    f', {said} {self.expected[topic]}, '
+                    f'lost >= {(self.lost_at_least or {}).get(topic, 0)}'
+                )
             lines.append(line)
         return '\n'.join(lines)
 
@@ -155,8 +171,7 @@ def _locate(path: Path) -> tuple[Path, Path, bool]:
         return found[0], path, True
     if path.is_file():
         directory = path.parent
-        in_bag = (path.name == bag_file_name(directory)
-                  or (directory / 'metadata.yaml').is_file())
+        in_bag = path.name == bag_file_name(directory) or (directory / 'metadata.yaml').is_file()
         return path, directory, in_bag
     raise BagError(path, 'no such bag file or directory')
 
@@ -253,9 +268,20 @@ def recover(path: str | Path) -> RecoveryReport:
                 expected, expected_source = counts, 'statistics'
         if records and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
             return RecoveryReport(
-                source=mcap_path, output=None, rewritten=False, recovered={}, expected=expected,
-                lost_at_least=None, chunks_recovered=0, chunks_damaged=0, orphan_messages=0,
-                file_size=size, readable_bytes=size, unreadable_tail_bytes=0, had_footer=True)
+                source=mcap_path,
+                output=None,
+                rewritten=False,
+                recovered={},
+                expected=expected,
+                lost_at_least=None,
+                chunks_recovered=0,
+                chunks_damaged=0,
+                orphan_messages=0,
+                file_size=size,
+                readable_bytes=size,
+                unreadable_tail_bytes=0,
+                had_footer=True,
+            )
 
         final_name = mcap_path.name
         damaged = _unique(mcap_path.with_name(final_name + '.damaged'))
@@ -264,12 +290,26 @@ def recover(path: str | Path) -> RecoveryReport:
         temp_path.unlink(missing_ok=True)
         _check_room(directory, size)
         try:
-            return _rewrite(handle, mcap_path, directory, in_bag, size, expected,
-                            expected_source, damaged, temp_path, metadata_yaml, progress_path)
+            return _rewrite(
+                handle,
+                mcap_path,
+                directory,
+                in_bag,
+                size,
+                expected,
+                expected_source,
+                damaged,
+                temp_path,
+                metadata_yaml,
+                progress_path,
+            )
         except OSError as exc:
             temp_path.unlink(missing_ok=True)  # never a partial file
-            raise BagError(directory, f'recovery failed writing {temp_path.name}: '
-                           f'{exc.strerror or exc}; the damaged file is untouched') from None
+            raise BagError(
+                directory,
+                f'recovery failed writing {temp_path.name}: '
+                f'{exc.strerror or exc}; the damaged file is untouched',
+            ) from None
         except BagError:
             temp_path.unlink(missing_ok=True)
             raise
@@ -280,21 +320,38 @@ def _check_room(directory: Path, needed: int) -> None:
     free = shutil.disk_usage(directory).free
     want = needed + (1 << 20)
     if free < want:
-        raise BagError(directory, f'no room to recover in place: needs about {want / 1e6:.1f} '
-                       f'MB free there, has {free / 1e6:.1f} MB; copy the bag directory to a '
-                       'disk with room and recover the copy (nothing was changed)')
+        raise BagError(
+            directory,
+            f'no room to recover in place: needs about {want / 1e6:.1f} '
+            f'MB free there, has {free / 1e6:.1f} MB; copy the bag directory to a '
+            'disk with room and recover the copy (nothing was changed)',
+        )
 
 
-def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag: bool,
-             size: int, expected: dict[str, int] | None, expected_source: str | None,
-             damaged: Path, temp_path: Path, metadata_yaml: Path,
-             progress_path: Path) -> RecoveryReport:
+def _rewrite(
+    handle: io.BufferedReader,
+    mcap_path: Path,
+    directory: Path,
+    in_bag: bool,
+    size: int,
+    expected: dict[str, int] | None,
+    expected_source: str | None,
+    damaged: Path,
+    temp_path: Path,
+    metadata_yaml: Path,
+    progress_path: Path,
+) -> RecoveryReport:
     """Write the intact records of ``handle`` to ``temp_path``, then swap the files."""
     from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
     final_name = mcap_path.name
-    writer = BagWriter(directory, file_name=temp_path.name, listed_file_name=final_name,
-                       write_metadata_yaml=False, progress_interval_s=None)
+    writer = BagWriter(
+        directory,
+        file_name=temp_path.name,
+        listed_file_name=final_name,
+        write_metadata_yaml=False,
+        progress_interval_s=None,
+    )
     schemas: dict[int, Any] = {}
     topics: dict[int, str] = {}
     pending: dict[int, Any] = {}
@@ -306,6 +363,7 @@ def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag
     readable = len(MAGIC)
     had_footer = False
     with writer:
+
         def add_channel(ch: Any) -> None:
             schema = schemas.get(ch.schema_id)
             if schema is None:
@@ -313,10 +371,13 @@ def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag
                 return
             if ch.topic not in writer.counts:
                 writer.add_topic(
-                    ch.topic, schema.name, ch.metadata.get('offered_qos_profiles', ''),
+                    ch.topic,
+                    schema.name,
+                    ch.metadata.get('offered_qos_profiles', ''),
                     type_description_hash=ch.metadata.get('topic_type_hash') or None,
                     definition=schema.data.decode('utf-8', errors='replace'),
-                    definition_encoding=schema.encoding)
+                    definition_encoding=schema.encoding,
+                )
             topics[ch.id] = ch.topic
             recovered.setdefault(ch.topic, 0)
 
@@ -344,16 +405,16 @@ def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag
                 writer.add_metadata(record.name, dict(record.metadata))
                 metadata_names.append(record.name)
                 if record.name == VERSION_METADATA and 'package_version' in record.metadata:
-                    writer.custom_data['ude_piezo_control.package_version'] = \
-                        record.metadata['package_version']
+                    writer.custom_data['ude_piezo_control.package_version'] = record.metadata[
+                        'package_version'
+                    ]
 
         for opcode, offset, raw in _frame(handle, size):
             readable = offset + len(raw)
             if opcode == OP_FOOTER:
                 had_footer = True
                 break
-            if opcode not in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK,
-                              OP_METADATA):
+            if opcode not in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_METADATA):
                 continue  # indexes and summary records are rebuilt by the writer
             try:
                 parsed = _parse(raw)
@@ -389,11 +450,23 @@ def _rewrite(handle: io.BufferedReader, mcap_path: Path, directory: Path, in_bag
     if expected is not None:
         lost = {t: max(0, n - recovered.get(t, 0)) for t, n in expected.items()}
     return RecoveryReport(
-        source=damaged, output=mcap_path, rewritten=True, recovered=recovered,
-        expected=expected, lost_at_least=lost, chunks_recovered=chunks_ok,
-        chunks_damaged=chunks_bad, orphan_messages=orphans, file_size=size,
-        readable_bytes=readable, unreadable_tail_bytes=size - readable, had_footer=had_footer,
-        metadata_records=metadata_names, renamed=renamed, expected_source=expected_source)
+        source=damaged,
+        output=mcap_path,
+        rewritten=True,
+        recovered=recovered,
+        expected=expected,
+        lost_at_least=lost,
+        chunks_recovered=chunks_ok,
+        chunks_damaged=chunks_bad,
+        orphan_messages=orphans,
+        file_size=size,
+        readable_bytes=readable,
+        unreadable_tail_bytes=size - readable,
+        had_footer=had_footer,
+        metadata_records=metadata_names,
+        renamed=renamed,
+        expected_source=expected_source,
+    )
 
 
 def _chunk_intact(raw: bytes) -> bool:
@@ -404,11 +477,11 @@ def _chunk_intact(raw: bytes) -> bool:
         pos = RECORD_PREFIX.size + 16
         size, crc, name_length = struct.unpack_from('<QII', raw, pos)
         pos += 16
-        compression = raw[pos:pos + name_length].decode('ascii')
+        compression = raw[pos : pos + name_length].decode('ascii')
         pos += name_length
         (length,) = struct.unpack_from('<Q', raw, pos)
         pos += 8
-        data = raw[pos:pos + length]
+        data = raw[pos : pos + length]
         if len(data) != length:
             return False
         if compression == 'zstd':
@@ -416,7 +489,7 @@ def _chunk_intact(raw: bytes) -> bool:
 
             data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
         elif compression == 'lz4':
-            import lz4.frame  # type: ignore[import-not-found,import-untyped]
+            import lz4.frame
 
             data = lz4.frame.decompress(data)
         elif compression != '':
@@ -446,9 +519,11 @@ def _statistics_counts(path: Path) -> dict[str, int] | None:
             summary = make_reader(f).get_summary()
         if summary is None or summary.statistics is None:
             return None
-        return {summary.channels[cid].topic: int(n)
-                for cid, n in summary.statistics.channel_message_counts.items()
-                if cid in summary.channels}
+        return {
+            summary.channels[cid].topic: int(n)
+            for cid, n in summary.statistics.channel_message_counts.items()
+            if cid in summary.channels
+        }
     except Exception:  # noqa: BLE001 - a damaged summary only means no expectation
         return None
 

@@ -34,6 +34,9 @@ from .errors import BagError
 from .msgdefs import message_definition, split_type_name, type_hash
 from .qos import Qos, serialize_qos_profiles
 
+#: The offered QoS recorded for a topic when none is given (`Qos` defaults).
+DEFAULT_QOS = Qos()
+
 __all__ = [
     'BagWriter',
     'DEFAULT_CHUNK_SIZE',
@@ -80,8 +83,12 @@ def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
         The file written.
     """
     target = Path(directory) / 'metadata.yaml'
-    text = yaml.safe_dump({'rosbag2_bagfile_information': dict(info)}, sort_keys=False,
-                          default_flow_style=False, width=math.inf)
+    text = yaml.safe_dump(
+        {'rosbag2_bagfile_information': dict(info)},
+        sort_keys=False,
+        default_flow_style=False,
+        width=math.inf,
+    )
     tmp = target.with_name('.metadata.yaml.tmp')
     with open(tmp, 'w', encoding='utf-8') as out:
         out.write(text)
@@ -94,8 +101,9 @@ def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
 class _Channel:
     __slots__ = ('id', 'topic', 'type_name', 'qos', 'type_hash', 'count', 'index', 'index_parts')
 
-    def __init__(self, channel_id: int, topic: str, type_name: str, qos: str,
-                 type_hash_: str) -> None:
+    def __init__(
+        self, channel_id: int, topic: str, type_name: str, qos: str, type_hash_: str
+    ) -> None:
         self.id = channel_id
         self.topic = topic
         self.type_name = type_name
@@ -149,15 +157,22 @@ class BagWriter:
     ...     bag.write('/y', encode_float64(1e-6), log_time_ns=10, publish_time_ns=9)
     """
 
-    def __init__(self, directory: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 compression: str | None = None, custom_data: Mapping[str, str] | None = None,
-                 file_name: str | None = None, write_metadata_yaml: bool = True,
-                 progress_interval_s: float | None = 0.5,
-                 listed_file_name: str | None = None) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        compression: str | None = None,
+        custom_data: Mapping[str, str] | None = None,
+        file_name: str | None = None,
+        write_metadata_yaml: bool = True,
+        progress_interval_s: float | None = 0.5,
+        listed_file_name: str | None = None,
+    ) -> None:
         if chunk_size < 1:
             raise ValueError(f'chunk_size = {chunk_size!r}: must be >= 1 byte')
         if compression not in (None, '', 'zstd'):
-            raise ValueError(f'compression = {compression!r}: must be None or \'zstd\'')
+            raise ValueError(f"compression = {compression!r}: must be None or 'zstd'")
         if progress_interval_s is not None and not progress_interval_s > 0:
             raise ValueError(f'progress_interval_s = {progress_interval_s!r}: must be > 0 or None')
         self.directory = Path(directory)
@@ -175,10 +190,12 @@ class BagWriter:
         self._compress: Callable[[bytes], bytes] | None = None
         if self._compression:
             import zstandard
+
             self._compress = zstandard.ZstdCompressor().compress
         self._write_yaml = write_metadata_yaml
-        self._progress_interval_ns = (None if progress_interval_s is None
-                                      else int(progress_interval_s * 1e9))
+        self._progress_interval_ns = (
+            None if progress_interval_s is None else int(progress_interval_s * 1e9)
+        )
         self._next_progress_ns = 0
         try:
             self._file = open(self.path, 'xb', buffering=0)
@@ -210,18 +227,27 @@ class BagWriter:
     def __enter__(self) -> BagWriter:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         # Finish the file even when the body raised: what was written stays readable.
         self.close()
 
     # -- registration ----------------------------------------------------------------------------
 
-    def add_topic(self, name: str, type_name: str,
-                  qos: Qos | Sequence[Qos] | str = Qos(), *,
-                  type_description_hash: str | None = None,
-                  definition: str | None = None,
-                  definition_encoding: str = 'ros2msg') -> int:
+    def add_topic(
+        self,
+        name: str,
+        type_name: str,
+        qos: Qos | Sequence[Qos] | str = DEFAULT_QOS,
+        *,
+        type_description_hash: str | None = None,
+        definition: str | None = None,
+        definition_encoding: str = 'ros2msg',
+    ) -> int:
         """Register a topic (an MCAP channel with its schema).
 
         Parameters
@@ -268,10 +294,14 @@ class BagWriter:
             self._schemas[full_type] = (schema_id, data)
             self._emit(data)
         schema_id = self._schemas[full_type][0]
-        qos_text = qos if isinstance(qos, str) else serialize_qos_profiles(
-            qos if isinstance(qos, Qos) else list(qos))
-        digest = (type_description_hash if type_description_hash is not None
-                  else type_hash(full_type))
+        qos_text = (
+            qos
+            if isinstance(qos, str)
+            else serialize_qos_profiles(qos if isinstance(qos, Qos) else list(qos))
+        )
+        digest = (
+            type_description_hash if type_description_hash is not None else type_hash(full_type)
+        )
         channel = _Channel(len(self._channels) + 1, name, full_type, qos_text, digest)
         self._channels.append(channel)
         self._by_topic[name] = channel
@@ -291,7 +321,7 @@ class BagWriter:
         """
         self._check_open()
         if name == 'rosbag2':
-            raise ValueError('metadata record name \'rosbag2\' is reserved for the bag writer')
+            raise ValueError("metadata record name 'rosbag2' is reserved for the bag writer")
         self._add_metadata(name, entries)
 
     def write_run_info(self, parameters: Mapping[str, Any], package_version: str) -> None:
@@ -310,16 +340,22 @@ class BagWriter:
         and `VERSION_METADATA` (``package_version``); the version also goes into
         ``custom_data`` of ``metadata.yaml`` so that ``ros2 bag info`` shows it.
         """
-        entries = {str(k): json.dumps(v, sort_keys=True, default=_jsonable)
-                   for k, v in parameters.items()}
+        entries = {
+            str(k): json.dumps(v, sort_keys=True, default=_jsonable) for k, v in parameters.items()
+        }
         self.add_metadata(PARAMETERS_METADATA, entries)
         self.add_metadata(VERSION_METADATA, {'package_version': str(package_version)})
         self.custom_data['ude_piezo_control.package_version'] = str(package_version)
 
     # -- messages --------------------------------------------------------------------------------
 
-    def write(self, topic: str, data: bytes | bytearray | memoryview, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
+    def write(
+        self,
+        topic: str,
+        data: bytes | bytearray | memoryview,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
         """Append one serialised message.
 
         Parameters
@@ -351,11 +387,19 @@ class BagWriter:
         buf = self._buf
         offset = len(buf)
         try:
-            buf += _MESSAGE_PREFIX.pack(rec.OP_MESSAGE, _MESSAGE_FIXED + len(data), channel.id,
-                                        channel.count & 0xFFFFFFFF, log_time_ns, publish_time_ns)
+            buf += _MESSAGE_PREFIX.pack(
+                rec.OP_MESSAGE,
+                _MESSAGE_FIXED + len(data),
+                channel.id,
+                channel.count & 0xFFFFFFFF,
+                log_time_ns,
+                publish_time_ns,
+            )
         except struct.error:
-            raise ValueError(f'{topic}: times must be uint64 nanoseconds, got log_time_ns='
-                             f'{log_time_ns!r}, publish_time_ns={publish_time_ns!r}') from None
+            raise ValueError(
+                f'{topic}: times must be uint64 nanoseconds, got log_time_ns='
+                f'{log_time_ns!r}, publish_time_ns={publish_time_ns!r}'
+            ) from None
         buf += data
         channel.index += (log_time_ns, offset)
         channel.count += 1
@@ -375,8 +419,13 @@ class BagWriter:
             self._until_progress = _PROGRESS_EVERY
             self._maybe_write_progress()
 
-    def write_fixed_size(self, topic: str, payloads: ArrayLike, log_time_ns: ArrayLike,
-                         publish_time_ns: ArrayLike | None = None) -> None:
+    def write_fixed_size(
+        self,
+        topic: str,
+        payloads: ArrayLike,
+        log_time_ns: ArrayLike,
+        publish_time_ns: ArrayLike | None = None,
+    ) -> None:
         """Append many messages whose payloads all have the same size (vectorised).
 
         Parameters
@@ -403,20 +452,32 @@ class BagWriter:
             raise ValueError(f'{topic}: payloads must have shape (n, k), got {rows.shape}')
         n, k = rows.shape
         log = self._times(topic, 'log_time_ns', log_time_ns, n)
-        pub = log if publish_time_ns is None else self._times(topic, 'publish_time_ns',
-                                                              publish_time_ns, n)
+        pub = (
+            log
+            if publish_time_ns is None
+            else self._times(topic, 'publish_time_ns', publish_time_ns, n)
+        )
         if n == 0:
             return
         size = _MESSAGE_PREFIX.size + k
-        layout = np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'),
-                           ('sequence', '<u4'), ('log', '<u8'), ('pub', '<u8'),
-                           ('data', 'u1', (k,))])
+        layout = np.dtype(
+            [
+                ('op', 'u1'),
+                ('length', '<u8'),
+                ('channel', '<u2'),
+                ('sequence', '<u4'),
+                ('log', '<u8'),
+                ('pub', '<u8'),
+                ('data', 'u1', (k,)),
+            ]
+        )
         records = np.empty(n, dtype=layout)
         records['op'] = rec.OP_MESSAGE
         records['length'] = _MESSAGE_FIXED + k
         records['channel'] = channel.id
-        records['sequence'] = (np.arange(n, dtype=np.uint64) + np.uint64(channel.count)) \
-            & np.uint64(0xFFFFFFFF)
+        records['sequence'] = (
+            np.arange(n, dtype=np.uint64) + np.uint64(channel.count)
+        ) & np.uint64(0xFFFFFFFF)
         records['log'] = log
         records['pub'] = pub
         records['data'] = rows
@@ -426,8 +487,8 @@ class BagWriter:
             room = self._chunk_size - len(self._buf)
             take = min(n - done, max(1, -(-room // size)))
             offset = len(self._buf)
-            self._buf += blob[done * size:(done + take) * size]
-            part_log = log[done:done + take]
+            self._buf += blob[done * size : (done + take) * size]
+            part_log = log[done : done + take]
             offsets = np.arange(take, dtype=np.uint64) * np.uint64(size) + np.uint64(offset)
             if channel.index:
                 channel.index_parts.append(np.array(channel.index, dtype=np.uint64))
@@ -441,8 +502,13 @@ class BagWriter:
                 self._finish_chunk()
         self._maybe_write_progress()
 
-    def write_float64_values(self, topic: str, values: ArrayLike, log_time_ns: ArrayLike,
-                             publish_time_ns: ArrayLike | None = None) -> None:
+    def write_float64_values(
+        self,
+        topic: str,
+        values: ArrayLike,
+        log_time_ns: ArrayLike,
+        publish_time_ns: ArrayLike | None = None,
+    ) -> None:
         """Append many ``std_msgs/msg/Float64`` messages given as numbers (vectorised).
 
         Parameters
@@ -508,8 +574,9 @@ class BagWriter:
             self._finish_chunk()
             info = self._bag_information()
             self._info = info
-            serialized = yaml.safe_dump(info, sort_keys=False, default_flow_style=False,
-                                        width=math.inf)
+            serialized = yaml.safe_dump(
+                info, sort_keys=False, default_flow_style=False, width=math.inf
+            )
             self._add_metadata('rosbag2', {'serialized_metadata': serialized})
             self._emit(rec.data_end())
             self._emit_summary()
@@ -582,13 +649,17 @@ class BagWriter:
         import errno
 
         messages = sum(c.count for c in self._channels)
-        samples = self._by_topic['/displacement'].count if '/displacement' in self._by_topic \
-            else None
+        samples = (
+            self._by_topic['/displacement'].count if '/displacement' in self._by_topic else None
+        )
         what = 'disk full' if exc.errno == errno.ENOSPC else 'write failed'
         held = f'{messages} messages' + (f' ({samples} samples)' if samples is not None else '')
-        return BagError(self.directory, f'{what} after {held}: {exc.strerror or exc}; the bag is '
-                        f'unfinished: `ude-piezo bag recover {self.directory}` (where there is '
-                        'room: copy the directory first) rescues every complete chunk')
+        return BagError(
+            self.directory,
+            f'{what} after {held}: {exc.strerror or exc}; the bag is '
+            f'unfinished: `ude-piezo bag recover {self.directory}` (where there is '
+            'room: copy the directory first) rescues every complete chunk',
+        )
 
     def _channel_record(self, channel: _Channel) -> bytes:
         schema_id = self._schemas[channel.type_name][0]
@@ -607,8 +678,14 @@ class BagWriter:
         self._buf = bytearray()
         payload = self._compress(records) if self._compress is not None else records
         chunk_offset = self._pos
-        head = rec.chunk_header(self._chunk_start, self._chunk_end, len(records),
-                                zlib.crc32(records), self._compression, len(payload))
+        head = rec.chunk_header(
+            self._chunk_start,
+            self._chunk_end,
+            len(records),
+            zlib.crc32(records),
+            self._compression,
+            len(payload),
+        )
         chunk_length = len(head) + len(payload)
         parts: list[bytes] = [head, payload]
         offsets: dict[int, int] = {}
@@ -628,9 +705,19 @@ class BagWriter:
             channel.index_parts = []
         index_length = position - chunk_offset - chunk_length
         self._emit(b''.join(parts))
-        self._chunk_index.append(rec.chunk_index(
-            self._chunk_start, self._chunk_end, chunk_offset, chunk_length, offsets, index_length,
-            self._compression, len(payload), len(records)))
+        self._chunk_index.append(
+            rec.chunk_index(
+                self._chunk_start,
+                self._chunk_end,
+                chunk_offset,
+                chunk_length,
+                offsets,
+                index_length,
+                self._compression,
+                len(payload),
+                len(records),
+            )
+        )
         self._start = min(self._start, self._chunk_start)
         self._end = max(self._end, self._chunk_end)
         self._chunk_start = _NO_TIME
@@ -643,12 +730,23 @@ class BagWriter:
         groups: list[tuple[int, bytes]] = [
             (rec.OP_SCHEMA, b''.join(data for _, data in self._schemas.values())),
             (rec.OP_CHANNEL, b''.join(self._channel_record(c) for c in self._channels)),
-            (rec.OP_STATISTICS, rec.statistics(
-                self.message_count, len(self._schemas), len(self._channels),
-                len(self._metadata_index), len(self._chunk_index), start, end,
-                {c.id: c.count for c in self._channels})),
-            (rec.OP_METADATA_INDEX, b''.join(rec.metadata_index(o, n, name)
-                                             for o, n, name in self._metadata_index)),
+            (
+                rec.OP_STATISTICS,
+                rec.statistics(
+                    self.message_count,
+                    len(self._schemas),
+                    len(self._channels),
+                    len(self._metadata_index),
+                    len(self._chunk_index),
+                    start,
+                    end,
+                    {c.id: c.count for c in self._channels},
+                ),
+            ),
+            (
+                rec.OP_METADATA_INDEX,
+                b''.join(rec.metadata_index(o, n, name) for o, n, name in self._metadata_index),
+            ),
             (rec.OP_CHUNK_INDEX, b''.join(self._chunk_index)),
         ]
         body = bytearray()
@@ -690,12 +788,14 @@ class BagWriter:
             'compression_format': '',
             'compression_mode': '',
             'relative_file_paths': [name],
-            'files': [{
-                'path': name,
-                'starting_time': {'nanoseconds_since_epoch': start},
-                'duration': {'nanoseconds': end - start},
-                'message_count': count,
-            }],
+            'files': [
+                {
+                    'path': name,
+                    'starting_time': {'nanoseconds_since_epoch': start},
+                    'duration': {'nanoseconds': end - start},
+                    'message_count': count,
+                }
+            ],
             'custom_data': dict(self.custom_data) or None,
             'ros_distro': _ROS_DISTRO,
         }

@@ -49,8 +49,10 @@ DERIVATIVE_FILTER_N = 10.0
 
 # --- linear model and the Ziegler-Nichols rule ----------------------------------------------
 
-def linear_plant_response(plant: PlantParameters, frequency_hz: FloatArray,
-                          hysteresis_gain_m_per_v: float | None = None) -> NDArray[np.complex128]:
+
+def linear_plant_response(
+    plant: PlantParameters, frequency_hz: FloatArray, hysteresis_gain_m_per_v: float | None = None
+) -> NDArray[np.complex128]:
     """P(e^{jwT}) from the amplifier input (V) to y (m): gain x slope x ZOH resonance x z^-d.
 
     The hysteresis is replaced by its largest small-signal slope a_0 + sum a_i (a monotone
@@ -58,8 +60,11 @@ def linear_plant_response(plant: PlantParameters, frequency_hz: FloatArray,
     """
     m = plant.model()
     h = m.hysteresis
-    g = h.linear_gain_m_per_v + sum(h.weights_m_per_v) if hysteresis_gain_m_per_v is None \
+    g = (
+        h.linear_gain_m_per_v + sum(h.weights_m_per_v)
+        if hysteresis_gain_m_per_v is None
         else hysteresis_gain_m_per_v
+    )
     f = np.atleast_1d(np.asarray(frequency_hz, dtype=float))
     z = np.exp(2j * np.pi * f * m.sample_period_s)
     eye = np.eye(m.order)
@@ -91,8 +96,11 @@ def ultimate_point(plant: PlantParameters) -> UltimatePoint:
     ph = np.unwrap(np.angle(linear_plant_response(plant, f)))
     idx = np.nonzero(ph < -math.pi)[0]
     if idx.size == 0:
-        raise ParameterError('plant', 'linear model', 'phase never reaches -180 deg below '
-                             'Nyquist: no ultimate point')
+        raise ParameterError(
+            'plant',
+            'linear model',
+            'phase never reaches -180 deg below Nyquist: no ultimate point',
+        )
     i = int(idx[0])
 
     def excess(fx: float) -> float:
@@ -108,31 +116,43 @@ def ultimate_point(plant: PlantParameters) -> UltimatePoint:
 class PIDParameters(ParameterSet):
     """Parallel PID with derivative filter and back-calculation anti-windup (module notes)."""
 
-    sample_period_s: float = param(1.0e-5, 'Sample period in seconds', minimum=0.0,
-                                   exclusive_minimum=True, maximum=1.0e-2)
-    proportional_gain_v_per_m: float = param(1.0e5, 'K_p, volts per metre of error',
-                                             minimum=0.0, exclusive_minimum=True)
-    integral_time_s: float = param(1.0e-4, 'T_i in seconds', minimum=0.0,
-                                   exclusive_minimum=True)
+    sample_period_s: float = param(
+        1.0e-5, 'Sample period in seconds', minimum=0.0, exclusive_minimum=True, maximum=1.0e-2
+    )
+    proportional_gain_v_per_m: float = param(
+        1.0e5, 'K_p, volts per metre of error', minimum=0.0, exclusive_minimum=True
+    )
+    integral_time_s: float = param(1.0e-4, 'T_i in seconds', minimum=0.0, exclusive_minimum=True)
     derivative_time_s: float = param(0.0, 'T_d in seconds (0: PI)', minimum=0.0)
-    derivative_filter_n: float = param(DERIVATIVE_FILTER_N, 'N of the derivative filter '
-                                       'K_p T_d s / (1 + T_d s / N)', minimum=0.0,
-                                       exclusive_minimum=True)
-    tracking_time_s: float = param(1.0e-4, 'T_t of the back-calculation anti-windup, s',
-                                   minimum=0.0, exclusive_minimum=True)
+    derivative_filter_n: float = param(
+        DERIVATIVE_FILTER_N,
+        'N of the derivative filter K_p T_d s / (1 + T_d s / N)',
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
+    tracking_time_s: float = param(
+        1.0e-4, 'T_t of the back-calculation anti-windup, s', minimum=0.0, exclusive_minimum=True
+    )
     voltage_min_v: float = param(-2.0, 'Lower limit of the command in volts')
     voltage_max_v: float = param(12.0, 'Upper limit of the command in volts')
 
     def __post_init__(self) -> None:
         self._validate_specs()
         if self.voltage_min_v >= self.voltage_max_v:
-            raise ParameterError('voltage_min_v', self.voltage_min_v,
-                                 f'must be < voltage_max_v = {self.voltage_max_v}')
+            raise ParameterError(
+                'voltage_min_v',
+                self.voltage_min_v,
+                f'must be < voltage_max_v = {self.voltage_max_v}',
+            )
 
     def coefficients(self) -> tuple[float, float, float, float, float]:
         """(K_p, K_p T_s / T_i, a_d, b_d, T_s / T_t) of the difference equations."""
-        ts, kp, td, n = (self.sample_period_s, self.proportional_gain_v_per_m,
-                         self.derivative_time_s, self.derivative_filter_n)
+        ts, kp, td, n = (
+            self.sample_period_s,
+            self.proportional_gain_v_per_m,
+            self.derivative_time_s,
+            self.derivative_filter_n,
+        )
         ad = td / (td + n * ts)
         bd = kp * td * n / (td + n * ts)
         return kp, kp * ts / self.integral_time_s, ad, bd, ts / self.tracking_time_s
@@ -156,11 +176,15 @@ def ziegler_nichols_pid(plant: PlantParameters) -> tuple[PIDParameters, Ultimate
     """
     up = ultimate_point(plant)
     ti, td = up.period_s / 2.0, up.period_s / 8.0
-    return PIDParameters(sample_period_s=plant.sample_period_s,
-                         proportional_gain_v_per_m=0.6 * up.gain_v_per_m, integral_time_s=ti,
-                         derivative_time_s=td, tracking_time_s=math.sqrt(ti * td),
-                         voltage_min_v=plant.input_voltage_min_v,
-                         voltage_max_v=plant.input_voltage_max_v), up
+    return PIDParameters(
+        sample_period_s=plant.sample_period_s,
+        proportional_gain_v_per_m=0.6 * up.gain_v_per_m,
+        integral_time_s=ti,
+        derivative_time_s=td,
+        tracking_time_s=math.sqrt(ti * td),
+        voltage_min_v=plant.input_voltage_min_v,
+        voltage_max_v=plant.input_voltage_max_v,
+    ), up
 
 
 def ziegler_nichols_pi(plant: PlantParameters) -> tuple[PIDParameters, UltimatePoint]:
@@ -171,14 +195,19 @@ def ziegler_nichols_pi(plant: PlantParameters) -> tuple[PIDParameters, UltimateP
     """
     up = ultimate_point(plant)
     ti = up.period_s / 1.2
-    return PIDParameters(sample_period_s=plant.sample_period_s,
-                         proportional_gain_v_per_m=0.45 * up.gain_v_per_m, integral_time_s=ti,
-                         derivative_time_s=0.0, tracking_time_s=ti,
-                         voltage_min_v=plant.input_voltage_min_v,
-                         voltage_max_v=plant.input_voltage_max_v), up
+    return PIDParameters(
+        sample_period_s=plant.sample_period_s,
+        proportional_gain_v_per_m=0.45 * up.gain_v_per_m,
+        integral_time_s=ti,
+        derivative_time_s=0.0,
+        tracking_time_s=ti,
+        voltage_min_v=plant.input_voltage_min_v,
+        voltage_max_v=plant.input_voltage_max_v,
+    ), up
 
 
 # --- inverse Prandtl-Ishlinskii ---------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class InversePIModel:
@@ -212,8 +241,9 @@ class InversePIModel:
         """
         a0 = h.linear_gain_m_per_v
         if not a0 > 0.0:
-            raise ParameterError('linear_gain_m_per_v', a0,
-                                 'must be > 0 for the PI model to have an inverse')
+            raise ParameterError(
+                'linear_gain_m_per_v', a0, 'must be > 0 for the PI model to have an inverse'
+            )
         r, a = h.thresholds_v, h.weights_m_per_v
         thresholds, weights = [], []
         s_prev = a0
@@ -281,6 +311,7 @@ class InversePrandtlIshlinskii:
 
 # --- controllers ------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class BaselineDesign:
     """A PID (or PI) feedback, optionally with inverse-PI feedforward.
@@ -318,8 +349,9 @@ class PIDController:
         self._i = self._d = self._e_prev = 0.0
         self.unsaturated_command = 0.0
 
-    def update(self, reference_m: float, measurement_m: float,
-               feedforward_v: float = 0.0) -> float:
+    def update(
+        self, reference_m: float, measurement_m: float, feedforward_v: float = 0.0
+    ) -> float:
         """One sample: e_k = r_k - y_k, return the saturated u_k (volts)."""
         kp, ki, ad, bd, kt = self._k
         p = self.params
@@ -337,28 +369,42 @@ class PIDController:
 def pid_baseline(plant: PlantParameters) -> BaselineDesign:
     """The PID baseline: :func:`ziegler_nichols_pid` on ``plant``, error feedback only."""
     pid, up = ziegler_nichols_pid(plant)
-    return BaselineDesign('pid', pid, None, plant.amplifier_gain, plant.input_delay_samples,
-                          f'Ziegler-Nichols PID on the linear model: K_u = {up.gain_v_per_m:.4g}'
-                          f' V/m, T_u = {up.period_s * 1e6:.4g} us')
+    return BaselineDesign(
+        'pid',
+        pid,
+        None,
+        plant.amplifier_gain,
+        plant.input_delay_samples,
+        f'Ziegler-Nichols PID on the linear model: K_u = {up.gain_v_per_m:.4g}'
+        f' V/m, T_u = {up.period_s * 1e6:.4g} us',
+    )
 
 
 def inverse_pi_baseline(plant: PlantParameters) -> BaselineDesign:
     """Inverse-PI feedforward (rate-independent inverse of the stage's model) + ZN PI."""
     pi, up = ziegler_nichols_pi(plant)
     h = plant.hysteresis()
-    inv = InversePIModel.of(HysteresisParameters(h.thresholds_v, h.weights_m_per_v,
-                                                 h.linear_gain_m_per_v, 0.0))
-    return BaselineDesign('inverse-pi+pi', pi, inv, plant.amplifier_gain,
-                          plant.input_delay_samples,
-                          'closed-form inverse of the rate-independent PI model (beta = 0), '
-                          f'd = {plant.input_delay_samples} sample(s) ahead, + Ziegler-Nichols '
-                          f'PI: K_u = {up.gain_v_per_m:.4g} V/m, T_u = {up.period_s * 1e6:.4g} us')
+    inv = InversePIModel.of(
+        HysteresisParameters(h.thresholds_v, h.weights_m_per_v, h.linear_gain_m_per_v, 0.0)
+    )
+    return BaselineDesign(
+        'inverse-pi+pi',
+        pi,
+        inv,
+        plant.amplifier_gain,
+        plant.input_delay_samples,
+        'closed-form inverse of the rate-independent PI model (beta = 0), '
+        f'd = {plant.input_delay_samples} sample(s) ahead, + Ziegler-Nichols '
+        f'PI: K_u = {up.gain_v_per_m:.4g} V/m, T_u = {up.period_s * 1e6:.4g} us',
+    )
 
 
-def conventional_ude(plant: PlantParameters, base: ControllerParameters,
-                     gain_margin_db: float | None = None,
-                     phase_margin_deg: float | None = None) -> tuple[ControllerParameters,
-                                                                     dict[str, float]]:
+def conventional_ude(
+    plant: PlantParameters,
+    base: ControllerParameters,
+    gain_margin_db: float | None = None,
+    phase_margin_deg: float | None = None,
+) -> tuple[ControllerParameters, dict[str, float]]:
     """The conventional UDE (G_f = 1 / (T_f s + 1)) with T_f chosen by a margin rule.
 
     Rule: keep a, b, a_m, b_m and k of ``base`` (the paper's), drop the internal model, and
@@ -376,18 +422,27 @@ def conventional_ude(plant: PlantParameters, base: ControllerParameters,
     loops = _Loops([plant], large_signal_gains(plant))
 
     def make(alpha: float) -> ControllerParameters:
-        return base.replace(internal_model_harmonics=(), internal_model_alpha_rad_s=(),
-                            internal_model_beta_rad2_s2=(), filter_alpha_rad_s=alpha)
+        return base.replace(
+            internal_model_harmonics=(),
+            internal_model_alpha_rad_s=(),
+            internal_model_beta_rad2_s2=(),
+            filter_alpha_rad_s=alpha,
+        )
 
     def ok(alpha: float) -> bool:
         r = loops.check(make(alpha).discretise())
-        return (r['max_abs_pole'] < 1.0 and r['gain_margin_db'] >= gm
-                and r['gain_reduction_margin_db'] <= -gm and r['phase_margin_deg'] >= pm)
+        return (
+            r['max_abs_pole'] < 1.0
+            and r['gain_margin_db'] >= gm
+            and r['gain_reduction_margin_db'] <= -gm
+            and r['phase_margin_deg'] >= pm
+        )
 
     lo, hi = math.log(1.0e2), math.log(1.0e5)
     if not ok(math.exp(lo)):
-        raise ParameterError('filter_alpha_rad_s', 1.0e2,
-                             'no first-order G_f keeps the margins on this plant')
+        raise ParameterError(
+            'filter_alpha_rad_s', 1.0e2, 'no first-order G_f keeps the margins on this plant'
+        )
     for _ in range(40):
         mid = 0.5 * (lo + hi)
         if ok(math.exp(mid)):
@@ -399,6 +454,7 @@ def conventional_ude(plant: PlantParameters, base: ControllerParameters,
 
 
 # --- the loop ---------------------------------------------------------------------------------
+
 
 def reference_model(params: ControllerParameters, r: FloatArray) -> FloatArray:
     """y_m of the UDE's reference model (FOH of eq. 2), exactly as the UDE computes it."""
@@ -414,8 +470,9 @@ def reference_model(params: ControllerParameters, r: FloatArray) -> FloatArray:
     return out
 
 
-def feedforward_command(design: BaselineDesign, r_ahead: FloatArray,
-                        engine: Engine = 'compiled') -> FloatArray:
+def feedforward_command(
+    design: BaselineDesign, r_ahead: FloatArray, engine: Engine = 'compiled'
+) -> FloatArray:
     """u_ff,k = H^-1[r](k + d) / G for every sample (zeros without feedforward)."""
     if design.feedforward is None:
         return np.zeros(r_ahead.size)
@@ -425,16 +482,26 @@ def feedforward_command(design: BaselineDesign, r_ahead: FloatArray,
     from .kernel import inverse_pi_run
 
     out = np.empty(r_ahead.size)
-    inverse_pi_run(np.ascontiguousarray(r_ahead, float), np.asarray(inv.thresholds_m, float),
-                   np.asarray(inv.weights_v_per_m, float), inv.linear_gain_v_per_m, out)
+    inverse_pi_run(
+        np.ascontiguousarray(r_ahead, float),
+        np.asarray(inv.thresholds_m, float),
+        np.asarray(inv.weights_v_per_m, float),
+        inv.linear_gain_v_per_m,
+        out,
+    )
     return out / design.amplifier_gain
 
 
-def simulate_baseline(plant: PlantParameters | PlantModel, design: BaselineDesign,
-                      reference: Callable[[FloatArray], FloatArray],
-                      duration_s: float | None = None, *, steps: int | None = None,
-                      engine: Engine = 'compiled',
-                      reference_params: ControllerParameters | None = None) -> SimulationResult:
+def simulate_baseline(
+    plant: PlantParameters | PlantModel,
+    design: BaselineDesign,
+    reference: Callable[[FloatArray], FloatArray],
+    duration_s: float | None = None,
+    *,
+    steps: int | None = None,
+    engine: Engine = 'compiled',
+    reference_params: ControllerParameters | None = None,
+) -> SimulationResult:
     """Run a baseline in the closed loop from rest (same timing and saturation as the UDE).
 
     ``reference_params`` gives the reference model for e_m (default: the paper's a_m, b_m at
@@ -444,15 +511,18 @@ def simulate_baseline(plant: PlantParameters | PlantModel, design: BaselineDesig
     pm = plant.model() if isinstance(plant, PlantParameters) else plant
     ts = pm.sample_period_s
     if not math.isclose(design.pid.sample_period_s, ts, rel_tol=1e-12):
-        raise ParameterError('sample_period_s', design.pid.sample_period_s,
-                             f'controller and plant must share one sample period (plant: {ts})')
+        raise ParameterError(
+            'sample_period_s',
+            design.pid.sample_period_s,
+            f'controller and plant must share one sample period (plant: {ts})',
+        )
     if steps is None:
         if duration_s is None:
             raise ParameterError('duration_s', None, 'give duration_s or steps')
         steps = step_count(duration_s, ts)
     if steps < 1:
         raise ParameterError('steps', steps, 'must be >= 1')
-    t = np.arange(steps) * ts
+    t = np.arange(steps, dtype=np.float64) * ts
     r = np.ascontiguousarray(reference(t), dtype=np.float64)
     r_ahead = np.ascontiguousarray(reference(t + design.lookahead_samples * ts), np.float64)
     ff = feedforward_command(design, r_ahead, engine)
@@ -467,8 +537,9 @@ def simulate_baseline(plant: PlantParameters | PlantModel, design: BaselineDesig
     return SimulationResult(ts, r, y, yt, u, ur, ym, ym - y, np.zeros(steps), smax)
 
 
-def _run_python(pm: PlantModel, pid: PIDParameters, r: FloatArray,
-                ff: FloatArray) -> tuple[FloatArray, ...]:
+def _run_python(
+    pm: PlantModel, pid: PIDParameters, r: FloatArray, ff: FloatArray
+) -> tuple[FloatArray, ...]:
     plant = Plant(pm)
     ctrl = PIDController(pid)
     n = r.size
@@ -485,8 +556,9 @@ def _run_python(pm: PlantModel, pid: PIDParameters, r: FloatArray,
     return y_o, yt_o, u_o, ur_o, smax
 
 
-def _run_compiled(pm: PlantModel, pid: PIDParameters, r: FloatArray,
-                  ff: FloatArray) -> tuple[FloatArray, ...]:
+def _run_compiled(
+    pm: PlantModel, pid: PIDParameters, r: FloatArray, ff: FloatArray
+) -> tuple[FloatArray, ...]:
     from .kernel import pid_loop
 
     n = r.size
@@ -495,16 +567,54 @@ def _run_compiled(pm: PlantModel, pid: PIDParameters, r: FloatArray,
     kp, ki, ad, bd, kt = pid.coefficients()
     y_o, yt_o, u_o, ur_o = (np.empty(n) for _ in range(4))
     smax = np.zeros(2)
-    pid_loop(r, np.ascontiguousarray(ff, float), noise, pm.phi, pm.gamma, pm.c,
-             np.asarray(hp.thresholds_v, float), np.asarray(hp.weights_m_per_v, float),
-             hp.linear_gain_m_per_v, hp.rate_coefficient_s, pm.amplifier_gain,
-             pm.voltage_min_v, pm.voltage_max_v, pm.resolution_m, pm.sample_period_s,
-             kp, ki, ad, bd, kt, pid.voltage_min_v, pid.voltage_max_v,
-             np.zeros(pm.delay_samples), y_o, yt_o, u_o, ur_o, smax)
+    pid_loop(
+        r,
+        np.ascontiguousarray(ff, float),
+        noise,
+        pm.phi,
+        pm.gamma,
+        pm.c,
+        np.asarray(hp.thresholds_v, float),
+        np.asarray(hp.weights_m_per_v, float),
+        hp.linear_gain_m_per_v,
+        hp.rate_coefficient_s,
+        pm.amplifier_gain,
+        pm.voltage_min_v,
+        pm.voltage_max_v,
+        pm.resolution_m,
+        pm.sample_period_s,
+        kp,
+        ki,
+        ad,
+        bd,
+        kt,
+        pid.voltage_min_v,
+        pid.voltage_max_v,
+        np.zeros(pm.delay_samples),
+        y_o,
+        yt_o,
+        u_o,
+        ur_o,
+        smax,
+    )
     return y_o, yt_o, u_o, ur_o, smax
 
 
-__all__ = ['BaselineDesign', 'InversePIModel', 'InversePrandtlIshlinskii', 'PIDController',
-           'PIDParameters', 'UltimatePoint', 'conventional_ude', 'feedforward_command',
-           'inverse_pi_baseline', 'linear_plant_response', 'pid_baseline', 'reference_model',
-           'simulate_baseline', 'ultimate_point', 'ziegler_nichols_pi', 'ziegler_nichols_pid']
+__all__ = [
+    'BaselineDesign',
+    'InversePIModel',
+    'InversePrandtlIshlinskii',
+    'PIDController',
+    'PIDParameters',
+    'UltimatePoint',
+    'conventional_ude',
+    'feedforward_command',
+    'inverse_pi_baseline',
+    'linear_plant_response',
+    'pid_baseline',
+    'reference_model',
+    'simulate_baseline',
+    'ultimate_point',
+    'ziegler_nichols_pi',
+    'ziegler_nichols_pid',
+]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit  # type: ignore[import-untyped]
+from numba import njit
 
 
 @njit(cache=True, nogil=True)
@@ -23,7 +23,7 @@ def _quantise(x: float, step: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def inverse_pi_run(y, thr, wgt, a0, out):  # type: ignore[no-untyped-def]
+def inverse_pi_run(y, thr, wgt, a0, out):
     """Rate-independent PI model (here: the inverse model) applied to ``y`` from rest."""
     nop = thr.size
     w = np.zeros(nop)
@@ -57,10 +57,36 @@ def inverse_pi_run(y, thr, wgt, a0, out):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, nogil=True)
-def pid_loop(r, ff, noise,  # type: ignore[no-untyped-def]
-             p_phi, p_gamma, p_c, thr, wgt, a0, beta, gain, vmin, vmax, res, ts,
-             kp, ki, ad, bd, kt, umin, umax, dbuf,
-             out_y, out_ytrue, out_u, out_uraw, state_max):
+def pid_loop(
+    r,
+    ff,
+    noise,
+    p_phi,
+    p_gamma,
+    p_c,
+    thr,
+    wgt,
+    a0,
+    beta,
+    gain,
+    vmin,
+    vmax,
+    res,
+    ts,
+    kp,
+    ki,
+    ad,
+    bd,
+    kt,
+    umin,
+    umax,
+    dbuf,
+    out_y,
+    out_ytrue,
+    out_u,
+    out_uraw,
+    state_max,
+):
     """Run ``r.size`` samples of plant + PID (+ feedforward ``ff``) from rest."""
     n = p_c.size
     nop = thr.size

@@ -67,26 +67,40 @@ class UDEFilter:
     def __post_init__(self) -> None:
         object.__setattr__(self, 'harmonics', tuple(self.harmonics))
         if not (math.isfinite(self.alpha_rad_s) and self.alpha_rad_s > 0.0):
-            raise ParameterError('filter_alpha_rad_s', self.alpha_rad_s,
-                                 'must be > 0 (a Hurwitz filter denominator)')
+            raise ParameterError(
+                'filter_alpha_rad_s',
+                self.alpha_rad_s,
+                'must be > 0 (a Hurwitz filter denominator)',
+            )
         if self.harmonics and not (math.isfinite(self.frequency_hz) and self.frequency_hz > 0.0):
-            raise ParameterError('internal_model_frequency_hz', self.frequency_hz,
-                                 'must be > 0 when harmonics are given')
+            raise ParameterError(
+                'internal_model_frequency_hz',
+                self.frequency_hz,
+                'must be > 0 when harmonics are given',
+            )
         seen: set[int] = set()
         for i, h in enumerate(self.harmonics):
             if int(h.multiple) != h.multiple or h.multiple < 1:
-                raise ParameterError(f'internal_model_harmonics[{i}]', h.multiple,
-                                     'must be an integer >= 1')
+                raise ParameterError(
+                    f'internal_model_harmonics[{i}]', h.multiple, 'must be an integer >= 1'
+                )
             if h.multiple in seen:
-                raise ParameterError(f'internal_model_harmonics[{i}]', h.multiple,
-                                     'must not repeat a harmonic')
+                raise ParameterError(
+                    f'internal_model_harmonics[{i}]', h.multiple, 'must not repeat a harmonic'
+                )
             seen.add(h.multiple)
             if not (math.isfinite(h.alpha_rad_s) and h.alpha_rad_s > 0.0):
-                raise ParameterError(f'internal_model_alpha_rad_s[{i}]', h.alpha_rad_s,
-                                     'must be > 0 (a Hurwitz filter denominator)')
+                raise ParameterError(
+                    f'internal_model_alpha_rad_s[{i}]',
+                    h.alpha_rad_s,
+                    'must be > 0 (a Hurwitz filter denominator)',
+                )
             if not (math.isfinite(h.beta_rad2_s2) and h.beta_rad2_s2 > 0.0):
-                raise ParameterError(f'internal_model_beta_rad2_s2[{i}]', h.beta_rad2_s2,
-                                     'must be > 0 (a Hurwitz filter denominator)')
+                raise ParameterError(
+                    f'internal_model_beta_rad2_s2[{i}]',
+                    h.beta_rad2_s2,
+                    'must be > 0 (a Hurwitz filter denominator)',
+                )
 
     @staticmethod
     def low_pass(time_constant_s: float) -> 'UDEFilter':
@@ -96,17 +110,22 @@ class UDEFilter:
         return UDEFilter(1.0 / time_constant_s)
 
     @staticmethod
-    def internal_model(frequency_hz: float, alpha_rad_s: float,
-                       harmonics: Sequence[tuple[int, float, float]]) -> 'UDEFilter':
+    def internal_model(
+        frequency_hz: float, alpha_rad_s: float, harmonics: Sequence[tuple[int, float, float]]
+    ) -> 'UDEFilter':
         """Eq. (10) with harmonics given as (n, alpha_n, beta_n) triples."""
-        return UDEFilter(alpha_rad_s, frequency_hz,
-                         tuple(Harmonic(int(n), float(a), float(b)) for n, a, b in harmonics))
+        return UDEFilter(
+            alpha_rad_s,
+            frequency_hz,
+            tuple(Harmonic(int(n), float(a), float(b)) for n, a, b in harmonics),
+        )
 
     @staticmethod
     def paper(frequency_hz: float) -> 'UDEFilter':
         """Eq. (33) with the paper's parameters (Section IV.B)."""
-        return UDEFilter.internal_model(frequency_hz, 1000.0,
-                                        [(1, 1800.0 * math.pi, 810000.0 * math.pi ** 2)])
+        return UDEFilter.internal_model(
+            frequency_hz, 1000.0, [(1, 1800.0 * math.pi, 810000.0 * math.pi**2)]
+        )
 
     @property
     def omega_rad_s(self) -> float:
@@ -133,8 +152,8 @@ class UDEFilter:
 
     def d_of(self, s: ArrayLike) -> NDArray[np.complex128]:
         """Evaluate D(s) = (s + alpha) prod (s^2 + alpha_n s + beta_n)."""
-        s = np.asarray(s, dtype=complex)
-        out = s + self.alpha_rad_s
+        s = np.asarray(s, dtype=np.complex128)
+        out = np.asarray(s + self.alpha_rad_s, dtype=np.complex128)
         for h in self.harmonics:
             out = out * (s * s + h.alpha_rad_s * s + h.beta_rad2_s2)
         return out

@@ -59,15 +59,20 @@ class HysteresisParameters:
         object.__setattr__(self, 'thresholds_v', thresholds)
         object.__setattr__(self, 'weights_m_per_v', weights)
         if len(weights) != len(thresholds):
-            raise ParameterError('weights_m_per_v', list(weights),
-                                 f'needs one weight per threshold ({len(thresholds)})')
+            raise ParameterError(
+                'weights_m_per_v',
+                list(weights),
+                f'needs one weight per threshold ({len(thresholds)})',
+            )
         for i, r in enumerate(thresholds):
             if not math.isfinite(r) or r < 0.0:
                 raise ParameterError(f'thresholds_v[{i}]', r, 'must be finite and >= 0')
             if i > 0 and r < thresholds[i - 1]:
-                raise ParameterError(f'thresholds_v[{i}]', r,
-                                     f'must be >= thresholds_v[{i - 1}] = {thresholds[i - 1]}'
-                                     ' (non-decreasing)')
+                raise ParameterError(
+                    f'thresholds_v[{i}]',
+                    r,
+                    f'must be >= thresholds_v[{i - 1}] = {thresholds[i - 1]} (non-decreasing)',
+                )
         for i, a in enumerate(weights):
             if not math.isfinite(a) or a <= 0.0:
                 raise ParameterError(f'weights_m_per_v[{i}]', a, 'must be finite and > 0')

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit  # type: ignore[import-untyped]
+from numba import njit
 
 
 @njit(cache=True, nogil=True)
@@ -22,12 +22,55 @@ def _quantise(x: float, step: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def run_loop(r, noise, disturbance,  # type: ignore[no-untyped-def]
-             p_phi, p_gamma, p_c, thr, wgt, a0, beta, gain, vmin, vmax, res, ts,
-             c_phi, c_gy, c_gv, c_c, c_aw, d_y, d_v, ref_phi, ref_g0, ref_g1,
-             a, b, am, bm, k, umin, umax,
-             px, pw, pv, pi, dbuf, cx, cym,
-             out_y, out_ytrue, out_u, out_ym, out_e, out_dhat, out_uraw, state_max):
+def run_loop(  # type: ignore[no-untyped-def]
+    r,
+    noise,
+    disturbance,
+    p_phi,
+    p_gamma,
+    p_c,
+    thr,
+    wgt,
+    a0,
+    beta,
+    gain,
+    vmin,
+    vmax,
+    res,
+    ts,
+    c_phi,
+    c_gy,
+    c_gv,
+    c_c,
+    c_aw,
+    d_y,
+    d_v,
+    ref_phi,
+    ref_g0,
+    ref_g1,
+    a,
+    b,
+    am,
+    bm,
+    k,
+    umin,
+    umax,
+    px,
+    pw,
+    pv,
+    pi,
+    dbuf,
+    cx,
+    cym,
+    out_y,
+    out_ytrue,
+    out_u,
+    out_ym,
+    out_e,
+    out_dhat,
+    out_uraw,
+    state_max,
+):
     """Run ``r.size`` samples of the loop, writing one output per sample.
 
     State arrays (updated in place): ``px`` plant states, ``pw`` play operators,

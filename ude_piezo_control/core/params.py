@@ -76,9 +76,11 @@ class Spec:
         if not isinstance(x, int) and not math.isfinite(x):
             raise ParameterError(name, value, 'must be finite')
         low_bad = self.minimum is not None and (
-            x <= self.minimum if self.exclusive_minimum else x < self.minimum)
+            x <= self.minimum if self.exclusive_minimum else x < self.minimum
+        )
         high_bad = self.maximum is not None and (
-            x >= self.maximum if self.exclusive_maximum else x > self.maximum)
+            x >= self.maximum if self.exclusive_maximum else x > self.maximum
+        )
         if low_bad or high_bad:
             raise ParameterError(name, value, self.bound_text())
 
@@ -158,7 +160,9 @@ class ParameterSet:
         names = {f.name for f, _ in specs(cls)}
         for key in values:
             if key not in names:
-                raise ParameterError(key, values[key],
-                                     f'unknown parameter of {cls.__name__}; known: '
-                                     + ', '.join(sorted(names)))
+                raise ParameterError(
+                    key,
+                    values[key],
+                    f'unknown parameter of {cls.__name__}; known: ' + ', '.join(sorted(names)),
+                )
         return cls(**dict(values))

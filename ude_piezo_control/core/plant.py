@@ -41,7 +41,7 @@ from .params import ParameterSet, param
 
 _N_OPERATORS = 10
 DEFAULT_THRESHOLDS_V = tuple(3.0 * i for i in range(_N_OPERATORS))
-DEFAULT_WEIGHTS_M_PER_V = tuple(0.0655e-6 * 0.7 ** i for i in range(_N_OPERATORS))
+DEFAULT_WEIGHTS_M_PER_V = tuple(0.0655e-6 * 0.7**i for i in range(_N_OPERATORS))
 
 #: Noise is drawn in blocks of this many samples, identically by every stepper and kernel.
 NOISE_BLOCK = 4096
@@ -56,60 +56,111 @@ class PlantParameters(ParameterSet):
     """Parameters of the simulated P-753 stage (node ``piezo_plant``)."""
 
     sample_period_s: float = param(
-        1.0e-5, 'Sample period of the sensor and DAC in seconds', minimum=0.0,
-        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+        1.0e-5,
+        'Sample period of the sensor and DAC in seconds',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-2,
+        read_only=True,
+    )
     input_delay_samples: int = param(
-        1, 'Samples between computing a command and the DAC applying it (computation delay)',
-        minimum=0, maximum=100, read_only=True)
+        1,
+        'Samples between computing a command and the DAC applying it (computation delay)',
+        minimum=0,
+        maximum=100,
+        read_only=True,
+    )
     amplifier_gain: float = param(
-        10.0, 'Voltage gain of the piezo amplifier (E-505), V/V', minimum=0.1, maximum=1000.0,
-        read_only=True)
+        10.0,
+        'Voltage gain of the piezo amplifier (E-505), V/V',
+        minimum=0.1,
+        maximum=1000.0,
+        read_only=True,
+    )
     input_voltage_min_v: float = param(
-        -2.0, 'Lower saturation of the amplifier input in volts (hardware limit)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
+        -2.0,
+        'Lower saturation of the amplifier input in volts (hardware limit)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+        read_only=True,
+    )
     input_voltage_max_v: float = param(
-        12.0, 'Upper saturation of the amplifier input in volts (hardware limit)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
+        12.0,
+        'Upper saturation of the amplifier input in volts (hardware limit)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+        read_only=True,
+    )
     resonance_frequency_hz: float = param(
-        2900.0, 'First resonance fn of the stage in hertz', minimum=10.0, maximum=1.0e6)
+        2900.0, 'First resonance fn of the stage in hertz', minimum=10.0, maximum=1.0e6
+    )
     damping_ratio: float = param(
-        0.15, 'Damping ratio zeta of the first resonance', minimum=0.0, exclusive_minimum=True,
-        maximum=10.0)
+        0.15,
+        'Damping ratio zeta of the first resonance',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=10.0,
+    )
     hysteresis_thresholds_v: tuple[float, ...] = param(
-        DEFAULT_THRESHOLDS_V, 'Static play-operator thresholds alpha_i on the piezo voltage, V',
-        minimum=0.0, maximum=1000.0)
+        DEFAULT_THRESHOLDS_V,
+        'Static play-operator thresholds alpha_i on the piezo voltage, V',
+        minimum=0.0,
+        maximum=1000.0,
+    )
     hysteresis_weights_m_per_v: tuple[float, ...] = param(
-        DEFAULT_WEIGHTS_M_PER_V, 'Play-operator weights a_i in metres per piezo volt',
-        minimum=0.0, exclusive_minimum=True, maximum=1.0e-5)
+        DEFAULT_WEIGHTS_M_PER_V,
+        'Play-operator weights a_i in metres per piezo volt',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-5,
+    )
     hysteresis_linear_gain_m_per_v: float = param(
-        0.1311e-6, 'Linear term a_0 of the PI model in metres per piezo volt', minimum=0.0,
-        maximum=1.0e-5)
+        0.1311e-6,
+        'Linear term a_0 of the PI model in metres per piezo volt',
+        minimum=0.0,
+        maximum=1.0e-5,
+    )
     hysteresis_rate_coefficient_s: float = param(
-        1.5e-5, 'beta of the rate-dependent thresholds r_i = alpha_i + beta |dv/dt|, s',
-        minimum=0.0, maximum=1.0e-2)
+        1.5e-5,
+        'beta of the rate-dependent thresholds r_i = alpha_i + beta |dv/dt|, s',
+        minimum=0.0,
+        maximum=1.0e-2,
+    )
     sensor_resolution_m: float = param(
-        1.2e-9, 'Quantisation step of the position sensor in metres (0: none; else >= 1e-15)',
-        minimum=0.0, maximum=1.0e-6)
+        1.2e-9,
+        'Quantisation step of the position sensor in metres (0: none; else >= 1e-15)',
+        minimum=0.0,
+        maximum=1.0e-6,
+    )
     sensor_noise_std_m: float = param(
-        0.0, 'Standard deviation of white sensor noise in metres', minimum=0.0, maximum=1.0e-6)
+        0.0, 'Standard deviation of white sensor noise in metres', minimum=0.0, maximum=1.0e-6
+    )
     noise_seed: int = param(0, 'Seed of the sensor-noise generator', minimum=0)
 
     def __post_init__(self) -> None:
         self._validate_specs()
         if self.input_voltage_min_v >= self.input_voltage_max_v:
-            raise ParameterError('input_voltage_min_v', self.input_voltage_min_v,
-                                 f'must be < input_voltage_max_v = {self.input_voltage_max_v}')
+            raise ParameterError(
+                'input_voltage_min_v',
+                self.input_voltage_min_v,
+                f'must be < input_voltage_max_v = {self.input_voltage_max_v}',
+            )
         if 0.0 < self.sensor_resolution_m < MIN_RESOLUTION_M:
-            raise ParameterError('sensor_resolution_m', self.sensor_resolution_m,
-                                 f'must be 0 (no quantiser) or >= {MIN_RESOLUTION_M!r}')
+            raise ParameterError(
+                'sensor_resolution_m',
+                self.sensor_resolution_m,
+                f'must be 0 (no quantiser) or >= {MIN_RESOLUTION_M!r}',
+            )
         self.hysteresis()
 
     def hysteresis(self) -> HysteresisParameters:
         """The PI model of the stage (validates thresholds and weights)."""
-        return HysteresisParameters(self.hysteresis_thresholds_v,
-                                    self.hysteresis_weights_m_per_v,
-                                    self.hysteresis_linear_gain_m_per_v,
-                                    self.hysteresis_rate_coefficient_s)
+        return HysteresisParameters(
+            self.hysteresis_thresholds_v,
+            self.hysteresis_weights_m_per_v,
+            self.hysteresis_linear_gain_m_per_v,
+            self.hysteresis_rate_coefficient_s,
+        )
 
     def model(self) -> 'PlantModel':
         """The discrete-time model this parameter set describes."""
@@ -118,9 +169,19 @@ class PlantParameters(ParameterSet):
         b = np.array([0.0, wn * wn])
         c = np.array([1.0, 0.0])
         return PlantModel.from_continuous(
-            a, b, c, self.sample_period_s, self.hysteresis(), self.amplifier_gain,
-            self.input_voltage_min_v, self.input_voltage_max_v, self.sensor_resolution_m,
-            self.sensor_noise_std_m, self.noise_seed, self.input_delay_samples)
+            a,
+            b,
+            c,
+            self.sample_period_s,
+            self.hysteresis(),
+            self.amplifier_gain,
+            self.input_voltage_min_v,
+            self.input_voltage_max_v,
+            self.sensor_resolution_m,
+            self.sensor_noise_std_m,
+            self.noise_seed,
+            self.input_delay_samples,
+        )
 
 
 #: Named plant presets: the default stage and the stress cases worth keeping (DESIGN.md 5).
@@ -141,8 +202,9 @@ def preset(name: str, **overrides: object) -> PlantParameters:
     return PlantParameters.from_mapping(values)
 
 
-def _zoh(a: NDArray[np.float64], b: NDArray[np.float64],
-         ts: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _zoh(
+    a: NDArray[np.float64], b: NDArray[np.float64], ts: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Exact zero-order-hold discretisation of x' = A x + B u (augmented matrix exponential)."""
     from scipy.linalg import expm
 
@@ -176,16 +238,38 @@ class PlantModel:
     delay_samples: int
 
     @staticmethod
-    def from_continuous(a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64],
-                        ts: float, hysteresis: HysteresisParameters, gain: float,
-                        vmin: float, vmax: float, resolution: float, noise_std: float,
-                        seed: int, delay: int) -> 'PlantModel':
+    def from_continuous(
+        a: NDArray[np.float64],
+        b: NDArray[np.float64],
+        c: NDArray[np.float64],
+        ts: float,
+        hysteresis: HysteresisParameters,
+        gain: float,
+        vmin: float,
+        vmax: float,
+        resolution: float,
+        noise_std: float,
+        seed: int,
+        delay: int,
+    ) -> 'PlantModel':
         """Discretise a continuous linear stage exactly (ZOH) at sample period ``ts``."""
-        phi, gamma = _zoh(np.atleast_2d(np.asarray(a, float)),
-                          np.atleast_1d(np.asarray(b, float)), ts)
-        return PlantModel(ts, phi, gamma, np.atleast_1d(np.asarray(c, float)).copy(),
-                          hysteresis, float(gain), float(vmin), float(vmax), float(resolution),
-                          float(noise_std), int(seed), int(delay))
+        phi, gamma = _zoh(
+            np.atleast_2d(np.asarray(a, float)), np.atleast_1d(np.asarray(b, float)), ts
+        )
+        return PlantModel(
+            ts,
+            phi,
+            gamma,
+            np.atleast_1d(np.asarray(c, float)).copy(),
+            hysteresis,
+            float(gain),
+            float(vmin),
+            float(vmax),
+            float(resolution),
+            float(noise_std),
+            int(seed),
+            int(delay),
+        )
 
     @staticmethod
     def first_order(a_rad_s: float, b: float, ts: float, delay_samples: int = 0) -> 'PlantModel':
@@ -194,9 +278,19 @@ class PlantModel:
         Used to check the closed loop against Theorem 3 and eq. (22)-(23).
         """
         return PlantModel.from_continuous(
-            np.array([[-a_rad_s]]), np.array([b]), np.array([1.0]), ts,
-            HysteresisParameters.identity(), 1.0, -math.inf, math.inf, 0.0, 0.0, 0,
-            delay_samples)
+            np.array([[-a_rad_s]]),
+            np.array([b]),
+            np.array([1.0]),
+            ts,
+            HysteresisParameters.identity(),
+            1.0,
+            -math.inf,
+            math.inf,
+            0.0,
+            0.0,
+            0,
+            delay_samples,
+        )
 
     @property
     def order(self) -> int:
@@ -285,11 +379,15 @@ class Plant:
         the number of play operators must not change.
         """
         old = self.model
-        if (model.sample_period_s != old.sample_period_s or model.order != old.order
-                or model.delay_samples != old.delay_samples
-                or model.hysteresis.operators != old.hysteresis.operators):
-            raise ParameterError('plant', 'retune',
-                                 'sample period, order, DAC delay and operator count are fixed')
+        if (
+            model.sample_period_s != old.sample_period_s
+            or model.order != old.order
+            or model.delay_samples != old.delay_samples
+            or model.hysteresis.operators != old.hysteresis.operators
+        ):
+            raise ParameterError(
+                'plant', 'retune', 'sample period, order, DAC delay and operator count are fixed'
+            )
         w, v_prev, started = self._pi._w, self._pi._v_prev, self._pi._started
         self.model = model
         self._pi = PrandtlIshlinskii(model.hysteresis, model.sample_period_s)

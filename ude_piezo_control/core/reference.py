@@ -56,7 +56,8 @@ class Sine:
     def __call__(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=np.float64)
         return self.offset_m + self.amplitude_m * np.sin(
-            2.0 * math.pi * self.frequency_hz * t + self.phase_rad)
+            2.0 * math.pi * self.frequency_hz * t + self.phase_rad
+        )
 
     @property
     def period_s(self) -> float | None:
@@ -78,8 +79,9 @@ class Step:
 
     def __call__(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=np.float64)
-        return np.where(t >= self.time_s, self.offset_m + self.amplitude_m,
-                        self.offset_m).astype(np.float64)
+        return np.where(t >= self.time_s, self.offset_m + self.amplitude_m, self.offset_m).astype(
+            np.float64
+        )
 
     @property
     def period_s(self) -> float | None:
@@ -135,8 +137,11 @@ class Multisine:
             _positive(f'frequencies_hz[{i}]', f)
         for name in ('amplitudes_m', 'phases_rad'):
             if len(getattr(self, name)) != len(self.frequencies_hz):
-                raise ParameterError(name, list(getattr(self, name)),
-                                     f'needs one value per frequency ({len(self.frequencies_hz)})')
+                raise ParameterError(
+                    name,
+                    list(getattr(self, name)),
+                    f'needs one value per frequency ({len(self.frequencies_hz)})',
+                )
         _finite('offset_m', self.offset_m)
 
     def __call__(self, t: ArrayLike) -> FloatArray:
@@ -177,9 +182,10 @@ class Chirp:
         big_t = self.duration_s
         rate = (self.stop_hz - self.start_hz) / big_t
         tc = np.minimum(t, big_t)
-        phase = 2.0 * math.pi * (self.start_hz * tc + 0.5 * rate * tc * tc
-                                 + self.stop_hz * (t - tc))
-        return self.offset_m + self.amplitude_m * np.sin(phase)
+        phase = (
+            2.0 * math.pi * (self.start_hz * tc + 0.5 * rate * tc * tc + self.stop_hz * (t - tc))
+        )
+        return np.asarray(self.offset_m + self.amplitude_m * np.sin(phase), dtype=np.float64)
 
     @property
     def period_s(self) -> float | None:
@@ -198,21 +204,30 @@ class Sampled:
         t = np.asarray(self.times_s, dtype=np.float64)
         y = np.asarray(self.values_m, dtype=np.float64)
         if t.ndim != 1 or t.size < 1 or t.shape != y.shape:
-            raise ParameterError('values_m', f'{y.size} values',
-                                 f'needs one value per time ({t.size}), at least one')
+            raise ParameterError(
+                'values_m',
+                f'{y.size} values',
+                f'needs one value per time ({t.size}), at least one',
+            )
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
             raise ParameterError('times_s', 'non-finite sample', 'samples must be finite')
         bad = np.nonzero(np.diff(t) <= 0.0)[0]
         if bad.size:
             i = int(bad[0]) + 1
-            raise ParameterError(f'times_s[{i}]', float(t[i]),
-                                 f'must be > times_s[{i - 1}] = {float(t[i - 1])} (increasing)')
+            raise ParameterError(
+                f'times_s[{i}]',
+                float(t[i]),
+                f'must be > times_s[{i - 1}] = {float(t[i - 1])} (increasing)',
+            )
         object.__setattr__(self, '_t', t)
         object.__setattr__(self, '_y', y)
 
     def __call__(self, t: ArrayLike) -> FloatArray:
-        return np.interp(np.asarray(t, dtype=np.float64), self._t,  # type: ignore[attr-defined]
-                         self._y).astype(np.float64)  # type: ignore[attr-defined]
+        return np.interp(
+            np.asarray(t, dtype=np.float64),
+            self._t,  # type: ignore[attr-defined]
+            self._y,  # type: ignore[attr-defined]
+        ).astype(np.float64)
 
     @property
     def period_s(self) -> float | None:
@@ -256,57 +271,98 @@ class ReferenceParameters(ParameterSet):
     """Parameters of the reference generator (node ``reference_generator``)."""
 
     sample_period_s: float = param(
-        1.0e-5, 'Sample period of the reference in seconds', minimum=0.0,
-        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+        1.0e-5,
+        'Sample period of the reference in seconds',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-2,
+        read_only=True,
+    )
     waveform: str = param('sine', 'Reference shape', choices=WAVEFORMS)
-    frequency_hz: float = param(1100.0, 'Frequency of sine/triangle; chirp start, Hz',
-                                minimum=FREQUENCY_MIN_HZ, maximum=FREQUENCY_MAX_HZ)
-    amplitude_m: float = param(1.0e-6, 'Amplitude in metres (|A| at most the travel)',
-                               minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
-    offset_m: float = param(1.0e-6, 'Offset in metres', minimum=-LENGTH_BOUND_M,
-                            maximum=LENGTH_BOUND_M)
-    phase_rad: float = param(-math.pi / 2.0, 'Phase of the sine in radians',
-                             minimum=-2.0 * math.pi, maximum=2.0 * math.pi)
+    frequency_hz: float = param(
+        1100.0,
+        'Frequency of sine/triangle; chirp start, Hz',
+        minimum=FREQUENCY_MIN_HZ,
+        maximum=FREQUENCY_MAX_HZ,
+    )
+    amplitude_m: float = param(
+        1.0e-6,
+        'Amplitude in metres (|A| at most the travel)',
+        minimum=-LENGTH_BOUND_M,
+        maximum=LENGTH_BOUND_M,
+    )
+    offset_m: float = param(
+        1.0e-6, 'Offset in metres', minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M
+    )
+    phase_rad: float = param(
+        -math.pi / 2.0,
+        'Phase of the sine in radians',
+        minimum=-2.0 * math.pi,
+        maximum=2.0 * math.pi,
+    )
     step_time_s: float = param(0.0, 'Time of the step, s', minimum=0.0, maximum=TIME_MAX_S)
-    chirp_stop_hz: float = param(2000.0, 'Final frequency of the chirp, Hz',
-                                 minimum=FREQUENCY_MIN_HZ, maximum=FREQUENCY_MAX_HZ)
-    chirp_duration_s: float = param(0.5, 'Sweep time of the chirp, s', minimum=0.0,
-                                    exclusive_minimum=True, maximum=TIME_MAX_S)
+    chirp_stop_hz: float = param(
+        2000.0,
+        'Final frequency of the chirp, Hz',
+        minimum=FREQUENCY_MIN_HZ,
+        maximum=FREQUENCY_MAX_HZ,
+    )
+    chirp_duration_s: float = param(
+        0.5, 'Sweep time of the chirp, s', minimum=0.0, exclusive_minimum=True, maximum=TIME_MAX_S
+    )
     multisine_frequencies_hz: tuple[float, ...] = param(
-        (100.0, 300.0), 'Frequencies of the multisine, Hz', minimum=FREQUENCY_MIN_HZ,
-        maximum=FREQUENCY_MAX_HZ)
+        (100.0, 300.0),
+        'Frequencies of the multisine, Hz',
+        minimum=FREQUENCY_MIN_HZ,
+        maximum=FREQUENCY_MAX_HZ,
+    )
     multisine_amplitudes_m: tuple[float, ...] = param(
-        (1.0e-6, 0.2e-6), 'Amplitudes of the multisine, m (sum of |A_i| at most the travel)',
-        minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
+        (1.0e-6, 0.2e-6),
+        'Amplitudes of the multisine, m (sum of |A_i| at most the travel)',
+        minimum=-LENGTH_BOUND_M,
+        maximum=LENGTH_BOUND_M,
+    )
     samples_file: str = param('', 'CSV file of (time_s, reference_m) rows for waveform samples')
-    travel_min_m: float = param(0.0, 'Lower end of the stage travel: the reference is clipped '
-                                'to it, m', minimum=-LENGTH_BOUND_M, maximum=LENGTH_BOUND_M)
-    travel_max_m: float = param(38.0e-6, 'Upper end of the stage travel (P-753: 38 um): the '
-                                'reference is clipped to it, m', minimum=-LENGTH_BOUND_M,
-                                maximum=LENGTH_BOUND_M)
+    travel_min_m: float = param(
+        0.0,
+        'Lower end of the stage travel: the reference is clipped to it, m',
+        minimum=-LENGTH_BOUND_M,
+        maximum=LENGTH_BOUND_M,
+    )
+    travel_max_m: float = param(
+        38.0e-6,
+        'Upper end of the stage travel (P-753: 38 um): the reference is clipped to it, m',
+        minimum=-LENGTH_BOUND_M,
+        maximum=LENGTH_BOUND_M,
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()
         if self.waveform == 'samples' and not self.samples_file:
             raise ParameterError('samples_file', '', 'must be given when waveform is samples')
         if self.travel_min_m >= self.travel_max_m:
-            raise ParameterError('travel_min_m', self.travel_min_m,
-                                 f'must be < travel_max_m = {self.travel_max_m}')
+            raise ParameterError(
+                'travel_min_m', self.travel_min_m, f'must be < travel_max_m = {self.travel_max_m}'
+            )
         travel = self.travel_max_m - self.travel_min_m
         if abs(self.amplitude_m) > travel:
-            raise ParameterError('amplitude_m', self.amplitude_m,
-                                 f'|amplitude_m| must be <= the travel {travel!r} m '
-                                 '(travel_max_m - travel_min_m)')
+            raise ParameterError(
+                'amplitude_m',
+                self.amplitude_m,
+                f'|amplitude_m| must be <= the travel {travel!r} m (travel_max_m - travel_min_m)',
+            )
         if sum(abs(a) for a in self.multisine_amplitudes_m) > travel:
-            raise ParameterError('multisine_amplitudes_m', list(self.multisine_amplitudes_m),
-                                 f'the sum of |amplitudes| must be <= the travel {travel!r} m')
+            raise ParameterError(
+                'multisine_amplitudes_m',
+                list(self.multisine_amplitudes_m),
+                f'the sum of |amplitudes| must be <= the travel {travel!r} m',
+            )
 
     def build(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
         """The reference these parameters describe, clipped to the travel."""
         return Clipped(self.build_unclipped(load_samples), self.travel_min_m, self.travel_max_m)
 
-    def build_unclipped(self, load_samples: Callable[[str], Sampled] | None = None
-                        ) -> Reference:
+    def build_unclipped(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
         """The reference these parameters describe (``load_samples`` reads a CSV file)."""
         w = self.waveform
         if w == 'sine':
@@ -316,14 +372,21 @@ class ReferenceParameters(ParameterSet):
         if w == 'triangle':
             return Triangle(self.frequency_hz, self.amplitude_m, self.offset_m)
         if w == 'multisine':
-            return Multisine(self.multisine_frequencies_hz, self.multisine_amplitudes_m,
-                             (), self.offset_m)
+            return Multisine(
+                self.multisine_frequencies_hz, self.multisine_amplitudes_m, (), self.offset_m
+            )
         if w == 'chirp':
-            return Chirp(self.frequency_hz, self.chirp_stop_hz, self.chirp_duration_s,
-                         self.amplitude_m, self.offset_m)
+            return Chirp(
+                self.frequency_hz,
+                self.chirp_stop_hz,
+                self.chirp_duration_s,
+                self.amplitude_m,
+                self.offset_m,
+            )
         if load_samples is None:
-            raise ParameterError('samples_file', self.samples_file,
-                                 'cannot be read here (no loader given)')
+            raise ParameterError(
+                'samples_file', self.samples_file, 'cannot be read here (no loader given)'
+            )
         return load_samples(self.samples_file)
 
 
@@ -334,5 +397,7 @@ def sampled_from_rows(rows: Sequence[Sequence[float]]) -> Sampled:
 
 def describe(ref: Reference) -> Mapping[str, Any]:
     """A small dict describing a reference (for reports)."""
-    return {'type': type(ref).__name__.lower(), **{
-        k: v for k, v in vars(ref).items() if not k.startswith('_')}}
+    return {
+        'type': type(ref).__name__.lower(),
+        **{k: v for k, v in vars(ref).items() if not k.startswith('_')},
+    }

@@ -29,22 +29,30 @@ class ControllerSafety(ParameterSet):
 
     measurement_min_m: float = param(-10.0e-6, 'Lowest physically valid measurement, m')
     measurement_max_m: float = param(50.0e-6, 'Highest physically valid measurement, m')
-    reference_min_m: float = param(0.0, 'Lower end of the stage travel; references are '
-                                   'clipped to it, m')
-    reference_max_m: float = param(38.0e-6, 'Upper end of the stage travel (P-753: 38 um); '
-                                   'references are clipped to it, m')
+    reference_min_m: float = param(
+        0.0, 'Lower end of the stage travel; references are clipped to it, m'
+    )
+    reference_max_m: float = param(
+        38.0e-6, 'Upper end of the stage travel (P-753: 38 um); references are clipped to it, m'
+    )
     safe_voltage_v: float = param(0.0, 'Command published when the plant falls silent, V')
     measurement_timeout_s: float = param(
-        0.5, 'Wall time without a measurement before the plant counts as silent, s',
-        minimum=0.0, exclusive_minimum=True)
+        0.5,
+        'Wall time without a measurement before the plant counts as silent, s',
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()
-        for lo, hi in (('measurement_min_m', 'measurement_max_m'),
-                       ('reference_min_m', 'reference_max_m')):
+        for lo, hi in (
+            ('measurement_min_m', 'measurement_max_m'),
+            ('reference_min_m', 'reference_max_m'),
+        ):
             if getattr(self, lo) >= getattr(self, hi):
-                raise ParameterError(lo, getattr(self, lo), f'must be < {hi} = '
-                                     f'{getattr(self, hi)}')
+                raise ParameterError(
+                    lo, getattr(self, lo), f'must be < {hi} = {getattr(self, hi)}'
+                )
 
 
 @dataclass(frozen=True)
@@ -53,10 +61,14 @@ class PlantSafety(ParameterSet):
 
     safe_voltage_v: float = param(0.0, 'Amplifier input the plant ramps to when commands stop, V')
     command_timeout_s: float = param(
-        0.2, 'Wall time without a command before ramping to the safe voltage, s',
-        minimum=0.0, exclusive_minimum=True)
+        0.2,
+        'Wall time without a command before ramping to the safe voltage, s',
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
     safe_ramp_v_per_s: float = param(
-        100.0, 'Ramp rate towards the safe voltage, V/s', minimum=0.0, exclusive_minimum=True)
+        100.0, 'Ramp rate towards the safe voltage, V/s', minimum=0.0, exclusive_minimum=True
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()

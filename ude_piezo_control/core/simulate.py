@@ -45,17 +45,21 @@ class SimulationResult:
     @property
     def time_s(self) -> FloatArray:
         """Sample times t_k = k T_s."""
-        return np.arange(self.steps) * self.sample_period_s
+        return np.arange(self.steps, dtype=np.float64) * self.sample_period_s
 
 
-def _as_models(plant: PlantParameters | PlantModel,
-               controller: ControllerParameters | DiscreteUDE) -> tuple[PlantModel, DiscreteUDE]:
+def _as_models(
+    plant: PlantParameters | PlantModel, controller: ControllerParameters | DiscreteUDE
+) -> tuple[PlantModel, DiscreteUDE]:
     pm = plant.model() if isinstance(plant, PlantParameters) else plant
     cd = controller.discretise() if isinstance(controller, ControllerParameters) else controller
     ts_p, ts_c = pm.sample_period_s, cd.params.sample_period_s
     if not math.isclose(ts_p, ts_c, rel_tol=1e-12, abs_tol=0.0):
-        raise ParameterError('sample_period_s', ts_c,
-                             f'controller and plant must share one sample period (plant: {ts_p})')
+        raise ParameterError(
+            'sample_period_s',
+            ts_c,
+            f'controller and plant must share one sample period (plant: {ts_p})',
+        )
     return pm, cd
 
 
@@ -66,12 +70,16 @@ def step_count(duration_s: float, sample_period_s: float) -> int:
     return max(1, int(round(duration_s / sample_period_s)))
 
 
-def simulate(plant: PlantParameters | PlantModel,
-             controller: ControllerParameters | DiscreteUDE,
-             reference: Reference | Callable[[FloatArray], FloatArray],
-             duration_s: float | None = None, *, steps: int | None = None,
-             engine: Engine = 'compiled',
-             disturbance: FloatArray | None = None) -> SimulationResult:
+def simulate(
+    plant: PlantParameters | PlantModel,
+    controller: ControllerParameters | DiscreteUDE,
+    reference: Reference | Callable[[FloatArray], FloatArray],
+    duration_s: float | None = None,
+    *,
+    steps: int | None = None,
+    engine: Engine = 'compiled',
+    disturbance: FloatArray | None = None,
+) -> SimulationResult:
     """Run the closed loop from rest for ``duration_s`` (or ``steps`` samples).
 
     Parameters
@@ -93,7 +101,7 @@ def simulate(plant: PlantParameters | PlantModel,
         steps = step_count(duration_s, ts)
     if steps < 1:
         raise ParameterError('steps', steps, 'must be >= 1')
-    r = np.ascontiguousarray(reference(np.arange(steps) * ts), dtype=np.float64)
+    r = np.ascontiguousarray(reference(np.arange(steps, dtype=np.float64) * ts), dtype=np.float64)
     dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
     if dist.size not in (0, steps):
         raise ParameterError('disturbance', f'{dist.size} samples', f'needs {steps} samples')
@@ -104,8 +112,9 @@ def simulate(plant: PlantParameters | PlantModel,
     raise ParameterError('engine', engine, "must be 'compiled' or 'python'")
 
 
-def _run_python(pm: PlantModel, cd: DiscreteUDE, r: FloatArray,
-                dist: FloatArray) -> SimulationResult:
+def _run_python(
+    pm: PlantModel, cd: DiscreteUDE, r: FloatArray, dist: FloatArray
+) -> SimulationResult:
     plant = Plant(pm)
     ctrl = UDEController(cd)
     n = r.size
@@ -127,8 +136,9 @@ def _run_python(pm: PlantModel, cd: DiscreteUDE, r: FloatArray,
     return SimulationResult(pm.sample_period_s, r, y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o, smax)
 
 
-def _run_compiled(pm: PlantModel, cd: DiscreteUDE, r: FloatArray,
-                  dist: FloatArray) -> SimulationResult:
+def _run_compiled(
+    pm: PlantModel, cd: DiscreteUDE, r: FloatArray, dist: FloatArray
+) -> SimulationResult:
     from .kernel import run_loop
 
     n = r.size
@@ -138,16 +148,53 @@ def _run_compiled(pm: PlantModel, cd: DiscreteUDE, r: FloatArray,
     outs = [np.empty(n) for _ in range(7)]
     y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o = outs
     smax = np.zeros(cd.order + 1)
-    run_loop(r, noise, dist,
-             pm.phi, pm.gamma, pm.c, np.asarray(hp.thresholds_v, float),
-             np.asarray(hp.weights_m_per_v, float), hp.linear_gain_m_per_v,
-             hp.rate_coefficient_s, pm.amplifier_gain, pm.voltage_min_v, pm.voltage_max_v,
-             pm.resolution_m, pm.sample_period_s,
-             cd.phi, cd.gamma_y, cd.gamma_v, cd.c, cd.gamma_aw, cd.d_y, cd.d_v, cd.ref_phi,
-             cd.ref_gamma0, cd.ref_gamma1,
-             p.model_pole_rad_s, p.model_gain_m_per_v_s, p.reference_model_pole_rad_s,
-             p.reference_model_gain_rad_s, p.error_gain_per_s, p.voltage_min_v, p.voltage_max_v,
-             np.zeros(pm.order), np.zeros(hp.operators), np.zeros(1),
-             np.zeros(2, dtype=np.int64), np.zeros(pm.delay_samples), np.zeros(cd.order),
-             np.zeros(2), y_o, yt_o, u_o, ym_o, e_o, d_o, ur_o, smax)
+    run_loop(
+        r,
+        noise,
+        dist,
+        pm.phi,
+        pm.gamma,
+        pm.c,
+        np.asarray(hp.thresholds_v, float),
+        np.asarray(hp.weights_m_per_v, float),
+        hp.linear_gain_m_per_v,
+        hp.rate_coefficient_s,
+        pm.amplifier_gain,
+        pm.voltage_min_v,
+        pm.voltage_max_v,
+        pm.resolution_m,
+        pm.sample_period_s,
+        cd.phi,
+        cd.gamma_y,
+        cd.gamma_v,
+        cd.c,
+        cd.gamma_aw,
+        cd.d_y,
+        cd.d_v,
+        cd.ref_phi,
+        cd.ref_gamma0,
+        cd.ref_gamma1,
+        p.model_pole_rad_s,
+        p.model_gain_m_per_v_s,
+        p.reference_model_pole_rad_s,
+        p.reference_model_gain_rad_s,
+        p.error_gain_per_s,
+        p.voltage_min_v,
+        p.voltage_max_v,
+        np.zeros(pm.order),
+        np.zeros(hp.operators),
+        np.zeros(1),
+        np.zeros(2, dtype=np.int64),
+        np.zeros(pm.delay_samples),
+        np.zeros(cd.order),
+        np.zeros(2),
+        y_o,
+        yt_o,
+        u_o,
+        ym_o,
+        e_o,
+        d_o,
+        ur_o,
+        smax,
+    )
     return SimulationResult(pm.sample_period_s, r, y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o, smax)

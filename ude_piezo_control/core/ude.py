@@ -106,97 +106,161 @@ class ControllerParameters(ParameterSet):
     """
 
     sample_period_s: float = param(
-        1.0e-5, 'Sample period of the controller in seconds', minimum=0.0,
-        exclusive_minimum=True, maximum=1.0e-2, read_only=True)
+        1.0e-5,
+        'Sample period of the controller in seconds',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-2,
+        read_only=True,
+    )
     model_pole_rad_s: float = _rate(60000.0 * PI, 'a of the first-order model b/(s+a), rad/s')
     model_gain_m_per_v_s: float = param(
-        0.26 * PI, 'b of the first-order model b/(s+a), m/(V s); sign of the plant gain, '
-        f'{MODEL_GAIN_MIN:g} <= |b| <= {MODEL_GAIN_MAX:g}', minimum=-MODEL_GAIN_MAX,
-        maximum=MODEL_GAIN_MAX)
+        0.26 * PI,
+        'b of the first-order model b/(s+a), m/(V s); sign of the plant gain, '
+        f'{MODEL_GAIN_MIN:g} <= |b| <= {MODEL_GAIN_MAX:g}',
+        minimum=-MODEL_GAIN_MAX,
+        maximum=MODEL_GAIN_MAX,
+    )
     reference_model_pole_rad_s: float = _rate(
-        50000.0 * PI, 'a_m of the reference model (2), rad/s')
+        50000.0 * PI, 'a_m of the reference model (2), rad/s'
+    )
     reference_model_gain_rad_s: float = _rate(
-        50000.0 * PI, 'b_m of the reference model (2), rad/s')
+        50000.0 * PI, 'b_m of the reference model (2), rad/s'
+    )
     error_gain_per_s: float = _rate(200000.0, 'k of the error dynamics (3), 1/s')
     filter_alpha_rad_s: float = _rate(
-        1000.0, 'alpha of the UDE filter (10): real pole of D(s), rad/s')
+        1000.0, 'alpha of the UDE filter (10): real pole of D(s), rad/s'
+    )
     internal_model_frequency_hz: float = param(
-        1100.0, 'Base frequency f of the internal model, w = 2 pi f (the reference frequency), '
-        'Hz; every harmonic below Nyquist', minimum=1.0, maximum=1.0e6)
+        1100.0,
+        'Base frequency f of the internal model, w = 2 pi f (the reference frequency), '
+        'Hz; every harmonic below Nyquist',
+        minimum=1.0,
+        maximum=1.0e6,
+    )
     internal_model_harmonics: tuple[int, ...] = param(
-        (1,), 'Harmonic multiples n of the internal model, eq. (10); empty: low-pass G_f',
-        minimum=1, maximum=1000)
+        (1,),
+        'Harmonic multiples n of the internal model, eq. (10); empty: low-pass G_f',
+        minimum=1,
+        maximum=1000,
+    )
     internal_model_alpha_rad_s: tuple[float, ...] = param(
-        (1800.0 * PI,), 'alpha_n of eq. (10), one per harmonic, rad/s',
-        minimum=RATE_MIN_RAD_S, maximum=RATE_MAX_RAD_S)
+        (1800.0 * PI,),
+        'alpha_n of eq. (10), one per harmonic, rad/s',
+        minimum=RATE_MIN_RAD_S,
+        maximum=RATE_MAX_RAD_S,
+    )
     internal_model_beta_rad2_s2: tuple[float, ...] = param(
-        (810000.0 * PI ** 2,), 'beta_n of eq. (10), one per harmonic, rad^2/s^2',
-        minimum=RATE_MIN_RAD_S ** 2, maximum=RATE_MAX_RAD_S ** 2)
+        (810000.0 * PI**2,),
+        'beta_n of eq. (10), one per harmonic, rad^2/s^2',
+        minimum=RATE_MIN_RAD_S**2,
+        maximum=RATE_MAX_RAD_S**2,
+    )
     voltage_min_v: float = param(
-        -2.0, 'Lower limit of the command in volts (>= input_voltage_min_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V)
+        -2.0,
+        'Lower limit of the command in volts (>= input_voltage_min_v)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+    )
     voltage_max_v: float = param(
-        12.0, 'Upper limit of the command in volts (<= input_voltage_max_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V, maximum=AMPLIFIER_INPUT_BOUND_V)
+        12.0,
+        'Upper limit of the command in volts (<= input_voltage_max_v)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+    )
     input_voltage_min_v: float = param(
-        -2.0, 'Lower input limit of the amplifier in volts (hardware, the plant\'s value: '
-        'give it in the /** section of the YAML)', minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
+        -2.0,
+        "Lower input limit of the amplifier in volts (hardware, the plant's value: "
+        'give it in the /** section of the YAML)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+        read_only=True,
+    )
     input_voltage_max_v: float = param(
-        12.0, 'Upper input limit of the amplifier in volts (hardware, the plant\'s value: '
-        'give it in the /** section of the YAML)', minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V, read_only=True)
+        12.0,
+        "Upper input limit of the amplifier in volts (hardware, the plant's value: "
+        'give it in the /** section of the YAML)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+        read_only=True,
+    )
     anti_windup: bool = param(
-        True, 'Feed the saturation excess back into the controller states (observer form); '
-        'no effect while the command is inside its limits')
+        True,
+        'Feed the saturation excess back into the controller states (observer form); '
+        'no effect while the command is inside its limits',
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()
         if not abs(self.model_gain_m_per_v_s) >= MODEL_GAIN_MIN:
-            raise ParameterError('model_gain_m_per_v_s', self.model_gain_m_per_v_s,
-                                 f'must be nonzero with |b| >= {MODEL_GAIN_MIN:g}')
+            raise ParameterError(
+                'model_gain_m_per_v_s',
+                self.model_gain_m_per_v_s,
+                f'must be nonzero with |b| >= {MODEL_GAIN_MIN:g}',
+            )
         if self.voltage_min_v >= self.voltage_max_v:
-            raise ParameterError('voltage_min_v', self.voltage_min_v,
-                                 f'must be < voltage_max_v = {self.voltage_max_v}')
+            raise ParameterError(
+                'voltage_min_v',
+                self.voltage_min_v,
+                f'must be < voltage_max_v = {self.voltage_max_v}',
+            )
         if self.input_voltage_min_v >= self.input_voltage_max_v:
-            raise ParameterError('input_voltage_min_v', self.input_voltage_min_v,
-                                 f'must be < input_voltage_max_v = {self.input_voltage_max_v}')
+            raise ParameterError(
+                'input_voltage_min_v',
+                self.input_voltage_min_v,
+                f'must be < input_voltage_max_v = {self.input_voltage_max_v}',
+            )
         if self.voltage_min_v < self.input_voltage_min_v:
-            raise ParameterError('voltage_min_v', self.voltage_min_v,
-                                 f'must be >= the amplifier\'s input_voltage_min_v = '
-                                 f'{self.input_voltage_min_v}')
+            raise ParameterError(
+                'voltage_min_v',
+                self.voltage_min_v,
+                f"must be >= the amplifier's input_voltage_min_v = {self.input_voltage_min_v}",
+            )
         if self.voltage_max_v > self.input_voltage_max_v:
-            raise ParameterError('voltage_max_v', self.voltage_max_v,
-                                 f'must be <= the amplifier\'s input_voltage_max_v = '
-                                 f'{self.input_voltage_max_v}')
+            raise ParameterError(
+                'voltage_max_v',
+                self.voltage_max_v,
+                f"must be <= the amplifier's input_voltage_max_v = {self.input_voltage_max_v}",
+            )
         n = len(self.internal_model_harmonics)
         for name in ('internal_model_alpha_rad_s', 'internal_model_beta_rad2_s2'):
             if len(getattr(self, name)) != n:
-                raise ParameterError(name, list(getattr(self, name)),
-                                     f'needs one value per harmonic ({n})')
+                raise ParameterError(
+                    name, list(getattr(self, name)), f'needs one value per harmonic ({n})'
+                )
         nyquist = 0.5 / self.sample_period_s
-        for i, h in enumerate(self.internal_model_harmonics):
+        for h in self.internal_model_harmonics:
             if h * self.internal_model_frequency_hz >= nyquist:
                 raise ParameterError(
-                    'internal_model_frequency_hz', self.internal_model_frequency_hz,
+                    'internal_model_frequency_hz',
+                    self.internal_model_frequency_hz,
                     f'harmonic {h} at {h * self.internal_model_frequency_hz:g} Hz must be below '
-                    f'the Nyquist frequency {nyquist:g} Hz of T_s = {self.sample_period_s:g} s')
+                    f'the Nyquist frequency {nyquist:g} Hz of T_s = {self.sample_period_s:g} s',
+                )
         self.filter()
 
     def filter(self) -> UDEFilter:
         """The UDE filter G_f these parameters describe."""
         return UDEFilter.internal_model(
-            self.internal_model_frequency_hz, self.filter_alpha_rad_s,
-            list(zip(self.internal_model_harmonics, self.internal_model_alpha_rad_s,
-                     self.internal_model_beta_rad2_s2)))
+            self.internal_model_frequency_hz,
+            self.filter_alpha_rad_s,
+            list(
+                zip(
+                    self.internal_model_harmonics,
+                    self.internal_model_alpha_rad_s,
+                    self.internal_model_beta_rad2_s2,
+                )
+            ),
+        )
 
     def discretise(self) -> 'DiscreteUDE':
         """The discrete-time controller at ``sample_period_s`` (see the module notes)."""
         return DiscreteUDE.design(self)
 
 
-def _modal_blocks(p: ControllerParameters, gf: UDEFilter) -> tuple[
-        list[float], list[tuple[float, complex, complex]]]:
+def _modal_blocks(
+    p: ControllerParameters, gf: UDEFilter
+) -> tuple[list[float], list[tuple[float, complex, complex]]]:
     """Residues of the y- and v-paths at the roots of N: integrator and resonators."""
     k = p.error_gain_per_s
     oms = gf.internal_model_frequencies_rad_s
@@ -257,8 +321,10 @@ class ContinuousUDE:
     def transfer(self, s: complex) -> tuple[complex, complex]:
         """(U/Y, U/V) at the complex frequency s."""
         m = s * np.eye(self.a.shape[0]) - self.a
-        return (complex(self.c @ np.linalg.solve(m, self.b_y) + self.d_y),
-                complex(self.c @ np.linalg.solve(m, self.b_v) + self.d_v))
+        return (
+            complex(self.c @ np.linalg.solve(m, self.b_y) + self.d_y),
+            complex(self.c @ np.linalg.solve(m, self.b_v) + self.d_v),
+        )
 
 
 @dataclass(frozen=True)
@@ -293,7 +359,7 @@ class DiscreteUDE:
             om = cont.a[j + 1, j]
             th = om * ts
             cs, sn = math.cos(th), math.sin(th)
-            phi[j:j + 2, j:j + 2] = [[cs, -sn], [sn, cs]]
+            phi[j : j + 2, j : j + 2] = [[cs, -sn], [sn, cs]]
             # Gamma = A^-1 (Phi - I) B with A^-1 = [[0, 1/om], [-1/om, 0]].
             for bc, g in ((cont.b_y, gy), (cont.b_v, gv)):
                 q0 = (cs - 1.0) * bc[j] - sn * bc[j + 1]
@@ -306,8 +372,9 @@ class DiscreteUDE:
         i1 = i0 - (1.0 - ref_phi * (1.0 + am * ts)) / (am * am * ts)
         c = cont.c.copy()
         aw = anti_windup_gain(phi, c, p) if p.anti_windup else np.zeros(n)
-        return DiscreteUDE(p, phi, gy, gv, c, cont.d_y, cont.d_v, ref_phi,
-                           bm * (i0 - i1), bm * i1, aw)
+        return DiscreteUDE(
+            p, phi, gy, gv, c, cont.d_y, cont.d_v, ref_phi, bm * (i0 - i1), bm * i1, aw
+        )
 
     @property
     def order(self) -> int:
@@ -316,7 +383,7 @@ class DiscreteUDE:
 
     def poles(self) -> NDArray[np.complex128]:
         """Eigenvalues of phi: 1 and exp(+-j n w T_s), all on the unit circle."""
-        return np.linalg.eigvals(self.phi)
+        return np.asarray(np.linalg.eigvals(self.phi), dtype=np.complex128)
 
     def frequency_response(self, z: complex) -> tuple[complex, complex]:
         """Transfer functions (U*/Y, U*/V) of the controller block at z."""
@@ -327,8 +394,9 @@ class DiscreteUDE:
         return complex(ky), complex(kv)
 
 
-def anti_windup_gain(phi: NDArray[np.float64], c: NDArray[np.float64],
-                     p: ControllerParameters) -> NDArray[np.float64]:
+def anti_windup_gain(
+    phi: NDArray[np.float64], c: NDArray[np.float64], p: ControllerParameters
+) -> NDArray[np.float64]:
     """Gain L of x+ = ... + L (sat(u*) - u*) that makes phi - L c Schur (Ackermann).
 
     While the command saturates, the controller states then evolve with the eigenvalues of
@@ -405,8 +473,9 @@ class UDEController:
         and resets the resonators. The reference model always keeps its state.
         """
         if design.params.sample_period_s != self.design.params.sample_period_s:
-            raise ParameterError('sample_period_s', design.params.sample_period_s,
-                                 'cannot change while running')
+            raise ParameterError(
+                'sample_period_s', design.params.sample_period_s, 'cannot change while running'
+            )
         keep = design.order == self.design.order
         x, ym, r_prev = self._x, self._ym, self._r_prev
         self.design = design
@@ -430,8 +499,12 @@ class UDEController:
         """
         u = self.unsaturated_command
         x = self._x
-        if (-EXPLODING_V < u < EXPLODING_V and math.isfinite(sum(x))
-                and max(x) < EXPLODING_V and min(x) > -EXPLODING_V):
+        if (
+            -EXPLODING_V < u < EXPLODING_V
+            and math.isfinite(sum(x))
+            and max(x) < EXPLODING_V
+            and min(x) > -EXPLODING_V
+        ):
             return None
         if not math.isfinite(u):
             return f'the command u* = {u!r} V is not finite'
@@ -441,8 +514,10 @@ class UDEController:
             if not math.isfinite(v):
                 return f'controller state x[{i}] = {v!r} is not finite'
             if not -EXPLODING_V < v < EXPLODING_V:
-                return (f'controller state x[{i}] = {v:.3g} V is beyond +-{EXPLODING_V:g} V '
-                        '(exploding)')
+                return (
+                    f'controller state x[{i}] = {v:.3g} V is beyond +-{EXPLODING_V:g} V '
+                    '(exploding)'
+                )
         return 'the controller states do not sum to a finite value'
 
     def update(self, reference_m: float, measurement_m: float) -> float:
@@ -451,8 +526,9 @@ class UDEController:
         p = d.params
         r, y = reference_m, measurement_m
         ym = d.ref_phi * self._ym + d.ref_gamma0 * self._r_prev + d.ref_gamma1 * r
-        v = (p.error_gain_per_s - p.reference_model_pole_rad_s) * ym \
-            + p.reference_model_gain_rad_s * r
+        v = (
+            p.error_gain_per_s - p.reference_model_pole_rad_s
+        ) * ym + p.reference_model_gain_rad_s * r
         x = self._x
         n = len(x)
         u = d.d_y * y + d.d_v * v
@@ -474,10 +550,13 @@ class UDEController:
         self.reference_model = ym
         self.tracking_error = e
         self.unsaturated_command = u
-        self.disturbance_estimate = (-p.reference_model_pole_rad_s * ym
-                                     + p.reference_model_gain_rad_s * r
-                                     + p.error_gain_per_s * e + p.model_pole_rad_s * y
-                                     - p.model_gain_m_per_v_s * u)
+        self.disturbance_estimate = (
+            -p.reference_model_pole_rad_s * ym
+            + p.reference_model_gain_rad_s * r
+            + p.error_gain_per_s * e
+            + p.model_pole_rad_s * y
+            - p.model_gain_m_per_v_s * u
+        )
         return cmd
 
 
@@ -491,26 +570,43 @@ class ControllerWatchdog(ParameterSet):
     """
 
     divergence_bound_m: float = param(
-        2.0e-6, 'Bound on the tracking error |e_r| = |reference - measurement|, m',
-        minimum=0.0, exclusive_minimum=True, maximum=1.0e-3)
+        2.0e-6,
+        'Bound on the tracking error |e_r| = |reference - measurement|, m',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-3,
+    )
     divergence_time_s: float = param(
-        5.0e-5, 'Time |e_r| must stay beyond divergence_bound_m (counted in samples of '
+        5.0e-5,
+        'Time |e_r| must stay beyond divergence_bound_m (counted in samples of '
         'sample_period_s, at least one) before the controller goes to safe_voltage_v and '
-        'stays there until re-armed (~/rearm or a parameter change), s', minimum=0.0,
-        maximum=10.0)
+        'stays there until re-armed (~/rearm or a parameter change), s',
+        minimum=0.0,
+        maximum=10.0,
+    )
     divergence_grace_s: float = param(
-        0.01, 'After the start and after a re-arm the watchdog arms once |e_r| is within '
+        0.01,
+        'After the start and after a re-arm the watchdog arms once |e_r| is within '
         'divergence_bound_m, or after this time at the latest (a reference that starts away '
-        'from the stage), s', minimum=0.0, maximum=10.0)
+        'from the stage), s',
+        minimum=0.0,
+        maximum=10.0,
+    )
     rearm_ramp_s: float = param(
-        0.005, 'After a re-arm the reference the controller tracks ramps linearly from the '
+        0.005,
+        'After a re-arm the reference the controller tracks ramps linearly from the '
         'measurement (where the stage rests, e.g. offset by hysteresis) to the reference over '
-        'this time, so that control comes back without a step, s (0: no ramp)', minimum=0.0,
-        maximum=10.0)
+        'this time, so that control comes back without a step, s (0: no ramp)',
+        minimum=0.0,
+        maximum=10.0,
+    )
     sample_rate_tolerance: float = param(
-        0.5, 'Wall clock: relative mismatch between the measured arrival period of '
-        'displacement and sample_period_s beyond which ~/fault reports it', minimum=0.01,
-        maximum=100.0)
+        0.5,
+        'Wall clock: relative mismatch between the measured arrival period of '
+        'displacement and sample_period_s beyond which ~/fault reports it',
+        minimum=0.01,
+        maximum=100.0,
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()

@@ -34,7 +34,7 @@ class ClosedLoop:
 
     def poles(self) -> NDArray[np.complex128]:
         """Eigenvalues of A (z-plane)."""
-        return np.linalg.eigvals(self.a)
+        return np.asarray(np.linalg.eigvals(self.a), dtype=np.complex128)
 
     def s_poles(self) -> NDArray[np.complex128]:
         """The poles mapped to the s-plane, log(z) / T_s (pure delays, z = 0, omitted)."""
@@ -56,8 +56,9 @@ class ClosedLoop:
         return out
 
 
-def closed_loop(plant: PlantModel, controller: DiscreteUDE,
-                hysteresis_gain_m_per_v: float | None = None) -> ClosedLoop:
+def closed_loop(
+    plant: PlantModel, controller: DiscreteUDE, hysteresis_gain_m_per_v: float | None = None
+) -> ClosedLoop:
     """Build the linear discrete closed loop of ``plant`` and ``controller``.
 
     Parameters
@@ -87,8 +88,8 @@ def closed_loop(plant: PlantModel, controller: DiscreteUDE,
     v_row = k_v_ym * ym_row
     v_r = k_v_ym * ym_r + bm
     u_row = controller.d_v * v_row
-    u_row[ix:ix + n] += controller.d_y * plant.c
-    u_row[ic:ic + m] += controller.c
+    u_row[ix : ix + n] += controller.d_y * plant.c
+    u_row[ic : ic + m] += controller.c
     u_r = controller.d_v * v_r
     # Plant input: the command after d samples (queue), times the gain.
     if d == 0:
@@ -101,21 +102,21 @@ def closed_loop(plant: PlantModel, controller: DiscreteUDE,
             a[iq + j, iq + j + 1] = 1.0
         a[iq + d - 1] = u_row
         b[iq + d - 1, 0] = u_r
-    a[ix:ix + n] += plant.phi @ np.eye(n, size)
-    a[ix:ix + n] += np.outer(plant.gamma * g, applied_row)
-    b[ix:ix + n, 0] = plant.gamma * g * applied_r
-    b[ix:ix + n, 1] = plant.gamma
+    a[ix : ix + n] += plant.phi @ np.eye(n, size)
+    a[ix : ix + n] += np.outer(plant.gamma * g, applied_row)
+    b[ix : ix + n, 0] = plant.gamma * g * applied_r
+    b[ix : ix + n, 1] = plant.gamma
     # Controller state.
-    a[ic:ic + m, ic:ic + m] = controller.phi
-    a[ic:ic + m, ix:ix + n] += np.outer(controller.gamma_y, plant.c)
-    a[ic:ic + m] += np.outer(controller.gamma_v, v_row)
-    b[ic:ic + m, 0] = controller.gamma_v * v_r
+    a[ic : ic + m, ic : ic + m] = controller.phi
+    a[ic : ic + m, ix : ix + n] += np.outer(controller.gamma_y, plant.c)
+    a[ic : ic + m] += np.outer(controller.gamma_v, v_row)
+    b[ic : ic + m, 0] = controller.gamma_v * v_r
     # Reference model.
     a[iy] = ym_row
     b[iy, 0] = ym_r
     b[iy + 1, 0] = 1.0
     c = np.zeros(size)
-    c[ix:ix + n] = plant.c
+    c[ix : ix + n] = plant.c
     return ClosedLoop(a, b, c, plant.sample_period_s)
 
 
@@ -123,8 +124,9 @@ def closed_loop(plant: PlantModel, controller: DiscreteUDE,
 GAIN_POINTS = 5
 
 
-def linear_stability(cfg: 'RunConfig', gain_points: int = GAIN_POINTS, *,
-                     peak_to_peak_m: float | None = None) -> dict[str, Any]:
+def linear_stability(
+    cfg: 'RunConfig', gain_points: int = GAIN_POINTS, *, peak_to_peak_m: float | None = None
+) -> dict[str, Any]:
     """Largest closed-loop pole magnitude of ``cfg``'s linear loop over the hysteresis slopes.
 
     The loop of :func:`closed_loop` (plant, DAC delay, discrete controller) is evaluated at
@@ -154,13 +156,15 @@ def linear_stability(cfg: 'RunConfig', gain_points: int = GAIN_POINTS, *,
 
 
 @functools.lru_cache(maxsize=512)
-def _linear_stability(plant: Any, controller: Any, reference: Any,
-                      gain_points: int) -> tuple[float, tuple[float, ...]]:
+def _linear_stability(
+    plant: Any, controller: Any, reference: Any, gain_points: int
+) -> tuple[float, tuple[float, ...]]:
     from .report import hysteresis_gain_range
 
     pm = plant.model()
     cd = controller.discretise()
     lo, hi = hysteresis_gain_range(plant, reference)['operating_m_per_v']
+    slopes: tuple[float, ...]
     if hi <= lo * (1.0 + 1e-12) or gain_points <= 1:
         slopes = (float(hi),)
     else:

@@ -64,10 +64,12 @@ def _db(x: Any) -> Any:
 
 # --- hysteresis gain -------------------------------------------------------------------------
 
+
 def _branch_slope(plant: PlantParameters, travel_v: float) -> float:
     h = plant.hysteresis()
     return h.linear_gain_m_per_v + sum(
-        a for r, a in zip(h.thresholds_v, h.weights_m_per_v) if 2.0 * r <= travel_v)
+        a for r, a in zip(h.thresholds_v, h.weights_m_per_v) if 2.0 * r <= travel_v
+    )
 
 
 def branch_travel_v(plant: PlantParameters, displacement_m: float) -> float:
@@ -88,8 +90,9 @@ def branch_travel_v(plant: PlantParameters, displacement_m: float) -> float:
     return math.inf
 
 
-def hysteresis_gain_range(plant: PlantParameters,
-                          reference: ReferenceParameters | None = None) -> dict[str, Any]:
+def hysteresis_gain_range(
+    plant: PlantParameters, reference: ReferenceParameters | None = None
+) -> dict[str, Any]:
     """Small-signal slopes of the PI model, metres per piezo volt (see the module notes).
 
     Returns
@@ -110,35 +113,49 @@ def hysteresis_gain_range(plant: PlantParameters,
         ptp = 2.0 * abs(reference.amplitude_m)
         travel = branch_travel_v(plant, ptp)
         hi = _branch_slope(plant, travel)
-    return {'after_reversal_m_per_v': lo, 'monotone_branch_m_per_v': full,
-            'operating_m_per_v': [lo, hi], 'peak_to_peak_m': ptp, 'branch_travel_v': travel}
+    return {
+        'after_reversal_m_per_v': lo,
+        'monotone_branch_m_per_v': full,
+        'operating_m_per_v': [lo, hi],
+        'peak_to_peak_m': ptp,
+        'branch_travel_v': travel,
+    }
 
 
 # --- open loop (python-control) --------------------------------------------------------------
+
 
 def open_loop(plant: PlantModel, controller: DiscreteUDE, hysteresis_gain_m_per_v: float) -> Any:
     """The discrete open loop L = -K_y z^-d g P broken at the plant input (``control.ss``)."""
     import control
 
     ts = plant.sample_period_s
-    k = control.ss(controller.phi, controller.gamma_y.reshape(-1, 1),
-                   controller.c.reshape(1, -1), [[controller.d_y]], ts)
+    k = control.ss(
+        controller.phi,
+        controller.gamma_y.reshape(-1, 1),
+        controller.c.reshape(1, -1),
+        [[controller.d_y]],
+        ts,
+    )
     g = plant.amplifier_gain * hysteresis_gain_m_per_v
-    p = control.ss(plant.phi, (plant.gamma * g).reshape(-1, 1), plant.c.reshape(1, -1),
-                   [[0.0]], ts)
+    p = control.ss(
+        plant.phi, (plant.gamma * g).reshape(-1, 1), plant.c.reshape(1, -1), [[0.0]], ts
+    )
     loop = p * k
     for _ in range(plant.delay_samples):
         loop = loop * control.ss([[0.0]], [[1.0]], [[1.0]], [[0.0]], ts)
     return -loop
 
 
-def margin_grid_hz(plant: PlantModel, controller: DiscreteUDE, points: int = 4000) -> NDArray[
-        np.float64]:
+def margin_grid_hz(
+    plant: PlantModel, controller: DiscreteUDE, points: int = 4000
+) -> NDArray[np.float64]:
     """Log grid from 1 Hz to just below Nyquist, kept off the internal-model frequencies."""
     nyq = 0.5 / plant.sample_period_s
     f = np.logspace(0.0, math.log10(0.9995 * nyq), points)
-    fim = [om / (2.0 * math.pi) for om in controller.params.filter()
-           .internal_model_frequencies_rad_s]
+    fim = [
+        om / (2.0 * math.pi) for om in controller.params.filter().internal_model_frequencies_rad_s
+    ]
     for fi in fim:
         # An exact grid hit would evaluate L at its pole.
         hit = np.abs(f - fi) < 1e-9 * fi
@@ -173,22 +190,26 @@ def loop_margins(loop: Any, frequency_hz: NDArray[np.float64]) -> dict[str, Any]
     phase = np.unwrap(np.angle(h)) * 180.0 / np.pi
     with _warnings.catch_warnings():
         _warnings.simplefilter('ignore')
-        _, _, _, w180, wc, _ = control.stability_margins((mag, phase, w), returnall=True,
-                                                         method='frd')
+        _, _, _, w180, wc, _ = control.stability_margins(
+            (mag, phase, w), returnall=True, method='frd'
+        )
     ts = loop.dt
     w180 = np.asarray(w180, float)
     wc = np.asarray(wc, float)
     # z = -1 is a phase crossing the grid cannot reach.
     lz = complex(np.asarray(loop(-1.0)).reshape(-1)[0])
-    l180 = np.array([complex(np.asarray(loop(np.exp(1j * x * ts))).reshape(-1)[0])
-                     for x in w180], dtype=complex)
+    l180 = np.array(
+        [complex(np.asarray(loop(np.exp(1j * x * ts))).reshape(-1)[0]) for x in w180],
+        dtype=complex,
+    )
     keep = (l180.real < 0.0) & (np.abs(l180.imag) <= 1e-3 * np.abs(l180) + 1e-300)
     w180, l180 = w180[keep], l180[keep]
     if lz.real < 0.0 and abs(lz.imag) < 1e-9 * max(abs(lz), 1e-300):
         w180 = np.append(w180, math.pi / ts)
         l180 = np.append(l180, lz)
-    lc = np.array([complex(np.asarray(loop(np.exp(1j * x * ts))).reshape(-1)[0])
-                   for x in wc], dtype=complex)
+    lc = np.array(
+        [complex(np.asarray(loop(np.exp(1j * x * ts))).reshape(-1)[0]) for x in wc], dtype=complex
+    )
     gm = 1.0 / np.abs(l180) if l180.size else np.zeros(0)
     pm = np.remainder(np.angle(lc, deg=True), 360.0) - 180.0 if lc.size else np.zeros(0)
     up = gm > 1.0
@@ -196,24 +217,31 @@ def loop_margins(loop: Any, frequency_hz: NDArray[np.float64]) -> dict[str, Any]
     out: dict[str, Any] = {
         'gain_margin_db': float(_db(np.min(gm[up]))) if up.any() else math.inf,
         'phase_crossover_hz': float(w180[up][np.argmin(gm[up])] / (2 * np.pi))
-        if up.any() else None,
+        if up.any()
+        else None,
         'gain_reduction_margin_db': float(_db(np.max(gm[down]))) if down.any() else -math.inf,
         'phase_margin_deg': float(np.min(np.abs(pm))) if pm.size else math.inf,
         'gain_crossover_hz': float(wc[np.argmin(np.abs(pm))] / (2 * np.pi)) if pm.size else None,
-        'phase_crossings': [{'hz': float(x / (2 * np.pi)), 'gain_margin_db': float(_db(g))}
-                            for x, g in zip(w180, gm)],
-        'gain_crossings': [{'hz': float(x / (2 * np.pi)), 'phase_margin_deg': float(p)}
-                           for x, p in zip(wc, pm)],
+        'phase_crossings': [
+            {'hz': float(x / (2 * np.pi)), 'gain_margin_db': float(_db(g))}
+            for x, g in zip(w180, gm)
+        ],
+        'gain_crossings': [
+            {'hz': float(x / (2 * np.pi)), 'phase_margin_deg': float(p)} for x, p in zip(wc, pm)
+        ],
     }
     return out
 
 
 # --- disturbance response --------------------------------------------------------------------
 
-def disturbance_response(plant: PlantModel, controller: DiscreteUDE,
-                         hysteresis_gain_m_per_v: float,
-                         frequency_hz: Sequence[float] | NDArray[np.float64]) -> NDArray[
-                             np.complex128]:
+
+def disturbance_response(
+    plant: PlantModel,
+    controller: DiscreteUDE,
+    hysteresis_gain_m_per_v: float,
+    frequency_hz: Sequence[float] | NDArray[np.float64],
+) -> NDArray[np.complex128]:
     """H_d = y / u_d of the discrete closed loop at ``frequency_hz`` (module notes)."""
     cl = closed_loop(plant, controller, hysteresis_gain_m_per_v)
     g = plant.amplifier_gain * hysteresis_gain_m_per_v
@@ -221,8 +249,9 @@ def disturbance_response(plant: PlantModel, controller: DiscreteUDE,
     return np.asarray(cl.frequency_response(frequency_hz)[:, 1] * g / b)
 
 
-def ideal_disturbance_response(params: ControllerParameters, frequency_hz: Any) -> NDArray[
-        np.complex128]:
+def ideal_disturbance_response(
+    params: ControllerParameters, frequency_hz: Any
+) -> NDArray[np.complex128]:
     """(1 - G_f(s)) / (s + k) of eq. (23), continuous time."""
     s = 2j * np.pi * np.asarray(frequency_hz, float)
     return np.asarray(params.filter().one_minus_gf(s) / (s + params.error_gain_per_s))
@@ -230,14 +259,19 @@ def ideal_disturbance_response(params: ControllerParameters, frequency_hz: Any) 
 
 # --- the report ------------------------------------------------------------------------------
 
+
 def _gain_points(lo: float, hi: float, n: int) -> list[float]:
     if hi <= lo * (1.0 + 1e-12) or n <= 1:
         return [hi]
     return [float(x) for x in np.geomspace(lo, hi, n)]
 
 
-def stable_gain_interval(plant: PlantModel, controller: DiscreteUDE, reference_gain: float,
-                         frequency_hz: NDArray[np.float64]) -> list[float] | None:
+def stable_gain_interval(
+    plant: PlantModel,
+    controller: DiscreteUDE,
+    reference_gain: float,
+    frequency_hz: NDArray[np.float64],
+) -> list[float] | None:
     """Hysteresis gains [low, high] around a stable ``reference_gain`` keeping the loop stable.
 
     The loop gain enters linearly, so the boundaries are the reference gain times the gain
@@ -249,16 +283,23 @@ def stable_gain_interval(plant: PlantModel, controller: DiscreteUDE, reference_g
     gms = [10.0 ** (c['gain_margin_db'] / 20.0) for c in m['phase_crossings']]
     above = [x for x in gms if x > 1.0]
     below = [x for x in gms if x < 1.0]
-    return [reference_gain * (max(below) if below else 0.0),
-            reference_gain * (min(above) if above else math.inf)]
+    return [
+        reference_gain * (max(below) if below else 0.0),
+        reference_gain * (min(above) if above else math.inf),
+    ]
 
 
-def design_report(cfg: RunConfig, *, delta: float = 1e-6,
-                  band_hz: tuple[float, float] | None = None,
-                  hysteresis_gain: float | tuple[float, float] | None = None,
-                  harmonics: int = 7, gain_points: int = 5,
-                  gain_margin_db: float = GAIN_MARGIN_DB,
-                  phase_margin_deg: float = PHASE_MARGIN_DEG) -> dict[str, Any]:
+def design_report(
+    cfg: RunConfig,
+    *,
+    delta: float = 1e-6,
+    band_hz: tuple[float, float] | None = None,
+    hysteresis_gain: float | tuple[float, float] | None = None,
+    harmonics: int = 7,
+    gain_points: int = 5,
+    gain_margin_db: float = GAIN_MARGIN_DB,
+    phase_margin_deg: float = PHASE_MARGIN_DEG,
+) -> dict[str, Any]:
     """Linear design report of ``cfg.controller`` on ``cfg.plant`` (JSON-able dict).
 
     Parameters
@@ -310,11 +351,16 @@ def design_report(cfg: RunConfig, *, delta: float = 1e-6,
         poles = cl.poles()
         rho = float(np.max(np.abs(poles)))
         m = loop_margins(open_loop(pm, cd, g), grid)
-        pt = {'gain_m_per_v': g, 'max_abs_pole': rho, 'stable': rho < 1.0,
-              'gain_margin_db': m['gain_margin_db'], 'phase_margin_deg': m['phase_margin_deg'],
-              'gain_reduction_margin_db': m['gain_reduction_margin_db'],
-              'gain_crossover_hz': m['gain_crossover_hz'],
-              'phase_crossover_hz': m['phase_crossover_hz']}
+        pt = {
+            'gain_m_per_v': g,
+            'max_abs_pole': rho,
+            'stable': rho < 1.0,
+            'gain_margin_db': m['gain_margin_db'],
+            'phase_margin_deg': m['phase_margin_deg'],
+            'gain_reduction_margin_db': m['gain_reduction_margin_db'],
+            'gain_crossover_hz': m['gain_crossover_hz'],
+            'phase_crossover_hz': m['phase_crossover_hz'],
+        }
         points.append(pt)
         if worst is None or rho > worst[0]:
             worst = (rho, poles)
@@ -338,9 +384,16 @@ def design_report(cfg: RunConfig, *, delta: float = 1e-6,
     hd = disturbance_response(pm, cd, hi, fs)
     hd0 = ideal_disturbance_response(ctrl, fs)
     im = set(ctrl.internal_model_harmonics)
-    hd_rows = [{'n': n, 'frequency_hz': float(f), 'hd_db': float(_db(x)),
-                'ideal_hd_db': float(_db(y)), 'internal_model': n in im}
-               for n, f, x, y in zip(ns, fs, hd, hd0)]
+    hd_rows = [
+        {
+            'n': n,
+            'frequency_hz': float(f),
+            'hd_db': float(_db(x)),
+            'ideal_hd_db': float(_db(y)),
+            'internal_model': n in im,
+        }
+        for n, f, x, y in zip(ns, fs, hd, hd0)
+    ]
     # Condition (25).
     f1, f2 = band_hz if band_hz is not None else (f0, f0)
     if not (0.0 < f1 <= f2 < nyq):
@@ -349,37 +402,50 @@ def design_report(cfg: RunConfig, *, delta: float = 1e-6,
     hb = _db(disturbance_response(pm, cd, hi, fb))
     limit = 20.0 * math.log10(delta)
     i_max = int(np.argmax(hb))
-    cond = {'delta': delta, 'limit_db': limit, 'band_hz': [f1, f2],
-            'max_hd_db': float(hb[i_max]), 'at_hz': float(fb[i_max]),
-            'holds': bool(hb[i_max] <= limit)}
+    cond = {
+        'delta': delta,
+        'limit_db': limit,
+        'band_hz': [f1, f2],
+        'max_hd_db': float(hb[i_max]),
+        'at_hz': float(fb[i_max]),
+        'holds': bool(hb[i_max] <= limit),
+    }
     warn = list(cfg.warnings())
     if not stable:
         bad = [p['gain_m_per_v'] for p in points if not p['stable']]
-        warn.append(f'UNSTABLE on plant {cfg.preset!r}: closed-loop pole at |z| = '
-                    f'{worst[0]:.5f} > 1 for hysteresis slopes {min(bad):.4g}..{max(bad):.4g} '
-                    'm/V' + (f' (stable only for {interval[0]:.4g}..{interval[1]:.4g} m/V)'
-                             if interval else ''))
+        warn.append(
+            f'UNSTABLE on plant {cfg.preset!r}: closed-loop pole at |z| = '
+            f'{worst[0]:.5f} > 1 for hysteresis slopes {min(bad):.4g}..{max(bad):.4g} '
+            'm/V'
+            + (f' (stable only for {interval[0]:.4g}..{interval[1]:.4g} m/V)' if interval else '')
+        )
     else:
         if gm < gain_margin_db:
             warn.append(f'gain margin {gm:.2f} dB < {gain_margin_db} dB')
         if pmg < phase_margin_deg:
             warn.append(f'phase margin {pmg:.1f} deg < {phase_margin_deg} deg')
         if not large_ok:
-            warn.append('stable for this reference amplitude but not for every amplitude: '
-                        f'slopes {large[0]:.4g}..{large[1]:.4g} m/V (a0 + a1 .. a0 + sum a_i) '
-                        'leave the stable interval '
-                        + (f'{interval[0]:.4g}..{interval[1]:.4g} m/V' if interval else ''))
+            warn.append(
+                'stable for this reference amplitude but not for every amplitude: '
+                f'slopes {large[0]:.4g}..{large[1]:.4g} m/V (a0 + a1 .. a0 + sum a_i) '
+                'leave the stable interval '
+                + (f'{interval[0]:.4g}..{interval[1]:.4g} m/V' if interval else '')
+            )
     if not cond['holds']:
-        warn.append(f'condition (25) fails: |H_d| reaches {cond["max_hd_db"]:.1f} dB at '
-                    f'{cond["at_hz"]:.1f} Hz > {limit:.1f} dB')
+        warn.append(
+            f'condition (25) fails: |H_d| reaches {cond["max_hd_db"]:.1f} dB at '
+            f'{cond["at_hz"]:.1f} Hz > {limit:.1f} dB'
+        )
     wp = worst[1]
     return {
         'preset': cfg.preset,
-        'plant': {'resonance_frequency_hz': plant_params.resonance_frequency_hz,
-                  'damping_ratio': plant_params.damping_ratio,
-                  'input_delay_samples': plant_params.input_delay_samples,
-                  'amplifier_gain': plant_params.amplifier_gain,
-                  'sample_period_s': plant_params.sample_period_s},
+        'plant': {
+            'resonance_frequency_hz': plant_params.resonance_frequency_hz,
+            'damping_ratio': plant_params.damping_ratio,
+            'input_delay_samples': plant_params.input_delay_samples,
+            'amplifier_gain': plant_params.amplifier_gain,
+            'sample_period_s': plant_params.sample_period_s,
+        },
         'controller': ctrl.as_dict(),
         'library': 'python-control ' + _control_version(),
         'hysteresis_gain': dict(ranges, analysed_m_per_v=[lo, hi], source=source),
@@ -390,8 +456,7 @@ def design_report(cfg: RunConfig, *, delta: float = 1e-6,
         'points': points,
         'stable_gain_interval_m_per_v': interval,
         'large_signal_stable': large_ok,
-        'poles': [[float(z.real), float(z.imag)] for z in
-                  sorted(wp, key=lambda z: -abs(z))],
+        'poles': [[float(z.real), float(z.imag)] for z in sorted(wp, key=lambda z: -abs(z))],
         'hd': hd_rows,
         'hd_gain_m_per_v': hi,
         'condition_25': cond,
@@ -421,47 +486,65 @@ def format_report(rep: dict[str, Any]) -> str:
     lines = []
     p = rep['plant']
     hg = rep['hysteresis_gain']
-    lines.append(f'plant {rep["preset"]}: fn {p["resonance_frequency_hz"]:.0f} Hz, zeta '
-                 f'{p["damping_ratio"]}, DAC delay {p["input_delay_samples"]} sample(s), '
-                 f'T_s {p["sample_period_s"]:.3g} s   [{rep["library"]}]')
+    lines.append(
+        f'plant {rep["preset"]}: fn {p["resonance_frequency_hz"]:.0f} Hz, zeta '
+        f'{p["damping_ratio"]}, DAC delay {p["input_delay_samples"]} sample(s), '
+        f'T_s {p["sample_period_s"]:.3g} s   [{rep["library"]}]'
+    )
     lo, hi = hg['analysed_m_per_v']
-    lines.append(f'hysteresis slope {lo * 1e6:.4f}..{hi * 1e6:.4f} um/V ({hg["source"]}); '
-                 f'after reversal {hg["after_reversal_m_per_v"] * 1e6:.4f}, monotone branch '
-                 f'{hg["monotone_branch_m_per_v"] * 1e6:.4f} um/V')
-    lines.append(f'{"slope um/V":>11} {"max|z|":>9} {"stable":>6} {"GM dB":>7} {"PM deg":>7} '
-                 f'{"f_pc Hz":>8} {"f_gc Hz":>8}')
+    lines.append(
+        f'hysteresis slope {lo * 1e6:.4f}..{hi * 1e6:.4f} um/V ({hg["source"]}); '
+        f'after reversal {hg["after_reversal_m_per_v"] * 1e6:.4f}, monotone branch '
+        f'{hg["monotone_branch_m_per_v"] * 1e6:.4f} um/V'
+    )
+    lines.append(
+        f'{"slope um/V":>11} {"max|z|":>9} {"stable":>6} {"GM dB":>7} {"PM deg":>7} '
+        f'{"f_pc Hz":>8} {"f_gc Hz":>8}'
+    )
     for q in rep['points']:
         fpc = q['phase_crossover_hz']
         fgc = q['gain_crossover_hz']
-        lines.append(f'{q["gain_m_per_v"] * 1e6:11.4f} {q["max_abs_pole"]:9.6f} '
-                     f'{"yes" if q["stable"] else "NO":>6} {q["gain_margin_db"]:7.2f} '
-                     f'{q["phase_margin_deg"]:7.1f} '
-                     f'{(f"{fpc:8.0f}" if fpc else "       -")} '
-                     f'{(f"{fgc:8.0f}" if fgc else "       -")}')
+        lines.append(
+            f'{q["gain_m_per_v"] * 1e6:11.4f} {q["max_abs_pole"]:9.6f} '
+            f'{"yes" if q["stable"] else "NO":>6} {q["gain_margin_db"]:7.2f} '
+            f'{q["phase_margin_deg"]:7.1f} '
+            f'{(f"{fpc:8.0f}" if fpc else "       -")} '
+            f'{(f"{fgc:8.0f}" if fgc else "       -")}'
+        )
     iv = rep['stable_gain_interval_m_per_v']
-    lines.append('stable for slopes ' + (f'{iv[0] * 1e6:.4f}..{iv[1] * 1e6:.4f} um/V'
-                                         if iv else '(none sampled)')
-                 + f'; every amplitude: {"yes" if rep["large_signal_stable"] else "no"}')
-    lines.append('verdict: ' + ('STABLE' if rep['stable'] else 'UNSTABLE')
-                 + f' (max|z| {rep["max_abs_pole"]:.6f}, GM {rep["gain_margin_db"]:.2f} dB, '
-                 f'PM {rep["phase_margin_deg"]:.1f} deg)')
+    lines.append(
+        'stable for slopes '
+        + (f'{iv[0] * 1e6:.4f}..{iv[1] * 1e6:.4f} um/V' if iv else '(none sampled)')
+        + f'; every amplitude: {"yes" if rep["large_signal_stable"] else "no"}'
+    )
+    lines.append(
+        'verdict: '
+        + ('STABLE' if rep['stable'] else 'UNSTABLE')
+        + f' (max|z| {rep["max_abs_pole"]:.6f}, GM {rep["gain_margin_db"]:.2f} dB, '
+        f'PM {rep["phase_margin_deg"]:.1f} deg)'
+    )
     lines.append('|H_d| at harmonics (dB, discrete loop / ideal eq. 23):')
     for r in rep['hd']:
         mark = ' (internal model)' if r['internal_model'] else ''
-        lines.append(f'  n={r["n"]} {r["frequency_hz"]:8.1f} Hz  {r["hd_db"]:8.1f}  '
-                     f'{r["ideal_hd_db"]:8.1f}{mark}')
+        lines.append(
+            f'  n={r["n"]} {r["frequency_hz"]:8.1f} Hz  {r["hd_db"]:8.1f}  '
+            f'{r["ideal_hd_db"]:8.1f}{mark}'
+        )
     c = rep['condition_25']
-    lines.append(f'condition (25), delta {c["delta"]:g} ({c["limit_db"]:.0f} dB) over '
-                 f'{c["band_hz"][0]:g}..{c["band_hz"][1]:g} Hz: '
-                 + ('holds' if c['holds'] else 'FAILS')
-                 + f' (max {c["max_hd_db"]:.1f} dB at {c["at_hz"]:.1f} Hz)')
+    lines.append(
+        f'condition (25), delta {c["delta"]:g} ({c["limit_db"]:.0f} dB) over '
+        f'{c["band_hz"][0]:g}..{c["band_hz"][1]:g} Hz: '
+        + ('holds' if c['holds'] else 'FAILS')
+        + f' (max {c["max_hd_db"]:.1f} dB at {c["at_hz"]:.1f} Hz)'
+    )
     for w in rep['warnings']:
         lines.append('WARNING: ' + w)
     return '\n'.join(lines)
 
 
-def plot_design(cfg: RunConfig, path: str, *, hysteresis_gain: float | None = None,
-                delta: float | None = 1e-6) -> str:
+def plot_design(
+    cfg: RunConfig, path: str, *, hysteresis_gain: float | None = None, delta: float | None = 1e-6
+) -> str:
     """Bode magnitudes of 1 - G_f, 1/(s + k) and H_d (the paper's Fig. 6, 4th column) to a PNG.
 
     H_d is drawn twice: eq. (23) in continuous time, and the discrete loop on the plant at
@@ -475,8 +558,11 @@ def plot_design(cfg: RunConfig, path: str, *, hysteresis_gain: float | None = No
     ctrl = cfg.controller
     pm = cfg.plant.model()
     cd = ctrl.discretise()
-    g = hysteresis_gain if hysteresis_gain is not None else \
-        hysteresis_gain_range(cfg.plant, cfg.reference)['operating_m_per_v'][1]
+    g = (
+        hysteresis_gain
+        if hysteresis_gain is not None
+        else hysteresis_gain_range(cfg.plant, cfg.reference)['operating_m_per_v'][1]
+    )
     nyq = 0.5 / ctrl.sample_period_s
     f = np.logspace(0.0, math.log10(0.999 * nyq), 3000)
     fim = [om / (2 * math.pi) for om in ctrl.filter().internal_model_frequencies_rad_s]
@@ -488,11 +574,16 @@ def plot_design(cfg: RunConfig, path: str, *, hysteresis_gain: float | None = No
     ax.semilogx(f, _db(omg), label='1 - G_f(s)')
     ax.semilogx(f, _db(lp), label='1/(s + k)')
     ax.semilogx(f, _db(omg * lp), label='H_d(s), eq. (23)')
-    ax.semilogx(f, _db(disturbance_response(pm, cd, g, f)), '--',
-                label=f'H_d discrete loop ({cfg.preset}, {g * 1e6:.3f} um/V)')
+    ax.semilogx(
+        f,
+        _db(disturbance_response(pm, cd, g, f)),
+        '--',
+        label=f'H_d discrete loop ({cfg.preset}, {g * 1e6:.3f} um/V)',
+    )
     if delta:
-        ax.axhline(20 * math.log10(delta), color='grey', lw=0.8, ls=':',
-                   label=f'20 log delta ({delta:g})')
+        ax.axhline(
+            20 * math.log10(delta), color='grey', lw=0.8, ls=':', label=f'20 log delta ({delta:g})'
+        )
     for fi in fim:
         ax.axvline(fi, color='grey', lw=0.5)
     ax.set_xlabel('frequency (Hz)')
@@ -500,15 +591,29 @@ def plot_design(cfg: RunConfig, path: str, *, hysteresis_gain: float | None = No
     ax.set_ylim(-200, 40)
     ax.grid(True, which='both', lw=0.3)
     ax.legend(fontsize=8, loc='lower right')
-    ax.set_title(f'UDE design at f = {ctrl.internal_model_frequency_hz:g} Hz, '
-                 f'k = {ctrl.error_gain_per_s:.3g} 1/s')
+    ax.set_title(
+        f'UDE design at f = {ctrl.internal_model_frequency_hz:g} Hz, '
+        f'k = {ctrl.error_gain_per_s:.3g} 1/s'
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
 
 
-__all__ = ['GAIN_MARGIN_DB', 'PHASE_MARGIN_DEG', 'branch_travel_v', 'design_report',
-           'disturbance_response', 'format_report', 'hysteresis_gain_range',
-           'ideal_disturbance_response', 'jsonable', 'loop_margins', 'margin_grid_hz',
-           'open_loop', 'plot_design', 'stable_gain_interval']
+__all__ = [
+    'GAIN_MARGIN_DB',
+    'PHASE_MARGIN_DEG',
+    'branch_travel_v',
+    'design_report',
+    'disturbance_response',
+    'format_report',
+    'hysteresis_gain_range',
+    'ideal_disturbance_response',
+    'jsonable',
+    'loop_margins',
+    'margin_grid_hz',
+    'open_loop',
+    'plot_design',
+    'stable_gain_interval',
+]

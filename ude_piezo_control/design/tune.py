@@ -45,20 +45,28 @@ from .report import GAIN_MARGIN_DB, PHASE_MARGIN_DEG
 
 #: (damping ratio, resonance factor) of the robustness set.
 ROBUST_SET: tuple[tuple[float, float], ...] = tuple(
-    (z, f) for z in (0.05, 0.15, 0.2) for f in (0.8, 1.0, 1.2))
+    (z, f) for z in (0.05, 0.15, 0.2) for f in (0.8, 1.0, 1.2)
+)
 
 #: Resonance the factors of :data:`ROBUST_SET` multiply (the presets' nominal fn, DESIGN.md 5).
 NOMINAL_RESONANCE_HZ = 2900.0
 
-LOG_BOUNDS = {'k': (1.0e3, 1.0e6), 'alpha': (1.0, 1.0e5), 'wn': (50.0, 2.0e5),
-              'zeta': (0.002, 5.0)}
+LOG_BOUNDS = {
+    'k': (1.0e3, 1.0e6),
+    'alpha': (1.0, 1.0e5),
+    'wn': (50.0, 2.0e5),
+    'zeta': (0.002, 5.0),
+}
 
 
-def robust_plants(base: PlantParameters,
-                  cases: Sequence[tuple[float, float]] = ROBUST_SET) -> list[PlantParameters]:
+def robust_plants(
+    base: PlantParameters, cases: Sequence[tuple[float, float]] = ROBUST_SET
+) -> list[PlantParameters]:
     """The plants of the robustness set, varied from ``base``."""
-    return [base.replace(damping_ratio=z, resonance_frequency_hz=f * NOMINAL_RESONANCE_HZ)
-            for z, f in cases]
+    return [
+        base.replace(damping_ratio=z, resonance_frequency_hz=f * NOMINAL_RESONANCE_HZ)
+        for z, f in cases
+    ]
 
 
 def large_signal_gains(plant: PlantParameters, points: int = 3) -> list[float]:
@@ -66,8 +74,10 @@ def large_signal_gains(plant: PlantParameters, points: int = 3) -> list[float]:
     from .report import hysteresis_gain_range
 
     r = hysteresis_gain_range(plant, None)
-    return [float(g) for g in np.geomspace(r['after_reversal_m_per_v'],
-                                           r['monotone_branch_m_per_v'], points)]
+    return [
+        float(g)
+        for g in np.geomspace(r['after_reversal_m_per_v'], r['monotone_branch_m_per_v'], points)
+    ]
 
 
 class _Loops:
@@ -105,8 +115,9 @@ class _Loops:
                 mag = np.abs(ell)
                 # Phase crossings: Im L changes sign with Re L < 0.
                 s = np.sign(ell.imag)
-                idx = np.nonzero((s[:-1] != s[1:]) & (ell.real[:-1] < 0.0)
-                                 & (ell.real[1:] < 0.0))[0]
+                idx = np.nonzero((s[:-1] != s[1:]) & (ell.real[:-1] < 0.0) & (ell.real[1:] < 0.0))[
+                    0
+                ]
                 for i in idx:
                     t = ell.imag[i] / (ell.imag[i] - ell.imag[i + 1])
                     m_c = math.exp((1 - t) * math.log(mag[i]) + t * math.log(mag[i + 1]))
@@ -121,8 +132,12 @@ class _Loops:
                     t = lm[i] / (lm[i] - lm[i + 1])
                     e = ell[i] + t * (ell[i + 1] - ell[i])
                     pm = min(pm, abs(abs(math.degrees(math.atan2(e.imag, e.real))) - 180.0))
-        return {'max_abs_pole': rho, 'gain_margin_db': gm_up,
-                'gain_reduction_margin_db': gm_down, 'phase_margin_deg': pm}
+        return {
+            'max_abs_pole': rho,
+            'gain_margin_db': gm_up,
+            'gain_reduction_margin_db': gm_down,
+            'phase_margin_deg': pm,
+        }
 
 
 def _encode(p: ControllerParameters) -> NDArray[np.float64]:
@@ -144,13 +159,17 @@ def _decode(base: ControllerParameters, x: NDArray[np.float64]) -> ControllerPar
         zeta = clip(x[3 + 2 * i], 'zeta')
         alphas.append(2.0 * zeta * wn)
         betas.append(wn * wn)
-    return base.replace(error_gain_per_s=clip(x[0], 'k'), filter_alpha_rad_s=clip(x[1], 'alpha'),
-                        internal_model_alpha_rad_s=tuple(alphas),
-                        internal_model_beta_rad2_s2=tuple(betas))
+    return base.replace(
+        error_gain_per_s=clip(x[0], 'k'),
+        filter_alpha_rad_s=clip(x[1], 'alpha'),
+        internal_model_alpha_rad_s=tuple(alphas),
+        internal_model_beta_rad2_s2=tuple(betas),
+    )
 
 
-def tracking_rms(cfg: RunConfig, params: ControllerParameters,
-                 duration_s: float = 0.1) -> dict[str, Any]:
+def tracking_rms(
+    cfg: RunConfig, params: ControllerParameters, duration_s: float = 0.1
+) -> dict[str, Any]:
     """Steady-state metrics of a compiled simulation of ``params`` on ``cfg.plant``."""
     from ..runs import simulate_run
 
@@ -162,8 +181,10 @@ def _config(cfg_or_preset: RunConfig | str, frequency_hz: float) -> RunConfig:
         return build_config(cfg_or_preset, frequency_hz=frequency_hz)
     cfg = cfg_or_preset
     return dataclasses.replace(
-        cfg, controller=cfg.controller.replace(internal_model_frequency_hz=float(frequency_hz)),
-        reference=cfg.reference.replace(frequency_hz=float(frequency_hz)))
+        cfg,
+        controller=cfg.controller.replace(internal_model_frequency_hz=float(frequency_hz)),
+        reference=cfg.reference.replace(frequency_hz=float(frequency_hz)),
+    )
 
 
 def initial_design(base: ControllerParameters, harmonics: Sequence[int]) -> ControllerParameters:
@@ -180,26 +201,38 @@ def initial_design(base: ControllerParameters, harmonics: Sequence[int]) -> Cont
         wn = n * w
         alphas.append(2.0 * 0.05 * wn)
         betas.append(wn * wn)
-    return base.replace(filter_alpha_rad_s=200.0,
-                        internal_model_harmonics=tuple(int(n) for n in harmonics),
-                        internal_model_alpha_rad_s=tuple(alphas),
-                        internal_model_beta_rad2_s2=tuple(betas))
+    return base.replace(
+        filter_alpha_rad_s=200.0,
+        internal_model_harmonics=tuple(int(n) for n in harmonics),
+        internal_model_alpha_rad_s=tuple(alphas),
+        internal_model_beta_rad2_s2=tuple(betas),
+    )
 
 
-def default_harmonics(frequency_hz: float, plant: PlantParameters,
-                      robust_set: Sequence[tuple[float, float]] = ROBUST_SET) -> tuple[int, ...]:
+def default_harmonics(
+    frequency_hz: float,
+    plant: PlantParameters,
+    robust_set: Sequence[tuple[float, float]] = ROBUST_SET,
+) -> tuple[int, ...]:
     """Harmonics of 1, 3, 5 with n f below half the lowest resonance of the set (1 always)."""
     fmin = min(f for _, f in robust_set) * NOMINAL_RESONANCE_HZ
     return tuple(n for n in (1, 3, 5) if n == 1 or n * frequency_hz < 0.5 * fmin)
 
 
-def tune(cfg_or_preset: RunConfig | str, frequency_hz: float, *,
-         harmonics: Sequence[int] | None = None, gain_margin_db: float = GAIN_MARGIN_DB,
-         phase_margin_deg: float = PHASE_MARGIN_DEG,
-         robust_set: Sequence[tuple[float, float]] = ROBUST_SET, budget: int = 300,
-         time_limit_s: float = 55.0, duration_s: float = 0.1, seed: int = 0,
-         initial: ControllerParameters | None = None) -> tuple[ControllerParameters,
-                                                                dict[str, Any]]:
+def tune(
+    cfg_or_preset: RunConfig | str,
+    frequency_hz: float,
+    *,
+    harmonics: Sequence[int] | None = None,
+    gain_margin_db: float = GAIN_MARGIN_DB,
+    phase_margin_deg: float = PHASE_MARGIN_DEG,
+    robust_set: Sequence[tuple[float, float]] = ROBUST_SET,
+    budget: int = 300,
+    time_limit_s: float = 55.0,
+    duration_s: float = 0.1,
+    seed: int = 0,
+    initial: ControllerParameters | None = None,
+) -> tuple[ControllerParameters, dict[str, Any]]:
     """Tune k, alpha, alpha_n, beta_n for a plant and reference frequency (module notes).
 
     Parameters
@@ -280,8 +313,10 @@ def tune(cfg_or_preset: RunConfig | str, frequency_hz: float, *,
     xs = grid[0][1]
     rng = np.random.default_rng(seed)
     dim = xs.size
-    simplex = [xs] + [xs + np.where(np.arange(dim) == i, 0.4, 0.0)
-                      + rng.normal(0.0, 0.05, dim) for i in range(dim)]
+    simplex = [xs] + [
+        xs + np.where(np.arange(dim) == i, 0.4, 0.0) + rng.normal(0.0, 0.05, dim)
+        for i in range(dim)
+    ]
 
     class _Stop(Exception):
         pass
@@ -292,29 +327,51 @@ def tune(cfg_or_preset: RunConfig | str, frequency_hz: float, *,
         return score(x)
 
     try:
-        minimize(guarded, xs, method='Nelder-Mead',
-                 options={'initial_simplex': np.array(simplex), 'maxfev': budget,
-                          'xatol': 1e-3, 'fatol': 1e-4})
+        minimize(
+            guarded,
+            xs,
+            method='Nelder-Mead',
+            options={
+                'initial_simplex': np.array(simplex),
+                'maxfev': budget,
+                'xatol': 1e-3,
+                'fatol': 1e-4,
+            },
+        )
     except _Stop:
         pass
     elapsed = time.monotonic() - t0
-    paper = tracking_rms(cfg, cfg.controller.replace(
-        internal_model_frequency_hz=float(frequency_hz)), duration_s)
+    paper = tracking_rms(
+        cfg, cfg.controller.replace(internal_model_frequency_hz=float(frequency_hz)), duration_s
+    )
     if best['params'] is None:
-        return start, {'feasible': False, 'evaluations': evals['n'], 'elapsed_s': elapsed,
-                       'frequency_hz': frequency_hz, 'paper_rms_error_m': paper['rms_error_m'],
-                       'message': 'no design met the margin on the robustness set'}
+        return start, {
+            'feasible': False,
+            'evaluations': evals['n'],
+            'elapsed_s': elapsed,
+            'frequency_hz': frequency_hz,
+            'paper_rms_error_m': paper['rms_error_m'],
+            'message': 'no design met the margin on the robustness set',
+        }
     tuned = best['params']
     return tuned, {
-        'feasible': True, 'frequency_hz': frequency_hz, 'harmonics': list(harmonics),
-        'evaluations': evals['n'], 'elapsed_s': elapsed,
-        'margin_rule': {'gain_margin_db': gain_margin_db, 'phase_margin_deg': phase_margin_deg,
-                        'robust_set': [list(c) for c in robust_set],
-                        'hysteresis_gains_m_per_v': loops.gains},
+        'feasible': True,
+        'frequency_hz': frequency_hz,
+        'harmonics': list(harmonics),
+        'evaluations': evals['n'],
+        'elapsed_s': elapsed,
+        'margin_rule': {
+            'gain_margin_db': gain_margin_db,
+            'phase_margin_deg': phase_margin_deg,
+            'robust_set': [list(c) for c in robust_set],
+            'hysteresis_gains_m_per_v': loops.gains,
+        },
         'robustness': best['robust'],
-        'rms_error_m': best['rms'], 'rma': best['metrics']['rma'],
+        'rms_error_m': best['rms'],
+        'rma': best['metrics']['rma'],
         'rms_ref_error_m': best['metrics']['rms_ref_error_m'],
-        'paper_rms_error_m': paper['rms_error_m'], 'paper_stable': paper['stable'],
+        'paper_rms_error_m': paper['rms_error_m'],
+        'paper_stable': paper['stable'],
         'controller': tuned.as_dict(),
     }
 
@@ -351,10 +408,12 @@ def write_tuned_yaml(cfg: RunConfig, path: str | Path, *, comment: str = '') -> 
     """
     out = Path(path)
     lines = [f'# {line}' for line in (comment.splitlines() if comment else [])]
-    lines += ['/**:', '  ros__parameters:',
-              f'    sample_period_s: {_yaml_float(cfg.sample_period_s)}']
-    for node, comp in (('reference_generator', cfg.reference),
-                       ('ude_controller', cfg.controller)):
+    lines += [
+        '/**:',
+        '  ros__parameters:',
+        f'    sample_period_s: {_yaml_float(cfg.sample_period_s)}',
+    ]
+    for node, comp in (('reference_generator', cfg.reference), ('ude_controller', cfg.controller)):
         lines += [f'{node}:', '  ros__parameters:']
         for k, v in comp.as_dict().items():
             if k == 'sample_period_s':
@@ -364,6 +423,13 @@ def write_tuned_yaml(cfg: RunConfig, path: str | Path, *, comment: str = '') -> 
     return out
 
 
-__all__ = ['ROBUST_SET', 'default_harmonics', 'initial_design', 'large_signal_gains',
-           'robust_plants',
-           'tracking_rms', 'tune', 'write_tuned_yaml']
+__all__ = [
+    'ROBUST_SET',
+    'default_harmonics',
+    'initial_design',
+    'large_signal_gains',
+    'robust_plants',
+    'tracking_rms',
+    'tune',
+    'write_tuned_yaml',
+]

@@ -27,10 +27,13 @@ import signal
 import sys
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 from ..core.errors import ParameterError
 from ..core.params import ParameterSet, Spec, specs
+
+#: A parameter set of one component (validated_change returns the same class).
+PS = TypeVar('PS', bound=ParameterSet)
 
 LOOP_QOS_DEPTH = 10000
 KNOWN_NODES = ('piezo_plant', 'reference_generator', 'ude_controller', 'loop_recorder')
@@ -46,10 +49,15 @@ def loop_qos(reliability: str = 'reliable', depth: int = LOOP_QOS_DEPTH) -> Any:
     """The QoS profile of the loop topics (module notes)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    rel = {'reliable': ReliabilityPolicy.RELIABLE,
-           'best_effort': ReliabilityPolicy.BEST_EFFORT}[reliability]
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel,
-                      durability=DurabilityPolicy.VOLATILE)
+    rel = {'reliable': ReliabilityPolicy.RELIABLE, 'best_effort': ReliabilityPolicy.BEST_EFFORT}[
+        reliability
+    ]
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=rel,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 @dataclass(frozen=True)
@@ -61,11 +69,22 @@ class NodeOptions:
 
 
 COMMON_SPECS: dict[str, tuple[Any, Spec]] = {
-    'mode': ('lockstep', Spec('Timing: lockstep (simulated time on /clock) or wallclock',
-                              read_only=True, choices=MODES)),
-    'qos_reliability': ('reliable', Spec('Reliability of the loop topics: reliable or '
-                                         'best_effort', read_only=True,
-                                         choices=('reliable', 'best_effort'))),
+    'mode': (
+        'lockstep',
+        Spec(
+            'Timing: lockstep (simulated time on /clock) or wallclock',
+            read_only=True,
+            choices=MODES,
+        ),
+    ),
+    'qos_reliability': (
+        'reliable',
+        Spec(
+            'Reliability of the loop topics: reliable or best_effort',
+            read_only=True,
+            choices=('reliable', 'best_effort'),
+        ),
+    ),
 }
 
 
@@ -76,10 +95,12 @@ def _descriptor(name: str, default: Any, spec: Spec) -> Any:
     # Arrays and floats are dynamically typed: ROS cannot type an empty list (YAML [] arrives as
     # a byte array) and rejects `k: 100000` for a double, while the CLI reads the same file;
     # our own validation converts and checks every value anyway.
-    desc = ParameterDescriptor(name=name, description=(
-        spec.description + ('' if bounds == 'no bound' else f' ({bounds})')),
+    desc = ParameterDescriptor(
+        name=name,
+        description=(spec.description + ('' if bounds == 'no bound' else f' ({bounds})')),
         read_only=spec.read_only,
-        dynamic_typing=isinstance(default, tuple) or isinstance(default, float))
+        dynamic_typing=isinstance(default, tuple) or isinstance(default, float),
+    )
     scalar = default[0] if isinstance(default, tuple) and default else default
     if isinstance(default, tuple) and not default:
         scalar = None
@@ -88,13 +109,21 @@ def _descriptor(name: str, default: Any, spec: Spec) -> Any:
     if (lo is not None or hi is not None) and not isinstance(scalar, (bool, str)):
         # ROS ranges are inclusive; strict bounds are enforced by the node's own check.
         if isinstance(scalar, int) or (isinstance(default, tuple) and not default):
-            desc.integer_range = [IntegerRange(
-                from_value=int(lo) if lo is not None else -2 ** 62,
-                to_value=int(hi) if hi is not None else 2 ** 62, step=0)]
+            desc.integer_range = [
+                IntegerRange(
+                    from_value=int(lo) if lo is not None else -(2**62),
+                    to_value=int(hi) if hi is not None else 2**62,
+                    step=0,
+                )
+            ]
         else:
-            desc.floating_point_range = [FloatingPointRange(
-                from_value=float(lo) if lo is not None else -sys.float_info.max,
-                to_value=float(hi) if hi is not None else sys.float_info.max, step=0.0)]
+            desc.floating_point_range = [
+                FloatingPointRange(
+                    from_value=float(lo) if lo is not None else -sys.float_info.max,
+                    to_value=float(hi) if hi is not None else sys.float_info.max,
+                    step=0.0,
+                )
+            ]
     if spec.choices:
         desc.additional_constraints = 'one of: ' + ', '.join(spec.choices)
     return desc
@@ -105,8 +134,9 @@ def _ros_value(value: Any) -> Any:
 
 
 def _is_float_field(default: Any) -> bool:
-    return isinstance(default, float) or (isinstance(default, tuple) and (
-        not default or isinstance(default[0], float)))
+    return isinstance(default, float) or (
+        isinstance(default, tuple) and (not default or isinstance(default[0], float))
+    )
 
 
 def _as_declared_type(param: Any, float_names: set[str]) -> Any:
@@ -119,8 +149,7 @@ def _as_declared_type(param: Any, float_names: set[str]) -> Any:
     if t == Parameter.Type.INTEGER:
         return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
     if t == Parameter.Type.INTEGER_ARRAY:
-        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY,
-                         [float(v) for v in param.value])
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in param.value])
     return param
 
 
@@ -132,7 +161,8 @@ def _keep_declared_types(node: Any, names: set[str]) -> None:
         known = set()
         node._ude_float_parameters = known
         node.add_pre_set_parameters_callback(
-            lambda params: [_as_declared_type(p, known) for p in params])
+            lambda params: [_as_declared_type(p, known) for p in params]
+        )
     known.update(names)
 
 
@@ -153,18 +183,21 @@ def declare_component(node: Any, cls: type[ParameterSet]) -> Any:
         if f.name in overrides:  # -p k:=100000 arrives as an INTEGER: declare it a DOUBLE
             overrides[f.name] = _as_declared_type(overrides[f.name], floats)
         if isinstance(default, tuple) and not default:
-            p = node.declare_parameter(f.name, Parameter.Type.DOUBLE_ARRAY,
-                                       _descriptor(f.name, default, spec))
+            p = node.declare_parameter(
+                f.name, Parameter.Type.DOUBLE_ARRAY, _descriptor(f.name, default, spec)
+            )
         else:
-            p = node.declare_parameter(f.name, _ros_value(default),
-                                       _descriptor(f.name, default, spec))
+            p = node.declare_parameter(
+                f.name, _ros_value(default), _descriptor(f.name, default, spec)
+            )
         values[f.name] = _from_ros(p.value)
     _keep_declared_types(node, floats)
-    return cls.from_mapping(values)  # type: ignore[attr-defined]
+    return cls.from_mapping(values)
 
 
-def declare_min_subscribers(node: Any, name: str = 'min_subscribers', default: int = 1,
-                            what: str = 'the loop topic') -> int:
+def declare_min_subscribers(
+    node: Any, name: str = 'min_subscribers', default: int = 1, what: str = 'the loop topic'
+) -> int:
     """Declare how many matched subscriptions a gated publisher waits for (read-only)."""
     value = min_subscribers_parameter(name, default, what).declare(node)
     if not isinstance(value, int) or value < 0:
@@ -202,8 +235,12 @@ def check_overrides(node: Any, tolerated: Sequence[str] = ('use_sim_time',)) -> 
         if name in declared or name in tolerated or name.startswith('qos_overrides.'):
             continue
         close = difflib.get_close_matches(name, sorted(declared), n=1)
-        raise ParameterError(name, p.value, f'unknown parameter of {node.get_name()}'
-                             + (f' (did you mean {close[0]!r}?)' if close else ''))
+        raise ParameterError(
+            name,
+            p.value,
+            f'unknown parameter of {node.get_name()}'
+            + (f' (did you mean {close[0]!r}?)' if close else ''),
+        )
 
 
 def check_params_files(argv: Sequence[str], known: Sequence[str]) -> list[str]:
@@ -228,13 +265,14 @@ def check_params_files(argv: Sequence[str], known: Sequence[str]) -> list[str]:
                 if name in ('**', '*') or name.split('/')[-1] in known:
                     continue
                 close = difflib.get_close_matches(name.split('/')[-1], list(known), n=1)
-                notes.append(f'{path}: section {section!r} matches none of our nodes '
-                             f'({", ".join(known)})'
-                             + (f'; did you mean {close[0]!r}?' if close else ''))
+                notes.append(
+                    f'{path}: section {section!r} matches none of our nodes '
+                    f'({", ".join(known)})' + (f'; did you mean {close[0]!r}?' if close else '')
+                )
     return notes
 
 
-def validated_change(current: ParameterSet, params: Sequence[Any]) -> ParameterSet:
+def validated_change(current: PS, params: Sequence[Any]) -> PS:
     """Apply ROS parameter changes to a parameter object or raise ParameterError."""
     names = {f.name for f, _ in specs(type(current))}
     changes = {}
@@ -257,22 +295,29 @@ def fault_qos() -> Any:
     """QoS of ``~/fault``: reliable and transient local, so a late subscriber gets the last."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=100,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
 
 
 def _enum_name(value: Any) -> str:
     name = getattr(value, 'name', str(value))
     for prefix in ('RMW_QOS_POLICY_', 'RMW_QOS_POLICY_KIND_'):
         if name.startswith(prefix):
-            name = name[len(prefix):]
+            name = name[len(prefix) :]
     return name
 
 
 def _policy_value(profile: Any, kind: str) -> str:
-    attr = {'RELIABILITY': 'reliability', 'DURABILITY': 'durability',
-            'HISTORY': 'history', 'LIVELINESS': 'liveliness'}.get(kind)
+    attr = {
+        'RELIABILITY': 'reliability',
+        'DURABILITY': 'durability',
+        'HISTORY': 'history',
+        'LIVELINESS': 'liveliness',
+    }.get(kind)
     if attr is None:
         return f'another {kind.lower()}'
     return _enum_name(getattr(profile, attr)).upper()
@@ -322,15 +367,17 @@ class FaultReporter:
         """Event callbacks of a subscription to ``topic`` with our ``qos``."""
         from rclpy.event_handler import SubscriptionEventCallbacks
 
-        return SubscriptionEventCallbacks(incompatible_qos=lambda info: self._incompatible(
-            topic, qos, 'subscription', info))
+        return SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._incompatible(topic, qos, 'subscription', info)
+        )
 
     def publisher_events(self, topic: str, qos: Any) -> Any:
         """Event callbacks of a publisher of ``topic`` with our ``qos``."""
         from rclpy.event_handler import PublisherEventCallbacks
 
-        return PublisherEventCallbacks(incompatible_qos=lambda info: self._incompatible(
-            topic, qos, 'publisher', info))
+        return PublisherEventCallbacks(
+            incompatible_qos=lambda info: self._incompatible(topic, qos, 'publisher', info)
+        )
 
     def _incompatible(self, topic: str, qos: Any, role: str, info: Any) -> None:
         import time
@@ -346,17 +393,28 @@ class FaultReporter:
             others = node.get_subscriptions_info_by_topic(name)
             verb, peer, effect = 'offers', 'subscription', 'it receives none of our messages'
         me = node.get_fully_qualified_name()
-        found = [(_endpoint_name(o, peer), _policy_value(o.qos_profile, kind)) for o in others
-                 if _endpoint_name(o, peer) != f'{peer} {me} '
-                 and _policy_value(o.qos_profile, kind) != ours]
-        theirs = ', '.join(f'{who}offers {value}' if role == 'subscription'
-                           else f'{who}requests {value}' for who, value in found) or \
-            f'a {peer} has another {kind.lower()}'
-        reason = (f'incompatible QoS on {name}: our {role} {verb} {kind.lower()} {ours}, '
-                  f'but {theirs}: {effect}')
+        found = [
+            (_endpoint_name(o, peer), _policy_value(o.qos_profile, kind))
+            for o in others
+            if _endpoint_name(o, peer) != f'{peer} {me} '
+            and _policy_value(o.qos_profile, kind) != ours
+        ]
+        theirs = (
+            ', '.join(
+                f'{who}offers {value}' if role == 'subscription' else f'{who}requests {value}'
+                for who, value in found
+            )
+            or f'a {peer} has another {kind.lower()}'
+        )
+        reason = (
+            f'incompatible QoS on {name}: our {role} {verb} {kind.lower()} {ours}, '
+            f'but {theirs}: {effect}'
+        )
         if kind == 'RELIABILITY' and found:
-            reason += (f' (start our nodes with -p qos_reliability:='
-                       f'{found[0][1].lower()}, or make the {peer} {ours})')
+            reason += (
+                f' (start our nodes with -p qos_reliability:='
+                f'{found[0][1].lower()}, or make the {peer} {ours})'
+            )
         if role == 'subscription':
             self.starved.setdefault(topic, time.monotonic_ns())
         if self.incompatible.get(name) == reason:
@@ -374,8 +432,15 @@ class GatedPublisher:
     ``faults`` (a :class:`FaultReporter`) reports incompatible QoS of the topic.
     """
 
-    def __init__(self, node: Any, msg_type: Any, topic: str, qos: Any,
-                 min_subscribers: int = 1, faults: 'FaultReporter | None' = None) -> None:
+    def __init__(
+        self,
+        node: Any,
+        msg_type: Any,
+        topic: str,
+        qos: Any,
+        min_subscribers: int = 1,
+        faults: 'FaultReporter | None' = None,
+    ) -> None:
         events = faults.publisher_events(topic, qos) if faults is not None else None
         self.publisher = node.create_publisher(msg_type, topic, qos, event_callbacks=events)
         self.min_subscribers = min_subscribers
@@ -401,8 +466,10 @@ class GatedPublisher:
             # On the steady clock: with use_sim_time a ROS-time timer waits for /clock to
             # advance, which in lockstep waits for this very message (a start-up deadlock).
             from rclpy.clock import Clock, ClockType
-            self._timer = self._node.create_timer(0.002, self._retry,
-                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+            self._timer = self._node.create_timer(
+                0.002, self._retry, clock=Clock(clock_type=ClockType.STEADY_TIME)
+            )
 
     def _retry(self) -> None:
         if self.publisher.get_subscription_count() < self.min_subscribers:
@@ -449,22 +516,33 @@ class NodeParameter:
         floats = {self.name} if isinstance(self.default, float) else set()
         if self.name in overrides:
             overrides[self.name] = _as_declared_type(overrides[self.name], floats)
-        value = node.declare_parameter(self.name, self.default, ParameterDescriptor(
-            description=self.description, read_only=self.read_only,
-            dynamic_typing=bool(floats))).value
+        value = node.declare_parameter(
+            self.name,
+            self.default,
+            ParameterDescriptor(
+                description=self.description, read_only=self.read_only, dynamic_typing=bool(floats)
+            ),
+        ).value
         _keep_declared_types(node, floats)
         return value
 
 
-def min_subscribers_parameter(name: str = 'min_subscribers', default: int = 1,
-                              what: str = 'the loop topic') -> NodeParameter:
+def min_subscribers_parameter(
+    name: str = 'min_subscribers', default: int = 1, what: str = 'the loop topic'
+) -> NodeParameter:
     """How many matched subscriptions a gated publisher waits for (read-only)."""
-    return NodeParameter(name, default, f'Matched subscriptions of {what} required before its '
-                         'first message (count a recorder that must see sample 0)')
+    return NodeParameter(
+        name,
+        default,
+        f'Matched subscriptions of {what} required before its '
+        'first message (count a recorder that must see sample 0)',
+    )
 
 
-COMMON_PARAMETERS = tuple(NodeParameter(name, default, spec.description)
-                          for name, (default, spec) in COMMON_SPECS.items())
+COMMON_PARAMETERS = tuple(
+    NodeParameter(name, default, spec.description)
+    for name, (default, spec) in COMMON_SPECS.items()
+)
 
 
 def _help_value(value: Any) -> str:
@@ -523,8 +601,12 @@ class _StopRequest:
 SIGNAL_POLL_S = 0.2
 
 
-def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
-             help_text: str = '', parameters: str = '') -> int:
+def run_node(
+    factory: Callable[..., Any],
+    argv: Sequence[str] | None = None,
+    help_text: str = '',
+    parameters: str = '',
+) -> int:
     """``main()`` of an executable: init, spin an EventsExecutor, report, destroy, shutdown.
 
     Invalid start-up parameters end the process with a one-line reason and exit status 2.
@@ -533,12 +615,16 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None,
     publish) while the context is still up; the exit status is the node's ``exit_code``.
     """
     args0 = list(sys.argv if argv is None else argv)
-    user = args0[1:args0.index('--ros-args')] if '--ros-args' in args0 else args0[1:]
+    user = args0[1 : args0.index('--ros-args')] if '--ros-args' in args0 else args0[1:]
     if '-h' in user or '--help' in user:
         name = os.path.basename(args0[0]) if args0 else 'node'
-        text = (f'usage: {name} [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n\n'
-                + help_text.strip() + '\n\n' + (parameters.strip() + '\n' if parameters else '')
-                + HELP_FOOTER)
+        text = (
+            f'usage: {name} [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n\n'
+            + help_text.strip()
+            + '\n\n'
+            + (parameters.strip() + '\n' if parameters else '')
+            + HELP_FOOTER
+        )
         try:
             sys.stdout.write(text)
             sys.stdout.flush()
@@ -601,6 +687,7 @@ def period_ns(sample_period_s: float) -> int:
     """The sample period in integer nanoseconds (the grid of /clock)."""
     ns = round(sample_period_s * 1e9)
     if ns <= 0 or not math.isclose(ns, sample_period_s * 1e9, rel_tol=1e-9, abs_tol=1e-6):
-        raise ParameterError('sample_period_s', sample_period_s,
-                             'must be a whole number of nanoseconds')
+        raise ParameterError(
+            'sample_period_s', sample_period_s, 'must be a whole number of nanoseconds'
+        )
     return ns

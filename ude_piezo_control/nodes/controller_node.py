@@ -58,12 +58,22 @@ from typing import Any, Sequence
 
 from ..core.errors import ParameterError
 from ..core.safety import ControllerSafety
-from ..core.ude import (ControllerParameters, ControllerWatchdog, DivergenceMonitor,
-                        UDEController)
-from .common import (FaultReporter, GatedPublisher, NodeParameter, check_overrides,
-                     declare_common, declare_component, loop_qos, min_subscribers_parameter,
-                     parameters_help, period_ns, run_node, set_parameters_result,
-                     validated_change)
+from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor, UDEController
+from .common import (
+    FaultReporter,
+    GatedPublisher,
+    NodeParameter,
+    check_overrides,
+    declare_common,
+    declare_component,
+    loop_qos,
+    min_subscribers_parameter,
+    parameters_help,
+    period_ns,
+    run_node,
+    set_parameters_result,
+    validated_change,
+)
 
 NODE_NAME = 'ude_controller'
 #: The clock check runs at sample CHECK_AT and every CHECK_MASK + 1 samples after it.
@@ -83,8 +93,9 @@ TIMEOUT_MAX_S = 3600.0
 WATCHDOG_PERIOD_S = 0.05
 
 PARAMETERS = (
-    NodeParameter('publish_diagnostics', True,
-                  'Publish y_m, e and the disturbance estimate every sample'),
+    NodeParameter(
+        'publish_diagnostics', True, 'Publish y_m, e and the disturbance estimate every sample'
+    ),
     min_subscribers_parameter(what='voltage'),
     min_subscribers_parameter('min_diagnostics_subscribers', 0, 'each diagnostics topic'),
 )
@@ -98,18 +109,21 @@ def check_limits(params: ControllerParameters, safety: ControllerSafety) -> None
     """
     lo, hi = params.voltage_min_v, params.voltage_max_v
     if not lo <= safety.safe_voltage_v <= hi:
-        raise ParameterError('safe_voltage_v', safety.safe_voltage_v,
-                             f'must lie within the command limits voltage_min_v .. '
-                             f'voltage_max_v = {lo} .. {hi} V')
-    for name in ('measurement_min_m', 'measurement_max_m', 'reference_min_m',
-                 'reference_max_m'):
+        raise ParameterError(
+            'safe_voltage_v',
+            safety.safe_voltage_v,
+            f'must lie within the command limits voltage_min_v .. voltage_max_v = {lo} .. {hi} V',
+        )
+    for name in ('measurement_min_m', 'measurement_max_m', 'reference_min_m', 'reference_max_m'):
         value = getattr(safety, name)
         if not -LENGTH_BOUND_M <= value <= LENGTH_BOUND_M:
-            raise ParameterError(name, value, f'must be >= {-LENGTH_BOUND_M} and <= '
-                                 f'{LENGTH_BOUND_M}')
+            raise ParameterError(
+                name, value, f'must be >= {-LENGTH_BOUND_M} and <= {LENGTH_BOUND_M}'
+            )
     if safety.measurement_timeout_s > TIMEOUT_MAX_S:
-        raise ParameterError('measurement_timeout_s', safety.measurement_timeout_s,
-                             f'must be <= {TIMEOUT_MAX_S}')
+        raise ParameterError(
+            'measurement_timeout_s', safety.measurement_timeout_s, f'must be <= {TIMEOUT_MAX_S}'
+        )
 
 
 def params_file_amplifier(argv: Sequence[str]) -> dict[str, tuple[str, float]]:
@@ -130,7 +144,7 @@ def params_file_amplifier(argv: Sequence[str]) -> dict[str, tuple[str, float]]:
                 doc = yaml.safe_load(fh) or {}
         except (OSError, yaml.YAMLError):
             continue  # the node's own loading reports it
-        for section, body in (doc.items() if isinstance(doc, dict) else ()):
+        for section, body in doc.items() if isinstance(doc, dict) else ():
             name = str(section).lstrip('/')
             if name not in ('**', '*') and name.split('/')[-1] != 'piezo_plant':
                 continue
@@ -153,7 +167,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
     from std_msgs.msg import Float64, UInt64
     from std_srvs.srv import Trigger
 
-    class ControllerNode(Node):  # type: ignore[misc]
+    class ControllerNode(Node):
         """The controller; see the module docstring."""
 
         def __init__(self) -> None:
@@ -166,10 +180,15 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             check_limits(self.params, self.safety)
             for key, (path, value) in params_file_amplifier(argv).items():
                 if value != getattr(self.params, key):
-                    raise ParameterError(key, getattr(self.params, key), (
-                        f'the plant gets {key} = {value} from {path}: the amplifier limits '
-                        'must be the same for plant and controller (put them in the /** '
-                        'section)'))
+                    raise ParameterError(
+                        key,
+                        getattr(self.params, key),
+                        (
+                            f'the plant gets {key} = {value} from {path}: the amplifier limits '
+                            'must be the same for plant and controller (put them in the /** '
+                            'section)'
+                        ),
+                    )
             self.diagnostics = bool(PARAMETERS[0].declare(self))
             self.controller = UDEController(self.params.discretise())
             self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
@@ -200,8 +219,9 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self._e = Float64()
             self._d = Float64()
             fr = self.fault_reporter
-            self.pub_u = GatedPublisher(self, Float64, 'voltage', qos,
-                                        PARAMETERS[1].declare(self), fr)
+            self.pub_u = GatedPublisher(
+                self, Float64, 'voltage', qos, PARAMETERS[1].declare(self), fr
+            )
             n_diag = PARAMETERS[2].declare(self)
             for name in ('min_subscribers', 'min_diagnostics_subscribers'):
                 value = self.get_parameter(name).value
@@ -212,14 +232,23 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self.pub_e = GatedPublisher(self, Float64, '~/tracking_error', qos, n_diag)
                 self.pub_d = GatedPublisher(self, Float64, '~/disturbance_estimate', qos, n_diag)
             self.lockstep = self.options.mode == 'lockstep'
-            on_y, on_r = ((self._on_y, self._on_r) if self.lockstep
-                          else (self._on_y_wall, self._on_r_wall))
+            on_y, on_r = (
+                (self._on_y, self._on_r) if self.lockstep else (self._on_y_wall, self._on_r_wall)
+            )
             self.sub_y = self.create_subscription(
-                Float64, 'displacement', on_y, qos,
-                event_callbacks=fr.subscription_events('displacement', qos))
+                Float64,
+                'displacement',
+                on_y,
+                qos,
+                event_callbacks=fr.subscription_events('displacement', qos),
+            )
             self.sub_r = self.create_subscription(
-                Float64, 'reference', on_r, qos,
-                event_callbacks=fr.subscription_events('reference', qos))
+                Float64,
+                'reference',
+                on_r,
+                qos,
+                event_callbacks=fr.subscription_events('reference', qos),
+            )
             self.bad_measurements = 0
             self.bad_references = 0
             self.clipped_references = 0
@@ -239,8 +268,9 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self._rate_window: tuple[int, int] | None = None
             self._rate_mismatch = False
             self.measured_period_s: float | None = None
-            self._watchdog_timer = self.create_timer(WATCHDOG_PERIOD_S, self._check_inputs,
-                                                     clock=_wall_clock())
+            self._watchdog_timer = self.create_timer(
+                WATCHDOG_PERIOD_S, self._check_inputs, clock=_wall_clock()
+            )
             self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
             self.add_on_set_parameters_callback(self._on_set_parameters)
             check_overrides(self)
@@ -254,7 +284,9 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self.get_logger().warning(
                 f'invalid measurement {y!r} m (valid: {s.measurement_min_m}..'
                 f'{s.measurement_max_m}); holding {self._held} V '
-                f'[{self.bad_measurements} so far]', throttle_duration_sec=1.0)
+                f'[{self.bad_measurements} so far]',
+                throttle_duration_sec=1.0,
+            )
             self._publish_bad()
             return False
 
@@ -266,15 +298,17 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 return r
             if not math.isfinite(r):
                 self.bad_references += 1
-                self.get_logger().warning(f'non-finite reference {r!r} ignored',
-                                          throttle_duration_sec=1.0)
+                self.get_logger().warning(
+                    f'non-finite reference {r!r} ignored', throttle_duration_sec=1.0
+                )
                 self._publish_bad()
                 return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
             self.clipped_references += 1
             self.get_logger().warning(
                 f'reference {r!r} m outside the travel {s.reference_min_m}..'
                 f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
-                throttle_duration_sec=1.0)
+                throttle_duration_sec=1.0,
+            )
             r = min(max(r, s.reference_min_m), s.reference_max_m)
             self._last_valid_r = r
             return r
@@ -307,14 +341,17 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self._check_reference(now, timeout)
             self._check_qos(now, timeout)
             silent_s = (now - self._last_y_ns) * 1e-9
-            waiting = bool(self._ys) or (not self.lockstep and self._latest_r is None
-                                         and self._y_count > 0)
+            waiting = bool(self._ys) or (
+                not self.lockstep and self._latest_r is None and self._y_count > 0
+            )
             if silent_s <= timeout or self._silent or waiting:
                 return
             self._silent = True
             since = 'since the start' if self._y_count == 0 else 'since the last one'
-            reason = (f'plant silent: no measurement on {self.sub_y.topic_name} for '
-                      f'{silent_s:.3f} s {since} (timeout {timeout} s)')
+            reason = (
+                f'plant silent: no measurement on {self.sub_y.topic_name} for '
+                f'{silent_s:.3f} s {since} (timeout {timeout} s)'
+            )
             if not self.lockstep and self.commands_sent:
                 self._u.data = self.safety.safe_voltage_v
                 self.pub_u.publish(self._u)
@@ -328,8 +365,10 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             if quiet_s <= timeout:
                 return
             if self.lockstep and self._ys:
-                what = (f'{len(self._ys)} measurement(s) wait for their reference: the loop '
-                        'stands still')
+                what = (
+                    f'{len(self._ys)} measurement(s) wait for their reference: the loop '
+                    'stands still'
+                )
             elif not self.lockstep and self._latest_r is None and self._y_count > 0:
                 what = f'{self._y_count} measurement(s) arrived and were not answered'
             else:
@@ -338,7 +377,8 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             since = 'since the start' if self._r_count == 0 else 'since the last one'
             self.fault_reporter.report(
                 f'reference missing: no message on {self.sub_r.topic_name} for {quiet_s:.3f} '
-                f's {since} (timeout {timeout} s); {what}')
+                f's {since} (timeout {timeout} s); {what}'
+            )
 
         def _check_qos(self, now: int, timeout: float) -> None:
             # Lockstep: a loop input that meets only incompatible publishers never arrives.
@@ -347,9 +387,11 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             counts = {'displacement': self._y_count, 'reference': self._r_count}
             for topic, since in self.fault_reporter.starved.items():
                 if counts.get(topic) == 0 and (now - since) * 1e-9 > timeout:
-                    self._fail(f'no message on {topic} within measurement_timeout_s = '
-                               f'{timeout} s of an incompatible QoS: stopping; '
-                               + '; '.join(self.fault_reporter.incompatible.values()))
+                    self._fail(
+                        f'no message on {topic} within measurement_timeout_s = '
+                        f'{timeout} s of an incompatible QoS: stopping; '
+                        + '; '.join(self.fault_reporter.incompatible.values())
+                    )
                     return
 
         def _check_rate(self, now: int) -> None:
@@ -373,7 +415,8 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                     f'{period:.4g} s on average ({dn} samples in {dt:.2f} s), but '
                     f'sample_period_s = {ts:g} s (ratio {ratio:.3g}, tolerance '
                     f'{1.0 / (1.0 + tol):.3g} .. {1.0 + tol:.3g}): the discrete controller does '
-                    'not match the plant')
+                    'not match the plant'
+                )
             elif not off and self._rate_mismatch:
                 self._rate_mismatch = False
                 self.fault_reporter.clear(f'sample rate matches again ({period:.4g} s)')
@@ -430,10 +473,12 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 reason = c.fault()
                 if reason is None and self.divergence.update(r, y):
                     d = self.divergence
-                    reason = (f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
-                              f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
-                              f'({d.count * self.params.sample_period_s:.3g} s; '
-                              f'divergence_time_s = {d.time_s:g} s)')
+                    reason = (
+                        f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
+                        f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
+                        f'({d.count * self.params.sample_period_s:.3g} s; '
+                        f'divergence_time_s = {d.time_s:g} s)'
+                    )
                 if reason is not None:
                     self._trip(reason)
                     self._answer_safe()
@@ -480,7 +525,8 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self.divergence.reset()
             self.fault_reporter.report(
                 f'{reason} at sample {k}: states reset, publishing the safe voltage '
-                f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)')
+                f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)'
+            )
 
         def _do_rearm(self) -> None:
             why, self._rearm = self._rearm, None
@@ -495,7 +541,8 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self.fault_reporter.clear(
                 f're-armed by {why} at sample {self.samples}: control restarts from zero '
                 f'states, the reference ramped from the measurement {y0:.4g} m over '
-                f'{self._ramp_n} samples')
+                f'{self._ramp_n} samples'
+            )
 
         def _on_rearm(self, request: Any, response: Any) -> Any:
             if self.tripped is None:
@@ -504,8 +551,10 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 return response
             self._rearm = '~/rearm'
             response.success = True
-            response.message = ('re-armed: control restarts at the next sample (it was '
-                                f'tripped by: {self.tripped})')
+            response.message = (
+                're-armed: control restarts at the next sample (it was '
+                f'tripped by: {self.tripped})'
+            )
             return response
 
         def _check_clock(self) -> None:
@@ -517,16 +566,19 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                     self._warned_no_sim_time = True
                     self.get_logger().warning(
                         'lockstep without use_sim_time: the sample period cannot be checked '
-                        'against /clock (start with -p use_sim_time:=true)')
+                        'against /clock (start with -p use_sim_time:=true)'
+                    )
                 return
             now = clock.now().nanoseconds
             k = self.samples
             if now == 0:
                 return  # no /clock (a plant that does not publish one): nothing to compare
             if abs(now - k * self._period_ns) > CLOCK_TOLERANCE * self._period_ns:
-                self._fail(f'/clock is at {now} ns at sample {k}, but {k} samples of our '
-                           f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the '
-                           'plant runs with another sample period; stopping')
+                self._fail(
+                    f'/clock is at {now} ns at sample {k}, but {k} samples of our '
+                    f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the '
+                    'plant runs with another sample period; stopping'
+                )
 
         def _fail(self, reason: str) -> None:
             self.errors.append(reason)
@@ -554,9 +606,11 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self.divergence.configure(watchdog, self.params.sample_period_s)
             if new is not self.params:
                 self._pending = new
-            ours = names & (set(ControllerParameters.__dataclass_fields__)
-                            | set(ControllerSafety.__dataclass_fields__)
-                            | set(ControllerWatchdog.__dataclass_fields__))
+            ours = names & (
+                set(ControllerParameters.__dataclass_fields__)
+                | set(ControllerSafety.__dataclass_fields__)
+                | set(ControllerWatchdog.__dataclass_fields__)
+            )
             if ours and self.tripped is not None:
                 self._rearm = 'a parameter change (' + ', '.join(sorted(ours)) + ')'
             return set_parameters_result(True)
@@ -569,14 +623,18 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self.controller.retune(new.discretise())
             self.params = new
             self.changes_applied.append((self.samples, changed))
-            self.get_logger().info(f'parameters applied at sample {self.samples}: '
-                                   + ', '.join(f'{k}={v}' for k, v in changed.items()))
+            self.get_logger().info(
+                f'parameters applied at sample {self.samples}: '
+                + ', '.join(f'{k}={v}' for k, v in changed.items())
+            )
 
         def final_report(self) -> None:
             parts = [f'{self.samples} commands computed']
             if self.trips:
-                parts.append(f'tripped {len(self.trips)} time(s), first at sample '
-                             f'{self.trips[0][0]}: {self.trips[0][1]}')
+                parts.append(
+                    f'tripped {len(self.trips)} time(s), first at sample '
+                    f'{self.trips[0][0]}: {self.trips[0][1]}'
+                )
             if self.tripped is not None:
                 parts.append('ended tripped (safe voltage)')
             bad = self.bad_measurements + self.bad_references
@@ -590,7 +648,8 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
 
 
 HELP_PARAMETERS = parameters_help(
-    (ControllerParameters, ControllerSafety, ControllerWatchdog), PARAMETERS)
+    (ControllerParameters, ControllerSafety, ControllerWatchdog), PARAMETERS
+)
 
 
 def main(argv: list[str] | None = None) -> int:

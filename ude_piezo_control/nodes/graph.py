@@ -37,8 +37,11 @@ FloatArray = NDArray[np.float64]
 KEEP_LOGS_ENV = 'UDE_PIEZO_KEEP_LOGS'
 #: A process-mode run whose recorder sees no new command for this long has stalled.
 STALL_TIMEOUT_S = 10.0
-EXECUTABLES = {'plant': 'plant_node', 'reference': 'reference_node',
-               'controller': 'controller_node'}
+EXECUTABLES = {
+    'plant': 'plant_node',
+    'reference': 'reference_node',
+    'controller': 'controller_node',
+}
 
 
 class GraphError(RuntimeError):
@@ -133,9 +136,14 @@ class GraphRun:
         return self.steps / self.wall_s if self.wall_s > 0 else math.nan
 
 
-def node_parameters(cfg: RunConfig, duration_s: float, mode: str, recording: bool,
-                    autostart: bool, qos_reliability: str = 'reliable'
-                    ) -> dict[str, dict[str, Any]]:
+def node_parameters(
+    cfg: RunConfig,
+    duration_s: float,
+    mode: str,
+    recording: bool,
+    autostart: bool,
+    qos_reliability: str = 'reliable',
+) -> dict[str, dict[str, Any]]:
     """ROS parameters of each node ({node name: {name: value}}) for this run."""
     sim = mode == 'lockstep'
     ros = {n: body['ros__parameters'] for n, body in cfg.as_ros_parameters().items()}
@@ -143,15 +151,20 @@ def node_parameters(cfg: RunConfig, duration_s: float, mode: str, recording: boo
     # /clock subscriptions: the reference's own, the use_sim_time ones of reference and
     # controller, and the recorder's.
     clock_subs = 3 + (1 if recording else 0)
-    ros['piezo_plant'].update(common, duration_s=float(duration_s),
-                              min_subscribers=2 if recording else 1,
-                              min_clock_subscribers=clock_subs, autostart=autostart,
-                              # one process: one DDS participant, matched at once
-                              start_settle_s=0.0 if autostart else 0.5)
+    ros['piezo_plant'].update(
+        common,
+        duration_s=float(duration_s),
+        min_subscribers=2 if recording else 1,
+        min_clock_subscribers=clock_subs,
+        autostart=autostart,
+        # one process: one DDS participant, matched at once
+        start_settle_s=0.0 if autostart else 0.5,
+    )
     extra = 1 if recording else 0
     ros['reference_generator'].update(common, use_sim_time=sim, min_subscribers=1 + extra)
-    ros['ude_controller'].update(common, use_sim_time=sim, min_subscribers=1 + extra,
-                                 min_diagnostics_subscribers=extra)
+    ros['ude_controller'].update(
+        common, use_sim_time=sim, min_subscribers=1 + extra, min_diagnostics_subscribers=extra
+    )
     return ros
 
 
@@ -173,8 +186,7 @@ def _collect(recorder: Any, steps: int) -> dict[str, FloatArray]:
     out = {}
     for name, topic in SIGNAL_TOPICS.items():
         chunks = recorder.payloads[topic]
-        out[name] = decode_float64_many(b''.join(chunks), len(chunks)) if chunks \
-            else np.zeros(0)
+        out[name] = decode_float64_many(b''.join(chunks), len(chunks)) if chunks else np.zeros(0)
     return out
 
 
@@ -192,8 +204,10 @@ def _clock_resends(ticks: list[int]) -> tuple[int, str | None]:
     resends = int(np.count_nonzero(steps == 0))
     backwards = int(np.count_nonzero(steps < 0))
     if backwards:
-        return resends, (f'/clock went backwards {backwards} time(s): another publisher of '
-                         '/clock shares this ROS domain (give the run its own --domain-id)')
+        return resends, (
+            f'/clock went backwards {backwards} time(s): another publisher of '
+            '/clock shares this ROS domain (give the run its own --domain-id)'
+        )
     return resends, None
 
 
@@ -206,10 +220,18 @@ def _check_counts(counts: dict[str, int], expected: int, resends: int) -> list[s
     return problems
 
 
-def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
-              processes: bool = False, domain_id: int | None = None,
-              timeout_s: float | None = None, writer: Any = None,
-              qos_reliability: str = 'reliable', monitor: Any = None) -> GraphRun:
+def run_graph(
+    cfg: RunConfig,
+    duration_s: float,
+    *,
+    mode: str = 'lockstep',
+    processes: bool = False,
+    domain_id: int | None = None,
+    timeout_s: float | None = None,
+    writer: Any = None,
+    qos_reliability: str = 'reliable',
+    monitor: Any = None,
+) -> GraphRun:
     """Run the closed loop over ROS topics for ``duration_s`` of (simulated) time.
 
     Raises :class:`GraphError` if the run times out, a node fails, or the recorder did not get
@@ -222,11 +244,13 @@ def run_graph(cfg: RunConfig, duration_s: float, *, mode: str = 'lockstep',
     steps = step_count(duration_s, cfg.sample_period_s)
     if timeout_s is None:
         timeout_s = 60.0 + steps / 500.0  # generous: a stalled loop makes no progress at all
-    params = node_parameters(cfg, duration_s, mode, True, autostart=not processes,
-                             qos_reliability=qos_reliability)
+    params = node_parameters(
+        cfg, duration_s, mode, True, autostart=not processes, qos_reliability=qos_reliability
+    )
     if processes:
-        return _run_processes(params, steps, mode, domain_id, timeout_s, writer,
-                              qos_reliability, monitor)
+        return _run_processes(
+            params, steps, mode, domain_id, timeout_s, writer, qos_reliability, monitor
+        )
     return _run_in_process(params, steps, mode, domain_id, timeout_s, writer, qos_reliability)
 
 
@@ -241,11 +265,16 @@ class InProcessGraph:
         Which of 'recorder', 'reference', 'controller', 'plant' to create.
     """
 
-    def __init__(self, params: dict[str, dict[str, Any]], *, mode: str = 'lockstep',
-                 domain_id: int | None = None, writer: Any = None,
-                 qos_reliability: str = 'reliable',
-                 nodes: tuple[str, ...] = ('recorder', 'reference', 'controller', 'plant')
-                 ) -> None:
+    def __init__(
+        self,
+        params: dict[str, dict[str, Any]],
+        *,
+        mode: str = 'lockstep',
+        domain_id: int | None = None,
+        writer: Any = None,
+        qos_reliability: str = 'reliable',
+        nodes: tuple[str, ...] = ('recorder', 'reference', 'controller', 'plant'),
+    ) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
@@ -258,15 +287,19 @@ class InProcessGraph:
         self.recorder = self.reference = self.controller = self.plant = None
         makers = {
             'recorder': lambda: recorder_node.make_node(
-                context=self.context, writer=writer, parameter_overrides=_overrides(
-                    {'mode': mode, 'qos_reliability': qos_reliability})),
-            'reference': lambda: reference_node.make_node(
                 context=self.context,
-                parameter_overrides=_overrides(params['reference_generator'])),
+                writer=writer,
+                parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
+            ),
+            'reference': lambda: reference_node.make_node(
+                context=self.context, parameter_overrides=_overrides(params['reference_generator'])
+            ),
             'controller': lambda: controller_node.make_node(
-                context=self.context, parameter_overrides=_overrides(params['ude_controller'])),
+                context=self.context, parameter_overrides=_overrides(params['ude_controller'])
+            ),
             'plant': lambda: plant_node.make_node(
-                context=self.context, parameter_overrides=_overrides(params['piezo_plant'])),
+                context=self.context, parameter_overrides=_overrides(params['piezo_plant'])
+            ),
         }
         try:
             for name in ('recorder', 'reference', 'controller', 'plant'):
@@ -316,17 +349,22 @@ class InProcessGraph:
             done.set_result(True)
         t0 = time.perf_counter()
         deadline = t0 + timeout_s
+
         # A busy EventsExecutor does not return at its timeout: a stop signal completes the
         # future instead (the handler runs between two callbacks).
-        wake = (lambda: done.done() or done.set_result(False))
+        def wake() -> None:
+            if not done.done():
+                done.set_result(False)
+
         _wakers.append(wake)
         try:
             while not done.done():
                 self.executor.spin_until_future_complete(done, timeout_sec=0.2)
                 self._check()
                 if time.perf_counter() > deadline:
-                    raise GraphError(f'timed out after {timeout_s:.0f} s at sample '
-                                     f'{plant.plant.step_index}')
+                    raise GraphError(
+                        f'timed out after {timeout_s:.0f} s at sample {plant.plant.step_index}'
+                    )
         finally:
             _wakers.remove(wake)
         self._check()  # a stop signal completes the future too
@@ -346,11 +384,18 @@ class InProcessGraph:
         self.close()
 
 
-def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
-                    domain_id: int | None, timeout_s: float, writer: Any,
-                    qos_reliability: str) -> GraphRun:
-    with InProcessGraph(params, mode=mode, domain_id=domain_id, writer=writer,
-                        qos_reliability=qos_reliability) as g:
+def _run_in_process(
+    params: dict[str, dict[str, Any]],
+    steps: int,
+    mode: str,
+    domain_id: int | None,
+    timeout_s: float,
+    writer: Any,
+    qos_reliability: str,
+) -> GraphRun:
+    with InProcessGraph(
+        params, mode=mode, domain_id=domain_id, writer=writer, qos_reliability=qos_reliability
+    ) as g:
         wall = g.run_until_finished(timeout_s)
         rec, plant, ref, ctrl = g.recorder, g.plant, g.reference, g.controller
         assert rec is not None and plant is not None and ref is not None and ctrl is not None
@@ -359,16 +404,29 @@ def _run_in_process(params: dict[str, dict[str, Any]], steps: int, mode: str,
             g.spin_until(lambda: not _short(rec.counts, steps, plant.stall_resends), 5.0)
             problems = _check_counts(rec.counts, steps, plant.stall_resends)
         else:
-            published = {'/displacement': plant.ticks,
-                         '/reference': ref.published,
-                         '/voltage': ctrl.samples}
+            published = {
+                '/displacement': plant.ticks,
+                '/reference': ref.published,
+                '/voltage': ctrl.samples,
+            }
             g.spin_until(lambda: all(rec.counts[t] >= n for t, n in published.items()), 5.0)
-            problems = [f'{t}: recorded {rec.counts[t]} of {n} published'
-                        for t, n in published.items() if rec.counts[t] != n]
+            problems = [
+                f'{t}: recorded {rec.counts[t]} of {n} published'
+                for t, n in published.items()
+                if rec.counts[t] != n
+            ]
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
-        return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps,
-                        plant.deadline_misses, plant.startup_samples, plant.stall_resends)
+        return GraphRun(
+            _collect(rec, steps),
+            steps,
+            wall,
+            dict(rec.counts),
+            steps,
+            plant.deadline_misses,
+            plant.startup_samples,
+            plant.stall_resends,
+        )
 
 
 def _short(counts: dict[str, int], steps: int, resends: int) -> bool:
@@ -386,9 +444,16 @@ def executable(name: str) -> str:
     return found
 
 
-def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
-                   domain_id: int | None, timeout_s: float, writer: Any,
-                   qos_reliability: str, monitor: Any = None) -> GraphRun:
+def _run_processes(
+    params: dict[str, dict[str, Any]],
+    steps: int,
+    mode: str,
+    domain_id: int | None,
+    timeout_s: float,
+    writer: Any,
+    qos_reliability: str,
+    monitor: Any = None,
+) -> GraphRun:
     import rclpy
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
@@ -412,16 +477,31 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
             path = Path(tmp) / f'{node}.yaml'
             path.write_text(yaml.safe_dump({node: {'ros__parameters': params[node]}}))
             files[node] = path
-        rec = recorder_node.make_node(context=ctx, writer=writer, parameter_overrides=_overrides(
-            {'mode': mode, 'qos_reliability': qos_reliability}))
+        rec = recorder_node.make_node(
+            context=ctx,
+            writer=writer,
+            parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
+        )
         starter = rec.create_publisher(Empty, '/piezo_plant/start', 10)
-        for comp, node in (('reference', 'reference_generator'), ('controller', 'ude_controller'),
-                           ('plant', 'piezo_plant')):
+        for comp, node in (
+            ('reference', 'reference_generator'),
+            ('controller', 'ude_controller'),
+            ('plant', 'piezo_plant'),
+        ):
             logs[comp] = open(Path(tmp) / f'{node}.log', 'w+b')
             procs[comp] = subprocess.Popen(
-                _dies_with_parent([executable(EXECUTABLES[comp]), '--ros-args',
-                                   '--params-file', str(files[node])]),
-                env=env, stdout=logs[comp], stderr=subprocess.STDOUT)
+                _dies_with_parent(
+                    [
+                        executable(EXECUTABLES[comp]),
+                        '--ros-args',
+                        '--params-file',
+                        str(files[node]),
+                    ]
+                ),
+                env=env,
+                stdout=logs[comp],
+                stderr=subprocess.STDOUT,
+            )
         executor = EventsExecutor(context=ctx)
         executor.add_node(rec)
         t_start = time.perf_counter()
@@ -429,8 +509,9 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
         # Start once the recorder hears every loop topic and the plant hears the starter.
         # In wall-clock mode nothing publishes /clock.
         needed = [t for t, _ in rec.topics if mode == 'lockstep' or t != '/clock']
-        while not (all(rec.matched()[t] >= 1 for t in needed)
-                   and starter.get_subscription_count() >= 1):
+        while not (
+            all(rec.matched()[t] >= 1 for t in needed) and starter.get_subscription_count() >= 1
+        ):
             executor.spin_once(timeout_sec=0.01)
             _check_stop(rec)
             _check_alive(procs, logs, tmp)
@@ -451,25 +532,31 @@ def _run_processes(params: dict[str, dict[str, Any]], steps: int, mode: str,
                 monitor(rec, procs)
             for comp in ('reference', 'controller'):
                 if procs[comp].poll() is not None:
-                    raise GraphError(f'{EXECUTABLES[comp]} exited with status '
-                                     f'{procs[comp].returncode}: {_tail(logs[comp])}')
+                    raise GraphError(
+                        f'{EXECUTABLES[comp]} exited with status '
+                        f'{procs[comp].returncode}: {_tail(logs[comp])}'
+                    )
             now = time.perf_counter()
             done = rec.counts['/voltage']
             if done != progress:
                 progress, progress_t = done, now
             elif now - progress_t > STALL_TIMEOUT_S:
-                raise GraphError(f'the loop stalled at sample {done} (no command for '
-                                 f'{STALL_TIMEOUT_S:.0f} s); recorder counts {rec.counts}; '
-                                 + '; '.join(f'{EXECUTABLES[c]}: {_tail(logs[c])}'
-                                             for c in procs))
+                raise GraphError(
+                    f'the loop stalled at sample {done} (no command for '
+                    f'{STALL_TIMEOUT_S:.0f} s); recorder counts {rec.counts}; '
+                    + '; '.join(f'{EXECUTABLES[c]}: {_tail(logs[c])}' for c in procs)
+                )
             if now > deadline:
-                raise GraphError(f'timed out after {timeout_s:.0f} s; recorder counts '
-                                 f'{rec.counts}')
+                raise GraphError(
+                    f'timed out after {timeout_s:.0f} s; recorder counts {rec.counts}'
+                )
         wall = time.perf_counter() - t0
         _check_stop(rec)
         if procs['plant'].returncode != 0:
-            raise GraphError(f'plant_node exited with status {procs["plant"].returncode}: '
-                             f'{_tail(logs["plant"])}')
+            raise GraphError(
+                f'plant_node exited with status {procs["plant"].returncode}: '
+                f'{_tail(logs["plant"])}'
+            )
         drain_until = time.perf_counter() + 10.0
         if mode == 'lockstep':
             while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
@@ -513,7 +600,7 @@ def _remove_stale_graph_dirs() -> None:
     they were starting leaves one behind, and the next run clears it.
     """
     for path in Path(tempfile.gettempdir()).glob(f'{GRAPH_DIR_PREFIX}*_*'):
-        pid_text = path.name[len(GRAPH_DIR_PREFIX):].split('_', 1)[0]
+        pid_text = path.name[len(GRAPH_DIR_PREFIX) :].split('_', 1)[0]
         if not pid_text.isdigit() or Path(f'/proc/{pid_text}').exists():
             continue
         shutil.rmtree(path, ignore_errors=True)
@@ -559,8 +646,10 @@ def stop_processes(procs: dict[str, 'subprocess.Popen[bytes]'], timeout_s: float
 def _check_alive(procs: dict[str, Any], logs: dict[str, Any], tmp: str) -> None:
     for comp, proc in procs.items():
         if proc.poll() is not None:
-            raise GraphError(f'{EXECUTABLES[comp]} exited with status {proc.returncode} '
-                             f'before the run started: {_tail(logs[comp])}')
+            raise GraphError(
+                f'{EXECUTABLES[comp]} exited with status {proc.returncode} '
+                f'before the run started: {_tail(logs[comp])}'
+            )
 
 
 def _tail(log: Any) -> str:

@@ -37,9 +37,20 @@ from typing import Any, Callable
 from ..core.errors import ParameterError
 from ..core.plant import Plant, PlantParameters
 from ..core.safety import PlantSafety
-from .common import (FaultReporter, GatedPublisher, NodeParameter, check_overrides,
-                     declare_common, declare_component, loop_qos, parameters_help, period_ns,
-                     run_node, set_parameters_result, validated_change)
+from .common import (
+    FaultReporter,
+    GatedPublisher,
+    NodeParameter,
+    check_overrides,
+    declare_common,
+    declare_component,
+    loop_qos,
+    parameters_help,
+    period_ns,
+    run_node,
+    set_parameters_result,
+    validated_change,
+)
 
 NODE_NAME = 'piezo_plant'
 #: Fields that define the shape of the simulation and cannot change while it runs.
@@ -53,17 +64,34 @@ TIMEOUT_MAX_S = 3600.0
 RAMP_MAX_V_PER_S = 1.0e6
 
 PARAMETERS = (
-    NodeParameter('duration_s', 0.0,
-                  'Stop after this much simulated time, s (0: run until stopped)'),
-    NodeParameter('min_subscribers', 1, 'Matched subscriptions of displacement required '
-                  'before the first sample (2 when a recorder must see sample 0)'),
-    NodeParameter('min_clock_subscribers', 1, 'Matched subscriptions of /clock required '
-                  'before the first sample (use_sim_time subscriptions count too)'),
-    NodeParameter('autostart', True, 'Start the loop as soon as the subscribers are matched '
-                  '(false: wait for a message on ~/start)'),
-    NodeParameter('start_settle_s', 0.5, 'Wall time the matched subscriptions must hold '
-                  'before sample 0 (DDS may match the far end of a link a moment later and '
-                  'drop what came first), s'),
+    NodeParameter(
+        'duration_s', 0.0, 'Stop after this much simulated time, s (0: run until stopped)'
+    ),
+    NodeParameter(
+        'min_subscribers',
+        1,
+        'Matched subscriptions of displacement required '
+        'before the first sample (2 when a recorder must see sample 0)',
+    ),
+    NodeParameter(
+        'min_clock_subscribers',
+        1,
+        'Matched subscriptions of /clock required '
+        'before the first sample (use_sim_time subscriptions count too)',
+    ),
+    NodeParameter(
+        'autostart',
+        True,
+        'Start the loop as soon as the subscribers are matched '
+        '(false: wait for a message on ~/start)',
+    ),
+    NodeParameter(
+        'start_settle_s',
+        0.5,
+        'Wall time the matched subscriptions must hold '
+        'before sample 0 (DDS may match the far end of a link a moment later and '
+        'drop what came first), s',
+    ),
 )
 
 
@@ -74,14 +102,19 @@ def check_safety(params: PlantParameters, safety: PlantSafety) -> None:
     """
     lo, hi = params.input_voltage_min_v, params.input_voltage_max_v
     if not lo <= safety.safe_voltage_v <= hi:
-        raise ParameterError('safe_voltage_v', safety.safe_voltage_v,
-                             f'must lie within the amplifier input limits {lo} .. {hi} V')
+        raise ParameterError(
+            'safe_voltage_v',
+            safety.safe_voltage_v,
+            f'must lie within the amplifier input limits {lo} .. {hi} V',
+        )
     if safety.command_timeout_s > TIMEOUT_MAX_S:
-        raise ParameterError('command_timeout_s', safety.command_timeout_s,
-                             f'must be <= {TIMEOUT_MAX_S}')
+        raise ParameterError(
+            'command_timeout_s', safety.command_timeout_s, f'must be <= {TIMEOUT_MAX_S}'
+        )
     if safety.safe_ramp_v_per_s > RAMP_MAX_V_PER_S:
-        raise ParameterError('safe_ramp_v_per_s', safety.safe_ramp_v_per_s,
-                             f'must be <= {RAMP_MAX_V_PER_S}')
+        raise ParameterError(
+            'safe_ramp_v_per_s', safety.safe_ramp_v_per_s, f'must be <= {RAMP_MAX_V_PER_S}'
+        )
 
 
 def _declare_run_parameters(node: Any) -> tuple[float, int, int, bool, float]:
@@ -108,7 +141,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Float64, UInt64
 
-    class PlantNode(Node):  # type: ignore[misc]
+    class PlantNode(Node):
         """The stage; see the module docstring."""
 
         def __init__(self) -> None:
@@ -122,13 +155,15 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.errors: list[str] = []
             self._timed_out = False
             self._last_cmd_ns: int | None = None
-            (self.duration_s, min_subs, clock_subs, autostart,
-             self.settle_s) = _declare_run_parameters(self)
+            (self.duration_s, min_subs, clock_subs, autostart, self.settle_s) = (
+                _declare_run_parameters(self)
+            )
             self._min_subs, self._clock_subs = min_subs, clock_subs
             ts = self.params.sample_period_s
             self.period_ns = period_ns(ts)
-            self.total_steps = 0 if self.duration_s == 0.0 else max(
-                1, int(round(self.duration_s / ts)))
+            self.total_steps = (
+                0 if self.duration_s == 0.0 else max(1, int(round(self.duration_s / ts)))
+            )
             self.plant = Plant(self.params.model())
             self._pending: PlantParameters | None = None
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
@@ -148,8 +183,12 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             fr = self.fault_reporter
             self.pub_y = GatedPublisher(self, Float64, 'displacement', qos, min_subs, fr)
             self.sub_u = self.create_subscription(
-                Float64, 'voltage', self._on_voltage, qos,
-                event_callbacks=fr.subscription_events('voltage', qos))
+                Float64,
+                'voltage',
+                self._on_voltage,
+                qos,
+                event_callbacks=fr.subscription_events('voltage', qos),
+            )
             self.lockstep = self.options.mode == 'lockstep'
             self.started = False
             self.stall_resends = 0
@@ -161,8 +200,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.pub_clock = GatedPublisher(self, Clock, '/clock', qos, clock_subs, fr)
                 # A /clock tick lost before DDS matched everything would stall the loop: tick
                 # again (the reference ignores repeated ticks; y_k is never re-sent).
-                self._stall_timer = self.create_timer(STALL_RETICK_S, self._check_stall,
-                                                      clock=_steady_clock())
+                self._stall_timer = self.create_timer(
+                    STALL_RETICK_S, self._check_stall, clock=_steady_clock()
+                )
             else:
                 self.pub_misses = self.create_publisher(UInt64, '~/deadline_misses', 10)
                 self._misses_msg = UInt64()
@@ -172,8 +212,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.start()
             else:
                 from std_msgs.msg import Empty
+
                 self._start_sub = self.create_subscription(
-                    Empty, '~/start', lambda _msg: self.start(), 10)
+                    Empty, '~/start', lambda _msg: self.start(), 10
+                )
 
         def start(self) -> None:
             """Begin the run once the graph is connected and has settled.
@@ -186,13 +228,13 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if self._connected() and self.settle_s == 0.0:
                 self._begin()
                 return
-            self._start_timer = self.create_timer(0.01, self._try_start,
-                                                  clock=_steady_clock())
+            self._start_timer = self.create_timer(0.01, self._try_start, clock=_steady_clock())
 
         def _connected(self) -> bool:
             # min_subscribers 0 also waives the controller (tests of a plant on its own).
-            ok = (self.pub_y.publisher.get_subscription_count() >= self._min_subs
-                  and (self._min_subs == 0 or self.sub_u.get_publisher_count() >= 1))
+            ok = self.pub_y.publisher.get_subscription_count() >= self._min_subs and (
+                self._min_subs == 0 or self.sub_u.get_publisher_count() >= 1
+            )
             if self.lockstep:
                 ok = ok and self.pub_clock.publisher.get_subscription_count() >= self._clock_subs
             return ok
@@ -225,8 +267,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 if self._stall_reported:
                     self._stall_reported = False
                     stalled_s = (now - self._progress_ns) * 1e-9
-                    self.fault_reporter.clear(f'commands are back after a stall of about '
-                                              f'{stalled_s:.1f} s at sample {self._progress_mark}')
+                    self.fault_reporter.clear(
+                        f'commands are back after a stall of about '
+                        f'{stalled_s:.1f} s at sample {self._progress_mark}'
+                    )
                 self._progress_mark, self._progress_ns = k, now
                 return
             if not (self.started and not self.finished and self.pub_clock.open):
@@ -241,19 +285,26 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.fault_reporter.report(
                     f'lockstep stall: no command for sample {k} for {stalled_s:.1f} s: the '
                     f'controller does not answer on {self.sub_u.topic_name} (re-ticking /clock '
-                    f'every {STALL_RETICK_S} s)')
+                    f'every {STALL_RETICK_S} s)'
+                )
             elif self._stall_reported:
                 self.stalls[-1] = (k, stalled_s)
 
         def _check_qos(self, now: int) -> None:
             # Lockstep: commands that meet only incompatible publishers never arrive.
             since = self.fault_reporter.starved.get('voltage')
-            if (since is None or self.commands_received or self.finished
-                    or (now - since) * 1e-9 <= STALL_REPORT_S):
+            if (
+                since is None
+                or self.commands_received
+                or self.finished
+                or (now - since) * 1e-9 <= STALL_REPORT_S
+            ):
                 return
-            reason = ('no command on voltage within '
-                      f'{STALL_REPORT_S} s of an incompatible QoS: stopping; '
-                      + '; '.join(self.fault_reporter.incompatible.values()))
+            reason = (
+                'no command on voltage within '
+                f'{STALL_REPORT_S} s of an incompatible QoS: stopping; '
+                + '; '.join(self.fault_reporter.incompatible.values())
+            )
             self.errors.append(reason)
             self.fault_reporter.report(reason)
             self.exit_code = 1
@@ -279,8 +330,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._last_cmd_ns = time.monotonic_ns()
                 if self._timed_out:
                     self._timed_out = False
-                    self.fault_reporter.clear('commands are back: following the controller '
-                                              'again')
+                    self.fault_reporter.clear('commands are back: following the controller again')
                 return
             if self.finished:
                 return
@@ -322,7 +372,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.fault_reporter.report(
                     f'no command for {silent_s:.3f} s (timeout '
                     f'{self.safety.command_timeout_s} s): ramping to '
-                    f'{self.safety.safe_voltage_v} V')
+                    f'{self.safety.safe_voltage_v} V'
+                )
             step = self.safety.safe_ramp_v_per_s * self.params.sample_period_s
             target = self.safety.safe_voltage_v
             u = self._last_cmd
@@ -345,7 +396,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             for name in FIXED_AT_RUN_TIME:
                 if len(getattr(new, name)) != len(getattr(self.params, name)):
                     return set_parameters_result(
-                        False, f'{name}: the number of play operators is fixed while running')
+                        False, f'{name}: the number of play operators is fixed while running'
+                    )
             self.safety = safety
             if new is not self.params:
                 self._pending = new
@@ -355,13 +407,14 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if self._pending is None:
                 return
             new, self._pending = self._pending, None
-            changed = {k: v for k, v in new.as_dict().items()
-                       if v != self.params.as_dict()[k]}
+            changed = {k: v for k, v in new.as_dict().items() if v != self.params.as_dict()[k]}
             self.plant.retune(new.model())
             self.params = new
             self.changes_applied.append((self.plant.step_index, changed))
-            self.get_logger().info(f'parameters applied at sample {self.plant.step_index}: '
-                                   + ', '.join(f'{k}={v}' for k, v in changed.items()))
+            self.get_logger().info(
+                f'parameters applied at sample {self.plant.step_index}: '
+                + ', '.join(f'{k}={v}' for k, v in changed.items())
+            )
 
         # -- end --------------------------------------------------------------------------
         def _finish(self) -> None:
@@ -370,14 +423,18 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.on_finished()
 
         def final_report(self) -> None:
-            text = (f'{self.get_name()}: {self.plant.step_index} samples, '
-                    f'{self.commands_received} commands, {self.deadline_misses} deadline '
-                    f'misses, {self.nonfinite_commands} non-finite commands ignored')
+            text = (
+                f'{self.get_name()}: {self.plant.step_index} samples, '
+                f'{self.commands_received} commands, {self.deadline_misses} deadline '
+                f'misses, {self.nonfinite_commands} non-finite commands ignored'
+            )
             if self.lockstep and self.stalls:
                 longest = max(s for _, s in self.stalls)
-                text += (f'; stalled {len(self.stalls)} time(s) (controller not answering), '
-                         f'longest about {longest:.1f} s, at samples '
-                         + ', '.join(str(k) for k, _ in self.stalls))
+                text += (
+                    f'; stalled {len(self.stalls)} time(s) (controller not answering), '
+                    f'longest about {longest:.1f} s, at samples '
+                    + ', '.join(str(k) for k, _ in self.stalls)
+                )
                 if self._stall_reported:
                     text += f'; ended stalled at sample {self.plant.step_index}'
             if self.errors:
@@ -386,6 +443,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             if not self.lockstep:
                 # Sent while the context is up; wait (briefly) until subscribers have it.
                 from rclpy.duration import Duration
+
                 self._publish_misses()
                 self.pub_misses.wait_for_all_acked(Duration(seconds=0.5))
 

@@ -18,8 +18,9 @@ from ..topics import LOOP_TOPIC_TYPES
 from .common import NodeParameter, declare_common, loop_qos, parameters_help, run_node
 
 NODE_NAME = 'loop_recorder'
-PARAMETERS = (NodeParameter('bag_directory', '', 'Bag directory to create (default: a new '
-                            'runs/run-<time>)'),)
+PARAMETERS = (
+    NodeParameter('bag_directory', '', 'Bag directory to create (default: a new runs/run-<time>)'),
+)
 
 #: The loop's topics as seen from the root namespace, with their types.
 DEFAULT_TOPICS = LOOP_TOPIC_TYPES
@@ -35,8 +36,13 @@ def message_class(type_name: str) -> Any:
 OWN_WRITER = object()
 
 
-def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | None = None,
-              writer: Any = None, keep: bool = True, **node_kwargs: Any) -> Any:
+def make_node(
+    node_name: str = NODE_NAME,
+    topics: tuple[tuple[str, str], ...] | None = None,
+    writer: Any = None,
+    keep: bool = True,
+    **node_kwargs: Any,
+) -> Any:
     """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
 
     ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
@@ -46,7 +52,7 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
 
     from ..bag.cdr import decode_clock
 
-    class RecorderNode(Node):  # type: ignore[misc]
+    class RecorderNode(Node):
         """See the module docstring."""
 
         def __init__(self) -> None:
@@ -69,12 +75,16 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
             for name, type_name in self.topics:
                 if self.writer is not None:
                     from ..bag.qos import Qos
-                    self.writer.add_topic(name, type_name, Qos(depth=qos.depth,
-                                                          reliability=rel))
-                cb = self._clock_callback(name) if type_name == 'rosgraph_msgs/msg/Clock' \
+
+                    self.writer.add_topic(name, type_name, Qos(depth=qos.depth, reliability=rel))
+                cb = (
+                    self._clock_callback(name)
+                    if type_name == 'rosgraph_msgs/msg/Clock'
                     else self._callback(name)
+                )
                 self.subscriptions_by_topic[name] = self.create_subscription(
-                    message_class(type_name), name, cb, qos, raw=True)
+                    message_class(type_name), name, cb, qos, raw=True
+                )
 
         def _open_own_bag(self) -> Any:
             from .. import __version__
@@ -104,6 +114,7 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
             def cb(data: bytes) -> None:
                 t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
                 self._store(name, data, t)
+
             return cb
 
         def _clock_callback(self, name: str) -> Any:
@@ -112,11 +123,15 @@ def make_node(node_name: str = NODE_NAME, topics: tuple[tuple[str, str], ...] | 
                 self.now_ns = sec * 1_000_000_000 + nsec
                 t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
                 self._store(name, data, t)
+
             return cb
 
         def final_report(self) -> None:
-            sys.stderr.write(f'{self.get_name()}: ' + ', '.join(
-                f'{k} {v}' for k, v in self.counts.items()) + '\n')
+            sys.stderr.write(
+                f'{self.get_name()}: '
+                + ', '.join(f'{k} {v}' for k, v in self.counts.items())
+                + '\n'
+            )
             if self.owns_writer and self.writer is not None:
                 self.writer.close()
                 sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
@@ -129,8 +144,9 @@ HELP_PARAMETERS = parameters_help((), PARAMETERS)
 
 def main(argv: list[str] | None = None) -> int:
     """Executable ``recorder_node``: records the loop into ``bag_directory``."""
-    return run_node(lambda: make_node(writer=OWN_WRITER, keep=False), argv, __doc__ or '',
-                    HELP_PARAMETERS)
+    return run_node(
+        lambda: make_node(writer=OWN_WRITER, keep=False), argv, __doc__ or '', HELP_PARAMETERS
+    )
 
 
 if __name__ == '__main__':

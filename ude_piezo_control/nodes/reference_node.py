@@ -23,14 +23,25 @@ import numpy as np
 from ..config import load_samples_csv
 from ..core.errors import ParameterError
 from ..core.reference import Reference, ReferenceParameters
-from .common import (FaultReporter, GatedPublisher, check_overrides, declare_common,
-                     declare_component, declare_min_subscribers, loop_qos,
-                     min_subscribers_parameter, parameters_help, period_ns, run_node,
-                     set_parameters_result, validated_change)
+from .common import (
+    FaultReporter,
+    GatedPublisher,
+    check_overrides,
+    declare_common,
+    declare_component,
+    declare_min_subscribers,
+    loop_qos,
+    min_subscribers_parameter,
+    parameters_help,
+    period_ns,
+    run_node,
+    set_parameters_result,
+    validated_change,
+)
 
 NODE_NAME = 'reference_generator'
 BLOCK = 1024
-NO_BLOCK = -2 ** 62  # no block computed yet: every index is outside it
+NO_BLOCK = -(2**62)  # no block computed yet: every index is outside it
 #: Lockstep: with /clock incompatible (QoS), the generator stops if no tick came for this long.
 NO_TICK_TIMEOUT_S = 1.0
 #: Parameters of a shared /** section that belong to plant and controller.
@@ -44,7 +55,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Float64
 
-    class ReferenceNode(Node):  # type: ignore[misc]
+    class ReferenceNode(Node):
         """The reference generator; see the module docstring."""
 
         def __init__(self) -> None:
@@ -68,15 +79,23 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             qos = loop_qos(self.options.qos_reliability)
             self.fault_reporter = FaultReporter(self)
             self.faults = self.fault_reporter.faults
-            self.pub = GatedPublisher(self, Float64, 'reference', qos,
-                                      declare_min_subscribers(self, what='reference'),
-                                      self.fault_reporter)
+            self.pub = GatedPublisher(
+                self,
+                Float64,
+                'reference',
+                qos,
+                declare_min_subscribers(self, what='reference'),
+                self.fault_reporter,
+            )
             if self.options.mode == 'lockstep':
                 self.sub = self.create_subscription(
-                    Clock, '/clock', self._on_clock, qos,
-                    event_callbacks=self.fault_reporter.subscription_events('/clock', qos))
-                self._qos_timer = self.create_timer(0.25, self._check_qos,
-                                                    clock=_steady_clock())
+                    Clock,
+                    '/clock',
+                    self._on_clock,
+                    qos,
+                    event_callbacks=self.fault_reporter.subscription_events('/clock', qos),
+                )
+                self._qos_timer = self.create_timer(0.25, self._check_qos, clock=_steady_clock())
             else:
                 self._t0: int | None = None
                 self._timer = self.create_timer(ts, self._on_tick)
@@ -88,11 +107,17 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             import time
 
             since = self.fault_reporter.starved.get('/clock')
-            if (since is None or self.last_index is not None or self.finished
-                    or (time.monotonic_ns() - since) * 1e-9 <= NO_TICK_TIMEOUT_S):
+            if (
+                since is None
+                or self.last_index is not None
+                or self.finished
+                or (time.monotonic_ns() - since) * 1e-9 <= NO_TICK_TIMEOUT_S
+            ):
                 return
-            self._fail(f'no /clock tick within {NO_TICK_TIMEOUT_S} s of an incompatible QoS: '
-                       'stopping; ' + '; '.join(self.fault_reporter.incompatible.values()))
+            self._fail(
+                f'no /clock tick within {NO_TICK_TIMEOUT_S} s of an incompatible QoS: '
+                'stopping; ' + '; '.join(self.fault_reporter.incompatible.values())
+            )
 
         def value_at(self, k: int) -> float:
             """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
@@ -103,12 +128,14 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             idx = np.arange(k, k + BLOCK)
             t = idx * self.params.sample_period_s
             self._block = np.asarray(self.reference(t), dtype=np.float64)
-            if getattr(self.reference, 'exceeds', None) and self.reference.exceeds(t):
+            exceeds = getattr(self.reference, 'exceeds', None)  # only a Clipped reference
+            if exceeds is not None and exceeds(t):
                 self.clipped_blocks += 1
                 self.get_logger().warning(
                     f'the reference leaves the travel {self.params.travel_min_m}..'
                     f'{self.params.travel_max_m} m near t = {t[0]:.6g} s: clipped',
-                    throttle_duration_sec=1.0)
+                    throttle_duration_sec=1.0,
+                )
             self._values = self._block.tolist()  # Python floats: fast to index
             return self._values[k - self._block_start]
 
@@ -122,9 +149,11 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self.repeated_ticks += 1  # the plant ticked again after a stall: answered
                 return
             if rem or k != expected:
-                self._fail(f'clock tick t = {t} ns is not sample {expected} of T_s = '
-                           f'{self.period_ns} ns (k = {t / self.period_ns:g}): the plant and '
-                           'the reference disagree on the sample period, or a tick was lost')
+                self._fail(
+                    f'clock tick t = {t} ns is not sample {expected} of T_s = '
+                    f'{self.period_ns} ns (k = {t / self.period_ns:g}): the plant and '
+                    'the reference disagree on the sample period, or a tick was lost'
+                )
                 return
             self.last_index = k
             self._msg.data = self.value_at(k)

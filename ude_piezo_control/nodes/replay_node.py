@@ -82,16 +82,24 @@ def topics_from_bag(path: str, names: list[str] | None = None) -> list[ReplayTop
     for name, t in bag.topics.items():
         if names is None and name == '/clock':
             continue
-        out.append(ReplayTopic(name, t.type_name, list(t.payloads), np.asarray(t.log_time_ns)))
+        out.append(
+            ReplayTopic(name, t.type_name, list(t.payloads or []), np.asarray(t.log_time_ns))
+        )
     if names is not None:
         missing = sorted(set(names) - {t.name for t in out})
         if missing:
             from ..bag.errors import BagError
+
             info = bag.bag_info or {}
-            known = sorted(t['topic_metadata']['name']
-                           for t in info.get('topics_with_message_count', []))
-            raise BagError(path, 'has no topic ' + ', '.join(missing)
-                           + ('; it has ' + ', '.join(known) if known else ''))
+            known = sorted(
+                t['topic_metadata']['name'] for t in info.get('topics_with_message_count', [])
+            )
+            raise BagError(
+                path,
+                'has no topic '
+                + ', '.join(missing)
+                + ('; it has ' + ', '.join(known) if known else ''),
+            )
     return out
 
 
@@ -114,13 +122,15 @@ def prompt_acknowledgements(period_s: float = HEARTBEAT_PERIOD_S) -> Iterator[bo
         yield False
         return
     nanosec = int(round(period_s * 1e9))
-    text = ('<?xml version="1.0" encoding="UTF-8"?>\n'
-            '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
-            '  <data_writer profile_name="ude_piezo_replay" is_default_profile="true">\n'
-            '    <times><heartbeatPeriod><sec>0</sec>'
-            f'<nanosec>{nanosec}</nanosec></heartbeatPeriod></times>\n'
-            '  </data_writer>\n'
-            '</profiles>\n')
+    text = (
+        '<?xml version="1.0" encoding="UTF-8"?>\n'
+        '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
+        '  <data_writer profile_name="ude_piezo_replay" is_default_profile="true">\n'
+        '    <times><heartbeatPeriod><sec>0</sec>'
+        f'<nanosec>{nanosec}</nanosec></heartbeatPeriod></times>\n'
+        '  </data_writer>\n'
+        '</profiles>\n'
+    )
     fd, path = tempfile.mkstemp(prefix='ude_piezo_replay_', suffix='.xml')
     try:
         with os.fdopen(fd, 'w') as handle:
@@ -185,26 +195,32 @@ class Delivery:
         if self.failure is not None:
             out.append(self.failure)
         if self.incompatible:
-            out.append(f'{self.incompatible} subscription(s) with QoS incompatible with ours '
-                       '(RELIABLE, VOLATILE, KEEP_LAST) got nothing: '
-                       + ', '.join(sorted(self.incompatible_policies)))
+            out.append(
+                f'{self.incompatible} subscription(s) with QoS incompatible with ours '
+                '(RELIABLE, VOLATILE, KEEP_LAST) got nothing: '
+                + ', '.join(sorted(self.incompatible_policies))
+            )
         if not self.ever_matched:
             if self.failure is None:
                 out.append('no subscription matched')
         else:
             if self.late_joins:
-                out.append(f'{self.late_joins} subscription(s) matched after the first '
-                           f'{self.first_late_after} samples had gone out and missed them '
-                           '(raise --min-subscribers to wait for them)')
+                out.append(
+                    f'{self.late_joins} subscription(s) matched after the first '
+                    f'{self.first_late_after} samples had gone out and missed them '
+                    '(raise --min-subscribers to wait for them)'
+                )
             if self.leaves:
-                out.append(f'{self.leaves} subscription(s) left before acknowledging '
-                           'everything')
+                out.append(f'{self.leaves} subscription(s) left before acknowledging everything')
             if self.best_effort:
-                out.append(f'{self.best_effort} best-effort subscription(s): best effort '
-                           'sends no acknowledgements, delivery to them is unconfirmed')
+                out.append(
+                    f'{self.best_effort} best-effort subscription(s): best effort '
+                    'sends no acknowledgements, delivery to them is unconfirmed'
+                )
             if self.failure is None and self.confirmed < self.published:
-                out.append(f'{self.published - self.confirmed} of {self.published} not '
-                           'acknowledged')
+                out.append(
+                    f'{self.published - self.confirmed} of {self.published} not acknowledged'
+                )
         if self.total is not None and self.published < self.total and self.failure is None:
             out.append(f'{self.total - self.published} never published')
         return out
@@ -215,8 +231,10 @@ class Delivery:
         head = f'{self.name}: published {self.published}{of}'
         problems = self.problems()
         if not problems:
-            return (f'{head}, all acknowledged by the {self.matched_at_start} reliable '
-                    'subscription(s) matched throughout')
+            return (
+                f'{head}, all acknowledged by the {self.matched_at_start} reliable '
+                'subscription(s) matched throughout'
+            )
         if not self.required and not self.ever_matched:
             return f'{head}, no subscription (not required)'
         return f'{head}, NOT all delivered: ' + '; '.join(problems)
@@ -229,11 +247,19 @@ class Delivery:
         return not self.problems()
 
 
-def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1.0,
-              clock: bool = False, batch: int = 200, min_subscribers: int = 1,
-              node_name: str = 'bag_replay', ack_window: int = ACK_WINDOW,
-              ack_timeout_s: float = 10.0, match_timeout_s: float | None = None,
-              **node_kwargs: Any) -> Any:
+def make_node(
+    topics: list[ReplayTopic],
+    mode: str = 'lockstep',
+    rate: float = 1.0,
+    clock: bool = False,
+    batch: int = 200,
+    min_subscribers: int = 1,
+    node_name: str = 'bag_replay',
+    ack_window: int = ACK_WINDOW,
+    ack_timeout_s: float = 10.0,
+    match_timeout_s: float | None = None,
+    **node_kwargs: Any,
+) -> Any:
     """Create a replay node for ``topics`` (see the module docstring for modes and delivery).
 
     Parameters
@@ -280,11 +306,15 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
     if mode == 'timed' and not rate > 0:
         raise ValueError(f'rate = {rate!r}: must be > 0')
     if mode == 'lockstep' and clock:
-        raise ValueError('clock: in lockstep /clock comes from the live plant; publishing it '
-                         'is for the timed and fast modes')
+        raise ValueError(
+            'clock: in lockstep /clock comes from the live plant; publishing it '
+            'is for the timed and fast modes'
+        )
     if not 1 <= ack_window < LOOP_QOS_DEPTH:
-        raise ValueError(f'ack_window = {ack_window!r}: must be in 1..{LOOP_QOS_DEPTH - 1} '
-                         '(below the publishers\' history depth)')
+        raise ValueError(
+            f'ack_window = {ack_window!r}: must be in 1..{LOOP_QOS_DEPTH - 1} '
+            "(below the publishers' history depth)"
+        )
     if not ack_timeout_s > 0:
         raise ValueError(f'ack_timeout_s = {ack_timeout_s!r}: must be > 0')
     if match_timeout_s is not None and not match_timeout_s > 0:
@@ -293,7 +323,7 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
         raise ValueError(f'min_subscribers = {min_subscribers!r}: must be >= 0')
     no_wait = Duration(nanoseconds=0)
 
-    class ReplayNode(Node):  # type: ignore[misc]
+    class ReplayNode(Node):
         """See the module docstring."""
 
         def __init__(self) -> None:
@@ -301,8 +331,10 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             qos = loop_qos()
             self.topics = topics
             self.deliveries = [Delivery(t.name, len(t.payloads)) for t in topics]
-            self.pubs = [self._publisher(message_class(t.type_name), t.name, qos, d)
-                         for t, d in zip(topics, self.deliveries)]
+            self.pubs = [
+                self._publisher(message_class(t.type_name), t.name, qos, d)
+                for t, d in zip(topics, self.deliveries)
+            ]
             self.next = [0] * len(topics)
             self.due = [len(t.payloads) if mode == 'fast' else 0 for t in topics]
             self.published = {t.name: 0 for t in topics}
@@ -320,8 +352,7 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             if clock:
                 self._clock_delivery = Delivery('/clock', None, required=False)
                 self._clock_pub = self._publisher(Clock, '/clock', qos, self._clock_delivery)
-            self._t0_log = min((int(t.log_time_ns[0]) for t in topics if t.payloads),
-                               default=0)
+            self._t0_log = min((int(t.log_time_ns[0]) for t in topics if t.payloads), default=0)
             if mode == 'lockstep':
                 self._sub = self.create_subscription(Clock, '/clock', self._on_clock, qos)
             self._timer = self.create_timer(0.001, self._on_timer)
@@ -333,7 +364,8 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
         def _publisher(self, msg_type: Any, name: str, qos: Any, d: Delivery) -> Any:
             callbacks = PublisherEventCallbacks(
                 matched=lambda info: self._on_matched(d, info),
-                incompatible_qos=lambda info: self._on_incompatible(d, info))
+                incompatible_qos=lambda info: self._on_incompatible(d, info),
+            )
             return self.create_publisher(msg_type, name, qos, event_callbacks=callbacks)
 
         def _on_matched(self, d: Delivery, info: Any) -> None:
@@ -355,12 +387,14 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
                     d.first_late_after = d.published
                 self.get_logger().warning(
                     f'{d.name}: a subscription matched after {d.published} samples had '
-                    'gone out; it missed them')
+                    'gone out; it missed them'
+                )
             if left > 0 and not was_settled:
                 d.leaves += left
                 self.get_logger().warning(
                     f'{d.name}: a subscription left after {d.published} samples had gone out '
-                    f'({d.confirmed} confirmed)')
+                    f'({d.confirmed} confirmed)'
+                )
 
         def _on_incompatible(self, d: Delivery, info: Any) -> None:
             from rclpy.qos import qos_policy_name_from_kind
@@ -368,13 +402,16 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             policy = qos_policy_name_from_kind(info.last_policy_kind)
             d.incompatible = max(d.incompatible, info.total_count)
             d.incompatible_policies.add(policy)
-            self.get_logger().warning(f'{d.name}: a subscription requests QoS incompatible '
-                                      f'with ours ({policy}); it will not match')
+            self.get_logger().warning(
+                f'{d.name}: a subscription requests QoS incompatible '
+                f'with ours ({policy}); it will not match'
+            )
 
         def _count_best_effort(self, d: Delivery, pub: Any) -> None:
             infos = self.get_subscriptions_info_by_topic(pub.topic_name)
-            n = sum(1 for i in infos
-                    if i.qos_profile.reliability == QoSReliabilityPolicy.BEST_EFFORT)
+            n = sum(
+                1 for i in infos if i.qos_profile.reliability == QoSReliabilityPolicy.BEST_EFFORT
+            )
             d.best_effort = max(d.best_effort, n)
 
         def _all(self) -> list[tuple[Delivery, Any]]:
@@ -394,27 +431,33 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
                     self._enough_since = now
                 elif not enough:
                     self._enough_since = None
+                since = now if self._enough_since is None else self._enough_since
                 # Start once the matched events have caught up with the counts, so that a
                 # match made before the first sample is not taken for a late one (at most
                 # 1 s: an RMW without matched events must not hang the replay).
-                caught_up = all(d.event_count == pub.get_subscription_count()
-                                for d, pub in self._all())
-                self.started = enough and (caught_up or now - self._enough_since > 1.0)
+                caught_up = all(
+                    d.event_count == pub.get_subscription_count() for d, pub in self._all()
+                )
+                self.started = enough and (caught_up or now - since > 1.0)
                 if self.started:
                     for d, pub in self._all():
                         d.matched_at_start = d.matched_now = pub.get_subscription_count()
                         d.ever_matched = d.matched_at_start > 0
                         self._count_best_effort(d, pub)
-                elif (match_timeout_s is not None
-                      and time.monotonic() - self._created_s > match_timeout_s):
+                elif (
+                    match_timeout_s is not None
+                    and time.monotonic() - self._created_s > match_timeout_s
+                ):
                     for d, pub in zip(self.deliveries, self.pubs):
                         n = pub.get_subscription_count()
                         d.matched_now = n
                         d.ever_matched = n > 0
-                        d.failure = (f'only {n} of the {min_subscribers} subscription(s) asked '
-                                     f'for matched within {match_timeout_s:g} s; nothing sent'
-                                     if n < min_subscribers else
-                                     'nothing sent (another topic lacked subscriptions)')
+                        d.failure = (
+                            f'only {n} of the {min_subscribers} subscription(s) asked '
+                            f'for matched within {match_timeout_s:g} s; nothing sent'
+                            if n < min_subscribers
+                            else 'nothing sent (another topic lacked subscriptions)'
+                        )
                     self._finish()
             return self.started
 
@@ -434,9 +477,11 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             if d.blocked_since is None:
                 d.blocked_since = now
             elif now - d.blocked_since > ack_timeout_s:
-                d.failure = (f'no acknowledgement of the last {d.pending} of {d.published} '
-                             f'samples within {ack_timeout_s:g} s (a subscription stalled?); '
-                             'stopped')
+                d.failure = (
+                    f'no acknowledgement of the last {d.pending} of {d.published} '
+                    f'samples within {ack_timeout_s:g} s (a subscription stalled?); '
+                    'stopped'
+                )
 
         def _room(self, d: Delivery, pub: Any, want: int) -> int:
             """How many of ``want`` samples may go out now."""
@@ -507,8 +552,9 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
                 return
             t = self._t0_log + msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
             for i, topic in enumerate(self.topics):
-                self.due[i] = max(self.due[i], int(np.searchsorted(topic.log_time_ns, t,
-                                                                   side='right')))
+                self.due[i] = max(
+                    self.due[i], int(np.searchsorted(topic.log_time_ns, t, side='right'))
+                )
                 self._emit(i, None)
 
         def _on_timer(self) -> None:
@@ -521,9 +567,16 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
                 for i in range(len(self.topics)):
                     self._emit(i, batch)
                 if self._clock_pub is not None:
-                    self._emit_clock(max(
-                        (int(t.log_time_ns[self.next[i] - 1]) for i, t in enumerate(self.topics)
-                         if self.next[i] > 0), default=self._t0_log))
+                    self._emit_clock(
+                        max(
+                            (
+                                int(t.log_time_ns[self.next[i] - 1])
+                                for i, t in enumerate(self.topics)
+                                if self.next[i] > 0
+                            ),
+                            default=self._t0_log,
+                        )
+                    )
             elif mode == 'timed':
                 now = self.get_clock().now().nanoseconds
                 if self._wall0 is None:
@@ -556,11 +609,15 @@ def make_node(topics: list[ReplayTopic], mode: str = 'lockstep', rate: float = 1
             if self.first_publish_s is not None and self.done_s is not None:
                 n = sum(d.published for d in self.deliveries)
                 span = max(self.done_s - self.first_publish_s, 1e-9)
-                lines.append(f'{n} messages in {span:.3f} s from the first sent to the end '
-                             f'({n / span:.0f} msg/s)')
+                lines.append(
+                    f'{n} messages in {span:.3f} s from the first sent to the end '
+                    f'({n / span:.0f} msg/s)'
+                )
             if mode == 'timed' and self.max_lag_s > 0.002:
-                lines.append(f'ran up to {self.max_lag_s * 1e3:.1f} ms behind the recorded '
-                             f'times (x{rate:g}) while waiting for acknowledgements')
+                lines.append(
+                    f'ran up to {self.max_lag_s * 1e3:.1f} ms behind the recorded '
+                    f'times (x{rate:g}) while waiting for acknowledgements'
+                )
             return lines
 
         def final_report(self, stream: Any = None) -> None:
