@@ -40,3 +40,30 @@ fastread-1da797a21c: >-
 fastread-3ba62593b9: >-
   Equivalent in result: the look-ahead window of the record walk holds 33 records instead of 32,
   which changes which runs are read by the vectorised path, not the messages returned.
+fastread-6b2a7b9199: >-
+  Equivalent in result, as fastread-3c432bd9aa: a record up to 18 bytes too long then passes
+  the check, and either its gather indexes past the chunk (fallback to mcap) or its payload is
+  sliced to the bytes there, as mcap's reader does.
+fastread-b0fabfb505: >-
+  Equivalent in result: a compression-name length up to 16 bytes too long then passes this
+  check, and reading the records length after it fails (struct.error, or the records-fill check
+  below), which read_messages' contract treats like Unsupported: read_bag falls back to mcap.
+kernel-5e7a99f1a9: >-
+  Equivalent: the kernel's "play operators started" flag is only tested against 0, so 2 means
+  the same as 1.
+plant-ef468c6195: >-
+  Equivalent: __post_init__ calls reset(), which sets applied_voltage_v to 0.0 before anyone
+  can read the field's default.
+ude-a4c869546c: >-
+  Equivalent: every element of the new state list is assigned in the loop that follows, so its
+  initial values are never read.
+ude-f57bedb0c2: >-
+  Equivalent: the count is compared with samples_needed only right after it was incremented to
+  at least 1, so a needed count of 0 trips at the same sample as 1.
+writer-6b4a976897: >-
+  Changes only how often the progress file is rewritten (every chance instead of every 0.5 s):
+  its content, the bag and recover's result are the same; a cost, not a wrong answer, and no
+  test times the writer.
+fastread-2a94a48303: >-
+  Equivalent in result: the test is then never true, so every channel's payloads are kept as a
+  list of bytes instead of rows, and read_bag's slow decode path gives the same values.

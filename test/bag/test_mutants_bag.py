@@ -53,6 +53,7 @@ def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(tmp_pa
     with pytest.raises(BagError) as first:
         bag.flush()
     assert bag.error is first.value
+    assert 'disk full' in str(first.value)  # ENOSPC is named as such
     with pytest.raises(BagError) as again:
         bag.write('/y', encode_float64(2.0), 11)
     assert again.value is first.value
@@ -72,4 +73,34 @@ def test_a_file_too_short_for_a_footer_is_called_truncated(tmp_path: Path, size:
     path = tmp_path / 'short.mcap'
     path.write_bytes(MAGIC + b'\x00' * (size - 2 * len(MAGIC)) + MAGIC)
     with pytest.raises(BagError, match='truncated'):
+        read_bag(path)
+
+
+def test_an_empty_bag_has_zero_duration_and_count(tmp_path: Path) -> None:
+    """No messages: duration 0 and starting time 0 in metadata.yaml (as rosbag2 writes it)."""
+    import yaml
+
+    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())[
+        'rosbag2_bagfile_information']
+    assert info['message_count'] == 0
+    assert info['duration'] == {'nanoseconds': 0}
+    assert info['starting_time'] == {'nanoseconds_since_epoch': 0}
+    assert info['files'][0]['duration'] == {'nanoseconds': 0}
+
+
+def test_a_finished_file_without_a_summary_section_is_refused_saying_so(tmp_path: Path) -> None:
+    """MCAP spec: a footer with summary_start 0 means no summary; read_bag needs one."""
+    import struct
+
+    from ude_piezo_control.bag import mcap_records as rec
+    from ude_piezo_control.bag.errors import BagError
+    from ude_piezo_control.bag.reader import read_bag
+
+    body = rec.MAGIC + rec.header('ros2', 'test') + rec.data_end()
+    footer = rec.RECORD_PREFIX.pack(rec.OP_FOOTER, 20) + struct.pack('<QQI', 0, 0, 0)
+    path = tmp_path / 'nosummary.mcap'
+    path.write_bytes(body + footer + rec.MAGIC)
+    with pytest.raises(BagError, match='summary'):
         read_bag(path)

@@ -145,3 +145,72 @@ def test_retune_with_the_same_order_keeps_the_controller_states() -> None:
     assert ctrl.state[0] == before[0]  # the integrator is kept
     assert ctrl.state[1:-1] == (0.0,) * 4  # the resonators start again
     assert ctrl.state[-1] == before[-1]  # y_m
+
+
+@pytest.mark.parametrize('threshold', [-1.0, math.nan, math.inf])
+def test_play_operator_thresholds_must_be_finite_and_non_negative(threshold: float) -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.hysteresis import HysteresisParameters
+
+    with pytest.raises(ParameterError) as info:
+        HysteresisParameters((threshold,), (1e-8,), 0.0)
+    assert info.value.field == 'thresholds_v[0]'
+
+
+def test_sensor_noise_is_numpy_default_rng_in_blocks_of_4096() -> None:
+    """NoiseSource: seeded white noise drawn in blocks of NOISE_BLOCK = 4096 (its docstring)."""
+    from ude_piezo_control.core.plant import NoiseSource
+
+    std, seed = 2e-9, 7
+    rng = np.random.default_rng(seed)
+    expected = np.concatenate([rng.standard_normal(4096), rng.standard_normal(4096)]) * std
+    got = NoiseSource(std, seed).take(5000)
+    assert got.tolist() == expected[:5000].tolist()
+    assert NoiseSource(0.0, seed).take(3).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_the_papers_sine_and_other_phases_by_hand() -> None:
+    """y_r = offset + A sin(2 pi f t + phase); default 1 + sin(w t - pi/2) um (Section IV.B)."""
+    from ude_piezo_control.core.reference import Sine
+
+    f = 100.0
+    paper = Sine(f)
+    for t, expected in ((0.0, 0.0), (0.25 / f, 1e-6), (0.5 / f, 2e-6), (0.75 / f, 1e-6)):
+        assert float(paper(t)) == pytest.approx(expected, abs=1e-15)
+    plain = Sine(f, amplitude_m=1.0, offset_m=0.0, phase_rad=0.0)
+    assert float(plain(0.25 / f)) == pytest.approx(1.0)
+    assert float(plain(0.125 / f)) == pytest.approx(math.sqrt(0.5))
+
+
+def test_the_triangle_by_hand() -> None:
+    """Bottom at t = 0, top at half a period, linear between (offset .. offset + 2 A)."""
+    from ude_piezo_control.core.reference import Triangle
+
+    tri = Triangle(50.0, amplitude_m=1.0, offset_m=3.0)
+    period = 1.0 / 50.0
+    for frac, expected in ((0.0, 3.0), (0.125, 3.5), (0.25, 4.0), (0.5, 5.0), (0.75, 4.0),
+                           (0.875, 3.5)):
+        assert float(tri(frac * period)) == pytest.approx(expected), frac
+
+
+def test_samples_from_rows_are_time_then_value() -> None:
+    from ude_piezo_control.core.reference import sampled_from_rows
+
+    ref = sampled_from_rows([(0.0, 5.0), (1.0, 7.0), (3.0, 3.0)])
+    assert ref.times_s == (0.0, 1.0, 3.0)
+    assert ref.values_m == (5.0, 7.0, 3.0)
+    assert float(ref(0.5)) == 6.0
+    assert float(ref(2.0)) == 5.0
+
+
+@pytest.mark.parametrize('duration', [0.0, -1e-3, math.nan])
+def test_a_duration_must_be_positive(duration: float) -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.simulate import step_count
+
+    with pytest.raises(ParameterError) as info:
+        step_count(duration, 1e-5)
+    assert info.value.field == 'duration_s'
+    assert step_count(1e-5, 1e-5) == 1
+    assert step_count(2.4e-5, 1e-5) == 2
+
