@@ -896,6 +896,11 @@ def main(argv: list[str] | None = None) -> int:
         'not in the reused coverage map)',
     )
     parser.add_argument(
+        '--only-extra-tests',
+        action='store_true',
+        help='run only --extra-tests (re-running survivors of a full run against new tests)',
+    )
+    parser.add_argument(
         '--update',
         action='store_true',
         help="merge the results into the last run's results.json and report "
@@ -1003,6 +1008,8 @@ def main(argv: list[str] | None = None) -> int:
         tests = sorted(
             select_tests(m, by_file, njit) - bad, key=lambda t: (durations.get(t, 0.0), t)
         ) + list(args.extra_tests)
+        if args.only_extra_tests:
+            tests = list(args.extra_tests)  # the mutant survived the others already
         if not tests:
             m.status = 'no tests'
             print(

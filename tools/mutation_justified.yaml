@@ -67,3 +67,6 @@ writer-6b4a976897: >-
 fastread-2a94a48303: >-
   Equivalent in result: the test is then never true, so every channel's payloads are kept as a
   list of bytes instead of rows, and read_bag's slow decode path gives the same values.
+writer-3a01a845bd: >-
+  Changes only how often the writer looks at the clock for its progress file (every 512
+  messages instead of 1024); the bag and the progress file's content are the same.

@@ -83,7 +83,8 @@ def test_an_empty_bag_has_zero_duration_and_count(tmp_path: Path) -> None:
     with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
     info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())[
-        'rosbag2_bagfile_information']
+        'rosbag2_bagfile_information'
+    ]
     assert info['message_count'] == 0
     assert info['duration'] == {'nanoseconds': 0}
     assert info['starting_time'] == {'nanoseconds_since_epoch': 0}

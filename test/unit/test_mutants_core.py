@@ -188,8 +188,14 @@ def test_the_triangle_by_hand() -> None:
 
     tri = Triangle(50.0, amplitude_m=1.0, offset_m=3.0)
     period = 1.0 / 50.0
-    for frac, expected in ((0.0, 3.0), (0.125, 3.5), (0.25, 4.0), (0.5, 5.0), (0.75, 4.0),
-                           (0.875, 3.5)):
+    for frac, expected in (
+        (0.0, 3.0),
+        (0.125, 3.5),
+        (0.25, 4.0),
+        (0.5, 5.0),
+        (0.75, 4.0),
+        (0.875, 3.5),
+    ):
         assert float(tri(frac * period)) == pytest.approx(expected), frac
 
 
@@ -213,4 +219,3 @@ def test_a_duration_must_be_positive(duration: float) -> None:
     assert info.value.field == 'duration_s'
     assert step_count(1e-5, 1e-5) == 1
     assert step_count(2.4e-5, 1e-5) == 2
-
