@@ -70,3 +70,10 @@ fastread-2a94a48303: >-
 writer-3a01a845bd: >-
   Changes only how often the writer looks at the clock for its progress file (every 512
   messages instead of 1024); the bag and the progress file's content are the same.
+ude-32e88eede5: >-
+  Equivalent: RATE_MIN_RAD_S is 1, and 1 ** 1 == 1 ** 2.
+ude-b283109982: >-
+  Equivalent: the state matrix is square, so shape[-1] == shape[0].
+writer-7d8e6034b8: >-
+  Equivalent: an end time of 0 means every message was logged at 0 (times are >= 0), so the
+  start is 0 too and (start, end) is (0, 0) either way.

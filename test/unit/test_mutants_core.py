@@ -219,3 +219,28 @@ def test_a_duration_must_be_positive(duration: float) -> None:
     assert info.value.field == 'duration_s'
     assert step_count(1e-5, 1e-5) == 1
     assert step_count(2.4e-5, 1e-5) == 2
+
+
+def test_the_papers_filter_is_eq_33() -> None:
+    """1 - G_f = s (s^2 + w^2) / ((s + 1000)(s^2 + 1800 pi s + 810000 pi^2)), w = 2 pi f."""
+    from ude_piezo_control.core.filters import UDEFilter
+
+    f = 1100.0
+    w = 2.0 * math.pi * f
+    gf = UDEFilter.paper(f)
+    for s in (1j * w, 1j * 2 * w, 1j * 300.0, -50.0 + 2000j, 10.0):
+        expected = (s * (s * s + w * w)) / (
+            (s + 1000.0) * (s * s + 1800.0 * math.pi * s + 810000.0 * math.pi**2)
+        )
+        assert complex(gf.one_minus_gf(s)) == pytest.approx(expected, rel=1e-12, abs=1e-15)
+    assert complex(gf.gf(1j * w)) == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize('ts', [0.0, -1e-5, math.nan])
+def test_the_play_operators_need_a_positive_sample_period(ts: float) -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
+
+    with pytest.raises(ParameterError) as info:
+        PrandtlIshlinskii(HysteresisParameters((1.0,), (1e-8,), 0.0), ts)
+    assert info.value.field == 'sample_period_s'
