@@ -1054,16 +1054,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.update:
         previous = json.loads((out / 'results.json').read_text())
         rerun = {m.id: m for m in mutants if m.status != 'not run'}
+        rerun_count = len(rerun)
         merged = []
         for old in previous['mutants']:
             old.setdefault('source', b'')
-            merged.append(rerun.get(old['id']) or Mutant(**{**old, 'source': b''}))
+            merged.append(rerun.pop(old['id'], None) or Mutant(**{**old, 'source': b''}))
+        merged.extend(rerun.values())  # not in the earlier run (e.g. a line changed since)
         meta = {
             **previous['meta'],
             'rerun': {
                 'command': meta['command'],
                 'date': meta['date'],
-                'ids': len(rerun),
+                'ids': rerun_count,
                 'extra_tests': list(args.extra_tests),
                 'wall_s': meta['wall_s'],
             },
