@@ -519,7 +519,11 @@ def test_chunk_index_pointing_elsewhere(
     # the chunk index records sit in the summary; find the first one by its start offset
     at = data.rfind(struct.pack('<Q', start))
     struct.pack_into('<Q', data, at, start + 1)
-    # the footer's CRC covers the summary; mcap does not check it, so neither need we
+    # The footer's CRC covers the summary (the reader checks it): write the CRC the damaged
+    # summary has, so that the index pointing elsewhere is what the readers meet.
+    footer = len(data) - 8 - 29
+    summary_start = struct.unpack_from('<Q', data, footer + 9)[0]
+    struct.pack_into('<I', data, footer + 25, zlib.crc32(bytes(data[summary_start : footer + 25])))
     mcap.write_bytes(bytes(data))
     got = compare(mcap, monkeypatch, caplog, expect_fast=False)
     assert isinstance(got, BagError) and 'run_0.mcap' in str(got)

@@ -497,7 +497,8 @@ def test_divergence_trips_within_the_configured_time_and_holds_safe(lockstep_run
 
 def test_voltage_inside_the_amplifier_limits_at_every_sample(lockstep_run):
     u = lockstep_run['signals']['/voltage']
-    assert u.size > 8000
+    # The recording covers the whole scenario: past the sample where the gain came back.
+    assert u.size > marks(lockstep_run)['back']
     assert np.all(np.isfinite(u)) and u.min() >= AMPLIFIER_V[0] and u.max() <= AMPLIFIER_V[1]
 
 

@@ -206,9 +206,8 @@ def read_damaged(
 # F2 a message log time >= 2**63 in a file without chunk CRCs raised OverflowError, not BagError;
 # F3 a damaged record length in a file without chunk CRCs lost messages silently (fewer than
 #    the statistics record says).
-# F5 (open, reported) a flipped bit in a Channel record of the summary renames the topic
-#    silently ('/clock' becomes '.clock'), although the footer holds the summary's CRC.
-FINDING_F5 = pytest.mark.xfail(strict=False, reason='F5: summary CRC not checked (reader.py)')
+# F5 a flipped bit in a Channel record of the summary renamed the topic silently ('/clock'
+#    became '.clock'), although the footer holds the summary's CRC (now checked).
 
 
 @pytest.mark.parametrize('name', ['ours', 'rosbags'])
@@ -220,7 +219,6 @@ def test_damaged_file_gives_a_result_or_a_bag_error_never_another_exception(
     read_damaged(bags, name, change)
 
 
-@FINDING_F5
 @settings(max_examples=150)
 @given(change=damage())
 def test_damaged_file_with_crcs_gives_exactly_the_written_messages_or_a_bag_error(
@@ -323,7 +321,6 @@ def test_f3_damaged_record_length_is_not_a_silent_loss(
     assert {t: contents[t].count for t in contents.topics} == {'/y': N, '/clock': N}
 
 
-@pytest.mark.xfail(strict=True, reason='F5: reported to the lead (bag/reader.py)')
 def test_f5_a_damaged_channel_record_in_the_summary_is_not_a_silent_rename(
     bags: dict[str, tuple[bytes, Path]],
 ) -> None:

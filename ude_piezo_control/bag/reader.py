@@ -275,7 +275,35 @@ def _check_finished(path: Path, handle: Any) -> None:
             'is unfinished or truncated (no footer magic at the end); '
             'ude_piezo_control.bag.recover can rewrite its complete chunks',
         )
+    _check_summary_crc(path, handle, size)
     handle.seek(0)
+
+
+def _check_summary_crc(path: Path, handle: Any, size: int) -> None:
+    """The footer's summary CRC against the summary section (0: the writer wrote none).
+
+    The CRC covers the summary section and the footer up to its summary_crc field; mcap's
+    reader does not check it, and a damaged Channel record there would rename a topic.
+    """
+    import struct
+    import zlib
+
+    footer = size - len(MAGIC) - _FOOTER_SIZE + len(MAGIC)
+    handle.seek(footer)
+    raw = handle.read(_FOOTER_SIZE - len(MAGIC))
+    if len(raw) != 29 or raw[0] != 0x02:
+        return  # not a well-formed footer: mcap's reader reports it
+    summary_start, _offsets, crc = struct.unpack_from('<QQI', raw, 9)
+    if crc == 0 or summary_start == 0 or summary_start > footer:
+        return
+    handle.seek(summary_start)
+    covered = handle.read(footer + 1 + 8 + 8 + 8 - summary_start)
+    if zlib.crc32(covered) != crc:
+        raise BagError(
+            path,
+            'summary section fails its CRC (a damaged file); '
+            '`ude-piezo bag recover` rewrites the intact chunks',
+        )
 
 
 def _read_chunks_fast(
