@@ -77,3 +77,14 @@ ude-b283109982: >-
 writer-7d8e6034b8: >-
   Equivalent: an end time of 0 means every message was logged at 0 (times are >= 0), so the
   start is 0 too and (start, end) is (0, 0) either way.
+hysteresis-ed7e0917e3: >-
+  Equivalent: __post_init__ calls reset(), which sets the previous input to 0.0 before any step.
+kernel-bdfa1b81e6: >-
+  Equivalent: the disturbance has one value per sample, so a size of 1 means a one-sample run,
+  and the disturbance of the last sample acts only on the state after the last output.
+writer-eeb3abee75: >-
+  Equivalent: "no time yet" sentinel of a chunk's start; every real log time (< 2**64) replaces
+  either value, and an empty chunk is never written.
+fastread-6a79331248: >-
+  Equivalent in result, as fastread-3ba62593b9: a look-ahead window of 31 records instead of 32
+  changes which runs are read by the vectorised path, not the messages returned.

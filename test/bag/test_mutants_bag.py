@@ -105,3 +105,12 @@ def test_a_finished_file_without_a_summary_section_is_refused_saying_so(tmp_path
     path.write_bytes(body + footer + rec.MAGIC)
     with pytest.raises(BagError, match='summary'):
         read_bag(path)
+
+
+def test_fixed_size_writes_need_integer_times(tmp_path: Path) -> None:
+    import numpy as np
+
+    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        with pytest.raises(ValueError, match='integers'):
+            bag.write_float64_values('/y', [1.0, 2.0], np.array([10.5, 11.0]))

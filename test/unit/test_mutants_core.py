@@ -244,3 +244,54 @@ def test_the_play_operators_need_a_positive_sample_period(ts: float) -> None:
     with pytest.raises(ParameterError) as info:
         PrandtlIshlinskii(HysteresisParameters((1.0,), (1e-8,), 0.0), ts)
     assert info.value.field == 'sample_period_s'
+
+
+def test_sampled_samples_must_be_finite() -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.reference import Sampled
+
+    for times, values in (((0.0, math.nan), (1.0, 2.0)), ((0.0, 1.0), (1.0, math.inf))):
+        with pytest.raises(ParameterError) as info:
+            Sampled(times, values)
+        assert info.value.field == 'times_s'
+
+
+def test_a_samples_waveform_without_a_loader_is_refused_naming_the_file() -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.reference import ReferenceParameters
+
+    with pytest.raises(ParameterError) as info:
+        ReferenceParameters(waveform='samples', samples_file='r.csv').build()
+    assert info.value.field == 'samples_file'
+
+
+def test_simulate_needs_a_duration_or_a_step_count() -> None:
+    from ude_piezo_control.core.errors import ParameterError
+
+    with pytest.raises(ParameterError) as info:
+        simulate(preset('default'), ControllerParameters(), Step())
+    assert info.value.field == 'duration_s'
+
+
+def test_the_documented_timeouts_of_the_safety_parameters() -> None:
+    """README, bad input and faults: plant silent > 0.5 s, controller silent > 0.2 s."""
+    from ude_piezo_control.core.safety import ControllerSafety, PlantSafety
+
+    assert ControllerSafety().measurement_timeout_s == 0.5
+    assert PlantSafety().command_timeout_s == 0.2
+
+
+@pytest.mark.parametrize('state_v', [1.5e6, -1.5e6, 0.9e6])
+def test_a_controller_state_beyond_1e6_v_is_a_fault(state_v: float) -> None:
+    """UDEController.fault: a state beyond EXPLODING_V = 1e6 V (four decades beyond any
+    amplifier input, its docstring) has exploded; below it nothing is reported."""
+    from ude_piezo_control.core.ude import UDEController
+
+    ctrl = UDEController(ControllerParameters().discretise())
+    ctrl.update(0.0, 0.0)
+    ctrl._x[1] = state_v
+    reason = ctrl.fault()
+    if abs(state_v) > 1e6:
+        assert reason is not None and 'x[1]' in reason
+    else:
+        assert reason is None
