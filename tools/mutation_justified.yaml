@@ -88,3 +88,11 @@ writer-eeb3abee75: >-
 fastread-6a79331248: >-
   Equivalent in result, as fastread-3ba62593b9: a look-ahead window of 31 records instead of 32
   changes which runs are read by the vectorised path, not the messages returned.
+safety-5fe8bfa450: >-
+  Default of the plant's safe voltage (0 V), which no document states as a number (the README
+  names only the parameter); the fault tests set the voltage they expect.
+params-71678c137e: >-
+  Equivalent: a bool then goes through the numeric checks, but no bool parameter has a bound,
+  and a bool is finite.
+ude-e6210bb9d7: >-
+  Equivalent: phi is square, so shape[-1] == shape[0].

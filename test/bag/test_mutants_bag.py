@@ -114,3 +114,19 @@ def test_fixed_size_writes_need_integer_times(tmp_path: Path) -> None:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         with pytest.raises(ValueError, match='integers'):
             bag.write_float64_values('/y', [1.0, 2.0], np.array([10.5, 11.0]))
+
+
+def test_chunks_of_messages_at_time_zero_end_at_zero(tmp_path: Path) -> None:
+    """Every chunk's time range is that of its own messages (read back by mcap's reader)."""
+    from mcap.reader import make_reader
+
+    with BagWriter(tmp_path / 'bag', chunk_size=1, progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        for i in range(3):
+            bag.write('/y', encode_float64(float(i)), 0)
+    with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes] == [
+        (0, 0)
+    ] * 3

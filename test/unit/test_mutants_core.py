@@ -295,3 +295,18 @@ def test_a_controller_state_beyond_1e6_v_is_a_fault(state_v: float) -> None:
         assert reason is not None and 'x[1]' in reason
     else:
         assert reason is None
+
+
+def test_sampled_names_the_first_time_that_does_not_increase() -> None:
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.core.reference import Sampled
+
+    with pytest.raises(ParameterError) as info:
+        Sampled((0.0, 1.0, 1.0, 0.5), (0.0, 0.0, 0.0, 0.0))
+    assert info.value.field == 'times_s[2]'
+
+
+def test_a_one_step_simulation_gives_one_sample() -> None:
+    res = simulate(preset('default'), ControllerParameters(), Step(), steps=1)
+    assert res.steps == 1
+    assert res.measurement_m.tolist() == [0.0]
