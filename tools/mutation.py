@@ -859,6 +859,24 @@ def write_report(path: Path, mutants: list[Mutant], meta: dict[str, Any]) -> Non
 # ------------------------------------------------------------------------------------------------
 
 
+def _short_argv(argv: list[str]) -> list[str]:
+    """The arguments with a list of mutant ids replaced by its length."""
+    out: list[str] = []
+    in_ids = False
+    count = 0
+    for arg in [*argv, '--']:
+        if in_ids and not arg.startswith('--'):
+            count += 1
+            continue
+        if in_ids:
+            out.append(f'<{count} ids>')
+            in_ids = False
+        in_ids = arg == '--ids'
+        count = 0
+        out.append(arg)
+    return out[:-1]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument(
@@ -1040,7 +1058,7 @@ def main(argv: list[str] | None = None) -> int:
         'command': (
             f'make mutation MUTATION_BUDGET_S={args.budget_s:.0f}'
             if os.environ.get('MAKELEVEL') and not args.ids
-            else 'tools/mutation.py ' + ' '.join(argv or [])
+            else 'tools/mutation.py ' + ' '.join(_short_argv(argv or []))
         ),
         'date': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
         'wall_s': time.monotonic() - t_start,
