@@ -96,3 +96,10 @@ params-71678c137e: >-
   and a bool is finite.
 ude-e6210bb9d7: >-
   Equivalent: phi is square, so shape[-1] == shape[0].
+plant-b37c8f5d0e: >-
+  Equivalent: __post_init__ calls reset(), which sets step_index to 0 before any step.
+ude-2c21b52091: >-
+  Equivalent: __post_init__ calls reset(), which sets reference_model to 0.0 before any update.
+fastread-c46ba1b68f: >-
+  Equivalent in result: the search then returns period 0 (always equal), which counts as no
+  period, so every record goes through the record walk and gather path: same messages, slower.
