@@ -103,3 +103,22 @@ ude-2c21b52091: >-
 fastread-c46ba1b68f: >-
   Equivalent in result: the search then returns period 0 (always equal), which counts as no
   period, so every record goes through the record walk and gather path: same messages, slower.
+reference-0628d7a391: >-
+  Default amplitude of the Triangle dataclass, which no document states; every caller
+  (ReferenceParameters.build) passes its own amplitude.
+simulate-bc86a252fb: >-
+  Equivalent: the kernel reads and writes only the first two elements of the previous (y_m, r)
+  array; a third is never touched.
+ude-7ceea90331: >-
+  Diagnostic value before the first sample only: update() sets unsaturated_command on every
+  sample before anything reads it (fault() is called after update()).
+writer-3736b1852b: >-
+  Changes only when the progress file is rewritten from write() (never: chunk ends and close
+  still write it); the bag and the file's content are the same.
+reader-9a0459d4c9: >-
+  Equivalent: 'reported' is compared with message counts of at least 16384 (progress is
+  reported every 16384 messages), so -1 and 1 give the same comparisons.
+fastread-86683912bc: >-
+  Equivalent in result: a chunk index whose length is too short then fails at the record
+  unpacking below (struct.error or the framing check), which read_messages' contract treats
+  like Unsupported: read_bag falls back to mcap.

@@ -130,3 +130,44 @@ def test_chunks_of_messages_at_time_zero_end_at_zero(tmp_path: Path) -> None:
     assert [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes] == [
         (0, 0)
     ] * 3
+
+
+def test_fixed_size_writes_refuse_negative_times(tmp_path: Path) -> None:
+    import numpy as np
+
+    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        with pytest.raises(ValueError, match='>= 0'):
+            bag.write_float64_values('/y', [1.0, 2.0], np.array([-1, 5], dtype=np.int64))
+
+
+def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path: Path) -> None:
+    """MCAP spec: Message Index records list (log_time, offset) pairs sorted by log time, each
+    offset the start of that message record in the uncompressed chunk; parsed here by hand."""
+    import struct
+
+    times = [50, 10, 40, 20, 30]
+    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        for i, t in enumerate(times):
+            bag.write('/y', encode_float64(float(i)), t)
+    data = next((tmp_path / 'bag').glob('*.mcap')).read_bytes()
+    pos, chunk, index = 8, None, None
+    while pos < len(data) - 8:
+        op, length = struct.unpack_from('<BQ', data, pos)
+        if op == 0x06:
+            chunk = (pos, length)
+        if op == 0x07:
+            index = data[pos + 9 : pos + 9 + length]
+        pos += 9 + length
+    assert chunk is not None and index is not None
+    start = chunk[0] + 9 + 8 + 8 + 8 + 4
+    name_length = struct.unpack_from('<I', data, start)[0]
+    records_start = start + 4 + name_length + 8
+    records = data[records_start : chunk[0] + 9 + chunk[1]]
+    n = struct.unpack_from('<I', index, 2)[0] // 16
+    pairs = [struct.unpack_from('<QQ', index, 6 + 16 * k) for k in range(n)]
+    assert [t for t, _ in pairs] == sorted(times)
+    for t, offset in pairs:
+        op, _, _, _, log_time = struct.unpack_from('<BQHIQ', records, offset)
+        assert (op, log_time) == (0x05, t)

@@ -310,3 +310,23 @@ def test_a_one_step_simulation_gives_one_sample() -> None:
     res = simulate(preset('default'), ControllerParameters(), Step(), steps=1)
     assert res.steps == 1
     assert res.measurement_m.tolist() == [0.0]
+
+
+def test_the_step_waveform_from_reference_parameters() -> None:
+    from ude_piezo_control.core.reference import ReferenceParameters
+
+    ref = ReferenceParameters(
+        waveform='step', amplitude_m=2e-6, offset_m=1e-6, step_time_s=1e-3
+    ).build_unclipped()
+    assert [float(ref(t)) for t in (0.0, 0.999e-3, 1e-3, 2e-3)] == [1e-6, 1e-6, 3e-6, 3e-6]
+
+
+@pytest.mark.parametrize('u', [1e6, -1e6])
+def test_a_command_of_exactly_1e6_v_is_a_fault(u: float) -> None:
+    from ude_piezo_control.core.ude import UDEController
+
+    ctrl = UDEController(ControllerParameters().discretise())
+    ctrl.update(0.0, 0.0)
+    ctrl.unsaturated_command = u
+    reason = ctrl.fault()
+    assert reason is not None and 'command' in reason
