@@ -146,7 +146,7 @@ def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path
     offset the start of that message record in the uncompressed chunk; parsed here by hand."""
     import struct
 
-    times = [50, 10, 40, 20, 30]
+    times = [5, 1, 4, 2, 3]  # below the record offsets (43 bytes apart)
     with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i, t in enumerate(times):
