@@ -122,3 +122,16 @@ fastread-86683912bc: >-
   Equivalent in result: a chunk index whose length is too short then fails at the record
   unpacking below (struct.error or the framing check), which read_messages' contract treats
   like Unsupported: read_bag falls back to mcap.
+reader-e0b2089ac0: >-
+  Equivalent: the total is only passed to progress as max(total, messages read), and a file
+  without statistics has nothing to compare it with (0 or -1 are both below every count).
+reader-1b17ece517: >-
+  Equivalent by design, as reader-ab430da025: every file then goes through mcap's reader, whose
+  result the fast path must equal.
+reader-aecc92eee3: >-
+  Equivalent, as reader-9a0459d4c9: 'reported' is compared only with counts of at least 16384.
+plant-da21206ea4: >-
+  Equivalent: phi is square, so shape[1] == shape[0].
+writer-1e2218a589: >-
+  Equivalent: "no time yet" sentinel (2**64) of the bag's start; any real log time (< 2**64)
+  replaces it, and an empty bag reports 0.

@@ -171,3 +171,19 @@ def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path
     for t, offset in pairs:
         op, _, _, _, log_time = struct.unpack_from('<BQHIQ', records, offset)
         assert (op, log_time) == (0x05, t)
+
+
+def test_a_chunk_of_log_times_beyond_2_63_keeps_its_start_time(tmp_path: Path) -> None:
+    """Log times are uint64 (MCAP spec): a chunk's start is its earliest message's, whatever."""
+    from mcap.reader import make_reader
+
+    t0 = 2**63 + 5
+    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
+        bag.add_topic('/y', 'std_msgs/msg/Float64')
+        bag.write('/y', encode_float64(1.0), t0)
+        bag.write('/y', encode_float64(2.0), t0 + 7)
+    with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    chunk = summary.chunk_indexes[0]
+    assert (chunk.message_start_time, chunk.message_end_time) == (t0, t0 + 7)
