@@ -135,3 +135,7 @@ plant-da21206ea4: >-
 writer-1e2218a589: >-
   Equivalent: "no time yet" sentinel (2**64) of the bag's start; any real log time (< 2**64)
   replaces it, and an empty bag reports 0.
+reader-1fb7869943: >-
+  Equivalent in outcome: without the check a file without a summary still ends in a BagError
+  naming the file and its missing summary (test_a_finished_file_without_a_summary_section_is_
+  refused_saying_so passes under the mutant); only the path to that error differs.
