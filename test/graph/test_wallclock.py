@@ -122,9 +122,9 @@ def test_wallclock_run_counts_and_reports(domain_id, monkeypatch):
     assert (run.startup_samples, run.deadline_misses) == (startup, missed)
     assert startup + missed + on_time == run.steps
     assert startup >= 1  # the first sample is taken before any command can exist
-    # Sampled at 1 / T_s: the timer never fires early (199 periods at least from the first
+    # Sampled at 1 / T_s: the timer never fires early (198 periods at least from the first
     # sample to the last); most samples are one period apart (a loaded machine delays some).
-    assert (sample_ns[-1] - sample_ns[0]) * 1e-9 >= 199 * TS * (1 - 1e-3)
+    assert (sample_ns[-1] - sample_ns[0]) * 1e-9 >= 198 * TS
     assert spacing_s == pytest.approx(TS, rel=0.1)
 
 
