@@ -10,6 +10,7 @@ byte counters would not do: other programs on the machine use the network.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from collections import Counter
@@ -42,7 +43,12 @@ def test_default_run_sends_no_dds_packet_off_loopback(tmp_path, net, domain_id):
     with net.Capture(tmp_path / 'capture.pcap') as cap:
         run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=50)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert 'recorded: /clock 5000' in run.stdout, run.stdout
+    # Every sample recorded; /clock may hold re-ticks (the plant re-sends a tick after 0.5 s
+    # without a command, which a loaded machine can cause).
+    counts = dict(
+        re.findall(r'(/\S+) (\d+)', run.stdout.split('recorded: ', 1)[1].splitlines()[0])
+    )
+    assert int(counts['/displacement']) == 5000 and int(counts['/clock']) >= 5000, run.stdout
 
     names = net.interfaces()
     lo = [i for i, n in names.items() if n == 'lo']
