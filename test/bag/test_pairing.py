@@ -313,3 +313,29 @@ def test_unlisted_mcap_in_the_bag_directory_is_refused(tmp_path: Path, lockstep_
     shutil.copy(first, bag / 'stray.mcap')
     with pytest.raises(BagError, match='does not list stray.mcap'):
         analyze(bag)
+
+
+def test_resent_clock_ticks_are_one_sample(tmp_path: Path, lockstep_bag: Path) -> None:
+    """A stalled plant re-sends its last /clock tick (README): the bag still pairs exactly."""
+    from ude_piezo_control.bag.reader import read_bag
+    from ude_piezo_control.bag.writer import BagWriter
+
+    truth = analyze(lockstep_bag)
+    bag = read_bag(lockstep_bag, keep_payloads=True)
+    with BagWriter(tmp_path / 'resent') as w:
+        for name, t in bag.topics.items():
+            w.add_topic(name, t.type_name)
+        w.write_run_info(bag.parameters, bag.package_version or '0')
+        rows = sorted(
+            (int(lt), i, name, p)
+            for name, t in bag.topics.items()
+            for i, (lt, p) in enumerate(zip(t.log_time_ns, t.payloads or []))
+        )
+        for lt, i, name, payload in rows:
+            w.write(name, payload, lt, lt)
+            if name == '/clock' and i in (100, 2000):  # re-ticked twice, as a stall does
+                w.write(name, payload, lt, lt)
+    got = analyze(tmp_path / 'resent')
+    assert got['warnings'] == [] and got['paired_samples'] == truth['paired_samples']
+    for key in ('rms_error_m', 'rms_ref_error_m', 'max_abs_error_m', 'window_s'):
+        assert got[key] == truth[key], key

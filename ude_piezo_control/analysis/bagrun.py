@@ -497,6 +497,9 @@ def load_run(
         and clock.count
         else None
     )
+    if ticks is not None:
+        # A stalled lockstep plant re-sends its last tick: one sample, one tick.
+        ticks = ticks[np.concatenate(([True], np.diff(ticks) != 0))]
 
     # Sample period.
     disp_log = present['/displacement'].log_time_ns
