@@ -127,13 +127,22 @@ def records_start(data: bytes | bytearray, chunk: int) -> int:
     return chunk + 9 + 32 + name_length + 8
 
 
+def first_message(data: bytes | bytearray, chunk: int) -> int:
+    """Offset of the first message record in an uncompressed chunk (the first chunk starts
+    with the schema and channel records)."""
+    pos = records_start(data, chunk)
+    while data[pos] != 0x05:
+        pos += 9 + struct.unpack_from('<Q', data, pos + 1)[0]
+    return pos
+
+
 def patch_chunk(
     mcap: Path, edit: Callable[[bytearray, int], None], zero_crc: bool, chunk_number: int = 0
 ) -> None:
-    """Apply ``edit(data, first_record_offset)`` inside a chunk; its CRC zeroed or kept."""
+    """Apply ``edit(data, first_message_offset)`` inside a chunk; its CRC zeroed or kept."""
     data = bytearray(mcap.read_bytes())
     chunk = chunk_offsets(mcap)[chunk_number][0]
-    edit(data, records_start(data, chunk))
+    edit(data, first_message(data, chunk))
     if zero_crc:
         struct.pack_into('<I', data, chunk + 9 + 24, 0)
     mcap.write_bytes(bytes(data))
@@ -249,8 +258,6 @@ def test_multi_file_bag(
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
 
-    from ude_piezo_control.bag.msgdefs import message_definition
-
     d = tmp_path / 'multi'
     n = 20_000
     with BagWriter(d, file_name='multi_0.mcap', write_metadata_yaml=False) as w:
@@ -261,7 +268,7 @@ def test_multi_file_bag(
         mw = McapWriter(f, compression=CompressionType.ZSTD)
         mw.start('ros2', 'test')
         schema = mw.register_schema(
-            'std_msgs/msg/Float64', 'ros2msg', message_definition('std_msgs/msg/Float64').encode()
+            'std_msgs/msg/Float64', 'ros2msg', b'float64 data\n'
         )
         chans = [mw.register_channel('/y', 'cdr', schema) for _ in range(2)]
         for k in range(n):
@@ -323,14 +330,12 @@ def test_mcap_package_writer(
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
 
-    from ude_piezo_control.bag.msgdefs import message_definition
-
     path = tmp_path / 'plain.mcap'
     with open(path, 'wb') as f:
         mw = McapWriter(f, compression=getattr(CompressionType, compression), chunk_size=2000)
         mw.start('ros2', 'test')
         schema = mw.register_schema(
-            'std_msgs/msg/Float64', 'ros2msg', message_definition('std_msgs/msg/Float64').encode()
+            'std_msgs/msg/Float64', 'ros2msg', b'float64 data\n'
         )
         a = mw.register_channel('/a', 'cdr', schema)
         for k in range(500):
@@ -581,7 +586,7 @@ def test_experiment_sized_bag(
     compression: str | None,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from ude_piezo_control.bag.qos import Qos
+    from ude_piezo_control.bag.writer import offered_qos
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
     from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
@@ -615,7 +620,7 @@ def test_experiment_sized_bag(
         )
     with BagWriter(tmp_path / 'exp', compression=compression) as w:
         for topic, type_name in DEFAULT_TOPICS:
-            w.add_topic(topic, type_name, Qos(depth=LOOP_QOS_DEPTH, reliability='reliable'))
+            w.add_topic(topic, type_name, offered_qos(LOOP_QOS_DEPTH))
         write = w.write
         for k, t in enumerate(times.tolist()):
             for topic, col in cols:

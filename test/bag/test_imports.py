@@ -13,8 +13,7 @@ def test_bag_modules_do_not_import_rclpy() -> None:
     code = (
         'import sys\n'
         f'sys.path.insert(0, {str(REPO)!r})\n'
-        'import ude_piezo_control.bag.cdr, ude_piezo_control.bag.msgdefs\n'
-        'import ude_piezo_control.bag.qos, ude_piezo_control.bag.writer\n'
+        'import ude_piezo_control.bag.cdr, ude_piezo_control.bag.writer\n'
         'import ude_piezo_control.bag.reader, ude_piezo_control.bag.recover\n'
         'print(sorted(m for m in sys.modules if m.split(".")[0] in {"rclpy", "std_msgs"}))\n'
     )

@@ -67,8 +67,9 @@ def test_a_file_too_short_for_a_footer_is_called_truncated(tmp_path: Path, size:
     """MCAP spec: magic (8) + footer record (1 + 8 + 20) + magic (8) = 45 bytes at least; a
     shorter file that starts and ends with the magic cannot be finished."""
     from ude_piezo_control.bag.errors import BagError
-    from ude_piezo_control.bag.mcap_records import MAGIC
     from ude_piezo_control.bag.reader import read_bag
+
+    MAGIC = b'\x89MCAP0\r\n'  # noqa: N806 - the spec's name
 
     path = tmp_path / 'short.mcap'
     path.write_bytes(MAGIC + b'\x00' * (size - 2 * len(MAGIC)) + MAGIC)
@@ -93,16 +94,24 @@ def test_an_empty_bag_has_zero_duration_and_count(tmp_path: Path) -> None:
 
 def test_a_finished_file_without_a_summary_section_is_refused_saying_so(tmp_path: Path) -> None:
     """MCAP spec: a footer with summary_start 0 means no summary; read_bag needs one."""
-    import struct
+    from mcap.writer import IndexType, Writer
 
-    from ude_piezo_control.bag import mcap_records as rec
     from ude_piezo_control.bag.errors import BagError
     from ude_piezo_control.bag.reader import read_bag
 
-    body = rec.MAGIC + rec.header('ros2', 'test') + rec.data_end()
-    footer = rec.RECORD_PREFIX.pack(rec.OP_FOOTER, 20) + struct.pack('<QQI', 0, 0, 0)
     path = tmp_path / 'nosummary.mcap'
-    path.write_bytes(body + footer + rec.MAGIC)
+    with open(path, 'wb') as f:
+        writer = Writer(
+            f,
+            index_types=IndexType.NONE,
+            repeat_channels=False,
+            repeat_schemas=False,
+            use_statistics=False,
+            use_summary_offsets=False,
+        )
+        writer.start('ros2', 'test')
+        writer.finish()
+    assert path.read_bytes()[-8 - 20 : -8 - 12] == bytes(8)  # the footer's summary_start: 0
     with pytest.raises(BagError, match='summary'):
         read_bag(path)
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, y_value
 
-from ude_piezo_control.bag import msgdefs
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag
 
@@ -29,7 +28,7 @@ def test_values_and_times_round_trip(sample_bag: Path, bare: bool) -> None:
     assert u is not None and np.array_equal(u, -np.arange(N, dtype=float))
     assert np.array_equal(bag[U_TOPIC].log_time_ns, times + 1)
     assert np.array_equal(bag[CLOCK_TOPIC].values, times)  # type: ignore[arg-type]
-    assert y.type_description_hash == msgdefs.type_hash('std_msgs/msg/Float64')
+    assert y.type_description_hash.startswith('RIHS01_705ba9c3d1a09df4')  # Float64.json
     assert y.offered_qos_profiles.startswith('- history: keep_last\n  depth: 10\n')
     assert bag.parameters == {'plant': {'gain_m_per_v': 1.5e-6}, 'sample_period_s': 1e-4}
     assert bag.package_version == '0.1.0'

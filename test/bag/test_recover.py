@@ -27,7 +27,7 @@ CHILD = textwrap.dedent("""
     sys.path.insert(0, sys.argv[2])
     from ude_piezo_control.bag.cdr import encode_float64
     from ude_piezo_control.bag.writer import BagWriter
-    writer = BagWriter(sys.argv[1])
+    writer = BagWriter(sys.argv[1], flush_interval_s=None)  # chunks by size only
     writer.add_topic('/plant/y', 'std_msgs/msg/Float64')
     writer.add_topic('/idle', 'std_msgs/msg/Float64')
     writer.write_run_info({'sample_period_s': 1e-4}, '0.1.0')
@@ -119,7 +119,7 @@ def test_tail_cut_inside_a_chunk_is_reported(tmp_path: Path) -> None:
     from ude_piezo_control.bag.writer import BagWriter
 
     n = 3 * PER_CHUNK + 10
-    with BagWriter(tmp_path / 'cut', progress_interval_s=None) as w:
+    with BagWriter(tmp_path / 'cut', progress_interval_s=None, flush_interval_s=None) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
     from mcap.reader import make_reader
@@ -157,7 +157,7 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
     from ude_piezo_control.bag.writer import BagWriter
 
     n = 4 * PER_CHUNK
-    with BagWriter(tmp_path / 'bad', progress_interval_s=None) as w:
+    with BagWriter(tmp_path / 'bad', progress_interval_s=None, flush_interval_s=None) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
     mcap = tmp_path / 'bad' / 'bad_0.mcap'

@@ -1,8 +1,15 @@
-"""Bags from BagWriter, read by rosbags, mcap and mcap-ros2 as rosbag2 bags."""
+"""Bags from BagWriter, read by rosbags, mcap and mcap-ros2 as rosbag2 bags.
+
+Schema texts and type hashes are checked against the Jazzy share files the ROS wheels install
+(``<prefix>/share/<pkg>/msg/<Name>.msg`` and the rosidl-generated ``.json`` with its RIHS01
+hash), not against rosbags, which writes them.
+"""
 
 from __future__ import annotations
 
 import json
+import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +25,69 @@ from bag_samples import (
     y_value,
 )
 
-from ude_piezo_control.bag import msgdefs
 from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.errors import BagError
-from ude_piezo_control.bag.qos import Qos, serialize_qos_profiles
-from ude_piezo_control.bag.writer import BagWriter
+from ude_piezo_control.bag.writer import BagWriter, offered_qos, qos_text
 
 N = 1000
+SHARE = Path(sys.prefix) / 'share'
+TYPES = ['std_msgs/msg/Float64', 'rosgraph_msgs/msg/Clock', 'std_msgs/msg/UInt64']
+
+
+def share_hash(type_name: str) -> str:
+    """RIHS01 hash rosidl generated for the type (its .json next to the .msg)."""
+    entries = json.loads((SHARE / f'{type_name}.json').read_text())['type_hashes']
+    return next(e['hash_string'] for e in entries if e['type_name'] == type_name)
+
+
+def share_definition(type_name: str) -> str:
+    """The .msg file without comments and blank lines, dependencies as rosbag2 appends them."""
+
+    def fields(name: str) -> list[str]:
+        text = (SHARE / f'{name}.msg').read_text()
+        lines = [re.sub(r'\s*#.*', '', line).strip() for line in text.splitlines()]
+        return [line for line in lines if line]
+
+    out = fields(type_name)
+    for line in list(out):
+        field_type = line.split()[0]
+        if '/' in field_type:
+            pkg, name = field_type.split('/')
+            out += ['=' * 80, f'MSG: {pkg}/{name}', *fields(f'{pkg}/msg/{name}')]
+    return '\n'.join(out) + '\n'
+
+
+def test_share_definition_helper_knows_the_layout() -> None:
+    assert share_definition('std_msgs/msg/Float64') == 'float64 data\n'
+    assert share_definition('rosgraph_msgs/msg/Clock') == (
+        'builtin_interfaces/Time clock\n' + '=' * 80 + '\nMSG: builtin_interfaces/Time\n'
+        'int32 sec\nuint32 nanosec\n'
+    )
+
+
+@pytest.mark.parametrize('type_name', TYPES)
+def test_schemas_and_hashes_are_jazzys(tmp_path: Path, type_name: str) -> None:
+    from mcap.reader import make_reader
+
+    with BagWriter(tmp_path / 't') as bag:
+        bag.add_topic('/x', type_name.replace('/msg/', '/'))  # the short form is accepted
+    with open(tmp_path / 't' / 't_0.mcap', 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    (channel,) = summary.channels.values()
+    schema = summary.schemas[channel.schema_id]
+    assert (schema.name, schema.encoding) == (type_name, 'ros2msg')
+    assert schema.data.decode() == share_definition(type_name)
+    assert channel.metadata['topic_type_hash'] == share_hash(type_name)
+
+
+def test_unknown_type_needs_a_definition(tmp_path: Path) -> None:
+    with BagWriter(tmp_path / 'u') as bag:
+        with pytest.raises(ValueError, match="'no_such_msgs/msg/Thing' is not in rosbags"):
+            bag.add_topic('/x', 'no_such_msgs/msg/Thing')
+        with pytest.raises(ValueError, match='package/msg/Name'):
+            bag.add_topic('/x', 'not a type')
+        bag.add_topic('/x', 'no_such_msgs/msg/Thing', definition='int8 a\n')
 
 
 def _rosbags_values(path: Path) -> dict[str, list[tuple[int, float]]]:
@@ -66,7 +129,7 @@ def test_rosbags_parses_metadata_yaml(sample_bag: Path) -> None:
         assert reader.storage.metadata.custom == {'ude_piezo_control.package_version': '0.1.0'}
         conns = {c.topic: c for c in reader.connections}
         assert conns[Y_TOPIC].msgcount == N
-        assert conns[Y_TOPIC].digest == msgdefs.type_hash('std_msgs/msg/Float64')
+        assert conns[Y_TOPIC].digest == share_hash('std_msgs/msg/Float64')
         qos = conns[Y_TOPIC].ext.offered_qos_profiles[0]
         assert qos.depth == 10
         assert qos.reliability.name == 'RELIABLE'
@@ -112,8 +175,11 @@ def test_metadata_yaml_is_complete_and_matches_channels(sample_bag: Path) -> Non
             assert channel.message_encoding == 'cdr'
             assert schema.encoding == 'ros2msg'
             assert schema.name == meta['type']
-            assert schema.data.decode() == msgdefs.message_definition(meta['type'])
-            assert channel.metadata['offered_qos_profiles'] == meta['offered_qos_profiles']
+            assert schema.data.decode() == share_definition(meta['type'])
+            # metadata.yaml v9 (Jazzy) holds the profiles as a list, the channel as YAML text
+            assert yaml.safe_load(channel.metadata['offered_qos_profiles']) == meta[
+                'offered_qos_profiles'
+            ]
             assert channel.metadata['topic_type_hash'] == meta['type_description_hash']
             assert meta['serialization_format'] == 'cdr'
         records = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -140,9 +206,10 @@ def test_mcap_ros2_reader_gets_our_values(sample_bag: Path) -> None:
 
 
 def test_qos_string_is_rosbag2s_format() -> None:
-    text = serialize_qos_profiles(
-        Qos(history='keep_all', depth=0, reliability='best_effort', deadline_ns=1_500_000_000)
-    )
+    from rosbags.interfaces import QosTime
+
+    qos = offered_qos(depth=0, reliability='best_effort', history='keep_all')
+    text = qos_text(qos._replace(deadline=QosTime(1, 500_000_000)))
     assert text == (
         '- history: keep_all\n'
         '  depth: 0\n'
@@ -160,15 +227,16 @@ def test_qos_string_is_rosbag2s_format() -> None:
         '    nsec: 854775807\n'
         '  avoid_ros_namespace_conventions: false'
     )
+    assert qos_text([qos, qos]).count('- history') == 2
     with pytest.raises(ValueError, match='reliability'):
-        Qos(reliability='sometimes')
+        offered_qos(reliability='sometimes')
 
 
 def test_custom_qos_reaches_rosbags(tmp_path: Path) -> None:
     from rosbags.rosbag2 import Reader
 
     with BagWriter(tmp_path / 'q') as bag:
-        bag.add_topic('/y', 'std_msgs/msg/Float64', Qos(reliability='best_effort', depth=1))
+        bag.add_topic('/y', 'std_msgs/msg/Float64', offered_qos(1, 'best_effort'))
         bag.write('/y', encode_float64(2.0), 5)
     with Reader(tmp_path / 'q') as reader:
         qos = reader.connections[0].ext.offered_qos_profiles[0]
@@ -176,22 +244,65 @@ def test_custom_qos_reaches_rosbags(tmp_path: Path) -> None:
         assert [t for _, t, _ in reader.messages()] == [5]
 
 
-def test_chunks_are_768_kib_and_uncompressed(tmp_path: Path) -> None:
+def test_chunks_close_at_768_kib_of_messages_uncompressed(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    n = 60_000  # 43-byte message records: 18 290 per 786 432-byte chunk
-    with BagWriter(tmp_path / 'c') as bag:
+    n = 60_000  # 43-byte message records: 18 290 reach 786 432 bytes
+    with BagWriter(tmp_path / 'c', flush_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         bag.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
     with open(tmp_path / 'c' / 'c_0.mcap', 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
+    # log time 10 k: a chunk's first and last message say how many it holds
+    per_chunk = [
+        (c.message_end_time - c.message_start_time) // 10 + 1 for c in summary.chunk_indexes
+    ]
+    assert per_chunk == [18_290] * 3 + [n - 3 * 18_290]
     sizes = [c.uncompressed_size for c in summary.chunk_indexes]
-    assert len(sizes) == 4
-    assert sizes[:3] == [18_290 * 43] * 3
-    assert sizes[3] == (n - 3 * 18_290) * 43
+    assert sizes[1:3] == [18_290 * 43] * 2  # the first also holds the schema and channel
     assert {c.compression for c in summary.chunk_indexes} == {''}
     assert summary.statistics is not None and summary.statistics.message_count == n
+
+
+def messages_on_disk(path: Path) -> int:
+    """Messages in the complete records of a file being written (mcap's stream reader)."""
+    import io
+
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    count = 0
+    try:
+        for record in StreamReader(io.BytesIO(path.read_bytes())).records:
+            count += isinstance(record, Message)
+    except EndOfFile:
+        pass  # an unfinished file ends after its last complete record
+    return count
+
+
+def test_a_chunk_closes_after_flush_interval_s(tmp_path: Path) -> None:
+    """A slow recording's samples reach the file within flush_interval_s (the SIGKILL bound)."""
+    import time
+
+    path = tmp_path / 'f' / 'f_0.mcap'
+    bag = BagWriter(tmp_path / 'f', flush_interval_s=0.2, progress_interval_s=None)
+    bag.add_topic('/y', 'std_msgs/msg/Float64')
+    bag.write('/y', encode_float64(1.0), 10)
+    bag.write('/y', encode_float64(2.0), 20)
+    assert messages_on_disk(path) == 0  # the open chunk is held in memory
+    time.sleep(0.25)
+    bag.flush_if_due()  # the recorder's timer calls this
+    assert messages_on_disk(path) == 2
+    bag.write('/y', encode_float64(3.0), 30)
+    bag.flush_if_due()
+    assert messages_on_disk(path) == 2  # a new chunk, not old enough yet
+    time.sleep(0.25)
+    bag.write('/y', encode_float64(4.0), 40)  # every write checks the age too
+    assert messages_on_disk(path) == 4
+    bag.close()
+    assert messages_on_disk(path) == 4
 
 
 def test_zstd_bag_reads_back_smaller(tmp_path: Path) -> None:
@@ -215,11 +326,12 @@ def test_batch_writes_give_the_same_file_as_single_writes(tmp_path: Path) -> Non
     n = 40_000
     values = np.cos(np.arange(n) * 0.01)
     times = START_NS + np.arange(n, dtype=np.int64) * PERIOD_NS
-    with BagWriter(tmp_path / 'a', file_name='x.mcap', write_metadata_yaml=False) as bag:
+    kw = {'file_name': 'x.mcap', 'write_metadata_yaml': False, 'flush_interval_s': None}
+    with BagWriter(tmp_path / 'a', **kw) as bag:  # type: ignore[arg-type]
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for v, t in zip(values, times):
             bag.write('/y', encode_float64(float(v)), int(t), int(t) - 5)
-    with BagWriter(tmp_path / 'b', file_name='x.mcap', write_metadata_yaml=False) as bag:
+    with BagWriter(tmp_path / 'b', **kw) as bag:  # type: ignore[arg-type]
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         bag.write_float64_values('/y', values[:777], times[:777], times[:777] - 5)
         bag.write_float64_values('/y', values[777:], times[777:], times[777:] - 5)

@@ -1,22 +1,21 @@
 """MCAP bags in rosbag2's format: write, read, recover; no rclpy needed.
 
-Modules: `msgdefs` (schema texts, type hashes), `cdr` (Float64 and Clock payloads), `qos`
-(``offered_qos_profiles``), `writer` (`BagWriter`), `reader` (`read_bag`), `recover`.
+Modules: `writer` (`BagWriter`, over mcap's Writer and rosbags' typesys), `reader` (`read_bag`,
+with the numpy fast path `fastread`), `recover`, `cdr` (Float64 and Clock payloads).
 """
 
 from .errors import BagError
-from .qos import Qos
 from .reader import BagContents, TopicData, read_bag
 from .recover import RecoveryReport, recover
-from .writer import BagWriter
+from .writer import BagWriter, offered_qos
 
 __all__ = [
     'BagContents',
     'BagError',
     'BagWriter',
-    'Qos',
     'RecoveryReport',
     'TopicData',
+    'offered_qos',
     'read_bag',
     'recover',
 ]

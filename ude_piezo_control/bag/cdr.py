@@ -1,26 +1,28 @@
-"""Hand-written CDR payloads of the two message types this package records.
+"""CDR payloads of the two message types this package records: decoded here, encoded by rosbags.
 
 A ROS 2 CDR payload starts with the 4-byte encapsulation header ``00 01 00 00`` (CDR, little
-endian, no options); the fields follow, each aligned to its own size counted from the end of
-that header.  For the two types here no padding is ever needed:
+endian, no options); the fields follow without padding for these two types:
 
 - ``std_msgs/msg/Float64``: ``float64 data`` at offset 0, 12 bytes in all;
-- ``rosgraph_msgs/msg/Clock``: ``builtin_interfaces/Time clock`` = ``int32 sec``,
-  ``uint32 nanosec`` at offsets 0 and 4, 12 bytes in all.
+- ``rosgraph_msgs/msg/Clock``: ``int32 sec``, ``uint32 nanosec`` at offsets 0 and 4, 12 bytes.
+
+Decoding is on the read path (numpy over many payloads at once); the few payloads this package
+builds itself (replay's /clock, tests) come from rosbags' ``serialize_cdr``.
 """
 
 from __future__ import annotations
 
 import struct
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
     'CDR_LE_HEADER',
+    'CLOCK_SIZE',
     'CdrError',
     'FLOAT64_SIZE',
-    'CLOCK_SIZE',
     'decode_clock',
     'decode_float64',
     'decode_float64_many',
@@ -33,10 +35,8 @@ __all__ = [
 CDR_LE_HEADER = b'\x00\x01\x00\x00'
 FLOAT64_SIZE = 12
 CLOCK_SIZE = 12
-
 _FLOAT64 = struct.Struct('<4sd')
 _CLOCK = struct.Struct('<4siI')
-_NS_PER_S = 1_000_000_000
 
 
 class CdrError(ValueError):
@@ -53,63 +53,10 @@ def _check(payload: bytes | bytearray | memoryview, size: int, type_name: str) -
         )
 
 
-def encode_float64(value: float) -> bytes:
-    """CDR payload of ``std_msgs/msg/Float64(data=value)``.
-
-    Parameters
-    ----------
-    value : float
-        The ``data`` field.
-
-    Returns
-    -------
-    bytes
-        12 bytes, identical to ``rclpy.serialization.serialize_message``.
-    """
-    return _FLOAT64.pack(CDR_LE_HEADER, value)
-
-
 def decode_float64(payload: bytes | bytearray | memoryview) -> float:
-    """The ``data`` field of a ``std_msgs/msg/Float64`` CDR payload.
-
-    Parameters
-    ----------
-    payload : bytes-like
-        The serialised message.
-
-    Returns
-    -------
-    float
-        The value.
-
-    Raises
-    ------
-    CdrError
-        If the payload is too short or not little-endian CDR.
-    """
+    """The ``data`` field of a ``std_msgs/msg/Float64`` CDR payload (CdrError if it is not one)."""
     _check(payload, FLOAT64_SIZE, 'std_msgs/msg/Float64')
     return float(_FLOAT64.unpack_from(payload)[1])
-
-
-def encode_float64_many(values: NDArray[np.float64]) -> list[bytes]:
-    """CDR payloads of many ``std_msgs/msg/Float64`` messages at once.
-
-    Parameters
-    ----------
-    values : ndarray of float64, shape (n,)
-        The ``data`` fields.
-
-    Returns
-    -------
-    list of bytes
-        One 12-byte payload per value.
-    """
-    flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
-    rows = np.empty((flat.size, FLOAT64_SIZE), dtype=np.uint8)
-    rows[:, :4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
-    rows[:, 4:] = flat.view(np.uint8).reshape(-1, 8)
-    blob = rows.tobytes()
-    return [blob[i : i + FLOAT64_SIZE] for i in range(0, len(blob), FLOAT64_SIZE)]
 
 
 def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
@@ -132,7 +79,7 @@ def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
     CdrError
         If the length does not match or a header is not little-endian CDR.
     """
-    if len(payloads) != count * FLOAT64_SIZE:
+    if count < 0 or len(payloads) != count * FLOAT64_SIZE:
         raise CdrError(
             f'{len(payloads)} bytes cannot hold {count} Float64 payloads of {FLOAT64_SIZE} bytes'
         )
@@ -143,67 +90,46 @@ def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
     return rows[:, 4:].copy().view('<f8').reshape(count).astype(np.float64)
 
 
-def encode_clock(sec: int, nanosec: int) -> bytes:
-    """CDR payload of ``rosgraph_msgs/msg/Clock(clock=Time(sec=sec, nanosec=nanosec))``.
-
-    Parameters
-    ----------
-    sec : int
-        Seconds, an int32.
-    nanosec : int
-        Nanoseconds, a uint32 (a valid time has it in ``[0, 1e9)``).
-
-    Returns
-    -------
-    bytes
-        12 bytes, identical to ``rclpy.serialization.serialize_message``.
-
-    Raises
-    ------
-    CdrError
-        If a field is outside its integer range.
-    """
-    try:
-        return _CLOCK.pack(CDR_LE_HEADER, sec, nanosec)
-    except struct.error as exc:
-        raise CdrError(f'Clock(sec={sec}, nanosec={nanosec}): {exc}') from None
-
-
-def encode_clock_ns(time_ns: int) -> bytes:
-    """CDR payload of a ``rosgraph_msgs/msg/Clock`` holding a time given in nanoseconds.
-
-    Parameters
-    ----------
-    time_ns : int
-        Time in nanoseconds; split as ROS does (floor seconds, non-negative nanoseconds).
-
-    Returns
-    -------
-    bytes
-        12 bytes.
-    """
-    sec, nanosec = divmod(int(time_ns), _NS_PER_S)
-    return encode_clock(sec, nanosec)
-
-
 def decode_clock(payload: bytes | bytearray | memoryview) -> tuple[int, int]:
-    """The ``(sec, nanosec)`` fields of a ``rosgraph_msgs/msg/Clock`` CDR payload.
-
-    Parameters
-    ----------
-    payload : bytes-like
-        The serialised message.
-
-    Returns
-    -------
-    tuple of int
-        ``(sec, nanosec)``.
-
-    Raises
-    ------
-    CdrError
-        If the payload is too short or not little-endian CDR.
-    """
+    """``(sec, nanosec)`` of a ``rosgraph_msgs/msg/Clock`` CDR payload (CdrError if not one)."""
     _check(payload, CLOCK_SIZE, 'rosgraph_msgs/msg/Clock')
     _, sec, nanosec = _CLOCK.unpack_from(payload)
     return int(sec), int(nanosec)
+
+
+def _serialize(message: Any, type_name: str) -> bytes:
+    from .writer import _typestore
+
+    try:
+        return bytes(_typestore().serialize_cdr(message, type_name))
+    except struct.error as exc:
+        raise CdrError(f'{message}: {exc}') from None
+
+
+def encode_float64(value: float) -> bytes:
+    """CDR payload of ``std_msgs/msg/Float64(data=value)`` (rosbags' serializer)."""
+    from .writer import _typestore
+
+    return _serialize(
+        _typestore().types['std_msgs/msg/Float64'](data=value), 'std_msgs/msg/Float64'
+    )
+
+
+def encode_float64_many(values: NDArray[np.float64]) -> list[bytes]:
+    """`encode_float64` of every value."""
+    return [encode_float64(v) for v in np.asarray(values, dtype=np.float64).reshape(-1).tolist()]
+
+
+def encode_clock(sec: int, nanosec: int) -> bytes:
+    """CDR payload of ``rosgraph_msgs/msg/Clock`` (rosbags' serializer; CdrError out of range)."""
+    from .writer import _typestore
+
+    types = _typestore().types
+    stamp = types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    return _serialize(types['rosgraph_msgs/msg/Clock'](clock=stamp), 'rosgraph_msgs/msg/Clock')
+
+
+def encode_clock_ns(time_ns: int) -> bytes:
+    """`encode_clock` of a time in ns, split as ROS does (floor seconds, nanosec in [0, 1e9))."""
+    sec, nanosec = divmod(int(time_ns), 1_000_000_000)
+    return encode_clock(sec, nanosec)

@@ -27,15 +27,17 @@ from functools import lru_cache
 from typing import Any, BinaryIO, Callable, Mapping, Sequence
 
 import numpy as np
+from mcap.opcode import Opcode
 from numpy.typing import NDArray
 
-from .mcap_records import OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_SCHEMA, RECORD_PREFIX
+OP_CHANNEL, OP_CHUNK = int(Opcode.CHANNEL), int(Opcode.CHUNK)
+OP_MESSAGE, OP_SCHEMA = int(Opcode.MESSAGE), int(Opcode.SCHEMA)
 
 __all__ = ['Piece', 'Unsupported', 'read_messages']
 
 # opcode, length | channel id, sequence, log time, publish time: the fixed part of a message
 _MESSAGE_FIXED = 22
-_HEAD = RECORD_PREFIX  # '<BQ'
+_HEAD = struct.Struct('<BQ')  # opcode, record length
 _CHUNK_FIXED = struct.Struct('<QQQII')  # start, end, uncompressed size, crc, compression length
 _U64 = struct.Struct('<Q')
 # Message records looked at one by one before a run is tried: a period of up to half this many

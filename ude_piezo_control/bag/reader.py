@@ -30,8 +30,9 @@ from numpy.typing import NDArray
 
 from . import cdr, fastread
 from .errors import BagError
-from .mcap_records import MAGIC
 from .writer import PARAMETERS_METADATA, VERSION_METADATA
+
+MAGIC = b'\x89MCAP0\r\n'
 
 __all__ = [
     'BagContents',

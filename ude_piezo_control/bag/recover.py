@@ -27,17 +27,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .errors import BagError
-from .mcap_records import (
-    MAGIC,
-    OP_CHANNEL,
-    OP_CHUNK,
-    OP_FOOTER,
-    OP_HEADER,
-    OP_MESSAGE,
-    OP_METADATA,
-    OP_SCHEMA,
-    RECORD_PREFIX,
-)
+from .fastread import OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_SCHEMA
+from .reader import MAGIC
 from .writer import (
     PROGRESS_SUFFIX,
     VERSION_METADATA,
@@ -47,6 +38,9 @@ from .writer import (
 )
 
 __all__ = ['RecoveryReport', 'recover']
+
+OP_HEADER, OP_FOOTER, OP_METADATA = 0x01, 0x02, 0x0C
+RECORD_PREFIX = struct.Struct('<BQ')
 
 # A length beyond this cannot be a record this package (or rosbag2) writes; it means the
 # length field itself is garbage, and nothing after it can be framed.

@@ -1,41 +1,46 @@
-"""Write rosbag2 bag directories (one MCAP file plus ``metadata.yaml``) the way rosbag2 does.
+"""Write rosbag2 bag directories (one MCAP file plus ``metadata.yaml``) through the libraries.
 
-Layout of a bag written here (``<dir>`` = the directory's name)::
+Layout (``<dir>`` = the directory's name)::
 
     <dir>/<dir>_0.mcap                  profile ros2, ros2msg schemas, cdr channels
     <dir>/metadata.yaml                 rosbag2_bagfile_information, version 9 (on close)
     <dir>/<dir>_0.mcap.progress.json    message counts while writing; removed on close
 
-Schemas, channels and metadata records go into the data section outside chunks, as soon as they
-are added, so that a file whose writer was killed still names its topics; messages are grouped
-in chunks of about 768 KiB, each written with its message indexes in one ``write`` call, so a
-SIGKILL loses at most the open chunk (see `ude_piezo_control.bag.recover`).
+The records are written by ``mcap.writer.Writer``; schema texts and RIHS01 type hashes come from
+``rosbags.typesys`` (``generate_msgdef``, ``hash_rihs01`` of the Jazzy store), QoS profiles are
+``rosbags.interfaces.Qos`` dumped by rosbags' ``dump_qos_v9``.  Why not ``rosbags.rosbag2.Writer``
+(which would need no code of ours at all): its MCAP storage writes metadata records only in
+``close()``, so the run info would not survive a SIGKILL; it writes ``publish_time = log_time``,
+no ``topic_type_hash`` channel metadata, no chunk CRCs, and closes chunks at a fixed 1 MiB.  With
+``mcap``'s Writer the run info is a metadata record written and flushed when the bag opens.
+
+What is ours: the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.
+Messages of the open chunk are held here and handed to mcap when the chunk closes, sorted by log
+time if they arrived out of order (so that mcap's message indexes are sorted, as the MCAP spec's
+indexed readers expect).  A chunk closes when its message records reach ``chunk_size`` bytes
+(768 KiB, rosbag2's default) or ``flush_interval_s`` after the chunk's first message, whichever
+comes first; so a SIGKILL loses at most the open chunk: at most ``chunk_size`` bytes of message
+records and at most ``flush_interval_s`` of recording (see `ude_piezo_control.bag.recover`).
+Schemas and channels sit in the first chunk (mcap's Writer puts them into the open chunk).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
-import struct
 import time
-import zlib
+from functools import lru_cache
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 import yaml
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-from . import mcap_records as rec
-from .cdr import CDR_LE_HEADER
 from .errors import BagError
-from .msgdefs import message_definition, split_type_name, type_hash
-from .qos import Qos, serialize_qos_profiles
-
-#: The offered QoS recorded for a topic when none is given (`Qos` defaults).
-DEFAULT_QOS = Qos()
 
 __all__ = [
     'BagWriter',
@@ -44,6 +49,8 @@ __all__ = [
     'PROGRESS_SUFFIX',
     'VERSION_METADATA',
     'bag_file_name',
+    'offered_qos',
+    'qos_text',
     'write_metadata_yaml',
 ]
 
@@ -51,20 +58,79 @@ DEFAULT_CHUNK_SIZE = 768 * 1024
 PARAMETERS_METADATA = 'ude_piezo_control.parameters'
 VERSION_METADATA = 'ude_piezo_control.version'
 PROGRESS_SUFFIX = '.progress.json'
-
-_LIBRARY = 'ude_piezo_control.bag'
-_ROS_DISTRO = 'jazzy'
-_METADATA_VERSION = 9
-# opcode, record length, channel id, sequence, log time, publish time
-_MESSAGE_PREFIX = struct.Struct('<BQHIQQ')
-_MESSAGE_FIXED = _MESSAGE_PREFIX.size - rec.RECORD_PREFIX.size
-_NO_TIME = 2**64
-_PROGRESS_EVERY = 1024
+_MESSAGE_OVERHEAD = 31  # opcode, length, channel, sequence, log and publish time
+_U64 = 2**64
 
 
 def bag_file_name(directory: str | Path) -> str:
     """Name rosbag2 gives the first (and here only) file of a bag directory: ``<dir>_0.mcap``."""
     return f'{Path(directory).resolve().name}_0.mcap'
+
+
+def offered_qos(
+    depth: int = 10,
+    reliability: str = 'reliable',
+    durability: str = 'volatile',
+    history: str = 'keep_last',
+) -> Any:
+    """A ``rosbags.interfaces.Qos`` as an rclpy publisher offers it (no deadline, lifespan, lease).
+
+    Parameters
+    ----------
+    depth : int
+        History depth.
+    reliability, durability, history : str
+        Policy names as rosbag2 writes them (``reliable``, ``best_effort``, ``volatile``, ...).
+
+    Returns
+    -------
+    rosbags.interfaces.Qos
+        The profile.
+    """
+    from rosbags import interfaces as i
+
+    infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
+
+    def policy(kind: Any, field: str, name: str) -> Any:
+        try:
+            return kind[name.upper()]
+        except KeyError:
+            known = ', '.join(m.lower() for m in kind.__members__)
+            raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}') from None
+
+    if depth < 0:
+        raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
+    return i.Qos(
+        policy(i.QosHistory, 'history', history),
+        int(depth),
+        policy(i.QosReliability, 'reliability', reliability),
+        policy(i.QosDurability, 'durability', durability),
+        infinite,
+        infinite,
+        i.QosLiveliness.AUTOMATIC,
+        infinite,
+        False,
+    )
+
+
+def _dump_yaml(data: Any) -> str:
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False, width=math.inf)
+
+
+def qos_text(profiles: Any) -> str:
+    """The ``offered_qos_profiles`` channel metadata string of one Qos or a sequence of them."""
+    from rosbags.interfaces import Qos
+    from rosbags.rosbag2.metadata import dump_qos_v9
+
+    items = [profiles] if isinstance(profiles, Qos) else list(profiles)
+    return _dump_yaml(dump_qos_v9(items)).strip() if items else ''
+
+
+@lru_cache(maxsize=1)
+def _typestore() -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
 def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
@@ -83,42 +149,50 @@ def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
         The file written.
     """
     target = Path(directory) / 'metadata.yaml'
-    text = yaml.safe_dump(
-        {'rosbag2_bagfile_information': dict(info)},
-        sort_keys=False,
-        default_flow_style=False,
-        width=math.inf,
-    )
     tmp = target.with_name('.metadata.yaml.tmp')
     with open(tmp, 'w', encoding='utf-8') as out:
-        out.write(text)
+        out.write(_dump_yaml({'rosbag2_bagfile_information': dict(info)}))
         out.flush()
         os.fsync(out.fileno())
     os.replace(tmp, target)
     return target
 
 
-class _Channel:
-    __slots__ = ('id', 'topic', 'type_name', 'qos', 'type_hash', 'count', 'index', 'index_parts')
+class _Sink:
+    """The file as mcap's Writer sees it: whole writes, a position, OSError passed on."""
 
-    def __init__(
-        self, channel_id: int, topic: str, type_name: str, qos: str, type_hash_: str
-    ) -> None:
-        self.id = channel_id
-        self.topic = topic
-        self.type_name = type_name
-        self.qos = qos
-        self.type_hash = type_hash_
-        self.count = 0
-        # (log_time, offset) pairs of the open chunk, flat; batches append whole arrays.
-        self.index: list[int] = []
-        self.index_parts: list[NDArray[np.uint64]] = []
+    def __init__(self, file: Any) -> None:
+        self.file = file
+        self.pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data).cast('B')
+        size = view.nbytes
+        while view:
+            written = self.file.write(view)
+            if written is None:
+                raise OSError(errno.EAGAIN, 'non-blocking write refused')
+            view = view[written:]
+        self.pos += size
+        return size
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+
+class _Topic:
+    __slots__ = ('id', 'name', 'type_name', 'qos', 'hash', 'count')
+
+    def __init__(self, channel_id: int, name: str, type_name: str, qos: str, digest: str) -> None:
+        self.id, self.name, self.type_name = channel_id, name, type_name
+        self.qos, self.hash, self.count = qos, digest, 0
 
 
 def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
+    if isinstance(value, (np.generic, np.ndarray)):
         return value.tolist()
     if isinstance(value, Path):
         return str(value)
@@ -134,7 +208,7 @@ class BagWriter:
         Bag directory; created if missing.  It must not already hold the bag file or a
         ``metadata.yaml``.
     chunk_size : int
-        Chunk size in bytes at which a chunk is closed and written (rosbag2: 768 KiB).
+        Bytes of message records at which a chunk is closed (rosbag2: 768 KiB).
     compression : {None, 'zstd'}
         Chunk compression; rosbag2's default is none.
     custom_data : mapping of str to str, optional
@@ -144,17 +218,20 @@ class BagWriter:
     write_metadata_yaml : bool
         Write ``metadata.yaml`` on close (False leaves a bare, finished ``.mcap`` file).
     progress_interval_s : float or None
-        How often (at most) the per-topic message counts are written to the progress file, so
-        that `recover` can tell how many messages a killed writer lost; None disables it.
+        How often (at most) the per-topic message counts go to the progress file, so that
+        `recover` can tell how many messages a killed writer lost; None disables it.
     listed_file_name : str, optional
-        File name to list in the bag information (``relative_file_paths``, ``files``) when the
-        file will be renamed after closing (as `recover` does); default the real name.
+        File name to list in ``metadata.yaml`` when the file is renamed after closing (as
+        `recover` does); default the real name.
+    flush_interval_s : float or None
+        Close the open chunk this long after its first message even if it is small (checked
+        on `write` and `flush_if_due`); None: only by size.
 
     Examples
     --------
     >>> with BagWriter(tmp / 'run') as bag:                       # doctest: +SKIP
     ...     bag.add_topic('/y', 'std_msgs/msg/Float64')
-    ...     bag.write('/y', encode_float64(1e-6), log_time_ns=10, publish_time_ns=9)
+    ...     bag.write('/y', payload, log_time_ns=10, publish_time_ns=9)
     """
 
     def __init__(
@@ -168,61 +245,58 @@ class BagWriter:
         write_metadata_yaml: bool = True,
         progress_interval_s: float | None = 0.5,
         listed_file_name: str | None = None,
+        flush_interval_s: float | None = 1.0,
     ) -> None:
+        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
         if chunk_size < 1:
             raise ValueError(f'chunk_size = {chunk_size!r}: must be >= 1 byte')
         if compression not in (None, '', 'zstd'):
             raise ValueError(f"compression = {compression!r}: must be None or 'zstd'")
-        if progress_interval_s is not None and not progress_interval_s > 0:
-            raise ValueError(f'progress_interval_s = {progress_interval_s!r}: must be > 0 or None')
+        for name, value in (('progress', progress_interval_s), ('flush', flush_interval_s)):
+            if value is not None and not value > 0:
+                raise ValueError(f'{name}_interval_s = {value!r}: must be > 0 or None')
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / (file_name or bag_file_name(self.directory))
         self.metadata_path = self.directory / 'metadata.yaml'
         self.progress_path = self.path.with_name(self.path.name + PROGRESS_SUFFIX)
         self._listed_name = listed_file_name or self.path.name
-        self._info: dict[str, Any] | None = None
         if write_metadata_yaml and self.metadata_path.exists():
             raise BagError(self.metadata_path, 'already exists; refusing to overwrite a bag')
-        self.custom_data: dict[str, str] = dict(custom_data or {})
-        self._chunk_size = int(chunk_size)
-        self._compression = 'zstd' if compression == 'zstd' else ''
-        self._compress: Callable[[bytes], bytes] | None = None
-        if self._compression:
-            import zstandard
-
-            self._compress = zstandard.ZstdCompressor().compress
-        self._write_yaml = write_metadata_yaml
-        self._progress_interval_ns = (
-            None if progress_interval_s is None else int(progress_interval_s * 1e9)
-        )
-        self._next_progress_ns = 0
         try:
             self._file = open(self.path, 'xb', buffering=0)
         except FileExistsError:
             raise BagError(self.path, 'already exists; refusing to overwrite a bag') from None
-        self._pos = 0
-        self._closed = False
+        self.custom_data: dict[str, str] = dict(custom_data or {})
+        self._write_yaml = write_metadata_yaml
+        self._chunk_size = int(chunk_size)
+        self._progress_ns = None if progress_interval_s is None else int(progress_interval_s * 1e9)
+        self._flush_ns = None if flush_interval_s is None else int(flush_interval_s * 1e9)
         #: The first write error (a `BagError` naming the bag); nothing is written after it.
         self.error: BagError | None = None
         #: When True, `write` after a failed write returns instead of raising, so that a
         #: subscription callback does not die mid-sample; whoever runs the recorder checks
         #: `error` (the graph runner does, between spins).
         self.defer_errors = False
-        self._schemas: dict[str, tuple[int, bytes]] = {}
-        self._channels: list[_Channel] = []
-        self._by_topic: dict[str, _Channel] = {}
-        self._metadata_index: list[tuple[int, int, str]] = []
-        self._chunk_index: list[bytes] = []
-        self._buf = bytearray()
-        self._chunk_start = _NO_TIME
-        self._chunk_end = -1
-        self._start = _NO_TIME
-        self._end = -1
-        self._until_progress = _PROGRESS_EVERY
-        self._emit(rec.MAGIC + rec.header('ros2', _LIBRARY))
-
-    # -- context manager -------------------------------------------------------------------------
+        self._closed = False
+        self._info: dict[str, Any] | None = None
+        self._topics: dict[str, _Topic] = {}
+        self._lookup = self._topics  # emptied on close
+        self._schemas: dict[str, int] = {}
+        self._pending: list[tuple[int, int, int, int, bytes]] = []
+        self._pending_bytes = 0
+        self._in_order = True
+        self._last_log = -1
+        self._start = self._end = -1
+        self._flush_due = self._progress_due = 0
+        self._sink = _Sink(self._file)
+        self._mcap = Writer(
+            self._sink,  # type: ignore[arg-type]
+            chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
+            compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
+        )
+        self._io(self._mcap.start, 'ros2', f'ude_piezo_control.bag, {LIBRARY_IDENTIFIER}')
 
     def __enter__(self) -> BagWriter:
         return self
@@ -233,8 +307,7 @@ class BagWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        # Finish the file even when the body raised: what was written stays readable.
-        self.close()
+        self.close()  # finish the file even when the body raised: what was written stays
 
     # -- registration ----------------------------------------------------------------------------
 
@@ -242,7 +315,7 @@ class BagWriter:
         self,
         name: str,
         type_name: str,
-        qos: Qos | Sequence[Qos] | str = DEFAULT_QOS,
+        qos: Any = None,
         *,
         type_description_hash: str | None = None,
         definition: str | None = None,
@@ -255,13 +328,14 @@ class BagWriter:
         name : str
             Topic name, e.g. ``/plant/y``.
         type_name : str
-            Message type, e.g. ``std_msgs/msg/Float64``.
-        qos : Qos, sequence of Qos, or str
-            Offered QoS profile(s), or an ``offered_qos_profiles`` string already serialised.
+            Message type, e.g. ``std_msgs/msg/Float64`` (``std_msgs/Float64`` is accepted).
+        qos : rosbags.interfaces.Qos, sequence of them, or str, optional
+            Offered QoS profile(s), or an ``offered_qos_profiles`` string already serialised;
+            default `offered_qos` ().
         type_description_hash : str, optional
-            RIHS01 hash; default from `msgdefs.type_hash`.
+            RIHS01 hash; default rosbags' ``hash_rihs01`` of the type (``''`` if unknown).
         definition : str, optional
-            Schema text; default the ``ros2msg`` text from `msgdefs.message_definition`.
+            Schema text; default rosbags' ``generate_msgdef`` of the type (``ros2msg``).
         definition_encoding : str
             Schema encoding of ``definition`` (``ros2msg``, ``ros2idl``); used only with it.
 
@@ -273,44 +347,44 @@ class BagWriter:
         Raises
         ------
         ValueError
-            If the topic is already registered or the writer is closed.
-        MessageDefinitionError
-            If no definition of the type is found and none is given.
+            If the topic is already registered, the writer is closed, or the type is not in
+            rosbags' Jazzy store and no definition is given.
         """
         self._check_open()
         if not name:
             raise ValueError('topic name must not be empty')
-        if name in self._by_topic:
+        if name in self._topics:
             raise ValueError(f'topic {name!r} is already registered')
-        package, namespace, short = split_type_name(type_name)
-        full_type = f'{package}/{namespace}/{short}'
-        if full_type not in self._schemas:
+        parts = type_name.split('/')
+        if len(parts) == 2:
+            parts.insert(1, 'msg')
+        full = '/'.join(parts)
+        if len(parts) != 3 or not all(parts):
+            raise ValueError(f'type {type_name!r}: expected package/msg/Name')
+        store = _typestore()
+        known = full in store.types
+        if definition is None and not known:
+            raise ValueError(f"type {full!r} is not in rosbags' Jazzy store; give its definition")
+        if full not in self._schemas:
             if definition is None:
-                text, encoding = message_definition(full_type), 'ros2msg'
-            else:
-                text, encoding = definition, definition_encoding
-            schema_id = len(self._schemas) + 1
-            data = rec.schema(schema_id, full_type, encoding, text.encode('utf-8'))
-            self._schemas[full_type] = (schema_id, data)
-            self._emit(data)
-        schema_id = self._schemas[full_type][0]
-        qos_text = (
-            qos
-            if isinstance(qos, str)
-            else serialize_qos_profiles(qos if isinstance(qos, Qos) else list(qos))
-        )
-        digest = (
-            type_description_hash if type_description_hash is not None else type_hash(full_type)
-        )
-        channel = _Channel(len(self._channels) + 1, name, full_type, qos_text, digest)
-        self._channels.append(channel)
-        self._by_topic[name] = channel
-        self._emit(self._channel_record(channel))
+                definition, definition_encoding = store.generate_msgdef(full, ros_version=2)
+                definition_encoding = 'ros2msg'
+            data = definition.encode('utf-8')
+            self._schemas[full] = self._io(
+                self._mcap.register_schema, full, definition_encoding, data
+            )
+        digest = type_description_hash
+        if digest is None:
+            digest = store.hash_rihs01(full) if known else ''
+        text = qos if isinstance(qos, str) else qos_text(offered_qos() if qos is None else qos)
+        meta = {'offered_qos_profiles': text, 'topic_type_hash': digest}
+        channel_id = self._io(self._mcap.register_channel, name, 'cdr', self._schemas[full], meta)
+        self._topics[name] = _Topic(channel_id, name, full, text, digest)
         self._write_progress()
-        return channel.id
+        return int(channel_id)
 
     def add_metadata(self, name: str, entries: Mapping[str, str]) -> None:
-        """Write an MCAP metadata record (a named string-to-string map).
+        """Write an MCAP metadata record (a named string-to-string map) to the file now.
 
         Parameters
         ----------
@@ -322,10 +396,10 @@ class BagWriter:
         self._check_open()
         if name == 'rosbag2':
             raise ValueError("metadata record name 'rosbag2' is reserved for the bag writer")
-        self._add_metadata(name, entries)
+        self._io(self._mcap.add_metadata, name, {str(k): str(v) for k, v in entries.items()})
 
     def write_run_info(self, parameters: Mapping[str, Any], package_version: str) -> None:
-        """Store the run's parameters and the package version in the bag.
+        """Store the run's parameters and the package version in the bag, at once.
 
         Parameters
         ----------
@@ -336,9 +410,9 @@ class BagWriter:
 
         Notes
         -----
-        Written as metadata record `PARAMETERS_METADATA` (each value JSON-encoded under its key)
-        and `VERSION_METADATA` (``package_version``); the version also goes into
-        ``custom_data`` of ``metadata.yaml`` so that ``ros2 bag info`` shows it.
+        Metadata records `PARAMETERS_METADATA` (each value JSON-encoded under its key) and
+        `VERSION_METADATA` (``package_version``), in the file as soon as this returns, so they
+        survive a SIGKILL of the writer; the version also goes into ``custom_data``.
         """
         entries = {
             str(k): json.dumps(v, sort_keys=True, default=_jsonable) for k, v in parameters.items()
@@ -356,151 +430,53 @@ class BagWriter:
         log_time_ns: int,
         publish_time_ns: int | None = None,
     ) -> None:
-        """Append one serialised message.
+        """Append one message (its CDR payload bytes, unchanged).
 
         Parameters
         ----------
         topic : str
             A registered topic.
         data : bytes-like
-            The CDR payload.
+            The serialised message.
         log_time_ns : int
             Receive time, ns (uint64).
         publish_time_ns : int, optional
-            Send time, ns; defaults to ``log_time_ns``.
+            Send time, ns; default ``log_time_ns``.
 
         Raises
         ------
         ValueError
             If the topic is unknown, the writer closed, or a time is not a uint64.
+        BagError
+            If writing failed now or before (unless `defer_errors`).
         """
         if self.error is not None:
             if self.defer_errors:
                 return
             raise self.error
         try:
-            channel = self._by_topic[topic]
+            topic_ = self._lookup[topic]
         except KeyError:
             raise self._unknown(topic) from None
-        if publish_time_ns is None:
-            publish_time_ns = log_time_ns
-        buf = self._buf
-        offset = len(buf)
-        try:
-            buf += _MESSAGE_PREFIX.pack(
-                rec.OP_MESSAGE,
-                _MESSAGE_FIXED + len(data),
-                channel.id,
-                channel.count & 0xFFFFFFFF,
-                log_time_ns,
-                publish_time_ns,
-            )
-        except struct.error:
+        pub = log_time_ns if publish_time_ns is None else publish_time_ns
+        if not (0 <= log_time_ns < _U64 and 0 <= pub < _U64):
             raise ValueError(
                 f'{topic}: times must be uint64 nanoseconds, got log_time_ns='
                 f'{log_time_ns!r}, publish_time_ns={publish_time_ns!r}'
-            ) from None
-        buf += data
-        channel.index += (log_time_ns, offset)
-        channel.count += 1
-        if log_time_ns < self._chunk_start:
-            self._chunk_start = log_time_ns
-        if log_time_ns > self._chunk_end:
-            self._chunk_end = log_time_ns
-        if len(buf) >= self._chunk_size:
-            try:
-                self._finish_chunk()
-            except BagError:
-                if not self.defer_errors:
-                    raise
-                return
-        self._until_progress -= 1
-        if not self._until_progress:
-            self._until_progress = _PROGRESS_EVERY
-            self._maybe_write_progress()
-
-    def write_fixed_size(
-        self,
-        topic: str,
-        payloads: ArrayLike,
-        log_time_ns: ArrayLike,
-        publish_time_ns: ArrayLike | None = None,
-    ) -> None:
-        """Append many messages whose payloads all have the same size (vectorised).
-
-        Parameters
-        ----------
-        topic : str
-            A registered topic.
-        payloads : array_like of uint8, shape (n, k)
-            One CDR payload per row.
-        log_time_ns : array_like of int, shape (n,)
-            Receive times, ns, each >= 0.
-        publish_time_ns : array_like of int, shape (n,), optional
-            Send times, ns; default ``log_time_ns``.
-
-        Notes
-        -----
-        Gives the same file as ``n`` calls of `write` (same chunk boundaries), faster.
-        """
-        try:
-            channel = self._by_topic[topic]
-        except KeyError:
-            raise self._unknown(topic) from None
-        rows = np.ascontiguousarray(payloads, dtype=np.uint8)
-        if rows.ndim != 2:
-            raise ValueError(f'{topic}: payloads must have shape (n, k), got {rows.shape}')
-        n, k = rows.shape
-        log = self._times(topic, 'log_time_ns', log_time_ns, n)
-        pub = (
-            log
-            if publish_time_ns is None
-            else self._times(topic, 'publish_time_ns', publish_time_ns, n)
-        )
-        if n == 0:
-            return
-        size = _MESSAGE_PREFIX.size + k
-        layout = np.dtype(
-            [
-                ('op', 'u1'),
-                ('length', '<u8'),
-                ('channel', '<u2'),
-                ('sequence', '<u4'),
-                ('log', '<u8'),
-                ('pub', '<u8'),
-                ('data', 'u1', (k,)),
-            ]
-        )
-        records = np.empty(n, dtype=layout)
-        records['op'] = rec.OP_MESSAGE
-        records['length'] = _MESSAGE_FIXED + k
-        records['channel'] = channel.id
-        records['sequence'] = (
-            np.arange(n, dtype=np.uint64) + np.uint64(channel.count)
-        ) & np.uint64(0xFFFFFFFF)
-        records['log'] = log
-        records['pub'] = pub
-        records['data'] = rows
-        blob = memoryview(records.tobytes())
-        done = 0
-        while done < n:
-            room = self._chunk_size - len(self._buf)
-            take = min(n - done, max(1, -(-room // size)))
-            offset = len(self._buf)
-            self._buf += blob[done * size : (done + take) * size]
-            part_log = log[done : done + take]
-            offsets = np.arange(take, dtype=np.uint64) * np.uint64(size) + np.uint64(offset)
-            if channel.index:
-                channel.index_parts.append(np.array(channel.index, dtype=np.uint64))
-                channel.index = []
-            channel.index_parts.append(np.column_stack((part_log, offsets)).reshape(-1))
-            channel.count += take
-            self._chunk_start = min(self._chunk_start, int(part_log.min()))
-            self._chunk_end = max(self._chunk_end, int(part_log.max()))
-            done += take
-            if len(self._buf) >= self._chunk_size:
-                self._finish_chunk()
-        self._maybe_write_progress()
+            )
+        if log_time_ns < self._last_log:
+            self._in_order = False
+        self._last_log = log_time_ns
+        payload = bytes(data)
+        if not self._pending:
+            self._flush_due = time.monotonic_ns() + (self._flush_ns or 0)
+        self._pending.append((log_time_ns, topic_.id, pub, topic_.count & 0xFFFFFFFF, payload))
+        topic_.count += 1
+        self._pending_bytes += _MESSAGE_OVERHEAD + len(payload)
+        if self._pending_bytes >= self._chunk_size:
+            self._deferred(self._close_chunk)
+        elif self._flush_ns is not None or self._progress_ns is not None:
+            self._deferred(self.flush_if_due)
 
     def write_float64_values(
         self,
@@ -509,7 +485,7 @@ class BagWriter:
         log_time_ns: ArrayLike,
         publish_time_ns: ArrayLike | None = None,
     ) -> None:
-        """Append many ``std_msgs/msg/Float64`` messages given as numbers (vectorised).
+        """Append many ``std_msgs/msg/Float64`` messages given as numbers (same file as `write`).
 
         Parameters
         ----------
@@ -518,40 +494,51 @@ class BagWriter:
         values : array_like of float, shape (n,)
             The ``data`` fields.
         log_time_ns, publish_time_ns : array_like of int, shape (n,)
-            As in `write_fixed_size`.
+            Receive and send times, ns (integers >= 0); publish default ``log_time_ns``.
         """
         flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
-        rows = np.empty((flat.size, 12), dtype=np.uint8)
-        rows[:, :4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
-        rows[:, 4:] = flat.view(np.uint8).reshape(-1, 8)
-        self.write_fixed_size(topic, rows, log_time_ns, publish_time_ns)
+        n = flat.size
+        log = self._times(topic, 'log_time_ns', log_time_ns, n)
+        pub = (
+            log
+            if publish_time_ns is None
+            else self._times(topic, 'publish_time_ns', publish_time_ns, n)
+        )
+        serialize = _typestore().serialize_cdr
+        float64 = _typestore().types['std_msgs/msg/Float64']
+        for v, t, p in zip(flat.tolist(), log, pub):
+            self.write(topic, serialize(float64(data=v), 'std_msgs/msg/Float64'), t, p)
+
+    def flush_if_due(self) -> None:
+        """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
+        self._check_open()
+        now = time.monotonic_ns()
+        if self._pending and self._flush_ns is not None and now >= self._flush_due:
+            self._close_chunk()
+        elif self._progress_ns is not None and now >= self._progress_due:
+            self._write_progress(now)
 
     def checkpoint(self) -> None:
-        """Write the progress file now, without closing the open chunk.
-
-        After a crash, `recover` compares these counts with what it could read back.  Does
-        nothing if the writer was made with ``progress_interval_s=None``.
-        """
+        """Write the progress file now, without closing the open chunk."""
         self._check_open()
         self._write_progress()
 
     def flush(self) -> None:
         """Write the open chunk (even if small) and the progress file now."""
         self._check_open()
-        self._finish_chunk()
-        self._write_progress()
+        self._close_chunk()
 
     # -- state -----------------------------------------------------------------------------------
 
     @property
     def counts(self) -> dict[str, int]:
-        """Messages written so far, per topic."""
-        return {c.topic: c.count for c in self._channels}
+        """Messages written so far (including the open chunk's), per topic."""
+        return {t.name: t.count for t in self._topics.values()}
 
     @property
     def message_count(self) -> int:
         """Messages written so far, all topics."""
-        return sum(c.count for c in self._channels)
+        return sum(t.count for t in self._topics.values())
 
     @property
     def closed(self) -> bool:
@@ -561,41 +548,31 @@ class BagWriter:
     # -- closing ---------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Write the last chunk, the summary and footer, then ``metadata.yaml``; idempotent."""
+        """Write the last chunk, the ``rosbag2`` record, summary and footer, ``metadata.yaml``.
+
+        Idempotent.  After a write error only the file is closed (left for `recover`).
+        """
         if self._closed:
             return
-        if self.error is not None:
-            # Nothing more can be written: leave the file (and its progress file) for `recover`.
-            self._closed = True
-            self._by_topic = {}
-            self._file.close()
-            return
         try:
-            self._finish_chunk()
-            info = self._bag_information()
-            self._info = info
-            serialized = yaml.safe_dump(
-                info, sort_keys=False, default_flow_style=False, width=math.inf
-            )
-            self._add_metadata('rosbag2', {'serialized_metadata': serialized})
-            self._emit(rec.data_end())
-            self._emit_summary()
-            os.fsync(self._file.fileno())
+            if self.error is None:
+                self._close_chunk()
+                self._info = info = self._bag_information()
+                record = {'serialized_metadata': _dump_yaml(info)}
+                self._io(self._mcap.add_metadata, 'rosbag2', record)
+                self._io(self._mcap.finish)
+                self._io(os.fsync, self._file.fileno())
         finally:
-            self._closed = True
-            self._by_topic = {}
+            self._closed, self._lookup = True, {}
             self._file.close()
+        if self.error is not None:
+            return
         if self._write_yaml:
             write_metadata_yaml(self.directory, info)
         self.progress_path.unlink(missing_ok=True)
 
     def bag_information(self) -> dict[str, Any]:
         """The ``rosbag2_bagfile_information`` mapping written on close.
-
-        Returns
-        -------
-        dict
-            The mapping (also stored in the ``rosbag2`` metadata record).
 
         Raises
         ------
@@ -615,11 +592,11 @@ class BagWriter:
     def _unknown(self, topic: str) -> ValueError:
         if self._closed:
             return ValueError(f'{self.path}: bag writer is closed')
-        known = ', '.join(sorted(self._by_topic)) or 'none'
+        known = ', '.join(sorted(self._topics)) or 'none'
         return ValueError(f'topic {topic!r} is not registered (registered: {known})')
 
     @staticmethod
-    def _times(topic: str, name: str, values: ArrayLike, n: int) -> NDArray[np.uint64]:
+    def _times(topic: str, name: str, values: ArrayLike, n: int) -> list[int]:
         raw = np.asarray(values).reshape(-1)
         if raw.shape != (n,):
             raise ValueError(f'{topic}: {name} has {raw.size} entries, payloads {n}')
@@ -627,33 +604,32 @@ class BagWriter:
             raise ValueError(f'{topic}: {name} must hold integers (ns), got {raw.dtype}')
         if raw.size and raw.dtype.kind == 'i' and int(raw.min()) < 0:
             raise ValueError(f'{topic}: {name} must be >= 0, got {int(raw.min())}')
-        return raw.astype(np.uint64)
+        return [int(x) for x in raw.tolist()]
 
-    def _emit(self, data: bytes | bytearray | memoryview) -> None:
+    def _io(self, action: Any, *args: Any) -> Any:
+        """Run a call that writes to the file; the first OSError becomes `error` (a BagError)."""
         if self.error is not None:
             raise self.error
-        view = memoryview(data)
         try:
-            while view:
-                written = self._file.write(view)
-                if written is None:
-                    raise OSError(f'{self.path}: non-blocking write refused')
-                view = view[written:]
+            return action(*args)
         except OSError as exc:
             self.error = self._write_failure(exc)
             raise self.error from None
-        self._pos += len(data)
+
+    def _deferred(self, action: Any) -> None:
+        try:
+            action()
+        except BagError:
+            if not self.defer_errors:
+                raise
 
     def _write_failure(self, exc: OSError) -> BagError:
         """One line for a failed write: the bag, what it holds, and what to do next."""
-        import errno
-
-        messages = sum(c.count for c in self._channels)
-        samples = (
-            self._by_topic['/displacement'].count if '/displacement' in self._by_topic else None
-        )
+        displacement = self._topics.get('/displacement')
         what = 'disk full' if exc.errno == errno.ENOSPC else 'write failed'
-        held = f'{messages} messages' + (f' ({samples} samples)' if samples is not None else '')
+        held = f'{self.message_count} messages' + (
+            f' ({displacement.count} samples)' if displacement is not None else ''
+        )
         return BagError(
             self.directory,
             f'{what} after {held}: {exc.strerror or exc}; the bag is '
@@ -661,167 +637,73 @@ class BagWriter:
             'room: copy the directory first) rescues every complete chunk',
         )
 
-    def _channel_record(self, channel: _Channel) -> bytes:
-        schema_id = self._schemas[channel.type_name][0]
-        meta = {'offered_qos_profiles': channel.qos, 'topic_type_hash': channel.type_hash}
-        return rec.channel(channel.id, schema_id, channel.topic, 'cdr', meta)
-
-    def _add_metadata(self, name: str, entries: Mapping[str, str]) -> None:
-        data = rec.metadata(name, {str(k): str(v) for k, v in entries.items()})
-        self._metadata_index.append((self._pos, len(data), name))
-        self._emit(data)
-
-    def _finish_chunk(self) -> None:
-        if not self._buf:
-            return
-        records = bytes(self._buf)
-        self._buf = bytearray()
-        payload = self._compress(records) if self._compress is not None else records
-        chunk_offset = self._pos
-        head = rec.chunk_header(
-            self._chunk_start,
-            self._chunk_end,
-            len(records),
-            zlib.crc32(records),
-            self._compression,
-            len(payload),
-        )
-        chunk_length = len(head) + len(payload)
-        parts: list[bytes] = [head, payload]
-        offsets: dict[int, int] = {}
-        position = chunk_offset + chunk_length
-        for channel in self._channels:
-            if not channel.index and not channel.index_parts:
-                continue
-            pieces = channel.index_parts + [np.array(channel.index, dtype=np.uint64)]
-            pairs = np.concatenate(pieces).reshape(-1, 2)
-            if pairs.shape[0] > 1 and bool(np.any(pairs[1:, 0] < pairs[:-1, 0])):
-                pairs = pairs[np.argsort(pairs[:, 0], kind='stable')]
-            index = rec.message_index(channel.id, pairs.astype('<u8').tobytes())
-            offsets[channel.id] = position
-            position += len(index)
-            parts.append(index)
-            channel.index = []
-            channel.index_parts = []
-        index_length = position - chunk_offset - chunk_length
-        self._emit(b''.join(parts))
-        self._chunk_index.append(
-            rec.chunk_index(
-                self._chunk_start,
-                self._chunk_end,
-                chunk_offset,
-                chunk_length,
-                offsets,
-                index_length,
-                self._compression,
-                len(payload),
-                len(records),
-            )
-        )
-        self._start = min(self._start, self._chunk_start)
-        self._end = max(self._end, self._chunk_end)
-        self._chunk_start = _NO_TIME
-        self._chunk_end = -1
-        self._maybe_write_progress()
-
-    def _emit_summary(self) -> None:
-        summary_start = self._pos
-        start, end = (self._start, self._end) if self._end >= 0 else (0, 0)
-        groups: list[tuple[int, bytes]] = [
-            (rec.OP_SCHEMA, b''.join(data for _, data in self._schemas.values())),
-            (rec.OP_CHANNEL, b''.join(self._channel_record(c) for c in self._channels)),
-            (
-                rec.OP_STATISTICS,
-                rec.statistics(
-                    self.message_count,
-                    len(self._schemas),
-                    len(self._channels),
-                    len(self._metadata_index),
-                    len(self._chunk_index),
-                    start,
-                    end,
-                    {c.id: c.count for c in self._channels},
-                ),
-            ),
-            (
-                rec.OP_METADATA_INDEX,
-                b''.join(rec.metadata_index(o, n, name) for o, n, name in self._metadata_index),
-            ),
-            (rec.OP_CHUNK_INDEX, b''.join(self._chunk_index)),
-        ]
-        body = bytearray()
-        offsets = bytearray()
-        for opcode, data in groups:
-            if data:
-                offsets += rec.summary_offset(opcode, summary_start + len(body), len(data))
-                body += data
-        summary_offset_start = summary_start + len(body)
-        body += offsets
-        footer_fields = struct.pack('<QQ', summary_start, summary_offset_start)
-        footer_prefix = rec.RECORD_PREFIX.pack(rec.OP_FOOTER, 20) + footer_fields
-        crc = zlib.crc32(bytes(body) + footer_prefix)
-        self._emit(bytes(body) + footer_prefix + struct.pack('<I', crc) + rec.MAGIC)
+    def _close_chunk(self) -> None:
+        """Hand the open chunk's messages (sorted by log time) to mcap and write the chunk."""
+        pending = self._pending
+        if pending:
+            if not self._in_order:
+                pending.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
+            add = self._mcap.add_message
+            for log, channel_id, pub, sequence, payload in pending:
+                add(channel_id, log, payload, pub, sequence)
+            first, last = pending[0][0], pending[-1][0]
+            self._start = first if self._start < 0 else min(self._start, first)
+            self._end = max(self._end, last)
+            self._pending, self._pending_bytes, self._in_order = [], 0, True
+            self._io(self._mcap.flush)
+        self._write_progress()
 
     def _bag_information(self) -> dict[str, Any]:
         start, end = (self._start, self._end) if self._end >= 0 else (0, 0)
         count = self.message_count
         name = self._listed_name
+        topics = [
+            {
+                'topic_metadata': {
+                    'name': t.name,
+                    'type': t.type_name,
+                    'serialization_format': 'cdr',
+                    'offered_qos_profiles': yaml.safe_load(t.qos) or [],
+                    'type_description_hash': t.hash,
+                },
+                'message_count': t.count,
+            }
+            for t in self._topics.values()
+        ]
+
+        def span() -> dict[str, Any]:  # fresh dicts: no YAML anchors
+            return {
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'duration': {'nanoseconds': end - start},
+            }
+
         return {
-            'version': _METADATA_VERSION,
+            'version': 9,
             'storage_identifier': 'mcap',
-            'duration': {'nanoseconds': end - start},
-            'starting_time': {'nanoseconds_since_epoch': start},
+            **span(),
             'message_count': count,
-            'topics_with_message_count': [
-                {
-                    'topic_metadata': {
-                        'name': c.topic,
-                        'type': c.type_name,
-                        'serialization_format': 'cdr',
-                        'offered_qos_profiles': c.qos,
-                        'type_description_hash': c.type_hash,
-                    },
-                    'message_count': c.count,
-                }
-                for c in self._channels
-            ],
+            'topics_with_message_count': topics,
             'compression_format': '',
             'compression_mode': '',
             'relative_file_paths': [name],
-            'files': [
-                {
-                    'path': name,
-                    'starting_time': {'nanoseconds_since_epoch': start},
-                    'duration': {'nanoseconds': end - start},
-                    'message_count': count,
-                }
-            ],
+            'files': [{'path': name, **span(), 'message_count': count}],
             'custom_data': dict(self.custom_data) or None,
-            'ros_distro': _ROS_DISTRO,
+            'ros_distro': 'jazzy',
         }
 
-    def _maybe_write_progress(self) -> None:
-        if self._progress_interval_ns is None:
-            return
-        now = time.monotonic_ns()
-        if now >= self._next_progress_ns:
-            self._write_progress(now)
-
     def _write_progress(self, now: int | None = None) -> None:
-        if self._progress_interval_ns is None or self._closed:
+        if self._progress_ns is None or self._closed:
             return
         now = time.monotonic_ns() if now is None else now
-        self._next_progress_ns = now + self._progress_interval_ns
+        self._progress_due = now + self._progress_ns
         state = {
             'file': self.path.name,
             'message_counts': self.counts,
-            'bytes_flushed': self._pos,
-            'wall_time_ns': time.time_ns(),
+            'bytes_flushed': self._sink.pos,
         }
         tmp = self.progress_path.with_name('.' + self.progress_path.name + '.tmp')
         try:
             tmp.write_text(json.dumps(state), encoding='utf-8')
             os.replace(tmp, self.progress_path)
         except OSError:
-            # Best effort (a full disk): the last progress file that made it stays.
-            tmp.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)  # best effort (a full disk): the last one stays

@@ -5,7 +5,9 @@ directory (``bag_directory``; MCAP in rosbag2's format, see ``ude_piezo_control.
 are kept in memory for the run's analysis. Receive times: in lockstep the simulated time of the
 latest /clock tick (the recorder subscribes /clock itself), otherwise the wall clock.
 The recorder counts what it received per topic; whoever started the run compares those counts
-with what was published.
+with what was published. A SIGKILLed recorder loses at most the writer's open chunk: 768 KiB of
+message records or one second of recording, whichever is less (``BagWriter.flush_interval_s``,
+checked on every message and by a steady-clock timer every `FLUSH_CHECK_S`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ def message_class(type_name: str) -> Any:
     pkg, _, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
+
+#: How often (steady clock, s) the recorder lets its writer close a chunk that is old enough.
+FLUSH_CHECK_S = 0.25
 
 #: Pass as ``writer`` to let the node open (and close) its own bag at ``bag_directory``.
 OWN_WRITER = object()
@@ -74,9 +79,9 @@ def make_node(
             self.subscriptions_by_topic = {}
             for name, type_name in self.topics:
                 if self.writer is not None:
-                    from ..bag.qos import Qos
+                    from ..bag.writer import offered_qos
 
-                    self.writer.add_topic(name, type_name, Qos(depth=qos.depth, reliability=rel))
+                    self.writer.add_topic(name, type_name, offered_qos(qos.depth, rel))
                 cb = (
                     self._clock_callback(name)
                     if type_name == 'rosgraph_msgs/msg/Clock'
@@ -85,6 +90,12 @@ def make_node(
                 self.subscriptions_by_topic[name] = self.create_subscription(
                     message_class(type_name), name, cb, qos, raw=True
                 )
+            if self.writer is not None and hasattr(self.writer, 'flush_if_due'):
+                # A stalled loop must not keep its last samples in the open chunk forever.
+                from rclpy.clock import Clock, ClockType
+
+                steady = Clock(clock_type=ClockType.STEADY_TIME)
+                self.create_timer(FLUSH_CHECK_S, self._flush_if_due, clock=steady)
 
         def _open_own_bag(self) -> Any:
             from .. import __version__
@@ -97,6 +108,15 @@ def make_node(
             bag.write_run_info({'recorder': self.get_fully_qualified_name()}, __version__)
             self.get_logger().info(f'recording into {directory}')
             return bag
+
+        def _flush_if_due(self) -> None:
+            from ..bag.errors import BagError
+
+            if not self.writer.closed and self.writer.error is None:
+                try:
+                    self.writer.flush_if_due()
+                except BagError:
+                    pass  # kept as writer.error: the next write or the graph runner reports it
 
         def matched(self) -> dict[str, int]:
             """Publishers matched to each subscription."""
