@@ -267,9 +267,7 @@ def test_multi_file_bag(
     with open(d / 'multi_1.mcap', 'wb') as f:
         mw = McapWriter(f, compression=CompressionType.ZSTD)
         mw.start('ros2', 'test')
-        schema = mw.register_schema(
-            'std_msgs/msg/Float64', 'ros2msg', b'float64 data\n'
-        )
+        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg', b'float64 data\n')
         chans = [mw.register_channel('/y', 'cdr', schema) for _ in range(2)]
         for k in range(n):
             mw.add_message(
@@ -334,9 +332,7 @@ def test_mcap_package_writer(
     with open(path, 'wb') as f:
         mw = McapWriter(f, compression=getattr(CompressionType, compression), chunk_size=2000)
         mw.start('ros2', 'test')
-        schema = mw.register_schema(
-            'std_msgs/msg/Float64', 'ros2msg', b'float64 data\n'
-        )
+        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg', b'float64 data\n')
         a = mw.register_channel('/a', 'cdr', schema)
         for k in range(500):
             mw.add_message(a, log_time=k, publish_time=k, data=encode_float64(k), sequence=k)

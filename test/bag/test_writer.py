@@ -177,9 +177,10 @@ def test_metadata_yaml_is_complete_and_matches_channels(sample_bag: Path) -> Non
             assert schema.name == meta['type']
             assert schema.data.decode() == share_definition(meta['type'])
             # metadata.yaml v9 (Jazzy) holds the profiles as a list, the channel as YAML text
-            assert yaml.safe_load(channel.metadata['offered_qos_profiles']) == meta[
-                'offered_qos_profiles'
-            ]
+            assert (
+                yaml.safe_load(channel.metadata['offered_qos_profiles'])
+                == meta['offered_qos_profiles']
+            )
             assert channel.metadata['topic_type_hash'] == meta['type_description_hash']
             assert meta['serialization_format'] == 'cdr'
         records = {m.name: m.metadata for m in reader.iter_metadata()}
