@@ -1,547 +1,520 @@
 #!/usr/bin/env python3
-"""Bag throughput: our recorder and bag reader next to mcap-ros2-support, measured in one run.
+"""Bag throughput next to what a competent user would pick instead, measured in one run.
 
-Three comparisons, each implementation timed in this process on the same data, and a summary
-table with ours / baseline ratios at the end (for rates: ours / baseline, >1 = ours faster;
-for times: baseline / ours, >1 = ours faster). The signals are those of an offline
-``simulate`` of the default configuration (100 kHz, 1100 Hz sine), one message per loop topic
-per sample: ``/clock`` (rosgraph_msgs/Clock, t_k = k T_s) and six std_msgs/Float64 topics.
+Each part prints one ``baseline:`` line saying what it is compared against, then one line per
+implementation; the summary at the end gives ours / baseline (rates: > 1 = ours faster).
 
-1. Recorder throughput, messages/s.
-
-   (a) End to end through ROS, one process, one ``Context``, one ``EventsExecutor``: a publisher
-       node publishes pre-serialised CDR bytes (``publish(bytes)``) on the 7 loop topics with
-       ``loop_qos()``, sample by sample, in bursts of at most ``--burst`` samples per topic; after
-       each burst the executor is spun until the recorder has received everything published,
-       so no KEEP_LAST queue overflows. Recorded counts (the recorder's and the finished file's)
-       must equal the published ones. The clock runs from the first publish to the closed
-       file. Recorders:
-
-       - ours: ``recorder_node.make_node(writer=BagWriter(...), keep=False)`` (raw
-         subscriptions, payload bytes into ``BagWriter.write``);
-       - baseline: a node with the same topics, QoS and lockstep log times whose subscriptions
-         are *not* raw: rclpy deserialises each message into its Python class, and the callback
-         hands it to ``mcap_ros2.writer.Writer.write_message``, which serialises it again
-         (no compression, 768 KiB chunks, as rosbag2 and our writer; CRCs on);
-       - context: a raw-subscription node that only counts (the harness's ceiling).
-
-   (b) The write path alone: ``BagWriter.write`` of pre-serialised payloads vs
-       ``mcap_ros2.writer.Writer.write_message`` of pre-built message objects (rclpy's
-       std_msgs/Float64 and rosgraph_msgs/Clock), the same values and times, 7 topics
-       interleaved sample by sample, including ``close`` / ``finish``.
-
-2. Analysis time of an ``ude-piezo experiment``-style bag of ``--samples`` samples of each of
-   the 7 loop topics (run info of ``node_parameters``, channels with the recorder's QoS, messages
-   interleaved sample by sample with lockstep log times), written with ``BagWriter``:
-   ``ude_piezo_control.analysis.bagrun.analyze(path)`` (which reads the 6 Float64 loop topics)
-   vs ``mcap_ros2.reader.read_ros2_messages`` over the same file decoding every message (all 7
-   topics) and collecting the values of each topic into a numpy array. Both are warmed up on
-   a small bag first; the decoded arrays are checked against the simulated signals.
-
-Bag size: the full 1e6 samples (7e6 messages, 394 MiB; ``--samples 1000000``) make the
-baseline decoder alone take about 130 s on the 2-core machine this was written on (ours: about
-48 s), and the whole script over 4 minutes; the default is therefore ``--samples 500000``
-(3.5e6 messages, 5 s of simulated time), with ``--ros-samples 30000`` and ``--write-samples
-100000``, which keeps the whole script under 3 minutes there. The sizes used are printed.
+write     ``--messages`` pre-serialised std_msgs/Float64 payloads (built once with rosbags'
+          ``serialize_cdr``, 10 us apart) written to a finished file by: our ``BagWriter.write``;
+          ``mcap.writer.Writer.add_message`` (768 KiB chunks, no compression, as rosbag2);
+          ``rosbags.rosbag2.Writer`` (MCAP storage, version 9).  Same bytes, same times; each
+          file's message count is checked.
+read      the file our writer wrote, read back to one float64 array by: our ``read_bag``;
+          ``mcap``'s ``make_reader(f).iter_messages()`` + ``np.frombuffer`` per message;
+          rosbags' ``AnyReader`` (raw messages) + ``np.frombuffer`` per message.  The three
+          arrays must equal what was written.
+ros       end to end through ROS (one process, one EventsExecutor): a publisher node sends
+          ``--ros-samples`` samples of the lockstep loop's four topics (/clock, reference,
+          displacement, voltage) as pre-serialised bytes in bursts; recorders: ours
+          (``recorder_node`` with ``BagWriter``), raw subscriptions whose callbacks call
+          ``mcap.writer.Writer.add_message``, and raw subscriptions that only count (rclpy's
+          ceiling).  Recorded counts must equal the published ones.
+analysis  a lockstep bag of ``--samples`` samples as the recorder writes it (the loop's topics
+          one message per sample, the controller's diagnostics in batches if this version
+          batches them), from an offline ``simulate``: ``analysis.bagrun.analyze(path)`` in
+          this process (after a warm-up on a small bag) and ``ude-piezo analyze BAG --json`` as
+          a fresh process (imports included).  Target: in-process <= 1 s at 1e6 samples.
+crash     a child process writes the loop's topics with ``BagWriter`` (defaults: 768 KiB
+          chunks, 1 s flush interval) at full speed and paced at 3500 msg/s (a wall-clock run at
+          500 Hz), is SIGKILLed after ``--crash-s`` s, and ``recover`` rewrites the file; the
+          child counts what it handed to the writer in a shared page, so the fraction recovered
+          is exact.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import mmap
 import os
 import shutil
+import signal
+import struct
+import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-# Discovery must stay on loopback (DESIGN.md 1); set before rclpy is imported anywhere.
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 import numpy as np  # noqa: E402
 
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
-FLOAT64_TYPE = 'std_msgs/msg/Float64'
-CHUNK_SIZE = 768 * 1024  # rosbag2's default and BagWriter's
-#: Loop topic -> SimulationResult field, in the order one lockstep sample publishes them.
-SIGNAL_OF = {
-    '/clock': None,
-    '/displacement': 'measurement_m',
-    '/reference': 'reference_m',
-    '/voltage': 'command_v',
-    '/ude_controller/reference_model': 'reference_model_m',
-    '/ude_controller/tracking_error': 'tracking_error_m',
-    '/ude_controller/disturbance_estimate': 'disturbance_estimate',
-}
+FLOAT64 = 'std_msgs/msg/Float64'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+CHUNK_SIZE = 768 * 1024
+REPO = Path(__file__).resolve().parents[1]
+CORE = (
+    ('/clock', CLOCK),
+    ('/reference', FLOAT64),
+    ('/displacement', FLOAT64),
+    ('/voltage', FLOAT64),
+)
 
 
-# --------------------------------------------------------------------------------------------
-# Data
-# --------------------------------------------------------------------------------------------
-class Signals:
-    """The loop topics' values, times and CDR payloads for ``steps`` samples."""
+def store() -> Any:
+    from rosbags.typesys import Stores, get_typestore
 
-    def __init__(self, steps: int) -> None:
-        from ude_piezo_control.config import build_config
-        from ude_piezo_control.core.simulate import simulate
-        from ude_piezo_control.nodes.recorder_node import DEFAULT_TOPICS
-        from ude_piezo_control.runs import build_reference
-
-        self.cfg = build_config('default', [], [], None)
-        self.topics = tuple(DEFAULT_TOPICS)
-        assert {t for t, _ in self.topics} == set(SIGNAL_OF)
-        self.types = dict(self.topics)
-        t0 = time.perf_counter()
-        self.result = simulate(
-            self.cfg.plant, self.cfg.controller, build_reference(self.cfg), steps=steps
-        )
-        self.sim_s = time.perf_counter() - t0
-        self.steps = steps
-        self.period_ns = round(self.cfg.sample_period_s * 1e9)
-        self.times = np.arange(steps, dtype=np.int64) * self.period_ns
-        self.order = list(SIGNAL_OF)  # publication order within a sample
-
-    def values(self, topic: str) -> np.ndarray:
-        """Float64 data of a topic (the clock: its time in ns)."""
-        name = SIGNAL_OF[topic]
-        return self.times if name is None else getattr(self.result, name)
-
-    def payloads(self, n: int) -> dict[str, list[bytes]]:
-        """CDR payloads of the first ``n`` samples of every topic."""
-        from ude_piezo_control.bag.cdr import encode_clock_ns, encode_float64_many
-
-        out = {}
-        for topic in self.order:
-            if SIGNAL_OF[topic] is None:
-                out[topic] = [encode_clock_ns(int(t)) for t in self.times[:n]]
-            else:
-                out[topic] = encode_float64_many(self.values(topic)[:n])
-        return out
-
-    def messages(self, n: int) -> dict[str, list[Any]]:
-        """rclpy message objects of the first ``n`` samples of every topic."""
-        from rosgraph_msgs.msg import Clock
-        from std_msgs.msg import Float64
-
-        out: dict[str, list[Any]] = {}
-        for topic in self.order:
-            if SIGNAL_OF[topic] is None:
-                msgs = []
-                for t in self.times[:n].tolist():
-                    m = Clock()
-                    m.clock.sec, m.clock.nanosec = divmod(t, 1_000_000_000)
-                    msgs.append(m)
-                out[topic] = msgs
-            else:
-                out[topic] = [Float64(data=v) for v in self.values(topic)[:n].tolist()]
-        return out
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
-def add_loop_topics(writer: Any, topics: tuple[tuple[str, str], ...]) -> None:
-    """Register the loop topics as the recorder does (loop QoS, reliable)."""
-    from ude_piezo_control.bag.qos import Qos
-    from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
-
-    for name, type_name in topics:
-        writer.add_topic(name, type_name, Qos(depth=LOOP_QOS_DEPTH, reliability='reliable'))
+def float64_payloads(values: np.ndarray) -> list[bytes]:
+    """CDR payloads by rosbags' serializer (what rclpy would hand a raw subscription)."""
+    st = store()
+    cls = st.types[FLOAT64]
+    return [bytes(st.serialize_cdr(cls(data=v), FLOAT64)) for v in values.tolist()]
 
 
-class McapRos2Bag:
-    """mcap-ros2-support's writer on one file, with a schema per loop type (the baseline)."""
-
-    def __init__(self, path: Path) -> None:
-        from mcap.writer import CompressionType
-        from mcap_ros2.writer import Writer
-
-        from ude_piezo_control.bag.msgdefs import message_definition
-
-        self.path = path
-        self._file = open(path, 'wb')
-        self.writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
-        self.schemas = {
-            t: self.writer.register_msgdef(t, message_definition(t))
-            for t in (CLOCK_TYPE, FLOAT64_TYPE)
-        }
-
-    def close(self) -> None:
-        self.writer.finish()
-        self._file.close()
+def clock_payloads(times_ns: np.ndarray) -> list[bytes]:
+    st = store()
+    clock, stamp = st.types[CLOCK], st.types['builtin_interfaces/msg/Time']
+    return [
+        bytes(st.serialize_cdr(clock(clock=stamp(sec=t // 10**9, nanosec=t % 10**9)), CLOCK))
+        for t in times_ns.tolist()
+    ]
 
 
 def file_counts(path: Path) -> dict[str, int]:
-    """Messages per topic of a finished MCAP file, from its summary statistics."""
     from mcap.reader import make_reader
 
     with open(path, 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None, path
     topic = {c.id: c.topic for c in summary.channels.values()}
-    return {topic[cid]: n for cid, n in summary.statistics.channel_message_counts.items()}
+    return {topic[c]: n for c, n in summary.statistics.channel_message_counts.items()}
+
+
+def best_of(repeats: int, run: Callable[[int], float]) -> float:
+    return min(run(r) for r in range(repeats))
 
 
 # --------------------------------------------------------------------------------------------
-# 1a: end to end through ROS
-# --------------------------------------------------------------------------------------------
-class RosHarness:
-    """One context, one EventsExecutor, a publisher node of the 7 loop topics."""
-
-    def __init__(self, domain_id: int, topics: tuple[tuple[str, str], ...]) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.experimental import EventsExecutor
-        from rclpy.node import Node
-
-        from ude_piezo_control.nodes.common import loop_qos
-        from ude_piezo_control.nodes.recorder_node import message_class
-
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.topics = topics
-        self.publisher_node = Node('bench_bag_publisher', context=self.context)
-        self.publishers = {
-            name: self.publisher_node.create_publisher(message_class(type_name), name, loop_qos())
-            for name, type_name in topics
-        }
-        self.executor = EventsExecutor(context=self.context)
-        self.executor.add_node(self.publisher_node)
-
-    def spin_until(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-        deadline = time.perf_counter() + timeout_s
-        while not predicate():
-            if time.perf_counter() > deadline:
-                raise RuntimeError(f'timed out after {timeout_s:g} s waiting for {what}')
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def run(
-        self,
-        recorder: Any,
-        payloads: dict[str, list[bytes]],
-        order: list[str],
-        burst: int,
-        close: Callable[[], None],
-    ) -> tuple[float, int]:
-        """Publish every payload through ``recorder``; return (seconds, messages published).
-
-        ``recorder`` has ``counts`` (topic -> received) and ``subscriptions_by_topic``.
-        """
-        self.executor.add_node(recorder)
-        try:
-            self.spin_until(
-                lambda: (
-                    all(p.get_subscription_count() == 1 for p in self.publishers.values())
-                    and all(
-                        s.get_publisher_count() >= 1
-                        for s in recorder.subscriptions_by_topic.values()
-                    )
-                ),
-                10.0,
-                'the recorder to match every loop topic',
-            )
-            counts = recorder.counts
-            fns = [self.publishers[t].publish for t in order]
-            cols = [payloads[t] for t in order]
-            n = len(cols[0])
-            spin_once = self.executor.spin_once
-            published = 0
-            t0 = time.perf_counter()
-            for start in range(0, n, burst):
-                stop = min(n, start + burst)
-                for k in range(start, stop):
-                    for publish, col in zip(fns, cols):
-                        publish(col[k])
-                published += (stop - start) * len(fns)
-                deadline = time.perf_counter() + 30.0
-                while sum(counts.values()) < published:
-                    if time.perf_counter() > deadline:
-                        raise RuntimeError(
-                            f'recorder stalled at {sum(counts.values())} of {published} messages'
-                        )
-                    spin_once(timeout_sec=0.01)
-            close()
-            elapsed = time.perf_counter() - t0
-        finally:
-            self.executor.remove_node(recorder)
-            recorder.destroy_node()
-        want = {t: n for t in order}
-        if dict(recorder.counts) != want:
-            raise RuntimeError(f'recorded {dict(recorder.counts)} != published {want}')
-        return elapsed, published
-
-    def close(self) -> None:
-        self.publisher_node.destroy_node()
-        self.context.try_shutdown()
-
-
-def make_baseline_recorder(
-    context: Any, topics: tuple[tuple[str, str], ...], bag: McapRos2Bag | None, node_name: str
-) -> Any:
-    """The baseline recorder: deserialised subscriptions into mcap_ros2's Writer.
-
-    ``bag=None`` gives the counting-only ceiling node (raw subscriptions, no writer).
-    """
-    from rclpy.node import Node
-
-    from ude_piezo_control.bag.cdr import decode_clock
-    from ude_piezo_control.nodes.common import loop_qos
-    from ude_piezo_control.nodes.recorder_node import message_class
-
-    node = Node(node_name, context=context)
-    node.counts = {name: 0 for name, _ in topics}
-    node.now_ns = 0
-    node.subscriptions_by_topic = {}
-    qos = loop_qos()
-
-    def callback(name: str, type_name: str) -> Callable[[Any], None]:
-        counts = node.counts
-        if bag is None:
-            if type_name == CLOCK_TYPE:
-
-                def cb(data: bytes) -> None:
-                    sec, nsec = decode_clock(data)
-                    node.now_ns = sec * 1_000_000_000 + nsec
-                    counts[name] += 1
-            else:
-
-                def cb(data: bytes) -> None:
-                    counts[name] += 1
-
-            return cb
-        write = bag.writer.write_message
-        schema = bag.schemas[type_name]
-        if type_name == CLOCK_TYPE:
-
-            def cb(msg: Any) -> None:
-                t = node.now_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
-                counts[name] += 1
-                write(name, schema, msg, t, t)
-        else:
-
-            def cb(msg: Any) -> None:
-                t = node.now_ns
-                counts[name] += 1
-                write(name, schema, msg, t, t)
-
-        return cb
-
-    for name, type_name in topics:
-        node.subscriptions_by_topic[name] = node.create_subscription(
-            message_class(type_name), name, callback(name, type_name), qos, raw=bag is None
-        )
-    return node
-
-
-def bench_ros(
-    sig: Signals, n: int, burst: int, repeats: int, domain_id: int, tmp: Path
-) -> dict[str, float]:
-    """Messages/s of each recorder, best of ``repeats`` (the implementations alternate)."""
-    from rclpy.parameter import Parameter
+def bench_write(n: int, repeats: int, tmp: Path) -> tuple[dict[str, float], Path, np.ndarray]:
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as RosbagsWriter
 
     from ude_piezo_control.bag.writer import BagWriter
-    from ude_piezo_control.nodes import recorder_node
 
-    payloads = sig.payloads(n)
-    harness = RosHarness(domain_id, sig.topics)
+    values = np.sin(np.arange(n) * 1e-3) * 1e-6
+    payloads = float64_payloads(values)
+    times = (np.arange(n, dtype=np.int64) * 10_000).tolist()
+    pairs = list(zip(times, payloads))
+    print(
+        'baseline: mcap.writer.Writer.add_message (768 KiB chunks, uncompressed) and '
+        'rosbags.rosbag2.Writer (MCAP, v9), the same pre-serialised bytes and times'
+    )
+
+    def ours(rep: int) -> float:
+        d = tmp / f'w-ours-{rep}'
+        t0 = time.perf_counter()
+        with BagWriter(d) as w:
+            w.add_topic('/displacement', FLOAT64)
+            write = w.write
+            for t, p in pairs:
+                write('/displacement', p, t, t)
+        return time.perf_counter() - t0
+
+    def mcap(rep: int) -> float:
+        path = tmp / f'w-mcap-{rep}.mcap'
+        t0 = time.perf_counter()
+        with open(path, 'wb') as f:
+            w = McapWriter(f, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
+            w.start('ros2', 'bench')
+            schema = w.register_schema(FLOAT64, 'ros2msg', b'float64 data\n')
+            channel = w.register_channel('/displacement', 'cdr', schema)
+            add = w.add_message
+            for t, p in pairs:
+                add(channel, t, p, t)
+            w.finish()
+        elapsed = time.perf_counter() - t0
+        assert file_counts(path) == {'/displacement': n}
+        path.unlink()
+        return elapsed
+
+    def rosbags(rep: int) -> float:
+        d = tmp / f'w-rosbags-{rep}'
+        t0 = time.perf_counter()
+        with RosbagsWriter(d, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            conn = w.add_connection('/displacement', FLOAT64, typestore=store())
+            write = w.write
+            for t, p in pairs:
+                write(conn, t, p)
+        elapsed = time.perf_counter() - t0
+        assert file_counts(next(d.glob('*.mcap'))) == {'/displacement': n}
+        shutil.rmtree(d)
+        return elapsed
+
+    rates = {}
+    for name, run in (('ours', ours), ('mcap', mcap), ('rosbags', rosbags)):
+        s = best_of(repeats, run)
+        rates[name] = n / s
+        print(f'  write {name:8s} {n} msgs in {s:6.2f} s = {n / s:9.0f} msg/s', flush=True)
+    kept = tmp / 'w-ours-0'
+    for rep in range(1, repeats):
+        shutil.rmtree(tmp / f'w-ours-{rep}')
+    assert file_counts(kept / 'w-ours-0_0.mcap') == {'/displacement': n}
+    return rates, kept, values
+
+
+def bench_read(path: Path, values: np.ndarray, repeats: int) -> dict[str, float]:
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    from ude_piezo_control.bag.reader import read_bag
+
+    n = values.size
+    print(
+        'baseline: mcap make_reader(f).iter_messages() + np.frombuffer per message; rosbags '
+        'AnyReader raw messages + np.frombuffer per message (same file, every value checked)'
+    )
+
+    def ours(_: int) -> float:
+        t0 = time.perf_counter()
+        got = read_bag(path)['/displacement'].values
+        elapsed = time.perf_counter() - t0
+        assert got is not None and np.array_equal(got, values)
+        return elapsed
+
+    def mcap(_: int) -> float:
+        t0 = time.perf_counter()
+        with open(next(path.glob('*.mcap')), 'rb') as f:
+            got = np.array(
+                [
+                    np.frombuffer(m.data, '<f8', 1, 4)[0]
+                    for _s, _c, m in make_reader(f).iter_messages()
+                ]
+            )
+        elapsed = time.perf_counter() - t0
+        assert np.array_equal(got, values)
+        return elapsed
+
+    def rosbags(_: int) -> float:
+        t0 = time.perf_counter()
+        with AnyReader([path]) as reader:
+            got = np.array(
+                [np.frombuffer(raw, '<f8', 1, 4)[0] for _c, _t, raw in reader.messages()]
+            )
+        elapsed = time.perf_counter() - t0
+        assert np.array_equal(got, values)
+        return elapsed
+
+    rates = {}
+    for name, run in (('ours', ours), ('mcap', mcap), ('rosbags', rosbags)):
+        s = best_of(repeats, run)
+        rates[name] = n / s
+        print(f'  read  {name:8s} {n} msgs in {s:6.2f} s = {n / s:9.0f} msg/s', flush=True)
+    return rates
+
+
+# --------------------------------------------------------------------------------------------
+def bench_ros(n: int, burst: int, repeats: int, domain_id: int, tmp: Path) -> dict[str, float]:
+    import rclpy
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from ude_piezo_control.bag.cdr import decode_clock
+    from ude_piezo_control.bag.writer import BagWriter
+    from ude_piezo_control.nodes import recorder_node
+    from ude_piezo_control.nodes.common import loop_qos
+
+    print(
+        'baseline: raw subscriptions of the same topics and QoS whose callbacks call '
+        'mcap.writer.Writer.add_message (768 KiB chunks, uncompressed); ceiling: raw '
+        'subscriptions that only count'
+    )
+    times = np.arange(1, n + 1, dtype=np.int64) * 10_000
+    cols = {
+        '/clock': clock_payloads(times),
+        '/reference': float64_payloads(np.cos(times * 1e-9)),
+        '/displacement': float64_payloads(np.sin(times * 1e-9)),
+        '/voltage': float64_payloads(np.sin(times * 2e-9)),
+    }
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    source = Node('bench_bag_source', context=context)
+    pubs = {
+        t: source.create_publisher(recorder_node.message_class(ty), t, loop_qos())
+        for t, ty in CORE
+    }
+    executor = EventsExecutor(context=context)
+    executor.add_node(source)
+
+    def raw_recorder(name: str, add: Any) -> Any:
+        node = Node(name, context=context)
+        node.counts = {t: 0 for t, _ in CORE}
+        node.subscriptions_by_topic = {}
+        state = {'now': 0}
+        for t, ty in CORE:
+            cid = add[1](t, ty) if add else 0
+
+            def cb(data: bytes, t: str = t, cid: int = cid, clock: bool = ty == CLOCK) -> None:
+                if clock:
+                    sec, nsec = decode_clock(data)
+                    state['now'] = sec * 1_000_000_000 + nsec
+                node.counts[t] += 1
+                if add:
+                    add[0](cid, state['now'], data, state['now'])
+
+            node.subscriptions_by_topic[t] = node.create_subscription(
+                recorder_node.message_class(ty), t, cb, loop_qos(), raw=True
+            )
+        return node
+
+    def run(rec: Any, close: Callable[[], None]) -> float:
+        executor.add_node(rec)
+        deadline = time.perf_counter() + 20
+        while not all(s.get_publisher_count() for s in rec.subscriptions_by_topic.values()) or (
+            not all(p.get_subscription_count() for p in pubs.values())
+        ):
+            assert time.perf_counter() < deadline, 'no match'
+            executor.spin_once(timeout_sec=0.01)
+        order = [(pubs[t].publish, cols[t]) for t, _ in CORE]
+        published = 0
+        t0 = time.perf_counter()
+        for start in range(0, n, burst):
+            stop = min(n, start + burst)
+            for k in range(start, stop):
+                for publish, col in order:
+                    publish(col[k])
+            published += (stop - start) * len(order)
+            deadline = time.perf_counter() + 30
+            while sum(rec.counts.values()) < published:
+                assert time.perf_counter() < deadline, f'stalled at {rec.counts}'
+                executor.spin_once(timeout_sec=0.01)
+        close()
+        elapsed = time.perf_counter() - t0
+        executor.remove_node(rec)
+        rec.destroy_node()
+        assert dict(rec.counts) == {t: n for t, _ in CORE}, rec.counts
+        return published / elapsed
+
+    def mcap_recorder(path: Path) -> tuple[Any, Callable[[], None]]:
+        f = open(path, 'wb')
+        mw = McapWriter(f, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
+        mw.start('ros2', 'bench')
+        schemas = {
+            ty: mw.register_schema(ty, 'ros2msg', store().generate_msgdef(ty)[0].encode())
+            for ty in (CLOCK, FLOAT64)
+        }
+
+        def channel(t: str, ty: str) -> int:
+            return mw.register_channel(t, 'cdr', schemas[ty])
+
+        def finish() -> None:
+            mw.finish()
+            f.close()
+
+        return raw_recorder('bench_mcap_recorder', (mw.add_message, channel)), finish
+
     best: dict[str, float] = {}
     try:
         for rep in range(repeats):
-            for impl in ('ours', 'baseline', 'ceiling'):
-                directory = tmp / f'ros-{impl}-{rep}'
-                if impl == 'ours':
-                    writer = BagWriter(directory)
-                    rec = recorder_node.make_node(
-                        writer=writer,
-                        keep=False,
-                        context=harness.context,
-                        parameter_overrides=[Parameter('mode', value='lockstep')],
-                    )
-                    path, close = writer.path, writer.close
-                elif impl == 'baseline':
-                    directory.mkdir()
-                    bag = McapRos2Bag(directory / 'baseline.mcap')
-                    rec = make_baseline_recorder(
-                        harness.context, sig.topics, bag, 'mcap_ros2_recorder'
-                    )
-                    path, close = bag.path, bag.close
-                else:
-                    rec = make_baseline_recorder(
-                        harness.context, sig.topics, None, 'counting_recorder'
-                    )
-                    path, close = None, (lambda: None)
-                elapsed, published = harness.run(rec, payloads, sig.order, burst, close)
-                if path is not None:
-                    got = file_counts(path)
-                    if got != {t: n for t in sig.order}:
-                        raise RuntimeError(
-                            f'{impl}: the file holds {got}, {n} per topic published'
-                        )
-                    shutil.rmtree(directory)
-                rate = published / elapsed
-                print(
-                    f'  [1a] {impl:8s} run {rep + 1}: {published} messages in {elapsed:6.2f} s '
-                    f'= {rate:9.0f} msg/s (recorded == published'
-                    + (', file counts checked)' if path is not None else ')'),
-                    flush=True,
-                )
-                best[impl] = max(best.get(impl, 0.0), rate)
+            d = tmp / f'ros-ours-{rep}'
+            writer = BagWriter(d)
+            rec = recorder_node.make_node(
+                topics=CORE,
+                writer=writer,
+                keep=False,
+                context=context,
+                parameter_overrides=[Parameter('mode', value='lockstep')],
+            )
+            rates = {'ours': run(rec, writer.close)}
+            assert file_counts(writer.path) == {t: n for t, _ in CORE}
+            shutil.rmtree(d)
+            path = tmp / f'ros-mcap-{rep}.mcap'
+            node, finish = mcap_recorder(path)
+            rates['mcap'] = run(node, finish)
+            assert file_counts(path) == {t: n for t, _ in CORE}
+            path.unlink()
+            rates['ceiling'] = run(raw_recorder('bench_counting_recorder', None), lambda: None)
+            for k, v in rates.items():
+                print(f'  ros   {k:8s} run {rep + 1}: {v:9.0f} msg/s ({4 * n} msgs)', flush=True)
+                best[k] = max(best.get(k, 0.0), v)
     finally:
-        harness.close()
+        executor.shutdown()
+        source.destroy_node()
+        context.try_shutdown()
     return best
 
 
 # --------------------------------------------------------------------------------------------
-# 1b: the write path alone
-# --------------------------------------------------------------------------------------------
-def bench_write(sig: Signals, n: int, repeats: int, tmp: Path) -> dict[str, float]:
-    """Messages/s of BagWriter.write vs mcap_ros2 Writer.write_message (best of ``repeats``)."""
-    from ude_piezo_control.bag.writer import BagWriter
+def write_lockstep_bag(n: int, directory: Path) -> Path:
+    """A lockstep bag of ``n`` samples as our recorder writes it, from an offline simulate."""
+    from rclpy.serialization import serialize_message
 
-    order = sig.order
-    times = sig.times[:n].tolist()
-    payloads = sig.payloads(n)
-    messages = sig.messages(n)
-    pcols = [(t, payloads[t]) for t in order]
-    best: dict[str, float] = {}
-    total = n * len(order)
-    for rep in range(repeats):
-        # ours
-        directory = tmp / f'write-ours-{rep}'
-        t0 = time.perf_counter()
-        writer = BagWriter(directory)
-        add_loop_topics(writer, sig.topics)
-        write = writer.write
-        for k, t in enumerate(times):
-            for topic, col in pcols:
-                write(topic, col[k], t, t)
-        writer.close()
-        elapsed = time.perf_counter() - t0
-        assert writer.counts == {t: n for t in order}, writer.counts
-        shutil.rmtree(directory)
-        best['ours'] = max(best.get('ours', 0.0), total / elapsed)
-        print(
-            f'  [1b] ours     run {rep + 1}: {total} messages in {elapsed:6.2f} s '
-            f'= {total / elapsed:9.0f} msg/s',
-            flush=True,
-        )
-        # baseline
-        directory = tmp / f'write-baseline-{rep}'
-        directory.mkdir()
-        t0 = time.perf_counter()
-        bag = McapRos2Bag(directory / 'baseline.mcap')
-        mcols = [(t, bag.schemas[sig.types[t]], messages[t]) for t in order]
-        write_message = bag.writer.write_message
-        for k, t in enumerate(times):
-            for topic, schema, col in mcols:
-                write_message(topic, schema, col[k], t, t)
-        bag.close()
-        elapsed = time.perf_counter() - t0
-        assert file_counts(bag.path) == {t: n for t in order}
-        shutil.rmtree(directory)
-        best['baseline'] = max(best.get('baseline', 0.0), total / elapsed)
-        print(
-            f'  [1b] baseline run {rep + 1}: {total} messages in {elapsed:6.2f} s '
-            f'= {total / elapsed:9.0f} msg/s',
-            flush=True,
-        )
-    return best
-
-
-# --------------------------------------------------------------------------------------------
-# 2: analysis of a recorded run
-# --------------------------------------------------------------------------------------------
-def write_experiment_bag(sig: Signals, n: int, directory: Path) -> Path:
-    """A bag as ``ude-piezo experiment`` records it (lockstep), of the first ``n`` samples."""
-    from ude_piezo_control import __version__
-    from ude_piezo_control.bag.writer import BagWriter
+    from ude_piezo_control import __version__, topics
+    from ude_piezo_control.bag.writer import BagWriter, offered_qos
+    from ude_piezo_control.config import build_config
+    from ude_piezo_control.core.simulate import simulate
+    from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
     from ude_piezo_control.nodes.graph import node_parameters
-    from ude_piezo_control.runs import run_parameters
+    from ude_piezo_control.runs import build_reference, run_parameters
 
-    duration = n * sig.cfg.sample_period_s
-    payloads = sig.payloads(n)
-    cols = [(t, payloads[t]) for t in sig.order]
-    with BagWriter(directory) as writer:
-        writer.write_run_info(
-            run_parameters(sig.cfg, node_parameters(sig.cfg, duration, 'lockstep', True, True)),
-            __version__,
-        )
-        add_loop_topics(writer, sig.topics)
-        write = writer.write
-        for k, t in enumerate(sig.times[:n].tolist()):
-            for topic, col in cols:
-                write(topic, col[k], t, t)
-    del payloads, cols
-    return writer.path
+    cfg = build_config('default', [], [], None)
+    res = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=n)
+    period = round(cfg.sample_period_s * 1e9)
+    t = (np.arange(n, dtype=np.int64) * period).tolist()
+    batched = hasattr(topics, 'DIAGNOSTICS_TOPIC')
+    cols = [
+        ('/clock', clock_payloads(np.asarray(t))),
+        ('/reference', float64_payloads(res.reference_m)),
+        ('/displacement', float64_payloads(res.measurement_m)),
+        ('/voltage', float64_payloads(res.command_v)),
+    ]
+    diag = [res.reference_model_m, res.tracking_error_m, res.disturbance_estimate]
+    names = [
+        '/ude_controller/reference_model',
+        '/ude_controller/tracking_error',
+        '/ude_controller/disturbance_estimate',
+    ]
+    if not batched:
+        cols += [(name, float64_payloads(v)) for name, v in zip(names, diag)]
+    params = node_parameters(cfg, n * cfg.sample_period_s, 'lockstep', True, True)
+    with BagWriter(directory) as w:
+        w.write_run_info(run_parameters(cfg, params), __version__)
+        for name, _ in cols:
+            w.add_topic(name, CLOCK if name == '/clock' else FLOAT64, offered_qos(LOOP_QOS_DEPTH))
+        batcher = None
+        if batched:
+            from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+            from ude_piezo_control.diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
+
+            w.add_topic(
+                topics.DIAGNOSTICS_TOPIC, topics.DIAGNOSTICS_TYPE, offered_qos(LOOP_QOS_DEPTH)
+            )
+            now = [0]
+            batcher = DiagnosticsBatcher(
+                lambda m: w.write(topics.DIAGNOSTICS_TOPIC, serialize_message(m), now[0], now[0]),
+                Float64MultiArray,
+                MultiArrayDimension,
+                DEFAULT_BATCH_SAMPLES,
+            )
+            rows = np.column_stack(diag).tolist()
+        write = w.write
+        for k, tk in enumerate(t):
+            for name, col in cols:
+                write(name, col[k], tk, tk)
+            if batcher is not None:
+                now[0] = tk
+                batcher.add(k, *rows[k])
+        if batcher is not None:
+            batcher.flush()
+    return directory
 
 
-def baseline_decode(path: Path) -> dict[str, np.ndarray]:
-    """Every message decoded by mcap-ros2-support, values collected per topic."""
-    from mcap_ros2.reader import read_ros2_messages
-
-    values: dict[str, list[Any]] = {}
-    for m in read_ros2_messages(str(path)):
-        msg = m.ros_msg
-        topic = m.channel.topic
-        col = values.get(topic)
-        if col is None:
-            col = values[topic] = []
-        if m.schema.name == CLOCK_TYPE:
-            col.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-        else:
-            col.append(msg.data)
-    return {
-        t: np.array(v, dtype=np.int64 if t == '/clock' else np.float64) for t, v in values.items()
-    }
-
-
-def bench_analysis(sig: Signals, n: int, tmp: Path) -> dict[str, Any]:
+def bench_analysis(n: int, tmp: Path) -> dict[str, float]:
     from ude_piezo_control.analysis.bagrun import analyze
 
-    # Warm-up on a small bag: imports, decoder construction, page cache of the code.
-    small = write_experiment_bag(sig, min(n, 20_000), tmp / 'warmup')
-    analyze(small.parent)
-    baseline_decode(small)
-    shutil.rmtree(small.parent)
-
-    t0 = time.perf_counter()
-    path = write_experiment_bag(sig, n, tmp / 'experiment')
-    write_s = time.perf_counter() - t0
-    size = path.stat().st_size
     print(
-        f'  [2]  bag of {n} samples x {len(sig.order)} topics = {n * len(sig.order)} '
-        f'messages, {size / 2**20:.0f} MiB, written in {write_s:.1f} s',
+        'baseline: none (a target: in-process <= 1 s at 1e6 samples); beside it the CLI, '
+        '`ude-piezo analyze BAG --json`, as a fresh process'
+    )
+    analyze(write_lockstep_bag(2000, tmp / 'warm'))
+    t0 = time.perf_counter()
+    bag = write_lockstep_bag(n, tmp / 'lockstep')
+    mib = sum(p.stat().st_size for p in bag.iterdir()) / 2**20
+    print(f'  bag of {n} samples ({mib:.0f} MiB) written in {time.perf_counter() - t0:.1f} s')
+    t0 = time.perf_counter()
+    m = analyze(bag)
+    inproc = time.perf_counter() - t0
+    assert m['steps'] == n, m['steps']
+    cli = [sys.executable, '-m', 'ude_piezo_control.cli', 'analyze', str(bag), '--json']
+    t0 = time.perf_counter()
+    out = subprocess.run(cli, capture_output=True, text=True, timeout=600)
+    wall = time.perf_counter() - t0
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)['rms_error_m'] == m['rms_error_m']
+    print(
+        f'  analysis of {n} samples: in process {inproc:.2f} s (target <= 1 s at 1e6), '
+        f'`ude-piezo analyze` {wall:.2f} s wall; rms e {m["rms_error_m"]:.4g} m',
         flush=True,
     )
+    shutil.rmtree(bag)
+    return {'in_process_s': inproc, 'cli_s': wall}
 
-    t0 = time.perf_counter()
-    metrics = analyze(path.parent)
-    ours_s = time.perf_counter() - t0
-    if metrics['recorded'] != {t: n for t in sig.order if t != '/clock'}:
-        raise RuntimeError(f'analyze: recorded {metrics["recorded"]}')
-    print(
-        f'  [2]  ours     analyze(path): {ours_s:6.2f} s (rms error '
-        f'{metrics["rms_error_m"]:.4g} m, {metrics["steps"]} steps)',
-        flush=True,
-    )
 
-    t0 = time.perf_counter()
-    arrays = baseline_decode(path)
-    base_s = time.perf_counter() - t0
-    for topic in sig.order:
-        if not np.array_equal(arrays[topic], sig.values(topic)[:n]):
-            raise RuntimeError(f'baseline decoded {topic} differently from what was written')
+# --------------------------------------------------------------------------------------------
+CHILD = textwrap.dedent("""
+    import mmap, struct, sys, time
+    from ude_piezo_control.bag.writer import BagWriter
+    directory, counter, rate = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    with open(counter, 'r+b') as f:
+        shared = mmap.mmap(f.fileno(), 8)
+    topics = ['/clock', '/reference', '/displacement', '/voltage']
+    w = BagWriter(directory)
+    for t in topics:
+        w.add_topic(t, 'std_msgs/msg/Float64')
+    w.write_run_info({'crash_bench': True}, '0')
+    payloads = [bytes(b'\\0\\1\\0\\0' + struct.pack('<d', float(k))) for k in range(1000)]
+    t0, k = time.perf_counter(), 0
+    while True:
+        for t in topics:
+            w.write(t, payloads[k % 1000], 10_000 * k)
+        k += 1
+        struct.pack_into('<Q', shared, 0, 4 * k)
+        if rate:
+            while time.perf_counter() < t0 + 4 * k / rate:
+                time.sleep(0.0005)
+""")
+
+
+def bench_crash(seconds: float, tmp: Path) -> dict[str, dict[str, float]]:
+    from ude_piezo_control.bag.reader import read_bag
+    from ude_piezo_control.bag.recover import recover
+
     print(
-        f'  [2]  baseline read_ros2_messages: {base_s:6.2f} s (all {len(arrays)} topics, '
-        'values equal to the written ones)',
-        flush=True,
+        'baseline: none (what a SIGKILL costs): messages handed to BagWriter (counted in a '
+        'shared page) against what `recover` gets back'
     )
-    if base_s > 120:
+    out: dict[str, dict[str, float]] = {}
+    for label, rate in (('full speed', 0.0), ('3500 msg/s', 3500.0)):
+        d = tmp / f'crash-{int(rate)}'
+        counter = tmp / f'counter-{int(rate)}'
+        counter.write_bytes(bytes(8))
+        child = subprocess.Popen(
+            [sys.executable, '-c', CHILD, str(d), str(counter), str(rate)], cwd=REPO
+        )
+        try:
+            time.sleep(seconds)
+        finally:
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait()
+        with open(counter, 'r+b') as f:
+            written = struct.unpack('<Q', mmap.mmap(f.fileno(), 8)[:8])[0]
+        report = recover(d)
+        back = read_bag(d)
+        got = back.message_count
+        assert got == report.total_recovered and back.parameters == {'crash_bench': True}
+        lost = written - got
         print(
-            f'  [2]  note: the baseline took more than 2 minutes for {n} samples; '
-            'use a smaller --samples',
+            f'  crash {label:10s}: {written} msgs handed to the writer in {seconds:g} s, '
+            f'{got} recovered ({100 * got / max(written, 1):.2f} %), {lost} lost '
+            f'({lost * 43 / 1024:.0f} KiB of records, {lost / max(written / seconds, 1):.2f} s '
+            f'of recording); run info recovered',
             flush=True,
         )
-    shutil.rmtree(path.parent)
-    return {'ours_s': ours_s, 'baseline_s': base_s, 'messages': n * len(sig.order), 'bytes': size}
+        out[label] = {'written': written, 'recovered': got}
+        shutil.rmtree(d)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -553,148 +526,68 @@ def positive(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    doc = __doc__ or ''
     ap = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
-        epilog='\n'.join(__doc__.splitlines()[2:]),
+        description=doc.splitlines()[0],
+        epilog='\n'.join(doc.splitlines()[2:]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument(
-        '--samples',
-        type=positive,
-        default=500_000,
-        help='samples per topic of the analysis bag (7 topics; default %(default)s = '
-        "5 s of simulated time at 100 kHz; the issue's 1000000 makes the "
-        'baseline alone take > 2 min on 2 cores)',
-    )
-    ap.add_argument(
-        '--ros-samples',
-        type=positive,
-        default=30_000,
-        help='samples per topic published through ROS in 1a (default %(default)s)',
-    )
-    ap.add_argument(
-        '--write-samples',
-        type=positive,
-        default=100_000,
-        help='samples per topic written in 1b (default %(default)s)',
-    )
-    ap.add_argument(
-        '--burst',
-        type=positive,
-        default=1000,
-        help='samples per topic published between executor turns in 1a (at most '
-        '1000; default %(default)s)',
-    )
-    ap.add_argument(
-        '--repeats',
-        type=positive,
-        default=2,
-        help='runs of each implementation in 1a and 1b, alternating; the best is '
-        'reported (default %(default)s)',
-    )
-    ap.add_argument(
-        '--domain-id',
-        type=int,
-        default=int(os.environ.get('ROS_DOMAIN_ID', 216)),
-        help='ROS domain id for 1a (default $ROS_DOMAIN_ID or 216)',
-    )
-    ap.add_argument(
-        '--tmpdir',
-        metavar='DIR',
-        help='where the temporary bags go (default: the system temp dir); removed at the end',
-    )
-    ap.add_argument(
-        '--only',
-        choices=('ros', 'write', 'analysis'),
-        action='append',
-        help='run only this part (repeatable; default all)',
-    )
+    ap.add_argument('--messages', type=positive, default=1_000_000, help='write/read size')
+    ap.add_argument('--samples', type=positive, default=1_000_000, help='analysis bag samples')
+    ap.add_argument('--ros-samples', type=positive, default=30_000, help='samples through ROS')
+    ap.add_argument('--burst', type=positive, default=1000, help='samples per burst (<= 1000)')
+    ap.add_argument('--repeats', type=positive, default=2, help='best of this many')
+    ap.add_argument('--crash-s', type=float, default=3.3, help='seconds before the SIGKILL')
+    ap.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', 216)))
+    ap.add_argument('--tmpdir', metavar='DIR', help='where the bags go (removed at the end)')
+    parts = ('write', 'read', 'ros', 'analysis', 'crash')
+    ap.add_argument('--only', choices=parts, action='append', help='run only this part')
     args = ap.parse_args(argv)
     if args.burst > 1000:
         ap.error('--burst must be <= 1000 (the loop QoS keeps 10000 per topic)')
-    parts = args.only or ['ros', 'write', 'analysis']
-
-    steps = max(
-        [
-            args.samples if 'analysis' in parts else 1,
-            args.ros_samples if 'ros' in parts else 1,
-            args.write_samples if 'write' in parts else 1,
-        ]
-    )
+    todo = args.only or list(parts)
     t_start = time.perf_counter()
-    sig = Signals(steps)
-    print(
-        f'simulated {steps} steps of the default configuration '
-        f'(T_s = {sig.cfg.sample_period_s * 1e6:g} us) in {sig.sim_s:.1f} s',
-        flush=True,
-    )
-    print(
-        f'settings: --samples {args.samples} --ros-samples {args.ros_samples} '
-        f'--write-samples {args.write_samples} --burst {args.burst} '
-        f'--repeats {args.repeats} --domain-id {args.domain_id}',
-        flush=True,
-    )
-    if args.samples < 1_000_000 and 'analysis' in parts:
-        print(
-            f'note: analysis bag of {args.samples} samples per topic ({args.samples * 7} '
-            "messages), not the issue's 1e6 (7e6 messages): at 1e6 the baseline decoder "
-            'alone took ~130 s on 2 cores; pass --samples 1000000 for the full size',
-            flush=True,
-        )
-
-    ros = write = analysis = None
-    with tempfile.TemporaryDirectory(prefix='bench-bags-', dir=args.tmpdir) as tmp_name:
-        tmp = Path(tmp_name)
-        if 'ros' in parts:
-            print('1a. recorder throughput through ROS', flush=True)
-            ros = bench_ros(sig, args.ros_samples, args.burst, args.repeats, args.domain_id, tmp)
-        if 'write' in parts:
-            print('1b. write path alone', flush=True)
-            write = bench_write(sig, args.write_samples, args.repeats, tmp)
-        if 'analysis' in parts:
-            print('2.  analysis of a recorded run', flush=True)
-            analysis = bench_analysis(sig, args.samples, tmp)
-
-    print()
-    print('summary (ratio > 1: ours faster)')
-    rows = []
-    if ros is not None:
-        rows.append(
-            (
-                f'1a recorder via ROS, msg/s ({args.ros_samples * 7} msgs)',
-                f'{ros["ours"]:.0f}',
-                f'{ros["baseline"]:.0f}',
-                f'{ros["ours"] / ros["baseline"]:.2f}',
+    summary = []
+    with tempfile.TemporaryDirectory(prefix='bench-bags-', dir=args.tmpdir) as name:
+        tmp = Path(name)
+        if 'write' in todo or 'read' in todo:
+            print('write', flush=True)
+            w, path, values = bench_write(args.messages, args.repeats, tmp)
+            summary.append(f'write ours/mcap {w["ours"] / w["mcap"]:.2f}, ')
+            summary[-1] += f'ours/rosbags {w["ours"] / w["rosbags"]:.2f}'
+            if 'read' in todo:
+                print('read', flush=True)
+                r = bench_read(path, values, args.repeats)
+                summary.append(f'read  ours/mcap {r["ours"] / r["mcap"]:.1f}, ')
+                summary[-1] += f'ours/rosbags {r["ours"] / r["rosbags"]:.1f}'
+        if 'ros' in todo:
+            print('ros', flush=True)
+            ros = bench_ros(args.ros_samples, args.burst, args.repeats, args.domain_id, tmp)
+            summary.append(
+                f'ros   ours/mcap {ros["ours"] / ros["mcap"]:.2f}, '
+                f'ours/ceiling {ros["ours"] / ros["ceiling"]:.2f}'
             )
-        )
-        rows.append(('   harness ceiling (counting only), msg/s', f'{ros["ceiling"]:.0f}', '', ''))
-    if write is not None:
-        rows.append(
-            (
-                f'1b write path, msg/s ({args.write_samples * 7} msgs)',
-                f'{write["ours"]:.0f}',
-                f'{write["baseline"]:.0f}',
-                f'{write["ours"] / write["baseline"]:.2f}',
+        if 'analysis' in todo:
+            print('analysis', flush=True)
+            a = bench_analysis(args.samples, tmp)
+            summary.append(
+                f'analysis {a["in_process_s"]:.2f} s in process '
+                f'({"meets" if a["in_process_s"] <= 1.0 else "misses"} <= 1 s), '
+                f'CLI {a["cli_s"]:.2f} s'
             )
-        )
-    if analysis is not None:
-        rows.append(
-            (
-                f'2  analysis, s ({analysis["messages"]} msgs)',
-                f'{analysis["ours_s"]:.2f}',
-                f'{analysis["baseline_s"]:.2f}',
-                f'{analysis["baseline_s"] / analysis["ours_s"]:.2f}',
+        if 'crash' in todo:
+            print('crash', flush=True)
+            c = bench_crash(args.crash_s, tmp)
+            summary.append(
+                'crash recovered '
+                + ', '.join(
+                    f'{k} {100 * v["recovered"] / max(v["written"], 1):.1f} %'
+                    for k, v in c.items()
+                )
             )
-        )
-    width = max(len(r[0]) for r in rows)
-    print(f'{"":{width}s}  {"ours":>10s}  {"baseline":>10s}  {"ratio":>7s}')
-    for label, ours, base, ratio in rows:
-        print(f'{label:{width}s}  {ours:>10s}  {base:>10s}  {ratio:>7s}')
-    print(
-        'baseline: mcap-ros2-support (1a: deserialised subscriptions into '
-        'mcap_ros2.writer.Writer; 1b: Writer.write_message of message objects; 2: '
-        'read_ros2_messages, every message decoded)'
-    )
+    print('\nsummary (ours / baseline; > 1 = ours faster)')
+    for line in summary:
+        print('  ' + line)
     print(f'total wall time {time.perf_counter() - t_start:.0f} s')
     return 0
 

@@ -289,7 +289,7 @@ class BagWriter:
         self._in_order = True
         self._last_log = -1
         self._start = self._end = -1
-        self._flush_due = self._progress_due = 0
+        self._flush_due = self._progress_due = self._next_due = _U64  # monotonic ns
         self._sink = _Sink(self._file)
         self._mcap = Writer(
             self._sink,  # type: ignore[arg-type]
@@ -468,14 +468,16 @@ class BagWriter:
             self._in_order = False
         self._last_log = log_time_ns
         payload = bytes(data)
-        if not self._pending:
-            self._flush_due = time.monotonic_ns() + (self._flush_ns or 0)
+        now = time.monotonic_ns()
+        if not self._pending and self._flush_ns is not None:
+            self._flush_due = now + self._flush_ns
+            self._next_due = min(self._flush_due, self._progress_due)
         self._pending.append((log_time_ns, topic_.id, pub, topic_.count & 0xFFFFFFFF, payload))
         topic_.count += 1
         self._pending_bytes += _MESSAGE_OVERHEAD + len(payload)
         if self._pending_bytes >= self._chunk_size:
             self._deferred(self._close_chunk)
-        elif self._flush_ns is not None or self._progress_ns is not None:
+        elif now >= self._next_due:
             self._deferred(self.flush_if_due)
 
     def write_float64_values(
@@ -513,9 +515,9 @@ class BagWriter:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
         self._check_open()
         now = time.monotonic_ns()
-        if self._pending and self._flush_ns is not None and now >= self._flush_due:
+        if self._pending and now >= self._flush_due:
             self._close_chunk()
-        elif self._progress_ns is not None and now >= self._progress_due:
+        elif now >= self._progress_due:
             self._write_progress(now)
 
     def checkpoint(self) -> None:
@@ -650,6 +652,7 @@ class BagWriter:
             self._start = first if self._start < 0 else min(self._start, first)
             self._end = max(self._end, last)
             self._pending, self._pending_bytes, self._in_order = [], 0, True
+            self._flush_due = self._next_due = _U64
             self._io(self._mcap.flush)
         self._write_progress()
 
@@ -696,6 +699,7 @@ class BagWriter:
             return
         now = time.monotonic_ns() if now is None else now
         self._progress_due = now + self._progress_ns
+        self._next_due = min(self._progress_due, self._flush_due if self._pending else _U64)
         state = {
             'file': self.path.name,
             'message_counts': self.counts,
