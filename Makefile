@@ -10,12 +10,12 @@ export ROS_DOMAIN_ID ?= 42
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export MPLBACKEND := Agg
 
-.PHONY: venv reinstall demo test lint bench results clean mutation
+.PHONY: venv reinstall demo test lint bench results clean mutation sysdeps
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt setup.py package.xml tools/install_system_deps.sh
-	sh tools/install_system_deps.sh
+# Python only: `make demo` and everything but the network tests need no root.
+$(STAMP): requirements.txt setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
@@ -41,7 +41,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy ude_piezo_control
 
-test: reinstall lint
+# System packages (tcpdump, iproute2; installing them needs root): only for the network tests in
+# test/net, which `make test` runs.
+sysdeps:
+	sh tools/install_system_deps.sh
+
+test: sysdeps reinstall lint
 	$(PY) -m pytest -q test
 
 bench: reinstall

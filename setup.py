@@ -16,9 +16,24 @@ setup(
         ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
     ],
     python_requires='>=3.10',
-    install_requires=['numpy', 'scipy', 'numba', 'PyYAML', 'mcap', 'matplotlib', 'tqdm'],
+    # What the package imports at run time (test/unit/test_declared_dependencies.py checks it):
+    # python-control for `ude-piezo design`, rosbags for bag schemas and diagnostics, zstandard
+    # and lz4 for compressed MCAP chunks. ROS packages come from ROS (package.xml).
+    install_requires=[
+        'numpy',
+        'scipy',
+        'numba',
+        'PyYAML',
+        'mcap',
+        'rosbags',
+        'control',
+        'matplotlib',
+        'tqdm',
+        'zstandard',
+        'lz4',
+    ],
     extras_require={
-        'test': ['pytest', 'rosbags', 'mcap-ros2-support'],
+        'test': ['pytest', 'hypothesis', 'mcap-ros2-support'],
     },
     zip_safe=True,
     maintainer='ude_piezo_control developers',
