@@ -186,11 +186,16 @@ def _gather(data: NDArray[np.uint8], offsets: NDArray[np.int64], width: int) -> 
     return data[offsets[:, None] + np.arange(width, dtype=np.int64)]
 
 
-def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, NDArray[np.intp] | None]]:
-    """(channel id, indices in record order) per channel; None = all of them."""
+def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, Any]]:
+    """(channel id, indices or a slice, in record order) per channel; None = all of them."""
     first = channel[0]
     if bool((channel == first).all()):
         return [(int(first), None)]
+    # topics interleaved sample by sample (a lockstep loop): every p-th record, no sort
+    for p in range(2, min(_WINDOW, channel.size // 2) + 1):
+        head = channel[:p].tolist()
+        if len(set(head)) == p and np.array_equal(channel[p:], channel[:-p]):
+            return [(c, slice(j, None, p)) for j, c in enumerate(head)]
     order = np.argsort(channel, kind='stable')
     ordered = channel[order]
     cuts = (np.flatnonzero(ordered[1:] != ordered[:-1]) + 1).tolist()
@@ -245,11 +250,11 @@ class _Collector:
                     None,
                 )
             else:
-                self.add(
+                self.add(  # copies: a view would keep the whole chunk alive
                     channel_id,
-                    view['log'][idx].astype(np.uint64, copy=False),
-                    view['pub'][idx].astype(np.uint64, copy=False),
-                    view['data'][idx],
+                    np.array(view['log'][idx], dtype=np.uint64),
+                    np.array(view['pub'][idx], dtype=np.uint64),
+                    np.array(view['data'][idx]),
                     None,
                 )
 

@@ -64,21 +64,11 @@ USE_FAST_PATH = True
 class TopicData:
     """The messages of one topic, in log-time order.
 
-    Attributes
-    ----------
-    name, type_name : str
-        Topic and message type (``std_msgs/msg/Float64``).
-    offered_qos_profiles : str
-        The channel's ``offered_qos_profiles`` metadata (rosbag2's YAML).
-    type_description_hash : str
-        RIHS01 hash from the channel or ``metadata.yaml``; ``''`` if neither has one.
-    log_time_ns, publish_time_ns : ndarray of int64
-        Receive and send times, ns.
-    values : ndarray or None
-        ``data`` (float64) for ``std_msgs/msg/Float64``; the clock time in ns (int64) for
-        ``rosgraph_msgs/msg/Clock``; None for other types.
-    payloads : list of bytes or None
-        The raw CDR payloads, kept for types without `values` (or when asked for).
+    ``offered_qos_profiles`` is the channel's metadata string, ``type_description_hash`` the
+    RIHS01 hash of the channel or ``metadata.yaml`` (``''`` if neither has one); times are int64
+    ns; ``values`` holds ``data`` (float64) of ``std_msgs/msg/Float64``, the time in ns (int64)
+    of ``rosgraph_msgs/msg/Clock``, None for other types, whose raw CDR ``payloads`` are kept
+    (for every type with ``keep_payloads``).
     """
 
     name: str
@@ -98,25 +88,10 @@ class TopicData:
 
 @dataclass(frozen=True)
 class BagContents:
-    """Everything `read_bag` found in a bag.
-
-    Attributes
-    ----------
-    path : Path
-        What was read (the directory, or the bare file).
-    files : list of Path
-        The MCAP files read.
-    topics : dict of str to TopicData
-        Per topic, in the order the channels were defined.
-    metadata : dict of str to dict of str to str
-        All MCAP metadata records by name (``rosbag2``, the run info, ...).
-    parameters : dict
-        The run's parameters (from `BagWriter.write_run_info`); empty if not recorded.
-    package_version : str or None
-        Version of the package that wrote the run, if recorded.
-    bag_info : dict or None
-        ``rosbag2_bagfile_information`` from ``metadata.yaml``, if the bag has one.
-    """
+    """Everything `read_bag` found: the path read, its MCAP files, the topics (in channel
+    order), every metadata record by name, the run's parameters and package version (from
+    `BagWriter.write_run_info`; empty / None if not recorded) and ``metadata.yaml``'s
+    ``rosbag2_bagfile_information`` (None without one)."""
 
     path: Path
     files: list[Path]
@@ -151,25 +126,9 @@ def _load_metadata_yaml(path: Path) -> dict[str, Any]:
 
 
 def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | None]:
-    """The MCAP files of a bag and its ``metadata.yaml`` content.
-
-    Parameters
-    ----------
-    path : str or Path
-        A bag directory or an ``.mcap`` file.
-
-    Returns
-    -------
-    files : list of Path
-        The files to read, in order.
-    bag_info : dict or None
-        ``rosbag2_bagfile_information`` if the directory has a ``metadata.yaml``.
-
-    Raises
-    ------
-    BagError
-        If nothing readable is there.
-    """
+    """The MCAP files of a bag directory or ``.mcap`` file, in order, and the directory's
+    ``rosbag2_bagfile_information`` (None without ``metadata.yaml``); BagError if nothing
+    readable is there or ``metadata.yaml`` contradicts the directory."""
     path = Path(path)
     if path.is_file():
         return [path], None
@@ -527,6 +486,16 @@ def _topic(
     )
 
 
+_CDR_LE_HEADER_U32 = int.from_bytes(cdr.CDR_LE_HEADER, 'little')
+
+
+def _row_dtype(size: int, float64: bool) -> np.dtype[Any]:
+    names = ['header', 'data'] if float64 else ['header', 'sec', 'nanosec']
+    formats = ['<u4', '<f8'] if float64 else ['<u4', '<i4', '<u4']
+    offsets = [0, 4] if float64 else [0, 4, 8]
+    return np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': size})
+
+
 def _decode_rows(acc: _Accumulator, keep_payloads: bool) -> TopicData | None:
     """Vectorised `_decode` when every part is a `fastread.Piece` of one payload size.
 
@@ -549,17 +518,16 @@ def _decode_rows(acc: _Accumulator, keep_payloads: bool) -> TopicData | None:
         log, pub, rows = log[order], pub[order], rows[order]
     values: NDArray[Any] | None = None
     if acc.type_name in (FLOAT64, CLOCK):
-        header = np.frombuffer(cdr.CDR_LE_HEADER, dtype=np.uint8)
         if size < cdr.CLOCK_SIZE or (acc.type_name == FLOAT64 and size != cdr.FLOAT64_SIZE):
             return None
-        if not bool(np.all(rows[:, :4] == header)):
+        # each row: the CDR header as one uint32, then the fields (packed, no copy)
+        fields = rows.view(_row_dtype(size, acc.type_name == FLOAT64)).reshape(count)
+        if not bool(np.all(fields['header'] == _CDR_LE_HEADER_U32)):
             return None
         if acc.type_name == FLOAT64:
-            values = rows[:, 4:12].copy().view('<f8').reshape(count).astype(np.float64)
+            values = fields['data'].astype(np.float64)
         else:
-            sec = rows[:, 4:8].copy().view('<i4').reshape(count).astype(np.int64)
-            nanosec = rows[:, 8:12].copy().view('<u4').reshape(count).astype(np.int64)
-            values = sec * 1_000_000_000 + nanosec
+            values = fields['sec'].astype(np.int64) * 1_000_000_000 + fields['nanosec']
     payloads = _rows_to_bytes(rows) if keep_payloads or values is None else None
     return _topic(acc, log, pub, values, payloads)
 

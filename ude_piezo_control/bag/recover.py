@@ -51,40 +51,14 @@ _MAX_RECORD = 4 * 2**30
 class RecoveryReport:
     """What `recover` found and wrote.
 
-    Attributes
-    ----------
-    source : Path
-        The damaged file, under its new ``.damaged`` name (or its own name if not rewritten).
-    output : Path or None
-        The finished MCAP file written (the damaged file's former name), None if not rewritten.
-    rewritten : bool
-        False if the file was already finished (nothing done).
-    recovered : dict of str to int
-        Messages written to the output, per topic.
-    expected : dict of str to int or None
-        Per-topic counts the writer last recorded in its progress file, if it left one.
-    lost_at_least : dict of str to int or None
-        ``expected - recovered`` where positive: messages known to be lost (a lower bound, since
-        the writer may have written more after its last progress update).
-    chunks_recovered, chunks_damaged : int
-        Complete chunks rewritten; complete chunks whose CRC or content was bad (skipped).
-    orphan_messages : int
-        Messages whose channel record was not found (dropped).
-    file_size : int
-        Size of the damaged file in bytes.
-    readable_bytes : int
-        Bytes up to the end of the last complete record.
-    unreadable_tail_bytes : int
-        ``file_size - readable_bytes``: the record cut short when the writer died.
-    had_footer : bool
-        Whether the file was finished.
-    metadata_records : list of str
-        Names of the metadata records carried over.
-    renamed : dict of str to str
-        Every file renamed (old -> new name), so nothing is silently moved.
-    expected_source : str or None
-        Where `expected` came from: ``'progress file'`` (a killed writer's last count) or
-        ``'statistics'`` (the summary of a finished file with a damaged chunk).
+    ``source`` is the damaged file under its new ``.damaged`` name (its own name if nothing
+    was rewritten), ``output`` the finished file written in its place.  ``recovered``: messages
+    per topic written; ``expected``: the counts the killed writer's progress file (or a finished
+    file's statistics, ``expected_source``) lists; ``lost_at_least``: ``expected - recovered``
+    where positive (a lower bound: the writer may have written more after its last progress
+    update).  Chunks rewritten / skipped as damaged, messages without a channel, file size,
+    bytes up to the last complete record and the cut-short tail, whether the file had a footer,
+    the metadata records carried over and every file renamed (old -> new) complete it.
     """
 
     source: Path
@@ -252,7 +226,7 @@ def recover(path: str | Path) -> RecoveryReport:
         progress_path = mcap_path.with_name(mcap_path.name + PROGRESS_SUFFIX)
         expected = _read_progress(progress_path) if progress_path.is_file() else None
 
-        records = list(_scan_footer(handle, size)) if tail_magic else []
+        records = tail_magic and _has_footer(handle, size)
         bad_chunks = _damaged_chunks(handle, size) if records else 0
         expected_source = 'progress file' if expected is not None else None
         if bad_chunks:
@@ -464,33 +438,12 @@ def _rewrite(
 
 
 def _chunk_intact(raw: bytes) -> bool:
-    """Whether a complete chunk record decompresses to its stated size and CRC."""
-    import zlib
-
+    """Whether mcap's stream reader decompresses a complete chunk record and accepts its CRC."""
     try:
-        pos = RECORD_PREFIX.size + 16
-        size, crc, name_length = struct.unpack_from('<QII', raw, pos)
-        pos += 16
-        compression = raw[pos : pos + name_length].decode('ascii')
-        pos += name_length
-        (length,) = struct.unpack_from('<Q', raw, pos)
-        pos += 8
-        data = raw[pos : pos + length]
-        if len(data) != length:
-            return False
-        if compression == 'zstd':
-            import zstandard
-
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        elif compression == 'lz4':
-            import lz4.frame
-
-            data = lz4.frame.decompress(data)
-        elif compression != '':
-            return False
+        _parse(raw)
     except Exception:  # noqa: BLE001 - any failure to decode means the chunk is damaged
         return False
-    return len(data) == size and (crc == 0 or zlib.crc32(data) == crc)
+    return True
 
 
 def _damaged_chunks(handle: io.BufferedReader, size: int) -> int:
@@ -522,17 +475,13 @@ def _statistics_counts(path: Path) -> dict[str, int] | None:
         return None
 
 
-def _scan_footer(handle: io.BufferedReader, size: int) -> Iterator[int]:
-    """Yield the summary start if the file ends in a well-formed footer and magic."""
-    footer_size = RECORD_PREFIX.size + 20
-    start = size - len(MAGIC) - footer_size
+def _has_footer(handle: io.BufferedReader, size: int) -> bool:
+    """Whether the file ends in a well-formed footer record and magic."""
+    start = size - len(MAGIC) - RECORD_PREFIX.size - 20
     if start < len(MAGIC):
-        return
+        return False
     handle.seek(start)
-    raw = handle.read(footer_size)
+    raw = handle.read(RECORD_PREFIX.size + 20)
     opcode, length = RECORD_PREFIX.unpack_from(raw)
-    if opcode != OP_FOOTER or length != 20:
-        return
-    summary_start, _summary_offset_start, _crc = struct.unpack_from('<QQI', raw, 9)
-    if summary_start <= start:
-        yield summary_start
+    summary_start = struct.unpack_from('<Q', raw, 9)[0]
+    return opcode == OP_FOOTER and length == 20 and summary_start <= start

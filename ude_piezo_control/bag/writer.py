@@ -73,20 +73,8 @@ def offered_qos(
     durability: str = 'volatile',
     history: str = 'keep_last',
 ) -> Any:
-    """A ``rosbags.interfaces.Qos`` as an rclpy publisher offers it (no deadline, lifespan, lease).
-
-    Parameters
-    ----------
-    depth : int
-        History depth.
-    reliability, durability, history : str
-        Policy names as rosbag2 writes them (``reliable``, ``best_effort``, ``volatile``, ...).
-
-    Returns
-    -------
-    rosbags.interfaces.Qos
-        The profile.
-    """
+    """A ``rosbags.interfaces.Qos`` as an rclpy publisher offers it (no deadline, lifespan,
+    lease); policies by the names rosbag2 writes (``reliable``, ``best_effort``, ...)."""
     from rosbags import interfaces as i
 
     infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
@@ -134,20 +122,7 @@ def _typestore() -> Any:
 
 
 def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
-    """Write ``<directory>/metadata.yaml`` atomically (temporary file, fsync, rename).
-
-    Parameters
-    ----------
-    directory : str or Path
-        The bag directory.
-    info : mapping
-        The ``rosbag2_bagfile_information`` mapping.
-
-    Returns
-    -------
-    Path
-        The file written.
-    """
+    """Write ``<directory>/metadata.yaml`` (``info``) atomically: temporary file, fsync, rename."""
     target = Path(directory) / 'metadata.yaml'
     tmp = target.with_name('.metadata.yaml.tmp')
     with open(tmp, 'w', encoding='utf-8') as out:
@@ -227,11 +202,6 @@ class BagWriter:
         Close the open chunk this long after its first message even if it is small (checked
         on `write` and `flush_if_due`); None: only by size.
 
-    Examples
-    --------
-    >>> with BagWriter(tmp / 'run') as bag:                       # doctest: +SKIP
-    ...     bag.add_topic('/y', 'std_msgs/msg/Float64')
-    ...     bag.write('/y', payload, log_time_ns=10, publish_time_ns=9)
     """
 
     def __init__(
@@ -309,8 +279,6 @@ class BagWriter:
     ) -> None:
         self.close()  # finish the file even when the body raised: what was written stays
 
-    # -- registration ----------------------------------------------------------------------------
-
     def add_topic(
         self,
         name: str,
@@ -321,34 +289,13 @@ class BagWriter:
         definition: str | None = None,
         definition_encoding: str = 'ros2msg',
     ) -> int:
-        """Register a topic (an MCAP channel with its schema).
+        """Register a topic (an MCAP channel with its schema); returns the channel id.
 
-        Parameters
-        ----------
-        name : str
-            Topic name, e.g. ``/plant/y``.
-        type_name : str
-            Message type, e.g. ``std_msgs/msg/Float64`` (``std_msgs/Float64`` is accepted).
-        qos : rosbags.interfaces.Qos, sequence of them, or str, optional
-            Offered QoS profile(s), or an ``offered_qos_profiles`` string already serialised;
-            default `offered_qos` ().
-        type_description_hash : str, optional
-            RIHS01 hash; default rosbags' ``hash_rihs01`` of the type (``''`` if unknown).
-        definition : str, optional
-            Schema text; default rosbags' ``generate_msgdef`` of the type (``ros2msg``).
-        definition_encoding : str
-            Schema encoding of ``definition`` (``ros2msg``, ``ros2idl``); used only with it.
-
-        Returns
-        -------
-        int
-            The MCAP channel id.
-
-        Raises
-        ------
-        ValueError
-            If the topic is already registered, the writer is closed, or the type is not in
-            rosbags' Jazzy store and no definition is given.
+        ``type_name`` is ``pkg/msg/Name`` (or ``pkg/Name``); ``qos`` one rosbags ``Qos``, a
+        sequence of them, or an ``offered_qos_profiles`` string (default `offered_qos` ()).
+        The schema text and RIHS01 hash default to rosbags' ``generate_msgdef`` and
+        ``hash_rihs01`` (Jazzy store); a type not in the store needs ``definition`` (its hash
+        is then ``''`` unless given).  ValueError for a second registration or a closed writer.
         """
         self._check_open()
         if not name:
@@ -384,35 +331,17 @@ class BagWriter:
         return int(channel_id)
 
     def add_metadata(self, name: str, entries: Mapping[str, str]) -> None:
-        """Write an MCAP metadata record (a named string-to-string map) to the file now.
-
-        Parameters
-        ----------
-        name : str
-            Record name; ``rosbag2`` is reserved for the writer's own record.
-        entries : mapping of str to str
-            The key/value pairs.
-        """
+        """Write an MCAP metadata record (string map) now; ``rosbag2`` is the writer's own."""
         self._check_open()
         if name == 'rosbag2':
             raise ValueError("metadata record name 'rosbag2' is reserved for the bag writer")
         self._io(self._mcap.add_metadata, name, {str(k): str(v) for k, v in entries.items()})
 
     def write_run_info(self, parameters: Mapping[str, Any], package_version: str) -> None:
-        """Store the run's parameters and the package version in the bag, at once.
+        """Store the run's parameters (JSON per key, numpy accepted) and the package version.
 
-        Parameters
-        ----------
-        parameters : mapping of str to JSON-serialisable values
-            E.g. one entry per node or component; numpy scalars and arrays are accepted.
-        package_version : str
-            Version of ``ude_piezo_control`` that made the run.
-
-        Notes
-        -----
-        Metadata records `PARAMETERS_METADATA` (each value JSON-encoded under its key) and
-        `VERSION_METADATA` (``package_version``), in the file as soon as this returns, so they
-        survive a SIGKILL of the writer; the version also goes into ``custom_data``.
+        Metadata records `PARAMETERS_METADATA` and `VERSION_METADATA`, in the file when this
+        returns (they survive a SIGKILL); the version also goes into ``custom_data``.
         """
         entries = {
             str(k): json.dumps(v, sort_keys=True, default=_jsonable) for k, v in parameters.items()
@@ -421,8 +350,6 @@ class BagWriter:
         self.add_metadata(VERSION_METADATA, {'package_version': str(package_version)})
         self.custom_data['ude_piezo_control.package_version'] = str(package_version)
 
-    # -- messages --------------------------------------------------------------------------------
-
     def write(
         self,
         topic: str,
@@ -430,25 +357,10 @@ class BagWriter:
         log_time_ns: int,
         publish_time_ns: int | None = None,
     ) -> None:
-        """Append one message (its CDR payload bytes, unchanged).
+        """Append one message: its CDR bytes unchanged, receive and send times in ns (uint64).
 
-        Parameters
-        ----------
-        topic : str
-            A registered topic.
-        data : bytes-like
-            The serialised message.
-        log_time_ns : int
-            Receive time, ns (uint64).
-        publish_time_ns : int, optional
-            Send time, ns; default ``log_time_ns``.
-
-        Raises
-        ------
-        ValueError
-            If the topic is unknown, the writer closed, or a time is not a uint64.
-        BagError
-            If writing failed now or before (unless `defer_errors`).
+        ValueError for an unknown topic, a closed writer or a time outside uint64; `BagError`
+        if writing failed now or before (unless `defer_errors`).
         """
         if self.error is not None:
             if self.defer_errors:
@@ -487,17 +399,7 @@ class BagWriter:
         log_time_ns: ArrayLike,
         publish_time_ns: ArrayLike | None = None,
     ) -> None:
-        """Append many ``std_msgs/msg/Float64`` messages given as numbers (same file as `write`).
-
-        Parameters
-        ----------
-        topic : str
-            A registered ``std_msgs/msg/Float64`` topic.
-        values : array_like of float, shape (n,)
-            The ``data`` fields.
-        log_time_ns, publish_time_ns : array_like of int, shape (n,)
-            Receive and send times, ns (integers >= 0); publish default ``log_time_ns``.
-        """
+        """`write` of ``std_msgs/msg/Float64`` messages given as numbers and integer ns times."""
         flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
         n = flat.size
         log = self._times(topic, 'log_time_ns', log_time_ns, n)
@@ -530,8 +432,6 @@ class BagWriter:
         self._check_open()
         self._close_chunk()
 
-    # -- state -----------------------------------------------------------------------------------
-
     @property
     def counts(self) -> dict[str, int]:
         """Messages written so far (including the open chunk's), per topic."""
@@ -546,8 +446,6 @@ class BagWriter:
     def closed(self) -> bool:
         """Whether `close` has run."""
         return self._closed
-
-    # -- closing ---------------------------------------------------------------------------------
 
     def close(self) -> None:
         """Write the last chunk, the ``rosbag2`` record, summary and footer, ``metadata.yaml``.
@@ -574,18 +472,10 @@ class BagWriter:
         self.progress_path.unlink(missing_ok=True)
 
     def bag_information(self) -> dict[str, Any]:
-        """The ``rosbag2_bagfile_information`` mapping written on close.
-
-        Raises
-        ------
-        ValueError
-            If the writer is not closed yet.
-        """
+        """The ``rosbag2_bagfile_information`` written on close (ValueError before)."""
         if self._info is None:
             raise ValueError(f'{self.path}: bag information is final only after close()')
         return self._info
-
-    # -- internals -------------------------------------------------------------------------------
 
     def _check_open(self) -> None:
         if self._closed:
