@@ -2,6 +2,13 @@
 
 One sample k (DESIGN.md 5): the sensor reads y_k, the reference gives r_k = y_r(k T_s), the
 controller computes u_k, and the plant takes u_k into its DAC queue and advances to k + 1.
+
+:class:`ClosedLoop` advances the loop chunk by chunk, carrying its whole state, so a run of any
+length can be computed in bounded memory (``ude-piezo simulate`` does, see
+:mod:`ude_piezo_control.analysis.streaming`); :func:`simulate` runs it into full traces. Either
+way the loop is computed in chunks of :data:`CHUNK` samples (the reference is evaluated chunk by
+chunk, so it must be a function of t sample by sample, as every
+:mod:`~ude_piezo_control.core.reference` is), and the chunking changes no result.
 """
 
 from __future__ import annotations
@@ -20,6 +27,12 @@ from .ude import ControllerParameters, DiscreteUDE, UDEController
 
 FloatArray = NDArray[np.float64]
 Engine = Literal['compiled', 'python']
+ReferenceLike = Reference | Callable[[FloatArray], FloatArray]
+
+#: Samples per kernel call: a chunk's reference, noise and outputs stay in the cache.
+CHUNK = 16384
+#: Arrays of ``steps`` float64 values that :func:`simulate` holds (eight signals).
+TRACE_ARRAYS = 8
 
 
 @dataclass(frozen=True)
@@ -48,6 +61,20 @@ class SimulationResult:
         return np.arange(self.steps, dtype=np.float64) * self.sample_period_s
 
 
+def signal_buffers(steps: int, sample_period_s: float, full: bool = True) -> SimulationResult:
+    """Empty output arrays of ``steps`` samples for :meth:`ClosedLoop.advance`.
+
+    ``full`` False: ``position_m``, ``unsaturated_command_v`` and ``disturbance_estimate`` are
+    empty (not computed); the reference, measurement, command, y_m and e are.
+    """
+    # One block for all: numpy asks for huge pages for large allocations, so the first touch of
+    # fresh output memory costs a few page faults instead of one per 4 kB (6x faster here).
+    block = np.empty((TRACE_ARRAYS if full else 5, steps))
+    r, y, u, ym, e = block[:5]
+    yt, ur, dh = block[5:] if full else (np.empty(0), np.empty(0), np.empty(0))
+    return SimulationResult(sample_period_s, r, y, yt, u, ur, ym, e, dh, np.zeros(0))
+
+
 def _as_models(
     plant: PlantParameters | PlantModel, controller: ControllerParameters | DiscreteUDE
 ) -> tuple[PlantModel, DiscreteUDE]:
@@ -70,10 +97,167 @@ def step_count(duration_s: float, sample_period_s: float) -> int:
     return max(1, int(round(duration_s / sample_period_s)))
 
 
+def _floats(x: FloatArray | tuple[float, ...] | list[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.ravel(np.asarray(x, dtype=np.float64)))
+
+
+class ClosedLoop:
+    """The closed loop from rest, advanced chunk by chunk; each chunk continues exactly.
+
+    Parameters
+    ----------
+    plant, controller
+        Parameter sets or already discretised models (same sample period).
+    reference
+        y_r(t), evaluated at t_k = k T_s for the samples of each chunk.
+    engine
+        ``'compiled'`` (numba kernel) or ``'python'`` (the reference steppers the nodes use).
+    """
+
+    def __init__(
+        self,
+        plant: PlantParameters | PlantModel,
+        controller: ControllerParameters | DiscreteUDE,
+        reference: ReferenceLike,
+        *,
+        engine: Engine = 'compiled',
+    ) -> None:
+        if engine not in ('compiled', 'python'):
+            raise ParameterError('engine', engine, "must be 'compiled' or 'python'")
+        pm, cd = _as_models(plant, controller)
+        self.plant_model = pm
+        self.design = cd
+        self.reference = reference
+        self.engine: Engine = engine
+        self.sample_period_s = pm.sample_period_s
+        #: Samples computed so far (the next sample's index k).
+        self.step_index = 0
+        self.state_max = np.zeros(cd.order + 1)
+        if engine == 'python':
+            self._plant = Plant(pm)
+            self._ctrl = UDEController(cd)
+            return
+        hp = pm.hysteresis
+        p = cd.params
+        nop = hp.operators
+        placeholder = (0.0,) if nop == 0 else ()
+        self._noise = NoiseSource(pm.noise_std_m, pm.noise_seed)
+        self._params = (
+            _floats(pm.phi),
+            _floats(pm.gamma),
+            _floats(pm.c),
+            _floats(hp.thresholds_v) + placeholder,
+            _floats(hp.weights_m_per_v) + placeholder,
+            nop,
+            hp.linear_gain_m_per_v,
+            hp.rate_coefficient_s,
+            pm.amplifier_gain,
+            pm.voltage_min_v,
+            pm.voltage_max_v,
+            pm.resolution_m,
+            pm.sample_period_s,
+            _floats(cd.phi),
+            _floats(cd.gamma_y),
+            _floats(cd.gamma_v),
+            _floats(cd.c),
+            _floats(cd.gamma_aw),
+            cd.d_y,
+            cd.d_v,
+            cd.ref_phi,
+            cd.ref_gamma0,
+            cd.ref_gamma1,
+            p.model_pole_rad_s,
+            p.model_gain_m_per_v_s,
+            p.reference_model_pole_rad_s,
+            p.reference_model_gain_rad_s,
+            p.error_gain_per_s,
+            p.voltage_min_v,
+            p.voltage_max_v,
+        )
+        self._state = (
+            np.zeros(pm.order),
+            np.zeros(nop),
+            np.zeros(1),
+            np.zeros(2, dtype=np.int64),
+            np.zeros(pm.delay_samples),
+            np.zeros(cd.order),
+            np.zeros(2),
+            self.state_max,
+        )
+
+    def advance(
+        self,
+        out: SimulationResult,
+        start: int = 0,
+        stop: int | None = None,
+        disturbance: FloatArray | None = None,
+    ) -> None:
+        """Compute the next ``stop - start`` samples into ``out``'s arrays at [start, stop).
+
+        ``out`` comes from :func:`signal_buffers` (or is any result of that shape); its empty
+        arrays are not written. ``disturbance``: the additive input of the linear stage for
+        these samples (None: zero).
+        """
+        stop = out.reference_m.size if stop is None else stop
+        n = stop - start
+        if n <= 0:
+            return
+        k0 = self.step_index
+        ts = self.sample_period_s
+        r = out.reference_m[start:stop]
+        r[:] = self.reference(np.arange(k0, k0 + n, dtype=np.float64) * ts)
+        dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
+        if dist.size not in (0, n):
+            raise ParameterError('disturbance', f'{dist.size} samples', f'needs {n} samples')
+
+        def part(x: FloatArray) -> FloatArray:
+            return x[start:stop] if x.size else x
+
+        outs = (
+            out.measurement_m[start:stop],
+            out.command_v[start:stop],
+            out.reference_model_m[start:stop],
+            out.tracking_error_m[start:stop],
+            part(out.position_m),
+            part(out.disturbance_estimate),
+            part(out.unsaturated_command_v),
+        )
+        if self.engine == 'compiled':
+            noise = self._noise.take(n) if self._noise.std != 0.0 else np.zeros(0)
+            _run_compiled(self, r, noise, dist, outs)
+        else:
+            _run_python(self, r, dist, outs)
+        self.step_index = k0 + n
+
+    @property
+    def controller_state_max(self) -> FloatArray:
+        """max |state| so far of the controller states and of y_m (a copy)."""
+        return self.state_max.copy()
+
+
+def _trace_memory_check(steps: int) -> None:
+    """Refuse full traces that would not fit in the memory available now (Linux)."""
+    need = steps * TRACE_ARRAYS * 8
+    try:
+        with open('/proc/meminfo', encoding='ascii') as f:
+            info = dict(line.split(':', 1) for line in f)
+        avail = int(info['MemAvailable'].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return
+    if need > avail:
+        raise ParameterError(
+            'steps',
+            steps,
+            f'full traces need {need / 1e9:.3g} GB of memory ({TRACE_ARRAYS} signals x 8 bytes '
+            f'x {steps} samples), {avail / 1e9:.3g} GB available; compute the metrics streaming '
+            '(ude-piezo simulate) or run fewer samples',
+        )
+
+
 def simulate(
     plant: PlantParameters | PlantModel,
     controller: ControllerParameters | DiscreteUDE,
-    reference: Reference | Callable[[FloatArray], FloatArray],
+    reference: ReferenceLike,
     duration_s: float | None = None,
     *,
     steps: int | None = None,
@@ -87,114 +271,76 @@ def simulate(
     plant, controller
         Parameter sets or already discretised models (same sample period).
     reference
-        y_r(t), evaluated at t_k = k T_s.
+        y_r(t), evaluated at t_k = k T_s (chunk by chunk: a function of t sample by sample).
     engine
         ``'compiled'`` (numba kernel) or ``'python'`` (the reference steppers the nodes use).
     disturbance
         Optional additive input of the linear stage, one value per sample.
+
+    Raises
+    ------
+    ParameterError
+        Also when the full traces would not fit in the memory available (with the estimate).
     """
-    pm, cd = _as_models(plant, controller)
-    ts = pm.sample_period_s
+    loop = ClosedLoop(plant, controller, reference, engine=engine)
+    ts = loop.sample_period_s
     if steps is None:
         if duration_s is None:
             raise ParameterError('duration_s', None, 'give duration_s or steps')
         steps = step_count(duration_s, ts)
     if steps < 1:
         raise ParameterError('steps', steps, 'must be >= 1')
-    r = np.ascontiguousarray(reference(np.arange(steps, dtype=np.float64) * ts), dtype=np.float64)
     dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
     if dist.size not in (0, steps):
         raise ParameterError('disturbance', f'{dist.size} samples', f'needs {steps} samples')
-    if engine == 'compiled':
-        return _run_compiled(pm, cd, r, dist)
-    if engine == 'python':
-        return _run_python(pm, cd, r, dist)
-    raise ParameterError('engine', engine, "must be 'compiled' or 'python'")
+    _trace_memory_check(steps)
+    out = signal_buffers(steps, ts)
+    for start in range(0, steps, CHUNK):
+        stop = min(steps, start + CHUNK)
+        loop.advance(out, start, stop, dist[start:stop] if dist.size else None)
+    return SimulationResult(
+        ts,
+        out.reference_m,
+        out.measurement_m,
+        out.position_m,
+        out.command_v,
+        out.unsaturated_command_v,
+        out.reference_model_m,
+        out.tracking_error_m,
+        out.disturbance_estimate,
+        loop.controller_state_max,
+    )
 
 
 def _run_python(
-    pm: PlantModel, cd: DiscreteUDE, r: FloatArray, dist: FloatArray
-) -> SimulationResult:
-    plant = Plant(pm)
-    ctrl = UDEController(cd)
-    n = r.size
-    outs = [np.empty(n) for _ in range(7)]
-    y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o = outs
-    smax = np.zeros(cd.order + 1)
-    for s in range(n):
+    loop: ClosedLoop, r: FloatArray, dist: FloatArray, outs: tuple[FloatArray, ...]
+) -> None:
+    plant, ctrl, smax = loop._plant, loop._ctrl, loop.state_max
+    y_o, u_o, ym_o, e_o, yt_o, d_o, ur_o = outs
+    full = yt_o.size > 0
+    for s in range(r.size):
         y = plant.measurement
-        yt_o[s] = plant.position_m
+        if full:
+            yt_o[s] = plant.position_m
         u = ctrl.update(float(r[s]), y)
         y_o[s] = y
         u_o[s] = u
-        ur_o[s] = ctrl.unsaturated_command
         ym_o[s] = ctrl.reference_model
         e_o[s] = ctrl.tracking_error
-        d_o[s] = ctrl.disturbance_estimate
+        if full:
+            ur_o[s] = ctrl.unsaturated_command
+            d_o[s] = ctrl.disturbance_estimate
         np.maximum(smax, np.abs(ctrl.state), out=smax)
         plant.step(u, float(dist[s]) if dist.size else 0.0)
-    return SimulationResult(pm.sample_period_s, r, y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o, smax)
 
 
 def _run_compiled(
-    pm: PlantModel, cd: DiscreteUDE, r: FloatArray, dist: FloatArray
-) -> SimulationResult:
+    loop: ClosedLoop,
+    r: FloatArray,
+    noise: FloatArray,
+    dist: FloatArray,
+    outs: tuple[FloatArray, ...],
+) -> None:
     from .kernel import run_loop
 
-    n = r.size
-    hp = pm.hysteresis
-    p = cd.params
-    noise = NoiseSource(pm.noise_std_m, pm.noise_seed).take(n)
-    outs = [np.empty(n) for _ in range(7)]
-    y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o = outs
-    smax = np.zeros(cd.order + 1)
-    run_loop(
-        r,
-        noise,
-        dist,
-        pm.phi,
-        pm.gamma,
-        pm.c,
-        np.asarray(hp.thresholds_v, float),
-        np.asarray(hp.weights_m_per_v, float),
-        hp.linear_gain_m_per_v,
-        hp.rate_coefficient_s,
-        pm.amplifier_gain,
-        pm.voltage_min_v,
-        pm.voltage_max_v,
-        pm.resolution_m,
-        pm.sample_period_s,
-        cd.phi,
-        cd.gamma_y,
-        cd.gamma_v,
-        cd.c,
-        cd.gamma_aw,
-        cd.d_y,
-        cd.d_v,
-        cd.ref_phi,
-        cd.ref_gamma0,
-        cd.ref_gamma1,
-        p.model_pole_rad_s,
-        p.model_gain_m_per_v_s,
-        p.reference_model_pole_rad_s,
-        p.reference_model_gain_rad_s,
-        p.error_gain_per_s,
-        p.voltage_min_v,
-        p.voltage_max_v,
-        np.zeros(pm.order),
-        np.zeros(hp.operators),
-        np.zeros(1),
-        np.zeros(2, dtype=np.int64),
-        np.zeros(pm.delay_samples),
-        np.zeros(cd.order),
-        np.zeros(2),
-        y_o,
-        yt_o,
-        u_o,
-        ym_o,
-        e_o,
-        d_o,
-        ur_o,
-        smax,
-    )
-    return SimulationResult(pm.sample_period_s, r, y_o, yt_o, u_o, ur_o, ym_o, e_o, d_o, smax)
+    run_loop(r, noise, dist, *loop._params, *loop._state, *outs)
