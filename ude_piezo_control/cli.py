@@ -181,11 +181,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .runs import simulate_run
 
     cfg = _config_from(args)
-    metrics = simulate_run(cfg, args.duration, engine=args.engine)
+    metrics = simulate_run(cfg, args.duration, engine=args.engine, trace=args.trace)
     if args.json:
         print_json(metrics)
     else:
         print(format_metrics(metrics, _title(cfg, args.duration, 'offline simulation')))
+        if args.trace:
+            print(f'trace: {args.trace}')
     return 0
 
 
@@ -486,6 +488,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=['compiled', 'python'],
         default='compiled',
         help='numba kernel or the plain-Python steppers (default: %(default)s)',
+    )
+    p.add_argument(
+        '--trace',
+        metavar='FILE',
+        help='also write every signal of the run, one record per sample (72 bytes), to FILE '
+        "as a .npy structured array (np.load(FILE, mmap_mode='r')), written as the run goes; "
+        'refused up front when it would not fit on the disk. Without it the metrics are '
+        'computed streaming, in memory independent of --duration',
     )
     p.set_defaults(func=cmd_simulate)
 

@@ -6,9 +6,10 @@ import math
 from typing import Any
 
 from .analysis.metrics import plant_input_limits_v, tracking_metrics
+from .analysis.streaming import StreamedRun
 from .config import RunConfig, load_samples_csv
 from .core.reference import Reference
-from .core.simulate import SimulationResult, simulate
+from .core.simulate import SimulationResult
 
 
 def build_reference(cfg: RunConfig) -> Reference:
@@ -77,18 +78,30 @@ def _frequency(cfg: RunConfig) -> float | None:
     return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') else None
 
 
-def metrics_of(cfg: RunConfig, result: SimulationResult, reference: Reference) -> dict[str, Any]:
-    """The metrics dict of ``ude-piezo simulate --json`` for a finished run."""
-    m = tracking_metrics(
-        result.reference_m,
-        result.reference_model_m,
-        result.measurement_m,
-        result.command_v,
-        result.sample_period_s,
-        period_s=fundamental_period_s(reference),
-        frequency_hz=_frequency(cfg),
-        **run_stability_inputs(cfg, result.reference_m),
-    )
+def metrics_of(
+    cfg: RunConfig, result: SimulationResult | StreamedRun, reference: Reference
+) -> dict[str, Any]:
+    """The metrics dict of ``ude-piezo simulate --json`` for a finished run.
+
+    ``result`` holds the full traces (:func:`~ude_piezo_control.core.simulate.simulate`) or
+    was computed streaming (:func:`~ude_piezo_control.analysis.streaming.run_streaming`): the
+    same numbers either way.
+    """
+    if isinstance(result, SimulationResult):
+        m = tracking_metrics(
+            result.reference_m,
+            result.reference_model_m,
+            result.measurement_m,
+            result.command_v,
+            result.sample_period_s,
+            period_s=fundamental_period_s(reference),
+            frequency_hz=_frequency(cfg),
+            **run_stability_inputs(cfg, result.reference_m),
+        )
+    else:
+        inputs = run_stability_inputs(cfg, result.accumulator.reference_extent_m)
+        inputs.pop('voltage_limits_v')  # the accumulator counted saturation with input_limits_v
+        m = result.accumulator.metrics(**inputs)
     m['preset'] = cfg.preset
     m['waveform'] = cfg.reference.waveform
     m['controller_state_max'] = [
@@ -97,13 +110,36 @@ def metrics_of(cfg: RunConfig, result: SimulationResult, reference: Reference) -
     return m
 
 
-def simulate_run(cfg: RunConfig, duration_s: float, engine: str = 'compiled') -> dict[str, Any]:
-    """Simulate ``cfg`` offline for ``duration_s`` and return its metrics."""
+def simulate_run(
+    cfg: RunConfig, duration_s: float, engine: str = 'compiled', trace: str | None = None
+) -> dict[str, Any]:
+    """Simulate ``cfg`` offline for ``duration_s`` and return its metrics.
+
+    The metrics are computed streaming (memory independent of the duration); ``trace``: a
+    ``.npy`` file for every signal of the run, written as it goes (refused up front when it
+    would not fit on its disk).
+    """
+    from .analysis.streaming import TraceWriter, TrackingAccumulator, run_streaming
+    from .core.simulate import ClosedLoop, step_count
+
     ref = build_reference(cfg)
-    result = simulate(cfg.plant, cfg.controller, ref, duration_s, engine=engine)  # type: ignore[arg-type]
-    m = metrics_of(cfg, result, ref)
+    loop = ClosedLoop(cfg.plant, cfg.controller, ref, engine=engine)  # type: ignore[arg-type]
+    ts = loop.sample_period_s
+    steps = step_count(duration_s, ts)
+    acc = TrackingAccumulator(
+        steps, ts, input_limits_v(cfg), fundamental_period_s(ref), _frequency(cfg)
+    )
+    writer = None if trace is None else TraceWriter(trace, steps, ts)
+    try:
+        run = run_streaming(loop, steps, acc, writer)
+    finally:
+        if writer is not None:
+            writer.close()
+    m = metrics_of(cfg, run, ref)
     m['engine'] = engine
-    m['duration_s'] = result.steps * result.sample_period_s
+    m['duration_s'] = steps * ts
+    if trace is not None:
+        m['trace'] = trace
     return m
 
 
