@@ -186,3 +186,30 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
     want = np.concatenate((np.arange(PER_CHUNK), np.arange(2 * PER_CHUNK, n))).astype(float)
     assert np.array_equal(back.values, want)  # type: ignore[arg-type]
     assert (tmp_path / 'bad' / 'bad_0.mcap.damaged').read_bytes() == bytes(raw)
+
+
+def test_run_info_survives_a_kill_before_the_first_chunk(tmp_path: Path) -> None:
+    """The run info is a metadata record written when the bag opens; messages (and, in
+    mcap's layout, the channels) of the open chunk are lost."""
+    directory = tmp_path / 'early'
+    child = subprocess.Popen(
+        [sys.executable, '-c', CHILD, str(directory), str(REPO), '10'],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert child.stdout is not None
+        assert child.stdout.readline().strip() == 'written'
+        os.kill(child.pid, signal.SIGKILL)
+        assert child.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if child.poll() is None:
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait(timeout=30)
+    report = recover(directory)
+    assert report.rewritten and report.recovered == {} and report.chunks_recovered == 0
+    assert report.expected == {'/plant/y': 10, '/idle': 0}  # from the progress file
+    bag = read_bag(directory)
+    assert bag.parameters == {'sample_period_s': 1e-4} and bag.package_version == '0.1.0'
+    assert bag.message_count == 0
