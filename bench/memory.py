@@ -14,6 +14,15 @@ import os
 import subprocess
 import sys
 
+#: ``ude-piezo simulate`` with the envelope fit of the stability rule computed in slices
+#: (``streaming.envelope_growth``, bit-identical), the change proposed for ``stability.py``.
+PROPOSED = (
+    'import sys\n'
+    'from ude_piezo_control import cli\n'
+    'from ude_piezo_control.analysis import stability, streaming\n'
+    'stability._envelope_growth = streaming.envelope_growth\n'
+    'sys.exit(cli.main(sys.argv[1:]))\n'
+)
 FULL_TRACE = (
     'import sys\n'
     'from ude_piezo_control.config import build_config\n'
@@ -62,6 +71,11 @@ def main():
         default=[1.0, 10.0, 30.0],
         help='durations of the full-trace comparison runs (default: 1 10 30)',
     )
+    ap.add_argument(
+        '--proposed-envelope',
+        action='store_true',
+        help="run with stability.py's envelope fit computed in slices (the proposed change)",
+    )
     args = ap.parse_args()
     exe = os.path.join(os.path.dirname(sys.executable), 'ude-piezo')
     print('baseline: the same metrics from full traces, metrics_of(cfg, simulate(...)))')
@@ -71,18 +85,23 @@ def main():
         print(f'{"full traces":12s}{d:12g}{d * 1e5:14.3g}{mb:14.1f}{wall:10.1f}')
     rows = []
     for d in args.durations:
-        mb, wall, out = child_peak([exe, 'simulate', '--duration', repr(d), '--json'])
+        cli = [sys.executable, '-c', PROPOSED] if args.proposed_envelope else [exe]
+        mb, wall, out = child_peak([*cli, 'simulate', '--duration', repr(d), '--json'])
         m = json.loads(out)
         rows.append((d, mb, wall))
+        name = 'streaming*' if args.proposed_envelope else 'streaming'
         print(
-            f'{"streaming":12s}{d:12g}{m["steps"]:14.3g}{mb:14.1f}{wall:10.1f}'
+            f'{name:12s}{d:12g}{m["steps"]:14.3g}{mb:14.1f}{wall:10.1f}'
             f'   RMS e {m["rms_error_m"] * 1e9:.2f} nm, stable {m["stable"]}'
         )
+    if args.proposed_envelope:
+        print("* with stability.py's envelope fit computed in slices (the proposed change)")
     d, mb, wall = rows[-1]
     print(
         f'largest run: {d:g} s in {wall:.0f} s wall ({d / wall:.0f}x real time), peak {mb:.0f} MB'
     )
-    print(f'target 10000 s within 300 MB: {"met" if d >= 10000 and mb <= 300 else "not shown"}')
+    verdict = ('met' if mb <= 300 else 'NOT met') if d >= 10000 else 'not run (needs 10000 s)'
+    print(f'target 10000 s within 300 MB: {verdict}')
 
 
 if __name__ == '__main__':

@@ -5,12 +5,14 @@ import math
 import numpy as np
 import pytest
 
+from ude_piezo_control.analysis import stability
 from ude_piezo_control.analysis.metrics import tracking_metrics
 from ude_piezo_control.analysis.streaming import (
     TRACE_FIELDS,
     PairwiseSum,
     TraceWriter,
     TrackingAccumulator,
+    envelope_growth,
 )
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.errors import ParameterError
@@ -169,3 +171,13 @@ def test_trace_larger_than_the_disk_refused_before_writing(tmp_path):
     with pytest.raises(ParameterError, match=r'^trace = .*GB.*free'):
         TraceWriter(str(path), 10**15, 1e-5)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize('n', [0, 1, 2, 11, 1000, 65537, 300_000])
+def test_sliced_envelope_fit_is_the_whole_arrays_fit_to_the_bit(n):
+    rng = np.random.default_rng(n)
+    t = np.arange(n) * 1e-3
+    peaks = 1e-8 * np.exp(0.3 * t) * (1 + 0.2 * rng.random(n))
+    peaks[::7] = 0.0  # floored at half an LSB
+    want = stability._envelope_growth(peaks, 1e-3, 1.2e-9)
+    assert envelope_growth(peaks, 1e-3, 1.2e-9, piece=4096) == want

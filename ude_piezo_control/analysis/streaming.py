@@ -275,6 +275,46 @@ class TrackingAccumulator:
         return out
 
 
+def envelope_growth(
+    peaks: FloatArray, block_s: float, lsb_m: float, piece: int = LEAF
+) -> tuple[float, float]:
+    """``stability._envelope_growth`` in slices: the same two floats, O(``piece``) memory.
+
+    The log-linear fit of the per-block peaks takes four means and sums over all blocks (one
+    per reference period: 5.5e6 for 10000 s at 1100 Hz); computed whole they hold half a dozen
+    temporaries of that size at once (about 260 MB there). Here every sum is a
+    :class:`PairwiseSum` fed slice by slice, so each is numpy's to the bit.
+    """
+    n = int(peaks.size)
+    if n < 2:
+        return 1.0, 0.0
+    tiny = max(0.5 * abs(lsb_m), 1e-15)
+
+    def parts() -> Any:
+        for i in range(0, n, piece):
+            j = min(n, i + piece)
+            t = (np.arange(i, j) + 0.5) * block_s
+            yield t, np.log(np.maximum(peaks[i:j], tiny))
+
+    st, sy = PairwiseSum(n), PairwiseSum(n)
+    for t, y in parts():
+        st.add(t)
+        sy.add(y)
+    t_mean = np.float64(st.total) / n
+    y_mean = np.float64(sy.total) / n
+    num, den = PairwiseSum(n), PairwiseSum(n)
+    for t, y in parts():
+        tc = t - t_mean
+        num.add(tc * (y - y_mean))
+        den.add(tc * tc)
+    beta = float(np.float64(num.total) / np.float64(den.total))
+    c = float(y_mean - beta * t_mean)
+    span = n * block_s
+    start = math.exp(c + beta * 0.0)
+    end = math.exp(c + beta * span)
+    return math.exp(beta * span), end - start
+
+
 #: The signals of a trace file, in its column order (all float64, SI units).
 TRACE_FIELDS = (
     'time_s',
