@@ -7,6 +7,8 @@ play operators, the paper's controller at 1100 Hz (the default UDE design), a 11
 - ``compiled``: ``simulate()`` on the discretised models (reference evaluation, noise, output
   allocation and the chunked kernel calls included; the one-off discretisation, which numpy's
   threaded BLAS makes slow on a loaded machine, is timed on its own line).
+- ``kernel alone``: the same chunked ``run_loop`` calls with the reference evaluated and the
+  output memory touched beforehand (what the loop itself costs).
 - ``python``: the plain-Python steppers the ROS nodes use (``engine='python'``).
 - ``python-control``: ``control.input_output_response`` on an interconnection of two discrete
   ``NonlinearIOSystem`` blocks, written here from the documented equations (plant: DAC delay,
@@ -28,7 +30,13 @@ import numpy as np
 
 from ude_piezo_control.core.plant import preset
 from ude_piezo_control.core.reference import Sine
-from ude_piezo_control.core.simulate import simulate
+from ude_piezo_control.core.simulate import (
+    CHUNK,
+    ClosedLoop,
+    _run_compiled,
+    signal_buffers,
+    simulate,
+)
 from ude_piezo_control.core.ude import ControllerParameters
 
 #: python-control's trajectory must match ours to this many sensor LSBs (and the command to
@@ -47,6 +55,30 @@ def best_time(run, repeats):
         result = run()
         times.append(time.perf_counter() - t0)
     return min(times), result
+
+
+def kernel_only(pm, cd, ref, steps):
+    """Wall time of the kernel calls alone (reference and buffers prepared beforehand)."""
+    loop = ClosedLoop(pm, cd, ref)
+    out = signal_buffers(steps, pm.sample_period_s)
+    out.reference_m[:] = ref(np.arange(steps) * pm.sample_period_s)
+    for x in (out.measurement_m, out.position_m):
+        x.fill(0.0)  # touch the pages: allocation is simulate()'s cost, not the kernel's
+    none = np.zeros(0)
+    t0 = time.perf_counter()
+    for a in range(0, steps, CHUNK):
+        b = min(steps, a + CHUNK)
+        outs = (
+            out.measurement_m[a:b],
+            out.command_v[a:b],
+            out.reference_model_m[a:b],
+            out.tracking_error_m[a:b],
+            out.position_m[a:b],
+            out.disturbance_estimate[a:b],
+            out.unsaturated_command_v[a:b],
+        )
+        _run_compiled(loop, out.reference_m[a:b], none, none, outs)
+    return time.perf_counter() - t0
 
 
 def control_model(plant, ctrl_params, cd):
@@ -164,6 +196,7 @@ def main():
     td, (pm, cd) = best_time(lambda: (plant.model(), ctrl.discretise()), args.repeats)
     simulate(pm, cd, ref, steps=100)  # compile / load the cache
     tc, rc = best_time(lambda: simulate(pm, cd, ref, args.duration), args.repeats)
+    tk = min(kernel_only(pm, cd, ref, rc.steps) for _ in range(args.repeats))
     tp, rp = best_time(
         lambda: simulate(pm, cd, ref, args.duration, engine='python'), max(1, args.repeats // 3)
     )
@@ -189,7 +222,12 @@ def main():
         "the paper's UDE design at 1100 Hz"
     )
     print(f'{"engine":16s}{"wall s":>10s}{"steps/s":>14s}{"real-time x":>14s}')
-    rows = (('compiled', tc, steps), ('python', tp, steps), ('python-control', t_run, n_c))
+    rows = (
+        ('kernel alone', tk, steps),
+        ('compiled', tc, steps),
+        ('python', tp, steps),
+        ('python-control', t_run, n_c),
+    )
     for name, t, n in rows:
         print(f'{name:16s}{t:10.4f}{n / t:14.4g}{n / t * pm.sample_period_s:14.4g}')
     print(f'discretisation (plant.model() + discretise(), once per run): {td * 1e3:.2f} ms')
@@ -206,7 +244,10 @@ def main():
     )
     print(f'compiled / python speed ratio: {tp / tc:.1f}x')
     print(f'compiled / python-control speed ratio: {steps / tc / rate_c:.0f}x (goal >= 1000x)')
-    print(f'compiled real-time factor: {steps / tc * pm.sample_period_s:.0f}x (gate >= 300x)')
+    print(
+        f'real-time factor: kernel run_loop {steps / tk * pm.sample_period_s:.0f}x, simulate() '
+        f'end to end {steps / tc * pm.sample_period_s:.0f}x (gate >= 300x)'
+    )
     if not match:
         raise SystemExit('python-control trajectory does not match ours')
 
