@@ -181,3 +181,9 @@ def test_sliced_envelope_fit_is_the_whole_arrays_fit_to_the_bit(n):
     peaks[::7] = 0.0  # floored at half an LSB
     want = stability._envelope_growth(peaks, 1e-3, 1.2e-9)
     assert envelope_growth(peaks, 1e-3, 1.2e-9, piece=4096) == want
+
+
+def test_run_whose_statistics_would_not_fit_refused_up_front():
+    # 1e12 samples at 1100 Hz: 5.5e9 reference periods in the window, one peak each.
+    with pytest.raises(ParameterError, match=r'^steps = .*GB of memory.*available'):
+        TrackingAccumulator(10**12, 1e-5, LIMITS, 1 / 1100.0)

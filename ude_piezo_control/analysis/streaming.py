@@ -30,7 +30,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.errors import ParameterError
-from ..core.simulate import CHUNK, ClosedLoop, SimulationResult, signal_buffers
+from ..core.simulate import (
+    CHUNK,
+    ClosedLoop,
+    SimulationResult,
+    available_memory_bytes,
+    signal_buffers,
+)
 from . import stability
 from .metrics import steady_state_window
 
@@ -42,6 +48,9 @@ LEAF = 65536
 BLOCK = 4 * CHUNK
 #: numpy's pairwise summation sums at most this many values without splitting.
 _PW_BLOCKSIZE = 128
+#: Arrays of one float64 per block the stability verdict holds at its end (the peaks, and the
+#: temporaries of its whole-array envelope fit).
+STABILITY_ARRAYS_PER_BLOCK = 7
 #: The slice length of the stability statistics (its ``update`` cuts its input in these).
 _STABILITY_SLICE = stability._SLICE
 
@@ -143,6 +152,17 @@ class TrackingAccumulator:
         self.frequency_hz = frequency_hz
         self.window = steady_state_window(self.steps, self.sample_period_s, period_s)
         n_w = self.window.stop - self.window.start
+        blocks = stability.cut_window(n_w, self.sample_period_s, period_s)
+        need = (blocks.count * STABILITY_ARRAYS_PER_BLOCK + 4 * blocks.bins) * 8
+        avail = available_memory_bytes()
+        if avail is not None and need > avail:
+            raise ParameterError(
+                'steps',
+                self.steps,
+                f'the stability statistics of {blocks.count} blocks (one per reference period) '
+                f'need about {need / 1e9:.3g} GB of memory, {avail / 1e9:.3g} GB available; '
+                'run a shorter time',
+            )
         self._stab = stability.StabilityAccumulator(
             n_w, self.sample_period_s, period_s, voltage_limits_v
         )

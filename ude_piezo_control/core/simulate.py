@@ -235,16 +235,21 @@ class ClosedLoop:
         return self.state_max.copy()
 
 
-def _trace_memory_check(steps: int) -> None:
-    """Refuse full traces that would not fit in the memory available now (Linux)."""
-    need = steps * TRACE_ARRAYS * 8
+def available_memory_bytes() -> int | None:
+    """Memory available to a new allocation now (Linux ``MemAvailable``), None if unknown."""
     try:
         with open('/proc/meminfo', encoding='ascii') as f:
             info = dict(line.split(':', 1) for line in f)
-        avail = int(info['MemAvailable'].split()[0]) * 1024
+        return int(info['MemAvailable'].split()[0]) * 1024
     except (OSError, KeyError, ValueError):
-        return
-    if need > avail:
+        return None
+
+
+def _trace_memory_check(steps: int) -> None:
+    """Refuse full traces that would not fit in the memory available now."""
+    need = steps * TRACE_ARRAYS * 8
+    avail = available_memory_bytes()
+    if avail is not None and need > avail:
         raise ParameterError(
             'steps',
             steps,
