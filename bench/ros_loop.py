@@ -1,30 +1,32 @@
 #!/usr/bin/env python3
-"""Lockstep steps/s of our ROS graph next to a bare rclpy loop with the same message pattern.
+"""Lockstep steps/s of our ROS graph next to a minimal rclpy loop written here with plain rclpy.
 
-The "ceiling" is a bare three-node rclpy loop that reproduces our graph's traffic exactly but
-does no work in its callbacks (it forwards constants, reusing its message objects):
+The baseline is the smallest lockstep loop a competent rclpy user would write for this job:
+three nodes, four topics, one subscriber each, trivial callbacks, nothing of ours:
 
-  piezo_plant          (use_sim_time false, the clock source) publishes /clock (Clock, t_k) and
-                       displacement (Float64); on each voltage message it publishes the next pair
-  reference_generator  (use_sim_time true: rclpy's TimeSource adds a depth-1 /clock subscription)
-                       subscribes /clock, publishes reference (Float64) per tick
-  ude_controller       (use_sim_time true) pairs displacement and reference FIFO, publishes
-                       voltage and ~/reference_model, ~/tracking_error, ~/disturbance_estimate
+  piezo_plant          publishes /clock (rosgraph_msgs/Clock, t_k) and displacement (Float64);
+                       on each voltage message it publishes the next pair
+  reference_generator  subscribes /clock, publishes reference (Float64) per tick
+  ude_controller       pairs displacement and reference FIFO, publishes voltage (Float64)
 
-so per step 1 Clock + 6 Float64 publications and 2 TimeSource /clock deliveries; every loop
-topic uses ude_piezo_control.nodes.common.loop_qos() (reliable, volatile, keep_last 1000).
+all with reliable, volatile, keep-last-1000 QoS, no use_sim_time, EventsExecutor.  Ours is the
+same three node names running our node classes with the shipped default configuration, as
+``ude-piezo experiment`` runs them: the same four topics per sample (the controller's
+diagnostics go out in blocks, see ude_piezo_control.topics), plus the plant model, the
+controller, the reference, the input checks and watchdogs.
 
-Both loops are timed by the same harness, without a recorder: the nodes are created, the harness
-waits until every loop topic is matched, then the plant is started and the clock runs until the
-plant has run its N samples ((a) one process: all three nodes on one EventsExecutor; (b) three
-processes: from the start message until the plant process exits by itself). The two
-implementations alternate, and the medians are reported with ours / bare as a ratio.
+Configurations: (a) one process, all three nodes on one EventsExecutor; (a') the same with our
+recorder in the process writing a bag (ours only: its rate against the minimal loop's shows what
+recording costs; the bag's counts are checked); (b) three processes, timed from the start
+message until the plant process exits by itself. The harness waits until every loop topic is
+matched, then starts the plant; the implementations alternate, medians are reported.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -39,26 +41,28 @@ os.environ.setdefault('ROS_DOMAIN_ID', '150')
 
 SAMPLE_PERIOD_NS = 10_000  # 10 us, the paper's 100 kHz (checked against the config below)
 REAL_TIME_STEPS_PER_S = 100_000
-CLOCK_SUBSCRIBERS = 3  # reference's own /clock + the TimeSource ones of reference and controller
+CLOCK_SUBSCRIBERS = 1  # the reference generator's (no use_sim_time, no TimeSource)
 TARGET_RATIO = 0.8
 
 
 # --------------------------------------------------------------------------------------------
-# The bare loop: same names, topics, QoS, message types and use_sim_time; trivial callbacks.
+# The minimal loop: plain rclpy, four topics, one subscriber each, trivial callbacks.
 # --------------------------------------------------------------------------------------------
 def make_bare_nodes(
     steps: int, context: Any = None, roles: tuple[str, ...] = ('reference', 'controller', 'plant')
 ) -> dict[str, Any]:
     """Create the bare nodes named in ``roles`` (rclpy initialised in ``context``)."""
     from rclpy.node import Node
-    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Float64
 
-    from ude_piezo_control.nodes.common import loop_qos
-
-    qos = loop_qos()
-    sim_time = [Parameter('use_sim_time', value=True)]
+    qos = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1000,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
     class BarePlant(Node):  # type: ignore[misc]
         def __init__(self) -> None:
@@ -117,7 +121,7 @@ def make_bare_nodes(
 
     class BareReference(Node):  # type: ignore[misc]
         def __init__(self) -> None:
-            super().__init__('reference_generator', context=context, parameter_overrides=sim_time)
+            super().__init__('reference_generator', context=context)
             self.published = 0
             self._msg = Float64(data=2.0e-6)
             self.pub = self.create_publisher(Float64, 'reference', qos)
@@ -129,18 +133,12 @@ def make_bare_nodes(
 
     class BareController(Node):  # type: ignore[misc]
         def __init__(self) -> None:
-            super().__init__('ude_controller', context=context, parameter_overrides=sim_time)
+            super().__init__('ude_controller', context=context)
             self.samples = 0
             self._ny = 0
             self._nr = 0
             self._u = Float64(data=3.0)
-            self._ym = Float64(data=2.0e-6)
-            self._e = Float64(data=1.0e-6)
-            self._d = Float64(data=0.5)
             self.pub_u = self.create_publisher(Float64, 'voltage', qos)
-            self.pub_ym = self.create_publisher(Float64, '~/reference_model', qos)
-            self.pub_e = self.create_publisher(Float64, '~/tracking_error', qos)
-            self.pub_d = self.create_publisher(Float64, '~/disturbance_estimate', qos)
             self.sub_y = self.create_subscription(Float64, 'displacement', self._on_y, qos)
             self.sub_r = self.create_subscription(Float64, 'reference', self._on_r, qos)
 
@@ -160,9 +158,6 @@ def make_bare_nodes(
 
         def _compute(self) -> None:
             self.pub_u.publish(self._u)
-            self.pub_ym.publish(self._ym)
-            self.pub_e.publish(self._e)
-            self.pub_d.publish(self._d)
             self.samples += 1
 
     makers = {'plant': BarePlant, 'reference': BareReference, 'controller': BareController}
@@ -228,7 +223,7 @@ def _spin_until(executor: Any, predicate: Callable[[], bool], timeout_s: float, 
         executor.spin_once(timeout_sec=0.01)
 
 
-def _our_params(steps: int, autostart: bool) -> dict[str, dict[str, Any]]:
+def _our_params(steps: int, autostart: bool, recording: bool = False) -> dict[str, dict[str, Any]]:
     from ude_piezo_control.config import build_config
     from ude_piezo_control.nodes.graph import node_parameters
 
@@ -239,7 +234,7 @@ def _our_params(steps: int, autostart: bool) -> dict[str, dict[str, Any]]:
             f'configured T_s = {period_ns} ns, this bench assumes {SAMPLE_PERIOD_NS} ns'
         )
     params = node_parameters(
-        cfg, steps * cfg.sample_period_s, 'lockstep', recording=False, autostart=autostart
+        cfg, steps * cfg.sample_period_s, 'lockstep', recording=recording, autostart=autostart
     )
     # The harness waits until every link is matched on both ends before timing (as for the
     # bare loop): the plant's own start-up settle time is not part of the loop's rate.
@@ -248,47 +243,83 @@ def _our_params(steps: int, autostart: bool) -> dict[str, dict[str, Any]]:
 
 
 def run_ours_one_process(
-    steps: int, domain_id: int, timeout_s: float, profile: str | None = None
+    steps: int,
+    domain_id: int,
+    timeout_s: float,
+    profile: str | None = None,
+    recording: bool = False,
 ) -> float:
     from ude_piezo_control.nodes.graph import InProcessGraph
 
-    params = _our_params(steps, autostart=False)
-    with InProcessGraph(
-        params, domain_id=domain_id, nodes=('reference', 'controller', 'plant')
-    ) as g:
-        p, r, c = g.plant, g.reference, g.controller
+    params = _our_params(steps, autostart=False, recording=recording)
+    tmp = Path(tempfile.mkdtemp(prefix='ros_loop_bench_bag_'))
+    writer = None
+    nodes: tuple[str, ...] = ('reference', 'controller', 'plant')
+    if recording:
+        from ude_piezo_control.bag.writer import BagWriter
 
-        def matched() -> bool:
-            return (
-                p.pub_clock.publisher.get_subscription_count() >= CLOCK_SUBSCRIBERS
-                and p.pub_y.publisher.get_subscription_count() >= 1
-                and r.pub.publisher.get_subscription_count() >= 1
-                and c.pub_u.publisher.get_subscription_count() >= 1
-                and p.sub_u.get_publisher_count() >= 1
-                and r.sub.get_publisher_count() >= 1
-                and c.sub_y.get_publisher_count() >= 1
-                and c.sub_r.get_publisher_count() >= 1
+        writer = BagWriter(tmp / 'bag')
+        nodes = ('recorder', *nodes)
+    try:
+        with InProcessGraph(params, domain_id=domain_id, nodes=nodes, writer=writer) as g:
+            p, r, c = g.plant, g.reference, g.controller
+            extra = 1 if recording else 0
+
+            def matched() -> bool:
+                return (
+                    p.pub_clock.publisher.get_subscription_count() >= CLOCK_SUBSCRIBERS + extra
+                    and p.pub_y.publisher.get_subscription_count() >= 1 + extra
+                    and r.pub.publisher.get_subscription_count() >= 1 + extra
+                    and c.pub_u.publisher.get_subscription_count() >= 1 + extra
+                    and p.sub_u.get_publisher_count() >= 1
+                    and r.sub.get_publisher_count() >= 1
+                    and c.sub_y.get_publisher_count() >= 1
+                    and c.sub_r.get_publisher_count() >= 1
+                )
+
+            _spin_until(g.executor, matched, 20.0, 'our nodes to match')
+            if profile:
+                import cProfile
+
+                prof = cProfile.Profile()
+                prof.enable()
+            wall = _spin_timed(g.executor, p, timeout_s)
+            if profile:
+                prof.disable()
+                prof.dump_stats(profile)
+            _check(
+                p.plant.step_index == steps
+                and c.samples == steps
+                and r.published == steps
+                and not r.errors,
+                f'ours: plant {p.plant.step_index}, controller {c.samples}, reference '
+                f'{r.published} of {steps} samples; errors {r.errors}',
             )
-
-        _spin_until(g.executor, matched, 20.0, 'our nodes to match')
-        if profile:
-            import cProfile
-
-            prof = cProfile.Profile()
-            prof.enable()
-        wall = _spin_timed(g.executor, p, timeout_s)
-        if profile:
-            prof.disable()
-            prof.dump_stats(profile)
-        _check(
-            p.plant.step_index == steps
-            and c.samples == steps
-            and r.published == steps
-            and not r.errors,
-            f'ours: plant {p.plant.step_index}, controller {c.samples}, reference '
-            f'{r.published} of {steps} samples; errors {r.errors}',
-        )
+            if recording:
+                rec = g.recorder
+                _spin_until(
+                    g.executor,
+                    lambda: all(
+                        rec.counts[t] >= steps
+                        for t in ('/clock', '/reference', '/displacement', '/voltage')
+                    ),
+                    10.0,
+                    'the recorder to catch up',
+                )
+                c.flush_diagnostics()
+                counts = dict(rec.counts)
+                _check(
+                    all(
+                        counts[t] == steps
+                        for t in ('/clock', '/reference', '/displacement', '/voltage')
+                    ),
+                    f'recorder lost messages: {counts}',
+                )
         return wall
+    finally:
+        if writer is not None:
+            writer.close()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def run_bare_one_process(
@@ -522,6 +553,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.steps,
                 {
                     'ours': lambda n, d, t: run_ours_one_process(n, d, t),
+                    'ours+rec': lambda n, d, t: run_ours_one_process(n, d, t, recording=True),
                     'bare': lambda n, d, t: run_bare_one_process(n, d, t),
                 },
                 0,
@@ -544,15 +576,16 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, steps, runners, dom in configs:
         timeout = 30.0 + steps / 200.0
-        rates: dict[str, list[float]] = {'ours': [], 'bare': []}
+        impls = list(runners)
+        rates: dict[str, list[float]] = {impl: [] for impl in impls}
         for rep in range(args.repeats):
-            order = ('ours', 'bare') if rep % 2 == 0 else ('bare', 'ours')
+            order = impls if rep % 2 == 0 else impls[::-1]
             for impl in order:
-                domain = args.domain_base + dom + (0 if impl == 'ours' else 1)
+                domain = args.domain_base + dom + (1 if impl == 'bare' else 0)
                 wall = runners[impl](steps, domain, timeout)
                 rates[impl].append(steps / wall)
                 print(
-                    f'  {name:34s} {impl:4s} run {rep + 1}: {steps} steps in {wall:7.3f} s '
+                    f'  {name:34s} {impl:8s} run {rep + 1}: {steps} steps in {wall:7.3f} s '
                     f'= {steps / wall:8.0f} steps/s',
                     flush=True,
                 )
@@ -575,23 +608,26 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(
-        f'Lockstep steps/s, medians of {args.repeats} alternating runs '
-        '(ours: plant/reference/controller nodes; bare: same message pattern, trivial '
-        'callbacks)'
+        f'Lockstep steps/s, medians of {args.repeats} alternating runs. Baseline ("minimal"): '
+        'plain rclpy, /clock + reference + displacement + voltage, one subscriber each, '
+        'trivial callbacks, EventsExecutor. ours: our three nodes; ours+rec: the same with our '
+        'recorder writing a bag in the process'
     )
-    head = (
-        f'{"configuration":34s}{"steps":>7s}{"ours":>10s}{"bare":>10s}{"ours/bare":>11s}'
-        f'{"target":>8s}'
-    )
+    head = f'{"configuration":34s}{"impl":>9s}{"steps":>7s}{"steps/s":>10s}{"/minimal":>10s}'
+    head += f'{"target":>8s}'
     print(head)
     print('-' * len(head))
     for name, steps, rates in rows:
-        o = statistics.median(rates['ours'])
         b = statistics.median(rates['bare'])
-        ratio = o / b
-        verdict = 'met' if ratio >= TARGET_RATIO else 'MISSED'
-        print(f'{name:34s}{steps:7d}{o:10.0f}{b:10.0f}{ratio:11.2f}{verdict:>8s}')
-    print(f'target: ours / bare >= {TARGET_RATIO}')
+        print(f'{name:34s}{"minimal":>9s}{steps:7d}{b:10.0f}{1.0:10.2f}')
+        for impl, r in rates.items():
+            if impl == 'bare':
+                continue
+            o = statistics.median(r)
+            ratio = o / b
+            verdict = 'met' if ratio >= TARGET_RATIO else 'MISSED'
+            print(f'{name:34s}{impl:>9s}{steps:7d}{o:10.0f}{ratio:10.2f}{verdict:>8s}')
+    print(f'target: ours / minimal >= {TARGET_RATIO} (also with recording)')
     print(
         f'real time at the 100 kHz sample rate would need {REAL_TIME_STEPS_PER_S} steps/s; '
         'ours runs at '

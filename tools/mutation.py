@@ -76,7 +76,7 @@ DEFAULT_FILES = [
     f'{PACKAGE}/core/{p.name}' for p in sorted((ROOT / PACKAGE / 'core').glob('*.py'))
 ] + [
     f'{PACKAGE}/bag/{name}'
-    for name in ('writer.py', 'reader.py', 'fastread.py', 'mcap_records.py', 'cdr.py')
+    for name in ('writer.py', 'reader.py', 'fastread.py', 'recover.py', 'cdr.py')
 ]
 DEFAULT_TESTS = ('test/unit', 'test/bag', 'test/oracle', 'test/property')
 KERNEL = f'{PACKAGE}/core/kernel.py'

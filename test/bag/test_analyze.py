@@ -82,7 +82,9 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(
     assert set(offline) <= set(got)
     assert got['controller_state_max'] is None and got['engine'] is None  # not recorded
     steps = int(round(DURATION_S / cfg.sample_period_s))
-    assert got['recorded'] == {t: steps for t in LOOP_TOPICS.values()}
+    # Lockstep: the loop's topics per sample, the diagnostics in blocks (counted in samples).
+    core = ('/reference', '/displacement', '/voltage')
+    assert got['recorded'] == {**{t: steps for t in core}, '/ude_controller/diagnostics': steps}
     assert got['missing_topics'] == [] and got['assumptions'] == [] and got['warnings'] == []
     assert (got['pairing'], got['paired_samples'], got['dropped_samples']) == ('sample', steps, 0)
     assert got['unpaired_samples'] == {t: 0 for t in LOOP_TOPICS.values()}
@@ -92,7 +94,8 @@ def test_experiment_bag_gives_the_live_and_the_offline_metrics(
         got['reference_model_source'],
         got['config_source'],
     ) == ('run info', 'run info', 'recorded', 'run info')
-    assert progress[-1] == (7 * steps, 7 * steps)  # loop topics and /clock read
+    blocks = -(-steps // 1000)
+    assert progress[-1] == (4 * steps + blocks,) * 2  # loop topics, /clock, diagnostics read
     run = load_run(bag)
     assert run.config == cfg  # rebuilt field by field from the nodes' parameters
     assert run.mode == 'lockstep' and run.package_version is not None

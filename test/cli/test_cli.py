@@ -111,7 +111,11 @@ def test_experiment_agrees_with_simulate(extra, tmp_path, domain_id):
         assert exp[key] == sim[key], key
     assert exp['steps_per_s'] == pytest.approx(exp['steps'] / exp['wall_s'], rel=1e-9)
     assert 0 < exp['wall_s'] < 300  # the run's own wall time, within the subprocess timeout
-    assert all(n == 5000 for n in exp['recorded'].values())
+    # Every sample of the loop's topics; the controller's diagnostics in blocks of 1000.
+    assert exp['recorded'] == {
+        **{t: 5000 for t in ('/clock', '/reference', '/displacement', '/voltage')},
+        '/ude_controller/diagnostics': 5,
+    }
     assert (tmp_path / 'bag' / 'metadata.yaml').exists()
     assert (tmp_path / 'bag' / 'bag_0.mcap').exists()
 

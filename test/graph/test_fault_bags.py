@@ -105,8 +105,10 @@ def test_bag_of_a_killed_node_analyses(tmp_path: Path, domain_id: int, victim: s
         writer.close()
     got = check_fault_bag(bag, cfg)
     # The controller's diagnostics of the sample whose command was seen may not have reached
-    # the recorder when the run stopped.
-    assert got['paired_samples'] >= killed[0] - 1
+    # the recorder when the run stopped; a killed controller takes its unsent block of
+    # diagnostics (up to 999 samples) with it.
+    lost = 999 if victim == 'controller' else 0
+    assert got['paired_samples'] >= killed[0] - 1 - lost
 
 
 def _wait_for(condition: Any, timeout_s: float) -> bool:

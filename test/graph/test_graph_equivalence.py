@@ -35,7 +35,10 @@ def test_lockstep_one_process_equals_simulate(f, domain_id):
     cfg = build_config(frequency_hz=f)
     run = run_graph(cfg, STEPS * cfg.sample_period_s, domain_id=domain_id)
     assert_matches_core(cfg, run)
-    assert all(n == STEPS for n in run.counts.values())
+    # Lockstep publishes the loop's four topics per sample and the diagnostics in blocks.
+    diag = run.counts.pop('/ude_controller/diagnostics')
+    assert run.counts == {t: STEPS for t in ('/clock', '/reference', '/displacement', '/voltage')}
+    assert diag == -(-STEPS // 1000)
 
 
 def test_lockstep_one_process_per_node_equals_simulate(domain_id):

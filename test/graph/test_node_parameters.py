@@ -145,8 +145,12 @@ def test_mismatched_sample_periods_are_reported(domain_id):
     with InProcessGraph(params, domain_id=domain_id) as g:
         with pytest.raises(GraphError, match='sample period'):
             g.run_until_finished(20.0)
+    # The controller checks /clock against its own count with use_sim_time (the graph runs it
+    # without: the reference generator's check above covers the shipped graph).
     params = node_parameters(cfg, 0.01, 'lockstep', True, True)
     params['ude_controller']['sample_period_s'] = 2e-5
+    params['ude_controller']['use_sim_time'] = True
+    params['piezo_plant']['min_clock_subscribers'] += 1
     with InProcessGraph(params, domain_id=domain_id) as g:
         with pytest.raises(GraphError, match='another sample period'):
             g.run_until_finished(20.0)

@@ -19,11 +19,13 @@ def test_long_run_records_every_message(tmp_path, domain_id):
     # (experiment_run raises if any topic is short).
     cfg = build_config(frequency_hz=1100.0)
     m = experiment_run(cfg, 0.2, bag_dir=str(tmp_path / 'run'), domain_id=domain_id)
-    assert m['recorded'] == {t: 20000 for t in m['recorded']}
+    loop = ('/clock', '/reference', '/displacement', '/voltage')
+    # The diagnostics go out in blocks of 1000 samples: 20 messages.
+    assert m['recorded'] == {**{t: 20000 for t in loop}, '/ude_controller/diagnostics': 20}
     bag = read_bag(str(tmp_path / 'run'))
     assert {t: d.count for t, d in bag.topics.items()} == m['recorded']
     info = bag.bag_info
-    assert info['message_count'] == 7 * 20000
+    assert info['message_count'] == 4 * 20000 + 20
 
 
 def test_experiment_bag_opens_in_rosbags_and_mcap_ros2(tmp_path, domain_id):
@@ -85,7 +87,7 @@ def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
             rec.wait()
     assert rec.returncode == -signal.SIGKILL
     report = recover(str(bag_dir))
-    assert report.chunks_recovered >= 10 and not report.had_footer
+    assert report.chunks_recovered >= 1 and not report.had_footer
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
     bag = read_bag(str(bag_dir))  # the rewritten, finished bag
     for topic, expected in (

@@ -58,9 +58,8 @@ def attach(g, node):
 def test_recorded_reference_drives_live_controller_and_plant(recorded, domain_id):
     cfg, bag, _ = recorded
     params = node_parameters(cfg, DURATION, 'lockstep', True, True)
-    # No reference generator: /clock goes to the replay, the controller's clock and the
-    # recorder.
-    params['piezo_plant']['min_clock_subscribers'] = 3
+    # No reference generator: /clock goes to the replay and the recorder.
+    params['piezo_plant']['min_clock_subscribers'] = 2
     with InProcessGraph(
         params, domain_id=domain_id, nodes=('recorder', 'controller', 'plant')
     ) as g:
@@ -72,13 +71,17 @@ def test_recorded_reference_drives_live_controller_and_plant(recorded, domain_id
         )
         attach(g, replay)
         g.run_until_finished(60.0)
+        c = g.recorder.counts
         g.spin_until(
-            lambda: min(g.recorder.counts[t] for t in g.recorder.counts if t != '/clock') >= 2000,
+            lambda: (
+                min(c[t] for t in ('/reference', '/displacement', '/voltage')) >= 2000
+                and c['/ude_controller/diagnostics'] >= 2
+            ),  # the second block: once the loop idles
             5.0,
         )
         live = g.recorder.payloads
         original = read_bag(str(bag), keep_payloads=True)
-        for topic in ('/reference', '/displacement', '/voltage', '/ude_controller/tracking_error'):
+        for topic in ('/reference', '/displacement', '/voltage', '/ude_controller/diagnostics'):
             assert live[topic] == list(original.topics[topic].payloads), topic
         assert replay.published['/reference'] == 2000
         assert g.spin_until(lambda: replay.finished, 30.0)
@@ -100,7 +103,8 @@ def test_bag_replayed_into_recorder_gives_identical_messages(recorded, domain_id
         )
         for topic, data in original.topics.items():
             assert g.recorder.payloads[topic] == list(data.payloads), topic
-            assert data.count == 2000
+            # Every sample; the diagnostics in two blocks of 1000.
+            assert data.count == (2 if topic == '/ude_controller/diagnostics' else 2000)
 
 
 def test_unknown_topic_is_refused(recorded):

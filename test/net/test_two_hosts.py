@@ -107,7 +107,7 @@ SETTLE_S, TIMEOUT_S, STEPS = float(sys.argv[1]), float(sys.argv[2]), int(sys.arg
 CHECKED = sys.argv[4:]
 # Subscriptions: the controller's, the recorder's and (for the checked topics) this starter's.
 WANT = {'/displacement': (1, 3), '/voltage': (1, 3), '/reference': (1, 3),
-        '/ude_controller/tracking_error': (1, 2), '/clock': (1, 4), '/piezo_plant/start': (0, 1)}
+        '/ude_controller/tracking_error': (1, 2), '/clock': (1, 2), '/piezo_plant/start': (0, 1)}
 rclpy.init()
 node = Node('two_hosts_starter')
 pub = node.create_publisher(Empty, '/piezo_plant/start', 10)
@@ -292,6 +292,8 @@ def test_closed_loop_across_two_hosts_equals_one_process(variant, hosts, tmp_pat
     cfg = build_config(frequency_hz=1100.0)
     duration = STEPS * cfg.sample_period_s
     params = node_parameters(cfg, duration, 'lockstep', recording=True, autostart=False)
+    # The diagnostics one message per sample (the starter counts them as they arrive).
+    params['ude_controller']['diagnostics'] = 'per_sample'
     bag_dir = tmp_path / 'bag'
     files = {
         node: _params_file(tmp_path / f'{node}.yaml', node, params[node])

@@ -29,6 +29,7 @@ from ude_piezo_control.runs import build_reference, experiment_run
 
 FLOAT64 = 'std_msgs/msg/Float64'
 CLOCK = 'rosgraph_msgs/msg/Clock'
+DIAGNOSTICS = 'std_msgs/msg/Float64MultiArray'
 
 
 def mcap_file(directory):
@@ -78,9 +79,9 @@ def by_topic(bag):
 def decode(msgs, type_name):
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
-    from std_msgs.msg import Float64
+    from std_msgs.msg import Float64, Float64MultiArray
 
-    cls = {FLOAT64: Float64, CLOCK: Clock}[type_name]
+    cls = {FLOAT64: Float64, CLOCK: Clock, DIAGNOSTICS: Float64MultiArray}[type_name]
     return [deserialize_message(m.data, cls) for m in msgs]
 
 
@@ -188,19 +189,25 @@ def test_experiment_bag_through_the_indexes(tmp_path):
     bag = indexed_messages(mcap_file(directory))
     check_index_structure(bag)
     got = by_topic(bag)
-    # What the loop published: one message per sample on every topic, equal to the offline
-    # loop (the README's sample-exact claim), at log time = simulated time k T_s.
+    # What the loop published: one message per sample on every loop topic, equal to the
+    # offline loop (the README's sample-exact claim), at log time = simulated time k T_s.
     core = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=steps)
     period_ns = round(cfg.sample_period_s * 1e9)
     signals = {
         '/reference': core.reference_m,
         '/displacement': core.measurement_m,
         '/voltage': core.command_v,
-        '/ude_controller/reference_model': core.reference_model_m,
-        '/ude_controller/tracking_error': core.tracking_error_m,
-        '/ude_controller/disturbance_estimate': core.disturbance_estimate,
     }
-    assert set(signals) | {'/clock'} == set(got)
+    assert set(signals) | {'/clock', '/ude_controller/diagnostics'} == set(got)
+    # The controller's diagnostics: blocks of rows (sample index, y_m, e, u_d estimate),
+    # decoded by rclpy here, equal to the offline loop's signals sample by sample.
+    blocks = decode(got.pop('/ude_controller/diagnostics'), DIAGNOSTICS)
+    rows = np.concatenate([np.asarray(b.data).reshape(-1, 4) for b in blocks])
+    assert [b.layout.dim[0].size for b in blocks] == [1000, 1000]
+    np.testing.assert_array_equal(rows[:, 0], np.arange(steps))
+    np.testing.assert_array_equal(rows[:, 1], core.reference_model_m)
+    np.testing.assert_array_equal(rows[:, 2], core.tracking_error_m)
+    np.testing.assert_array_equal(rows[:, 3], core.disturbance_estimate)
     for topic, want in signals.items():
         msgs = got[topic]
         assert len(msgs) == steps, topic
@@ -210,5 +217,5 @@ def test_experiment_bag_through_the_indexes(tmp_path):
     assert [c.clock.sec * 10**9 + c.clock.nanosec for c in clock] == [
         k * period_ns for k in range(steps)
     ]
-    assert m['recorded'] == {t: steps for t in got}
-    assert bag.summary.statistics.message_count == 7 * steps
+    assert m['recorded'] == {**{t: steps for t in got}, '/ude_controller/diagnostics': 2}
+    assert bag.summary.statistics.message_count == 4 * steps + 2

@@ -1,8 +1,10 @@
-"""CDR payloads (bag/cdr.py) against rosbags' serializer, and on arbitrary bytes.
+"""CDR payloads (bag/cdr.py) against rclpy's serializer, and on arbitrary bytes.
 
-Every float64 and every int32/uint32 clock field is encoded exactly as rosbags' own CDR
-serializer does (an independent implementation), decodes back bit for bit, and arbitrary bytes
-give a value or a `CdrError`, never another exception.
+Our encoders call rosbags' serializer, so they are checked against rclpy's
+(``rclpy.serialization.serialize_message``, the rosidl C typesupport: another implementation):
+every float64 and every int32/uint32 clock field is encoded exactly as rclpy does, decodes back
+bit for bit (by our decoder and by rosbags'), and arbitrary bytes give a value or a
+`CdrError`, never another exception.
 """
 
 from __future__ import annotations
@@ -35,9 +37,11 @@ def bits(x: float) -> bytes:
 
 
 @given(ANY_FLOAT)
-def test_float64_is_rosbags_cdr_and_round_trips(store, value: float) -> None:  # type: ignore
-    msg = store.types['std_msgs/msg/Float64'](data=value)
-    theirs = bytes(store.serialize_cdr(msg, 'std_msgs/msg/Float64'))
+def test_float64_is_rclpy_cdr_and_round_trips(store, value: float) -> None:  # type: ignore
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    theirs = bytes(serialize_message(Float64(data=value)))
     ours = cdr.encode_float64(value)
     assert ours == theirs
     assert bits(cdr.decode_float64(ours)) == bits(value)
@@ -54,10 +58,12 @@ def test_float64_many_equals_one_by_one(values: list[float]) -> None:
 
 
 @given(INT32, UINT32)
-def test_clock_is_rosbags_cdr_and_round_trips(store, sec: int, nanosec: int) -> None:  # type: ignore
-    time_ = store.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
-    msg = store.types['rosgraph_msgs/msg/Clock'](clock=time_)
-    theirs = bytes(store.serialize_cdr(msg, 'rosgraph_msgs/msg/Clock'))
+def test_clock_is_rclpy_cdr_and_round_trips(sec: int, nanosec: int) -> None:
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    theirs = bytes(serialize_message(Clock(clock=Time(sec=sec, nanosec=nanosec))))
     assert cdr.encode_clock(sec, nanosec) == theirs
     assert cdr.decode_clock(theirs) == (sec, nanosec)
 

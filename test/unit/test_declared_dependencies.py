@@ -65,7 +65,8 @@ def install_requires() -> set[str]:
     tree = ast.parse((REPO / 'setup.py').read_text())
     for node in ast.walk(tree):
         if isinstance(node, ast.keyword) and node.arg == 'install_requires':
-            return {_norm(re.split(r'[<>=!~ ;\[]', ast.literal_eval(v))[0]) for v in node.value.elts}
+            specs = [ast.literal_eval(v) for v in node.value.elts]
+            return {_norm(re.split(r'[<>=!~ ;\[]', spec)[0]) for spec in specs}
     raise AssertionError('setup.py has no install_requires')
 
 

@@ -20,7 +20,8 @@ Bags from other producers (no run info; e.g. written with rosbags' own ``Writer`
 ``/reference`` and ``/displacement``; whatever is missing is assumed, and the result says so:
 
 - sample period: given, else the median log-time spacing of ``/displacement``;
-- y_m: ``/ude_controller/reference_model`` if recorded (and answering every sample), else
+- y_m: ``/ude_controller/reference_model`` if recorded (and answering every sample), or the
+  batched ``/ude_controller/diagnostics`` (our lockstep bags: each row names its sample), else
   computed from y_r with the reference model (2) of the default controller (first-order
   hold, as the controller does);
 - frequency: given, else the FFT peak of y_r (Hann window, zero-padded, parabolic peak);
@@ -48,7 +49,7 @@ from ..core.plant import PlantParameters
 from ..core.reference import ReferenceParameters
 from ..core.simulate import SimulationResult
 from ..core.ude import ControllerParameters
-from ..topics import SIGNAL_TOPICS
+from ..topics import DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, PER_SAMPLE_DIAGNOSTICS, SIGNAL_TOPICS
 from .metrics import tracking_metrics
 from .pairing import Pairing, PairingError, pair_by_log_time, pair_by_sample
 
@@ -105,7 +106,8 @@ class RecordedRun:
     assumptions : list of str
         One sentence per thing that was assumed rather than read.
     recorded : dict of str to int
-        Messages per loop topic found in the bag.
+        Messages per loop topic found in the bag; for the batched diagnostics
+        (``/ude_controller/diagnostics``), the samples its messages hold.
     missing_topics : list of str
         Loop topics the bag does not have.
     package_version : str or None
@@ -342,8 +344,10 @@ WALLCLOCK_FREQUENCY_TOLERANCE = 0.01
 SAMPLE_PERIOD_TOLERANCE = 1e-6
 #: Wall-clock runs: the plant's timer against the median log-time spacing of /displacement.
 WALLCLOCK_PERIOD_TOLERANCE = 0.05
-#: At most this many of the last reference samples go into the frequency estimate.
-_ESTIMATE_SAMPLES = 200_000
+#: At most this many of the last reference samples go into the frequency estimate: 0.5 s at
+#: 100 kHz, 550 periods at 1100 Hz, is within 1e-6 Hz of a clean sine's frequency and takes
+#: 0.1 s here; 200000 samples took 1.4 s (most of the analysis of a 1e6-sample bag).
+_ESTIMATE_SAMPLES = 50_000
 
 
 def _check_clock(
@@ -414,6 +418,52 @@ def _check_bag_counts(bag: Any, warnings: list[str]) -> None:
             )
 
 
+def _unbatched(
+    root: Path, batched: Any, displacement: Any, cfg: RunConfig | None, warnings: list[str]
+) -> dict[str, Any]:
+    """The batched diagnostics as per-sample Float64 topics (row k stamped as sample k).
+
+    Sample k's stamp is the log time of /displacement message k (message i is sample i in our
+    lockstep bags, which the pairing then checks against /clock), extended by T_s past the
+    last one; so the pairing treats the rows like the per-sample topics they replace.
+    """
+    from ..bag.reader import TopicData
+    from ..diagnostics import decode_batches
+
+    if batched.type_name != DIAGNOSTICS_TYPE or batched.payloads is None:
+        raise BagError(
+            root,
+            f'{DIAGNOSTICS_TOPIC} has type {batched.type_name!r}, expected {DIAGNOSTICS_TYPE}',
+        )
+    try:
+        diag = decode_batches(batched.payloads)
+    except ValueError as exc:
+        raise BagError(root, str(exc)) from None
+    warnings.extend(diag.warnings)
+    log = np.asarray(displacement.log_time_ns, dtype=np.int64)
+    n = diag.samples
+    if n > log.size:
+        ts_ns = round((cfg.sample_period_s if cfg is not None else 1e-5) * 1e9)
+        last = int(log[-1]) if log.size else 0
+        log = np.concatenate((log, last + ts_ns * np.arange(1, n - log.size + 1)))
+    stamps = log[:n]
+    out = {}
+    for (topic, type_name), name in zip(PER_SAMPLE_DIAGNOSTICS, _BATCH_FIELDS):
+        out[topic] = TopicData(
+            topic,
+            type_name,
+            batched.offered_qos_profiles,
+            '',
+            stamps,
+            stamps,
+            getattr(diag, name),
+        )
+    return out
+
+
+_BATCH_FIELDS = ('reference_model_m', 'tracking_error_m', 'disturbance_estimate')
+
+
 def load_run(
     path: str | Path,
     *,
@@ -446,7 +496,9 @@ def load_run(
     for name, value in (('frequency_hz', frequency_hz), ('sample_period_s', sample_period_s)):
         if value is not None and not (math.isfinite(value) and value > 0.0):
             raise BagError(root, f'{name} = {value!r}: must be > 0')
-    bag = read_bag(root, topics=[*LOOP_TOPICS.values(), '/clock'], progress=progress)
+    bag = read_bag(
+        root, topics=[*LOOP_TOPICS.values(), '/clock', DIAGNOSTICS_TOPIC], progress=progress
+    )
     notes: list[str] = []
     warnings: list[str] = []
     present = {t: bag.topics[t] for t in LOOP_TOPICS.values() if t in bag.topics}
@@ -500,6 +552,12 @@ def load_run(
     if ticks is not None:
         # A stalled lockstep plant re-sends its last tick: one sample, one tick.
         ticks = ticks[np.concatenate(([True], np.diff(ticks) != 0))]
+    batched = bag.topics.get(DIAGNOSTICS_TOPIC)
+    if batched is not None and not any(t in present for t, _ in PER_SAMPLE_DIAGNOSTICS):
+        rows = _unbatched(root, batched, present['/displacement'], cfg, warnings)
+        present.update(rows)
+        recorded[DIAGNOSTICS_TOPIC] = next(iter(rows.values())).count
+        missing = [t for t in missing if t not in rows]
 
     # Sample period.
     disp_log = present['/displacement'].log_time_ns

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import struct
 import sys
 from collections import deque
 from dataclasses import dataclass
@@ -675,6 +676,37 @@ def run_node(
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+#: The loop's subscriptions take the serialized message (``raw=True``) and read it here: a
+#: std_msgs/Float64 or rosgraph_msgs/Clock in little-endian CDR is 12 bytes, and reading them
+#: with ``struct`` instead of rclpy's message objects saves about 2.5 us per message
+#: (bench/ros_loop.py). Anything else (big-endian CDR from another machine) goes through
+#: rclpy's own deserializer.
+_LE_DOUBLE = struct.Struct('<d')
+_LE_CLOCK = struct.Struct('<iI')
+
+
+def float64_data(payload: bytes) -> float:
+    """``data`` of a serialized std_msgs/Float64."""
+    if len(payload) == 12 and payload[1] == 1:
+        return float(_LE_DOUBLE.unpack_from(payload, 4)[0])
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64
+
+    return float(deserialize_message(payload, Float64).data)
+
+
+def clock_ns(payload: bytes) -> int:
+    """The time of a serialized rosgraph_msgs/Clock, in ns."""
+    if len(payload) == 12 and payload[1] == 1:
+        sec, nsec = _LE_CLOCK.unpack_from(payload, 4)
+        return int(sec) * 1_000_000_000 + int(nsec)
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+
+    c = deserialize_message(payload, Clock).clock
+    return int(c.sec) * 1_000_000_000 + int(c.nanosec)
 
 
 def sample_index(time_ns: int, period_ns: int) -> int | None:

@@ -4,18 +4,27 @@ Topics (relative names; SI units):
 
 - subscribes ``displacement`` (std_msgs/Float64, m) and ``reference`` (std_msgs/Float64, m);
 - publishes ``voltage`` (std_msgs/Float64, V): the saturated command u_k;
-- publishes ``~/reference_model`` (y_m, m), ``~/tracking_error`` (e = y_m - y, m) and
-  ``~/disturbance_estimate`` (the UDE's estimate of u_d, m/s), one per sample, when
-  ``publish_diagnostics`` is true (NaN while the controller is tripped, see below);
+- publishes its diagnostics y_m (m), e = y_m - y (m) and the UDE's estimate of u_d (m/s), NaN
+  while the controller is tripped (see below), as ``diagnostics`` says: ``per_sample`` on
+  ``~/reference_model``, ``~/tracking_error`` and ``~/disturbance_estimate`` (std_msgs/Float64,
+  one each per sample), ``batched`` on ``~/diagnostics`` (std_msgs/Float64MultiArray, one per
+  ``diagnostics_batch_samples`` samples, each row the sample index and the three values; see
+  ``ude_piezo_control.diagnostics``; the last block goes out when the loop has been idle for
+  50 ms and at shutdown), or ``off``; ``auto`` (default) is batched in lockstep (three more
+  publications per sample would cost the loop as much as its own four) and per sample in
+  wall-clock mode;
 - publishes ``~/bad_inputs`` (std_msgs/UInt64, messages refused so far) and ``~/fault``
   (std_msgs/String, transient local; an empty string when a fault is over);
 - serves ``~/rearm`` (std_srvs/Trigger): leave the tripped state.
 
 Lockstep: measurements and references are paired in arrival order (the k-th of each), and u_k
-is computed as soon as both are there. Wall-clock: every measurement is answered at once with
-the newest reference (none is computed before the first reference arrives); the arrival period
-of ``displacement`` is measured over windows of about a second and a mismatch with
-``sample_period_s`` beyond ``sample_rate_tolerance`` is reported on ``~/fault``.
+is computed as soon as both are there. With ``use_sim_time`` the node also checks /clock
+against its own sample count (one more /clock delivery per sample); without it (how the graph
+runs it) the reference generator checks every tick against the sample period. Wall-clock:
+every measurement is answered at once with the newest reference (none is computed before the
+first reference arrives); the arrival period of ``displacement`` is measured over windows of
+about a second and a mismatch with ``sample_period_s`` beyond ``sample_rate_tolerance`` is
+reported on ``~/fault``.
 
 Bad input never reaches the controller states (``core.safety``): a non-finite or out-of-range
 measurement makes the node hold its previous command; references are clipped to the travel,
@@ -59,6 +68,8 @@ from typing import Any, Sequence
 from ..core.errors import ParameterError
 from ..core.safety import ControllerSafety
 from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor, UDEController
+from ..diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
+from ..topics import diagnostics_mode
 from .common import (
     FaultReporter,
     GatedPublisher,
@@ -66,6 +77,7 @@ from .common import (
     check_overrides,
     declare_common,
     declare_component,
+    float64_data,
     loop_qos,
     min_subscribers_parameter,
     parameters_help,
@@ -94,10 +106,19 @@ WATCHDOG_PERIOD_S = 0.05
 
 PARAMETERS = (
     NodeParameter(
-        'publish_diagnostics', True, 'Publish y_m, e and the disturbance estimate every sample'
+        'diagnostics',
+        'auto',
+        'How y_m, e and the disturbance estimate are published: per_sample (three Float64 '
+        'topics), batched (~/diagnostics, Float64MultiArray), off, or auto (batched in '
+        'lockstep, per_sample in wall-clock mode)',
     ),
     min_subscribers_parameter(what='voltage'),
     min_subscribers_parameter('min_diagnostics_subscribers', 0, 'each diagnostics topic'),
+    NodeParameter(
+        'diagnostics_batch_samples',
+        DEFAULT_BATCH_SAMPLES,
+        'Samples per ~/diagnostics message when batched',
+    ),
 )
 
 
@@ -164,7 +185,7 @@ def _wall_clock() -> Any:
 def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwargs: Any) -> Any:
     """Create the controller node (``argv``: the command line, for its ``--params-file``)."""
     from rclpy.node import Node
-    from std_msgs.msg import Float64, UInt64
+    from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, UInt64
     from std_srvs.srv import Trigger
 
     class ControllerNode(Node):
@@ -189,7 +210,13 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                             'section)'
                         ),
                     )
-            self.diagnostics = bool(PARAMETERS[0].declare(self))
+            requested = PARAMETERS[0].declare(self)
+            try:
+                self.diagnostics_mode = diagnostics_mode(requested, self.options.mode)
+            except ValueError as exc:
+                reason = str(exc).split(': ', 1)[1]
+                raise ParameterError('diagnostics', requested, reason) from None
+            self.diagnostics = self.diagnostics_mode == 'per_sample'
             self.controller = UDEController(self.params.discretise())
             self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
             self.fault_reporter = FaultReporter(self)
@@ -231,6 +258,23 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self.pub_ym = GatedPublisher(self, Float64, '~/reference_model', qos, n_diag)
                 self.pub_e = GatedPublisher(self, Float64, '~/tracking_error', qos, n_diag)
                 self.pub_d = GatedPublisher(self, Float64, '~/disturbance_estimate', qos, n_diag)
+            batch = PARAMETERS[3].declare(self)
+            self.batcher: DiagnosticsBatcher | None = None
+            if self.diagnostics_mode == 'batched':
+                if not isinstance(batch, int) or not 1 <= batch <= 1_000_000:
+                    raise ParameterError(
+                        'diagnostics_batch_samples', batch, 'must be an integer in 1..1000000'
+                    )
+                self.pub_diag = GatedPublisher(
+                    self, Float64MultiArray, '~/diagnostics', qos, n_diag
+                )
+                self.batcher = DiagnosticsBatcher(
+                    lambda m: self.pub_diag.publish(m),
+                    Float64MultiArray,
+                    MultiArrayDimension,
+                    batch,
+                )
+            self._samples_seen = 0
             self.lockstep = self.options.mode == 'lockstep'
             on_y, on_r = (
                 (self._on_y, self._on_r) if self.lockstep else (self._on_y_wall, self._on_r_wall)
@@ -241,6 +285,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 on_y,
                 qos,
                 event_callbacks=fr.subscription_events('displacement', qos),
+                raw=True,
             )
             self.sub_r = self.create_subscription(
                 Float64,
@@ -248,6 +293,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 on_r,
                 qos,
                 event_callbacks=fr.subscription_events('reference', qos),
+                raw=True,
             )
             self.bad_measurements = 0
             self.bad_references = 0
@@ -322,6 +368,12 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             # Counts, not time stamps, per sample: the watchdog notes when a count moved.
             now = time.monotonic_ns()
             timeout = self.safety.measurement_timeout_s
+            if self.batcher is not None:
+                # No sample for a watchdog period: the loop is idle (a lockstep run ended or
+                # stalled): the last block goes out now rather than at shutdown.
+                if self.samples == self._samples_seen and self.batcher.pending:
+                    self.batcher.flush()
+                self._samples_seen = self.samples
             if self._r_count != self._r_count_seen:
                 self._r_count_seen = self._r_count
                 self._last_r_ns = now
@@ -422,16 +474,17 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self.fault_reporter.clear(f'sample rate matches again ({period:.4g} s)')
 
         # -- samples ----------------------------------------------------------------------
-        def _on_y(self, msg: Any) -> None:
+        # The loop's subscriptions are raw: each callback gets the serialized message.
+        def _on_y(self, msg: bytes) -> None:
             self._y_count += 1
             if self._rs:
-                self._compute(self._rs.popleft(), msg.data)
+                self._compute(self._rs.popleft(), float64_data(msg))
             else:
-                self._ys.append(msg.data)
+                self._ys.append(float64_data(msg))
 
-        def _on_r(self, msg: Any) -> None:
+        def _on_r(self, msg: bytes) -> None:
             self._r_count += 1
-            r = msg.data
+            r = float64_data(msg)
             s = self.safety
             if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
                 r = self._clean_r(r)
@@ -440,14 +493,14 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             else:
                 self._rs.append(r)
 
-        def _on_y_wall(self, msg: Any) -> None:
+        def _on_y_wall(self, msg: bytes) -> None:
             self._y_count += 1
             if self._latest_r is not None:
-                self._compute(self._latest_r, msg.data)
+                self._compute(self._latest_r, float64_data(msg))
 
-        def _on_r_wall(self, msg: Any) -> None:
+        def _on_r_wall(self, msg: bytes) -> None:
             self._r_count += 1
-            self._latest_r = self._clean_r(msg.data)
+            self._latest_r = self._clean_r(float64_data(msg))
 
         def _compute(self, r: float, y: float) -> None:
             if self.errors:
@@ -488,7 +541,11 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 self._u.data = self._held  # the states never see the bad sample
             self.pub_u.publish(self._u)
             self.commands_sent += 1
-            if self.diagnostics:
+            if self.batcher is not None:
+                self.batcher.add(
+                    self.samples, c.reference_model, c.tracking_error, c.disturbance_estimate
+                )
+            elif self.diagnostics:
                 self._ym.data = c.reference_model
                 self._e.data = c.tracking_error
                 self._d.data = c.disturbance_estimate
@@ -510,7 +567,9 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             self._held = self._u.data = self.safety.safe_voltage_v
             self.pub_u.publish(self._u)
             self.commands_sent += 1
-            if self.diagnostics:
+            if self.batcher is not None:
+                self.batcher.add(self.samples, math.nan, math.nan, math.nan)
+            elif self.diagnostics:
                 self._ym.data = self._e.data = self._d.data = math.nan
                 self.pub_ym.publish(self._ym)
                 self.pub_e.publish(self._e)
@@ -564,9 +623,10 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             if not getattr(clock, 'ros_time_is_active', False):
                 if not self._warned_no_sim_time:
                     self._warned_no_sim_time = True
-                    self.get_logger().warning(
-                        'lockstep without use_sim_time: the sample period cannot be checked '
-                        'against /clock (start with -p use_sim_time:=true)'
+                    self.get_logger().debug(
+                        'lockstep without use_sim_time: this node does not check /clock '
+                        'against its sample count (our reference generator checks every tick '
+                        'against the sample period; -p use_sim_time:=true checks here too)'
                     )
                 return
             now = clock.now().nanoseconds
@@ -628,7 +688,13 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 + ', '.join(f'{k}={v}' for k, v in changed.items())
             )
 
+        def flush_diagnostics(self) -> None:
+            """Publish the diagnostics collected so far (batched mode; else nothing)."""
+            if self.batcher is not None:
+                self.batcher.flush()
+
         def final_report(self) -> None:
+            self.flush_diagnostics()
             parts = [f'{self.samples} commands computed']
             if self.trips:
                 parts.append(

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from ..config import RunConfig
 from ..core.simulate import step_count
-from ..topics import SIGNAL_TOPICS
+from ..topics import DIAGNOSTICS_TOPIC, SIGNAL_TOPICS, diagnostics_mode, loop_topics
 from .common import ensure_localhost
 
 FloatArray = NDArray[np.float64]
@@ -145,12 +145,12 @@ def node_parameters(
     qos_reliability: str = 'reliable',
 ) -> dict[str, dict[str, Any]]:
     """ROS parameters of each node ({node name: {name: value}}) for this run."""
-    sim = mode == 'lockstep'
     ros = {n: body['ros__parameters'] for n, body in cfg.as_ros_parameters().items()}
     common = {'mode': mode, 'qos_reliability': qos_reliability}
-    # /clock subscriptions: the reference's own, the use_sim_time ones of reference and
-    # controller, and the recorder's.
-    clock_subs = 3 + (1 if recording else 0)
+    # /clock subscriptions: the reference's own and the recorder's. Lockstep nodes run without
+    # use_sim_time: a TimeSource would add one /clock delivery per node and sample, and the
+    # reference generator checks every tick against the sample period itself.
+    clock_subs = 1 + (1 if recording else 0)
     ros['piezo_plant'].update(
         common,
         duration_s=float(duration_s),
@@ -161,11 +161,28 @@ def node_parameters(
         start_settle_s=0.0 if autostart else 0.5,
     )
     extra = 1 if recording else 0
-    ros['reference_generator'].update(common, use_sim_time=sim, min_subscribers=1 + extra)
+    ros['reference_generator'].update(common, use_sim_time=False, min_subscribers=1 + extra)
     ros['ude_controller'].update(
-        common, use_sim_time=sim, min_subscribers=1 + extra, min_diagnostics_subscribers=extra
+        common,
+        use_sim_time=False,
+        min_subscribers=1 + extra,
+        min_diagnostics_subscribers=extra,
+        diagnostics=diagnostics_mode('auto', mode),
     )
     return ros
+
+
+def run_topics(params: dict[str, dict[str, Any]]) -> tuple[tuple[str, str], ...]:
+    """The topics a run with these node parameters publishes (what its recorder records).
+
+    Without a controller among them: every topic a loop may publish.
+    """
+    from ..topics import LOOP_TOPIC_TYPES
+
+    ctrl = params.get('ude_controller')
+    if ctrl is None:
+        return LOOP_TOPIC_TYPES
+    return loop_topics(diagnostics_mode(ctrl.get('diagnostics', 'auto'), ctrl['mode']))
 
 
 def _overrides(values: dict[str, Any]) -> list[Any]:
@@ -182,12 +199,48 @@ def _overrides(values: dict[str, Any]) -> list[Any]:
 
 def _collect(recorder: Any, steps: int) -> dict[str, FloatArray]:
     from ..bag.cdr import decode_float64_many
+    from ..diagnostics import ROW_FIELDS, decode_batches
 
     out = {}
     for name, topic in SIGNAL_TOPICS.items():
-        chunks = recorder.payloads[topic]
+        chunks = recorder.payloads.get(topic)
+        if chunks is None:
+            continue  # not recorded in this run (batched diagnostics)
         out[name] = decode_float64_many(b''.join(chunks), len(chunks)) if chunks else np.zeros(0)
+    batches = recorder.payloads.get(DIAGNOSTICS_TOPIC)
+    if batches is not None:
+        diag = decode_batches(batches)
+        if diag.warnings:
+            raise GraphError('; '.join(diag.warnings))
+        for name in ROW_FIELDS[1:]:
+            out[name] = getattr(diag, name)
     return out
+
+
+class _DiagnosticSamples:
+    """Samples held by the recorded diagnostics batches, counted as they arrive."""
+
+    def __init__(self, recorder: Any) -> None:
+        self._payloads = recorder.payloads.get(DIAGNOSTICS_TOPIC)
+        self._seen = 0
+        self.samples = 0
+
+    def update(self) -> int:
+        if self._payloads is not None and len(self._payloads) > self._seen:
+            from ..diagnostics import rows_in
+
+            new = self._payloads[self._seen :]
+            self._seen += len(new)
+            self.samples += sum(rows_in(p) for p in new)
+        return self.samples
+
+
+def _sample_counts(recorder: Any, diag: _DiagnosticSamples) -> dict[str, int]:
+    """Recorded messages per topic, with the diagnostics batches counted in samples."""
+    counts = dict(recorder.counts)
+    if DIAGNOSTICS_TOPIC in counts:
+        counts[DIAGNOSTICS_TOPIC] = diag.update()
+    return counts
 
 
 def _clock_resends(ticks: list[int]) -> tuple[int, str | None]:
@@ -216,7 +269,8 @@ def _check_counts(counts: dict[str, int], expected: int, resends: int) -> list[s
     for topic, n in counts.items():
         want = expected + (resends if topic == '/clock' else 0)
         if n != want:
-            problems.append(f'{topic}: recorded {n} of {want} published')
+            what = ' samples' if topic == DIAGNOSTICS_TOPIC else ''
+            problems.append(f'{topic}: recorded {n}{what} of {want} published')
     return problems
 
 
@@ -288,6 +342,7 @@ class InProcessGraph:
         makers = {
             'recorder': lambda: recorder_node.make_node(
                 context=self.context,
+                topics=run_topics(params),
                 writer=writer,
                 parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
             ),
@@ -400,9 +455,13 @@ def _run_in_process(
         rec, plant, ref, ctrl = g.recorder, g.plant, g.reference, g.controller
         assert rec is not None and plant is not None and ref is not None and ctrl is not None
         if mode == 'lockstep':
-            # Let the recorder drain what is already in flight (no new samples come).
-            g.spin_until(lambda: not _short(rec.counts, steps, plant.stall_resends), 5.0)
-            problems = _check_counts(rec.counts, steps, plant.stall_resends)
+            # Let the recorder drain what is already in flight (no new samples come; the
+            # controller sends its last diagnostics block once the loop is idle).
+            diag = _DiagnosticSamples(rec)
+            g.spin_until(
+                lambda: not _short(_sample_counts(rec, diag), steps, plant.stall_resends), 5.0
+            )
+            problems = _check_counts(_sample_counts(rec, diag), steps, plant.stall_resends)
         else:
             published = {
                 '/displacement': plant.ticks,
@@ -471,6 +530,7 @@ def _run_processes(
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain_id)
     rec = None
+    executor = None
     try:
         files = {}
         for node in ('piezo_plant', 'reference_generator', 'ude_controller'):
@@ -479,6 +539,7 @@ def _run_processes(
             files[node] = path
         rec = recorder_node.make_node(
             context=ctx,
+            topics=run_topics(params),
             writer=writer,
             parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
         )
@@ -559,10 +620,13 @@ def _run_processes(
             )
         drain_until = time.perf_counter() + 10.0
         if mode == 'lockstep':
-            while _short(rec.counts, steps, 0) and time.perf_counter() < drain_until:
+            diag = _DiagnosticSamples(rec)
+            while (
+                _short(_sample_counts(rec, diag), steps, 0) and time.perf_counter() < drain_until
+            ):
                 executor.spin_once(timeout_sec=0.01)
             resends, foreign = _clock_resends(rec.times['/clock'])
-            problems = _check_counts(rec.counts, steps, resends)
+            problems = _check_counts(_sample_counts(rec, diag), steps, resends)
             if foreign:
                 problems.append(foreign)
         else:
@@ -576,6 +640,12 @@ def _run_processes(
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
         return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps, 0, resends)
+    except BaseException:
+        # A failed run (a node died, a timeout): what a live controller still holds is part
+        # of the bag too.
+        if rec is not None and executor is not None and not _stop_signal:
+            _drain_diagnostics(executor, rec, procs.get('controller'))
+        raise
     finally:
         stop_processes(procs)
         for f in logs.values():
@@ -628,6 +698,26 @@ def _dies_with_parent(argv: list[str]) -> list[str]:
     # this interpreter).
     target = [sys.executable, exe, *argv[1:]] if script else argv
     return [sys.executable, '-c', _TRAMPOLINE, str(os.getpid()), *target]
+
+
+#: After a process-mode run ends (or fails), a live controller's last diagnostics block is
+#: received for at most this long (it sends it once the loop has been idle for 50 ms).
+DRAIN_S = 1.0
+
+
+def _drain_diagnostics(executor: Any, recorder: Any, controller: Any) -> None:
+    """Spin the recorder until a live controller's buffered diagnostics have arrived."""
+    if DIAGNOSTICS_TOPIC not in recorder.counts or controller is None:
+        return
+    deadline = time.perf_counter() + DRAIN_S
+    seen, quiet_since = recorder.counts[DIAGNOSTICS_TOPIC], time.perf_counter()
+    while controller.poll() is None and time.perf_counter() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+        now = time.perf_counter()
+        if recorder.counts[DIAGNOSTICS_TOPIC] != seen:
+            seen, quiet_since = recorder.counts[DIAGNOSTICS_TOPIC], now
+        elif now - quiet_since > 0.2:
+            return
 
 
 def stop_processes(procs: dict[str, 'subprocess.Popen[bytes]'], timeout_s: float = 10.0) -> None:

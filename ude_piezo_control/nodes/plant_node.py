@@ -44,6 +44,7 @@ from .common import (
     check_overrides,
     declare_common,
     declare_component,
+    float64_data,
     loop_qos,
     parameters_help,
     period_ns,
@@ -188,6 +189,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                 self._on_voltage,
                 qos,
                 event_callbacks=fr.subscription_events('voltage', qos),
+                raw=True,  # the serialized message: read by float64_data (nodes.common)
             )
             self.lockstep = self.options.mode == 'lockstep'
             self.started = False
@@ -318,9 +320,9 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._y.data = self.plant.measurement
             self.pub_y.publish(self._y)
 
-        def _on_voltage(self, msg: Any) -> None:
+        def _on_voltage(self, msg: bytes) -> None:
             self.commands_received += 1
-            u = msg.data
+            u = float64_data(msg)
             if not math.isfinite(u):
                 self.nonfinite_commands += 1
                 u = self._last_cmd

@@ -27,6 +27,7 @@ from .common import (
     FaultReporter,
     GatedPublisher,
     check_overrides,
+    clock_ns,
     declare_common,
     declare_component,
     declare_min_subscribers,
@@ -94,6 +95,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
                     self._on_clock,
                     qos,
                     event_callbacks=self.fault_reporter.subscription_events('/clock', qos),
+                    raw=True,  # the serialized Clock: read by clock_ns (nodes.common)
                 )
                 self._qos_timer = self.create_timer(0.25, self._check_qos, clock=_steady_clock())
             else:
@@ -139,10 +141,10 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self._values = self._block.tolist()  # Python floats: fast to index
             return self._values[k - self._block_start]
 
-        def _on_clock(self, msg: Any) -> None:
+        def _on_clock(self, msg: bytes) -> None:
             if self.finished:
                 return
-            t = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+            t = clock_ns(msg)
             k, rem = divmod(t, self.period_ns)
             expected = 0 if self.last_index is None else self.last_index + 1
             if rem == 0 and k == expected - 1:
