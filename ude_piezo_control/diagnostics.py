@@ -118,6 +118,35 @@ def rows_in(payload: bytes) -> int:
     return int(dims[0].size) if dims else 0
 
 
+def decode_block(payload: bytes, i: int = 0) -> NDArray[np.float64]:
+    """The rows (n x 4) of one diagnostics message (``i``: its number, for the error).
+
+    Raises
+    ------
+    ValueError
+        Not CDR of Float64MultiArray, or not the layout above.
+    """
+    try:
+        msg = _deserialize(bytes(payload))
+    except Exception as exc:  # rosbags raises several types for malformed CDR
+        raise ValueError(f'diagnostics message {i}: not a Float64MultiArray ({exc})') from None
+    dims = msg.layout.dim
+    data = np.asarray(msg.data, dtype=np.float64)
+    if (
+        len(dims) != 2
+        or dims[0].label != 'sample'
+        or dims[1].label != ROW_LABEL
+        or dims[1].size != 4
+        or data.size != 4 * dims[0].size
+    ):
+        labels = [d.label for d in dims]
+        raise ValueError(
+            f'diagnostics message {i}: layout {labels} with {data.size} values is not '
+            f'[sample, {ROW_LABEL}] (n x 4)'
+        )
+    return data.reshape(-1, 4)
+
+
 def decode_batches(payloads: Iterable[bytes]) -> Diagnostics:
     """Unpack the CDR payloads of the diagnostics topic, in the order they were published.
 
@@ -129,27 +158,7 @@ def decode_batches(payloads: Iterable[bytes]) -> Diagnostics:
     ValueError
         A payload that is not CDR of Float64MultiArray, or whose layout is not the one above.
     """
-    blocks = []
-    for i, payload in enumerate(payloads):
-        try:
-            msg = _deserialize(bytes(payload))
-        except Exception as exc:  # rosbags raises several types for malformed CDR
-            raise ValueError(f'diagnostics message {i}: not a Float64MultiArray ({exc})') from None
-        dims = msg.layout.dim
-        data = np.asarray(msg.data, dtype=np.float64)
-        if (
-            len(dims) != 2
-            or dims[0].label != 'sample'
-            or dims[1].label != ROW_LABEL
-            or dims[1].size != 4
-            or data.size != 4 * dims[0].size
-        ):
-            labels = [d.label for d in dims]
-            raise ValueError(
-                f'diagnostics message {i}: layout {labels} with {data.size} values is not '
-                f'[sample, {ROW_LABEL}] (n x 4)'
-            )
-        blocks.append(data.reshape(-1, 4))
+    blocks = [decode_block(payload, i) for i, payload in enumerate(payloads)]
     rows = np.concatenate(blocks) if blocks else np.zeros((0, 4))
     index = rows[:, 0]
     warnings = []

@@ -175,10 +175,28 @@ def experiment_run(
 
     The keys are those of :func:`simulate_run` plus ``steps_per_s``, ``mode``,
     ``processes``, ``recorded`` (messages per topic), ``bag`` and, in wall-clock mode,
-    ``deadline_misses``.
+    ``deadline_misses``. Lockstep metrics are computed as the run goes (the recorder feeds a
+    `~ude_piezo_control.analysis.streaming.TrackingAccumulator`): memory independent of the
+    duration, the same numbers as the whole traces give.
     """
     from . import __version__
-    from .nodes.graph import node_parameters, run_graph
+    from .analysis.streaming import TrackingAccumulator
+    from .core.simulate import step_count
+    from .nodes.graph import SignalStream, node_parameters, run_graph
+
+    ref = build_reference(cfg)
+    stream = None
+    if mode == 'lockstep':
+        steps = step_count(duration_s, cfg.sample_period_s)
+        stream = SignalStream(
+            TrackingAccumulator(
+                steps,
+                cfg.sample_period_s,
+                input_limits_v(cfg),
+                fundamental_period_s(ref),
+                _frequency(cfg),
+            )
+        )
 
     writer = None
     if bag_dir is not None:
@@ -191,24 +209,23 @@ def experiment_run(
         )
     try:
         run = run_graph(
-            cfg, duration_s, mode=mode, processes=processes, domain_id=domain_id, writer=writer
+            cfg,
+            duration_s,
+            mode=mode,
+            processes=processes,
+            domain_id=domain_id,
+            writer=writer,
+            stream=stream,
         )
     finally:
         if writer is not None:
             writer.close()
     sig = run.signals
-    ref = build_reference(cfg)
-    if mode == 'lockstep':
-        m = tracking_metrics(
-            sig['reference_m'],
-            sig['reference_model_m'],
-            sig['measurement_m'],
-            sig['command_v'],
-            cfg.sample_period_s,
-            period_s=fundamental_period_s(ref),
-            frequency_hz=_frequency(cfg),
-            **run_stability_inputs(cfg, sig['reference_m']),
-        )
+    if stream is not None:
+        acc = stream.accumulator
+        inputs = run_stability_inputs(cfg, acc.reference_extent_m)
+        inputs.pop('voltage_limits_v')  # the accumulator counted saturation with input_limits_v
+        m = acc.metrics(**inputs)
     else:
         m = wallclock_metrics(cfg, sig, ref)
         m['deadline_misses'] = run.deadline_misses

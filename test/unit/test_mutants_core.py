@@ -167,6 +167,10 @@ def test_sensor_noise_is_numpy_default_rng_in_blocks_of_4096() -> None:
     got = NoiseSource(std, seed).take(5000)
     assert got.tolist() == expected[:5000].tolist()
     assert NoiseSource(0.0, seed).take(3).tolist() == [0.0, 0.0, 0.0]
+    # take() in pieces and next() one by one continue the same sequence.
+    a = NoiseSource(std, seed)
+    pieces = [a.take(1000), np.array([a.next() for _ in range(3100)]), a.take(900)]
+    assert np.concatenate(pieces).tolist() == expected[:5000].tolist()
 
 
 def test_the_papers_sine_and_other_phases_by_hand() -> None:

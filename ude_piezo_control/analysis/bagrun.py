@@ -555,9 +555,16 @@ def load_run(
     batched = bag.topics.get(DIAGNOSTICS_TOPIC)
     if batched is not None and not any(t in present for t, _ in PER_SAMPLE_DIAGNOSTICS):
         rows = _unbatched(root, batched, present['/displacement'], cfg, warnings)
-        present.update(rows)
         recorded[DIAGNOSTICS_TOPIC] = next(iter(rows.values())).count
-        missing = [t for t in missing if t not in rows]
+        if recorded[DIAGNOSTICS_TOPIC]:
+            present.update(rows)
+            missing = [t for t in missing if t not in rows]
+        else:
+            warnings.append(
+                f'{DIAGNOSTICS_TOPIC} holds no sample (the run ended before the controller '
+                'sent its first block): y_m is computed from y_r below, as the controller does '
+                'unless it was re-tuned or tripped during the run'
+            )
 
     # Sample period.
     disp_log = present['/displacement'].log_time_ns

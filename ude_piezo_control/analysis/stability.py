@@ -220,20 +220,15 @@ class StabilityAccumulator:
 
 
 def _envelope_growth(peaks: FloatArray, block_s: float, lsb_m: float) -> tuple[float, float]:
-    """(growth factor over the blocks, absolute growth in metres) of the log-linear fit."""
-    n = peaks.size
-    if n < 2:
-        return 1.0, 0.0
-    tiny = max(0.5 * abs(lsb_m), 1e-15)
-    t = (np.arange(n) + 0.5) * block_s
-    y = np.log(np.maximum(peaks, tiny))
-    tc = t - t.mean()
-    beta = float(np.sum(tc * (y - y.mean())) / np.sum(tc * tc))
-    c = float(y.mean() - beta * t.mean())
-    span = n * block_s
-    start = math.exp(c + beta * 0.0)
-    end = math.exp(c + beta * span)
-    return math.exp(beta * span), end - start
+    """(growth factor over the blocks, absolute growth in metres) of the log-linear fit.
+
+    Computed in slices (`streaming.envelope_growth`, the same floats as the whole-array fit
+    to the bit): a 1e9-sample run has 5.5e6 blocks, and whole-array temporaries of that size
+    were most of its memory.
+    """
+    from .streaming import envelope_growth
+
+    return envelope_growth(peaks, block_s, lsb_m)
 
 
 def _decide(

@@ -48,9 +48,9 @@ LEAF = 65536
 BLOCK = 4 * CHUNK
 #: numpy's pairwise summation sums at most this many values without splitting.
 _PW_BLOCKSIZE = 128
-#: Arrays of one float64 per block the stability verdict holds at its end (the peaks, and the
-#: temporaries of its whole-array envelope fit).
-STABILITY_ARRAYS_PER_BLOCK = 7
+#: Arrays of one float64 per block the stability verdict holds at its end (the peaks; its
+#: envelope fit works in slices).
+STABILITY_ARRAYS_PER_BLOCK = 1
 #: The slice length of the stability statistics (its ``update`` cuts its input in these).
 _STABILITY_SLICE = stability._SLICE
 

@@ -322,7 +322,19 @@ class NoiseSource:
         """Return the next ``n`` samples as an array."""
         if self.std == 0.0:
             return np.zeros(n)
-        return np.array([self.next() for _ in range(n)])
+        # The same values as n calls of `next`, copied block by block (a Python loop per
+        # sample dominated long noisy runs).
+        out = np.empty(n)
+        i = 0
+        while i < n:
+            if self._i >= self._block.size:
+                self._block = self._rng.standard_normal(NOISE_BLOCK) * self.std
+                self._i = 0
+            k = min(n - i, self._block.size - self._i)
+            out[i : i + k] = self._block[self._i : self._i + k]
+            self._i += k
+            i += k
+        return out
 
 
 def quantise(x: float, step: float) -> float:

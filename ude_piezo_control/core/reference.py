@@ -55,9 +55,17 @@ class Sine:
 
     def __call__(self, t: ArrayLike) -> FloatArray:
         t = np.asarray(t, dtype=np.float64)
-        return self.offset_m + self.amplitude_m * np.sin(
-            2.0 * math.pi * self.frequency_hz * t + self.phase_rad
-        )
+        w = 2.0 * math.pi * self.frequency_hz
+        if t.ndim == 0:
+            return self.offset_m + self.amplitude_m * np.sin(w * t + self.phase_rad)
+        # offset + A sin(w t + phase), in place on one buffer: the same operations in the same
+        # order, so the same bits, without four temporaries per block of the offline loop.
+        x: FloatArray = np.multiply(w, t)
+        x += self.phase_rad
+        np.sin(x, out=x)
+        x *= self.amplitude_m
+        x += self.offset_m
+        return x
 
     @property
     def period_s(self) -> float | None:
@@ -244,7 +252,8 @@ class Clipped:
     high_m: float
 
     def __call__(self, t: ArrayLike) -> FloatArray:
-        return np.clip(self.inner(t), self.low_m, self.high_m)
+        x = np.asarray(self.inner(t), dtype=np.float64)
+        return np.clip(x, self.low_m, self.high_m, out=x if x.ndim else None)
 
     def exceeds(self, t: ArrayLike) -> bool:
         """Whether the unclipped reference leaves the travel at any of the times ``t``."""

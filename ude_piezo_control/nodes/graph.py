@@ -235,7 +235,98 @@ class _DiagnosticSamples:
         return self.samples
 
 
-def _sample_counts(recorder: Any, diag: _DiagnosticSamples) -> dict[str, int]:
+class SignalStream:
+    """A lockstep run's signals fed to a metrics accumulator as the recorder receives them.
+
+    Memory independent of the run's length: the reference, displacement and voltage values wait
+    (8 bytes each) until the controller's diagnostics block for their samples arrives, then
+    y_r, y_m, y and u of those samples go to ``accumulator.update`` (a
+    `~ude_piezo_control.analysis.streaming.TrackingAccumulator`) and are dropped. The /clock
+    ticks are checked as they come: re-sent ticks of a stalled plant are counted, a tick that
+    goes backwards is another publisher's.
+    """
+
+    def __init__(self, accumulator: Any) -> None:
+        from array import array
+
+        self.accumulator = accumulator
+        self._values = {t: array('d') for t in ('/reference', '/displacement', '/voltage')}
+        self._ym = array('d')
+        self.diagnostics_samples = 0
+        self.blocks = 0
+        self.fed = 0
+        self.problems: list[str] = []
+        self.clock_resends = 0
+        self._clock_backwards = 0
+        self._last_tick: int | None = None
+
+    def on_message(self, topic: str, payload: bytes, _log_time_ns: int) -> None:
+        """The recorder's sink: one received message."""
+        from .common import clock_ns, float64_data
+
+        values = self._values.get(topic)
+        if values is not None:
+            values.append(float64_data(payload))
+        elif topic == '/clock':
+            tick = clock_ns(payload)
+            if self._last_tick is not None:
+                if tick == self._last_tick:
+                    self.clock_resends += 1
+                elif tick < self._last_tick:
+                    self._clock_backwards += 1
+            self._last_tick = tick
+        elif topic == DIAGNOSTICS_TOPIC:
+            self._on_block(payload)
+
+    def _on_block(self, payload: bytes) -> None:
+        from ..diagnostics import decode_block
+
+        try:
+            rows = decode_block(payload, self.blocks)
+        except ValueError as exc:
+            self.problems.append(str(exc))
+            return
+        self.blocks += 1
+        want = np.arange(self.diagnostics_samples, self.diagnostics_samples + rows.shape[0])
+        if not np.array_equal(rows[:, 0], want):
+            self.problems.append(
+                f'{DIAGNOSTICS_TOPIC}: block {self.blocks - 1} holds samples from '
+                f'{rows[0, 0]:.0f}, expected {self.diagnostics_samples} (a block lost, or from '
+                'another controller)'
+            )
+            return
+        self._ym.frombytes(np.ascontiguousarray(rows[:, 1]).tobytes())
+        self.diagnostics_samples += rows.shape[0]
+        self.feed()
+
+    def feed(self) -> None:
+        """Hand every sample that has all its values to the accumulator."""
+        r, y, u = (self._values[t] for t in ('/reference', '/displacement', '/voltage'))
+        n = min(len(r), len(y), len(u), len(self._ym))
+        if n == 0:
+            return
+        arrays = [np.frombuffer(a, dtype=np.float64, count=n).copy() for a in (r, self._ym, y, u)]
+        self.accumulator.update(*arrays)
+        for a in (r, y, u, self._ym):
+            del a[:n]
+        self.fed += n
+
+    def update(self) -> int:
+        """Samples of diagnostics received (for the recorded-counts check)."""
+        return self.diagnostics_samples
+
+    @property
+    def foreign_clock(self) -> str | None:
+        """Why /clock shows another publisher, or None."""
+        if not self._clock_backwards:
+            return None
+        return (
+            f'/clock went backwards {self._clock_backwards} time(s): another publisher of '
+            '/clock shares this ROS domain (give the run its own --domain-id)'
+        )
+
+
+def _sample_counts(recorder: Any, diag: Any) -> dict[str, int]:
     """Recorded messages per topic, with the diagnostics batches counted in samples."""
     counts = dict(recorder.counts)
     if DIAGNOSTICS_TOPIC in counts:
@@ -285,13 +376,18 @@ def run_graph(
     writer: Any = None,
     qos_reliability: str = 'reliable',
     monitor: Any = None,
+    stream: SignalStream | None = None,
 ) -> GraphRun:
     """Run the closed loop over ROS topics for ``duration_s`` of (simulated) time.
 
     Raises :class:`GraphError` if the run times out, a node fails, or the recorder did not get
     every message that was published. ``monitor(recorder, processes)`` (process mode only) is
-    called on every turn of the supervising loop, e.g. to inject a fault.
+    called on every turn of the supervising loop, e.g. to inject a fault. With ``stream``
+    (lockstep only) the recorder keeps nothing in memory and the signals go to the stream's
+    accumulator as they arrive (`GraphRun.signals` is then empty).
     """
+    if stream is not None and mode != 'lockstep':
+        raise ValueError('a SignalStream needs lockstep mode')
     ensure_localhost()
     if writer is not None:
         writer.defer_errors = True  # a failed write stops the run between spins, not mid-sample
@@ -303,9 +399,11 @@ def run_graph(
     )
     if processes:
         return _run_processes(
-            params, steps, mode, domain_id, timeout_s, writer, qos_reliability, monitor
+            params, steps, mode, domain_id, timeout_s, writer, qos_reliability, monitor, stream
         )
-    return _run_in_process(params, steps, mode, domain_id, timeout_s, writer, qos_reliability)
+    return _run_in_process(
+        params, steps, mode, domain_id, timeout_s, writer, qos_reliability, stream
+    )
 
 
 class InProcessGraph:
@@ -328,6 +426,7 @@ class InProcessGraph:
         writer: Any = None,
         qos_reliability: str = 'reliable',
         nodes: tuple[str, ...] = ('recorder', 'reference', 'controller', 'plant'),
+        recorder_sink: Any = None,
     ) -> None:
         import rclpy
         from rclpy.context import Context
@@ -344,6 +443,8 @@ class InProcessGraph:
                 context=self.context,
                 topics=run_topics(params),
                 writer=writer,
+                keep=recorder_sink is None,
+                sink=recorder_sink,
                 parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
             ),
             'reference': lambda: reference_node.make_node(
@@ -447,9 +548,15 @@ def _run_in_process(
     timeout_s: float,
     writer: Any,
     qos_reliability: str,
+    stream: SignalStream | None = None,
 ) -> GraphRun:
     with InProcessGraph(
-        params, mode=mode, domain_id=domain_id, writer=writer, qos_reliability=qos_reliability
+        params,
+        mode=mode,
+        domain_id=domain_id,
+        writer=writer,
+        qos_reliability=qos_reliability,
+        recorder_sink=None if stream is None else stream.on_message,
     ) as g:
         wall = g.run_until_finished(timeout_s)
         rec, plant, ref, ctrl = g.recorder, g.plant, g.reference, g.controller
@@ -457,11 +564,13 @@ def _run_in_process(
         if mode == 'lockstep':
             # Let the recorder drain what is already in flight (no new samples come; the
             # controller sends its last diagnostics block once the loop is idle).
-            diag = _DiagnosticSamples(rec)
+            diag = stream if stream is not None else _DiagnosticSamples(rec)
             g.spin_until(
                 lambda: not _short(_sample_counts(rec, diag), steps, plant.stall_resends), 5.0
             )
             problems = _check_counts(_sample_counts(rec, diag), steps, plant.stall_resends)
+            if stream is not None:
+                problems += stream.problems
         else:
             published = {
                 '/displacement': plant.ticks,
@@ -477,7 +586,7 @@ def _run_in_process(
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
         return GraphRun(
-            _collect(rec, steps),
+            {} if stream is not None else _collect(rec, steps),
             steps,
             wall,
             dict(rec.counts),
@@ -512,6 +621,7 @@ def _run_processes(
     writer: Any,
     qos_reliability: str,
     monitor: Any = None,
+    stream: SignalStream | None = None,
 ) -> GraphRun:
     import rclpy
     from rclpy.context import Context
@@ -541,6 +651,8 @@ def _run_processes(
             context=ctx,
             topics=run_topics(params),
             writer=writer,
+            keep=stream is None,
+            sink=None if stream is None else stream.on_message,
             parameter_overrides=_overrides({'mode': mode, 'qos_reliability': qos_reliability}),
         )
         starter = rec.create_publisher(Empty, '/piezo_plant/start', 10)
@@ -620,15 +732,20 @@ def _run_processes(
             )
         drain_until = time.perf_counter() + 10.0
         if mode == 'lockstep':
-            diag = _DiagnosticSamples(rec)
+            diag = stream if stream is not None else _DiagnosticSamples(rec)
             while (
                 _short(_sample_counts(rec, diag), steps, 0) and time.perf_counter() < drain_until
             ):
                 executor.spin_once(timeout_sec=0.01)
-            resends, foreign = _clock_resends(rec.times['/clock'])
+            if stream is not None:
+                resends, foreign = stream.clock_resends, stream.foreign_clock
+            else:
+                resends, foreign = _clock_resends(rec.times['/clock'])
             problems = _check_counts(_sample_counts(rec, diag), steps, resends)
             if foreign:
                 problems.append(foreign)
+            if stream is not None:
+                problems += stream.problems
         else:
             # Wall clock: the plant publishes exactly `steps` samples; the other counts are
             # the nodes' own (commands answer the measurements they got, late or not).
@@ -639,12 +756,20 @@ def _run_processes(
             problems = [] if n == steps else [f'/displacement: recorded {n} of {steps}']
         if problems:
             raise GraphError('messages lost: ' + '; '.join(problems))
-        return GraphRun(_collect(rec, steps), steps, wall, dict(rec.counts), steps, 0, resends)
+        signals = {} if stream is not None else _collect(rec, steps)
+        return GraphRun(signals, steps, wall, dict(rec.counts), steps, 0, resends)
     except BaseException:
-        # A failed run (a node died, a timeout): what a live controller still holds is part
-        # of the bag too.
-        if rec is not None and executor is not None and not _stop_signal:
-            _drain_diagnostics(executor, rec, procs.get('controller'))
+        # A failed or interrupted run: what a live controller still holds is part of the bag
+        # too. The plant stops first (the loop goes idle and the controller sends its last
+        # block), within DRAIN_S (less after a stop signal: the run must end within 1 s).
+        if rec is not None and executor is not None:
+            _drain_diagnostics(
+                executor,
+                rec,
+                procs.get('plant'),
+                procs.get('controller'),
+                DRAIN_S / 2 if _stop_signal else DRAIN_S,
+            )
         raise
     finally:
         stop_processes(procs)
@@ -705,13 +830,17 @@ def _dies_with_parent(argv: list[str]) -> list[str]:
 DRAIN_S = 1.0
 
 
-def _drain_diagnostics(executor: Any, recorder: Any, controller: Any) -> None:
-    """Spin the recorder until a live controller's buffered diagnostics have arrived."""
+def _drain_diagnostics(
+    executor: Any, recorder: Any, plant: Any, controller: Any, limit_s: float
+) -> None:
+    """Stop the plant, then spin the recorder until a live controller's last block came."""
     if DIAGNOSTICS_TOPIC not in recorder.counts or controller is None:
         return
-    deadline = time.perf_counter() + DRAIN_S
+    if plant is not None and plant.poll() is None:
+        plant.send_signal(signal.SIGINT)
+    deadline = time.perf_counter() + limit_s
     seen, quiet_since = recorder.counts[DIAGNOSTICS_TOPIC], time.perf_counter()
-    while controller.poll() is None and time.perf_counter() < deadline:
+    while time.perf_counter() < deadline:  # a controller stopping now sends it as it exits
         executor.spin_once(timeout_sec=0.02)
         now = time.perf_counter()
         if recorder.counts[DIAGNOSTICS_TOPIC] != seen:

@@ -46,12 +46,15 @@ def make_node(
     topics: tuple[tuple[str, str], ...] | None = None,
     writer: Any = None,
     keep: bool = True,
+    sink: Any = None,
     **node_kwargs: Any,
 ) -> Any:
     """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
 
     ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
-    ``keep`` keeps every payload in memory (``payloads``) for analysis.
+    ``keep`` keeps every payload in memory (``payloads``) for analysis; ``sink(topic, payload,
+    log_time_ns)`` is called with every message received (e.g. to compute metrics as the run
+    goes, in memory independent of its length).
     """
     from rclpy.node import Node
 
@@ -127,6 +130,8 @@ def make_node(
             if self.keep:
                 self.payloads[name].append(data)
                 self.times[name].append(t)
+            if sink is not None:
+                sink(name, data, t)
             if self.writer is not None:
                 self.writer.write(name, data, t, t)
 
