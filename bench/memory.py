@@ -1,28 +1,23 @@
 #!/usr/bin/env python3
-"""Peak memory of ``ude-piezo simulate`` against the run's duration (streaming metrics).
+"""Peak memory of ``ude-piezo simulate`` and ``experiment`` against the run's duration.
 
 Each run is a fresh process (``ude-piezo simulate --duration D --json``, 100 kHz, the default
 plant and the paper's gains at 1100 Hz); its peak RSS is read from ``wait4``. Beside it, the
 full-trace path a caller of ``simulate()`` takes (``metrics_of(cfg, simulate(...))``, every
-signal held in memory) for the shorter durations, which grows with D. Target: 10000 s (1e9
-samples) within 300 MB. Not part of ``make test`` (the 10000 s run takes minutes).
+signal held in memory) for the shorter durations, which grows with D. Then ``ude-piezo
+experiment`` in lockstep, recording a bag, for ``--experiment`` durations (5 and 20 s: about
+8 minutes). Targets: simulate 10000 s (1e9 samples) within 300 MB; a 20 s recorded experiment
+within 300 MB and no larger than a 5 s one. Not part of ``make test``.
 """
 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 
-#: ``ude-piezo simulate`` with the envelope fit of the stability rule computed in slices
-#: (``streaming.envelope_growth``, bit-identical), the change proposed for ``stability.py``.
-PROPOSED = (
-    'import sys\n'
-    'from ude_piezo_control import cli\n'
-    'from ude_piezo_control.analysis import stability, streaming\n'
-    'stability._envelope_growth = streaming.envelope_growth\n'
-    'sys.exit(cli.main(sys.argv[1:]))\n'
-)
 FULL_TRACE = (
     'import sys\n'
     'from ude_piezo_control.config import build_config\n'
@@ -72,9 +67,11 @@ def main():
         help='durations of the full-trace comparison runs (default: 1 10 30)',
     )
     ap.add_argument(
-        '--proposed-envelope',
-        action='store_true',
-        help="run with stability.py's envelope fit computed in slices (the proposed change)",
+        '--experiment',
+        type=float,
+        nargs='*',
+        default=[5.0, 20.0],
+        help='durations of the recorded lockstep experiments (default: 5 20; none: skip)',
     )
     args = ap.parse_args()
     exe = os.path.join(os.path.dirname(sys.executable), 'ude-piezo')
@@ -85,23 +82,41 @@ def main():
         print(f'{"full traces":12s}{d:12g}{d * 1e5:14.3g}{mb:14.1f}{wall:10.1f}')
     rows = []
     for d in args.durations:
-        cli = [sys.executable, '-c', PROPOSED] if args.proposed_envelope else [exe]
-        mb, wall, out = child_peak([*cli, 'simulate', '--duration', repr(d), '--json'])
+        mb, wall, out = child_peak([exe, 'simulate', '--duration', repr(d), '--json'])
         m = json.loads(out)
         rows.append((d, mb, wall))
-        name = 'streaming*' if args.proposed_envelope else 'streaming'
+        name = 'streaming'
         print(
             f'{name:12s}{d:12g}{m["steps"]:14.3g}{mb:14.1f}{wall:10.1f}'
             f'   RMS e {m["rms_error_m"] * 1e9:.2f} nm, stable {m["stable"]}'
         )
-    if args.proposed_envelope:
-        print("* with stability.py's envelope fit computed in slices (the proposed change)")
     d, mb, wall = rows[-1]
     print(
         f'largest run: {d:g} s in {wall:.0f} s wall ({d / wall:.0f}x real time), peak {mb:.0f} MB'
     )
     verdict = ('met' if mb <= 300 else 'NOT met') if d >= 10000 else 'not run (needs 10000 s)'
     print(f'target 10000 s within 300 MB: {verdict}')
+    peaks = []
+    with tempfile.TemporaryDirectory(prefix='memory_bench_') as tmp:
+        for d in args.experiment:
+            bag = os.path.join(tmp, f'bag_{d:g}')
+            cmd = [exe, 'experiment', '--frequency', '1100', '--duration', repr(d)]
+            mb, wall, out = child_peak([*cmd, '--bag', bag, '--json'])
+            m = json.loads(out)
+            peaks.append(mb)
+            print(
+                f'{"experiment":12s}{d:12g}{m["steps"]:14.3g}{mb:14.1f}{wall:10.1f}'
+                f'   lockstep, recorded; RMS e {m["rms_error_m"] * 1e9:.2f} nm'
+            )
+            shutil.rmtree(bag, ignore_errors=True)
+    if len(peaks) >= 2:
+        grow = peaks[-1] - peaks[0]
+        ok = peaks[-1] <= 300 and grow <= 0.05 * peaks[0]
+        print(
+            f'experiment peak RSS {peaks[0]:.0f} -> {peaks[-1]:.0f} MB from {args.experiment[0]:g}'
+            f' to {args.experiment[-1]:g} s (target <= 300 MB, not growing): '
+            + ('met' if ok else 'NOT met')
+        )
 
 
 if __name__ == '__main__':
