@@ -35,11 +35,13 @@ demo: reinstall
 	$(VENV)/bin/ude-piezo analyze $(DEMO_BAG) --plots $(DEMO_BAG)/figures
 	@echo "demo: bag $(DEMO_BAG), figure $(DEMO_BAG)/figures/fig6.png"
 
-# Lint and types (ruff.toml, mypy.ini): run before the tests, so CI fails on either.
+# Lint, types and import layering (ruff.toml, mypy.ini, .importlinter): run before the tests,
+# so CI fails on any of them.
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy ude_piezo_control
+	$(VENV)/bin/lint-imports
 
 # System packages (tcpdump, iproute2; installing them needs root): only for the network tests in
 # test/net, which `make test` runs.

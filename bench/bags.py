@@ -361,12 +361,12 @@ def write_lockstep_bag(n: int, directory: Path) -> Path:
     from rclpy.serialization import serialize_message
 
     from ude_piezo_control import __version__, topics
+    from ude_piezo_control.analysis.runs import build_reference, run_parameters
     from ude_piezo_control.bag.writer import BagWriter, offered_qos
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
     from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
     from ude_piezo_control.nodes.graph import node_parameters
-    from ude_piezo_control.runs import build_reference, run_parameters
 
     cfg = build_config('default', [], [], None)
     res = simulate(cfg.plant, cfg.controller, build_reference(cfg), steps=n)

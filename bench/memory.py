@@ -22,7 +22,7 @@ FULL_TRACE = (
     'import sys\n'
     'from ude_piezo_control.config import build_config\n'
     'from ude_piezo_control.core.simulate import simulate\n'
-    'from ude_piezo_control.runs import build_reference, metrics_of\n'
+    'from ude_piezo_control.analysis.runs import build_reference, metrics_of\n'
     "cfg = build_config('default', [], [], None)\n"
     'ref = build_reference(cfg)\n'
     'd = float(sys.argv[1])\n'

@@ -178,7 +178,7 @@ def _config_from(args: argparse.Namespace) -> Any:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Run the offline closed loop and print its metrics."""
-    from .runs import simulate_run
+    from .analysis.runs import simulate_run
 
     cfg = _config_from(args)
     metrics = simulate_run(cfg, args.duration, engine=args.engine, trace=args.trace)
@@ -193,8 +193,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Run the three nodes over ROS topics and print the metrics."""
+    from .config import default_bag_dir
+    from .nodes.experiment import experiment_run
     from .nodes.graph import GraphError, RunInterrupted, stop_on_signals
-    from .runs import default_bag_dir, experiment_run
 
     cfg = _config_from(args)
     bag = None if args.no_bag else (args.bag or default_bag_dir())

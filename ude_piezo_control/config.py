@@ -305,3 +305,17 @@ __all__ = [
     'load_samples_csv',
     'preset',
 ]
+
+
+def default_bag_dir(root: str = 'runs') -> str:
+    """A fresh timestamped bag directory under ``root`` (never an existing one)."""
+    import datetime
+    import os
+
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    base = os.path.join(root, f'run-{stamp}')
+    path, i = base, 1
+    while os.path.exists(path):
+        i += 1
+        path = f'{base}-{i}'
+    return path

@@ -20,11 +20,12 @@ from ude_piezo_control.analysis.bagrun import (
     load_run,
     run_metrics,
 )
+from ude_piezo_control.analysis.runs import build_reference, simulate_run
 from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import SimulationResult, simulate
-from ude_piezo_control.runs import build_reference, experiment_run, simulate_run
+from ude_piezo_control.nodes.experiment import experiment_run
 
 DURATION_S = 0.05
 START_NS = 1_700_000_000_000_000_000

@@ -582,12 +582,12 @@ def test_experiment_sized_bag(
     compression: str | None,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
+    from ude_piezo_control.analysis.runs import build_reference
     from ude_piezo_control.bag.writer import offered_qos
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
     from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
     from ude_piezo_control.nodes.recorder_node import DEFAULT_TOPICS
-    from ude_piezo_control.runs import build_reference
 
     n = 1_000_000
     cfg = build_config('default', [], [], None)

@@ -21,10 +21,10 @@ from foreign_bags import write_timed_bag
 
 from ude_piezo_control.analysis.bagrun import analyze
 from ude_piezo_control.analysis.pairing import PairingError, pair_by_log_time, pair_by_sample
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
-from ude_piezo_control.runs import build_reference
 
 TS_NS = 10_000  # 10 us
 T0_NS = 1_700_000_000_000_000_000
@@ -205,7 +205,7 @@ def lockstep_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real lockstep bag of ``experiment`` (1100 Hz, 0.05 s), through the ROS graph."""
     import ude_test_domains
 
-    from ude_piezo_control.runs import experiment_run
+    from ude_piezo_control.nodes.experiment import experiment_run
 
     bag = tmp_path_factory.mktemp('lockstep') / 'run'
     experiment_run(

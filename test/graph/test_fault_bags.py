@@ -23,11 +23,11 @@ from typing import Any
 import pytest
 
 from ude_piezo_control import __version__
+from ude_piezo_control.analysis.runs import build_reference, metrics_of, run_parameters
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.nodes.graph import GraphError, node_parameters, run_graph
-from ude_piezo_control.runs import build_reference, metrics_of, run_parameters
 
 KEYS = (
     'rms_error_m',
@@ -152,7 +152,7 @@ def test_bag_of_a_killed_recorder_analyses_after_recover(tmp_path: Path, domain_
 def finished_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import ude_test_domains
 
-    from ude_piezo_control.runs import experiment_run
+    from ude_piezo_control.nodes.experiment import experiment_run
 
     bag = tmp_path_factory.mktemp('finished') / 'run'
     experiment_run(

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.nodes.graph import run_graph
-from ude_piezo_control.runs import build_reference
 
 STEPS = 5000
 COMPARED = [

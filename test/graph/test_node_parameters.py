@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.plant import Plant
 from ude_piezo_control.core.ude import ControllerParameters, UDEController
 from ude_piezo_control.nodes.graph import GraphError, InProcessGraph, executable, node_parameters
-from ude_piezo_control.runs import build_reference
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config'
 

@@ -6,12 +6,13 @@ import subprocess
 
 import numpy as np
 
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.bag.recover import recover
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
+from ude_piezo_control.nodes.experiment import experiment_run
 from ude_piezo_control.nodes.graph import InProcessGraph, executable, node_parameters
-from ude_piezo_control.runs import build_reference, experiment_run
 
 
 def test_long_run_records_every_message(tmp_path, domain_id):

@@ -27,8 +27,8 @@ from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
 from ude_piezo_control.nodes import replay_node
+from ude_piezo_control.nodes.experiment import experiment_run
 from ude_piezo_control.nodes.graph import InProcessGraph, node_parameters
-from ude_piezo_control.runs import experiment_run
 
 DURATION = 0.02  # 2000 samples
 N_SAMPLES = 20000

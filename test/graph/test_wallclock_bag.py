@@ -10,7 +10,7 @@ import numpy as np
 
 from ude_piezo_control.analysis.bagrun import analyze
 from ude_piezo_control.config import build_config
-from ude_piezo_control.runs import experiment_run
+from ude_piezo_control.nodes.experiment import experiment_run
 
 TS = 1.0e-3  # 1 kHz: a rate this machine sustains in wall-clock mode (README)
 

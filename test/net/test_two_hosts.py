@@ -42,11 +42,11 @@ import numpy as np
 import pytest
 import yaml
 
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.nodes.graph import executable, node_parameters
-from ude_piezo_control.runs import build_reference
 
 ADDR = {'a': '10.231.0.1', 'b': '10.231.0.2'}
 PREFIX = 24

@@ -22,10 +22,11 @@ import pytest
 import yaml
 from oracle_helpers import indexed_messages
 
+from ude_piezo_control.analysis.runs import build_reference
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate, step_count
-from ude_piezo_control.runs import build_reference, experiment_run
+from ude_piezo_control.nodes.experiment import experiment_run
 
 FLOAT64 = 'std_msgs/msg/Float64'
 CLOCK = 'rosgraph_msgs/msg/Clock'

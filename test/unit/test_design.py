@@ -6,9 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from ude_piezo_control.analysis.linear import closed_loop
+from ude_piezo_control.analysis.runs import simulate_run
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.ude import ControllerParameters
-from ude_piezo_control.design.linear import closed_loop
 from ude_piezo_control.design.report import (
     design_report,
     disturbance_response,
@@ -23,7 +24,6 @@ from ude_piezo_control.design.tune import (
     tune,
     write_tuned_yaml,
 )
-from ude_piezo_control.runs import simulate_run
 
 PAPER_1100 = 'config/paper_1100hz.yaml'
 

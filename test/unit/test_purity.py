@@ -13,7 +13,7 @@ FORBIDDEN = ('rclpy', 'matplotlib', 'std_msgs')
     [
         'ude_piezo_control.core.simulate',
         'ude_piezo_control.core.kernel',
-        'ude_piezo_control.design.linear',
+        'ude_piezo_control.analysis.linear',
         'ude_piezo_control.analysis.metrics',
         'ude_piezo_control.config',
     ],

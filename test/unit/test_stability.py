@@ -11,12 +11,14 @@ import math
 import numpy as np
 import pytest
 
+from ude_piezo_control.analysis.linear import linear_stability
 from ude_piezo_control.analysis.metrics import (
     decidable_duration_s,
     plant_input_limits_v,
     steady_state_window,
     tracking_metrics,
 )
+from ude_piezo_control.analysis.runs import build_reference, fundamental_period_s, simulate_run
 from ude_piezo_control.analysis.stability import (
     GROWTH_FACTOR,
     StabilityAccumulator,
@@ -26,8 +28,6 @@ from ude_piezo_control.analysis.stability import (
 )
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import simulate
-from ude_piezo_control.design.linear import linear_stability
-from ude_piezo_control.runs import build_reference, fundamental_period_s, simulate_run
 
 TS = 1e-5
 LSB = 1.2e-9
@@ -335,7 +335,7 @@ def test_a_command_that_saturates_at_the_amplifier_reads_false():
 
 
 def test_input_limits_of_a_run_are_the_amplifiers_narrowed_by_the_controllers():
-    from ude_piezo_control.runs import input_limits_v
+    from ude_piezo_control.analysis.runs import input_limits_v
 
     assert input_limits_v(build_config('default')) == (-2.0, 12.0)
     narrow = build_config(

@@ -7,17 +7,12 @@ import pytest
 
 from ude_piezo_control.analysis import stability
 from ude_piezo_control.analysis.metrics import tracking_metrics
-from ude_piezo_control.analysis.streaming import (
-    TRACE_FIELDS,
-    PairwiseSum,
-    TraceWriter,
-    TrackingAccumulator,
-    envelope_growth,
-)
+from ude_piezo_control.analysis.pairwise import PairwiseSum, envelope_growth
+from ude_piezo_control.analysis.runs import build_reference, metrics_of, simulate_run
+from ude_piezo_control.analysis.streaming import TRACE_FIELDS, TraceWriter, TrackingAccumulator
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.errors import ParameterError
 from ude_piezo_control.core.simulate import simulate
-from ude_piezo_control.runs import build_reference, metrics_of, simulate_run
 
 LIMITS = (-2.0, 12.0)
 

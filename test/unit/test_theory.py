@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
+from ude_piezo_control.analysis.linear import closed_loop
 from ude_piezo_control.core.plant import PlantModel
 from ude_piezo_control.core.reference import Sine
 from ude_piezo_control.core.simulate import simulate
 from ude_piezo_control.core.ude import ContinuousUDE, ControllerParameters
-from ude_piezo_control.design.linear import closed_loop
 
 FREQS = [100.0, 1100.0]
 

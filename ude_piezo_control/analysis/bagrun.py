@@ -757,7 +757,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
     s = run.signals
     limits = plant_voltage_limits(run)
     if run.mode == 'wallclock':
-        from ..runs import build_reference, wallclock_metrics
+        from .runs import build_reference, wallclock_metrics
 
         assert cfg is not None  # a wall-clock mode comes from the run info
         m = wallclock_metrics(cfg, s, build_reference(cfg))
@@ -765,7 +765,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
         if run.frequency_source in ('given', 'estimated'):
             m['frequency_hz'] = run.frequency_hz
     else:
-        from ..runs import run_stability_inputs
+        from .runs import run_stability_inputs
 
         if cfg is not None and run.controller == cfg.controller:
             kw = run_stability_inputs(cfg, s['reference_m'])

@@ -19,7 +19,7 @@ window samples that do not fill a block are not judged. The first rule that appl
 1. False if a signal of the run is not finite.
 2. False if the linear loop is unstable: ``linear_stable`` false, i.e. a closed-loop pole of the
    design code at |z| >= 1 at one of the hysteresis slopes ``ude-piezo design`` samples
-   (:func:`~ude_piezo_control.design.linear.linear_stability`; for references other than a
+   (:func:`~ude_piezo_control.analysis.linear.linear_stability`; for references other than a
    sine or triangle, the slopes of a branch as long as the run's reference extent, rest
    position 0 m included). Only when the caller knows the controller (``linear``); otherwise
    ``linear_stable`` and ``max_abs_pole`` are None. This holds for a window of any length;
@@ -134,7 +134,7 @@ def tracking_metrics(
         tests).
     linear
         ``{'linear_stable', 'max_abs_pole'}`` of the design
-        (:func:`~ude_piezo_control.design.linear.linear_stability`) when the controller is
+        (:func:`~ude_piezo_control.analysis.linear.linear_stability`) when the controller is
         known; ``stable`` is false when the linear loop is unstable. None: both keys None.
 
     Returns

@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .pairwise import envelope_growth
+
 FloatArray = NDArray[np.float64]
 
 #: Fewer blocks (reference periods) in the window than this: no verdict.
@@ -222,12 +224,10 @@ class StabilityAccumulator:
 def _envelope_growth(peaks: FloatArray, block_s: float, lsb_m: float) -> tuple[float, float]:
     """(growth factor over the blocks, absolute growth in metres) of the log-linear fit.
 
-    Computed in slices (`streaming.envelope_growth`, the same floats as the whole-array fit
+    Computed in slices (`pairwise.envelope_growth`, the same floats as the whole-array fit
     to the bit): a 1e9-sample run has 5.5e6 blocks, and whole-array temporaries of that size
     were most of its memory.
     """
-    from .streaming import envelope_growth
-
     return envelope_growth(peaks, block_s, lsb_m)
 
 
@@ -354,7 +354,7 @@ def stability_verdict(
         False when a signal of the run is not finite (the verdict is then false).
     linear
         ``{'linear_stable': bool, 'max_abs_pole': float}`` when the controller is known
-        (:func:`~ude_piezo_control.design.linear.linear_stability`), else None.
+        (:func:`~ude_piezo_control.analysis.linear.linear_stability`), else None.
     lsb_m, noise_std_m
         Sensor resolution and noise standard deviation, for the absolute floor.
 

@@ -1,7 +1,7 @@
 """Design report of a UDE controller on a linearised plant: poles, margins, H_d, condition (25).
 
 The loop analysed is the one :func:`~ude_piezo_control.core.simulate.simulate` runs, linearised
-(:func:`~ude_piezo_control.design.linear.closed_loop`): the resonance discretised exactly (ZOH),
+(:func:`~ude_piezo_control.analysis.linear.closed_loop`): the resonance discretised exactly (ZOH),
 the one-sample DAC delay, the discrete controller at T_s, and the PI hysteresis replaced by a
 gain (its small-signal slope g, metres per piezo volt, times the amplifier gain). Saturation and
 quantisation are left out. LTI work (state space, frequency responses, margins) is done with
@@ -46,11 +46,10 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from ..analysis.linear import branch_travel_v, closed_loop, hysteresis_gain_range
 from ..config import RunConfig
-from ..core.plant import PlantModel, PlantParameters
-from ..core.reference import ReferenceParameters
+from ..core.plant import PlantModel
 from ..core.ude import ControllerParameters, DiscreteUDE
-from .linear import closed_loop
 
 #: Default robustness thresholds of a design (also the tuner's constraint).
 GAIN_MARGIN_DB = 6.0
@@ -60,66 +59,6 @@ PHASE_MARGIN_DEG = 30.0
 def _db(x: Any) -> Any:
     with np.errstate(divide='ignore'):
         return 20.0 * np.log10(np.abs(x))
-
-
-# --- hysteresis gain -------------------------------------------------------------------------
-
-
-def _branch_slope(plant: PlantParameters, travel_v: float) -> float:
-    h = plant.hysteresis()
-    return h.linear_gain_m_per_v + sum(
-        a for r, a in zip(h.thresholds_v, h.weights_m_per_v) if 2.0 * r <= travel_v
-    )
-
-
-def branch_travel_v(plant: PlantParameters, displacement_m: float) -> float:
-    """Piezo-voltage travel Dv of a branch from a reversal that moves by ``displacement_m``.
-
-    Solves a_0 Dv + sum a_i max(0, Dv - 2 r_i) = displacement (rate-independent thresholds).
-    """
-    h = plant.hysteresis()
-    target = abs(displacement_m)
-    knots = sorted({0.0} | {2.0 * r for r in h.thresholds_v})
-    pos = 0.0
-    for lo, hi in zip(knots, knots[1:] + [math.inf]):
-        slope = _branch_slope(plant, lo)
-        span = slope * (hi - lo) if math.isfinite(hi) else math.inf
-        if pos + span >= target:
-            return lo + (target - pos) / slope if slope > 0.0 else math.inf
-        pos += span
-    return math.inf
-
-
-def hysteresis_gain_range(
-    plant: PlantParameters, reference: ReferenceParameters | None = None
-) -> dict[str, Any]:
-    """Small-signal slopes of the PI model, metres per piezo volt (see the module notes).
-
-    Returns
-    -------
-    dict
-        ``after_reversal_m_per_v`` (a_0 + sum of zero-threshold weights),
-        ``monotone_branch_m_per_v`` (a_0 + sum a_i), ``operating_m_per_v`` ([low, high] for
-        the reference's peak-to-peak displacement, or the full range when the reference is not
-        a sine/triangle), ``branch_travel_v`` and ``peak_to_peak_m``.
-    """
-    h = plant.hysteresis()
-    lo = _branch_slope(plant, 0.0)
-    full = h.linear_gain_m_per_v + sum(h.weights_m_per_v)
-    ptp = None
-    travel = None
-    hi = full
-    if reference is not None and reference.waveform in ('sine', 'triangle'):
-        ptp = 2.0 * abs(reference.amplitude_m)
-        travel = branch_travel_v(plant, ptp)
-        hi = _branch_slope(plant, travel)
-    return {
-        'after_reversal_m_per_v': lo,
-        'monotone_branch_m_per_v': full,
-        'operating_m_per_v': [lo, hi],
-        'peak_to_peak_m': ptp,
-        'branch_travel_v': travel,
-    }
 
 
 # --- open loop (python-control) --------------------------------------------------------------

@@ -37,10 +37,10 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from ..analysis.linear import closed_loop
 from ..config import RunConfig, build_config
 from ..core.plant import PlantParameters
 from ..core.ude import ControllerParameters, DiscreteUDE
-from .linear import closed_loop
 from .report import GAIN_MARGIN_DB, PHASE_MARGIN_DEG
 
 #: (damping ratio, resonance factor) of the robustness set.
@@ -171,7 +171,7 @@ def tracking_rms(
     cfg: RunConfig, params: ControllerParameters, duration_s: float = 0.1
 ) -> dict[str, Any]:
     """Steady-state metrics of a compiled simulation of ``params`` on ``cfg.plant``."""
-    from ..runs import simulate_run
+    from ..analysis.runs import simulate_run
 
     return simulate_run(dataclasses.replace(cfg, controller=params), duration_s)
 

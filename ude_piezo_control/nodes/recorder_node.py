@@ -103,7 +103,7 @@ def make_node(
         def _open_own_bag(self) -> Any:
             from .. import __version__
             from ..bag.writer import BagWriter
-            from ..runs import default_bag_dir
+            from ..config import default_bag_dir
 
             directory = PARAMETERS[0].declare(self) or default_bag_dir()
             self.bag_directory = directory

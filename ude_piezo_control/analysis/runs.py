@@ -1,15 +1,23 @@
-"""Glue between a run configuration (:mod:`ude_piezo_control.config`) and the core."""
+"""The metrics of a run, whoever ran it: an offline simulation, the ROS graph, a bag.
+
+``simulate_run`` runs the compiled loop and computes its metrics as it goes;
+``metrics_of`` turns full traces or a streamed run into the dict ``ude-piezo simulate --json``
+prints; ``run_stability_inputs`` is what the stability verdict needs from a configuration
+(with the linear loop of `~ude_piezo_control.analysis.linear`); ``wallclock_metrics`` are
+those of a wall-clock run from the controller's own diagnostics; ``run_parameters`` is the run
+info a bag stores.
+"""
 
 from __future__ import annotations
 
 import math
 from typing import Any
 
-from .analysis.metrics import plant_input_limits_v, tracking_metrics
-from .analysis.streaming import StreamedRun
-from .config import RunConfig, load_samples_csv
-from .core.reference import Reference
-from .core.simulate import SimulationResult
+from ..config import RunConfig, load_samples_csv
+from ..core.reference import Reference
+from ..core.simulate import SimulationResult
+from .metrics import plant_input_limits_v, tracking_metrics
+from .streaming import StreamedRun
 
 
 def build_reference(cfg: RunConfig) -> Reference:
@@ -33,7 +41,7 @@ def fundamental_period_s(reference: Reference) -> float | None:
     """
     from fractions import Fraction
 
-    from .core.reference import Clipped, Multisine
+    from ..core.reference import Clipped, Multisine
 
     inner = reference.inner if isinstance(reference, Clipped) else reference
     if isinstance(inner, Multisine):
@@ -51,14 +59,14 @@ def run_stability_inputs(cfg: RunConfig, reference_m: Any = None) -> dict[str, A
     """The keyword arguments of :func:`tracking_metrics` that ``cfg`` determines.
 
     ``voltage_limits_v`` (:func:`input_limits_v`), ``lsb_m``, ``noise_std_m`` and
-    ``linear`` (:func:`~ude_piezo_control.design.linear.linear_stability`). For a reference
+    ``linear`` (:func:`~ude_piezo_control.analysis.linear.linear_stability`). For a reference
     other than a sine or triangle, the hysteresis slopes are those of a branch as long as the
     motion: the extent of ``reference_m`` (the run's reference samples) together with the
     rest position 0 m the stage starts from; without samples, the whole range.
     """
     import numpy as np
 
-    from .design.linear import linear_stability
+    from .linear import linear_stability
 
     ptp = None
     if reference_m is not None and cfg.reference.waveform not in ('sine', 'triangle'):
@@ -74,7 +82,8 @@ def run_stability_inputs(cfg: RunConfig, reference_m: Any = None) -> dict[str, A
     }
 
 
-def _frequency(cfg: RunConfig) -> float | None:
+def reference_frequency_hz(cfg: RunConfig) -> float | None:
+    """The reference frequency of a sine or triangle run (None for other waveforms)."""
     return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') else None
 
 
@@ -95,7 +104,7 @@ def metrics_of(
             result.command_v,
             result.sample_period_s,
             period_s=fundamental_period_s(reference),
-            frequency_hz=_frequency(cfg),
+            frequency_hz=reference_frequency_hz(cfg),
             **run_stability_inputs(cfg, result.reference_m),
         )
     else:
@@ -119,15 +128,15 @@ def simulate_run(
     ``.npy`` file for every signal of the run, written as it goes (refused up front when it
     would not fit on its disk).
     """
-    from .analysis.streaming import TraceWriter, TrackingAccumulator, run_streaming
-    from .core.simulate import ClosedLoop, step_count
+    from ..core.simulate import ClosedLoop, step_count
+    from .streaming import TraceWriter, TrackingAccumulator, run_streaming
 
     ref = build_reference(cfg)
     loop = ClosedLoop(cfg.plant, cfg.controller, ref, engine=engine)  # type: ignore[arg-type]
     ts = loop.sample_period_s
     steps = step_count(duration_s, ts)
     acc = TrackingAccumulator(
-        steps, ts, input_limits_v(cfg), fundamental_period_s(ref), _frequency(cfg)
+        steps, ts, input_limits_v(cfg), fundamental_period_s(ref), reference_frequency_hz(cfg)
     )
     writer = None if trace is None else TraceWriter(trace, steps, ts)
     try:
@@ -143,105 +152,9 @@ def simulate_run(
     return m
 
 
-def default_bag_dir(root: str = 'runs') -> str:
-    """A fresh timestamped bag directory under ``root`` (never an existing one)."""
-    import datetime
-    import os
-
-    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
-    base = os.path.join(root, f'run-{stamp}')
-    path, i = base, 1
-    while os.path.exists(path):
-        i += 1
-        path = f'{base}-{i}'
-    return path
-
-
 def run_parameters(cfg: RunConfig, params: dict[str, Any]) -> dict[str, Any]:
     """Everything an offline analysis needs to know about a run (stored in its bag)."""
     return {'nodes': params, 'preset': cfg.preset}
-
-
-def experiment_run(
-    cfg: RunConfig,
-    duration_s: float,
-    *,
-    mode: str = 'lockstep',
-    processes: bool = False,
-    bag_dir: str | None = None,
-    domain_id: int | None = None,
-) -> dict[str, Any]:
-    """Run the ROS graph, optionally record it, and return the metrics of the run.
-
-    The keys are those of :func:`simulate_run` plus ``steps_per_s``, ``mode``,
-    ``processes``, ``recorded`` (messages per topic), ``bag`` and, in wall-clock mode,
-    ``deadline_misses``. Lockstep metrics are computed as the run goes (the recorder feeds a
-    `~ude_piezo_control.analysis.streaming.TrackingAccumulator`): memory independent of the
-    duration, the same numbers as the whole traces give.
-    """
-    from . import __version__
-    from .analysis.streaming import TrackingAccumulator
-    from .core.simulate import step_count
-    from .nodes.graph import SignalStream, node_parameters, run_graph
-
-    ref = build_reference(cfg)
-    stream = None
-    if mode == 'lockstep':
-        steps = step_count(duration_s, cfg.sample_period_s)
-        stream = SignalStream(
-            TrackingAccumulator(
-                steps,
-                cfg.sample_period_s,
-                input_limits_v(cfg),
-                fundamental_period_s(ref),
-                _frequency(cfg),
-            )
-        )
-
-    writer = None
-    if bag_dir is not None:
-        from .bag.writer import BagWriter
-
-        writer = BagWriter(bag_dir)
-        writer.write_run_info(
-            run_parameters(cfg, node_parameters(cfg, duration_s, mode, True, not processes)),
-            __version__,
-        )
-    try:
-        run = run_graph(
-            cfg,
-            duration_s,
-            mode=mode,
-            processes=processes,
-            domain_id=domain_id,
-            writer=writer,
-            stream=stream,
-        )
-    finally:
-        if writer is not None:
-            writer.close()
-    sig = run.signals
-    if stream is not None:
-        acc = stream.accumulator
-        inputs = run_stability_inputs(cfg, acc.reference_extent_m)
-        inputs.pop('voltage_limits_v')  # the accumulator counted saturation with input_limits_v
-        m = acc.metrics(**inputs)
-    else:
-        m = wallclock_metrics(cfg, sig, ref)
-        m['deadline_misses'] = run.deadline_misses
-        m['startup_samples'] = run.startup_samples
-    m.update(
-        preset=cfg.preset,
-        waveform=cfg.reference.waveform,
-        mode=mode,
-        processes=processes,
-        steps_per_s=run.steps_per_s,
-        wall_s=run.wall_s,
-        recorded=run.counts,
-        bag=bag_dir,
-        duration_s=run.steps * cfg.sample_period_s,
-    )
-    return m
 
 
 def wallclock_metrics(cfg: RunConfig, sig: dict[str, Any], ref: Reference) -> dict[str, Any]:
