@@ -1,4 +1,4 @@
-"""``ude-piezo compare`` and ``ude-piezo sweep``: argument parsing only (work in study.py)."""
+"""``ude-piezo compare`` and ``ude-piezo sweep``: argument parsing only (the work: `study`)."""
 
 from __future__ import annotations
 
