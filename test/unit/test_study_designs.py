@@ -233,3 +233,16 @@ def test_map_table_rows_are_dampings_columns_resonances():
     assert lines[3].split() == ['zeta', '2320', '2900']
     assert lines[4].split() == ['0.05', 'UNST', '?']
     assert lines[5].split() == ['0.3', '8.62', '21.50']
+
+
+def test_a_preset_file_wins_over_the_default_file(tmp_path):
+    text = (REPO_CONFIG / 'tuned_default_1100hz.yaml').read_text()
+    for name in ('default', 'fn-low'):
+        (tmp_path / f'tuned_{name}_1100hz.yaml').write_text(text)
+    assert study.tuned_yaml('fn-low', 1100.0, [tmp_path]).name == 'tuned_fn-low_1100hz.yaml'
+    assert study.tuned_yaml('fn-high', 1100.0, [tmp_path]).name == 'tuned_default_1100hz.yaml'
+    # The first directory with a match wins, even with only the default file in it.
+    first = tmp_path / 'first'
+    first.mkdir()
+    (first / 'tuned_default_1100hz.yaml').write_text(text)
+    assert study.tuned_yaml('fn-low', 1100.0, [first, tmp_path]).parent == first
