@@ -88,7 +88,7 @@ def design_linear_stability(
     plant: PlantParameters, reference: ReferenceParameters, design: Design
 ) -> dict[str, Any] | None:
     """``linear_stable`` and ``max_abs_pole`` of a UDE design on ``plant`` (None: baseline)."""
-    from ..design.linear import linear_stability
+    from ..analysis.linear import linear_stability
 
     if design.ude is None:
         return None

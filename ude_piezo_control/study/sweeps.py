@@ -193,7 +193,7 @@ def robustness_map(
 
     A cell is ``stable`` when the linear loop is stable at the slopes spanning the
     hysteresis's operating range for the reference (the points ``ude-piezo design`` checks:
-    :func:`~ude_piezo_control.design.linear.linear_stability`) *and* the nonlinear
+    :func:`~ude_piezo_control.analysis.linear.linear_stability`) *and* the nonlinear
     simulation is (the metrics' rule, ``simulated_stable``; None when it cannot decide). Each
     run is long enough for the rule to decide
     (:func:`~ude_piezo_control.study.cases.run_duration_s`).
