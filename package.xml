@@ -16,6 +16,7 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <!-- rosdep keys: python3-<name> where Debian/Ubuntu package the library, <name>-pip keys
        where only PyPI has it (test/unit/test_declared_dependencies.py says which were checked
        against ros/rosdistro). -->

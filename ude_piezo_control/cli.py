@@ -10,6 +10,7 @@ from typing import Any, Callable, Sequence
 
 from . import __version__
 from .config import ConfigError
+from .progress import ProgressBar
 
 EPILOG_UNITS = 'All values are SI (metres, volts, seconds); tables print nm and um.'
 
@@ -279,30 +280,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Bar:
-    def __init__(self, desc: str) -> None:
-        from tqdm import tqdm
-
-        self._tqdm = tqdm(
-            total=0, desc=desc, unit='msg', unit_scale=True, leave=False, file=sys.stderr
-        )
-
-    def update(self, done: int, total: int) -> None:
-        t = self._tqdm
-        if t.total != total:
-            t.total = total
-        t.n = done
-        t.refresh()
-
-    def close(self) -> None:
-        self._tqdm.close()
-
-
-def _progress_bar(desc: str, quiet: bool) -> '_Bar | None':
+def _progress_bar(desc: str, quiet: bool) -> 'ProgressBar | None':
     """A progress bar on stderr when it is a terminal (never in --json output)."""
     if quiet or not sys.stderr.isatty():
         return None
-    return _Bar(desc)
+    return ProgressBar(desc, unit='msg', unit_scale=True)
 
 
 def cmd_design(args: argparse.Namespace) -> int:

@@ -4,7 +4,7 @@ The loop is our discrete UDE on the nominal plant b / (s + a) of eq. (4)-(5), ru
 ``simulate`` (compiled kernel and plain-Python steppers) with a sine on the reference or on the
 disturbance input; the response is measured sine in / sine out by least squares over the
 steady state (`oracle_helpers.nominal_responses`). Nothing of our own linear analysis
-(``design.linear``) is used. The README's figures for these responses are checked in
+(``analysis.linear``) is used. The README's figures for these responses are checked in
 test_oracle_published.py.
 
 Oracles, all built here with python-control from the paper's formulas (`paper_loop`):
