@@ -1,10 +1,11 @@
-"""read_bag's numpy fast path (bag/fastread.py) gives exactly what the mcap path gives.
+"""read_bag (numpy parsing in bag/fastread.py) gives exactly what mcap's own reader gives.
 
-Every bag here is read twice, with ``reader.USE_FAST_PATH`` on and off, and the two
-`BagContents` are compared field by field (values bit for bit, dtypes, times, order, payloads,
-metadata, parameters, progress calls).  Where the fast path must stand aside (damaged chunks,
-unlisted channels, compression it does not know, ...) the DEBUG log says so and the result or
-the `BagError` is still the mcap path's.
+Every bag here is read by `read_bag` and by a reference built on the ``mcap`` package alone
+(``make_reader(f).iter_messages(log_time_order=False)``, each topic stably sorted by log time,
+payloads decoded with ``struct``), and the two are compared field by field (values bit for bit,
+dtypes, times, order, payloads, metadata).  Where mcap fails on a damaged file, `read_bag` must
+raise a `BagError` naming the file; the progress calls are checked against their documented
+pattern (every multiple of 16384, then the total).
 
 Timing is not asserted.  ``UDE_PIEZO_BIG_BAG=1`` adds a check on a bag of ``ude-piezo
 experiment`` size (1e6 samples x 7 topics) that prints both read times.
@@ -12,8 +13,8 @@ experiment`` size (1e6 samples x 7 topics) that prints both read times.
 
 from __future__ import annotations
 
-import logging
 import os
+import shutil
 import struct
 import time
 import zlib
@@ -24,91 +25,112 @@ import numpy as np
 import pytest
 from bag_samples import CLOCK_TOPIC, U_TOPIC, Y_TOPIC, write_sample_bag
 
-from ude_piezo_control.bag import reader
 from ude_piezo_control.bag.cdr import CDR_LE_HEADER, encode_clock_ns, encode_float64
 from ude_piezo_control.bag.errors import BagError
-from ude_piezo_control.bag.reader import BagContents, read_bag
+from ude_piezo_control.bag.reader import BagContents, read_bag, resolve_bag_files
 from ude_piezo_control.bag.writer import BagWriter, write_metadata_yaml
 
-FALLBACK = 'fast path not taken'
 BLOB_TYPE = 'test_msgs/msg/Blob'
 
 
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
-def _read(
-    path: Path, fast: bool, monkeypatch: pytest.MonkeyPatch, **kwargs: Any
-) -> tuple[BagContents | BagError, list[tuple[int, int]]]:
-    calls: list[tuple[int, int]] = []
-    monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
-    try:
-        got: BagContents | BagError = read_bag(
-            path, progress=lambda n, t: calls.append((n, t)), **kwargs
-        )
-    except BagError as exc:
-        got = exc
-    return got, calls
+def mcap_reference(
+    path: Path, topics: list[str] | None = None, keep_payloads: bool = False
+) -> dict[str, Any]:
+    """Per topic: log times, publish times, values (None for other types), payloads (None when
+    decoded and not kept), read with mcap's reader (chunk CRCs checked) and decoded with struct;
+    raises on errors, and when a channel's message count is not the statistics record's."""
+    from mcap.reader import make_reader
 
-
-def assert_same(fast: BagContents, slow: BagContents) -> None:
-    assert fast.path == slow.path and fast.files == slow.files
-    assert list(fast.topics) == list(slow.topics)
-    for name, a in fast.topics.items():
-        b = slow.topics[name]
-        assert (a.name, a.type_name, a.offered_qos_profiles, a.type_description_hash) == (
-            b.name,
-            b.type_name,
-            b.offered_qos_profiles,
-            b.type_description_hash,
-        )
-        for x, y in ((a.log_time_ns, b.log_time_ns), (a.publish_time_ns, b.publish_time_ns)):
-            assert x.dtype == y.dtype == np.int64 and np.array_equal(x, y), name
-        if b.values is None:
-            assert a.values is None, name
-        else:
-            assert a.values is not None and a.values.dtype == b.values.dtype, name
-            assert a.values.shape == b.values.shape and a.values.tobytes() == b.values.tobytes()
-        if b.payloads is None:
-            assert a.payloads is None, name
-        else:
-            assert a.payloads is not None and len(a.payloads) == len(b.payloads), name
-            assert all(type(p) is bytes for p in a.payloads)
-            assert a.payloads == [bytes(p) for p in b.payloads], name
-        assert a.count == b.count
-    assert fast.metadata == slow.metadata
-    assert fast.parameters == slow.parameters
-    assert fast.package_version == slow.package_version
-    assert fast.bag_info == slow.bag_info
-    assert fast.message_count == slow.message_count
+    files = resolve_bag_files(path)[0]
+    got: dict[str, list[tuple[int, int, bytes]]] = {}
+    types: dict[str, str] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    for file in files:
+        with open(file, 'rb') as f:
+            mcap = make_reader(f, validate_crcs=True)
+            summary = mcap.get_summary()
+            assert summary is not None
+            for channel in summary.channels.values():
+                if topics is None or channel.topic in topics:
+                    got.setdefault(channel.topic, [])
+                    types[channel.topic] = summary.schemas[channel.schema_id].name
+            counts = dict.fromkeys(summary.channels, 0)
+            for _schema, channel, message in mcap.iter_messages(log_time_order=False):
+                counts[channel.id] += 1
+                if channel.topic in got:
+                    got[channel.topic].append(
+                        (message.log_time, message.publish_time, message.data)
+                    )
+            if summary.statistics is not None:
+                listed = summary.statistics.channel_message_counts
+                assert all(counts[c] == n for c, n in listed.items()), (counts, listed)
+            for record in mcap.iter_metadata():
+                metadata[record.name] = dict(record.metadata)
+    out = {}
+    for topic, rows in got.items():
+        rows.sort(key=lambda r: r[0])  # stable: same-time messages keep their file order
+        values = None
+        data = [bytes(r[2]) for r in rows]
+        if types[topic] in ('std_msgs/msg/Float64', 'rosgraph_msgs/msg/Clock'):
+            assert all(d[:4] == CDR_LE_HEADER for d in data), 'not little-endian CDR'
+        if types[topic] == 'std_msgs/msg/Float64':
+            values = np.array([struct.unpack_from('<d', d, 4)[0] for d in data], np.float64)
+        elif types[topic] == 'rosgraph_msgs/msg/Clock':
+            pairs = [struct.unpack_from('<iI', d, 4) for d in data]
+            values = np.array([sec * 1_000_000_000 + ns for sec, ns in pairs], np.int64)
+        payloads = data if keep_payloads or values is None else None
+        out[topic] = ([r[0] for r in rows], [r[1] for r in rows], values, payloads)
+    out['@metadata'] = metadata
+    return out
 
 
 def compare(
-    path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
-    expect_fast: bool = True,
-    **kwargs: Any,
+    path: Path, reference: Path | None = None, refuse: bool = False, **kwargs: Any
 ) -> BagContents | BagError:
-    """Read both ways; the results (or errors) and progress calls must be the same."""
-    caplog.clear()
-    with caplog.at_level(logging.DEBUG, logger='ude_piezo_control.bag.reader'):
-        fast, fast_calls = _read(path, True, monkeypatch, **kwargs)
-    fell_back = any(FALLBACK in r.getMessage() for r in caplog.records)
-    assert fell_back == (not expect_fast), [r.getMessage() for r in caplog.records]
-    slow, slow_calls = _read(path, False, monkeypatch, **kwargs)
-    if isinstance(slow, BagError):
-        assert isinstance(fast, BagError), 'fast path read what mcap refuses'
-        assert str(fast) == str(slow) and fast.path == slow.path
-        # mcap parses every chunk of a file before it yields a message, so it fails before
-        # reporting anything of that file; the fast path reports chunk by chunk
-        assert fast_calls[: len(slow_calls)] == slow_calls
-        assert all(n % 16384 == 0 and n <= t for n, t in fast_calls[len(slow_calls) :])
-    else:
-        assert not isinstance(fast, BagError), f'fast path refused a good bag: {fast}'
-        assert_same(fast, slow)
-        assert fast_calls == slow_calls
-    return slow
+    """read_bag against `mcap_reference` of ``reference`` (default ``path``): the same result,
+    or a BagError where mcap fails (or, with ``refuse``, where read_bag refuses by design)."""
+    calls: list[tuple[int, int]] = []
+    try:
+        ours: BagContents | BagError = read_bag(
+            path, progress=lambda n, t: calls.append((n, t)), **kwargs
+        )
+    except BagError as exc:
+        ours = exc
+    try:
+        expected = mcap_reference(reference or path, **kwargs)
+    except (NameError, TypeError, AttributeError):
+        raise  # a mistake in the reference itself
+    except Exception as exc:  # noqa: BLE001 - whatever mcap (or the decoding) refuses
+        assert isinstance(ours, BagError), f'read_bag read what mcap refuses ({exc!r})'
+        assert str(ours).startswith(str(ours.path)) and ours.path.suffix == '.mcap'
+        return ours
+    if refuse:
+        assert isinstance(ours, BagError) and str(ours).startswith(str(ours.path)), ours
+        return ours
+    assert not isinstance(ours, BagError), f'read_bag refused what mcap reads: {ours}'
+    assert ours.metadata == expected.pop('@metadata')
+    assert sorted(ours.topics) == sorted(expected)
+    for name, (log, pub, values, payloads) in expected.items():
+        a = ours[name]
+        for x, y in ((a.log_time_ns, log), (a.publish_time_ns, pub)):
+            assert x.dtype == np.int64 and x.tolist() == y, name
+        if values is None:
+            assert a.values is None, name
+        else:
+            assert a.values is not None and a.values.dtype == values.dtype, name
+            assert a.values.tobytes() == values.tobytes(), name
+        if payloads is None:
+            assert a.payloads is None, name
+        else:
+            assert a.payloads is not None and all(type(p) is bytes for p in a.payloads)
+            assert a.payloads == payloads, name
+    steps = [n for n, _ in calls[:-1]]
+    assert steps == list(range(16384, ours.message_count + 1, 16384)), steps
+    assert calls[-1][0] == ours.message_count <= calls[-1][1]
+    return ours
 
 
 def chunk_offsets(mcap: Path) -> list[tuple[int, int]]:
@@ -155,24 +177,20 @@ def patch_chunk(
 @pytest.mark.parametrize('keep_payloads', [False, True])
 def test_our_bag(
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
     compression: str | None,
     keep_payloads: bool,
 ) -> None:
     # 20000 samples x 3 topics: several chunks, several progress calls
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression=compression)
     for target in (bag, bag / 'run_0.mcap'):
-        got = compare(target, monkeypatch, caplog, keep_payloads=keep_payloads)
+        got = compare(target, keep_payloads=keep_payloads)
         assert isinstance(got, BagContents) and got.message_count == 60_000
-    compare(bag, monkeypatch, caplog, topics=[U_TOPIC, CLOCK_TOPIC], keep_payloads=keep_payloads)
+    compare(bag, topics=[U_TOPIC, CLOCK_TOPIC], keep_payloads=keep_payloads)
 
 
 @pytest.mark.parametrize('compression', [None, 'zstd'])
 def test_small_chunks_and_batch_writes(
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
     compression: str | None,
 ) -> None:
     n = 5000
@@ -186,27 +204,23 @@ def test_small_chunks_and_batch_writes(
         w.write_float64_values('/b', -np.arange(n, dtype=float), t + 3, t)
         for k in range(0, n, 7):
             w.write('/clock', encode_clock_ns(int(t[k])), int(t[k]))
-    got = compare(tmp_path / 'b', monkeypatch, caplog, keep_payloads=True)
+    got = compare(tmp_path / 'b', keep_payloads=True)
     assert isinstance(got, BagContents)
     assert got['/empty'].count == 0 and got['/a'].count == n
 
 
-def test_out_of_order_times_are_sorted_the_same(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_out_of_order_times_are_sorted_the_same(tmp_path: Path) -> None:
     times = [50, 10, 40, 20, 30, 20, 10, 60]
     with BagWriter(tmp_path / 'o', chunk_size=100) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i, t in enumerate(times):
             bag.write('/y', encode_float64(float(i)), t, 1000 - i)
-    got = compare(tmp_path / 'o', monkeypatch, caplog, keep_payloads=True)
+    got = compare(tmp_path / 'o', keep_payloads=True)
     assert isinstance(got, BagContents)
     assert got['/y'].log_time_ns.tolist() == sorted(times)
 
 
-def test_mixed_payload_sizes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_mixed_payload_sizes(tmp_path: Path) -> None:
     """16-byte clocks between 12-byte Float64s (a period of 2 records), then irregular blobs."""
     rng = np.random.default_rng(5)
     with BagWriter(tmp_path / 'm', chunk_size=4096) as w:
@@ -225,16 +239,14 @@ def test_mixed_payload_sizes(
                 w.write('/blob', CDR_LE_HEADER + rng.bytes(int(rng.integers(0, 40))), t)
             if k % 3 == 0:  # /z in some samples only: the pattern breaks up
                 w.write('/z', encode_float64(-k), t + 1)
-    got = compare(tmp_path / 'm', monkeypatch, caplog)
+    got = compare(tmp_path / 'm')
     assert isinstance(got, BagContents)
     assert got['/blob'].values is None and got['/blob'].payloads is not None
     assert np.array_equal(got['/clock'].values, np.arange(3000) * 1000)  # type: ignore[arg-type]
-    compare(tmp_path / 'm', monkeypatch, caplog, keep_payloads=True, topics=['/blob', '/z'])
+    compare(tmp_path / 'm', keep_payloads=True, topics=['/blob', '/z'])
 
 
-def test_bad_cdr_payload_gives_the_same_error(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_bad_cdr_payload_gives_the_same_error(tmp_path: Path) -> None:
     for name, payload in (
         ('short', b'\x00\x01\x00\x00\x01'),
         ('big-endian', b'\x00\x00\x00\x00' + 8 * b'\x01'),
@@ -245,16 +257,14 @@ def test_bad_cdr_payload_gives_the_same_error(
             for k in range(100):
                 w.write('/y', payload if k == 57 else encode_float64(k), k)
                 w.write('/clock', payload if k == 58 else encode_clock_ns(k), k)
-        got = compare(tmp_path / name, monkeypatch, caplog)
+        got = compare(tmp_path / name)
         assert isinstance(got, BagError) and 'topic /y' in str(got)
-        got = compare(tmp_path / name, monkeypatch, caplog, topics=['/clock'])
+        got = compare(tmp_path / name, topics=['/clock'])
         assert isinstance(got, BagError) and 'topic /clock' in str(got)
 
 
-def test_multi_file_bag(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
-    """Two files; the second has two channels of one topic, which only the mcap path reads."""
+def test_multi_file_bag(tmp_path: Path) -> None:
+    """Two files; the second has two channels of one topic."""
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
 
@@ -281,19 +291,15 @@ def test_multi_file_bag(
     info['relative_file_paths'] = ['multi_0.mcap', 'multi_1.mcap']
     info['message_count'] = 2 * n
     write_metadata_yaml(d, info)
-    got = compare(d, monkeypatch, caplog, expect_fast=False, keep_payloads=True)
+    got = compare(d, keep_payloads=True)
     assert isinstance(got, BagContents)
     assert np.array_equal(got['/y'].values, np.arange(2 * n, dtype=float))  # type: ignore
-    fallbacks = [r.getMessage() for r in caplog.records if 'reading with mcap' in r.getMessage()]
-    assert len(fallbacks) == 1 and 'multi_1.mcap' in fallbacks[0], fallbacks
 
 
 # --------------------------------------------------------------------------------------------
 # (b) other writers
 # --------------------------------------------------------------------------------------------
-def test_rosbags_writer(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_rosbags_writer(tmp_path: Path) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -311,17 +317,15 @@ def test_rosbags_writer(
             if i % 3 == 0:
                 writer.write(u, 1001 + 10 * i, store.serialize_cdr(float64(data=-i), u.msgtype))
     for target in (path, next(path.glob('*.mcap'))):
-        got = compare(target, monkeypatch, caplog)
+        got = compare(target)
         assert isinstance(got, BagContents)
         assert got['/y'].values.tolist() == [0.5 * i - 3.0 for i in range(n)]  # type: ignore
-    compare(path, monkeypatch, caplog, keep_payloads=True, topics=['/u'])
+    compare(path, keep_payloads=True, topics=['/u'])
 
 
 @pytest.mark.parametrize('compression', ['NONE', 'ZSTD'])
 def test_mcap_package_writer(
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
     compression: str,
 ) -> None:
     """mcap's own writer puts schema and channel records inside the chunks."""
@@ -342,16 +346,14 @@ def test_mcap_package_writer(
                 mw.add_message(b, log_time=k, publish_time=k, data=encode_float64(-k), sequence=k)
         mw.add_metadata('extra', {'k': 'v'})
         mw.finish()
-    got = compare(path, monkeypatch, caplog, keep_payloads=True)
+    got = compare(path, keep_payloads=True)
     assert isinstance(got, BagContents) and got.metadata['extra'] == {'k': 'v'}
 
 
 # --------------------------------------------------------------------------------------------
 # (c) recovered bag
 # --------------------------------------------------------------------------------------------
-def test_recovered_bag(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_recovered_bag(tmp_path: Path) -> None:
     from ude_piezo_control.bag.recover import recover
 
     bag = write_sample_bag(tmp_path / 'run', n=30_000)
@@ -362,7 +364,7 @@ def test_recovered_bag(
     (bag / 'metadata.yaml').unlink()
     report = recover(bag)
     assert report.rewritten and report.chunks_recovered == 3
-    got = compare(bag, monkeypatch, caplog, keep_payloads=True)
+    got = compare(bag, keep_payloads=True)
     assert isinstance(got, BagContents) and got.message_count == report.total_recovered
     assert got[Y_TOPIC].count > 0
 
@@ -370,25 +372,21 @@ def test_recovered_bag(
 # --------------------------------------------------------------------------------------------
 # (d) damaged files
 # --------------------------------------------------------------------------------------------
-def test_truncated_and_not_mcap(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_truncated_and_not_mcap(tmp_path: Path) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
     data = mcap.read_bytes()
     for cut in (len(data) // 2, len(data) - 1, 30):
         mcap.write_bytes(data[:cut])
         for target in (bag, mcap):
-            got = compare(target, monkeypatch, caplog)
+            got = compare(target)
             assert isinstance(got, BagError) and got.path == mcap and 'run_0.mcap' in str(got)
     mcap.write_bytes(b'not an mcap file at all' * 10)
-    got = compare(mcap, monkeypatch, caplog)
+    got = compare(mcap)
     assert isinstance(got, BagError) and 'bad magic' in str(got)
 
 
-def test_crc_mismatch_falls_back_and_fails_alike(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_crc_mismatch_falls_back_and_fails_alike(tmp_path: Path) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
 
@@ -397,15 +395,13 @@ def test_crc_mismatch_falls_back_and_fails_alike(
             data[k] ^= 0xFF
 
     patch_chunk(mcap, flip, zero_crc=False)
-    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
+    got = compare(mcap)
     assert isinstance(got, BagError) and str(got).startswith(f'{mcap}: corrupt MCAP data')
 
 
 @pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
 def test_crc_mismatch_in_a_later_chunk(
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
     chunk_number: int,
 ) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
@@ -414,13 +410,11 @@ def test_crc_mismatch_in_a_later_chunk(
     start, _ = chunk_offsets(mcap)[chunk_number]
     data[start + 9 + 24] ^= 0x01  # the stored CRC of the uncompressed records
     mcap.write_bytes(bytes(data))
-    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
+    got = compare(mcap)
     assert isinstance(got, BagError) and 'CRC' in str(got)
 
 
-def test_unknown_compression(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_unknown_compression(tmp_path: Path) -> None:
     bag = write_sample_bag(tmp_path / 'run', n=20_000, compression='zstd')
     mcap = bag / 'run_0.mcap'
     data = bytearray(mcap.read_bytes())
@@ -429,7 +423,7 @@ def test_unknown_compression(
     assert data[at : at + 4] == b'zstd'
     data[at : at + 4] = b'xxxx'
     mcap.write_bytes(bytes(data))
-    compare(mcap, monkeypatch, caplog, expect_fast=False)
+    compare(mcap)
 
 
 def _set_length(value: int, record: int) -> Callable[[bytearray, int], None]:
@@ -461,17 +455,17 @@ def _set_log_time(value: int, record: int) -> Callable[[bytearray, int], None]:
 
 
 @pytest.mark.parametrize(
-    'edit, expect_fast',
+    'edit, refuse',
     [
         (_set_length(2**62, 100), False),  # a record running past its chunk
         (_set_length(10, 100), False),  # a message shorter than its fixed fields
-        (_set_length(34 + 43, 100), True),  # two records read as one message
-        (_set_opcode(0x99, 100), True),  # an unknown record: skipped by its length
+        (_set_length(34 + 43, 100), False),  # two records read as one message
+        (_set_opcode(0x99, 100), False),  # an unknown record: skipped by its length
         (_set_opcode(0x03, 100), False),  # a "schema" that does not parse to its length
         (_set_channel(77, 100), False),  # a channel the summary does not list
-        (_set_channel(2, 100), True),  # a message moved to another topic
-        (_set_log_time(2**63 + 5, 100), False),  # beyond int64
-        (_set_log_time(5, 100), True),  # out of order: sorted
+        (_set_channel(2, 100), False),  # a message moved to another topic
+        (_set_log_time(2**63 + 5, 100), True),  # beyond int64: mcap reads it, we refuse
+        (_set_log_time(5, 100), False),  # out of order: sorted
     ],
     ids=[
         'length-huge',
@@ -487,34 +481,24 @@ def _set_log_time(value: int, record: int) -> Callable[[bytearray, int], None]:
 )
 @pytest.mark.parametrize('chunk_number', [0, 2], ids=['chunk0', 'chunk2'])
 def test_damaged_records_without_crc(
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
-    edit: Callable[[bytearray, int], None],
-    expect_fast: bool,
-    chunk_number: int,
+    tmp_path: Path, edit: Callable[[bytearray, int], None], refuse: bool, chunk_number: int
 ) -> None:
-    """With the chunk CRC zeroed (not checked), mcap reads whatever it finds; so must we.
-
-    In chunk 2 the fast path has already reported progress when it stands aside; the mcap
-    path then does not report those counts again.
-    """
+    """With the chunk CRC zeroed (not checked), mcap reads whatever it finds; so must we (a
+    time beyond int64 is refused: times are int64 arrays).  In chunk 2 progress has already
+    been reported when the damage is met."""
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
     patch_chunk(mcap, edit, zero_crc=True, chunk_number=chunk_number)
     for keep in (False, True):
-        try:
-            compare(mcap, monkeypatch, caplog, expect_fast=expect_fast, keep_payloads=keep)
-        except OverflowError:  # the mcap path's own failure on times >= 2**63
-            with pytest.raises(OverflowError):
-                _read(mcap, True, monkeypatch)
+        compare(mcap, refuse=refuse, keep_payloads=keep)
 
 
-def test_chunk_index_pointing_elsewhere(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_chunk_index_pointing_elsewhere(tmp_path: Path) -> None:
+    """read_bag walks the records, not the summary's chunk indexes: a damaged index (mcap's
+    reader fails on it) loses nothing, and the statistics still vouch for the counts."""
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
     mcap = bag / 'run_0.mcap'
+    shutil.copy(mcap, tmp_path / 'intact.mcap')
     data = bytearray(mcap.read_bytes())
     ((start, _length),) = chunk_offsets(mcap)[:1]
     # the chunk index records sit in the summary; find the first one by its start offset
@@ -526,35 +510,32 @@ def test_chunk_index_pointing_elsewhere(
     summary_start = struct.unpack_from('<Q', data, footer + 9)[0]
     struct.pack_into('<I', data, footer + 25, zlib.crc32(bytes(data[summary_start : footer + 25])))
     mcap.write_bytes(bytes(data))
-    got = compare(mcap, monkeypatch, caplog, expect_fast=False)
-    assert isinstance(got, BagError) and 'run_0.mcap' in str(got)
+    with pytest.raises(Exception):  # noqa: B017 - whatever mcap raises
+        mcap_reference(mcap)
+    got = compare(mcap, reference=tmp_path / 'intact.mcap')
+    assert isinstance(got, BagContents) and got.message_count == 60_000
 
 
-def test_progress_callback_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_progress_callback_error(tmp_path: Path) -> None:
+    """What the progress callback raises ends the read unchanged (it is not a damaged file)."""
     bag = write_sample_bag(tmp_path / 'run', n=20_000)
-    messages = []
-    for fast in (True, False):
-        monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
-        calls: list[int] = []
+    calls: list[int] = []
 
-        def progress(n: int, total: int, calls: list[int] = calls) -> None:
-            calls.append(n)
-            if n >= 32768:
-                raise RuntimeError('stop')
+    def progress(n: int, total: int) -> None:
+        calls.append(n)
+        if n >= 32768:
+            raise RuntimeError('stop')
 
-        with pytest.raises(BagError) as info:
-            read_bag(bag, progress=progress)
-        messages.append((str(info.value), calls))
-    assert messages[0] == messages[1]
+    with pytest.raises(RuntimeError, match='stop'):
+        read_bag(bag, progress=progress)
+    assert calls == [16384, 32768]
 
 
-def test_no_messages_at_all(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_no_messages_at_all(tmp_path: Path) -> None:
     with BagWriter(tmp_path / 'e') as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_run_info({'a': 1}, '0.1.0')
-    got = compare(tmp_path / 'e', monkeypatch, caplog, expect_fast=False, keep_payloads=True)
+    got = compare(tmp_path / 'e', keep_payloads=True)
     assert isinstance(got, BagContents) and got['/y'].count == 0
 
 
@@ -578,7 +559,6 @@ def test_crc_is_checked_per_chunk(tmp_path: Path) -> None:
 @pytest.mark.parametrize('compression', [None, 'zstd'])
 def test_experiment_sized_bag(
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
     compression: str | None,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
@@ -622,21 +602,22 @@ def test_experiment_sized_bag(
             for topic, col in cols:
                 write(topic, col[k], t, t)
     del cols
-    elapsed = {}
-    got = {}
-    for fast in (True, False):
-        monkeypatch.setattr(reader, 'USE_FAST_PATH', fast)
-        t0 = time.perf_counter()
-        got[fast] = read_bag(tmp_path / 'exp')
-        elapsed[fast] = time.perf_counter() - t0
-    assert_same(got[True], got[False])
-    assert got[True].message_count == 7 * n
-    assert np.array_equal(got[True]['/clock'].values, times)  # type: ignore[arg-type]
+    t0 = time.perf_counter()
+    got = read_bag(tmp_path / 'exp')
+    ours_s = time.perf_counter() - t0
+    assert got.message_count == 7 * n
+    assert np.array_equal(got['/clock'].values, times)  # type: ignore[arg-type]
     for topic, name in fields.items():
-        assert got[True][topic].values.tobytes() == getattr(result, name).tobytes()  # type: ignore
+        assert got[topic].values.tobytes() == getattr(result, name).tobytes()  # type: ignore
+    t0 = time.perf_counter()
+    expected = mcap_reference(tmp_path / 'exp')
+    mcap_s = time.perf_counter() - t0
+    for topic, (log, _pub, values, _payloads) in expected.items():
+        if topic != '@metadata':
+            assert got[topic].log_time_ns.tolist() == log
+            assert got[topic].values.tobytes() == values.tobytes()  # type: ignore[union-attr]
     with capsys.disabled():
         print(
-            f'\n[{compression or "uncompressed"}] read_bag of {7 * n} messages: fast '
-            f'{elapsed[True]:.2f} s, mcap {elapsed[False]:.2f} s, '
-            f'{elapsed[False] / elapsed[True]:.1f}x'
+            f'\n[{compression or "uncompressed"}] read_bag of {7 * n} messages: '
+            f'{ours_s:.2f} s, mcap reference {mcap_s:.2f} s, {mcap_s / ours_s:.1f}x'
         )

@@ -20,19 +20,25 @@ from numpy.typing import NDArray
 
 __all__ = [
     'CDR_LE_HEADER',
+    'CLOCK',
     'CLOCK_SIZE',
     'CdrError',
     'FLOAT64_SIZE',
     'decode_clock',
+    'FLOAT64',
     'decode_float64',
     'decode_float64_many',
+    'decode_rows',
     'encode_clock',
     'encode_clock_ns',
     'encode_float64',
     'encode_float64_many',
 ]
 
+FLOAT64 = 'std_msgs/msg/Float64'
+CLOCK = 'rosgraph_msgs/msg/Clock'
 CDR_LE_HEADER = b'\x00\x01\x00\x00'
+_HEADER_U32 = int.from_bytes(CDR_LE_HEADER, 'little')
 FLOAT64_SIZE = 12
 CLOCK_SIZE = 12
 _FLOAT64 = struct.Struct('<4sd')
@@ -55,8 +61,37 @@ def _check(payload: bytes | bytearray | memoryview, size: int, type_name: str) -
 
 def decode_float64(payload: bytes | bytearray | memoryview) -> float:
     """The ``data`` field of a ``std_msgs/msg/Float64`` CDR payload (CdrError if it is not one)."""
-    _check(payload, FLOAT64_SIZE, 'std_msgs/msg/Float64')
+    _check(payload, FLOAT64_SIZE, FLOAT64)
     return float(_FLOAT64.unpack_from(payload)[1])
+
+
+def _row_dtype(size: int, float64: bool) -> np.dtype[Any]:
+    """One payload of ``size`` bytes: the CDR header as one uint32, then the fields (packed)."""
+    names = ['header', 'data'] if float64 else ['header', 'sec', 'nanosec']
+    formats = ['<u4', '<f8'] if float64 else ['<u4', '<i4', '<u4']
+    offsets = [0, 4] if float64 else [0, 4, 8]
+    return np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': size})
+
+
+def decode_rows(rows: NDArray[np.uint8], type_name: str) -> NDArray[Any] | None:
+    """Values of payloads of one size given as the rows of a C-contiguous uint8 array.
+
+    Float64 ``data`` (float64) or the Clock time in ns (int64, ``sec * 1e9 + nanosec``); None
+    unless every row is a little-endian CDR payload of ``type_name`` (then decode one by one
+    for the error, or for payloads of unequal sizes).
+    """
+    count, size = rows.shape
+    float64 = type_name == FLOAT64
+    if count == 0:
+        return np.empty(0, dtype=np.float64 if float64 else np.int64)
+    if size < (FLOAT64_SIZE if float64 else CLOCK_SIZE):
+        return None
+    fields = rows.view(_row_dtype(size, float64)).reshape(count)
+    if not bool(np.all(fields['header'] == _HEADER_U32)):
+        return None
+    if float64:
+        return fields['data'].astype(np.float64)
+    return fields['sec'].astype(np.int64) * 1_000_000_000 + fields['nanosec']
 
 
 def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
@@ -84,35 +119,32 @@ def decode_float64_many(payloads: bytes, count: int) -> NDArray[np.float64]:
             f'{len(payloads)} bytes cannot hold {count} Float64 payloads of {FLOAT64_SIZE} bytes'
         )
     rows = np.frombuffer(payloads, dtype=np.uint8).reshape(count, FLOAT64_SIZE)
-    header = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
-    if count and not bool(np.all(rows[:, :4] == header)):
+    values = decode_rows(rows, FLOAT64)
+    if values is None:
         raise CdrError('a std_msgs/msg/Float64 payload is not little-endian CDR')
-    return rows[:, 4:].copy().view('<f8').reshape(count).astype(np.float64)
+    return values
 
 
 def decode_clock(payload: bytes | bytearray | memoryview) -> tuple[int, int]:
     """``(sec, nanosec)`` of a ``rosgraph_msgs/msg/Clock`` CDR payload (CdrError if not one)."""
-    _check(payload, CLOCK_SIZE, 'rosgraph_msgs/msg/Clock')
+    _check(payload, CLOCK_SIZE, CLOCK)
     _, sec, nanosec = _CLOCK.unpack_from(payload)
     return int(sec), int(nanosec)
 
 
-def _serialize(message: Any, type_name: str) -> bytes:
+def _serialize(type_name: str, **fields: Any) -> bytes:
     from .writer import _typestore
 
+    store = _typestore()
     try:
-        return bytes(_typestore().serialize_cdr(message, type_name))
+        return bytes(store.serialize_cdr(store.types[type_name](**fields), type_name))
     except struct.error as exc:
-        raise CdrError(f'{message}: {exc}') from None
+        raise CdrError(f'{type_name} {fields}: {exc}') from None
 
 
 def encode_float64(value: float) -> bytes:
     """CDR payload of ``std_msgs/msg/Float64(data=value)`` (rosbags' serializer)."""
-    from .writer import _typestore
-
-    return _serialize(
-        _typestore().types['std_msgs/msg/Float64'](data=value), 'std_msgs/msg/Float64'
-    )
+    return _serialize(FLOAT64, data=value)
 
 
 def encode_float64_many(values: NDArray[np.float64]) -> list[bytes]:
@@ -124,9 +156,8 @@ def encode_clock(sec: int, nanosec: int) -> bytes:
     """CDR payload of ``rosgraph_msgs/msg/Clock`` (rosbags' serializer; CdrError out of range)."""
     from .writer import _typestore
 
-    types = _typestore().types
-    stamp = types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
-    return _serialize(types['rosgraph_msgs/msg/Clock'](clock=stamp), 'rosgraph_msgs/msg/Clock')
+    stamp = _typestore().types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    return _serialize(CLOCK, clock=stamp)
 
 
 def encode_clock_ns(time_ns: int) -> bytes:

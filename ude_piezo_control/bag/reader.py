@@ -1,25 +1,23 @@
 """Read finished rosbag2 MCAP bags into numpy arrays, one set per topic.
 
 Accepts a bag directory (with ``metadata.yaml``, or holding exactly one ``.mcap`` file) or a bare
-``.mcap`` file, written by `BagWriter`, rosbag2 or rosbags.  Unfinished files (no footer, as a
-SIGKILLed writer leaves them) are refused with a `BagError` pointing to `recover`; every error
-from the ``mcap`` package is reported as a `BagError` naming the file.
+``.mcap`` file, written by `BagWriter`, rosbag2, rosbags or mcap's Writer.  Unfinished files (no
+footer, as a SIGKILLed writer leaves them) are refused with a `BagError` pointing to `recover`.
 
-The summary (channels, statistics, chunk indexes, metadata) is read with the ``mcap`` package;
-the chunks themselves go through `fastread` (numpy; a 7e6-message loop run reads in about 1 s
-instead of 50 s), which gives the same messages in the same order.  Whenever a file has
-anything `fastread` does not handle exactly as mcap would (no chunk indexes, an unknown
-compression, a CRC mismatch, a damaged record, two channels of one topic, ...), that file is
-read with mcap's ``iter_messages`` instead (logged at DEBUG level), so results and errors are
-those of mcap.  One difference remains: the fast path reports progress chunk by chunk, so a
-file found damaged late may have had progress reported before its `BagError` (mcap parses all
-chunks of a file before it yields the first message, and so fails before reporting any).
+The summary (channels, statistics, metadata) is read with the ``mcap`` package, after the
+footer's summary CRC is checked (mcap does not check it); the data section is walked record by
+record with `fastread`, whose numpy parsing reads a 7e6-message loop run in about 1 s where
+mcap's ``iter_messages`` takes 50 s.  Each topic comes out in log-time order (a stable sort:
+same-time messages keep their file order; those of two channels of one topic, channel by
+channel).  Every damaged or unexpected record, and every error of the ``mcap`` package, is a
+`BagError` naming the file; so is a message count per channel other than the statistics
+record's (a damaged record length in a file without chunk CRCs would otherwise lose messages
+silently).
 """
 
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -29,10 +27,9 @@ import yaml
 from numpy.typing import NDArray
 
 from . import cdr, fastread
+from .cdr import CLOCK, FLOAT64
 from .errors import BagError
 from .writer import PARAMETERS_METADATA, VERSION_METADATA
-
-MAGIC = b'\x89MCAP0\r\n'
 
 __all__ = [
     'BagContents',
@@ -44,20 +41,11 @@ __all__ = [
     'resolve_bag_files',
 ]
 
-FLOAT64 = 'std_msgs/msg/Float64'
-CLOCK = 'rosgraph_msgs/msg/Clock'
-
 ProgressCallback = Callable[[int, int], None]
 """Called as ``progress(messages_read, messages_total)`` while reading."""
 
 _PROGRESS_EVERY = 16384
-_INT64_LIMIT = 2**63
-_FOOTER_SIZE = 9 + 20 + len(MAGIC)
-_log = logging.getLogger(__name__)
-
-#: Read chunks with `fastread` when possible; False reads every file with mcap's iter_messages
-#: (the reference the fast path is tested against).
-USE_FAST_PATH = True
+_RECOVER_HINT = '`ude-piezo bag recover` rewrites the intact chunks'
 
 
 @dataclass(frozen=True)
@@ -190,144 +178,65 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
     return found, None
 
 
-class _Accumulator:
-    """One topic's messages: `fastread.Piece` arrays and lists of the mcap path, in order."""
-
-    __slots__ = ('name', 'type_name', 'qos', 'hash', 'log', 'pub', 'data', 'parts')
+class _Topic:
+    """One topic's messages while reading: `fastread.Piece` lists of its channels, in order."""
 
     def __init__(self, name: str, type_name: str, qos: str, digest: str) -> None:
-        self.name = name
-        self.type_name = type_name
-        self.qos = qos
-        self.hash = digest
-        self.log: list[int] = []
-        self.pub: list[int] = []
-        self.data: list[bytes] = []
-        self.parts: list[fastread.Piece | tuple[list[int], list[int], list[bytes]]] = []
-
-    def begin_lists(self) -> None:
-        """Start a new part that the mcap path appends to (``log``, ``pub``, ``data``)."""
-        self.log, self.pub, self.data = [], [], []
-        self.parts.append((self.log, self.pub, self.data))
+        self.name, self.type_name, self.qos, self.hash = name, type_name, qos, digest
+        self.pieces: list[fastread.Piece] = []
 
 
 class _CallbackFailed(Exception):
-    """The progress callback raised (inside the fast path); re-raised as it is."""
+    """The progress callback raised; re-raised as it is, not as a damaged file."""
 
     def __init__(self, error: Exception) -> None:
         super().__init__(str(error))
         self.error = error
 
 
-def _check_finished(path: Path, handle: Any) -> None:
-    handle.seek(0, 2)
-    size = handle.tell()
-    handle.seek(0)
-    head = handle.read(len(MAGIC))
-    if head != MAGIC:
-        raise BagError(path, 'is not an MCAP file (bad magic at the start)')
-    if size < 2 * len(MAGIC) + _FOOTER_SIZE - len(MAGIC):
-        raise BagError(path, f'is truncated ({size} bytes, no footer)')
-    handle.seek(size - len(MAGIC))
-    if handle.read(len(MAGIC)) != MAGIC:
-        raise BagError(
-            path,
-            'is unfinished or truncated (no footer magic at the end); '
-            'ude_piezo_control.bag.recover can rewrite its complete chunks',
-        )
-    _check_summary_crc(path, handle, size)
-    handle.seek(0)
+class _Progress:
+    """Calls ``progress`` at every multiple of 16384 messages read, and at the end."""
+
+    def __init__(self, callback: ProgressCallback | None, total_hint: int | None) -> None:
+        self.callback, self.total_hint = callback, total_hint
+        self.done = self.total = 0
+
+    def add(self, count: int) -> None:
+        before, self.done = self.done, self.done + count
+        for step in range(before // _PROGRESS_EVERY + 1, self.done // _PROGRESS_EVERY + 1):
+            self.report(step * _PROGRESS_EVERY)
+
+    def report(self, value: int) -> None:
+        if self.callback is not None:
+            try:
+                self.callback(value, max(self.total, value))
+            except Exception as exc:  # noqa: BLE001 - kept apart from the file's errors
+                raise _CallbackFailed(exc) from None
 
 
-def _check_summary_crc(path: Path, handle: Any, size: int) -> None:
+def _check_summary_crc(path: Path, handle: Any, summary_start: int, crc: int, size: int) -> None:
     """The footer's summary CRC against the summary section (0: the writer wrote none).
 
-    The CRC covers the summary section and the footer up to its summary_crc field; mcap's
-    reader does not check it, and a damaged Channel record there would rename a topic.
+    It covers the summary section and the footer up to its summary_crc field; mcap's reader does
+    not check it, and a damaged Channel record there would rename a topic.
     """
-    import struct
+    if crc == 0 or summary_start == 0:
+        return
     import zlib
 
-    footer = size - len(MAGIC) - _FOOTER_SIZE + len(MAGIC)
-    handle.seek(footer)
-    raw = handle.read(_FOOTER_SIZE - len(MAGIC))
-    if len(raw) != 29 or raw[0] != 0x02:
-        return  # not a well-formed footer: mcap's reader reports it
-    summary_start, _offsets, crc = struct.unpack_from('<QQI', raw, 9)
-    if crc == 0 or summary_start == 0 or summary_start > footer:
-        return
     handle.seek(summary_start)
-    covered = handle.read(footer + 1 + 8 + 8 + 8 - summary_start)
+    covered = handle.read(size - len(fastread.MAGIC) - 4 - summary_start)
     if zlib.crc32(covered) != crc:
-        raise BagError(
-            path,
-            'summary section fails its CRC (a damaged file); '
-            '`ude-piezo bag recover` rewrites the intact chunks',
-        )
-
-
-def _read_chunks_fast(
-    path: Path,
-    handle: Any,
-    summary: Any,
-    by_channel: Mapping[int, _Accumulator | None],
-    progress: ProgressCallback | None,
-    done: int,
-    total: int,
-) -> tuple[dict[int, list[fastread.Piece]] | None, int]:
-    """The file's messages per channel via `fastread`, or None to read it with mcap.
-
-    Also returns the last ``messages_read`` passed to ``progress`` (-1 if none), so that the
-    mcap path, if it takes over, does not report those counts twice.
-    """
-    owners: dict[int, int] = {}
-    for channel_id, acc in by_channel.items():
-        if acc is not None and owners.setdefault(id(acc), channel_id) != channel_id:
-            _log.debug(
-                '%s: fast path not taken (channels %d and %d share topic %s); reading with mcap',
-                path,
-                owners[id(acc)],
-                channel_id,
-                acc.name,
-            )
-            return None, -1
-    channels = {channel_id: acc is not None for channel_id, acc in by_channel.items()}
-    state = {'read': 0, 'reported': -1}
-
-    def on_chunk(count: int) -> None:
-        before = state['read']
-        state['read'] = after = before + count
-        if progress is None:
-            return
-        for step in range(before // _PROGRESS_EVERY + 1, after // _PROGRESS_EVERY + 1):
-            value = done + step * _PROGRESS_EVERY
-            try:
-                progress(value, max(total, value))
-            except Exception as exc:  # noqa: BLE001 - the mcap path lets it become a BagError
-                raise _CallbackFailed(exc) from None
-            state['reported'] = value
-
-    try:
-        pieces = fastread.read_messages(handle, summary.chunk_indexes, channels, on_chunk)
-    except _CallbackFailed as failed:
-        raise failed.error from None
-    except Exception as exc:  # noqa: BLE001 - anything unusual: let mcap read the file
-        _log.debug(
-            '%s: fast path not taken (%s: %s); reading with mcap', path, type(exc).__name__, exc
-        )
-        return None, state['reported']
-    return pieces, state['reported']
+        raise BagError(path, f'summary section fails its CRC (a damaged file); {_RECOVER_HINT}')
 
 
 def _read_file(
     path: Path,
     wanted: set[str] | None,
-    accs: dict[str, _Accumulator],
+    topics: dict[str, _Topic],
     metadata: dict[str, dict[str, str]],
-    progress: ProgressCallback | None,
-    done: int,
-    total_hint: int | None,
-) -> tuple[int, int]:
+    progress: _Progress,
+) -> None:
     from mcap.reader import make_reader
 
     try:
@@ -335,225 +244,139 @@ def _read_file(
     except OSError as exc:
         raise BagError(path, f'cannot open ({exc.strerror})') from None
     with handle:
-        _check_finished(path, handle)
+        size = handle.seek(0, 2)
+        handle.seek(0)
+        if handle.read(len(fastread.MAGIC)) != fastread.MAGIC:
+            raise BagError(path, 'is not an MCAP file (bad magic at the start)')
+        found = fastread.footer(handle, size)
+        if found is None:
+            raise BagError(
+                path,
+                f'is unfinished or truncated ({size} bytes, no footer at the end); '
+                'ude_piezo_control.bag.recover can rewrite its complete chunks',
+            )
+        summary_start, crc = found
+        _check_summary_crc(path, handle, summary_start, crc, size)
         try:
-            reader = make_reader(handle, validate_crcs=True)
+            handle.seek(0)
+            reader = make_reader(handle)
             summary = reader.get_summary()
             if summary is None:
                 raise BagError(path, 'has no summary section')
-            total = total_hint
-            if total is None:
-                stats = summary.statistics
-                total = done + (stats.message_count if stats is not None else 0)
-            by_channel: dict[int, _Accumulator | None] = {}
+            for record in reader.iter_metadata():
+                metadata[record.name] = dict(record.metadata)
+            stats = summary.statistics
+            if progress.total_hint is None:
+                progress.total = progress.done + (stats.message_count if stats else 0)
+            by_channel: dict[int, _Topic | None] = {}
             for channel_id, channel in summary.channels.items():
-                schema = summary.schemas.get(channel.schema_id)
-                type_name = schema.name if schema is not None else ''
                 if wanted is not None and channel.topic not in wanted:
                     by_channel[channel_id] = None
                     continue
-                acc = accs.get(channel.topic)
-                if acc is None:
-                    acc = _Accumulator(
+                schema = summary.schemas.get(channel.schema_id)
+                topic = topics.get(channel.topic)
+                if topic is None:
+                    topic = topics[channel.topic] = _Topic(
                         channel.topic,
-                        type_name,
+                        schema.name if schema is not None else '',
                         channel.metadata.get('offered_qos_profiles', ''),
                         channel.metadata.get('topic_type_hash', ''),
                     )
-                    accs[channel.topic] = acc
-                by_channel[channel_id] = acc
-            pieces, reported = None, -1
-            if USE_FAST_PATH:
-                pieces, reported = _read_chunks_fast(
-                    path, handle, summary, by_channel, progress, done, total
-                )
-            read: dict[int, int] = {}
-            if pieces is not None:
-                for channel_id, parts in pieces.items():
-                    acc = by_channel[channel_id]
-                    assert acc is not None
-                    acc.parts.extend(parts)
-                    read[channel_id] = sum(p.count for p in parts)
-                    done += read[channel_id]
-            else:
-                for acc in {id(a): a for a in by_channel.values() if a is not None}.values():
-                    acc.begin_lists()
-                countdown = _PROGRESS_EVERY
-                for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                    acc = by_channel.get(channel.id)
-                    if acc is None:
-                        continue
-                    if message.log_time >= _INT64_LIMIT or message.publish_time >= _INT64_LIMIT:
-                        raise BagError(
-                            path,
-                            f'{channel.topic}: a message time of '
-                            f'{max(message.log_time, message.publish_time)} ns is '
-                            'beyond 2**63 (a damaged record)',
-                        )
-                    read[channel.id] = read.get(channel.id, 0) + 1
-                    acc.log.append(message.log_time)
-                    acc.pub.append(message.publish_time)
-                    acc.data.append(message.data)
-                    done += 1
-                    countdown -= 1
-                    if not countdown:
-                        countdown = _PROGRESS_EVERY
-                        # after a late fast-path fallback: what it already reported, not again
-                        if progress is not None and done > reported:
-                            progress(done, max(total, done))
-            _check_statistics(path, summary, by_channel, read)
-            for record in reader.iter_metadata():
-                metadata[record.name] = dict(record.metadata)
-        except BagError:
+                by_channel[channel_id] = topic
+            collector = fastread.Collector({c: t is not None for c, t in by_channel.items()})
+            end = summary_start or size - len(fastread.MAGIC) - 29
+            reached = len(fastread.MAGIC)
+            for opcode, offset, length in fastread.records(handle, reached, end):
+                reached = offset + 9 + length
+                before = collector.count
+                if opcode == fastread.OP_CHUNK:
+                    collector.scan(fastread.chunk_records(handle, offset, length))
+                elif opcode == fastread.OP_MESSAGE:
+                    handle.seek(offset)
+                    collector.scan(handle.read(9 + length))
+                elif opcode == fastread.OP_DATA_END:
+                    reached = end
+                    break
+                progress.add(collector.count - before)
+            if reached != end:
+                raise fastread.McapFormatError(f'the record at {reached} runs past the data')
+            for channel_id, pieces in collector.pieces.items():
+                by_channel[channel_id].pieces.extend(pieces)  # type: ignore[union-attr]
+            _check_statistics(path, stats, by_channel, collector.pieces)
+        except (BagError, _CallbackFailed):
             raise
-        except Exception as exc:  # noqa: BLE001 - any failure inside mcap means a bad file
+        except Exception as exc:  # noqa: BLE001 - any failure to parse means a bad file
             raise BagError(
-                path,
-                f'corrupt MCAP data ({type(exc).__name__}: {exc}); '
-                '`ude-piezo bag recover` rewrites the intact chunks',
+                path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); {_RECOVER_HINT}'
             ) from None
-    return done, total
 
 
 def _check_statistics(
-    path: Path, summary: Any, by_channel: Mapping[int, Any], read: Mapping[int, int]
+    path: Path,
+    stats: Any,
+    by_channel: Mapping[int, _Topic | None],
+    pieces: Mapping[int, list[fastread.Piece]],
 ) -> None:
-    """Messages read per channel against the file's statistics record: a damaged chunk index
-    or record length in a file without chunk CRCs would otherwise lose messages silently."""
-    stats = summary.statistics
+    """Messages read per channel against the file's statistics record: a damaged record length
+    in a file without chunk CRCs would otherwise lose messages silently."""
     if stats is None:
         return
     short = []
-    for channel_id, acc in by_channel.items():
-        if acc is None:
-            continue
+    for channel_id, topic in by_channel.items():
         listed = stats.channel_message_counts.get(channel_id)
-        got = read.get(channel_id, 0)
-        if listed is not None and listed != got:
-            short.append(f'{acc.name} {got} of {listed}')
+        got = sum(p.count for p in pieces.get(channel_id, []))
+        if topic is not None and listed is not None and listed != got:
+            short.append(f'{topic.name} {got} of {listed}')
     if short:
         raise BagError(
             path,
             'the chunks hold other message counts than the statistics record '
-            f'lists ({", ".join(short)}): a damaged file; `ude-piezo bag recover` '
-            'rewrites the intact chunks',
+            f'lists ({", ".join(short)}): a damaged file; {_RECOVER_HINT}',
         )
 
 
-def _rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
-    count, size = rows.shape
-    if size == 0:
-        return [b''] * count
-    blob = rows.tobytes()
-    return [blob[i : i + size] for i in range(0, count * size, size)]
-
-
-def _flatten(acc: _Accumulator) -> tuple[NDArray[np.int64], NDArray[np.int64], list[bytes]]:
-    """All parts as int64 times and a list of payloads (the mcap path's form)."""
-    logs: list[NDArray[np.int64]] = []
-    pubs: list[NDArray[np.int64]] = []
-    data: list[bytes] = []
-    for part in acc.parts:
-        if isinstance(part, fastread.Piece):
-            logs.append(part.log.astype(np.int64))
-            pubs.append(part.pub.astype(np.int64))
-            data.extend(_rows_to_bytes(part.rows) if part.rows is not None else part.blobs or [])
-        else:
-            logs.append(np.asarray(part[0], dtype=np.int64))
-            pubs.append(np.asarray(part[1], dtype=np.int64))
-            data.extend(part[2])
-    if not logs:
-        return np.asarray([], dtype=np.int64), np.asarray([], dtype=np.int64), data
-    return np.concatenate(logs), np.concatenate(pubs), data
-
-
-def _topic(
-    acc: _Accumulator,
-    log: NDArray[np.int64],
-    pub: NDArray[np.int64],
-    values: NDArray[Any] | None,
-    payloads: list[bytes] | None,
-) -> TopicData:
+def _decode(topic: _Topic, keep_payloads: bool, source: Path) -> TopicData:
+    """Times, values and (if kept or not decoded) payloads of a topic, sorted by log time."""
+    pieces = topic.pieces
+    log = np.concatenate([np.zeros(0, np.uint64), *(p.log for p in pieces)]).astype(np.int64)
+    pub = np.concatenate([np.zeros(0, np.uint64), *(p.pub for p in pieces)]).astype(np.int64)
+    sizes = {-1 if p.rows is None else p.rows.shape[1] for p in pieces}
+    rows: NDArray[np.uint8] = np.zeros((0, 0), np.uint8)
+    blobs: list[bytes] | None = None  # the payloads when not all of one size, else from rows
+    if -1 in sizes or len(sizes) > 1:
+        blobs = [b for p in pieces for b in p.payloads()]
+    elif pieces:
+        rows = np.concatenate([p.rows for p in pieces])
+    if log.size > 1 and bool(np.any(log[1:] < log[:-1])):
+        order = np.argsort(log, kind='stable')
+        log, pub, rows = log[order], pub[order], rows[order] if blobs is None else rows
+        blobs = None if blobs is None else [blobs[i] for i in order.tolist()]
+    values: NDArray[Any] | None = None
+    if topic.type_name in (FLOAT64, CLOCK):
+        values = None if blobs is not None else cdr.decode_rows(rows, topic.type_name)
+        if values is None:  # unequal sizes, or a payload that is not CDR: one by one
+            blobs = fastread.rows_to_bytes(rows) if blobs is None else blobs
+            try:
+                if topic.type_name == FLOAT64:
+                    values = np.array([cdr.decode_float64(d) for d in blobs], np.float64)
+                else:
+                    pairs = [cdr.decode_clock(d) for d in blobs]
+                    values = np.array([s * 1_000_000_000 + n for s, n in pairs], np.int64)
+            except cdr.CdrError as exc:
+                raise BagError(source, f'topic {topic.name}: {exc}') from None
+    payloads = None
+    if keep_payloads or values is None:
+        payloads = fastread.rows_to_bytes(rows) if blobs is None else blobs
     return TopicData(
-        name=acc.name,
-        type_name=acc.type_name,
-        offered_qos_profiles=acc.qos,
-        type_description_hash=acc.hash,
+        name=topic.name,
+        type_name=topic.type_name,
+        offered_qos_profiles=topic.qos,
+        type_description_hash=topic.hash,
         log_time_ns=log,
         publish_time_ns=pub,
         values=values,
         payloads=payloads,
     )
-
-
-_CDR_LE_HEADER_U32 = int.from_bytes(cdr.CDR_LE_HEADER, 'little')
-
-
-def _row_dtype(size: int, float64: bool) -> np.dtype[Any]:
-    names = ['header', 'data'] if float64 else ['header', 'sec', 'nanosec']
-    formats = ['<u4', '<f8'] if float64 else ['<u4', '<i4', '<u4']
-    offsets = [0, 4] if float64 else [0, 4, 8]
-    return np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': size})
-
-
-def _decode_rows(acc: _Accumulator, keep_payloads: bool) -> TopicData | None:
-    """Vectorised `_decode` when every part is a `fastread.Piece` of one payload size.
-
-    None when that is not so, or the payloads are anything but valid fixed-size CDR of the
-    two known types: `_decode` then gives the result (or the error) the mcap path would.
-    """
-    parts = acc.parts
-    if not parts or not all(isinstance(p, fastread.Piece) and p.rows is not None for p in parts):
-        return None
-    pieces: list[fastread.Piece] = parts  # type: ignore[assignment]
-    size = pieces[0].rows.shape[1]  # type: ignore[union-attr]
-    if any(p.rows.shape[1] != size for p in pieces):  # type: ignore[union-attr]
-        return None
-    log = np.concatenate([p.log for p in pieces]).astype(np.int64)
-    pub = np.concatenate([p.pub for p in pieces]).astype(np.int64)
-    rows = np.concatenate([p.rows for p in pieces])
-    count = int(log.size)
-    if count > 1 and bool(np.any(log[1:] < log[:-1])):
-        order = np.argsort(log, kind='stable')
-        log, pub, rows = log[order], pub[order], rows[order]
-    values: NDArray[Any] | None = None
-    if acc.type_name in (FLOAT64, CLOCK):
-        if size < cdr.CLOCK_SIZE or (acc.type_name == FLOAT64 and size != cdr.FLOAT64_SIZE):
-            return None
-        # each row: the CDR header as one uint32, then the fields (packed, no copy)
-        fields = rows.view(_row_dtype(size, acc.type_name == FLOAT64)).reshape(count)
-        if not bool(np.all(fields['header'] == _CDR_LE_HEADER_U32)):
-            return None
-        if acc.type_name == FLOAT64:
-            values = fields['data'].astype(np.float64)
-        else:
-            values = fields['sec'].astype(np.int64) * 1_000_000_000 + fields['nanosec']
-    payloads = _rows_to_bytes(rows) if keep_payloads or values is None else None
-    return _topic(acc, log, pub, values, payloads)
-
-
-def _decode(acc: _Accumulator, keep_payloads: bool, source: Path) -> TopicData:
-    fast = _decode_rows(acc, keep_payloads)
-    if fast is not None:
-        return fast
-    log, pub, data = _flatten(acc)
-    if log.size > 1 and bool(np.any(log[1:] < log[:-1])):
-        order = np.argsort(log, kind='stable')
-        log, pub = log[order], pub[order]
-        data = [data[i] for i in order]
-    values: NDArray[Any] | None = None
-    try:
-        if acc.type_name == FLOAT64:
-            if all(len(d) == cdr.FLOAT64_SIZE for d in data):
-                values = cdr.decode_float64_many(b''.join(data), len(data))
-            else:
-                values = np.array([cdr.decode_float64(d) for d in data], dtype=np.float64)
-        elif acc.type_name == CLOCK:
-            pairs = [cdr.decode_clock(d) for d in data]
-            values = np.array([s * 1_000_000_000 + n for s, n in pairs], dtype=np.int64)
-    except cdr.CdrError as exc:
-        raise BagError(source, f'topic {acc.name}: {exc}') from None
-    return _topic(acc, log, pub, values, list(data) if keep_payloads or values is None else None)
 
 
 def read_bag(
@@ -574,6 +397,7 @@ def read_bag(
     progress : callable, optional
         ``progress(messages_read, messages_total)``, called every 16384 messages and at the end;
         e.g. ``lambda n, total: bar.update(n - bar.n)`` for a tqdm bar with ``total=total``.
+        What it raises ends the read unchanged.
     keep_payloads : bool
         Also keep the raw CDR payloads of topics that have decoded `TopicData.values`.
 
@@ -590,17 +414,19 @@ def read_bag(
     root = Path(path)
     files, info = resolve_bag_files(root)
     wanted = None if topics is None else set(topics)
-    accs: dict[str, _Accumulator] = {}
+    found: dict[str, _Topic] = {}
     metadata: dict[str, dict[str, str]] = {}
     total_hint: int | None = None
     if info is not None and len(files) > 1 and isinstance(info.get('message_count'), int):
         total_hint = int(info['message_count'])
-    done = 0
-    total = 0
-    for file in files:
-        done, total = _read_file(file, wanted, accs, metadata, progress, done, total_hint)
-    if progress is not None:
-        progress(done, max(total, done))
+    counter = _Progress(progress, total_hint)
+    counter.total = total_hint or 0
+    try:
+        for file in files:
+            _read_file(file, wanted, found, metadata, counter)
+        counter.report(counter.done)
+    except _CallbackFailed as failed:
+        raise failed.error from None
     hashes: Mapping[str, str] = {}
     if info is not None:
         hashes = {
@@ -610,10 +436,9 @@ def read_bag(
             for t in info.get('topics_with_message_count') or []
             if isinstance(t, dict) and isinstance(t.get('topic_metadata'), dict)
         }
-    for acc in accs.values():
-        if not acc.hash:
-            acc.hash = hashes.get(acc.name, '')
-    decoded = {name: _decode(acc, keep_payloads, files[0]) for name, acc in accs.items()}
+    for topic in found.values():
+        topic.hash = topic.hash or hashes.get(topic.name, '')
+    decoded = {name: _decode(topic, keep_payloads, files[0]) for name, topic in found.items()}
     parameters: dict[str, Any] = {}
     for key, text in metadata.get(PARAMETERS_METADATA, {}).items():
         try:

@@ -21,14 +21,21 @@ import io
 import json
 import os
 import shutil
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
 from .errors import BagError
-from .fastread import OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_SCHEMA
-from .reader import MAGIC
+from .fastread import (
+    MAGIC,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_FOOTER,
+    OP_MESSAGE,
+    OP_SCHEMA,
+    footer,
+    records,
+)
 from .writer import (
     PROGRESS_SUFFIX,
     VERSION_METADATA,
@@ -39,12 +46,8 @@ from .writer import (
 
 __all__ = ['RecoveryReport', 'recover']
 
-OP_HEADER, OP_FOOTER, OP_METADATA = 0x01, 0x02, 0x0C
-RECORD_PREFIX = struct.Struct('<BQ')
-
-# A length beyond this cannot be a record this package (or rosbag2) writes; it means the
-# length field itself is garbage, and nothing after it can be framed.
-_MAX_RECORD = 4 * 2**30
+# top-level records carried over; indexes and summary records are rebuilt by the writer
+_KEPT = (0x01, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, 0x0C)  # header, ..., metadata
 
 
 @dataclass(frozen=True)
@@ -144,25 +147,9 @@ def _locate(path: Path) -> tuple[Path, Path, bool]:
     raise BagError(path, 'no such bag file or directory')
 
 
-def _frame(handle: io.BufferedReader, size: int) -> Iterator[tuple[int, int, bytes]]:
-    """Complete top-level records ``(opcode, offset, raw record bytes)`` after the magic."""
-    position = len(MAGIC)
-    while position + RECORD_PREFIX.size <= size:
-        handle.seek(position)
-        prefix = handle.read(RECORD_PREFIX.size)
-        opcode, length = RECORD_PREFIX.unpack(prefix)
-        end = position + RECORD_PREFIX.size + length
-        if length > _MAX_RECORD or end > size:
-            return
-        body = handle.read(length)
-        if len(body) != length:
-            return
-        yield opcode, position, prefix + body
-        position = end
-
-
 def _parse(raw: bytes) -> list[Any]:
-    """Records of one complete top-level record (a chunk yields its inner records)."""
+    """Records of one complete top-level record (a chunk yields its inner records), parsed and
+    CRC-checked by mcap's stream reader."""
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
 
@@ -174,6 +161,22 @@ def _parse(raw: bytes) -> list[Any]:
     except EndOfFile:
         pass
     return out
+
+
+def _walk(handle: BinaryIO, size: int) -> Iterator[tuple[int, int, list[Any] | None]]:
+    """``(opcode, end offset, records)`` of every complete top-level record up to the footer;
+    records of a kind not carried over are ``[]``, those that do not parse None."""
+    for opcode, offset, length in records(handle, len(MAGIC), size):
+        parsed: list[Any] | None = []
+        if opcode in _KEPT:
+            handle.seek(offset)
+            try:
+                parsed = _parse(handle.read(9 + length))
+            except Exception:  # noqa: BLE001 - a damaged record is skipped, not fatal
+                parsed = None
+        yield opcode, offset + 9 + length, parsed
+        if opcode == OP_FOOTER:
+            return
 
 
 def _read_progress(path: Path) -> dict[str, int] | None:
@@ -220,21 +223,22 @@ def recover(path: str | Path) -> RecoveryReport:
     with handle:
         if handle.read(len(MAGIC)) != MAGIC:
             raise BagError(mcap_path, 'is not an MCAP file (bad magic at the start)')
-        handle.seek(max(0, size - len(MAGIC)))
-        tail_magic = handle.read(len(MAGIC)) == MAGIC
         metadata_yaml = directory / 'metadata.yaml'
         progress_path = mcap_path.with_name(mcap_path.name + PROGRESS_SUFFIX)
         expected = _read_progress(progress_path) if progress_path.is_file() else None
-
-        records = tail_magic and _has_footer(handle, size)
-        bad_chunks = _damaged_chunks(handle, size) if records else 0
         expected_source = 'progress file' if expected is not None else None
+        finished = footer(handle, size) is not None
+        bad_chunks = 0
+        if finished:  # chunks failing their CRC, plus 1 if framing stops before the footer
+            walked = [(op, parsed is None) for op, _, parsed in _walk(handle, size)]
+            bad_chunks = sum(op == OP_CHUNK and bad for op, bad in walked)
+            bad_chunks += not walked or walked[-1][0] != OP_FOOTER
         if bad_chunks:
             # A finished file with a damaged chunk: its statistics say what should be there.
             counts = _statistics_counts(mcap_path)
             if counts is not None:
                 expected, expected_source = counts, 'statistics'
-        if records and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
+        if finished and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
             return RecoveryReport(
                 source=mcap_path,
                 output=None,
@@ -251,26 +255,21 @@ def recover(path: str | Path) -> RecoveryReport:
                 had_footer=True,
             )
 
-        final_name = mcap_path.name
-        damaged = _unique(mcap_path.with_name(final_name + '.damaged'))
-        temp_path = mcap_path.with_name(final_name + '.recovering')
+        damaged = _unique(mcap_path.with_name(mcap_path.name + '.damaged'))
+        temp_path = mcap_path.with_name(mcap_path.name + '.recovering')
         # A leftover of an interrupted recovery holds only copies of the damaged file's data.
         temp_path.unlink(missing_ok=True)
         _check_room(directory, size)
         try:
-            return _rewrite(
-                handle,
-                mcap_path,
+            with BagWriter(
                 directory,
-                in_bag,
-                size,
-                expected,
-                expected_source,
-                damaged,
-                temp_path,
-                metadata_yaml,
-                progress_path,
-            )
+                file_name=temp_path.name,
+                listed_file_name=mcap_path.name,
+                write_metadata_yaml=False,
+                progress_interval_s=None,
+            ) as writer:
+                found = _copy(handle, size, writer)
+                writer.custom_data['ude_piezo_control.recovered_from'] = damaged.name
         except OSError as exc:
             temp_path.unlink(missing_ok=True)  # never a partial file
             raise BagError(
@@ -281,6 +280,35 @@ def recover(path: str | Path) -> RecoveryReport:
         except BagError:
             temp_path.unlink(missing_ok=True)
             raise
+
+    renamed: dict[str, str] = {mcap_path.name: damaged.name}
+    os.replace(mcap_path, damaged)
+    os.replace(temp_path, mcap_path)
+    if progress_path.is_file():
+        target = _unique(damaged.with_name(damaged.name + PROGRESS_SUFFIX))
+        os.replace(progress_path, target)
+        renamed[progress_path.name] = target.name
+    if in_bag:
+        if metadata_yaml.is_file():
+            target = _unique(metadata_yaml.with_name('metadata.yaml.damaged'))
+            os.replace(metadata_yaml, target)
+            renamed['metadata.yaml'] = target.name
+        write_metadata_yaml(directory, writer.bag_information())
+    lost = None
+    if expected is not None:
+        lost = {t: max(0, n - found['recovered'].get(t, 0)) for t, n in expected.items()}
+    return RecoveryReport(
+        source=damaged,
+        output=mcap_path,
+        rewritten=True,
+        expected=expected,
+        lost_at_least=lost,
+        file_size=size,
+        unreadable_tail_bytes=size - found['readable_bytes'],
+        renamed=renamed,
+        expected_source=expected_source,
+        **found,
+    )
 
 
 def _check_room(directory: Path, needed: int) -> None:
@@ -296,165 +324,76 @@ def _check_room(directory: Path, needed: int) -> None:
         )
 
 
-def _rewrite(
-    handle: io.BufferedReader,
-    mcap_path: Path,
-    directory: Path,
-    in_bag: bool,
-    size: int,
-    expected: dict[str, int] | None,
-    expected_source: str | None,
-    damaged: Path,
-    temp_path: Path,
-    metadata_yaml: Path,
-    progress_path: Path,
-) -> RecoveryReport:
-    """Write the intact records of ``handle`` to ``temp_path``, then swap the files."""
+def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
+    """Write the intact records of ``handle`` with ``writer``; the counts for the report."""
     from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
-    final_name = mcap_path.name
-    writer = BagWriter(
-        directory,
-        file_name=temp_path.name,
-        listed_file_name=final_name,
-        write_metadata_yaml=False,
-        progress_interval_s=None,
-    )
     schemas: dict[int, Any] = {}
     topics: dict[int, str] = {}
     pending: dict[int, Any] = {}
     recovered: dict[str, int] = {}
     metadata_names: list[str] = []
-    chunks_ok = 0
-    chunks_bad = 0
-    orphans = 0
-    readable = len(MAGIC)
-    had_footer = False
-    with writer:
+    found = {'chunks_recovered': 0, 'chunks_damaged': 0, 'orphan_messages': 0}
+    readable, had_footer = len(MAGIC), False
 
-        def add_channel(ch: Any) -> None:
-            schema = schemas.get(ch.schema_id)
-            if schema is None:
-                pending[ch.id] = ch
+    def add_channel(ch: Any) -> None:
+        schema = schemas.get(ch.schema_id)
+        if schema is None:
+            pending[ch.id] = ch
+            return
+        if ch.topic not in writer.counts:
+            writer.add_topic(
+                ch.topic,
+                schema.name,
+                ch.metadata.get('offered_qos_profiles', ''),
+                type_description_hash=ch.metadata.get('topic_type_hash') or None,
+                definition=schema.data.decode('utf-8', errors='replace'),
+                definition_encoding=schema.encoding,
+            )
+        topics[ch.id] = ch.topic
+        recovered.setdefault(ch.topic, 0)
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            schemas.setdefault(record.id, record)
+            for cid, ch in list(pending.items()):
+                if ch.schema_id == record.id:
+                    del pending[cid]
+                    add_channel(ch)
+        elif isinstance(record, Channel):
+            if record.id not in topics:
+                add_channel(record)
+        elif isinstance(record, Message):
+            topic = topics.get(record.channel_id)
+            if topic is None:
+                found['orphan_messages'] += 1
                 return
-            if ch.topic not in writer.counts:
-                writer.add_topic(
-                    ch.topic,
-                    schema.name,
-                    ch.metadata.get('offered_qos_profiles', ''),
-                    type_description_hash=ch.metadata.get('topic_type_hash') or None,
-                    definition=schema.data.decode('utf-8', errors='replace'),
-                    definition_encoding=schema.encoding,
-                )
-            topics[ch.id] = ch.topic
-            recovered.setdefault(ch.topic, 0)
+            writer.write(topic, record.data, record.log_time, record.publish_time)
+            recovered[topic] += 1
+        elif isinstance(record, Metadata) and record.name != 'rosbag2':
+            writer.add_metadata(record.name, dict(record.metadata))
+            metadata_names.append(record.name)
+            if record.name == VERSION_METADATA and 'package_version' in record.metadata:
+                version = record.metadata['package_version']
+                writer.custom_data['ude_piezo_control.package_version'] = version
 
-        def take(record: Any) -> None:
-            nonlocal orphans
-            if isinstance(record, Schema):
-                schemas.setdefault(record.id, record)
-                for cid, ch in list(pending.items()):
-                    if ch.schema_id == record.id:
-                        del pending[cid]
-                        add_channel(ch)
-            elif isinstance(record, Channel):
-                if record.id not in topics:
-                    add_channel(record)
-            elif isinstance(record, Message):
-                topic = topics.get(record.channel_id)
-                if topic is None:
-                    orphans += 1
-                    return
-                writer.write(topic, record.data, record.log_time, record.publish_time)
-                recovered[topic] += 1
-            elif isinstance(record, Metadata):
-                if record.name == 'rosbag2':
-                    return
-                writer.add_metadata(record.name, dict(record.metadata))
-                metadata_names.append(record.name)
-                if record.name == VERSION_METADATA and 'package_version' in record.metadata:
-                    writer.custom_data['ude_piezo_control.package_version'] = record.metadata[
-                        'package_version'
-                    ]
-
-        for opcode, offset, raw in _frame(handle, size):
-            readable = offset + len(raw)
-            if opcode == OP_FOOTER:
-                had_footer = True
-                break
-            if opcode not in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_METADATA):
-                continue  # indexes and summary records are rebuilt by the writer
-            try:
-                parsed = _parse(raw)
-            except Exception:  # noqa: BLE001 - a bad chunk is skipped, not fatal
-                if opcode == OP_CHUNK:
-                    chunks_bad += 1
-                continue
-            if opcode == OP_CHUNK:
-                chunks_ok += 1
-            for record in parsed:
-                if not isinstance(record, Chunk):
-                    take(record)
-        if had_footer:
-            readable = size
-        writer.custom_data['ude_piezo_control.recovered_from'] = damaged.name
-    info = writer.bag_information()
-
-    renamed: dict[str, str] = {}
-    os.replace(mcap_path, damaged)
-    renamed[mcap_path.name] = damaged.name
-    os.replace(temp_path, mcap_path)
-    if progress_path.is_file():
-        target = _unique(damaged.with_name(damaged.name + PROGRESS_SUFFIX))
-        os.replace(progress_path, target)
-        renamed[progress_path.name] = target.name
-    if in_bag:
-        if metadata_yaml.is_file():
-            target = _unique(metadata_yaml.with_name('metadata.yaml.damaged'))
-            os.replace(metadata_yaml, target)
-            renamed['metadata.yaml'] = target.name
-        write_metadata_yaml(directory, info)
-    lost = None
-    if expected is not None:
-        lost = {t: max(0, n - recovered.get(t, 0)) for t, n in expected.items()}
-    return RecoveryReport(
-        source=damaged,
-        output=mcap_path,
-        rewritten=True,
-        recovered=recovered,
-        expected=expected,
-        lost_at_least=lost,
-        chunks_recovered=chunks_ok,
-        chunks_damaged=chunks_bad,
-        orphan_messages=orphans,
-        file_size=size,
-        readable_bytes=readable,
-        unreadable_tail_bytes=size - readable,
-        had_footer=had_footer,
-        metadata_records=metadata_names,
-        renamed=renamed,
-        expected_source=expected_source,
-    )
-
-
-def _chunk_intact(raw: bytes) -> bool:
-    """Whether mcap's stream reader decompresses a complete chunk record and accepts its CRC."""
-    try:
-        _parse(raw)
-    except Exception:  # noqa: BLE001 - any failure to decode means the chunk is damaged
-        return False
-    return True
-
-
-def _damaged_chunks(handle: io.BufferedReader, size: int) -> int:
-    """Chunks of a finished file that fail their CRC, plus 1 if framing stops early."""
-    bad = 0
-    for opcode, _offset, raw in _frame(handle, size):
+    for opcode, end, parsed in _walk(handle, size):
+        readable = end
         if opcode == OP_FOOTER:
-            return bad
-        if opcode == OP_CHUNK and not _chunk_intact(raw):
-            bad += 1
-    return bad + 1  # the records stop making sense before the footer
+            readable, had_footer = size, True
+            break
+        if opcode == OP_CHUNK:
+            found['chunks_damaged' if parsed is None else 'chunks_recovered'] += 1
+        for record in parsed or []:
+            if not isinstance(record, Chunk):
+                take(record)
+    return {
+        **found,
+        'recovered': recovered,
+        'readable_bytes': readable,
+        'had_footer': had_footer,
+        'metadata_records': metadata_names,
+    }
 
 
 def _statistics_counts(path: Path) -> dict[str, int] | None:
@@ -473,15 +412,3 @@ def _statistics_counts(path: Path) -> dict[str, int] | None:
         }
     except Exception:  # noqa: BLE001 - a damaged summary only means no expectation
         return None
-
-
-def _has_footer(handle: io.BufferedReader, size: int) -> bool:
-    """Whether the file ends in a well-formed footer record and magic."""
-    start = size - len(MAGIC) - RECORD_PREFIX.size - 20
-    if start < len(MAGIC):
-        return False
-    handle.seek(start)
-    raw = handle.read(RECORD_PREFIX.size + 20)
-    opcode, length = RECORD_PREFIX.unpack_from(raw)
-    summary_start = struct.unpack_from('<Q', raw, 9)[0]
-    return opcode == OP_FOOTER and length == 20 and summary_start <= start
