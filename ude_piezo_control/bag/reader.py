@@ -18,9 +18,10 @@ silently).
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 import yaml
@@ -186,20 +187,12 @@ class _Topic:
         self.pieces: list[fastread.Piece] = []
 
 
-class _CallbackFailed(Exception):
-    """The progress callback raised; re-raised as it is, not as a damaged file."""
-
-    def __init__(self, error: Exception) -> None:
-        super().__init__(str(error))
-        self.error = error
-
-
 class _Progress:
     """Calls ``progress`` at every multiple of 16384 messages read, and at the end."""
 
     def __init__(self, callback: ProgressCallback | None, total_hint: int | None) -> None:
         self.callback, self.total_hint = callback, total_hint
-        self.done = self.total = 0
+        self.done, self.total = 0, total_hint or 0
 
     def add(self, count: int) -> None:
         before, self.done = self.done, self.done + count
@@ -208,10 +201,20 @@ class _Progress:
 
     def report(self, value: int) -> None:
         if self.callback is not None:
-            try:
-                self.callback(value, max(self.total, value))
-            except Exception as exc:  # noqa: BLE001 - kept apart from the file's errors
-                raise _CallbackFailed(exc) from None
+            self.callback(value, max(self.total, value))
+
+
+@contextmanager
+def _parsing(path: Path) -> Iterator[None]:
+    """Any failure to parse (ours or the ``mcap`` package's) as a BagError naming the file."""
+    try:
+        yield
+    except BagError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure to parse means a bad file
+        raise BagError(
+            path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); {_RECOVER_HINT}'
+        ) from None
 
 
 def _check_summary_crc(path: Path, handle: Any, summary_start: int, crc: int, size: int) -> None:
@@ -257,7 +260,7 @@ def _read_file(
             )
         summary_start, crc = found
         _check_summary_crc(path, handle, summary_start, crc, size)
-        try:
+        with _parsing(path):
             handle.seek(0)
             reader = make_reader(handle)
             summary = reader.get_summary()
@@ -265,50 +268,45 @@ def _read_file(
                 raise BagError(path, 'has no summary section')
             for record in reader.iter_metadata():
                 metadata[record.name] = dict(record.metadata)
-            stats = summary.statistics
-            if progress.total_hint is None:
-                progress.total = progress.done + (stats.message_count if stats else 0)
-            by_channel: dict[int, _Topic | None] = {}
-            for channel_id, channel in summary.channels.items():
-                if wanted is not None and channel.topic not in wanted:
-                    by_channel[channel_id] = None
-                    continue
-                schema = summary.schemas.get(channel.schema_id)
-                topic = topics.get(channel.topic)
-                if topic is None:
-                    topic = topics[channel.topic] = _Topic(
-                        channel.topic,
-                        schema.name if schema is not None else '',
-                        channel.metadata.get('offered_qos_profiles', ''),
-                        channel.metadata.get('topic_type_hash', ''),
-                    )
-                by_channel[channel_id] = topic
-            collector = fastread.Collector({c: t is not None for c, t in by_channel.items()})
-            end = summary_start or size - len(fastread.MAGIC) - 29
-            reached = len(fastread.MAGIC)
-            for opcode, offset, length in fastread.records(handle, reached, end):
-                reached = offset + 9 + length
-                before = collector.count
+        stats = summary.statistics
+        if progress.total_hint is None:
+            progress.total = progress.done + (stats.message_count if stats else 0)
+        by_channel: dict[int, _Topic | None] = {}
+        for channel_id, channel in summary.channels.items():
+            if wanted is not None and channel.topic not in wanted:
+                by_channel[channel_id] = None
+                continue
+            schema = summary.schemas.get(channel.schema_id)
+            topic = topics.get(channel.topic)
+            if topic is None:
+                topic = topics[channel.topic] = _Topic(
+                    channel.topic,
+                    schema.name if schema is not None else '',
+                    channel.metadata.get('offered_qos_profiles', ''),
+                    channel.metadata.get('topic_type_hash', ''),
+                )
+            by_channel[channel_id] = topic
+        collector = fastread.Collector({c: t is not None for c, t in by_channel.items()})
+        end = summary_start or size - len(fastread.MAGIC) - 29
+        reached = len(fastread.MAGIC)
+        for opcode, offset, length in fastread.records(handle, reached, end):
+            reached = offset + 9 + length
+            before = collector.count
+            with _parsing(path):
                 if opcode == fastread.OP_CHUNK:
                     collector.scan(fastread.chunk_records(handle, offset, length))
                 elif opcode == fastread.OP_MESSAGE:
                     handle.seek(offset)
                     collector.scan(handle.read(9 + length))
-                elif opcode == fastread.OP_DATA_END:
-                    reached = end
-                    break
-                progress.add(collector.count - before)
-            if reached != end:
-                raise fastread.McapFormatError(f'the record at {reached} runs past the data')
-            for channel_id, pieces in collector.pieces.items():
-                by_channel[channel_id].pieces.extend(pieces)  # type: ignore[union-attr]
-            _check_statistics(path, stats, by_channel, collector.pieces)
-        except (BagError, _CallbackFailed):
-            raise
-        except Exception as exc:  # noqa: BLE001 - any failure to parse means a bad file
-            raise BagError(
-                path, f'corrupt MCAP data ({type(exc).__name__}: {exc}); {_RECOVER_HINT}'
-            ) from None
+            if opcode == fastread.OP_DATA_END:
+                reached = end
+                break
+            progress.add(collector.count - before)  # outside: what it raises, it raises
+        if reached != end:
+            raise BagError(path, f'corrupt MCAP data (the record at {reached} runs past the data)')
+        for channel_id, pieces in collector.pieces.items():
+            by_channel[channel_id].pieces.extend(pieces)  # type: ignore[union-attr]
+        _check_statistics(path, stats, by_channel, collector.pieces)
 
 
 def _check_statistics(
@@ -420,13 +418,9 @@ def read_bag(
     if info is not None and len(files) > 1 and isinstance(info.get('message_count'), int):
         total_hint = int(info['message_count'])
     counter = _Progress(progress, total_hint)
-    counter.total = total_hint or 0
-    try:
-        for file in files:
-            _read_file(file, wanted, found, metadata, counter)
-        counter.report(counter.done)
-    except _CallbackFailed as failed:
-        raise failed.error from None
+    for file in files:
+        _read_file(file, wanted, found, metadata, counter)
+    counter.report(counter.done)
     hashes: Mapping[str, str] = {}
     if info is not None:
         hashes = {

@@ -25,17 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Iterator
 
+from mcap.opcode import Opcode
+
 from .errors import BagError
-from .fastread import (
-    MAGIC,
-    OP_CHANNEL,
-    OP_CHUNK,
-    OP_FOOTER,
-    OP_MESSAGE,
-    OP_SCHEMA,
-    footer,
-    records,
-)
+from .fastread import MAGIC, OP_CHUNK, OP_FOOTER, footer, records
 from .writer import (
     PROGRESS_SUFFIX,
     VERSION_METADATA,
@@ -47,7 +40,8 @@ from .writer import (
 __all__ = ['RecoveryReport', 'recover']
 
 # top-level records carried over; indexes and summary records are rebuilt by the writer
-_KEPT = (0x01, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, 0x0C)  # header, ..., metadata
+_KEPT = {int(op) for op in (Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA)}
+_KEPT |= {int(Opcode.MESSAGE), OP_CHUNK}
 
 
 @dataclass(frozen=True)
@@ -66,20 +60,34 @@ class RecoveryReport:
 
     source: Path
     output: Path | None
-    rewritten: bool
-    recovered: dict[str, int]
-    expected: dict[str, int] | None
-    lost_at_least: dict[str, int] | None
-    chunks_recovered: int
-    chunks_damaged: int
-    orphan_messages: int
     file_size: int
     readable_bytes: int
-    unreadable_tail_bytes: int
     had_footer: bool
+    expected: dict[str, int] | None = None
+    expected_source: str | None = None
+    recovered: dict[str, int] = field(default_factory=dict)
+    chunks_recovered: int = 0
+    chunks_damaged: int = 0
+    orphan_messages: int = 0
     metadata_records: list[str] = field(default_factory=list)
     renamed: dict[str, str] = field(default_factory=dict)
-    expected_source: str | None = None
+
+    @property
+    def rewritten(self) -> bool:
+        """Whether a finished file was written in the damaged one's place."""
+        return self.output is not None
+
+    @property
+    def lost_at_least(self) -> dict[str, int] | None:
+        """``expected - recovered`` per expected topic, at least 0 (None without expectation)."""
+        if self.expected is None or not self.rewritten:
+            return None
+        return {t: max(0, n - self.recovered.get(t, 0)) for t, n in self.expected.items()}
+
+    @property
+    def unreadable_tail_bytes(self) -> int:
+        """Bytes after the last complete record."""
+        return self.file_size - self.readable_bytes
 
     @property
     def total_recovered(self) -> int:
@@ -239,21 +247,7 @@ def recover(path: str | Path) -> RecoveryReport:
             if counts is not None:
                 expected, expected_source = counts, 'statistics'
         if finished and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
-            return RecoveryReport(
-                source=mcap_path,
-                output=None,
-                rewritten=False,
-                recovered={},
-                expected=expected,
-                lost_at_least=None,
-                chunks_recovered=0,
-                chunks_damaged=0,
-                orphan_messages=0,
-                file_size=size,
-                readable_bytes=size,
-                unreadable_tail_bytes=0,
-                had_footer=True,
-            )
+            return RecoveryReport(mcap_path, None, size, size, True, expected)
 
         damaged = _unique(mcap_path.with_name(mcap_path.name + '.damaged'))
         temp_path = mcap_path.with_name(mcap_path.name + '.recovering')
@@ -294,19 +288,13 @@ def recover(path: str | Path) -> RecoveryReport:
             os.replace(metadata_yaml, target)
             renamed['metadata.yaml'] = target.name
         write_metadata_yaml(directory, writer.bag_information())
-    lost = None
-    if expected is not None:
-        lost = {t: max(0, n - found['recovered'].get(t, 0)) for t, n in expected.items()}
     return RecoveryReport(
-        source=damaged,
-        output=mcap_path,
-        rewritten=True,
+        damaged,
+        mcap_path,
+        size,
         expected=expected,
-        lost_at_least=lost,
-        file_size=size,
-        unreadable_tail_bytes=size - found['readable_bytes'],
-        renamed=renamed,
         expected_source=expected_source,
+        renamed=renamed,
         **found,
     )
 
@@ -325,7 +313,8 @@ def _check_room(directory: Path, needed: int) -> None:
 
 
 def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
-    """Write the intact records of ``handle`` with ``writer``; the counts for the report."""
+    """Write the intact records of ``handle`` with ``writer``; the `RecoveryReport` fields of
+    what was found."""
     from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
     schemas: dict[int, Any] = {}
@@ -333,8 +322,9 @@ def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
     pending: dict[int, Any] = {}
     recovered: dict[str, int] = {}
     metadata_names: list[str] = []
-    found = {'chunks_recovered': 0, 'chunks_damaged': 0, 'orphan_messages': 0}
-    readable, had_footer = len(MAGIC), False
+    found: dict[str, Any] = {'chunks_recovered': 0, 'chunks_damaged': 0, 'orphan_messages': 0}
+    found |= {'recovered': recovered, 'metadata_records': metadata_names}
+    found |= {'readable_bytes': len(MAGIC), 'had_footer': False}
 
     def add_channel(ch: Any) -> None:
         schema = schemas.get(ch.schema_id)
@@ -378,22 +368,16 @@ def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
                 writer.custom_data['ude_piezo_control.package_version'] = version
 
     for opcode, end, parsed in _walk(handle, size):
-        readable = end
+        found['readable_bytes'] = end
         if opcode == OP_FOOTER:
-            readable, had_footer = size, True
+            found |= {'readable_bytes': size, 'had_footer': True}
             break
         if opcode == OP_CHUNK:
             found['chunks_damaged' if parsed is None else 'chunks_recovered'] += 1
         for record in parsed or []:
             if not isinstance(record, Chunk):
                 take(record)
-    return {
-        **found,
-        'recovered': recovered,
-        'readable_bytes': readable,
-        'had_footer': had_footer,
-        'metadata_records': metadata_names,
-    }
+    return found
 
 
 def _statistics_counts(path: Path) -> dict[str, int] | None:
