@@ -109,7 +109,7 @@ def _controller_answers(domain_id, references, measurements):
         ctrl = g.controller
         arrived = []
         on_r = ctrl.sub_r.callback
-        ctrl.sub_r.callback = lambda msg: (arrived.append(msg.data), on_r(msg))
+        ctrl.sub_r.callback = lambda msg: (arrived.append(msg), on_r(msg))  # raw bytes
         assert g.spin_until(
             lambda: (
                 y_pub.get_subscription_count()
