@@ -540,7 +540,7 @@ def test_no_messages_at_all(tmp_path: Path) -> None:
 
 
 def test_crc_is_checked_per_chunk(tmp_path: Path) -> None:
-    """The CRC the fast path compares is the one the writer stored (a sanity check)."""
+    """The CRC read_bag compares is the one the writer stored (a sanity check)."""
     bag = write_sample_bag(tmp_path / 'run', n=1000)
     data = (bag / 'run_0.mcap').read_bytes()
     start, length = chunk_offsets(bag / 'run_0.mcap')[0]

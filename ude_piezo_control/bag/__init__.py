@@ -1,7 +1,8 @@
 """MCAP bags in rosbag2's format: write, read, recover; no rclpy needed.
 
-Modules: `writer` (`BagWriter`, over mcap's Writer and rosbags' typesys), `reader` (`read_bag`,
-with the numpy fast path `fastread`), `recover`, `cdr` (Float64 and Clock payloads).
+Modules: `writer` (`BagWriter`, over mcap's Writer and rosbags' typesys), `reader` (`read_bag`),
+`recover`, `fastread` (MCAP records parsed with numpy, for both), `cdr` (Float64 and Clock
+payloads).
 """
 
 from .errors import BagError

@@ -215,6 +215,8 @@ def _run_periods(data: bytes, pos: int, end: int, lengths: Sequence[int]) -> int
 
 def _gather(data: NDArray[np.uint8], offsets: NDArray[np.int64], width: int) -> NDArray[np.uint8]:
     """``width`` bytes at each of ``offsets``, shape (n, width)."""
+    if width > 64 and offsets.size:  # wide rows (a batch of diagnostics): slices, no index
+        return np.stack([data[s : s + width] for s in offsets.tolist()])
     return data[offsets[:, None] + np.arange(width, dtype=np.int64)]
 
 
@@ -226,7 +228,7 @@ def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, Any]]:
     # topics interleaved sample by sample (a lockstep loop): every p-th record, no sort
     for p in range(2, min(_WINDOW, channel.size // 2) + 1):
         head = channel[:p].tolist()
-        if len(set(head)) == p and np.array_equal(channel[p:], channel[:-p]):
+        if len(set(head)) == p and bool((channel[p:] == channel[:-p]).all()):
             return [(c, slice(j, None, p)) for j, c in enumerate(head)]
     order = np.argsort(channel, kind='stable')
     ordered = channel[order]
