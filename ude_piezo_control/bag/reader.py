@@ -336,8 +336,9 @@ def _check_statistics(
 def _decode(topic: _Topic, keep_payloads: bool, source: Path) -> TopicData:
     """Times, values and (if kept or not decoded) payloads of a topic, sorted by log time."""
     pieces = topic.pieces
-    log = np.concatenate([np.zeros(0, np.uint64), *(p.log for p in pieces)]).astype(np.int64)
-    pub = np.concatenate([np.zeros(0, np.uint64), *(p.pub for p in pieces)]).astype(np.int64)
+    # uint64 times viewed as int64 without a copy: every one was checked < 2**63 when read
+    log = np.concatenate([np.zeros(0, np.uint64), *(p.log for p in pieces)]).view(np.int64)
+    pub = np.concatenate([np.zeros(0, np.uint64), *(p.pub for p in pieces)]).view(np.int64)
     sizes = {-1 if p.rows is None else p.rows.shape[1] for p in pieces}
     rows: NDArray[np.uint8] = np.zeros((0, 0), np.uint8)
     blobs: list[bytes] | None = None  # the payloads when not all of one size, else from rows
