@@ -13,6 +13,7 @@ builds itself (replay's /clock, tests) come from rosbags' ``serialize_cdr``.
 from __future__ import annotations
 
 import struct
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,7 @@ __all__ = [
     'encode_clock_ns',
     'encode_float64',
     'encode_float64_many',
+    'typestore',
 ]
 
 FLOAT64 = 'std_msgs/msg/Float64'
@@ -132,10 +134,16 @@ def decode_clock(payload: bytes | bytearray | memoryview) -> tuple[int, int]:
     return int(sec), int(nanosec)
 
 
-def _serialize(type_name: str, **fields: Any) -> bytes:
-    from .writer import _typestore
+@lru_cache(maxsize=1)
+def typestore() -> Any:
+    """rosbags' ROS 2 Jazzy type store (message classes, definitions, hashes, serializer)."""
+    from rosbags.typesys import Stores, get_typestore
 
-    store = _typestore()
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _serialize(type_name: str, **fields: Any) -> bytes:
+    store = typestore()
     try:
         return bytes(store.serialize_cdr(store.types[type_name](**fields), type_name))
     except struct.error as exc:
@@ -154,9 +162,7 @@ def encode_float64_many(values: NDArray[np.float64]) -> list[bytes]:
 
 def encode_clock(sec: int, nanosec: int) -> bytes:
     """CDR payload of ``rosgraph_msgs/msg/Clock`` (rosbags' serializer; CdrError out of range)."""
-    from .writer import _typestore
-
-    stamp = _typestore().types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    stamp = typestore().types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
     return _serialize(CLOCK, clock=stamp)
 
 

@@ -8,8 +8,9 @@ the message records out of a chunk's records:
 - a run of message records whose lengths repeat with a short period (one 43-byte record per
   message when every payload is 12 bytes, as `BagWriter` writes a loop run) is verified and read
   through a strided structured view;
-- anything else (schema or channel records inside a chunk, messages of irregular sizes) is
-  walked record by record, the message records being gathered with numpy afterwards.
+- anything else (messages of irregular sizes, records of other kinds) is walked record by
+  record, the message records being gathered with numpy afterwards; schema, channel and unknown
+  records are skipped by their length (the summary lists every channel).
 
 Every message is kept, in record order per channel, as `Piece` arrays.  Whatever is not a
 well-formed record (unknown compression, CRC mismatch, a record running past its chunk, a
@@ -19,7 +20,6 @@ saying what; the reader reports it as a `BagError` naming the file.
 
 from __future__ import annotations
 
-import io
 import struct
 import zlib
 from dataclasses import dataclass
@@ -30,8 +30,7 @@ import numpy as np
 from mcap.opcode import Opcode
 from numpy.typing import NDArray
 
-OP_CHANNEL, OP_CHUNK = int(Opcode.CHANNEL), int(Opcode.CHUNK)
-OP_MESSAGE, OP_SCHEMA = int(Opcode.MESSAGE), int(Opcode.SCHEMA)
+OP_CHUNK, OP_MESSAGE = int(Opcode.CHUNK), int(Opcode.MESSAGE)
 OP_FOOTER, OP_DATA_END = int(Opcode.FOOTER), int(Opcode.DATA_END)
 MAGIC = b'\x89MCAP0\r\n'
 
@@ -237,21 +236,6 @@ def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, Any]]:
     return [(int(ordered[a]), order[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def _check_other(data: bytes, pos: int, opcode: int, length: int) -> None:
-    """A schema or channel record in a chunk must parse to exactly its length (as mcap does)."""
-    if opcode not in (OP_SCHEMA, OP_CHANNEL):
-        return  # skipped by its length, as mcap does
-    from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Schema
-
-    stream = ReadDataStream(io.BytesIO(data[pos + _HEAD.size :]))
-    (Schema if opcode == OP_SCHEMA else Channel).read(stream)
-    if stream.count != length:
-        raise McapFormatError(
-            f'opcode {opcode:#04x} record of length {length} parses to {stream.count} bytes'
-        )
-
-
 class Collector:
     """The messages of one file, as `Piece` lists per channel, and how many were wanted.
 
@@ -369,7 +353,6 @@ class Collector:
                 single_offsets.append(pos)
                 single_lengths.append(length)
                 pos += _HEAD.size + length
-            if whole and other is not None:
-                _check_other(data, pos, *other)
+            if whole and other is not None:  # a schema, channel or unknown record: skipped
                 pos += _HEAD.size + other[1]
         flush()

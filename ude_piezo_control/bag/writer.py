@@ -31,7 +31,6 @@ import json
 import math
 import os
 import time
-from functools import lru_cache
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Mapping
@@ -40,6 +39,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
+from .cdr import encode_float64, typestore
 from .errors import BagError
 
 __all__ = [
@@ -112,13 +112,6 @@ def qos_text(profiles: Any) -> str:
 
     items = [profiles] if isinstance(profiles, Qos) else list(profiles)
     return _dump_yaml(dump_qos_v9(items)).strip() if items else ''
-
-
-@lru_cache(maxsize=1)
-def _typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_JAZZY)
 
 
 def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
@@ -308,7 +301,7 @@ class BagWriter:
         full = '/'.join(parts)
         if len(parts) != 3 or not all(parts):
             raise ValueError(f'type {type_name!r}: expected package/msg/Name')
-        store = _typestore()
+        store = typestore()
         known = full in store.types
         if definition is None and not known:
             raise ValueError(f"type {full!r} is not in rosbags' Jazzy store; give its definition")
@@ -408,10 +401,8 @@ class BagWriter:
             if publish_time_ns is None
             else self._times(topic, 'publish_time_ns', publish_time_ns, n)
         )
-        serialize = _typestore().serialize_cdr
-        float64 = _typestore().types['std_msgs/msg/Float64']
         for v, t, p in zip(flat.tolist(), log, pub):
-            self.write(topic, serialize(float64(data=v), 'std_msgs/msg/Float64'), t, p)
+            self.write(topic, encode_float64(v), t, p)
 
     def flush_if_due(self) -> None:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
