@@ -126,31 +126,6 @@ def write_metadata_yaml(directory: str | Path, info: Mapping[str, Any]) -> Path:
     return target
 
 
-class _Sink:
-    """The file as mcap's Writer sees it: whole writes, a position, OSError passed on."""
-
-    def __init__(self, file: Any) -> None:
-        self.file = file
-        self.pos = 0
-
-    def write(self, data: bytes | bytearray | memoryview) -> int:
-        view = memoryview(data).cast('B')
-        size = view.nbytes
-        while view:
-            written = self.file.write(view)
-            if written is None:
-                raise OSError(errno.EAGAIN, 'non-blocking write refused')
-            view = view[written:]
-        self.pos += size
-        return size
-
-    def tell(self) -> int:
-        return self.pos
-
-    def flush(self) -> None:
-        pass
-
-
 class _Topic:
     __slots__ = ('id', 'name', 'type_name', 'qos', 'hash', 'count')
 
@@ -228,7 +203,7 @@ class BagWriter:
         if write_metadata_yaml and self.metadata_path.exists():
             raise BagError(self.metadata_path, 'already exists; refusing to overwrite a bag')
         try:
-            self._file = open(self.path, 'xb', buffering=0)
+            self._file = open(self.path, 'xb')
         except FileExistsError:
             raise BagError(self.path, 'already exists; refusing to overwrite a bag') from None
         self.custom_data: dict[str, str] = dict(custom_data or {})
@@ -253,13 +228,13 @@ class BagWriter:
         self._last_log = -1
         self._start = self._end = -1
         self._flush_due = self._progress_due = self._next_due = _U64  # monotonic ns
-        self._sink = _Sink(self._file)
         self._mcap = Writer(
-            self._sink,  # type: ignore[arg-type]
+            self._file,
             chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
             compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
         )
         self._io(self._mcap.start, 'ros2', f'ude_piezo_control.bag, {LIBRARY_IDENTIFIER}')
+        self._io(self._file.flush)
 
     def __enter__(self) -> BagWriter:
         return self
@@ -329,6 +304,7 @@ class BagWriter:
         if name == 'rosbag2':
             raise ValueError("metadata record name 'rosbag2' is reserved for the bag writer")
         self._io(self._mcap.add_metadata, name, {str(k): str(v) for k, v in entries.items()})
+        self._io(self._file.flush)  # in the file now: it survives a SIGKILL
 
     def write_run_info(self, parameters: Mapping[str, Any], package_version: str) -> None:
         """Store the run's parameters (JSON per key, numpy accepted) and the package version.
@@ -452,10 +428,15 @@ class BagWriter:
                 record = {'serialized_metadata': _dump_yaml(info)}
                 self._io(self._mcap.add_metadata, 'rosbag2', record)
                 self._io(self._mcap.finish)
+                self._io(self._file.flush)
                 self._io(os.fsync, self._file.fileno())
         finally:
             self._closed, self._lookup = True, {}
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:  # the buffer after a write error: the file is left for `recover`
+                if self.error is None:
+                    raise
         if self.error is not None:
             return
         if self._write_yaml:
@@ -584,7 +565,7 @@ class BagWriter:
         state = {
             'file': self.path.name,
             'message_counts': self.counts,
-            'bytes_flushed': self._sink.pos,
+            'bytes_flushed': self._file.tell(),
         }
         tmp = self.progress_path.with_name('.' + self.progress_path.name + '.tmp')
         try:
