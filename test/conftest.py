@@ -4,7 +4,9 @@ Being the top-level conftest, this file also puts ``test/`` on ``sys.path``, so 
 can ``import ude_test_domains``. Before the first test: ``ROS_DOMAIN_ID`` is checked (a bad
 value stops the run with one line), set to its documented default when missing (so every child
 and every rclpy context without an explicit domain uses the block), and the guards are
-installed. After every test: no process started by the test may be left.
+installed. After every test: no process started by the test may be left; after every test module:
+no rclpy context it made may still be up (a leftover participant keeps its nodes visible in its
+domain, where a later test's gate would count its subscriptions as the ones it waits for).
 """
 
 from __future__ import annotations
@@ -57,5 +59,20 @@ def _no_process_left_behind():
             'processes started by this test were still running after it (killed: '
             + '; '.join(f'{pid} {cmd[:120]}' for pid, cmd in left.items())
             + ')',
+            pytrace=False,
+        )
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _no_ros_context_left_behind(request: pytest.FixtureRequest):
+    yield
+    left = domains.live_contexts()
+    if left:
+        where = ', '.join(f'domain {c.get_domain_id()}' for c in left)
+        for c in left:
+            c.try_shutdown()
+        pytest.fail(
+            f'{request.module.__name__} left {len(left)} rclpy context(s) up ({where}); '
+            'shut down now',
             pytrace=False,
         )

@@ -35,6 +35,7 @@ import os
 import signal
 import subprocess
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -107,6 +108,8 @@ def check_domain(domain: int, what: str) -> None:
 
 _guards: dict[str, Any] = {}
 _disabled = [0]
+#: Every rclpy context initialised in this process (see `live_contexts`).
+_contexts: weakref.WeakSet[Any] = weakref.WeakSet()
 
 
 @contextlib.contextmanager
@@ -150,6 +153,7 @@ def install_guards() -> None:
 
     def context_init(self: Any, *args: Any, **kwargs: Any) -> None:
         original_init(self, *args, **kwargs)
+        _contexts.add(self)
         domain = self.get_domain_id()
         if domain not in run_block() and not _disabled[0]:
             self.try_shutdown()
@@ -157,6 +161,11 @@ def install_guards() -> None:
 
     Context.init = context_init  # type: ignore[method-assign]
     _guards['context'] = (Context, original_init)
+
+
+def live_contexts() -> list[Any]:
+    """rclpy contexts of this process that are still up (their DDS participants too)."""
+    return [c for c in list(_contexts) if c.ok()]
 
 
 def remove_guards() -> None:
