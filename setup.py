@@ -47,6 +47,7 @@ setup(
             'reference_node = ude_piezo_control.nodes.reference_node:main',
             'controller_node = ude_piezo_control.nodes.controller_node:main',
             'recorder_node = ude_piezo_control.nodes.recorder_node:main',
+            'excitation_node = ude_piezo_control.nodes.excitation_node:main',
         ],
     },
 )

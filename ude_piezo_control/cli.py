@@ -233,6 +233,72 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def excitation_from(args: argparse.Namespace, cfg: Any) -> Any:
+    """The `ExcitationParameters` of ``excite``: --signal, then each --param KEY=VALUE."""
+    import dataclasses
+
+    from .config import parse_value
+    from .core.errors import ParameterError
+    from .core.excitation import ExcitationParameters
+
+    fields = {f.name for f in dataclasses.fields(ExcitationParameters)}
+    values: dict[str, Any] = {
+        'signal': args.signal,
+        'sample_period_s': cfg.sample_period_s,
+        'input_voltage_min_v': cfg.plant.input_voltage_min_v,
+        'input_voltage_max_v': cfg.plant.input_voltage_max_v,
+    }
+    for item in args.params:
+        key, sep, text = item.partition('=')
+        if not sep or key not in fields:
+            raise ParameterError(
+                'param', item, 'must be KEY=VALUE with KEY one of ' + ', '.join(sorted(fields))
+            )
+        values[key] = parse_value(text)
+    for key in ('offset_v', 'amplitude_v', 'f_min_hz', 'f_max_hz', 'period_s', 'frequency_hz'):
+        if isinstance(values.get(key), int):
+            values[key] = float(values[key])
+    return ExcitationParameters(**values)
+
+
+def cmd_excite(args: argparse.Namespace) -> int:
+    """Drive the simulated stage open loop with an excitation and record it."""
+    from .nodes.experiment import excite_run
+    from .nodes.graph import GraphError, RunInterrupted, stop_on_signals
+
+    cfg = _config_from(args)
+    exc = excitation_from(args, cfg)
+    bag = args.bag or default_bag_dir_named('excite')
+    try:
+        with stop_on_signals():
+            out = excite_run(cfg, exc, args.duration, bag_dir=bag, domain_id=args.domain_id)
+    except RunInterrupted as err:
+        sys.stderr.write(f'ude-piezo excite: {err}; bag {bag} closed\n')
+        return err.exit_status
+    except GraphError as err:
+        sys.stderr.write(f'ude-piezo excite: error: {err}\n')
+        return 1
+    out['excitation'] = exc.as_dict()
+    if args.json:
+        print_json(out)
+    else:
+        print(
+            f'excitation {exc.signal} around {exc.offset_v:g} V, peak {exc.amplitude_v:g} V '
+            f'(crest factor {out["crest_factor"]:.3g}), {out["steps"]} samples, '
+            f'{out["steps"] / out["wall_s"]:.0f} steps/s'
+        )
+        print('recorded: ' + ', '.join(f'{k} {v}' for k, v in out['recorded'].items()))
+        print(f'bag: {bag}')
+    return 0
+
+
+def default_bag_dir_named(prefix: str) -> str:
+    """A fresh ``runs/<prefix>-<time>`` directory name."""
+    from .config import default_bag_dir
+
+    return default_bag_dir().replace('/run-', f'/{prefix}-', 1)
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     """Metrics (and Fig. 6-style figures) of recorded runs, from the bags alone."""
     from .analysis.bagrun import load_run, run_metrics
@@ -521,6 +587,48 @@ def build_parser() -> argparse.ArgumentParser:
         help="ROS_DOMAIN_ID for this run (default: the environment's)",
     )
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser(
+        'excite',
+        help='drive the simulated stage open loop with an excitation, recorded (identification)',
+        description=(
+            'Identification run: the plant node and an excitation_source node (in place of the '
+            'controller) in lockstep over ROS topics; the recorder writes /clock, /voltage and '
+            '/displacement. Signals (ude_piezo_control/core/excitation.py): multisine '
+            '(Schroeder phases, on the frequency grid of --param period_s), random_phase, '
+            'chirp (logarithmic), prbs (15-bit maximum-length), sine (slow, for the hysteresis '
+            'loop). The command stays within the amplifier input limits. Against an outside '
+            'stage driver, run the excitation_node executable with -p mode:=wallclock. '
+            + EPILOG_UNITS
+        ),
+    )
+    _add_run_options(p, 0.2)
+    p.add_argument(
+        '--signal',
+        choices=['multisine', 'random_phase', 'chirp', 'prbs', 'sine'],
+        default='multisine',
+        help='the excitation (default: %(default)s)',
+    )
+    p.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='KEY=VALUE',
+        dest='params',
+        help='an excitation parameter, e.g. amplitude_v=0.5, offset_v=3.0, f_min_hz=50, '
+        'f_max_hz=10000, tones=60, period_s=0.02, frequency_hz=10, hold_s=2e-5, seed=0; '
+        'repeatable (excitation_node --help lists them with units)',
+    )
+    p.add_argument(
+        '--bag', metavar='DIR', help='bag directory (default: a new runs/excite-<time>)'
+    )
+    p.add_argument(
+        '--domain-id',
+        type=domain_id_arg,
+        metavar='N',
+        help="ROS_DOMAIN_ID for this run (default: the environment's)",
+    )
+    p.set_defaults(func=cmd_excite)
 
     p = sub.add_parser(
         'design',

@@ -18,6 +18,13 @@ CORE_TOPIC_TYPES: tuple[tuple[str, str], ...] = (
     ('/voltage', 'std_msgs/msg/Float64'),
 )
 
+#: An identification run: the excitation stands where the controller stands (no reference).
+EXCITATION_TOPIC_TYPES: tuple[tuple[str, str], ...] = (
+    ('/clock', 'rosgraph_msgs/msg/Clock'),
+    ('/voltage', 'std_msgs/msg/Float64'),
+    ('/displacement', 'std_msgs/msg/Float64'),
+)
+
 #: The controller's diagnostics, one Float64 message per sample each.
 PER_SAMPLE_DIAGNOSTICS: tuple[tuple[str, str], ...] = (
     ('/ude_controller/reference_model', 'std_msgs/msg/Float64'),

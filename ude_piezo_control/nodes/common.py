@@ -37,7 +37,13 @@ from ..core.params import ParameterSet, Spec, specs
 PS = TypeVar('PS', bound=ParameterSet)
 
 LOOP_QOS_DEPTH = 10000
-KNOWN_NODES = ('piezo_plant', 'reference_generator', 'ude_controller', 'loop_recorder')
+KNOWN_NODES = (
+    'piezo_plant',
+    'reference_generator',
+    'ude_controller',
+    'loop_recorder',
+    'excitation_source',
+)
 MODES = ('lockstep', 'wallclock')
 
 

@@ -96,3 +96,63 @@ def experiment_run(
         duration_s=run.steps * cfg.sample_period_s,
     )
     return m
+
+
+def excite_run(
+    cfg: RunConfig,
+    excitation: Any,
+    duration_s: float,
+    *,
+    bag_dir: str,
+    domain_id: int | None = None,
+) -> dict[str, Any]:
+    """Drive the simulated stage open loop with ``excitation`` (lockstep) and record it.
+
+    The plant of ``cfg`` and an ``excitation_source`` node (`ExcitationParameters`) run in one
+    process; the recorder writes ``/clock``, ``/voltage`` and ``/displacement`` to ``bag_dir``
+    (the run info holds both nodes' parameters). Returns the counts, the crest factor, the
+    wall time and the bag; raises `GraphError` if a message was lost.
+    """
+    from .. import __version__
+    from ..bag.writer import BagWriter
+    from ..core.simulate import step_count
+    from .graph import GraphError, InProcessGraph, node_parameters
+
+    ts = cfg.sample_period_s
+    if abs(excitation.sample_period_s - ts) > 1e-15:
+        excitation = excitation.replace(sample_period_s=ts)
+    steps = step_count(duration_s, ts)
+    plant = node_parameters(cfg, duration_s, 'lockstep', True, True)['piezo_plant']
+    # The recorder hears displacement; excitation and recorder hear /clock.
+    plant.update(min_subscribers=1, min_clock_subscribers=2, start_settle_s=0.0)
+    exc = dict(excitation.as_dict(), mode='lockstep', qos_reliability='reliable')
+    exc['min_subscribers'] = 2  # the plant and the recorder
+    params = {'piezo_plant': plant, 'excitation_source': exc}
+    writer = BagWriter(bag_dir)
+    try:
+        writer.write_run_info({'nodes': params, 'preset': cfg.preset}, __version__)
+        with InProcessGraph(
+            params,
+            domain_id=domain_id,
+            writer=writer,
+            nodes=('recorder', 'excitation', 'plant'),
+        ) as g:
+            rec, plant_node = g.recorder, g.plant
+            assert rec is not None and plant_node is not None
+            wall = g.run_until_finished(60.0 + steps / 500.0)
+            g.spin_until(lambda: min(rec.counts.values()) >= steps, 5.0)
+            counts = dict(rec.counts)
+    finally:
+        writer.close()
+    want = {t: steps + (plant_node.stall_resends if t == '/clock' else 0) for t in counts}
+    if counts != want:
+        raise GraphError(f'messages lost: recorded {counts}, published {want}')
+    return {
+        'steps': steps,
+        'sample_period_s': ts,
+        'wall_s': wall,
+        'recorded': counts,
+        'signal': excitation.signal,
+        'crest_factor': excitation.build().crest_factor(),
+        'bag': bag_dir,
+    }

@@ -177,8 +177,10 @@ def run_topics(params: dict[str, dict[str, Any]]) -> tuple[tuple[str, str], ...]
 
     Without a controller among them: every topic a loop may publish.
     """
-    from ..topics import LOOP_TOPIC_TYPES
+    from ..topics import EXCITATION_TOPIC_TYPES, LOOP_TOPIC_TYPES
 
+    if 'excitation_source' in params:
+        return EXCITATION_TOPIC_TYPES
     ctrl = params.get('ude_controller')
     if ctrl is None:
         return LOOP_TOPIC_TYPES
@@ -414,7 +416,7 @@ class InProcessGraph:
     params
         {node name: {parameter: value}} as made by :func:`node_parameters`.
     nodes
-        Which of 'recorder', 'reference', 'controller', 'plant' to create.
+        Which of 'recorder', 'reference', 'controller', 'excitation', 'plant' to create.
     """
 
     def __init__(
@@ -432,12 +434,13 @@ class InProcessGraph:
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
 
-        from . import controller_node, plant_node, recorder_node, reference_node
+        from . import controller_node, excitation_node, plant_node, recorder_node, reference_node
 
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.nodes: list[Any] = []
         self.recorder = self.reference = self.controller = self.plant = None
+        self.excitation = None
         makers = {
             'recorder': lambda: recorder_node.make_node(
                 context=self.context,
@@ -456,9 +459,12 @@ class InProcessGraph:
             'plant': lambda: plant_node.make_node(
                 context=self.context, parameter_overrides=_overrides(params['piezo_plant'])
             ),
+            'excitation': lambda: excitation_node.make_node(
+                context=self.context, parameter_overrides=_overrides(params['excitation_source'])
+            ),
         }
         try:
-            for name in ('recorder', 'reference', 'controller', 'plant'):
+            for name in ('recorder', 'reference', 'controller', 'excitation', 'plant'):
                 if name in nodes:
                     node = makers[name]()
                     setattr(self, name, node)
@@ -489,7 +495,7 @@ class InProcessGraph:
         self._raise_node_errors()
 
     def _raise_node_errors(self) -> None:
-        for node in (self.reference, self.controller):
+        for node in (self.reference, self.controller, self.excitation):
             if node is not None and node.errors:
                 raise GraphError(f'{node.get_name()}: {node.errors[0]}')
 
