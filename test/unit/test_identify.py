@@ -150,3 +150,160 @@ def test_confidence_intervals_cover_the_truth_about_95_percent_of_the_time():
     # pass, so the widths are bounded too (a few per mille of the value at 10 % noise).
     assert hits.min() >= 15
     assert fit.natural_frequency_ci_hz[1] - fit.natural_frequency_ci_hz[0] < 0.01 * fn_hz
+
+
+# ------------------------------------------------------------------ our simulated plant, open loop
+def run_plant(params, u):
+    """Feed commands u_k to our Plant stepper; y_k is the measurement read before u_k."""
+    from ude_piezo_control.core.plant import Plant
+
+    plant = Plant(params.model())
+    y = np.empty(u.size)
+    for k, x in enumerate(u.tolist()):
+        y[k] = plant.measurement
+        plant.step(x)
+    return y
+
+
+def plant_response(params, amplitude_v, operating_v=5.0, period=2048, periods=13):
+    lead = np.concatenate([np.linspace(0.0, operating_v, 3000), np.full(1000, operating_v)])
+    ms = multisine(period, periods, 20e3, np.random.default_rng(7))
+    ms *= amplitude_v / np.max(np.abs(ms))
+    u = np.concatenate([lead, operating_v + ms])
+    y = run_plant(params, u)
+    skip = lead.size + period  # the ramp and one period of transient
+    return identify.frequency_response(u[skip:], y[skip:], TS, nperseg=period, window='boxcar')
+
+
+def fit_plant(params, amplitude_v):
+    resp = plant_response(params, amplitude_v)
+    return identify.fit_resonance(
+        resp.freq_hz,
+        resp.response_m_per_v,
+        resp.coherence,
+        TS,
+        band_hz=(500.0, 15e3),
+        window_enbw_bins=1.0,
+    )
+
+
+def small_signal_gain(params):
+    # By hand: a +-1 V piezo swing after the ramp moves only the threshold-0 operator (the
+    # next one, r = 3 V, needs a 6 V reversal), so the small-signal gain is G (a0 + a_1).
+    return params.amplifier_gain * (
+        params.hysteresis_linear_gain_m_per_v + params.hysteresis_weights_m_per_v[0]
+    )
+
+
+def test_our_plant_rate_independent_small_signal_is_the_linear_stage():
+    from ude_piezo_control.core.plant import preset
+
+    params = preset('default', hysteresis_rate_coefficient_s=0.0)
+    fit = fit_plant(params, 0.1)  # peak 0.1 V at the amplifier input: 1 V on the piezo
+    print(fit)
+    assert fit.natural_frequency_hz == pytest.approx(params.resonance_frequency_hz, rel=0.01)
+    assert fit.damping_ratio == pytest.approx(params.damping_ratio, rel=0.10)
+    assert fit.static_gain_m_per_v == pytest.approx(small_signal_gain(params), rel=0.02)
+    assert abs(fit.delay_s - params.input_delay_samples * TS) < TS
+    assert fit.points > 250
+
+
+def test_our_default_plant_with_rate_dependent_hysteresis():
+    from ude_piezo_control.core.plant import preset
+
+    params = preset('default')
+    fit = fit_plant(params, 0.1)
+    print(fit)
+    assert fit.natural_frequency_hz == pytest.approx(params.resonance_frequency_hz, rel=0.03)
+    assert fit.damping_ratio == pytest.approx(params.damping_ratio, rel=0.25)
+    assert abs(fit.delay_s - params.input_delay_samples * TS) < TS
+    # beta |dv/dt| widens even the threshold-0 operator into a play of nonzero width at the
+    # rates of a 20 kHz multisine: its swing, and so the gain, is smaller than G (a0 + a_1).
+    assert fit.static_gain_m_per_v < 0.95 * small_signal_gain(params)
+
+
+def test_our_plant_gain_grows_with_amplitude():
+    from ude_piezo_control.core.plant import preset
+
+    params = preset('default', hysteresis_rate_coefficient_s=0.0)
+    gains = [fit_plant(params, amplitude_v).static_gain_m_per_v for amplitude_v in (0.1, 1.0)]
+    print('gain m/V at 0.1 V and 1 V peak:', gains)
+    # At a 10 V piezo swing the operators r = 3, 6, 9 V move part of the time: more gain.
+    assert gains[1] > 1.1 * gains[0]
+
+
+# ------------------------------------------------------------------ PI hysteresis
+def our_hysteresis(v):
+    from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
+    from ude_piezo_control.core.plant import preset
+
+    p = preset('default')
+    params = HysteresisParameters(
+        p.hysteresis_thresholds_v,
+        p.hysteresis_weights_m_per_v,
+        p.hysteresis_linear_gain_m_per_v,
+        0.0,
+    )
+    return PrandtlIshlinskii(params, TS).run(v), p
+
+
+def slow_sine(amplitude_v, samples_per_period, periods, third_v=0.0):
+    t = np.arange(samples_per_period * periods) / samples_per_period
+    return amplitude_v * (1 - np.cos(2 * np.pi * t)) + third_v * np.sin(6 * np.pi * t)
+
+
+def test_play_operator_by_hand():
+    v = np.array([0.0, 2.0, 5.0, 3.0, 1.0, 4.0, -3.0])
+    # r = 1: 0 (start inside the band), 1, 4, 4 (reversal, inside), 2, 3, -2.
+    np.testing.assert_array_equal(identify.play_operator(v, 1.0), [0, 1, 4, 4, 2, 3, -2])
+    np.testing.assert_array_equal(identify.play_operator(v, 0.0), v)
+
+
+def test_pi_fit_predicts_another_record_of_our_hysteresis():
+    v_fit = slow_sine(55.0, 4000, 2)  # 0 .. 110 V on the piezo
+    y_fit, _ = our_hysteresis(v_fit)
+    model = identify.fit_pi_hysteresis(v_fit, y_fit)
+    v_val = slow_sine(30.0, 2500, 3, third_v=8.0)  # other amplitude, minor loops
+    y_val, _ = our_hysteresis(v_val)
+    check = identify.validate_pi(model, v_val, y_val)
+    print(
+        'fit error %',
+        model.rms_error_percent,
+        model.max_error_percent,
+        'held-out %',
+        check.rms_error_percent,
+        check.max_error_percent,
+        'thresholds',
+        model.thresholds_v,
+    )
+    assert model.thresholds_v[1] == pytest.approx(5.5)
+    assert len(model.thresholds_v) == 10
+    assert check.rms_error_percent < 2.0
+    assert model.rms_error_percent < 2.0
+
+
+def test_pi_fit_with_the_true_thresholds_recovers_the_weights():
+    v_fit = slow_sine(55.0, 4000, 2)
+    y_fit, p = our_hysteresis(v_fit)
+    model = identify.fit_pi_hysteresis(v_fit, y_fit, thresholds_v=p.hysteresis_thresholds_v)
+    print('weights', model.weights_m_per_v, 'linear', model.linear_gain_m_per_v)
+    # Threshold 0 is the identity: only a0 + a_1 is identifiable, reported as the linear term.
+    assert model.weights_m_per_v[0] == 0.0
+    assert model.linear_gain_m_per_v == pytest.approx(
+        p.hysteresis_linear_gain_m_per_v + p.hysteresis_weights_m_per_v[0], rel=0.05
+    )
+    np.testing.assert_allclose(
+        model.weights_m_per_v[1:], p.hysteresis_weights_m_per_v[1:], rtol=0.05
+    )
+    assert model.rms_error_percent < 0.01
+    fields = model.plant_fields()
+    assert fields['hysteresis_thresholds_v'] == list(p.hysteresis_thresholds_v[1:])
+
+
+def test_pi_refuses_odd_input():
+    with pytest.raises(ValueError, match='thresholds_v\\[1\\]'):
+        identify.fit_pi_hysteresis([0.0, 1.0, 0.0], [0.0, 1.0, 0.5], thresholds_v=[1.0, 0.5])
+    with pytest.raises(ValueError, match='y_m'):
+        identify.fit_pi_hysteresis([0.0, 1.0, 0.0], [1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match='equal length'):
+        identify.validate_pi(None, [0.0, 1.0], [0.0])

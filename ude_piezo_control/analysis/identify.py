@@ -23,9 +23,14 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     'FrequencyResponse',
+    'PIModel',
+    'PIValidation',
     'ResonanceFit',
+    'fit_pi_hysteresis',
     'fit_resonance',
     'frequency_response',
+    'play_operator',
+    'validate_pi',
     'zoh_resonance_response',
 ]
 
@@ -409,3 +414,217 @@ def fit_resonance(
         n,
         ts,
     )
+
+
+# --------------------------------------------------------------------------- PI hysteresis
+def play_operator(v_v: ArrayLike, threshold_v: float) -> NDArray[np.float64]:
+    """Output of one rate-independent play (backlash) operator, starting at 0.
+
+    Parameters
+    ----------
+    v_v
+        Input samples v_k, V.
+    threshold_v
+        Threshold r >= 0, V.
+
+    Returns
+    -------
+    numpy.ndarray
+        w_k = max(v_k - r, min(v_k + r, w_{k-1})) with w_{-1} = 0, V.
+    """
+    v = np.asarray(v_v, dtype=np.float64)
+    r = float(threshold_v)
+    out = np.empty(v.size)
+    w = 0.0
+    for k, x in enumerate(v.tolist()):
+        w = max(x - r, min(x + r, w))
+        out[k] = w
+    return out
+
+
+@dataclass(frozen=True)
+class PIModel:
+    """A rate-independent Prandtl-Ishlinskii model y = a0 v + sum_i a_i F_{r_i}[v].
+
+    Attributes
+    ----------
+    thresholds_v
+        Thresholds r_i of the play operators, V (ascending).
+    weights_m_per_v
+        Weights a_i >= 0, m/V (non-negative least squares may leave some at 0).
+    linear_gain_m_per_v
+        The linear term a0 >= 0, m/V.
+    rms_error_percent, max_error_percent
+        RMS and largest prediction error on the fitting record, % of its peak-to-peak.
+    """
+
+    thresholds_v: tuple[float, ...]
+    weights_m_per_v: tuple[float, ...]
+    linear_gain_m_per_v: float
+    rms_error_percent: float
+    max_error_percent: float
+
+    def predict(self, v_v: ArrayLike) -> NDArray[np.float64]:
+        """Model output for the input ``v_v`` (V) from operators at rest at 0, m."""
+        v = np.asarray(v_v, dtype=np.float64)
+        y = self.linear_gain_m_per_v * v
+        for r, a in zip(self.thresholds_v, self.weights_m_per_v):
+            if a != 0.0:
+                y = y + a * play_operator(v, r)
+        out: NDArray[np.float64] = y
+        return out
+
+    def plant_fields(self) -> dict[str, object]:
+        """The model as the hysteresis fields of a plant section (zero weights dropped).
+
+        Our plant requires every weight > 0, so operators NNLS set to 0 are left out.
+        """
+        keep = [i for i, a in enumerate(self.weights_m_per_v) if a > 0.0]
+        return {
+            'hysteresis_thresholds_v': [self.thresholds_v[i] for i in keep],
+            'hysteresis_weights_m_per_v': [self.weights_m_per_v[i] for i in keep],
+            'hysteresis_linear_gain_m_per_v': self.linear_gain_m_per_v,
+        }
+
+
+@dataclass(frozen=True)
+class PIValidation:
+    """Prediction error of a PI model on a record.
+
+    Attributes
+    ----------
+    rms_error_percent, max_error_percent
+        RMS and largest |y_predicted - y|, % of the record's peak-to-peak.
+    peak_to_peak_m
+        Peak-to-peak of the measured record, m.
+    """
+
+    rms_error_percent: float
+    max_error_percent: float
+    peak_to_peak_m: float
+
+
+def _check_record(v_v: ArrayLike, y_m: ArrayLike) -> tuple[NDArray[np.float64], ...]:
+    v = np.asarray(v_v, dtype=np.float64)
+    y = np.asarray(y_m, dtype=np.float64)
+    if v.ndim != 1 or y.ndim != 1 or v.size != y.size or v.size < 2:
+        raise ValueError(
+            f'v_v and y_m: need two 1-D records of equal length >= 2, got {v.shape}, {y.shape}'
+        )
+    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(y))):
+        raise ValueError('v_v, y_m: records hold non-finite samples')
+    if np.ptp(y) == 0.0:
+        raise ValueError('y_m: the displacement is constant (peak-to-peak 0)')
+    return v, y
+
+
+def _errors(pred: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float, float, float]:
+    ptp = float(np.ptp(y))
+    e = pred - y
+    return (
+        100.0 * float(np.sqrt(np.mean(e * e))) / ptp,
+        100.0 * float(np.max(np.abs(e))) / ptp,
+        ptp,
+    )
+
+
+def fit_pi_hysteresis(
+    v_v: ArrayLike,
+    y_m: ArrayLike,
+    *,
+    thresholds_v: ArrayLike | None = None,
+    n_operators: int = 10,
+) -> PIModel:
+    """Fit rate-independent Prandtl-Ishlinskii weights by non-negative least squares.
+
+    Parameters
+    ----------
+    v_v
+        Input voltage record, V, starting from rest (operators at 0): the voltage the model is
+        referred to (the piezo voltage, or the amplifier input with its gain in the weights).
+    y_m
+        Displacement record, m, slow enough that the dynamics do not shape the loop.
+    thresholds_v
+        Thresholds to use, V (>= 0, ascending); default ``n_operators`` thresholds
+        r_i = i P / (2 n), i = 0 .. n - 1, with P the input's peak-to-peak (an operator with
+        r >= P / 2 only ever moves on the first rise, so the grid stops below it).
+    n_operators
+        Size of the default grid (threshold 0 included).
+
+    Returns
+    -------
+    PIModel
+        Thresholds, weights, linear gain and the error on the fitting record in % of its
+        peak-to-peak.
+
+    Raises
+    ------
+    ValueError
+        On records of different length, non-finite values, a constant record or bad thresholds.
+
+    Notes
+    -----
+    Regressors: v itself (the linear term a0) and one play operator per positive threshold,
+    solved by ``scipy.optimize.nnls`` with every coefficient >= 0 (a PI model with negative
+    weights is not monotone). A play operator of threshold 0 is the identity, the same
+    regressor as the linear term, so a zero threshold gets weight 0 and its share is in
+    ``linear_gain_m_per_v`` (only the sum a0 + a_(r=0) is identifiable from any data).
+    Columns are scaled to unit norm before the solve so volts and metres do not matter.
+    """
+    from scipy.optimize import nnls
+
+    v, y = _check_record(v_v, y_m)
+    if thresholds_v is None:
+        if n_operators < 1:
+            raise ValueError(f'n_operators = {n_operators}: must be >= 1')
+        span = float(np.ptp(v))
+        if span == 0.0:
+            raise ValueError('v_v: the input is constant, no loop to fit')
+        r = np.arange(n_operators) * span / (2.0 * n_operators)
+    else:
+        r = np.atleast_1d(np.asarray(thresholds_v, dtype=np.float64))
+        if r.ndim != 1 or r.size == 0:
+            raise ValueError(f'thresholds_v: need a non-empty 1-D list, got shape {r.shape}')
+        for i in range(r.size):
+            if not (math.isfinite(r[i]) and r[i] >= 0.0):
+                raise ValueError(f'thresholds_v[{i}] = {r[i]!r}: must be finite and >= 0')
+            if i and r[i] <= r[i - 1]:
+                raise ValueError(
+                    f'thresholds_v[{i}] = {r[i]!r}: must be > thresholds_v[{i - 1}] = {r[i - 1]!r}'
+                )
+    positive = [i for i in range(r.size) if r[i] > 0.0]
+    columns = [v] + [play_operator(v, r[i]) for i in positive]
+    a = np.column_stack(columns)
+    norms = np.linalg.norm(a, axis=0)
+    norms[norms == 0.0] = 1.0
+    coef, _ = nnls(a / norms, y)
+    coef = coef / norms
+    weights = np.zeros(r.size)
+    weights[positive] = coef[1:]
+    model = PIModel(
+        tuple(float(x) for x in r), tuple(float(x) for x in weights), float(coef[0]), 0.0, 0.0
+    )
+    rms, peak, _ = _errors(model.predict(v), y)
+    return PIModel(model.thresholds_v, model.weights_m_per_v, model.linear_gain_m_per_v, rms, peak)
+
+
+def validate_pi(model: PIModel, v_v: ArrayLike, y_m: ArrayLike) -> PIValidation:
+    """Prediction error of a PI model on a record not used to fit it.
+
+    Parameters
+    ----------
+    model
+        A model from :func:`fit_pi_hysteresis`.
+    v_v
+        Input voltage record, V, starting from rest (operators at 0).
+    y_m
+        Measured displacement, m.
+
+    Returns
+    -------
+    PIValidation
+        RMS and largest error in % of this record's peak-to-peak, and the peak-to-peak (m).
+    """
+    v, y = _check_record(v_v, y_m)
+    rms, peak, ptp = _errors(model.predict(v), y)
+    return PIValidation(rms, peak, ptp)
