@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from . import __version__
@@ -289,6 +290,55 @@ def cmd_excite(args: argparse.Namespace) -> int:
         )
         print('recorded: ' + ', '.join(f'{k} {v}' for k, v in out['recorded'].items()))
         print(f'bag: {bag}')
+    return 0
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    """Models of the stage from identification bags (resonance, PI hysteresis)."""
+    import yaml
+
+    from .analysis.identify_runs import identify_bags, plant_section
+    from .bag.errors import BagError
+
+    try:
+        result = identify_bags(args.bags)
+    except BagError as exc:
+        sys.stderr.write(f'ude-piezo identify: error: {exc}\n')
+        return 2
+    if args.write_config:
+        sec = plant_section(result)
+        if not sec:
+            sys.stderr.write('ude-piezo identify: error: nothing identified to write\n')
+            return 2
+        Path(args.write_config).write_text(
+            '# Identified by ude-piezo identify from: '
+            + ', '.join(b['path'] for b in result['bags'])
+            + '\n'
+            + yaml.safe_dump({'piezo_plant': {'ros__parameters': sec}}, sort_keys=False)
+        )
+        result['config'] = args.write_config
+    if args.json:
+        print_json(result)
+        return 0
+    lin, hyst, val = result['linear'], result['hysteresis'], result['validation']
+    if lin:
+        lo, hi = lin['natural_frequency_ci_hz']
+        print(
+            f'resonance {lin["natural_frequency_hz"]:.1f} Hz ({lo:.1f}..{hi:.1f}), damping '
+            f'{lin["damping_ratio"]:.4f}, gain {lin["static_gain_m_per_v"] * 1e6:.4g} um/V, '
+            f'delay {lin["delay_s"] * 1e6:.2f} us; fit {lin["fit_rms_error_db"]:.2f} dB RMS over '
+            f'{lin["band_hz"][0]:g}..{lin["band_hz"][1]:g} Hz'
+        )
+    if hyst:
+        print(
+            f'PI hysteresis: {len(hyst["hysteresis_weights_m_per_v"])} operators, fit error '
+            f'{hyst["fit_rms_error_percent"]:.3g} % RMS of p-p'
+            + (f', on {val["bag"]}: {val["rms_error_percent"]:.3g} % RMS' if val else '')
+        )
+    for note in result['notes']:
+        print(f'note: {note}')
+    if args.write_config:
+        print(f'plant section written to {args.write_config}')
     return 0
 
 
@@ -629,6 +679,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="ROS_DOMAIN_ID for this run (default: the environment's)",
     )
     p.set_defaults(func=cmd_excite)
+
+    p = sub.add_parser(
+        'identify',
+        help='the stage model from identification bags (resonance, PI hysteresis)',
+        description=(
+            'From bags with /voltage and /displacement (ude-piezo excite, or any producer: '
+            'paired by time otherwise): the H1 frequency response with coherence and a ZOH '
+            'resonance fit (natural frequency, damping, gain, delay, ~95 %% intervals, fit '
+            'error in dB) from a broadband record; PI hysteresis weights by NNLS from a slow '
+            'sine record (in the recorded volts), validated on a second one. '
+            '--write-config writes a piezo_plant section (ude-piezo simulate --config FILE). '
+            'See ude_piezo_control/analysis/identify_runs.py.'
+        ),
+    )
+    p.add_argument('bags', nargs='+', metavar='BAG', help='bag directories or .mcap files')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument(
+        '--write-config', metavar='FILE', help='write the identified piezo_plant section'
+    )
+    p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser(
         'design',

@@ -15,6 +15,9 @@ FORBIDDEN = ('rclpy', 'matplotlib', 'std_msgs')
         'ude_piezo_control.core.kernel',
         'ude_piezo_control.analysis.linear',
         'ude_piezo_control.analysis.metrics',
+        'ude_piezo_control.analysis.identify',
+        'ude_piezo_control.analysis.identify_runs',
+        'ude_piezo_control.core.excitation',
         'ude_piezo_control.config',
     ],
 )
