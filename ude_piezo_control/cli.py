@@ -301,7 +301,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from .bag.errors import BagError
 
     try:
-        result = identify_bags(args.bags)
+        result = identify_bags(args.bags, plots_dir=args.plots)
     except BagError as exc:
         sys.stderr.write(f'ude-piezo identify: error: {exc}\n')
         return 2
@@ -339,6 +339,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(f'note: {note}')
     if args.write_config:
         print(f'plant section written to {args.write_config}')
+    for path in result.get('plots', []):
+        print(f'figure: {path}')
     return 0
 
 
@@ -697,6 +699,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument(
         '--write-config', metavar='FILE', help='write the identified piezo_plant section'
+    )
+    p.add_argument(
+        '--plots',
+        metavar='DIR',
+        help='write bode.png (response, coherence, fit) and hysteresis.png (loops) into DIR',
     )
     p.set_defaults(func=cmd_identify)
 

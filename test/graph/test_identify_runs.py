@@ -121,3 +121,19 @@ def test_a_foreign_bag_without_run_info_pairs_by_log_time(tmp_path):
     assert res['bags'][0]['sample_period_s'] == pytest.approx(ts)
     assert res['linear']['natural_frequency_hz'] == pytest.approx(2900.0, rel=0.03)
     assert res['hysteresis'] is None and res['linear'] is not None
+
+
+def test_identify_plots_the_response_and_the_loops(bags, tmp_path):
+    r = subprocess.run(
+        CLI
+        + ['identify', str(bags['multisine']), str(bags['sine_a'])]
+        + ['--plots', str(tmp_path / 'figs')],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    for name in ('bode.png', 'hysteresis.png'):
+        png = tmp_path / 'figs' / name
+        assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' and png.stat().st_size > 20_000
+        assert f'figure: {png}' in r.stdout

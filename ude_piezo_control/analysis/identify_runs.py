@@ -101,7 +101,7 @@ def _guess_signal(u: FloatArray, ts: float) -> str:
     return 'sine' if f[k] < 100.0 and share > 0.5 else 'broadband'
 
 
-def _linear(rec: dict[str, Any]) -> dict[str, Any]:
+def _linear(rec: dict[str, Any], plots: list[Any] | None = None) -> dict[str, Any]:
     u, y, ts = rec['u_v'], rec['y_m'], rec['sample_period_s']
     exc = rec['excitation'] or {}
     band = None
@@ -126,6 +126,8 @@ def _linear(rec: dict[str, Any]) -> dict[str, Any]:
         band_hz=band,
         window_enbw_bins=resp.window_enbw_bins,
     )
+    if plots is not None:
+        plots.append(('bode', resp, fit))
     return {
         'bag': rec['path'],
         'natural_frequency_hz': fit.natural_frequency_hz,
@@ -143,9 +145,16 @@ def _linear(rec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def identify_bags(paths: Sequence[str | Path]) -> dict[str, Any]:
-    """The linear and hysteresis models the bags support (module notes); JSON-able."""
+def identify_bags(
+    paths: Sequence[str | Path], plots_dir: str | Path | None = None
+) -> dict[str, Any]:
+    """The linear and hysteresis models the bags support (module notes); JSON-able.
+
+    ``plots_dir``: also write ``bode.png`` (measured response, coherence and the fit) and
+    ``hysteresis.png`` (measured and predicted loops) there; their paths go to ``plots``.
+    """
     records = [read_record(p) for p in paths]
+    plots: list[Any] | None = [] if plots_dir is not None else None
     broadband = [r for r in records if r['signal'] in (*BROADBAND, 'broadband')]
     sines = [r for r in records if r['signal'] == 'sine']
     out: dict[str, Any] = {
@@ -159,7 +168,7 @@ def identify_bags(paths: Sequence[str | Path]) -> dict[str, Any]:
             }
             for r in records
         ],
-        'linear': _linear(broadband[0]) if broadband else None,
+        'linear': _linear(broadband[0], plots) if broadband else None,
         'hysteresis': None,
         'validation': None,
         'notes': [],
@@ -175,6 +184,8 @@ def identify_bags(paths: Sequence[str | Path]) -> dict[str, Any]:
             'fit_max_error_percent': model.max_error_percent,
             'volts': 'amplifier input (the amplifier gain is inside the weights)',
         }
+        if plots is not None:
+            plots.append(('loop', sines, model))
         if len(sines) > 1:
             v = validate_pi(model, sines[1]['u_v'], sines[1]['y_m'])
             out['validation'] = {
@@ -186,6 +197,10 @@ def identify_bags(paths: Sequence[str | Path]) -> dict[str, Any]:
             out['notes'].append('one slow-sine record: the PI model is not validated')
     else:
         out['notes'].append('no slow-sine record: the hysteresis is not identified')
+    if plots_dir is not None and plots is not None:
+        from .identify_figures import write_figures
+
+        out['plots'] = [str(x) for x in write_figures(plots, Path(plots_dir))]
     return out
 
 
