@@ -169,6 +169,15 @@ def _add_run_options(p: argparse.ArgumentParser, default_duration: float) -> Non
     p.add_argument('--json', action='store_true', help='print one JSON object instead of a table')
 
 
+def _add_domain_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        '--domain-id',
+        type=domain_id_arg,
+        metavar='N',
+        help="ROS_DOMAIN_ID for this run (default: the environment's)",
+    )
+
+
 def _config_from(args: argparse.Namespace) -> Any:
     from .config import build_config
 
@@ -264,12 +273,13 @@ def excitation_from(args: argparse.Namespace, cfg: Any) -> Any:
 
 def cmd_excite(args: argparse.Namespace) -> int:
     """Drive the simulated stage open loop with an excitation and record it."""
+    from .config import default_bag_dir
     from .nodes.experiment import excite_run
     from .nodes.graph import GraphError, RunInterrupted, stop_on_signals
 
     cfg = _config_from(args)
     exc = excitation_from(args, cfg)
-    bag = args.bag or default_bag_dir_named('excite')
+    bag = args.bag or default_bag_dir(prefix='excite')
     try:
         with stop_on_signals():
             out = excite_run(cfg, exc, args.duration, bag_dir=bag, domain_id=args.domain_id)
@@ -342,13 +352,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
     for path in result.get('plots', []):
         print(f'figure: {path}')
     return 0
-
-
-def default_bag_dir_named(prefix: str) -> str:
-    """A fresh ``runs/<prefix>-<time>`` directory name."""
-    from .config import default_bag_dir
-
-    return default_bag_dir().replace('/run-', f'/{prefix}-', 1)
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
@@ -632,12 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
         help='bag directory to record into (default: a new runs/run-<time>)',
     )
     p.add_argument('--no-bag', action='store_true', help='do not record')
-    p.add_argument(
-        '--domain-id',
-        type=domain_id_arg,
-        metavar='N',
-        help="ROS_DOMAIN_ID for this run (default: the environment's)",
-    )
+    _add_domain_option(p)
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser(
@@ -674,12 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         '--bag', metavar='DIR', help='bag directory (default: a new runs/excite-<time>)'
     )
-    p.add_argument(
-        '--domain-id',
-        type=domain_id_arg,
-        metavar='N',
-        help="ROS_DOMAIN_ID for this run (default: the environment's)",
-    )
+    _add_domain_option(p)
     p.set_defaults(func=cmd_excite)
 
     p = sub.add_parser(

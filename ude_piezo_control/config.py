@@ -307,13 +307,13 @@ __all__ = [
 ]
 
 
-def default_bag_dir(root: str = 'runs') -> str:
-    """A fresh timestamped bag directory under ``root`` (never an existing one)."""
+def default_bag_dir(root: str = 'runs', prefix: str = 'run') -> str:
+    """A fresh ``<root>/<prefix>-<time>`` bag directory (never an existing one)."""
     import datetime
     import os
 
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
-    base = os.path.join(root, f'run-{stamp}')
+    base = os.path.join(root, f'{prefix}-{stamp}')
     path, i = base, 1
     while os.path.exists(path):
         i += 1

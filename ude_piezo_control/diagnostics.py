@@ -113,9 +113,8 @@ def _deserialize(payload: bytes) -> Any:
 
 
 def rows_in(payload: bytes) -> int:
-    """Samples in one diagnostics message (its ``layout.dim[0].size``)."""
-    dims = _deserialize(bytes(payload)).layout.dim
-    return int(dims[0].size) if dims else 0
+    """Samples in one diagnostics message (its rows; ValueError if not one of ours)."""
+    return int(decode_block(payload).shape[0])
 
 
 def decode_block(payload: bytes, i: int = 0) -> NDArray[np.float64]:

@@ -715,6 +715,42 @@ def clock_ns(payload: bytes) -> int:
     return int(c.sec) * 1_000_000_000 + int(c.nanosec)
 
 
+class ClockTicks:
+    """Lockstep /clock ticks as sample indices, for the nodes that answer every tick.
+
+    Each tick must be the next sample, t_k = k T_s from k = 0; the last tick again is the
+    plant's re-tick after a stall (counted in ``repeated``, already answered).
+    """
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        #: The last sample answered (None before the first tick).
+        self.last: int | None = None
+        self.repeated = 0
+
+    def next(self, time_ns: int) -> int | None:
+        """The sample of the tick at ``time_ns``, or None for a re-tick of the last one.
+
+        Raises
+        ------
+        ValueError
+            The tick is neither (another sample period, or a tick lost); the message says which
+            sample was expected.
+        """
+        k, rem = divmod(time_ns, self.period_ns)
+        expected = 0 if self.last is None else self.last + 1
+        if rem == 0 and k == expected - 1:
+            self.repeated += 1
+            return None
+        if rem or k != expected:
+            raise ValueError(
+                f'clock tick t = {time_ns} ns is not sample {expected} of T_s = '
+                f'{self.period_ns} ns (k = {time_ns / self.period_ns:g})'
+            )
+        self.last = k
+        return k
+
+
 def sample_index(time_ns: int, period_ns: int) -> int | None:
     """k with t = k T_s exactly, or None when t is not on the sample grid."""
     k, rem = divmod(time_ns, period_ns)

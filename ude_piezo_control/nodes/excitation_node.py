@@ -20,6 +20,7 @@ import numpy as np
 from ..core.errors import ParameterError
 from ..core.excitation import Excitation, ExcitationParameters
 from .common import (
+    ClockTicks,
     GatedPublisher,
     check_overrides,
     clock_ns,
@@ -59,7 +60,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             self.errors: list[str] = []
             self.finished = False
             self.exit_code = 0
-            self._next_k = 0
+            self.ticks = ClockTicks(self.period_ns)
             self._block_start = -1
             self._values: list[float] = []
             self._msg = Float64()
@@ -88,18 +89,16 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
         def _on_clock(self, msg: bytes) -> None:
             if self.finished:
                 return
-            t = clock_ns(msg)
-            k, rem = divmod(t, self.period_ns)
-            if rem == 0 and k == self._next_k - 1:
-                return  # the plant re-ticked after a stall: already answered
-            if rem or k != self._next_k:
+            try:
+                k = self.ticks.next(clock_ns(msg))
+            except ValueError as exc:
                 self._fail(
-                    f'clock tick t = {t} ns is not sample {self._next_k} of T_s = '
-                    f'{self.period_ns} ns: the plant and the excitation disagree on the '
-                    'sample period, or a tick was lost'
+                    f'{exc}: the plant and the excitation disagree on the sample period, or a '
+                    'tick was lost'
                 )
                 return
-            self._next_k = k + 1
+            if k is None:
+                return  # the plant re-ticked after a stall: already answered
             self._msg.data = self.value_at(k)
             self.pub.publish(self._msg)
             self.published += 1

@@ -256,7 +256,6 @@ class SignalStream:
         self._ym = array('d')
         self.diagnostics_samples = 0
         self.blocks = 0
-        self.fed = 0
         self.problems: list[str] = []
         self.clock_resends = 0
         self._clock_backwards = 0
@@ -311,7 +310,6 @@ class SignalStream:
         self.accumulator.update(*arrays)
         for a in (r, y, u, self._ym):
             del a[:n]
-        self.fed += n
 
     def update(self) -> int:
         """Samples of diagnostics received (for the recorded-counts check)."""

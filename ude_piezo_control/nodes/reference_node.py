@@ -24,6 +24,7 @@ from ..config import load_samples_csv
 from ..core.errors import ParameterError
 from ..core.reference import Reference, ReferenceParameters
 from .common import (
+    ClockTicks,
     FaultReporter,
     GatedPublisher,
     check_overrides,
@@ -67,8 +68,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             ts = self.params.sample_period_s
             self.period_ns = period_ns(ts)
             self.published = 0
-            self.last_index: int | None = None
-            self.repeated_ticks = 0
+            self.ticks = ClockTicks(self.period_ns)
             self.clipped_blocks = 0
             self.errors: list[str] = []
             self.finished = False
@@ -111,7 +111,7 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
             since = self.fault_reporter.starved.get('/clock')
             if (
                 since is None
-                or self.last_index is not None
+                or self.ticks.last is not None
                 or self.finished
                 or (time.monotonic_ns() - since) * 1e-9 <= NO_TICK_TIMEOUT_S
             ):
@@ -144,20 +144,16 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
         def _on_clock(self, msg: bytes) -> None:
             if self.finished:
                 return
-            t = clock_ns(msg)
-            k, rem = divmod(t, self.period_ns)
-            expected = 0 if self.last_index is None else self.last_index + 1
-            if rem == 0 and k == expected - 1:
-                self.repeated_ticks += 1  # the plant ticked again after a stall: answered
-                return
-            if rem or k != expected:
+            try:
+                k = self.ticks.next(clock_ns(msg))
+            except ValueError as exc:
                 self._fail(
-                    f'clock tick t = {t} ns is not sample {expected} of T_s = '
-                    f'{self.period_ns} ns (k = {t / self.period_ns:g}): the plant and '
-                    'the reference disagree on the sample period, or a tick was lost'
+                    f'{exc}: the plant and the reference disagree on the sample period, or a '
+                    'tick was lost'
                 )
                 return
-            self.last_index = k
+            if k is None:
+                return  # the plant ticked again after a stall: answered
             self._msg.data = self.value_at(k)
             self.pub.publish(self._msg)
             self.published += 1
@@ -192,8 +188,8 @@ def make_node(node_name: str = NODE_NAME, **node_kwargs: Any) -> Any:
 
         def final_report(self) -> None:
             text = f'{self.get_name()}: {self.published} samples published'
-            if self.repeated_ticks:
-                text += f', {self.repeated_ticks} repeated /clock ticks ignored'
+            if self.ticks.repeated:
+                text += f', {self.ticks.repeated} repeated /clock ticks ignored'
             if self.errors:
                 text += f'; error: {self.errors[0]}'
             sys.stderr.write(text + '\n')
