@@ -161,6 +161,9 @@ class Delivery:
     matched_at_start: int = 0
     matched_now: int = 0
     event_count: int = 0
+    #: Matches ever made (the events' total_count) by the time the first sample may go out.
+    baseline_total: int = 0
+    total_seen: int = 0
     ever_matched: bool = False
     late_joins: int = 0
     first_late_after: int | None = None
@@ -371,6 +374,7 @@ def make_node(
         def _on_matched(self, d: Delivery, info: Any) -> None:
             was_settled = d.settled
             d.matched_now = d.event_count = info.current_count
+            d.total_seen = info.total_count
             if info.current_count > 0:
                 d.ever_matched = True
             if not self.started or self.finished:
@@ -380,7 +384,12 @@ def make_node(
             left = joined - info.current_count_change
             if d.published == 0:
                 d.matched_at_start = info.current_count  # nothing missed yet
+                d.baseline_total = max(d.baseline_total, info.total_count)
                 return
+            # Late: matches beyond those made before the first sample. Counted from the totals,
+            # not from this event's change: the event of a match made before the start can
+            # arrive after it (a loaded machine), and is no late join.
+            joined = max(0, info.total_count - d.baseline_total - d.late_joins)
             if joined > 0:
                 d.late_joins += joined
                 if d.first_late_after is None:
@@ -443,6 +452,10 @@ def make_node(
                     for d, pub in self._all():
                         d.matched_at_start = d.matched_now = pub.get_subscription_count()
                         d.ever_matched = d.matched_at_start > 0
+                        # Matches present now whose events have not arrived yet are no late
+                        # joins either.
+                        pending = max(0, d.matched_at_start - d.event_count)
+                        d.baseline_total = d.total_seen + pending
                         self._count_best_effort(d, pub)
                 elif (
                     match_timeout_s is not None
