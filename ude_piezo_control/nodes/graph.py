@@ -315,6 +315,15 @@ class SignalStream:
         """Samples of diagnostics received (for the recorded-counts check)."""
         return self.diagnostics_samples
 
+    def finish(self) -> None:
+        """Feed what the last block left waiting, once every count is in.
+
+        The controller's last block and the last samples' values come from different
+        publishers: the block may arrive before the final ``/voltage``, and nothing after it
+        would hand those samples on.
+        """
+        self.feed()
+
     @property
     def foreign_clock(self) -> str | None:
         """Why /clock shows another publisher, or None."""
@@ -574,6 +583,7 @@ def _run_in_process(
             )
             problems = _check_counts(_sample_counts(rec, diag), steps, plant.stall_resends)
             if stream is not None:
+                stream.finish()
                 problems += stream.problems
         else:
             published = {
@@ -749,6 +759,7 @@ def _run_processes(
             if foreign:
                 problems.append(foreign)
             if stream is not None:
+                stream.finish()
                 problems += stream.problems
         else:
             # Wall clock: the plant publishes exactly `steps` samples; the other counts are
