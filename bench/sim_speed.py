@@ -77,7 +77,7 @@ def kernel_only(pm, cd, ref, steps):
             out.disturbance_estimate[a:b],
             out.unsaturated_command_v[a:b],
         )
-        _run_compiled(loop, out.reference_m[a:b], none, none, outs)
+        _run_compiled(loop, out.reference_m[a:b], none, none, none, outs)
     return time.perf_counter() - t0
 
 

@@ -266,3 +266,54 @@ def test_sample_period_mismatch_is_an_error():
     bad = BaselineDesign('pid', d.pid.replace(sample_period_s=2e-5))
     with pytest.raises(ValueError, match='sample_period_s'):
         simulate_baseline(plant, bad, Sine(100.0), steps=10)
+
+
+# --- the PID as a controller of the contract ----------------------------------------------------
+
+
+def _realisation_response(z, zk):
+    m = zk * np.eye(z.order) - z.phi
+    ky = z.c @ np.linalg.solve(m, z.gamma_y) + z.d_y
+    kv = z.c @ np.linalg.solve(m, z.gamma_v) + z.d_v
+    return complex(ky), complex(kv)
+
+
+@pytest.mark.parametrize('rule', [ziegler_nichols_pid, ziegler_nichols_pi])
+def test_pid_realisation_is_the_textbook_discrete_pid(rule):
+    """U/E of the realisation = K_p + K_i / (z - 1) + b_d (z - 1) / (z - a_d), by hand.
+
+    The module's difference equations in the z domain: I = K_i E / (z - 1) (forward Euler),
+    D = b_d (1 - z^-1) E / (1 - a_d z^-1). The y path is the negative of the r path (pure
+    error feedback: v = r, and y_m does not act).
+    """
+    pid, _ = rule(preset('default'))
+    kp, ki, ad, bd, _ = pid.coefficients()
+    z = pid.realisation()
+    assert z.v_ym == 0.0 and z.v_r == 1.0 and z.estimate == (0.0,) * 5
+    for f in (10.0, 500.0, 3000.0, 20000.0):
+        zk = np.exp(2j * np.pi * f * pid.sample_period_s)
+        ky, kv = _realisation_response(z, zk)
+        want = kp + ki / (zk - 1.0) + bd * (zk - 1.0) / (zk - ad)
+        assert kv == pytest.approx(want, rel=1e-10)
+        assert ky == pytest.approx(-want, rel=1e-10)
+
+
+def test_pid_step_response_matches_python_control():
+    """The unsaturated PID stepped by the contract's stepper = python-control's forced response
+    of the hand-written discrete transfer function K_p + K_i/(z-1) + b_d (z-1)/(z-a_d)."""
+    import control as ct
+
+    from ude_piezo_control.baselines import PIDController
+
+    pid, _ = ziegler_nichols_pid(preset('default'))
+    pid = pid.replace(voltage_min_v=-1e5, voltage_max_v=1e5)  # no saturation
+    kp, ki, ad, bd, _ = pid.coefficients()
+    ts = pid.sample_period_s
+    zv = ct.tf([1.0, 0.0], [1.0], ts)
+    c = kp + ki / (zv - 1) + bd * (zv - 1) / (zv - ad)
+    rng = np.random.default_rng(5)
+    e = rng.normal(size=400) * 1e-7
+    _, u_ct = ct.forced_response(c, T=np.arange(e.size) * ts, U=e)
+    ctrl = PIDController(pid)
+    u = np.array([ctrl.update(float(x), 0.0) for x in e])
+    np.testing.assert_allclose(u, u_ct, rtol=1e-9, atol=1e-12 * np.max(np.abs(u)))

@@ -1,9 +1,12 @@
-"""Compiled closed-loop kernel (numba): plant, UDE controller and sensor fused in one loop.
+"""Compiled closed-loop kernel (numba): plant, controller and sensor fused in one loop.
 
-It performs exactly the floating-point operations of the plain-Python steppers
-(:class:`~ude_piezo_control.core.plant.Plant`, :class:`~ude_piezo_control.core.ude.UDEController`)
-in the same order, so both give the same sequences (the tests check it). The loop state lives
-in arrays that the caller owns, so a long run can be computed in chunks that continue exactly.
+The controller is any :class:`~ude_piezo_control.core.controller.LinearRealisation` (the UDE's
+designs and every baseline), so this is the one compiled loop of the package. It performs
+exactly the floating-point operations of the plain-Python steppers
+(:class:`~ude_piezo_control.core.plant.Plant`,
+:class:`~ude_piezo_control.core.controller.LinearController`) in the same order, so both
+give the same sequences (the tests check it). The loop state lives in arrays that the caller
+owns, so a long run can be computed in chunks that continue exactly.
 
 Speed (``bench/sim_speed.py``): the matrices, gains and thresholds arrive as tuples, so the
 kernel is compiled once per model size (plant order, controller order, number of play
@@ -36,6 +39,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     r,
     noise,
     disturbance,
+    feedforward,
     p_phi,
     p_gamma,
     p_c,
@@ -59,11 +63,13 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     ref_phi,
     ref_g0,
     ref_g1,
-    a,
-    b,
-    am,
-    bm,
-    k,
+    v_ym,
+    v_r,
+    h_m,
+    h_r,
+    h_e,
+    h_y,
+    h_u,
     umin,
     umax,
     px_io,
@@ -89,8 +95,9 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     which the first ``nop`` are real (a model without operators passes one placeholder each,
     never read: numba cannot index an empty tuple); ``c_phi`` (m * m), ``c_gy``, ``c_gv``,
     ``c_c``, ``c_aw`` (m) of the controller. ``noise`` empty: no sensor noise;
-    ``disturbance`` empty: none. ``out_ytrue``, ``out_dhat`` and ``out_uraw`` empty: not
-    written (the other four outputs always are).
+    ``disturbance`` empty: none; ``feedforward`` (f_k of
+    :mod:`~ude_piezo_control.core.controller`) empty: none. ``out_ytrue``, ``out_dhat`` and
+    ``out_uraw`` empty: not written (the other four outputs always are).
 
     State arrays (updated in place): ``px_io`` plant states, ``pw_io`` play operators,
     ``pv_io[0]`` previous piezo voltage, ``pi_io[0]`` PI started flag, ``pi_io[1]`` DAC queue
@@ -120,6 +127,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     delay = dbuf.size
     has_noise = noise.size > 0
     has_dist = disturbance.size > 0
+    has_ff = feedforward.size > 0
     full = out_ytrue.size > 0
     for s in range(r.size):
         # --- sensor: y_k
@@ -134,10 +142,12 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         # --- controller: u_k from r_k, y_k
         rk = r[s]
         ym = ref_phi * ym_prev + ref_g0 * r_prev + ref_g1 * rk
-        v = (k - am) * ym + bm * rk
+        v = v_ym * ym + v_r * rk
         u = d_y * y + d_v * v
         for i in range(m):
             u += c_c[i] * cx[i]
+        if has_ff:
+            u += feedforward[s]
         cmd = min(max(u, umin), umax)
         excess = cmd - u
         new_c = cx
@@ -163,7 +173,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         if full:
             out_ytrue[s] = ytrue
             out_uraw[s] = u
-            out_dhat[s] = -am * ym + bm * rk + k * e + a * y - b * u
+            out_dhat[s] = h_m * ym + h_r * rk + h_e * e + h_y * y + h_u * u
         # --- plant: DAC queue, amplifier, hysteresis, linear stage
         ua = min(max(cmd, vmin), vmax)
         if delay > 0:

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .controller import LinearController, LinearRealisation
 from .errors import ParameterError
 from .plant import NoiseSource, Plant, PlantModel, PlantParameters
 from .reference import Reference
@@ -28,6 +29,10 @@ from .ude import ControllerParameters, DiscreteUDE, UDEController
 FloatArray = NDArray[np.float64]
 Engine = Literal['compiled', 'python']
 ReferenceLike = Reference | Callable[[FloatArray], FloatArray]
+#: A controller for the loop: a UDE parameter set or design, any parameter set with a
+#: ``realisation()`` (the baselines' :class:`~ude_piezo_control.baselines.pid.PIDParameters`),
+#: or the realisation itself.
+ControllerLike = ControllerParameters | DiscreteUDE | LinearRealisation | Any
 
 #: Samples per kernel call: a chunk's reference, noise and outputs stay in the cache.
 CHUNK = 16384
@@ -75,19 +80,38 @@ def signal_buffers(steps: int, sample_period_s: float, full: bool = True) -> Sim
     return SimulationResult(sample_period_s, r, y, yt, u, ur, ym, e, dh, np.zeros(0))
 
 
+def realise(controller: ControllerLike) -> tuple[LinearRealisation, DiscreteUDE | None]:
+    """The controller's :class:`LinearRealisation` (and its UDE design, if it is a UDE)."""
+    if isinstance(controller, ControllerParameters):
+        controller = controller.discretise()
+    if isinstance(controller, DiscreteUDE):
+        return controller.realisation(), controller
+    if isinstance(controller, LinearRealisation):
+        return controller, None
+    make = getattr(controller, 'realisation', None)
+    if make is None:
+        raise ParameterError(
+            'controller', type(controller).__name__, 'is not a controller of the contract'
+        )
+    z = make()
+    if not isinstance(z, LinearRealisation):
+        raise ParameterError('controller', type(controller).__name__, 'realisation() is not one')
+    return z, None
+
+
 def _as_models(
-    plant: PlantParameters | PlantModel, controller: ControllerParameters | DiscreteUDE
-) -> tuple[PlantModel, DiscreteUDE]:
+    plant: PlantParameters | PlantModel, controller: ControllerLike
+) -> tuple[PlantModel, LinearRealisation, DiscreteUDE | None]:
     pm = plant.model() if isinstance(plant, PlantParameters) else plant
-    cd = controller.discretise() if isinstance(controller, ControllerParameters) else controller
-    ts_p, ts_c = pm.sample_period_s, cd.params.sample_period_s
+    z, cd = realise(controller)
+    ts_p, ts_c = pm.sample_period_s, z.sample_period_s
     if not math.isclose(ts_p, ts_c, rel_tol=1e-12, abs_tol=0.0):
         raise ParameterError(
             'sample_period_s',
             ts_c,
             f'controller and plant must share one sample period (plant: {ts_p})',
         )
-    return pm, cd
+    return pm, z, cd
 
 
 def step_count(duration_s: float, sample_period_s: float) -> int:
@@ -107,7 +131,8 @@ class ClosedLoop:
     Parameters
     ----------
     plant, controller
-        Parameter sets or already discretised models (same sample period).
+        Parameter sets or already discretised models (same sample period); the controller
+        any of the contract (:mod:`~ude_piezo_control.core.controller`).
     reference
         y_r(t), evaluated at t_k = k T_s for the samples of each chunk.
     engine
@@ -117,28 +142,29 @@ class ClosedLoop:
     def __init__(
         self,
         plant: PlantParameters | PlantModel,
-        controller: ControllerParameters | DiscreteUDE,
+        controller: ControllerLike,
         reference: ReferenceLike,
         *,
         engine: Engine = 'compiled',
     ) -> None:
         if engine not in ('compiled', 'python'):
             raise ParameterError('engine', engine, "must be 'compiled' or 'python'")
-        pm, cd = _as_models(plant, controller)
+        pm, z, cd = _as_models(plant, controller)
         self.plant_model = pm
+        self.realisation = z
+        #: The UDE design (None for other controllers).
         self.design = cd
         self.reference = reference
         self.engine: Engine = engine
         self.sample_period_s = pm.sample_period_s
         #: Samples computed so far (the next sample's index k).
         self.step_index = 0
-        self.state_max = np.zeros(cd.order + 1)
+        self.state_max = np.zeros(z.order + 1)
         if engine == 'python':
             self._plant = Plant(pm)
-            self._ctrl = UDEController(cd)
+            self._ctrl = UDEController(cd) if cd is not None else LinearController(z)
             return
         hp = pm.hysteresis
-        p = cd.params
         nop = hp.operators
         placeholder = (0.0,) if nop == 0 else ()
         self._noise = NoiseSource(pm.noise_std_m, pm.noise_seed)
@@ -156,23 +182,21 @@ class ClosedLoop:
             pm.voltage_max_v,
             pm.resolution_m,
             pm.sample_period_s,
-            _floats(cd.phi),
-            _floats(cd.gamma_y),
-            _floats(cd.gamma_v),
-            _floats(cd.c),
-            _floats(cd.gamma_aw),
-            cd.d_y,
-            cd.d_v,
-            cd.ref_phi,
-            cd.ref_gamma0,
-            cd.ref_gamma1,
-            p.model_pole_rad_s,
-            p.model_gain_m_per_v_s,
-            p.reference_model_pole_rad_s,
-            p.reference_model_gain_rad_s,
-            p.error_gain_per_s,
-            p.voltage_min_v,
-            p.voltage_max_v,
+            _floats(z.phi),
+            _floats(z.gamma_y),
+            _floats(z.gamma_v),
+            _floats(z.c),
+            _floats(z.gamma_aw),
+            z.d_y,
+            z.d_v,
+            z.ref_phi,
+            z.ref_gamma0,
+            z.ref_gamma1,
+            z.v_ym,
+            z.v_r,
+            *z.estimate,
+            z.voltage_min_v,
+            z.voltage_max_v,
         )
         self._state = (
             np.zeros(pm.order),
@@ -180,7 +204,7 @@ class ClosedLoop:
             np.zeros(1),
             np.zeros(2, dtype=np.int64),
             np.zeros(pm.delay_samples),
-            np.zeros(cd.order),
+            np.zeros(z.order),
             np.zeros(2),
             self.state_max,
         )
@@ -191,12 +215,14 @@ class ClosedLoop:
         start: int = 0,
         stop: int | None = None,
         disturbance: FloatArray | None = None,
+        feedforward: FloatArray | None = None,
     ) -> None:
         """Compute the next ``stop - start`` samples into ``out``'s arrays at [start, stop).
 
         ``out`` comes from :func:`signal_buffers` (or is any result of that shape); its empty
         arrays are not written. ``disturbance``: the additive input of the linear stage for
-        these samples (None: zero).
+        these samples (None: zero); ``feedforward``: the controller's f_k for these samples,
+        volts (None: zero).
         """
         stop = out.reference_m.size if stop is None else stop
         n = stop - start
@@ -209,6 +235,9 @@ class ClosedLoop:
         dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
         if dist.size not in (0, n):
             raise ParameterError('disturbance', f'{dist.size} samples', f'needs {n} samples')
+        ff = np.zeros(0) if feedforward is None else np.ascontiguousarray(feedforward, float)
+        if ff.size not in (0, n):
+            raise ParameterError('feedforward', f'{ff.size} samples', f'needs {n} samples')
 
         def part(x: FloatArray) -> FloatArray:
             return x[start:stop] if x.size else x
@@ -224,9 +253,9 @@ class ClosedLoop:
         )
         if self.engine == 'compiled':
             noise = self._noise.take(n) if self._noise.std != 0.0 else np.zeros(0)
-            _run_compiled(self, r, noise, dist, outs)
+            _run_compiled(self, r, noise, dist, ff, outs)
         else:
-            _run_python(self, r, dist, outs)
+            _run_python(self, r, dist, ff, outs)
         self.step_index = k0 + n
 
     @property
@@ -261,13 +290,14 @@ def _trace_memory_check(steps: int) -> None:
 
 def simulate(
     plant: PlantParameters | PlantModel,
-    controller: ControllerParameters | DiscreteUDE,
+    controller: ControllerLike,
     reference: ReferenceLike,
     duration_s: float | None = None,
     *,
     steps: int | None = None,
     engine: Engine = 'compiled',
     disturbance: FloatArray | None = None,
+    feedforward: FloatArray | None = None,
 ) -> SimulationResult:
     """Run the closed loop from rest for ``duration_s`` (or ``steps`` samples).
 
@@ -281,6 +311,8 @@ def simulate(
         ``'compiled'`` (numba kernel) or ``'python'`` (the reference steppers the nodes use).
     disturbance
         Optional additive input of the linear stage, one value per sample.
+    feedforward
+        Optional f_k of the controller (volts), one value per sample.
 
     Raises
     ------
@@ -295,14 +327,22 @@ def simulate(
         steps = step_count(duration_s, ts)
     if steps < 1:
         raise ParameterError('steps', steps, 'must be >= 1')
-    dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
-    if dist.size not in (0, steps):
-        raise ParameterError('disturbance', f'{dist.size} samples', f'needs {steps} samples')
+    extra = {}
+    for name, x in (('disturbance', disturbance), ('feedforward', feedforward)):
+        a = np.zeros(0) if x is None else np.ascontiguousarray(x, float)
+        if a.size not in (0, steps):
+            raise ParameterError(name, f'{a.size} samples', f'needs {steps} samples')
+        extra[name] = a
     _trace_memory_check(steps)
     out = signal_buffers(steps, ts)
     for start in range(0, steps, CHUNK):
         stop = min(steps, start + CHUNK)
-        loop.advance(out, start, stop, dist[start:stop] if dist.size else None)
+        loop.advance(
+            out,
+            start,
+            stop,
+            **{k: a[start:stop] if a.size else None for k, a in extra.items()},
+        )
     return SimulationResult(
         ts,
         out.reference_m,
@@ -318,7 +358,11 @@ def simulate(
 
 
 def _run_python(
-    loop: ClosedLoop, r: FloatArray, dist: FloatArray, outs: tuple[FloatArray, ...]
+    loop: ClosedLoop,
+    r: FloatArray,
+    dist: FloatArray,
+    ff: FloatArray,
+    outs: tuple[FloatArray, ...],
 ) -> None:
     plant, ctrl, smax = loop._plant, loop._ctrl, loop.state_max
     y_o, u_o, ym_o, e_o, yt_o, d_o, ur_o = outs
@@ -327,7 +371,7 @@ def _run_python(
         y = plant.measurement
         if full:
             yt_o[s] = plant.position_m
-        u = ctrl.update(float(r[s]), y)
+        u = ctrl.update(float(r[s]), y, float(ff[s]) if ff.size else 0.0)
         y_o[s] = y
         u_o[s] = u
         ym_o[s] = ctrl.reference_model
@@ -344,8 +388,9 @@ def _run_compiled(
     r: FloatArray,
     noise: FloatArray,
     dist: FloatArray,
+    ff: FloatArray,
     outs: tuple[FloatArray, ...],
 ) -> None:
     from .kernel import run_loop
 
-    run_loop(r, noise, dist, *loop._params, *loop._state, *outs)
+    run_loop(r, noise, dist, ff, *loop._params, *loop._state, *outs)

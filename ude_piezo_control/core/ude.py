@@ -72,12 +72,13 @@ the tracking error e_r = r - y beyond a bound for a time.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .controller import LinearController, LinearRealisation, reference_model_hold
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
@@ -88,9 +89,6 @@ PI = math.pi
 RATE_MIN_RAD_S, RATE_MAX_RAD_S = 1.0, 1.0e9
 #: Range of |b|, m/(V s).
 MODEL_GAIN_MIN, MODEL_GAIN_MAX = 1.0e-3, 1.0e3
-#: A command u* or a controller state (both in volts) beyond this has exploded: 4 decades
-#: beyond any amplifier input.
-EXPLODING_V = 1.0e6
 
 
 def _rate(default: float, text: str) -> Any:
@@ -365,21 +363,39 @@ class DiscreteUDE:
                 q0 = (cs - 1.0) * bc[j] - sn * bc[j + 1]
                 q1 = sn * bc[j] + (cs - 1.0) * bc[j + 1]
                 g[j], g[j + 1] = q1 / om, -q0 / om
-        am, bm = p.reference_model_pole_rad_s, p.reference_model_gain_rad_s
         # First-order hold (exact for r linear between samples), see the module notes.
-        ref_phi = math.exp(-am * ts)
-        i0 = (1.0 - ref_phi) / am
-        i1 = i0 - (1.0 - ref_phi * (1.0 + am * ts)) / (am * am * ts)
+        ref = reference_model_hold(p.reference_model_pole_rad_s, p.reference_model_gain_rad_s, ts)
         c = cont.c.copy()
         aw = anti_windup_gain(phi, c, p) if p.anti_windup else np.zeros(n)
-        return DiscreteUDE(
-            p, phi, gy, gv, c, cont.d_y, cont.d_v, ref_phi, bm * (i0 - i1), bm * i1, aw
-        )
+        return DiscreteUDE(p, phi, gy, gv, c, cont.d_y, cont.d_v, *ref, aw)
 
     @property
     def order(self) -> int:
         """Number of controller states (the reference model's y_m not counted)."""
         return int(self.phi.shape[0])
+
+    def realisation(self) -> LinearRealisation:
+        """The contract's coefficients: v = (k - a_m) y_m + b_m r, the estimate of eq. (7)."""
+        p = self.params
+        am, bm = p.reference_model_pole_rad_s, p.reference_model_gain_rad_s
+        return LinearRealisation(
+            p.sample_period_s,
+            self.phi,
+            self.gamma_y,
+            self.gamma_v,
+            self.c,
+            self.gamma_aw,
+            self.d_y,
+            self.d_v,
+            p.error_gain_per_s - am,
+            bm,
+            self.ref_phi,
+            self.ref_gamma0,
+            self.ref_gamma1,
+            p.voltage_min_v,
+            p.voltage_max_v,
+            (-am, bm, p.error_gain_per_s, p.model_pole_rad_s, -p.model_gain_m_per_v_s),
+        )
 
     def poles(self) -> NDArray[np.complex128]:
         """Eigenvalues of phi: 1 and exp(+-j n w T_s), all on the unit circle."""
@@ -423,49 +439,20 @@ def anti_windup_gain(
     return np.ascontiguousarray(des @ np.linalg.solve(obs, e_n))
 
 
-@dataclass
-class UDEController:
-    """Sample-by-sample stepper of :class:`DiscreteUDE` (the plain-Python reference).
+class UDEController(LinearController):
+    """Sample-by-sample stepper of :class:`DiscreteUDE` (the plain-Python loop the node runs).
 
-    ``update(r_k, y_k)`` returns the saturated command u_k; the diagnostics of that sample
-    (``reference_model``, ``tracking_error``, ``disturbance_estimate``, ``unsaturated_command``)
-    are attributes afterwards.
+    :class:`~ude_piezo_control.core.controller.LinearController` with the UDE's coefficients
+    (:meth:`DiscreteUDE.realisation`); ``update(r_k, y_k)`` returns the saturated command
+    u_k, the diagnostics of that sample (``reference_model``, ``tracking_error``,
+    ``disturbance_estimate``, ``unsaturated_command``) are attributes afterwards.
     """
 
-    design: DiscreteUDE
-    reference_model: float = field(init=False, default=0.0)
-    tracking_error: float = field(init=False, default=0.0)
-    disturbance_estimate: float = field(init=False, default=0.0)
-    unsaturated_command: float = field(init=False, default=0.0)
-    _x: list[float] = field(init=False, repr=False)
-    _ym: float = field(init=False, repr=False, default=0.0)
-    _r_prev: float = field(init=False, repr=False, default=0.0)
+    def __init__(self, design: DiscreteUDE) -> None:
+        self.design = design
+        super().__init__(design.realisation())
 
-    def __post_init__(self) -> None:
-        d = self.design
-        self._phi = d.phi.tolist()
-        self._gy = d.gamma_y.tolist()
-        self._gv = d.gamma_v.tolist()
-        self._c = d.c.tolist()
-        self._aw = d.gamma_aw.tolist()
-        self.reset()
-
-    def reset(self, reference_m: float = 0.0) -> None:
-        """Zero the controller states; the reference model at rest at ``reference_m``.
-
-        ``reference_m`` = 0 (the default) is the start from rest; a restart with the stage
-        elsewhere starts the reference model where the stage is (the previous reference is
-        taken as that value too), so that the first sample sees no jump of y_m.
-        """
-        self._x = [0.0] * self.design.order
-        self._ym = reference_m
-        self._r_prev = reference_m
-        self.reference_model = 0.0
-        self.tracking_error = 0.0
-        self.disturbance_estimate = 0.0
-        self.unsaturated_command = 0.0
-
-    def retune(self, design: DiscreteUDE) -> None:
+    def retune(self, design: DiscreteUDE, keep: str = 'all') -> None:  # type: ignore[override]
         """Swap in a new design between samples.
 
         The state vector is kept when the order is unchanged (a change of gains is then
@@ -476,88 +463,8 @@ class UDEController:
             raise ParameterError(
                 'sample_period_s', design.params.sample_period_s, 'cannot change while running'
             )
-        keep = design.order == self.design.order
-        x, ym, r_prev = self._x, self._ym, self._r_prev
         self.design = design
-        self.__post_init__()
-        self._ym, self._r_prev = ym, r_prev  # eq. (2) does not depend on the filter
-        if keep:
-            self._x = x
-        else:
-            self._x[0] = x[0]  # the integrator (the first mode) exists in every design
-
-    @property
-    def state(self) -> tuple[float, ...]:
-        """Controller states followed by the last y_m (for boundedness checks)."""
-        return tuple(self._x) + (self._ym,)
-
-    def fault(self) -> str | None:
-        """Why the last sample's command or states cannot be trusted, or None.
-
-        The unsaturated command u* or a controller state (volts) that is not finite or beyond
-        ``EXPLODING_V``: the loop has blown up. Cheap enough for every sample.
-        """
-        u = self.unsaturated_command
-        x = self._x
-        if (
-            -EXPLODING_V < u < EXPLODING_V
-            and math.isfinite(sum(x))
-            and max(x) < EXPLODING_V
-            and min(x) > -EXPLODING_V
-        ):
-            return None
-        if not math.isfinite(u):
-            return f'the command u* = {u!r} V is not finite'
-        if not -EXPLODING_V < u < EXPLODING_V:
-            return f'the command u* = {u:.3g} V is beyond +-{EXPLODING_V:g} V (exploding)'
-        for i, v in enumerate(x):
-            if not math.isfinite(v):
-                return f'controller state x[{i}] = {v!r} is not finite'
-            if not -EXPLODING_V < v < EXPLODING_V:
-                return (
-                    f'controller state x[{i}] = {v:.3g} V is beyond +-{EXPLODING_V:g} V '
-                    '(exploding)'
-                )
-        return 'the controller states do not sum to a finite value'
-
-    def update(self, reference_m: float, measurement_m: float) -> float:
-        """One sample: read r_k and y_k, return u_k (volts); see the module's equations."""
-        d = self.design
-        p = d.params
-        r, y = reference_m, measurement_m
-        ym = d.ref_phi * self._ym + d.ref_gamma0 * self._r_prev + d.ref_gamma1 * r
-        v = (
-            p.error_gain_per_s - p.reference_model_pole_rad_s
-        ) * ym + p.reference_model_gain_rad_s * r
-        x = self._x
-        n = len(x)
-        u = d.d_y * y + d.d_v * v
-        for i in range(n):
-            u += self._c[i] * x[i]
-        cmd = min(max(u, p.voltage_min_v), p.voltage_max_v)
-        excess = cmd - u
-        new = [0.0] * n
-        for i in range(n):
-            acc = self._gy[i] * y + self._gv[i] * v
-            row = self._phi[i]
-            for j in range(n):
-                acc += row[j] * x[j]
-            new[i] = acc + self._aw[i] * excess
-        self._x = new
-        self._ym = ym
-        self._r_prev = r
-        e = ym - y
-        self.reference_model = ym
-        self.tracking_error = e
-        self.unsaturated_command = u
-        self.disturbance_estimate = (
-            -p.reference_model_pole_rad_s * ym
-            + p.reference_model_gain_rad_s * r
-            + p.error_gain_per_s * e
-            + p.model_pole_rad_s * y
-            - p.model_gain_m_per_v_s * u
-        )
-        return cmd
+        super().retune(design.realisation(), keep)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,259 @@
+"""The controller contract: one discrete linear controller with a reference model, any design.
+
+Every controller of the package (the UDE of eq. 9/10 in its designs, PID and PI, the PI of the
+inverse-PI baseline) is, per sample k, the same difference equations with different
+coefficients — a :class:`LinearRealisation` that its parameter set builds:
+
+    y_m,k = phi_m y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k              (FOH of eq. 2)
+    v_k   = v_ym y_m,k + v_r r_k
+    u*_k  = f_k + C x_k + d_y y_k + d_v v_k,       u_k = sat(u*_k)
+    x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k + L (u_k - u*_k)       (anti-windup)
+    e_k   = y_m,k - y_k
+    u_d^_k = h_m y_m,k + h_r r_k + h_e e_k + h_y y_k + h_u u*_k        (the UDE's estimate)
+
+with f_k an optional feedforward (volts, from the reference; zero unless a design has one).
+The UDE has v_ym = k - a_m, v_r = b_m and (h_m, h_r, h_e, h_y, h_u) = (-a_m, b_m, k, a, -b)
+(:mod:`ude_piezo_control.core.ude`); an error-feedback PID has v = r (v_ym = 0, v_r = 1) and
+no estimate (:mod:`ude_piezo_control.baselines.pid`). Baselines have no reference model of
+their own: their y_m is the paper's (a_m = b_m = 50000 pi), so every controller's e_m is
+measured against one target; e_r = r - y is the same for all.
+
+These equations are written twice, and only twice: in :class:`LinearController` (the
+plain-Python stepper the controller node runs) and in the compiled loop
+(:func:`ude_piezo_control.core.kernel.run_loop`), with the same operations in the same order so
+that the two give the same numbers (the graph tests check it sample for sample). A controller
+type adds a parameter set with a ``realisation()`` method, nothing else; the loop, the node
+and the analysis run it unchanged.
+
+The contract, in the spirit of ros2_control's ``update(time, period)``: a controller is built
+from a frozen parameter set that carries its sample period; ``update(r, y) -> u`` once per
+sample; ``reset()``; the last sample's diagnostics (``reference_model``, ``tracking_error``,
+``disturbance_estimate``, ``unsaturated_command``) as attributes; ``fault()`` says why the last
+command cannot be trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ParameterError
+
+FloatArray = NDArray[np.float64]
+
+#: A command u* or a controller state beyond this (volts; 4 decades beyond any amplifier
+#: input) has exploded.
+EXPLODING_V = 1.0e6
+
+
+def reference_model_hold(
+    pole_rad_s: float, gain_rad_s: float, ts: float
+) -> tuple[float, float, float]:
+    """(phi_m, gamma_0, gamma_1) of eq. (2) discretised with a first-order hold.
+
+    Exact for r linear between samples: y_m,k = phi_m y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k.
+    """
+    phi = math.exp(-pole_rad_s * ts)
+    i0 = (1.0 - phi) / pole_rad_s
+    i1 = i0 - (1.0 - phi * (1.0 + pole_rad_s * ts)) / (pole_rad_s * pole_rad_s * ts)
+    return phi, gain_rad_s * (i0 - i1), gain_rad_s * i1
+
+
+@dataclass(frozen=True)
+class LinearRealisation:
+    """Coefficients of the module's difference equations (SI units; commands in volts)."""
+
+    sample_period_s: float
+    phi: FloatArray
+    gamma_y: FloatArray
+    gamma_v: FloatArray
+    c: FloatArray
+    gamma_aw: FloatArray
+    d_y: float
+    d_v: float
+    v_ym: float
+    v_r: float
+    ref_phi: float
+    ref_gamma0: float
+    ref_gamma1: float
+    voltage_min_v: float
+    voltage_max_v: float
+    #: (h_m, h_r, h_e, h_y, h_u) of the disturbance estimate; zeros: the design has none.
+    estimate: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    #: Samples ahead of r_k that the feedforward f_k reads (0: no feedforward).
+    feedforward_lookahead_samples: int = 0
+
+    def __post_init__(self) -> None:
+        m = self.c.size
+        shapes = (self.gamma_y.size, self.gamma_v.size, self.gamma_aw.size)
+        if self.phi.shape != (m, m) or shapes != (m, m, m):
+            raise ParameterError(
+                'realisation', self.phi.shape, f'inconsistent sizes for {m} states'
+            )
+        if not self.voltage_min_v < self.voltage_max_v:
+            raise ParameterError('voltage_min_v', self.voltage_min_v, 'must be < voltage_max_v')
+
+    @property
+    def order(self) -> int:
+        """Number of controller states (y_m not counted)."""
+        return int(self.c.size)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the loop, the node and the analysis need of a controller."""
+
+    sample_period_s: float
+    reference_model: float
+    tracking_error: float
+    disturbance_estimate: float
+    unsaturated_command: float
+
+    def update(
+        self, reference_m: float, measurement_m: float, feedforward_v: float = 0.0
+    ) -> float:
+        """One sample: r_k, y_k (and f_k) in, the saturated command u_k out."""
+
+    def reset(self, reference_m: float = 0.0) -> None:
+        """States to zero, the reference model at rest at ``reference_m``."""
+
+    def fault(self) -> str | None:
+        """Why the last command or the states cannot be trusted, or None."""
+
+
+@dataclass
+class LinearController:
+    """Sample-by-sample stepper of a :class:`LinearRealisation` (the module's equations)."""
+
+    realisation: LinearRealisation
+    reference_model: float = field(init=False, default=0.0)
+    tracking_error: float = field(init=False, default=0.0)
+    disturbance_estimate: float = field(init=False, default=0.0)
+    unsaturated_command: float = field(init=False, default=0.0)
+    _x: list[float] = field(init=False, repr=False)
+    _ym: float = field(init=False, repr=False, default=0.0)
+    _r_prev: float = field(init=False, repr=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        self._load(self.realisation)
+        self.reset()
+
+    def _load(self, z: LinearRealisation) -> None:
+        # Python floats: indexing numpy arrays element by element is several times slower.
+        self._phi = z.phi.tolist()
+        self._gy = z.gamma_y.tolist()
+        self._gv = z.gamma_v.tolist()
+        self._c = z.c.tolist()
+        self._aw = z.gamma_aw.tolist()
+        self.sample_period_s = z.sample_period_s
+
+    @property
+    def order(self) -> int:
+        return self.realisation.order
+
+    def reset(self, reference_m: float = 0.0) -> None:
+        """Zero the controller states; the reference model at rest at ``reference_m``.
+
+        ``reference_m`` = 0 (the default) is the start from rest; a restart with the stage
+        elsewhere starts the reference model where the stage is (the previous reference is
+        taken as that value too), so that the first sample sees no jump of y_m.
+        """
+        self._x = [0.0] * self.realisation.order
+        self._ym = reference_m
+        self._r_prev = reference_m
+        self.reference_model = 0.0
+        self.tracking_error = 0.0
+        self.disturbance_estimate = 0.0
+        self.unsaturated_command = 0.0
+
+    def retune(self, realisation: LinearRealisation, keep: str = 'all') -> None:
+        """Swap in new coefficients between samples; the reference model keeps its state.
+
+        ``keep``: ``'all'`` keeps the state vector (same order), ``'first'`` keeps only the
+        first state (the integrator every UDE design has) and zeros the others, ``'none'``
+        zeros them all.
+        """
+        if realisation.sample_period_s != self.realisation.sample_period_s:
+            raise ParameterError(
+                'sample_period_s', realisation.sample_period_s, 'cannot change while running'
+            )
+        x = self._x
+        same = realisation.order == self.realisation.order
+        self.realisation = realisation
+        self._load(realisation)
+        self._x = [0.0] * realisation.order
+        if keep == 'all' and same:
+            self._x = x
+        elif keep in ('all', 'first') and x and self._x:
+            self._x[0] = x[0]
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """Controller states followed by the last y_m (for boundedness checks)."""
+        return tuple(self._x) + (self._ym,)
+
+    def fault(self) -> str | None:
+        """Why the last sample's command or states cannot be trusted, or None.
+
+        The unsaturated command u* or a controller state that is not finite or beyond
+        ``EXPLODING_V``: the loop has blown up. Cheap enough for every sample.
+        """
+        u = self.unsaturated_command
+        x = self._x
+        if (
+            -EXPLODING_V < u < EXPLODING_V
+            and math.isfinite(sum(x))
+            and (not x or (max(x) < EXPLODING_V and min(x) > -EXPLODING_V))
+        ):
+            return None
+        if not math.isfinite(u):
+            return f'the command u* = {u!r} V is not finite'
+        if not -EXPLODING_V < u < EXPLODING_V:
+            return f'the command u* = {u:.3g} V is beyond +-{EXPLODING_V:g} V (exploding)'
+        for i, v in enumerate(x):
+            if not math.isfinite(v):
+                return f'controller state x[{i}] = {v!r} is not finite'
+            if not -EXPLODING_V < v < EXPLODING_V:
+                return (
+                    f'controller state x[{i}] = {v:.3g} V is beyond +-{EXPLODING_V:g} V '
+                    '(exploding)'
+                )
+        return 'the controller states do not sum to a finite value'
+
+    def update(
+        self, reference_m: float, measurement_m: float, feedforward_v: float = 0.0
+    ) -> float:
+        """One sample: read r_k, y_k (and f_k), return u_k (volts); the module's equations."""
+        z = self.realisation
+        r, y = reference_m, measurement_m
+        ym = z.ref_phi * self._ym + z.ref_gamma0 * self._r_prev + z.ref_gamma1 * r
+        v = z.v_ym * ym + z.v_r * r
+        x = self._x
+        n = len(x)
+        u = z.d_y * y + z.d_v * v
+        for i in range(n):
+            u += self._c[i] * x[i]
+        u += feedforward_v
+        cmd = min(max(u, z.voltage_min_v), z.voltage_max_v)
+        excess = cmd - u
+        new = [0.0] * n
+        for i in range(n):
+            acc = self._gy[i] * y + self._gv[i] * v
+            row = self._phi[i]
+            for j in range(n):
+                acc += row[j] * x[j]
+            new[i] = acc + self._aw[i] * excess
+        self._x = new
+        self._ym = ym
+        self._r_prev = r
+        e = ym - y
+        self.reference_model = ym
+        self.tracking_error = e
+        self.unsaturated_command = u
+        h = z.estimate
+        self.disturbance_estimate = h[0] * ym + h[1] * r + h[2] * e + h[3] * y + h[4] * u
+        return cmd
