@@ -178,10 +178,56 @@ def _add_domain_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _config_from(args: argparse.Namespace) -> Any:
-    from .config import build_config
+def _add_controller_option(p: argparse.ArgumentParser) -> None:
+    from .core.controllers import CONTROLLER_TYPES, SUMMARIES
 
-    cfg = build_config(args.preset, args.config, args.overrides, args.frequency)
+    p.add_argument(
+        '--controller',
+        choices=list(CONTROLLER_TYPES),
+        metavar='TYPE',
+        help='controller type: '
+        + '; '.join(f'{k}: {v}' for k, v in SUMMARIES.items())
+        + ". pid starts from the Ziegler-Nichols design on the plant's linear model "
+        '(--set controller.proportional_gain_v_per_m=... etc. override it). Default: the '
+        "config's controller_type, else ude",
+    )
+
+
+def _controller_design(controller_type: str | None) -> Any:
+    """The design a type starts from on the configured plant (None: the type's defaults)."""
+    if controller_type != 'pid':
+        return None
+    from .baselines.pid import ziegler_nichols_pid
+
+    return lambda plant: ziegler_nichols_pid(plant)[0].as_dict()
+
+
+def _config_from(args: argparse.Namespace, *, ude_only: str | None = None) -> Any:
+    from .config import build_config
+    from .core.errors import ParameterError
+
+    ctype = getattr(args, 'controller', None)
+    cfg = build_config(
+        args.preset,
+        args.config,
+        args.overrides,
+        args.frequency,
+        controller_type=ctype,
+        controller_design=_controller_design(ctype),
+    )
+    if cfg.controller_type == 'pid' and ctype is None:
+        # A config that names the type: its values on top of the Ziegler-Nichols design.
+        cfg = build_config(
+            args.preset,
+            args.config,
+            args.overrides,
+            args.frequency,
+            controller_design=_controller_design('pid'),
+        )
+    if ude_only is not None and cfg.controller_type != 'ude':
+        raise ParameterError(
+            'controller_type', cfg.controller_type, f'{ude_only} is for the UDE controller only'
+        )
     for note in cfg.warnings():
         sys.stderr.write(f'warning: {note}\n')
     return cfg
@@ -412,7 +458,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     """Linear design report (and optionally auto-tuning) of a controller on a plant preset."""
     from .design.report import design_report, format_report, jsonable, plot_design
 
-    cfg = _config_from(args)
+    cfg = _config_from(args, ude_only='ude-piezo design')
     tuned = None
     if args.tune:
         from .design.tune import tune, write_tuned_yaml
@@ -587,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     _add_run_options(p, 0.5)
+    _add_controller_option(p)
     p.add_argument(
         '--engine',
         choices=['compiled', 'python'],
@@ -617,6 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     _add_run_options(p, 0.1)
+    _add_controller_option(p)
     p.add_argument(
         '--mode',
         choices=['lockstep', 'wallclock'],

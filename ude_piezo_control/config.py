@@ -22,6 +22,7 @@ from typing import Any, Iterable, Mapping
 
 import yaml
 
+from .core.controllers import CONTROLLER_TYPES, parameters_class, type_of
 from .core.errors import ParameterError
 from .core.params import ParameterSet
 from .core.plant import PRESETS, PlantParameters, preset
@@ -40,6 +41,8 @@ COMPONENTS: dict[str, type[ParameterSet]] = {
 }
 #: Parameters every node has besides its own (ROS's own, or read by the graph tooling).
 COMMON_KEYS = {'use_sim_time'}
+#: The controller node's read-only choice of controller type (its parameters follow it).
+CONTROLLER_TYPE_KEY = 'controller_type'
 #: The amplifier's input limits: the plant's hardware, known to the controller as well.
 AMPLIFIER_KEYS = ('input_voltage_min_v', 'input_voltage_max_v')
 
@@ -53,7 +56,8 @@ class RunConfig:
     """Parameters of all three components of one run."""
 
     plant: PlantParameters
-    controller: ControllerParameters
+    #: A parameter set of one of the controller types (`~ude_piezo_control.core.controllers`).
+    controller: Any
     reference: ReferenceParameters
     preset: str = 'default'
 
@@ -86,11 +90,17 @@ class RunConfig:
         """The common sample period."""
         return self.plant.sample_period_s
 
+    @property
+    def controller_type(self) -> str:
+        """The controller's type (``ude``, ``pid``)."""
+        return type_of(self.controller)
+
     def as_ros_parameters(self) -> dict[str, dict[str, dict[str, Any]]]:
         """The configuration as a ROS parameter file mapping (node -> ros__parameters)."""
         out = {}
         for node, comp in NODE_NAMES.items():
             out[node] = {'ros__parameters': getattr(self, comp).as_dict()}
+        out['ude_controller']['ros__parameters'][CONTROLLER_TYPE_KEY] = self.controller_type
         return out
 
     def warnings(self) -> list[str]:
@@ -98,7 +108,8 @@ class RunConfig:
         notes = []
         r, c = self.reference, self.controller
         if (
-            r.waveform == 'sine'
+            isinstance(c, ControllerParameters)
+            and r.waveform == 'sine'
             and c.internal_model_harmonics
             and not math.isclose(r.frequency_hz, c.internal_model_frequency_hz, rel_tol=1e-9)
         ):
@@ -143,9 +154,20 @@ def _component(name: str) -> str:
     )
 
 
-def _field_names(component: str) -> list[str]:
-    cls: Any = COMPONENTS[component]  # a ParameterSet subclass: a dataclass
-    return [f.name for f in dataclasses.fields(cls)]
+def _field_names(component: str, controller_type: str | None = None) -> list[str]:
+    """The keys of a component; the controller's: of its type, or of any type (None)."""
+    if component != 'controller':
+        cls: Any = COMPONENTS[component]  # a ParameterSet subclass: a dataclass
+        return [f.name for f in dataclasses.fields(cls)]
+    classes: list[Any] = (
+        list(CONTROLLER_TYPES.values())
+        if controller_type is None
+        else [parameters_class(controller_type)]
+    )
+    names = [CONTROLLER_TYPE_KEY]
+    for c in classes:
+        names += [f.name for f in dataclasses.fields(c) if f.name not in names]
+    return names
 
 
 def _check_key(component: str, key: str, where: str) -> None:
@@ -231,6 +253,31 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _build_controller(
+    values: Mapping[str, Any], controller_type: str | None, source: str
+) -> ParameterSet:
+    """The controller of the type asked for (else the YAML's ``controller_type``, else ude)."""
+    given = values.get(CONTROLLER_TYPE_KEY)
+    if controller_type is None:
+        controller_type = 'ude' if given is None else str(given)
+    elif given is not None and given != controller_type:
+        raise ConfigError(
+            f'{source}: the configuration has controller_type {given!r} but the run asks '
+            f'for {controller_type!r}'
+        )
+    cls = parameters_class(controller_type)
+    body = {k: v for k, v in values.items() if k != CONTROLLER_TYPE_KEY}
+    names = _field_names('controller', controller_type)
+    for key in body:
+        if key not in names:
+            raise ConfigError(
+                f'{source}: unknown parameter {key!r} of a {controller_type} controller'
+                + _suggest(key, names)
+            )
+    built: ParameterSet = _build(cls, body, source)
+    return built
+
+
 def _build(cls: type[ParameterSet], base: Mapping[str, Any], source: str) -> Any:
     try:
         return cls.from_mapping(base)
@@ -246,8 +293,16 @@ def build_config(
     files: Iterable[str | Path] = (),
     overrides: Iterable[str] = (),
     frequency_hz: float | None = None,
+    controller_type: str | None = None,
+    controller_design: Any = None,
 ) -> RunConfig:
-    """Combine, in order of precedence: preset < files < ``frequency_hz`` < overrides."""
+    """Combine, in order of precedence: preset < files < ``frequency_hz`` < overrides.
+
+    ``controller_type`` (``ude``, ``pid``; default: the files' ``controller_type``, else
+    ``ude``) picks the controller's parameter set. ``controller_design(plant)``, if given,
+    returns that type's design values for the plant built here (e.g. the Ziegler-Nichols PID):
+    they come between the preset and the files, so a file or ``--set`` still overrides them.
+    """
     if preset_name not in PRESETS:
         raise ParameterError('preset', preset_name, 'must be one of ' + ', '.join(PRESETS))
     values: dict[str, dict[str, Any]] = {c: {} for c in COMPONENTS}
@@ -257,15 +312,25 @@ def build_config(
         for comp, vals in load_yaml(f).items():
             values[comp].update(vals)
         sources.append(str(f))
+    ctype = controller_type or values['controller'].get(CONTROLLER_TYPE_KEY) or 'ude'
     if frequency_hz is not None:
         values['reference']['frequency_hz'] = frequency_hz
-        values['controller']['internal_model_frequency_hz'] = frequency_hz
+        if ctype == 'ude':
+            values['controller']['internal_model_frequency_hz'] = frequency_hz
     ov = parse_overrides(overrides)
     for comp, vals in ov.items():
         values[comp].update(vals)
     src = ', '.join(sources)
     plant = _build(PlantParameters, values['plant'], src)
-    ctrl = _build(ControllerParameters, values['controller'], src)
+    ctrl_values = values['controller']
+    if controller_design is not None:
+        design = {
+            k: v
+            for k, v in dict(controller_design(plant)).items()
+            if k not in ('sample_period_s',) + AMPLIFIER_KEYS
+        }
+        ctrl_values = {**design, **values['controller']}  # files and --set win
+    ctrl = _build_controller(ctrl_values, controller_type, src)
     ref = _build(ReferenceParameters, values['reference'], src)
     return RunConfig(plant, ctrl, ref, preset_name)
 

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 
 from ..bag.errors import BagError
 from ..config import RunConfig
+from ..core.controllers import parameters_class
 from ..core.errors import ParameterError
 from ..core.plant import PlantParameters
 from ..core.reference import ReferenceParameters
@@ -220,6 +221,11 @@ def _config_from_run_info(path: Path, info: Mapping[str, Any]) -> RunConfig:
                 f'run info has no parameters of node {node!r} '
                 f'(nodes: {", ".join(map(str, nodes)) or "none"})',
             )
+        if comp == 'controller':
+            try:
+                cls = parameters_class(str(values.get('controller_type', 'ude')))
+            except ParameterError as exc:
+                raise BagError(path, f'run info: {node}: {exc}') from None
         names = {f.name for f in dataclasses.fields(cls)}
         try:
             parts[comp] = cls.from_mapping({k: v for k, v in values.items() if k in names})
@@ -320,15 +326,18 @@ def _period_from_log_times(
     return med / 1e9
 
 
-def _reference_model(ctrl: ControllerParameters, r: FloatArray) -> FloatArray:
+def _reference_model(ctrl: Any, r: FloatArray) -> FloatArray:
     """y_m from y_r with the controller's reference model (2), first-order hold.
 
     y_m,k = phi y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k from rest, as
-    `~ude_piezo_control.core.ude.UDEController.update` computes it.
+    `~ude_piezo_control.core.controller.LinearController.update` computes it (any type: a
+    PID's is the paper's).
     """
     from scipy.signal import lfilter
 
-    d = ctrl.discretise()
+    from ..core.simulate import realise
+
+    d, _ = realise(ctrl)
     out = lfilter([d.ref_gamma1, d.ref_gamma0], [1.0, -d.ref_phi], np.asarray(r, np.float64))
     return np.asarray(out, dtype=np.float64)
 
@@ -689,12 +698,13 @@ def load_run(
     else:
         signals['reference_model_m'] = _reference_model(ctrl, signals['reference_m'])
         ym_source = 'computed'
+        rm = ctrl if isinstance(ctrl, ControllerParameters) else ControllerParameters()
         notes.append(
             'y_m computed from y_r with the '
             + ('recorded' if cfg is not None else 'default')
             + f' reference model b_m/(s + a_m), a_m = '
-            f'{ctrl.reference_model_pole_rad_s:.6g} rad/s, b_m = '
-            f'{ctrl.reference_model_gain_rad_s:.6g} rad/s (first-order hold)'
+            f'{rm.reference_model_pole_rad_s:.6g} rad/s, b_m = '
+            f'{rm.reference_model_gain_rad_s:.6g} rad/s (first-order hold)'
         )
     if 'command_v' not in signals:
         notes.append(

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from ..core.controllers import type_of
 from ..core.ude import ControllerParameters
 from .bagrun import RecordedRun, run_metrics
 from .metrics import steady_state_window
@@ -152,6 +153,19 @@ def _row(axes: Sequence[Any], run: RecordedRun, periods: float) -> None:
 
     ax = axes[3]
     ctrl = run.controller
+    if not isinstance(ctrl, ControllerParameters):
+        ax.text(
+            0.5,
+            0.5,
+            f'a {type_of(ctrl)} run:\nno UDE design (1 - G_f, H_d) to show',
+            ha='center',
+            va='center',
+            transform=ax.transAxes,
+        )
+        ax.set_axis_off()
+        for a in axes[:3]:
+            a.grid(True, lw=0.3, alpha=0.5)
+        return
     f = _frequency_grid(ctrl, 0.5 / ts)
     mags = design_magnitudes_db(ctrl, f)
     ax.semilogx(f, mags['one_minus_gf'], color='tab:green', lw=1.2, label='$1 - G_f(s)$')

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.plant import PlantModel, PlantParameters
 from ..core.reference import ReferenceParameters
-from ..core.ude import DiscreteUDE
+from ..core.simulate import realise
 
 if TYPE_CHECKING:
     from ..config import RunConfig
@@ -59,12 +59,16 @@ class ClosedLoop:
 
 
 def closed_loop(
-    plant: PlantModel, controller: DiscreteUDE, hysteresis_gain_m_per_v: float | None = None
+    plant: PlantModel, controller: Any, hysteresis_gain_m_per_v: float | None = None
 ) -> ClosedLoop:
     """Build the linear discrete closed loop of ``plant`` and ``controller``.
 
     Parameters
     ----------
+    controller
+        Any controller of the contract (a UDE design or parameter set, a PID's parameters, a
+        :class:`~ude_piezo_control.core.controller.LinearRealisation`); the loop is that of
+        its realisation without saturation.
     hysteresis_gain_m_per_v
         Slope replacing the PI model (per piezo volt); default: a_0 + sum a_i, the slope
         of a monotone branch far from its reversal.
@@ -73,26 +77,24 @@ def closed_loop(
         h = plant.hysteresis
         hysteresis_gain_m_per_v = h.linear_gain_m_per_v + sum(h.weights_m_per_v)
     g = plant.amplifier_gain * hysteresis_gain_m_per_v
-    p = controller.params
-    n, d, m = plant.order, plant.delay_samples, controller.order
+    z, _ = realise(controller)
+    n, d, m = plant.order, plant.delay_samples, z.order
     size = n + d + m + 2
     ix, iq, ic, iy = 0, n, n + d, n + d + m
     a = np.zeros((size, size))
     b = np.zeros((size, 2))
     # Reference model (FOH): ym_k = phi s1 + g0 s2 + g1 r_k, s1 = ym_k-1, s2 = r_k-1.
     ym_row = np.zeros(size)
-    ym_row[iy] = controller.ref_phi
-    ym_row[iy + 1] = controller.ref_gamma0
-    ym_r = controller.ref_gamma1
-    # Controller: u = cc xc + d_y y + d_v v, v = (k - am) ym + bm r, y = cp x.
-    k_v_ym = p.error_gain_per_s - p.reference_model_pole_rad_s
-    bm = p.reference_model_gain_rad_s
-    v_row = k_v_ym * ym_row
-    v_r = k_v_ym * ym_r + bm
-    u_row = controller.d_v * v_row
-    u_row[ix : ix + n] += controller.d_y * plant.c
-    u_row[ic : ic + m] += controller.c
-    u_r = controller.d_v * v_r
+    ym_row[iy] = z.ref_phi
+    ym_row[iy + 1] = z.ref_gamma0
+    ym_r = z.ref_gamma1
+    # Controller: u = cc xc + d_y y + d_v v, v = v_ym ym + v_r r, y = cp x.
+    v_row = z.v_ym * ym_row
+    v_r = z.v_ym * ym_r + z.v_r
+    u_row = z.d_v * v_row
+    u_row[ix : ix + n] += z.d_y * plant.c
+    u_row[ic : ic + m] += z.c
+    u_r = z.d_v * v_r
     # Plant input: the command after d samples (queue), times the gain.
     if d == 0:
         applied_row, applied_r = u_row, u_r
@@ -109,10 +111,10 @@ def closed_loop(
     b[ix : ix + n, 0] = plant.gamma * g * applied_r
     b[ix : ix + n, 1] = plant.gamma
     # Controller state.
-    a[ic : ic + m, ic : ic + m] = controller.phi
-    a[ic : ic + m, ix : ix + n] += np.outer(controller.gamma_y, plant.c)
-    a[ic : ic + m] += np.outer(controller.gamma_v, v_row)
-    b[ic : ic + m, 0] = controller.gamma_v * v_r
+    a[ic : ic + m, ic : ic + m] = z.phi
+    a[ic : ic + m, ix : ix + n] += np.outer(z.gamma_y, plant.c)
+    a[ic : ic + m] += np.outer(z.gamma_v, v_row)
+    b[ic : ic + m, 0] = z.gamma_v * v_r
     # Reference model.
     a[iy] = ym_row
     b[iy, 0] = ym_r
@@ -162,7 +164,7 @@ def _linear_stability(
     plant: Any, controller: Any, reference: Any, gain_points: int
 ) -> tuple[float, tuple[float, ...]]:
     pm = plant.model()
-    cd = controller.discretise()
+    cd = realise(controller)[0]
     lo, hi = hysteresis_gain_range(plant, reference)['operating_m_per_v']
     slopes: tuple[float, ...]
     if hi <= lo * (1.0 + 1e-12) or gain_points <= 1:

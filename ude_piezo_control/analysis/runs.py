@@ -112,6 +112,7 @@ def metrics_of(
         inputs.pop('voltage_limits_v')  # the accumulator counted saturation with input_limits_v
         m = result.accumulator.metrics(**inputs)
     m['preset'] = cfg.preset
+    m['controller_type'] = cfg.controller_type
     m['waveform'] = cfg.reference.waveform
     m['controller_state_max'] = [
         float(x) if math.isfinite(x) else math.inf for x in result.controller_state_max

@@ -1,24 +1,7 @@
-"""The PID baseline: parallel PID with derivative filter and back-calculation anti-windup.
+"""The PID baseline's design rule: Ziegler-Nichols on the linear model of the stage.
 
-A controller of the contract (:mod:`ude_piezo_control.core.controller`): the difference
-equations below are a :class:`~ude_piezo_control.core.controller.LinearRealisation`, run by
-the package's one compiled loop and by the node's stepper. PID (per sample; e_k = r_k - y_k,
-error feedback only: no feedforward of r or y_m; the derivative acts on e as in the textbook
-parallel form)::
-
-    D_k   = a_d D_{k-1} + b_d (e_k - e_{k-1}),    a_d = T_d / (T_d + N T_s),
-                                                 b_d = K_p T_d N / (T_d + N T_s)
-    u*_k  = f_k + K_p e_k + I_k + D_k,            u_k = sat(u*_k)
-    I_k+1 = I_k + (K_p T_s / T_i) e_k + (T_s / T_t) (u_k - u*_k)
-
-(backward Euler of K_p T_d s / (1 + T_d s / N); forward Euler of the integral;
-back-calculation with tracking time T_t; f_k a feedforward, zero here). As a realisation,
-with states x = (I_k, D_{k-1}, e_{k-1}) and v = r::
-
-    u*_k = (K_p + b_d) (r_k - y_k) + I_k + a_d D_{k-1} - b_d e_{k-1}
-    x_k+1 = (I_k + K_i e_k + L (u_k - u*_k),  a_d D_{k-1} + b_d e_k - b_d e_{k-1},  e_k)
-
-The design rule (Ziegler-Nichols on the linear model) is :func:`ziegler_nichols_pid`.
+The PID itself (parameters, difference equations, the contract's realisation) is
+:mod:`ude_piezo_control.core.pid`: the loop and the controller node run it like the UDE.
 """
 
 from __future__ import annotations
@@ -29,16 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core.controller import LinearController, LinearRealisation, reference_model_hold
 from ..core.errors import ParameterError
-from ..core.params import ParameterSet, param
+from ..core.pid import DERIVATIVE_FILTER_N, PIDController, PIDParameters
 from ..core.plant import PlantParameters
-from ..core.ude import ControllerParameters
 
 FloatArray = NDArray[np.float64]
-
-#: Derivative filter N of the rule (the usual textbook value, Astrom & Hagglund).
-DERIVATIVE_FILTER_N = 10.0
 
 
 # --- linear model and the Ziegler-Nichols rule ----------------------------------------------
@@ -106,81 +84,6 @@ def ultimate_point(plant: PlantParameters) -> UltimatePoint:
     return UltimatePoint(1.0 / mag, 1.0 / f180, f180, mag)
 
 
-@dataclass(frozen=True)
-class PIDParameters(ParameterSet):
-    """Parallel PID with derivative filter and back-calculation anti-windup (module notes)."""
-
-    sample_period_s: float = param(
-        1.0e-5, 'Sample period in seconds', minimum=0.0, exclusive_minimum=True, maximum=1.0e-2
-    )
-    proportional_gain_v_per_m: float = param(
-        1.0e5, 'K_p, volts per metre of error', minimum=0.0, exclusive_minimum=True
-    )
-    integral_time_s: float = param(1.0e-4, 'T_i in seconds', minimum=0.0, exclusive_minimum=True)
-    derivative_time_s: float = param(0.0, 'T_d in seconds (0: PI)', minimum=0.0)
-    derivative_filter_n: float = param(
-        DERIVATIVE_FILTER_N,
-        'N of the derivative filter K_p T_d s / (1 + T_d s / N)',
-        minimum=0.0,
-        exclusive_minimum=True,
-    )
-    tracking_time_s: float = param(
-        1.0e-4, 'T_t of the back-calculation anti-windup, s', minimum=0.0, exclusive_minimum=True
-    )
-    voltage_min_v: float = param(-2.0, 'Lower limit of the command in volts')
-    voltage_max_v: float = param(12.0, 'Upper limit of the command in volts')
-
-    def __post_init__(self) -> None:
-        self._validate_specs()
-        if self.voltage_min_v >= self.voltage_max_v:
-            raise ParameterError(
-                'voltage_min_v',
-                self.voltage_min_v,
-                f'must be < voltage_max_v = {self.voltage_max_v}',
-            )
-
-    def coefficients(self) -> tuple[float, float, float, float, float]:
-        """(K_p, K_p T_s / T_i, a_d, b_d, T_s / T_t) of the difference equations."""
-        ts, kp, td, n = (
-            self.sample_period_s,
-            self.proportional_gain_v_per_m,
-            self.derivative_time_s,
-            self.derivative_filter_n,
-        )
-        ad = td / (td + n * ts)
-        bd = kp * td * n / (td + n * ts)
-        return kp, kp * ts / self.integral_time_s, ad, bd, ts / self.tracking_time_s
-
-    def realisation(self, reference: ControllerParameters | None = None) -> LinearRealisation:
-        """The difference equations as the contract's coefficients (module notes).
-
-        ``reference``: whose reference model y_m the diagnostics report e_m against (default:
-        the paper's a_m = b_m = 50000 pi at this sample period); it does not act on u.
-        """
-        kp, ki, ad, bd, kt = self.coefficients()
-        ts = self.sample_period_s
-        rp = reference or ControllerParameters(sample_period_s=ts)
-        if not math.isclose(rp.sample_period_s, ts, rel_tol=1e-12):
-            raise ParameterError('sample_period_s', rp.sample_period_s, f'the PID runs at {ts} s')
-        return LinearRealisation(
-            ts,
-            np.array([[1.0, 0.0, 0.0], [0.0, ad, -bd], [0.0, 0.0, 0.0]]),
-            np.array([-ki, -bd, -1.0]),
-            np.array([ki, bd, 1.0]),
-            np.array([1.0, ad, -bd]),
-            np.array([kt, 0.0, 0.0]),
-            -(kp + bd),
-            kp + bd,
-            0.0,
-            1.0,
-            *reference_model_hold(
-                rp.reference_model_pole_rad_s, rp.reference_model_gain_rad_s, ts
-            ),
-            self.voltage_min_v,
-            self.voltage_max_v,
-        )
-
-
 def ziegler_nichols_pid(plant: PlantParameters) -> tuple[PIDParameters, UltimatePoint]:
     """The classic Ziegler-Nichols PID from the ultimate point of the linear model.
 
@@ -207,6 +110,8 @@ def ziegler_nichols_pid(plant: PlantParameters) -> tuple[PIDParameters, Ultimate
         tracking_time_s=math.sqrt(ti * td),
         voltage_min_v=plant.input_voltage_min_v,
         voltage_max_v=plant.input_voltage_max_v,
+        input_voltage_min_v=plant.input_voltage_min_v,
+        input_voltage_max_v=plant.input_voltage_max_v,
     ), up
 
 
@@ -226,25 +131,9 @@ def ziegler_nichols_pi(plant: PlantParameters) -> tuple[PIDParameters, UltimateP
         tracking_time_s=ti,
         voltage_min_v=plant.input_voltage_min_v,
         voltage_max_v=plant.input_voltage_max_v,
+        input_voltage_min_v=plant.input_voltage_min_v,
+        input_voltage_max_v=plant.input_voltage_max_v,
     ), up
-
-
-class PIDController(LinearController):
-    """Sample-by-sample stepper of :class:`PIDParameters` (its realisation; no estimate)."""
-
-    def __init__(self, params: PIDParameters, reference: ControllerParameters | None = None):
-        self.params = params
-        super().__init__(params.realisation(reference))
-
-    @property
-    def integral_v(self) -> float:
-        """I_k, volts."""
-        return self._x[0]
-
-    @property
-    def derivative_v(self) -> float:
-        """D_{k-1}, volts."""
-        return self._x[1]
 
 
 __all__ = [

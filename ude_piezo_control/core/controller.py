@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,6 +61,38 @@ def reference_model_hold(
     i0 = (1.0 - phi) / pole_rad_s
     i1 = i0 - (1.0 - phi * (1.0 + pole_rad_s * ts)) / (pole_rad_s * pole_rad_s * ts)
     return phi, gain_rad_s * (i0 - i1), gain_rad_s * i1
+
+
+def check_command_limits(params: Any) -> None:
+    """The command limits of a controller's parameter set within the amplifier's (ParameterError).
+
+    ``voltage_min_v < voltage_max_v``, ``input_voltage_min_v < input_voltage_max_v`` and the
+    first pair within the second: ``voltage`` never carries a command no real amplifier would
+    accept.
+    """
+    p = params
+    if p.voltage_min_v >= p.voltage_max_v:
+        raise ParameterError(
+            'voltage_min_v', p.voltage_min_v, f'must be < voltage_max_v = {p.voltage_max_v}'
+        )
+    if p.input_voltage_min_v >= p.input_voltage_max_v:
+        raise ParameterError(
+            'input_voltage_min_v',
+            p.input_voltage_min_v,
+            f'must be < input_voltage_max_v = {p.input_voltage_max_v}',
+        )
+    if p.voltage_min_v < p.input_voltage_min_v:
+        raise ParameterError(
+            'voltage_min_v',
+            p.voltage_min_v,
+            f"must be >= the amplifier's input_voltage_min_v = {p.input_voltage_min_v}",
+        )
+    if p.voltage_max_v > p.input_voltage_max_v:
+        raise ParameterError(
+            'voltage_max_v',
+            p.voltage_max_v,
+            f"must be <= the amplifier's input_voltage_max_v = {p.input_voltage_max_v}",
+        )
 
 
 @dataclass(frozen=True)

@@ -78,7 +78,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .controller import LinearController, LinearRealisation, reference_model_hold
+from .controller import (
+    LinearController,
+    LinearRealisation,
+    check_command_limits,
+    reference_model_hold,
+)
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
@@ -196,30 +201,7 @@ class ControllerParameters(ParameterSet):
                 self.model_gain_m_per_v_s,
                 f'must be nonzero with |b| >= {MODEL_GAIN_MIN:g}',
             )
-        if self.voltage_min_v >= self.voltage_max_v:
-            raise ParameterError(
-                'voltage_min_v',
-                self.voltage_min_v,
-                f'must be < voltage_max_v = {self.voltage_max_v}',
-            )
-        if self.input_voltage_min_v >= self.input_voltage_max_v:
-            raise ParameterError(
-                'input_voltage_min_v',
-                self.input_voltage_min_v,
-                f'must be < input_voltage_max_v = {self.input_voltage_max_v}',
-            )
-        if self.voltage_min_v < self.input_voltage_min_v:
-            raise ParameterError(
-                'voltage_min_v',
-                self.voltage_min_v,
-                f"must be >= the amplifier's input_voltage_min_v = {self.input_voltage_min_v}",
-            )
-        if self.voltage_max_v > self.input_voltage_max_v:
-            raise ParameterError(
-                'voltage_max_v',
-                self.voltage_max_v,
-                f"must be <= the amplifier's input_voltage_max_v = {self.input_voltage_max_v}",
-            )
+        check_command_limits(self)
         n = len(self.internal_model_harmonics)
         for name in ('internal_model_alpha_rad_s', 'internal_model_beta_rad2_s2'):
             if len(getattr(self, name)) != n:

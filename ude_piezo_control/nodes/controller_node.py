@@ -1,4 +1,12 @@
-"""``ude_controller``: the output-feedback UDE of eq. (9) as a ROS 2 node (wraps core.ude).
+"""``ude_controller``: the output-feedback UDE of eq. (9), or any controller type, as a ROS 2 node.
+
+The read-only ``controller_type`` picks the controller of the contract
+(:mod:`ude_piezo_control.core.controllers`): ``ude`` (default; wraps ``core.ude``) or ``pid``
+(``core.pid``: the PID baseline, e.g. the Ziegler-Nichols design ``ude-piezo experiment
+--controller pid`` gives it); the node declares that type's parameters, and everything below
+(topics, diagnostics, input checks, tripping, re-arming) is the same for every type. A PID has
+no estimator: its disturbance estimate is 0, and its y_m is the paper's reference model, so
+its e_m is measured against the UDE's target.
 
 Topics (relative names; SI units):
 
@@ -31,7 +39,7 @@ measurement makes the node hold its previous command; references are clipped to 
 non-finite ones replaced by the last valid one. ``~/bad_inputs`` counts refused messages (a
 reference is checked once, when it arrives, however often it is used).
 
-Tripping: a command or state that is not finite or explodes (``UDEController.fault``), or the
+Tripping: a command or state that is not finite or explodes (``LinearController.fault``), or the
 tracking error e_r = r - y beyond ``divergence_bound_m`` for ``divergence_time_s``, is caught
 at the sample it happens: that sample's command is ``safe_voltage_v``, the states are reset,
 the reason (with the sample number) goes to ``~/fault`` and the log, and every later sample is
@@ -65,9 +73,11 @@ import time
 from collections import deque
 from typing import Any, Sequence
 
+from ..core.controllers import CONTROLLER_TYPES, SUMMARIES, make_stepper, parameters_class, retune
 from ..core.errors import ParameterError
+from ..core.pid import PIDParameters
 from ..core.safety import ControllerSafety
-from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor, UDEController
+from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor
 from ..diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
 from ..topics import diagnostics_mode
 from .common import (
@@ -104,6 +114,14 @@ TIMEOUT_MAX_S = 3600.0
 #: Period of the input watchdog, s (wall time).
 WATCHDOG_PERIOD_S = 0.05
 
+CONTROLLER_TYPE = NodeParameter(
+    'controller_type',
+    'ude',
+    'The controller this node runs, one of '
+    + '; '.join(f'{k}: {v}' for k, v in SUMMARIES.items())
+    + ". Its parameters are those of the type (the list below is the UDE's; the PID's follows)",
+)
+
 PARAMETERS = (
     NodeParameter(
         'diagnostics',
@@ -122,7 +140,7 @@ PARAMETERS = (
 )
 
 
-def check_limits(params: ControllerParameters, safety: ControllerSafety) -> None:
+def check_limits(params: Any, safety: ControllerSafety) -> None:
     """Cross-checks of the safety values against the controller's limits (ParameterError).
 
     ``safe_voltage_v`` within the command limits (which lie within the amplifier's), the
@@ -195,7 +213,14 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             super().__init__(node_name, **node_kwargs)
             self.started_ns = time.monotonic_ns()
             self.options = declare_common(self)
-            self.params: ControllerParameters = declare_component(self, ControllerParameters)
+            self.controller_type = CONTROLLER_TYPE.declare(self)
+            if self.controller_type not in CONTROLLER_TYPES:
+                raise ParameterError(
+                    'controller_type',
+                    self.controller_type,
+                    'must be one of ' + ', '.join(CONTROLLER_TYPES),
+                )
+            self.params: Any = declare_component(self, parameters_class(self.controller_type))
             self.safety: ControllerSafety = declare_component(self, ControllerSafety)
             self.watchdog: ControllerWatchdog = declare_component(self, ControllerWatchdog)
             check_limits(self.params, self.safety)
@@ -217,12 +242,12 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
                 reason = str(exc).split(': ', 1)[1]
                 raise ParameterError('diagnostics', requested, reason) from None
             self.diagnostics = self.diagnostics_mode == 'per_sample'
-            self.controller = UDEController(self.params.discretise())
+            self.controller = make_stepper(self.params)
             self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
             self.fault_reporter = FaultReporter(self)
             self.faults = self.fault_reporter.faults
             self.pub_fault = self.fault_reporter.publisher
-            self._pending: ControllerParameters | None = None
+            self._pending: Any = None
             self.changes_applied: list[tuple[int, dict[str, Any]]] = []
             self.samples = 0
             self.errors: list[str] = []
@@ -654,7 +679,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             try:
                 new = validated_change(self._pending or self.params, params)
                 if new is not self.params:
-                    new.discretise()
+                    make_stepper(new)  # the realisation exists (e.g. no singular design)
                 safety = validated_change(self.safety, params)
                 watchdog = validated_change(self.watchdog, params)
                 check_limits(new, safety)
@@ -667,7 +692,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             if new is not self.params:
                 self._pending = new
             ours = names & (
-                set(ControllerParameters.__dataclass_fields__)
+                set(type(self.params).__dataclass_fields__)
                 | set(ControllerSafety.__dataclass_fields__)
                 | set(ControllerWatchdog.__dataclass_fields__)
             )
@@ -680,7 +705,7 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
             assert new is not None
             old = self.params.as_dict()
             changed = {k: v for k, v in new.as_dict().items() if v != old[k]}
-            self.controller.retune(new.discretise())
+            retune(self.controller, new)
             self.params = new
             self.changes_applied.append((self.samples, changed))
             self.get_logger().info(
@@ -713,8 +738,13 @@ def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwarg
     return ControllerNode()
 
 
-HELP_PARAMETERS = parameters_help(
-    (ControllerParameters, ControllerSafety, ControllerWatchdog), PARAMETERS
+HELP_PARAMETERS = (
+    parameters_help(
+        (ControllerParameters, ControllerSafety, ControllerWatchdog),
+        (CONTROLLER_TYPE, *PARAMETERS),
+    )
+    + "\n\nwith controller_type:=pid, these instead of the UDE's (safety, watchdog and the "
+    'others as above):\n' + parameters_help((PIDParameters,)).split('\n', 1)[1]
 )
 
 

@@ -86,6 +86,7 @@ def experiment_run(
         m['startup_samples'] = run.startup_samples
     m.update(
         preset=cfg.preset,
+        controller_type=cfg.controller_type,
         waveform=cfg.reference.waveform,
         mode=mode,
         processes=processes,
