@@ -306,7 +306,12 @@ def test_pid_step_response_matches_python_control():
     from ude_piezo_control.baselines import PIDController
 
     pid, _ = ziegler_nichols_pid(preset('default'))
-    pid = pid.replace(voltage_min_v=-1e5, voltage_max_v=1e5)  # no saturation
+    pid = pid.replace(
+        voltage_min_v=-100.0,
+        voltage_max_v=100.0,
+        input_voltage_min_v=-100.0,
+        input_voltage_max_v=100.0,
+    )  # no saturation: e is 0.1 um, u a few tens of mV
     kp, ki, ad, bd, _ = pid.coefficients()
     ts = pid.sample_period_s
     zv = ct.tf([1.0, 0.0], [1.0], ts)

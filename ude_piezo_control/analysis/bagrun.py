@@ -794,6 +794,7 @@ def run_metrics(run: RecordedRun) -> dict[str, Any]:
             **kw,
         )
     m['preset'] = cfg.preset if cfg is not None else None
+    m['controller_type'] = cfg.controller_type if cfg is not None else None
     m['waveform'] = cfg.reference.waveform if cfg is not None else None
     m['controller_state_max'] = None
     m['engine'] = None

@@ -1,0 +1,195 @@
+"""The controller node hosts the PID baseline (controller_type:=pid), driven by plain rclpy.
+
+The client (rclpy alone, no class of ours) plays plant and reference in lockstep: it sends the
+k-th ``reference`` and ``displacement`` and waits for the k-th ``voltage``. The expected
+commands are the textbook parallel PID written out below from its difference equations
+(backward-Euler filtered derivative, forward-Euler integral, back-calculation), not from the
+package's realisation; parameters of the wrong type are refused, the type is read-only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+KP, TI, TD, N, TT = 2.0e5, 1.2e-4, 3.0e-5, 10.0, 6.0e-5
+TS = 1.0e-5
+VMIN, VMAX = -0.5, 0.5  # command limits within the amplifier's -2 .. 12 V
+
+
+def textbook_pid(r: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """u_k of the parallel PID, sample by sample, by the equations of the baselines' notes."""
+    ad = TD / (TD + N * TS)
+    bd = KP * TD * N / (TD + N * TS)
+    i = d = e_prev = 0.0
+    out = []
+    for rk, yk in zip(r, y):
+        e = rk - yk
+        d = ad * d + bd * (e - e_prev)
+        u = KP * e + i + d
+        cmd = min(max(u, VMIN), VMAX)
+        i = i + KP * TS / TI * e + TS / TT * (cmd - u)
+        e_prev = e
+        out.append(cmd)
+    return np.array(out)
+
+
+@pytest.fixture
+def context(domain_id):
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    yield ctx
+    ctx.try_shutdown()
+
+
+def _pid_overrides(**extra):
+    from rclpy.parameter import Parameter
+
+    values = {
+        'controller_type': 'pid',
+        'proportional_gain_v_per_m': KP,
+        'integral_time_s': TI,
+        'derivative_time_s': TD,
+        'derivative_filter_n': N,
+        'tracking_time_s': TT,
+        'voltage_min_v': VMIN,
+        'voltage_max_v': VMAX,
+        **extra,
+    }
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64
+
+    from ude_piezo_control.nodes import controller_node
+
+    ctrl = controller_node.make_node(context=context, parameter_overrides=_pid_overrides())
+    client = __import__('rclpy').create_node('pid_client', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        assert type(ctrl.params).__name__ == 'PIDParameters'
+        assert ctrl.describe_parameter('controller_type').read_only
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=100,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        pub_r = client.create_publisher(Float64, 'reference', qos)
+        pub_y = client.create_publisher(Float64, 'displacement', qos)
+        got: list[float] = []
+        client.create_subscription(Float64, 'voltage', lambda m: got.append(m.data), qos)
+        executor.add_node(ctrl)
+        executor.add_node(client)
+        deadline = time.monotonic() + 20.0
+        while (
+            pub_r.get_subscription_count() < 1
+            or pub_y.get_subscription_count() < 1
+            or ctrl.pub_u.publisher.get_subscription_count() < 1
+        ):
+            executor.spin_once(timeout_sec=0.05)
+            assert time.monotonic() < deadline, 'the client and the node did not match'
+        rng = np.random.default_rng(11)
+        steps = 300
+        t = np.arange(steps) * TS
+        r = 1e-6 + 1e-6 * np.sin(2 * math.pi * 1100.0 * t)
+        y = 1e-6 * np.sin(2 * math.pi * 1100.0 * t - 0.4) + 5e-9 * rng.normal(size=steps)
+        # A burst 1.5 um off (inside the divergence watchdog's 2 um): the command saturates,
+        # the anti-windup acts.
+        y[150:160] = r[150:160] + 1.5e-6
+        for k in range(steps):
+            pub_r.publish(Float64(data=float(r[k])))
+            pub_y.publish(Float64(data=float(y[k])))
+            while len(got) <= k:
+                executor.spin_once(timeout_sec=0.05)
+                assert time.monotonic() < deadline, f'no command for sample {k}'
+        want = textbook_pid(r, y)
+        assert np.min(got) == VMIN and np.max(got) == VMAX  # the commands did saturate
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    finally:
+        executor.shutdown()
+        client.destroy_node()
+        ctrl.destroy_node()
+
+
+def test_pid_node_refuses_the_ude_parameters_and_keeps_its_type(context):
+    from rclpy.parameter import Parameter
+
+    from ude_piezo_control.core.errors import ParameterError
+    from ude_piezo_control.nodes import controller_node
+
+    with pytest.raises(ParameterError, match='error_gain_per_s.*unknown parameter'):
+        controller_node.make_node(
+            context=context, parameter_overrides=_pid_overrides(error_gain_per_s=2e5)
+        )
+    with pytest.raises(ParameterError, match='controller_type'):
+        controller_node.make_node(
+            context=context, parameter_overrides=[Parameter('controller_type', value='lqr')]
+        )
+    ctrl = controller_node.make_node(context=context, parameter_overrides=_pid_overrides())
+    try:
+        r = ctrl.set_parameters([Parameter('controller_type', value='ude')])[0]
+        assert not r.successful
+        r = ctrl.set_parameters([Parameter('proportional_gain_v_per_m', value=1e12)])[0]
+        assert not r.successful and 'proportional_gain_v_per_m' in r.reason
+        r = ctrl.set_parameters([Parameter('voltage_max_v', value=50.0)])[0]  # > amplifier
+        assert not r.successful and 'input_voltage_max_v' in r.reason
+        r = ctrl.set_parameters([Parameter('proportional_gain_v_per_m', value=1.5e5)])[0]
+        assert r.successful
+    finally:
+        ctrl.destroy_node()
+
+
+def _cli(*args, domain_id):
+    import json
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    exe = shutil.which('ude-piezo')
+    cmd = [exe] if exe else [sys.executable, '-m', 'ude_piezo_control.cli']
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    run = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=120, env=env)
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout)
+
+
+@pytest.mark.parametrize('processes', [False, True])
+def test_experiment_with_the_pid_equals_simulate_with_the_pid(tmp_path, domain_id, processes):
+    """The issue's check: the PID through the graph is sample-exact with the offline loop."""
+    extra = ['--processes'] if processes else []
+    live = _cli(
+        'experiment',
+        '--controller',
+        'pid',
+        '--duration',
+        '0.1',
+        '--json',
+        '--bag',
+        str(tmp_path / 'bag'),
+        *extra,
+        domain_id=domain_id,
+    )
+    offline = _cli(
+        'simulate', '--controller', 'pid', '--duration', '0.1', '--json', domain_id=domain_id
+    )
+    keys = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'rma', 'stable', 'steps')
+    assert {k: live[k] for k in keys} == {k: offline[k] for k in keys}
+    assert live['controller_type'] == offline['controller_type'] == 'pid'
+    # Not the UDE by another name: the Ziegler-Nichols PID tracks 1100 Hz far worse.
+    ude = _cli('simulate', '--duration', '0.1', '--json', domain_id=domain_id)
+    assert ude['controller_type'] == 'ude'
+    assert live['rms_error_m'] > 5 * ude['rms_error_m']
+    analysed = _cli('analyze', str(tmp_path / 'bag'), '--json', domain_id=domain_id)
+    assert {k: analysed[k] for k in keys} == {k: offline[k] for k in keys}
+    assert analysed['controller_type'] == 'pid'
