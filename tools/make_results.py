@@ -66,7 +66,7 @@ def _retune_task(f: float) -> dict[str, Any]:
 
     p, info = tune('default', f)
     cfg = build_config('default', frequency_hz=f)
-    m = run_design(cfg.plant, cfg.reference, Design('tuned-ude', f, ude=p), 0.5)
+    m = run_design(cfg.plant, cfg.reference, Design('ude:tuned', f, ude=p), 0.5)
     return {
         'frequency_hz': f,
         'feasible': info['feasible'],
@@ -142,9 +142,9 @@ def main() -> int:
 
     # --- targets
     rows = {(r['controller'], r['frequency_hz']): r for r in comp['rows']}
-    tuned_rms = {f: rows[('tuned-ude', f)]['rms_error_m'] for f in TARGET_RMS_M}
-    rma = study.sweep_series(sweep, 'rma')['tuned-ude']
-    stab = study.sweep_series(sweep, 'stable')['tuned-ude']
+    tuned_rms = {f: rows[('ude:tuned', f)]['rms_error_m'] for f in TARGET_RMS_M}
+    rma = study.sweep_series(sweep, 'rma')['ude:tuned']
+    stab = study.sweep_series(sweep, 'stable')['ude:tuned']
     # sweep_series gives 1.0 / 0.0 / nan (undecided): only 1.0 is stable.
     band = [
         (f, v, s == 1.0) for f, v, s in zip(sweep['frequencies_hz'], rma, stab) if f <= RMA_BAND_HZ
@@ -157,10 +157,10 @@ def main() -> int:
             _retune_task, [f for f, _ in rma_bad], workers=2, desc='tune()', progress=True
         )
     presets_ok = all(r['stable'] for r in reports) and all(
-        m[1]['maps']['tuned-ude']['presets_stable'] is True for m in maps.values()
+        m[1]['maps']['ude:tuned']['presets_stable'] is True for m in maps.values()
     )
     sweep_src = {
-        r['frequency_hz']: r['source'] for r in sweep['rows'] if r['controller'] == 'tuned-ude'
+        r['frequency_hz']: r['source'] for r in sweep['rows'] if r['controller'] == 'ude:tuned'
     }
 
     md: list[str] = []
@@ -186,7 +186,7 @@ def main() -> int:
     for f, lim in TARGET_RMS_M.items():
         w(
             f'| RMS e_m <= {lim * 1e9:.1f} nm at {f:g} Hz | {nm(tuned_rms[f])} '
-            f'({compare_s} s run; paper gains: {nm(rows[("paper-ude", f)]["rms_error_m"])}) | '
+            f'({compare_s} s run; paper gains: {nm(rows[("ude:paper", f)]["rms_error_m"])}) | '
             f'{yes(tuned_rms[f] <= lim)} |'
         )
     worst = max(band, key=lambda t: t[1] if t[2] else math.inf)
@@ -302,9 +302,9 @@ def main() -> int:
     for f, src in sweep_src.items():
         w(f'- {f:g} Hz: {src}')
     w('')
-    paper_rms = study.sweep_series(sweep, 'rms_error_m')['paper-ude']
-    paper_stab = study.sweep_series(sweep, 'stable')['paper-ude']
-    tuned_rms_s = study.sweep_series(sweep, 'rms_error_m')['tuned-ude']
+    paper_rms = study.sweep_series(sweep, 'rms_error_m')['ude:paper']
+    paper_stab = study.sweep_series(sweep, 'stable')['ude:paper']
+    tuned_rms_s = study.sweep_series(sweep, 'rms_error_m')['ude:tuned']
     freqs = sweep['frequencies_hz']
     unst = [f for f, ok in zip(freqs, paper_stab) if ok != 1.0]
     worse = [

@@ -102,9 +102,9 @@ def register(
         help='UDE designs and baselines side by side, one table',
         conflict_handler='resolve',
         description=(
-            "Simulate every controller (paper-ude: the configured UDE, by default the paper's "
-            'gains; tuned-ude: config/tuned_<preset>_<f>hz.yaml when it exists, else '
-            'tune(); conventional-ude: first-order G_f; pid: Ziegler-Nichols PID; '
+            "Simulate every controller (ude:paper: the configured UDE, by default the paper's "
+            'gains; ude:tuned: config/tuned_<preset>_<f>hz.yaml when it exists, else '
+            'tune(); ude:conventional: first-order G_f; pid: Ziegler-Nichols PID; '
             'inverse-pi+pi: inverse Prandtl-Ishlinskii feedforward + PI) at every '
             '--frequency on the same plant and loop, and print one table of RMS e_m, '
             "max |e_m|, RMA and RMS e_r over the steady-state window. The baselines' e_m "
@@ -195,10 +195,10 @@ def register(
     p.add_argument(
         '--designs',
         nargs='+',
-        default=['paper-ude', 'tuned-ude'],
-        choices=['paper-ude', 'tuned-ude', 'conventional-ude'],
+        default=['ude:paper', 'ude:tuned'],
+        choices=['ude:paper', 'ude:tuned', 'ude:conventional'],
         metavar='NAME',
-        help='designs of the map (default: paper-ude tuned-ude)',
+        help='designs of the map (default: ude:paper ude:tuned)',
     )
     p.add_argument('--no-progress', action='store_true', help='no progress bars on stderr')
     p.set_defaults(func=cmd_sweep)

@@ -49,4 +49,4 @@ def test_the_readme_example_runs_verbatim(tmp_path: Path, domain_id: int) -> Non
     first, second = out.getvalue().splitlines()[:2]
     want = simulate_run(build_config(frequency_hz=1100.0), 0.1)['rms_ref_error_m']
     assert math.isclose(float(first), want, rel_tol=1e-15)
-    assert "'paper-ude'" in second and "'pid'" in second
+    assert "'ude:paper'" in second and "'pid'" in second

@@ -325,9 +325,9 @@ def test_results_targets_table():
     assert found, 'results.md lost its RMS targets'
     for limit, f, tuned, paper, verdict in found:
         f = float(f)
-        got_t = comp[('tuned-ude', f)]['rms_error_m'] * 1e9
+        got_t = comp[('ude:tuned', f)]['rms_error_m'] * 1e9
         assert_agrees(tuned, got_t, f'tuned UDE at {f:g} Hz')
-        assert_agrees(paper, comp[('paper-ude', f)]['rms_error_m'] * 1e9, f'paper at {f:g} Hz')
+        assert_agrees(paper, comp[('ude:paper', f)]['rms_error_m'] * 1e9, f'paper at {f:g} Hz')
         assert (verdict == 'met') == (got_t <= float(limit))
     m = re.search(
         rf'\| RMA <= ({NUMBER}) % at every frequency up to ({NUMBER}) Hz \| worst '
@@ -339,7 +339,7 @@ def test_results_targets_table():
     rows = [
         r
         for r in run_of('sweep')['rows']
-        if r['controller'] == 'tuned-ude' and r['frequency_hz'] <= band
+        if r['controller'] == 'ude:tuned' and r['frequency_hz'] <= band
     ]
     worst = max(rows, key=lambda r: r['rma'] if r['stable'] else math.inf)  # as make_results
     assert_agrees(m.group(3), worst['rma'] * 100, 'worst RMA')
@@ -358,8 +358,8 @@ def test_results_targets_table():
 def test_results_sweep_sentences():
     text = RESULTS.read_text(encoding='utf-8')
     rows = run_of('sweep')['rows']
-    paper = {r['frequency_hz']: r for r in rows if r['controller'] == 'paper-ude'}
-    tuned = {r['frequency_hz']: r for r in rows if r['controller'] == 'tuned-ude'}
+    paper = {r['frequency_hz']: r for r in rows if r['controller'] == 'ude:paper'}
+    tuned = {r['frequency_hz']: r for r in rows if r['controller'] == 'ude:tuned'}
     unst = re.search(
         r"The paper's gains are unstable with the internal model at ([\d., ]+) Hz", text
     )

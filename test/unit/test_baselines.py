@@ -218,7 +218,7 @@ def test_baselines_are_stable_on_the_default_plant(f):
     runs = {
         'pid': simulate_baseline(plant, pid_baseline(plant), Sine(f), d),
         'inverse-pi+pi': simulate_baseline(plant, inverse_pi_baseline(plant), Sine(f), d),
-        'conventional-ude': simulate(
+        'ude:conventional': simulate(
             plant, conv.replace(internal_model_frequency_hz=f), Sine(f), d
         ),
     }

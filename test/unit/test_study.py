@@ -12,6 +12,8 @@ from ude_piezo_control.core.ude import ControllerParameters
 
 ROW_KEYS = {
     'controller',
+    'controller_type',
+    'design',
     'frequency_hz',
     'rms_error_m',
     'max_abs_error_m',
@@ -58,10 +60,12 @@ def test_compare_json_has_every_controller_and_frequency(capsys):
     assert len(res['rows']) == 10
     for r in res['rows']:
         assert set(r) == ROW_KEYS
+        kind, _, design = r['controller'].partition(':')
+        assert (r['controller_type'], r['design']) == (kind, design or 'default')
         assert r['stable'], r
         assert 0.0 < r['rms_error_m'] <= r['max_abs_error_m']
     # The tuned designs at 100 and 1100 Hz come from the tuned files, not a fresh tuning.
-    assert 'tuned_default_1100hz.yaml' in res['designs']['tuned-ude@1100']
+    assert 'tuned_default_1100hz.yaml' in res['designs']['ude:tuned@1100']
 
 
 def test_compare_table_text(capsys):
@@ -74,7 +78,7 @@ def test_compare_table_text(capsys):
         '0.04',
         '--controllers',
         'pid',
-        'paper-ude',
+        'ude:paper',
         '--no-progress',
         '--no-tune',
     )
@@ -90,9 +94,9 @@ def test_compare_ranks_the_designs_as_measured():
     cfg = build_config('default')
     res = study.compare(cfg, [1100.0], duration_s=0.2)
     rms = {r['controller']: r['rms_error_m'] for r in res['rows']}
-    assert rms['tuned-ude'] < rms['paper-ude'] < rms['inverse-pi+pi']
-    assert rms['inverse-pi+pi'] < min(rms['conventional-ude'], rms['pid'])
-    assert rms['tuned-ude'] < 22.2e-9  # the paper's experimental figure at 1100 Hz
+    assert rms['ude:tuned'] < rms['ude:paper'] < rms['inverse-pi+pi']
+    assert rms['inverse-pi+pi'] < min(rms['ude:conventional'], rms['pid'])
+    assert rms['ude:tuned'] < 22.2e-9  # the paper's experimental figure at 1100 Hz
 
 
 def test_unknown_controller_and_bad_options_are_one_line_errors(capsys):
@@ -134,7 +138,7 @@ def test_sweep_cli_json_and_plot(capsys, tmp_path):
         '100',
         '1100',
         '--controllers',
-        'tuned-ude',
+        'ude:tuned',
         'pid',
         '--duration',
         '0.04',
@@ -147,7 +151,7 @@ def test_sweep_cli_json_and_plot(capsys, tmp_path):
     res = json.loads(out)
     assert res['plot'] == str(png) and png.stat().st_size > 10000
     assert {(r['controller'], r['frequency_hz']) for r in res['rows']} == {
-        (c, f) for c in ('tuned-ude', 'pid') for f in (100.0, 1100.0)
+        (c, f) for c in ('ude:tuned', 'pid') for f in (100.0, 1100.0)
     }
 
 
@@ -174,7 +178,7 @@ def test_robustness_map_paper_gains_fail_on_low_damping_tuned_do_not(capsys, tmp
     assert code == 0
     res = json.loads(out)
     assert res['damping_ratios'] == [0.05, 0.3]
-    paper, tuned = res['maps']['paper-ude'], res['maps']['tuned-ude']
+    paper, tuned = res['maps']['ude:paper'], res['maps']['ude:tuned']
     # DESIGN.md 5: the paper's gains are unstable for zeta < 0.12, stable with more damping.
     assert not paper['cells'][0][0]['stable'] and paper['cells'][1][0]['stable']
     assert tuned['cells'][0][0]['stable'] and tuned['cells'][1][0]['stable']
@@ -214,7 +218,7 @@ def test_tuned_yaml_lookup(tmp_path):
 
 def test_designer_paper_is_the_configured_controller():
     cfg = build_config('default', overrides=['controller.error_gain_per_s=1.0e5'])
-    d = study.Designer(cfg).design('paper-ude', 100.0)
+    d = study.Designer(cfg).design('ude:paper', 100.0)
     assert d.ude == ControllerParameters(error_gain_per_s=1e5, internal_model_frequency_hz=100.0)
     with pytest.raises(ValueError, match='controller'):
         study.Designer(cfg).design('lqr', 100.0)
@@ -223,3 +227,9 @@ def test_designer_paper_is_the_configured_controller():
 def test_run_pool_keeps_task_order():
     out = study.run_pool(math.sqrt, [9.0, 4.0, 1.0, 16.0], workers=2, progress=False)
     assert out == [3.0, 2.0, 1.0, 4.0]
+
+
+@pytest.mark.parametrize('old, new', [('paper-ude', 'ude:paper'), ('tuned-ude', 'ude:tuned')])
+def test_the_old_row_names_are_refused_with_their_new_name(old, new):
+    with pytest.raises(ValueError, match=f"is now called '{new}'"):
+        study.check_controllers([old])

@@ -56,7 +56,7 @@ def test_tuned_designs_are_found_from_another_working_directory(tmp_path, monkey
         got = study.load_controller(study.tuned_yaml('default', f))
         want = study.load_controller(REPO_CONFIG / f'tuned_default_{f:g}hz.yaml')
         assert got == want
-    d = study.Designer(build_config('default'), tuned_mode='rescale').design('tuned-ude', 1100.0)
+    d = study.Designer(build_config('default'), tuned_mode='rescale').design('ude:tuned', 1100.0)
     assert d.source.startswith('tuned file ') and d.source.endswith('tuned_default_1100hz.yaml')
 
 
@@ -65,11 +65,11 @@ def test_a_config_folder_in_the_working_directory_is_not_read(decoy_cwd):
     assert all(not Path(p).is_relative_to(decoy_cwd) for p in study.tuned_dirs())
     assert 700.0 not in study.tuned_files()
     designer = study.Designer(build_config('default'), tuned_mode='rescale')
-    exact = designer.design('tuned-ude', 1100.0)
+    exact = designer.design('ude:tuned', 1100.0)
     assert exact.ude == package_1100 and exact.ude.error_gain_per_s != 1.0e5
     # No package file at 700 Hz: the package's 1100 Hz design rescaled (nearest in log f),
     # not the working directory's tuned_default_700hz.yaml.
-    moved = designer.design('tuned-ude', 700.0)
+    moved = designer.design('ude:tuned', 700.0)
     assert moved.source.startswith('rescaled from ') and 'tuned_default_1100hz' in moved.source
     assert moved.ude == study.rescale_design(package_1100, 700.0, build_config('default').plant)
 
@@ -77,7 +77,7 @@ def test_a_config_folder_in_the_working_directory_is_not_read(decoy_cwd):
 def test_explicit_dirs_replace_the_package_config(decoy_cwd):
     cfg = build_config('default')
     d = study.Designer(cfg, tuned_mode='rescale', dirs=[decoy_cwd / 'config'])
-    assert d.design('tuned-ude', 700.0).ude.error_gain_per_s == 1.0e5
+    assert d.design('ude:tuned', 700.0).ude.error_gain_per_s == 1.0e5
     assert study.tuned_design(cfg, 700.0, dirs=[decoy_cwd / 'config']).ude.error_gain_per_s == (
         1.0e5
     )
@@ -140,7 +140,7 @@ def _compare_result() -> dict:
     return {
         'preset': 'default',
         'duration_s': 0.1,
-        'rows': [row, {**row, 'controller': 'tuned-ude', 'rms_error_m': math.inf, 'stable': None}],
+        'rows': [row, {**row, 'controller': 'ude:tuned', 'rms_error_m': math.inf, 'stable': None}],
         'designs': {'pid@300': 'rule'},
         'notes': ['a note'],
     }
@@ -174,12 +174,12 @@ def test_compare_table_puts_each_value_under_its_heading():
     }
     assert tuned['RMS e_m'] == 'inf' and tuned['stable'] == '?'
     assert table.splitlines()[3].startswith('PID (Ziegler-Nichols)       ')
-    assert 'not stable:\n  pid at 300 Hz: envelope grows\n  tuned-ude at 300 Hz:' in table
+    assert 'not stable:\n  pid at 300 Hz: envelope grows\n  ude:tuned at 300 Hz:' in table
 
 
 def test_sweep_table_marks_and_units():
     rows = []
-    for c, (rms, stable) in {'pid': (2.5e-9, True), 'tuned-ude': (1.0e-8, False)}.items():
+    for c, (rms, stable) in {'pid': (2.5e-9, True), 'ude:tuned': (1.0e-8, False)}.items():
         for f in (100.0, 200.0):
             rows.append(
                 {
@@ -195,7 +195,7 @@ def test_sweep_table_marks_and_units():
         'preset': 'default',
         'duration_s': 0.2,
         'min_periods': 10,
-        'controllers': ['pid', 'tuned-ude'],
+        'controllers': ['pid', 'ude:tuned'],
         'frequencies_hz': [100.0, 200.0],
         'rows': rows,
     }
@@ -206,7 +206,7 @@ def test_sweep_table_marks_and_units():
     j = lines.index('RMA = max|e_m| / p-p y_r (%)')
     assert lines[j + 2].split() == ['100', '1.50', '1.50*']
     k = lines.index('RMS e_r = y_r - y (nm)')
-    assert lines[k + 1].split() == ['f', '/', 'Hz', 'pid', 'tuned-ude']
+    assert lines[k + 1].split() == ['f', '/', 'Hz', 'pid', 'ude:tuned']
 
 
 def test_map_table_rows_are_dampings_columns_resonances():
@@ -218,7 +218,7 @@ def test_map_table_rows_are_dampings_columns_resonances():
         'damping_ratios': [0.05, 0.3],
         'resonance_frequencies_hz': [2320.0, 2900.0],
         'maps': {
-            'paper-ude': {
+            'ude:paper': {
                 'source': 'configured',
                 'presets_stable': False,
                 'cells': [

@@ -2,8 +2,8 @@
 
 What ``ude-piezo compare`` and ``ude-piezo sweep`` run, by concern:
 
-- :mod:`.designs`: which controllers exist (``paper-ude``, ``tuned-ude``,
-  ``conventional-ude``, ``pid``, ``inverse-pi+pi``) and where each design comes from, the
+- :mod:`.designs`: which controllers exist (``ude:paper``, ``ude:tuned``,
+  ``ude:conventional``, ``pid``, ``inverse-pi+pi``) and where each design comes from, the
   tuned files from the package's own ``config/`` (never the working directory's);
 - :mod:`.cases`: one design simulated on one plant (compiled core) and its metrics;
 - :mod:`.pool`: many cases on worker processes (2 by default: both cores);

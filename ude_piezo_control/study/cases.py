@@ -17,7 +17,7 @@ from ..core.errors import ParameterError
 from ..core.plant import PlantParameters
 from ..core.reference import ReferenceParameters
 from ..core.simulate import simulate
-from .designs import Design
+from .designs import Design, controller_type_and_design
 
 __all__ = [
     'METRICS',
@@ -48,7 +48,7 @@ NOTES = [
 
 #: The keys of one row of ``compare`` and of the frequency sweep, in order.
 ROW_KEYS = (
-    ('controller', 'frequency_hz')
+    ('controller', 'controller_type', 'design', 'frequency_hz')
     + METRICS
     + (
         'stable',
@@ -146,8 +146,11 @@ def run_design(
     )
     if linear is not None:
         m.update(linear_stable=linear['linear_stable'], max_abs_pole=linear['max_abs_pole'])
+    kind, name = controller_type_and_design(design.controller)
     m.update(
         controller=design.controller,
+        controller_type=kind,
+        design=name,
         source=design.source,
         duration_s=res.steps * res.sample_period_s,
     )

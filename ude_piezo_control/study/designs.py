@@ -2,14 +2,14 @@
 
 Controllers (all on the same plant, loop, saturation and metrics; DESIGN.md 5):
 
-- ``paper-ude``: the configured UDE controller, by default the paper's gains (Section IV.B)
+- ``ude:paper``: the configured UDE controller, by default the paper's gains (Section IV.B)
   with G_f of eq. (33) at the reference frequency;
-- ``tuned-ude``: the auto-tuned design of :func:`~ude_piezo_control.design.tune.tune`, read
+- ``ude:tuned``: the auto-tuned design of :func:`~ude_piezo_control.design.tune.tune`, read
   from ``tuned_<preset>_<f>hz.yaml`` (or ``tuned_default_<f>hz.yaml``: the tuner makes
   designs robust over every preset) in the package's ``config/`` when one matches the
   frequency; otherwise ``compare`` runs the tuner, and the sweeps *rescale* the nearest tuned
   design (:func:`rescale_design`), which every result states as its ``source``;
-- ``conventional-ude``: first-order G_f (:func:`~ude_piezo_control.baselines.conventional_ude`);
+- ``ude:conventional``: first-order G_f (:func:`~ude_piezo_control.baselines.conventional_ude`);
 - ``pid``: Ziegler-Nichols PID on the linear model
   (:func:`~ude_piezo_control.baselines.pid_baseline`);
 - ``inverse-pi+pi``: inverse-PI feedforward + PI feedback
@@ -36,10 +36,12 @@ from ..core.ude import ControllerParameters
 
 __all__ = [
     'CONTROLLERS',
+    'RENAMED',
     'Design',
     'Designer',
     'LABELS',
     'check_controllers',
+    'controller_type_and_design',
     'load_controller',
     'rescale_design',
     'tuned_design',
@@ -50,11 +52,27 @@ __all__ = [
 ]
 
 PACKAGE = 'ude_piezo_control'
-CONTROLLERS = ('paper-ude', 'tuned-ude', 'conventional-ude', 'pid', 'inverse-pi+pi')
+#: The rows a study runs, named ``type`` or ``type:design`` (types: `core.controllers`, plus
+#: the offline-only ``inverse-pi+pi``).
+CONTROLLERS = ('ude:paper', 'ude:tuned', 'ude:conventional', 'pid', 'inverse-pi+pi')
+#: The names these rows had before types and designs were told apart.
+RENAMED = {
+    'paper-ude': 'ude:paper',
+    'tuned-ude': 'ude:tuned',
+    'conventional-ude': 'ude:conventional',
+}
+
+
+def controller_type_and_design(name: str) -> tuple[str, str]:
+    """('ude', 'paper') for ``ude:paper``; a type alone has its one design, ``default``."""
+    kind, _, design = name.partition(':')
+    return kind, design or 'default'
+
+
 LABELS = {
-    'paper-ude': 'UDE, paper gains (eq. 33)',
-    'tuned-ude': 'UDE, tuned',
-    'conventional-ude': 'UDE, first-order G_f',
+    'ude:paper': 'UDE, paper gains (eq. 33)',
+    'ude:tuned': 'UDE, tuned',
+    'ude:conventional': 'UDE, first-order G_f',
     'pid': 'PID (Ziegler-Nichols)',
     'inverse-pi+pi': 'inverse-PI FF + PI',
 }
@@ -224,14 +242,14 @@ def tuned_design(
     if path is not None:
         p = load_controller(path)
         _check_period(p, ts, path)
-        return Design('tuned-ude', frequency_hz, ude=p, source=f'tuned file {_short(path)}')
+        return Design('ude:tuned', frequency_hz, ude=p, source=f'tuned file {_short(path)}')
     if mode == 'tune':
         from ..design.tune import tune
 
         p, info = tune(cfg, frequency_hz, budget=tune_budget, time_limit_s=tune_time_limit_s)
         state = 'feasible' if info['feasible'] else 'NOT feasible (initial design)'
         return Design(
-            'tuned-ude',
+            'ude:tuned',
             frequency_hz,
             ude=p,
             source=f'tune(budget={tune_budget}, {tune_time_limit_s:g} s): {state}',
@@ -247,7 +265,7 @@ def tuned_design(
     base = load_controller(files[f0])
     _check_period(base, ts, files[f0])
     return Design(
-        'tuned-ude',
+        'ude:tuned',
         frequency_hz,
         ude=rescale_design(base, frequency_hz, cfg.plant),
         source=f'rescaled from {_short(files[f0])}',
@@ -305,14 +323,14 @@ class Designer:
     def design(self, controller: str, frequency_hz: float) -> Design:
         """The design of ``controller`` at ``frequency_hz``."""
         cfg, f = self.cfg, float(frequency_hz)
-        if controller == 'paper-ude':
+        if controller == 'ude:paper':
             return Design(
                 controller,
                 f,
                 ude=cfg.controller.replace(internal_model_frequency_hz=f),
                 source="configured controller (default: the paper's gains, Section IV.B)",
             )
-        if controller == 'tuned-ude':
+        if controller == 'ude:tuned':
             return tuned_design(
                 cfg,
                 f,
@@ -321,7 +339,7 @@ class Designer:
                 tune_time_limit_s=self.tune_time_limit_s,
                 dirs=self.dirs,
             )
-        if controller == 'conventional-ude':
+        if controller == 'ude:conventional':
             p, info = self._once('conv', lambda: conventional_ude(cfg.plant, cfg.controller))
             return Design(
                 controller,
@@ -346,6 +364,8 @@ def check_controllers(names: Iterable[str]) -> list[str]:
     """Validate controller names (order kept, duplicates dropped)."""
     out = []
     for n in names:
+        if n in RENAMED:
+            raise ParameterError('controller', n, f'is now called {RENAMED[n]!r} (type:design)')
         if n not in CONTROLLERS:
             raise ParameterError('controller', n, 'must be one of ' + ', '.join(CONTROLLERS))
         if n not in out:

@@ -184,7 +184,7 @@ def robustness_map(
     *,
     damping: Sequence[float] = MAP_DAMPING,
     resonance_factors: Sequence[float] = MAP_RESONANCE_FACTORS,
-    designs: Sequence[str] = ('paper-ude', 'tuned-ude'),
+    designs: Sequence[str] = ('ude:paper', 'ude:tuned'),
     duration_s: float = 0.2,
     workers: int = 2,
     progress: bool = True,
@@ -199,9 +199,9 @@ def robustness_map(
     (:func:`~ude_piezo_control.study.cases.run_duration_s`).
     """
     for d in designs:
-        if d not in ('paper-ude', 'tuned-ude', 'conventional-ude'):
+        if d not in ('ude:paper', 'ude:tuned', 'ude:conventional'):
             raise ParameterError(
-                'design', d, 'the map is for UDE designs: paper-ude, tuned-ude, conventional-ude'
+                'design', d, 'the map is for UDE designs: ude:paper, ude:tuned, ude:conventional'
             )
     f = check_frequencies([frequency_hz])[0]
     zs = [float(z) for z in damping]
