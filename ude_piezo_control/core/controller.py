@@ -42,6 +42,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ParameterError
+from .params import param
+from .plant import AMPLIFIER_INPUT_BOUND_V
 
 FloatArray = NDArray[np.float64]
 
@@ -61,6 +63,37 @@ def reference_model_hold(
     i0 = (1.0 - phi) / pole_rad_s
     i1 = i0 - (1.0 - phi * (1.0 + pole_rad_s * ts)) / (pole_rad_s * pole_rad_s * ts)
     return phi, gain_rad_s * (i0 - i1), gain_rad_s * i1
+
+
+def sample_period(description: str) -> Any:
+    """The read-only ``sample_period_s`` field of a controller (seconds, at most 10 ms)."""
+    return param(
+        1.0e-5, description, minimum=0.0, exclusive_minimum=True, maximum=1.0e-2, read_only=True
+    )
+
+
+def command_limit(side: str, default: float) -> Any:
+    """The field of a command limit ``voltage_<side>_v`` (side ``min`` or ``max``), volts."""
+    word, rel = ('Lower', '>=') if side == 'min' else ('Upper', '<=')
+    return param(
+        default,
+        f'{word} limit of the command in volts ({rel} input_voltage_{side}_v)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+    )
+
+
+def amplifier_limit(side: str, default: float) -> Any:
+    """The field of the amplifier's input limit ``input_voltage_<side>_v``, volts (read-only)."""
+    word = 'Lower' if side == 'min' else 'Upper'
+    return param(
+        default,
+        f"{word} input limit of the amplifier in volts (hardware, the plant's value: "
+        'give it in the /** section of the YAML)',
+        minimum=-AMPLIFIER_INPUT_BOUND_V,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
+        read_only=True,
+    )
 
 
 def check_command_limits(params: Any) -> None:

@@ -32,12 +32,14 @@ import numpy as np
 from .controller import (
     LinearController,
     LinearRealisation,
+    amplifier_limit,
     check_command_limits,
+    command_limit,
     reference_model_hold,
+    sample_period,
 )
 from .errors import ParameterError
 from .params import ParameterSet, param
-from .plant import AMPLIFIER_INPUT_BOUND_V
 from .ude import ControllerParameters
 
 #: Derivative filter N of the rule (the usual textbook value, Astrom & Hagglund).
@@ -58,14 +60,7 @@ class PIDParameters(ParameterSet):
     limits (the plant's hardware values, as for the UDE).
     """
 
-    sample_period_s: float = param(
-        1.0e-5,
-        'Sample period in seconds',
-        minimum=0.0,
-        exclusive_minimum=True,
-        maximum=1.0e-2,
-        read_only=True,
-    )
+    sample_period_s: float = sample_period('Sample period in seconds')
     proportional_gain_v_per_m: float = param(
         1.0e5,
         'K_p, volts per metre of error',
@@ -93,34 +88,10 @@ class PIDParameters(ParameterSet):
         exclusive_minimum=True,
         maximum=1.0e9,
     )
-    voltage_min_v: float = param(
-        -2.0,
-        'Lower limit of the command in volts (>= input_voltage_min_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-    )
-    voltage_max_v: float = param(
-        12.0,
-        'Upper limit of the command in volts (<= input_voltage_max_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-    )
-    input_voltage_min_v: float = param(
-        -2.0,
-        "Lower input limit of the amplifier in volts (hardware, the plant's value: "
-        'give it in the /** section of the YAML)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-        read_only=True,
-    )
-    input_voltage_max_v: float = param(
-        12.0,
-        "Upper input limit of the amplifier in volts (hardware, the plant's value: "
-        'give it in the /** section of the YAML)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-        read_only=True,
-    )
+    voltage_min_v: float = command_limit('min', -2.0)
+    voltage_max_v: float = command_limit('max', 12.0)
+    input_voltage_min_v: float = amplifier_limit('min', -2.0)
+    input_voltage_max_v: float = amplifier_limit('max', 12.0)
 
     def __post_init__(self) -> None:
         self._validate_specs()

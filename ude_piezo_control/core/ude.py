@@ -81,13 +81,15 @@ from numpy.typing import NDArray
 from .controller import (
     LinearController,
     LinearRealisation,
+    amplifier_limit,
     check_command_limits,
+    command_limit,
     reference_model_hold,
+    sample_period,
 )
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
-from .plant import AMPLIFIER_INPUT_BOUND_V
 
 PI = math.pi
 #: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
@@ -108,14 +110,7 @@ class ControllerParameters(ParameterSet):
     (the paper's b = 260000 pi um/(V s) is 0.26 pi m/(V s)).
     """
 
-    sample_period_s: float = param(
-        1.0e-5,
-        'Sample period of the controller in seconds',
-        minimum=0.0,
-        exclusive_minimum=True,
-        maximum=1.0e-2,
-        read_only=True,
-    )
+    sample_period_s: float = sample_period('Sample period of the controller in seconds')
     model_pole_rad_s: float = _rate(60000.0 * PI, 'a of the first-order model b/(s+a), rad/s')
     model_gain_m_per_v_s: float = param(
         0.26 * PI,
@@ -159,34 +154,10 @@ class ControllerParameters(ParameterSet):
         minimum=RATE_MIN_RAD_S**2,
         maximum=RATE_MAX_RAD_S**2,
     )
-    voltage_min_v: float = param(
-        -2.0,
-        'Lower limit of the command in volts (>= input_voltage_min_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-    )
-    voltage_max_v: float = param(
-        12.0,
-        'Upper limit of the command in volts (<= input_voltage_max_v)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-    )
-    input_voltage_min_v: float = param(
-        -2.0,
-        "Lower input limit of the amplifier in volts (hardware, the plant's value: "
-        'give it in the /** section of the YAML)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-        read_only=True,
-    )
-    input_voltage_max_v: float = param(
-        12.0,
-        "Upper input limit of the amplifier in volts (hardware, the plant's value: "
-        'give it in the /** section of the YAML)',
-        minimum=-AMPLIFIER_INPUT_BOUND_V,
-        maximum=AMPLIFIER_INPUT_BOUND_V,
-        read_only=True,
-    )
+    voltage_min_v: float = command_limit('min', -2.0)
+    voltage_max_v: float = command_limit('max', 12.0)
+    input_voltage_min_v: float = amplifier_limit('min', -2.0)
+    input_voltage_max_v: float = amplifier_limit('max', 12.0)
     anti_windup: bool = param(
         True,
         'Feed the saturation excess back into the controller states (observer form); '
