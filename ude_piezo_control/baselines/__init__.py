@@ -33,7 +33,7 @@ from ..core.controller import reference_model_hold
 from ..core.errors import ParameterError
 from ..core.hysteresis import HysteresisParameters
 from ..core.plant import PlantModel, PlantParameters
-from ..core.simulate import SimulationResult, simulate, step_count
+from ..core.simulate import SimulationResult, run_steps, simulate
 from ..core.ude import ControllerParameters
 from .conventional_ude import conventional_ude
 from .inverse_pi import InversePIModel, InversePrandtlIshlinskii, inverse_pi_feedforward
@@ -148,12 +148,7 @@ def simulate_baseline(
             design.pid.sample_period_s,
             f'controller and plant must share one sample period (plant: {ts})',
         )
-    if steps is None:
-        if duration_s is None:
-            raise ParameterError('duration_s', None, 'give duration_s or steps')
-        steps = step_count(duration_s, ts)
-    if steps < 1:
-        raise ParameterError('steps', steps, 'must be >= 1')
+    steps = run_steps(duration_s, steps, ts)
     ff = None
     if design.feedforward is not None:
         t_ahead = (np.arange(steps, dtype=np.float64) + design.lookahead_samples) * ts

@@ -121,6 +121,18 @@ def step_count(duration_s: float, sample_period_s: float) -> int:
     return max(1, int(round(duration_s / sample_period_s)))
 
 
+def run_steps(duration_s: float | None, steps: int | None, sample_period_s: float) -> int:
+    """The samples of a run given as ``duration_s`` or as ``steps`` (ParameterError if neither,
+    or fewer than one)."""
+    if steps is None:
+        if duration_s is None:
+            raise ParameterError('duration_s', None, 'give duration_s or steps')
+        steps = step_count(duration_s, sample_period_s)
+    if steps < 1:
+        raise ParameterError('steps', steps, 'must be >= 1')
+    return int(steps)
+
+
 def _floats(x: FloatArray | tuple[float, ...] | list[float]) -> tuple[float, ...]:
     return tuple(float(v) for v in np.ravel(np.asarray(x, dtype=np.float64)))
 
@@ -321,12 +333,7 @@ def simulate(
     """
     loop = ClosedLoop(plant, controller, reference, engine=engine)
     ts = loop.sample_period_s
-    if steps is None:
-        if duration_s is None:
-            raise ParameterError('duration_s', None, 'give duration_s or steps')
-        steps = step_count(duration_s, ts)
-    if steps < 1:
-        raise ParameterError('steps', steps, 'must be >= 1')
+    steps = run_steps(duration_s, steps, ts)
     extra = {}
     for name, x in (('disturbance', disturbance), ('feedforward', feedforward)):
         a = np.zeros(0) if x is None else np.ascontiguousarray(x, float)
