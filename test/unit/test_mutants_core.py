@@ -293,7 +293,7 @@ def test_a_controller_state_beyond_1e6_v_is_a_fault(state_v: float) -> None:
 
     ctrl = UDEController(ControllerParameters().discretise())
     ctrl.update(0.0, 0.0)
-    ctrl._x[1] = state_v
+    ctrl._x = ctrl._x[:1] + (state_v,) + ctrl._x[2:]
     reason = ctrl.fault()
     if abs(state_v) > 1e6:
         assert reason is not None and 'x[1]' in reason

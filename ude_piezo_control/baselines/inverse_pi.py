@@ -70,56 +70,62 @@ class InversePIModel:
 
 @dataclass
 class InversePrandtlIshlinskii:
-    """Stepper of :class:`InversePIModel`: the play operators of eq. (31) with beta = 0."""
+    """Stepper of :class:`InversePIModel`: the play operators of eq. (31) with beta = 0.
+
+    Each sample is :func:`~ude_piezo_control.core.kernel.play_operators` (the plant's own play
+    operators) without the rate term.
+    """
 
     model: InversePIModel
-    _w: list[float] = field(init=False, repr=False)
+    _w: tuple[float, ...] = field(init=False, repr=False)
     _y_prev: float = field(init=False, repr=False, default=0.0)
     _started: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self) -> None:
+        self._thr, self._wgt, self._nop = _operator_tuples(self.model)
         self.reset()
 
     def reset(self) -> None:
         """Every operator at 0, no previous input."""
-        self._w = [0.0] * len(self.model.thresholds_m)
+        self._w = (0.0,) * len(self._thr)
         self._y_prev = 0.0
         self._started = False
 
     def step(self, y: float) -> float:
         """Feed the desired displacement y_k (m), return the voltage v_k that produces it."""
-        m = self.model
-        thr, wgt = m.thresholds_m, m.weights_v_per_m
-        w = self._w
-        v = m.linear_gain_v_per_m * y
-        if not self._started:
-            for i in range(len(w)):
-                x = min(y + thr[i], 0.0)
-                x = max(y - thr[i], x)
-                w[i] = x
-                v += wgt[i] * x
-            self._started = True
-        elif y > self._y_prev:
-            for i in range(len(w)):
-                lower = y - thr[i]
-                if lower > w[i]:
-                    w[i] = lower
-                v += wgt[i] * w[i]
-        elif y < self._y_prev:
-            for i in range(len(w)):
-                upper = y + thr[i]
-                if upper < w[i]:
-                    w[i] = upper
-                v += wgt[i] * w[i]
-        else:
-            for i in range(len(w)):
-                v += wgt[i] * w[i]
+        from ..core.kernel import play_operators
+
+        y = float(y)
+        v, self._w = play_operators(
+            self._w,
+            y,
+            self._y_prev,
+            self._started,
+            self._thr,
+            self._wgt,
+            self._nop,
+            float(self.model.linear_gain_v_per_m),
+            0.0,
+            1.0,
+        )
+        self._started = True
         self._y_prev = y
-        return v
+        return float(v)
 
     def run(self, y: Sequence[float] | FloatArray) -> FloatArray:
         """Apply the inverse to a whole sequence from the current state."""
         return np.array([self.step(float(x)) for x in y], dtype=np.float64)
+
+
+def _operator_tuples(model: InversePIModel) -> tuple[tuple[float, ...], tuple[float, ...], int]:
+    """Thresholds and weights as the compiled play operators take them (a placeholder if none)."""
+    nop = len(model.thresholds_m)
+    placeholder = (0.0,) if nop == 0 else ()
+    return (
+        tuple(float(x) for x in model.thresholds_m) + placeholder,
+        tuple(float(x) for x in model.weights_v_per_m) + placeholder,
+        nop,
+    )
 
 
 def inverse_pi_feedforward(
@@ -131,15 +137,12 @@ def inverse_pi_feedforward(
     """f_k = H^-1[r](k + d) / G for every sample, from ``r_ahead`` = r(t_k + d T_s)."""
     if engine == 'python':
         return InversePrandtlIshlinskii(model).run(r_ahead) / amplifier_gain
-    from .kernel import inverse_pi_run
+    from ..core.kernel import pi_run
 
     out = np.empty(r_ahead.size)
-    inverse_pi_run(
-        np.ascontiguousarray(r_ahead, float),
-        np.asarray(model.thresholds_m, float),
-        np.asarray(model.weights_v_per_m, float),
-        model.linear_gain_v_per_m,
-        out,
+    thr, wgt, nop = _operator_tuples(model)
+    pi_run(
+        np.ascontiguousarray(r_ahead, float), thr, wgt, nop, float(model.linear_gain_v_per_m), out
     )
     return out / amplifier_gain
 

@@ -199,7 +199,7 @@ class LinearController:
     tracking_error: float = field(init=False, default=0.0)
     disturbance_estimate: float = field(init=False, default=0.0)
     unsaturated_command: float = field(init=False, default=0.0)
-    _x: list[float] = field(init=False, repr=False)
+    _x: tuple[float, ...] = field(init=False, repr=False)
     _ym: float = field(init=False, repr=False, default=0.0)
     _r_prev: float = field(init=False, repr=False, default=0.0)
 
@@ -208,12 +208,26 @@ class LinearController:
         self.reset()
 
     def _load(self, z: LinearRealisation) -> None:
-        # Python floats: indexing numpy arrays element by element is several times slower.
-        self._phi = z.phi.tolist()
-        self._gy = z.gamma_y.tolist()
-        self._gv = z.gamma_v.tolist()
-        self._c = z.c.tolist()
-        self._aw = z.gamma_aw.tolist()
+        def floats(a: FloatArray) -> FloatArray:
+            return np.ascontiguousarray(np.ravel(np.asarray(a, dtype=np.float64)))
+
+        self._coefficients = (
+            floats(z.phi),
+            floats(z.gamma_y),
+            floats(z.gamma_v),
+            floats(z.c),
+            floats(z.gamma_aw),
+            float(z.d_y),
+            float(z.d_v),
+            float(z.ref_phi),
+            float(z.ref_gamma0),
+            float(z.ref_gamma1),
+            float(z.v_ym),
+            float(z.v_r),
+            float(z.voltage_min_v),
+            float(z.voltage_max_v),
+        )
+        self._estimate = tuple(float(h) for h in z.estimate)
         self.sample_period_s = z.sample_period_s
 
     @property
@@ -227,7 +241,7 @@ class LinearController:
         elsewhere starts the reference model where the stage is (the previous reference is
         taken as that value too), so that the first sample sees no jump of y_m.
         """
-        self._x = [0.0] * self.realisation.order
+        self._x = (0.0,) * self.realisation.order
         self._ym = reference_m
         self._r_prev = reference_m
         self.reference_model = 0.0
@@ -250,11 +264,12 @@ class LinearController:
         same = realisation.order == self.realisation.order
         self.realisation = realisation
         self._load(realisation)
-        self._x = [0.0] * realisation.order
         if keep == 'all' and same:
             self._x = x
-        elif keep in ('all', 'first') and x and self._x:
-            self._x[0] = x[0]
+        elif keep in ('all', 'first') and x and realisation.order:
+            self._x = (x[0],) + (0.0,) * (realisation.order - 1)
+        else:
+            self._x = (0.0,) * realisation.order
 
     @property
     def state(self) -> tuple[float, ...]:
@@ -292,33 +307,29 @@ class LinearController:
     def update(
         self, reference_m: float, measurement_m: float, feedforward_v: float = 0.0
     ) -> float:
-        """One sample: read r_k, y_k (and f_k), return u_k (volts); the module's equations."""
-        z = self.realisation
-        r, y = reference_m, measurement_m
-        ym = z.ref_phi * self._ym + z.ref_gamma0 * self._r_prev + z.ref_gamma1 * r
-        v = z.v_ym * ym + z.v_r * r
-        x = self._x
-        n = len(x)
-        u = z.d_y * y + z.d_v * v
-        for i in range(n):
-            u += self._c[i] * x[i]
-        u += feedforward_v
-        cmd = min(max(u, z.voltage_min_v), z.voltage_max_v)
-        excess = cmd - u
-        new = [0.0] * n
-        for i in range(n):
-            acc = self._gy[i] * y + self._gv[i] * v
-            row = self._phi[i]
-            for j in range(n):
-                acc += row[j] * x[j]
-            new[i] = acc + self._aw[i] * excess
-        self._x = new
+        """One sample: read r_k, y_k (and f_k), return u_k (volts); the module's equations.
+
+        The sample is :func:`~ude_piezo_control.core.kernel.controller_step` and
+        :func:`~ude_piezo_control.core.kernel.estimate`, the compiled loop's own functions.
+        """
+        from .kernel import controller_step, estimate
+
+        r, y = float(reference_m), float(measurement_m)
+        cmd, u, ym, e, self._x = controller_step(
+            self._x,
+            self._ym,
+            self._r_prev,
+            r,
+            y,
+            float(feedforward_v),
+            feedforward_v != 0.0,
+            *self._coefficients,
+        )
+        dhat = estimate(ym, r, e, y, u, *self._estimate)
         self._ym = ym
         self._r_prev = r
-        e = ym - y
         self.reference_model = ym
         self.tracking_error = e
         self.unsaturated_command = u
-        h = z.estimate
-        self.disturbance_estimate = h[0] * ym + h[1] * r + h[2] * e + h[3] * y + h[4] * u
-        return cmd
+        self.disturbance_estimate = dhat
+        return float(cmd)

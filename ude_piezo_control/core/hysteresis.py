@@ -98,7 +98,10 @@ class HysteresisParameters:
 
 @dataclass
 class PrandtlIshlinskii:
-    """Stepper of the rate-dependent PI model (the plain-Python reference).
+    """Stepper of the rate-dependent PI model, sample by sample from Python.
+
+    Each sample is :func:`~ude_piezo_control.core.kernel.play_operators`, the compiled loop's
+    own function.
 
     Parameters
     ----------
@@ -110,68 +113,47 @@ class PrandtlIshlinskii:
 
     params: HysteresisParameters
     sample_period_s: float
-    _w: list[float] = field(init=False, repr=False)
+    _w: tuple[float, ...] = field(init=False, repr=False)
     _v_prev: float = field(init=False, repr=False, default=0.0)
     _started: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sample_period_s) and self.sample_period_s > 0.0):
             raise ParameterError('sample_period_s', self.sample_period_s, 'must be > 0')
+        p = self.params
+        placeholder = [0.0] if p.operators == 0 else []
+        self._thr = np.array(list(p.thresholds_v) + placeholder, dtype=np.float64)
+        self._wgt = np.array(list(p.weights_m_per_v) + placeholder, dtype=np.float64)
+        self._args = (
+            p.operators,
+            float(p.linear_gain_m_per_v),
+            float(p.rate_coefficient_s),
+            float(self.sample_period_s),
+        )
         self.reset()
 
     def reset(self) -> None:
         """Return every play operator to w = 0 and forget the previous input."""
-        self._w = [0.0] * self.params.operators
+        self._w = (0.0,) * len(self._thr)
         self._v_prev = 0.0
         self._started = False
 
     @property
     def operator_outputs(self) -> tuple[float, ...]:
         """Current outputs w_i of the play operators."""
-        return tuple(self._w)
+        return self._w[: self.params.operators]
 
     def step(self, v: float) -> float:
         """Feed one input sample v_k (volts) and return y_k (metres), eq. (31)-(32)."""
-        p = self.params
-        if not self._started:
-            return self._first(v)
-        v_prev = self._v_prev
-        rate = abs(v - v_prev) / self.sample_period_s
-        extra = p.rate_coefficient_s * rate
-        y = p.linear_gain_m_per_v * v
-        w = self._w
-        thresholds = p.thresholds_v
-        weights = p.weights_m_per_v
-        if v > v_prev:
-            for i in range(len(w)):
-                lower = v - (thresholds[i] + extra)
-                if lower > w[i]:
-                    w[i] = lower
-                y += weights[i] * w[i]
-        elif v < v_prev:
-            for i in range(len(w)):
-                upper = v + (thresholds[i] + extra)
-                if upper < w[i]:
-                    w[i] = upper
-                y += weights[i] * w[i]
-        else:
-            for i in range(len(w)):
-                y += weights[i] * w[i]
-        self._v_prev = v
-        self._started = True
-        return y
+        from .kernel import play_operators
 
-    def _first(self, v: float) -> float:
-        p = self.params
-        y = p.linear_gain_m_per_v * v
-        for i, r in enumerate(p.thresholds_v):
-            w = min(v + r, 0.0)
-            w = max(v - r, w)
-            self._w[i] = w
-            y += p.weights_m_per_v[i] * w
+        v = float(v)
+        y, self._w = play_operators(
+            self._w, v, self._v_prev, self._started, self._thr, self._wgt, *self._args
+        )
         self._v_prev = v
         self._started = True
-        return y
+        return float(y)
 
     def run(self, v: Sequence[float] | NDArray[np.float64]) -> NDArray[np.float64]:
         """Apply the model to a whole input sequence from the current state."""

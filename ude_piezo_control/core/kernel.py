@@ -1,12 +1,28 @@
-"""Compiled closed-loop kernel (numba): plant, controller and sensor fused in one loop.
+"""The compiled core (numba): the per-sample equations, written once, and the loop over them.
 
-The controller is any :class:`~ude_piezo_control.core.controller.LinearRealisation` (the UDE's
-designs and every baseline), so this is the one compiled loop of the package. It performs
-exactly the floating-point operations of the plain-Python steppers
-(:class:`~ude_piezo_control.core.plant.Plant`,
-:class:`~ude_piezo_control.core.controller.LinearController`) in the same order, so both
-give the same sequences (the tests check it). The loop state lives in arrays that the caller
-owns, so a long run can be computed in chunks that continue exactly.
+The per-sample functions (play operators, sensor, plant, controller) work on tuples and return
+the new states instead of updating them, so the same function serves both loops of the
+package:
+
+- the compiled loop :func:`run_loop` inlines them (``inline='always'``), with the states held
+  in registers across a chunk;
+- the plain-Python steppers the ROS nodes run (:class:`~ude_piezo_control.core.plant.Plant`,
+  :class:`~ude_piezo_control.core.hysteresis.PrandtlIshlinskii`,
+  :class:`~ude_piezo_control.core.controller.LinearController`, the inverse-PI feedforward)
+  call them once per sample from Python (1-3 us a call).
+
+So a sign or an index wrong here is wrong everywhere, and the tests that check it are against
+theory and independent libraries (python-control, scipy), not against a second copy. The
+functions stand in this one file on purpose: numba's on-disk cache of :func:`run_loop` is
+keyed on this file alone and would not notice an edit to a function it inlines from another
+file. Tuples must hold floats (``float(x)``): numba types a tuple by its elements. A model
+without play operators passes one placeholder threshold and weight (numba cannot index an
+empty tuple) with ``nop = 0``.
+
+The equations (and their order of operations, which both loops share by construction) are
+those of eq. (31)-(32) (play operators with rate-dependent thresholds), the plant notes of
+:mod:`~ude_piezo_control.core.plant` and the controller contract of
+:mod:`~ude_piezo_control.core.controller`.
 
 Speed (``bench/sim_speed.py``): the matrices, gains and thresholds arrive as tuples, so the
 kernel is compiled once per model size (plant order, controller order, number of play
@@ -29,9 +45,236 @@ from numba import njit
 from numba.cpython.unsafe.tuple import tuple_setitem as _tuple_setitem
 
 #: numba's own tuple update (a new tuple with one element replaced; an intrinsic, called as
-#: ``tuple_setitem(tup, index, value)`` in compiled code). With the loops unrolled the indices
-#: are constants and the tuples become registers.
+#: ``tuple_setitem(tup, index, value)`` in compiled code).
 tuple_setitem: Any = _tuple_setitem
+
+
+@njit(cache=True, nogil=True, inline='always')
+def play_operators(pw, v, v_prev, started, thr, wgt, nop, a0, beta, ts):  # type: ignore[no-untyped-def]
+    """h = a_0 v + sum a_i w_i with the play operators w_i of eq. (31), and the new w.
+
+    Thresholds r_i + beta |dv/dt| (backward difference over ``ts``); the first sample
+    (``started`` false) sets every operator from rest, w_i = max(v - r_i, min(v + r_i, 0)).
+    ``beta`` = 0 is the rate-independent model (the inverse-PI feedforward runs it so).
+    """
+    h = a0 * v
+    if nop > 0:
+        if not started:
+            for i in range(len(thr)):
+                w = min(v + thr[i], 0.0)
+                w = max(v - thr[i], w)
+                pw = tuple_setitem(pw, i, w)
+                h += wgt[i] * w
+        else:
+            extra = beta * (abs(v - v_prev) / ts)
+            if v > v_prev:
+                for i in range(len(thr)):
+                    lower = v - (thr[i] + extra)
+                    if lower > pw[i]:
+                        pw = tuple_setitem(pw, i, lower)
+                    h += wgt[i] * pw[i]
+            elif v < v_prev:
+                for i in range(len(thr)):
+                    upper = v + (thr[i] + extra)
+                    if upper < pw[i]:
+                        pw = tuple_setitem(pw, i, upper)
+                    h += wgt[i] * pw[i]
+            else:
+                for i in range(len(thr)):
+                    h += wgt[i] * pw[i]
+    return h, pw
+
+
+@njit(cache=True, nogil=True, inline='always')
+def sense(px, p_c, noise, has_noise, res):  # type: ignore[no-untyped-def]
+    """(true position c x, the sensor's reading: plus ``noise`` if ``has_noise``, rounded to
+    ``res``; 0: no rounding).
+
+    Rounding is ``res * floor(y / res + 0.5)`` on the float (ties upwards): a non-finite
+    position reads as non-finite, never as a huge integer.
+    """
+    ytrue = 0.0
+    for i in range(len(px)):
+        ytrue += p_c[i] * px[i]
+    y = ytrue
+    if has_noise:
+        y = y + noise
+    if res != 0.0:
+        y = res * np.floor(y / res + 0.5)
+    return ytrue, y
+
+
+@njit(cache=True, nogil=True, inline='always')
+def plant_step(  # type: ignore[no-untyped-def]
+    px,
+    pw,
+    v_prev,
+    started,
+    q,
+    dq,
+    delay,
+    cmd,
+    dist,
+    has_dist,
+    p_phi,
+    p_gamma,
+    thr,
+    wgt,
+    nop,
+    a0,
+    beta,
+    gain,
+    vmin,
+    vmax,
+    ts,
+):
+    """Take the command u_k and advance the stage one sample.
+
+    Amplifier input saturation to ``vmin`` .. ``vmax``, the DAC queue (the tuple ``dq`` of
+    ``delay`` commands not yet applied, ``q`` its next slot; ``delay`` 0: none, ``dq`` one
+    placeholder), the amplifier gain, the rate-dependent PI model, the additive input
+    ``dist`` of the linear stage (if ``has_dist``), and the linear stage x+ = Phi x + Gamma h
+    (``p_phi`` row-major). Returns (x+, w+, the piezo voltage v_k, q+, dq+, the voltage the
+    DAC applied). The queue is a tuple, not an array: an array passed into an inlined
+    function costs the loop two reference-count calls per sample (measured: 0.75-0.8 of the
+    fused loop's speed).
+    """
+    ua = min(max(cmd, vmin), vmax)
+    if delay > 0:
+        held = dq[q]
+        dq = tuple_setitem(dq, q, ua)
+        q += 1
+        if q == delay:
+            q = 0
+        ua = held
+    vin = gain * ua
+    h, pw = play_operators(pw, vin, v_prev, started, thr, wgt, nop, a0, beta, ts)
+    if has_dist:
+        h = h + dist
+    n = len(px)
+    new_p = px
+    for i in range(n):
+        acc = p_gamma[i] * h
+        for j in range(n):
+            acc += p_phi[i * n + j] * px[j]
+        new_p = tuple_setitem(new_p, i, acc)
+    return new_p, pw, vin, q, dq, ua
+
+
+@njit(cache=True, nogil=True, inline='always')
+def estimate(ym, rk, e, y, u, h_m, h_r, h_e, h_y, h_u):  # type: ignore[no-untyped-def]
+    """The controller's disturbance estimate h_m y_m + h_r r + h_e e + h_y y + h_u u*.
+
+    For the UDE (eq. 7 with u_d -> its estimate): -a_m y_m + b_m r + k e + a y - b u*.
+    """
+    return h_m * ym + h_r * rk + h_e * e + h_y * y + h_u * u
+
+
+@njit(cache=True, nogil=True, inline='always')
+def controller_step(  # type: ignore[no-untyped-def]
+    cx,
+    ym_prev,
+    r_prev,
+    rk,
+    y,
+    ff,
+    has_ff,
+    c_phi,
+    c_gy,
+    c_gv,
+    c_c,
+    c_aw,
+    d_y,
+    d_v,
+    ref_phi,
+    ref_g0,
+    ref_g1,
+    v_ym,
+    v_r,
+    umin,
+    umax,
+):
+    """One sample of the controller contract (:mod:`~ude_piezo_control.core.controller`).
+
+    Returns (u_k saturated, u*_k, y_m,k, e_k = y_m,k - y_k, x+); the disturbance estimate
+    of that sample is :func:`estimate`.
+    """
+    ym = ref_phi * ym_prev + ref_g0 * r_prev + ref_g1 * rk
+    v = v_ym * ym + v_r * rk
+    u = d_y * y + d_v * v
+    m = len(cx)
+    for i in range(m):
+        u += c_c[i] * cx[i]
+    if has_ff:
+        u += ff
+    cmd = min(max(u, umin), umax)
+    excess = cmd - u
+    new_c = cx
+    for i in range(m):
+        acc = c_gy[i] * y + c_gv[i] * v
+        for j in range(m):
+            acc += c_phi[i * m + j] * cx[j]
+        new_c = tuple_setitem(new_c, i, acc + c_aw[i] * excess)
+    e = ym - y
+    return cmd, u, ym, e, new_c
+
+
+@njit(cache=True, nogil=True)
+def plant_sample(  # type: ignore[no-untyped-def]
+    px,
+    pw,
+    v_prev,
+    started,
+    q,
+    dq,
+    delay,
+    cmd,
+    dist,
+    noise,
+    p_phi,
+    p_gamma,
+    p_c,
+    thr,
+    wgt,
+    nop,
+    a0,
+    beta,
+    gain,
+    vmin,
+    vmax,
+    ts,
+    res,
+):
+    """:func:`plant_step` then :func:`sense`, in one call from Python (the plant stepper's).
+
+    Returns (x+, w+, v_k, q+, dq+, the applied voltage, the new true position, the new
+    reading).
+    """
+    px, pw, vin, q, dq, ua = plant_step(
+        px,
+        pw,
+        v_prev,
+        started,
+        q,
+        dq,
+        delay,
+        cmd,
+        dist,
+        dist != 0.0,
+        p_phi,
+        p_gamma,
+        thr,
+        wgt,
+        nop,
+        a0,
+        beta,
+        gain,
+        vmin,
+        vmax,
+        ts,
+    )
+    ytrue, y = sense(px, p_c, noise, noise != 0.0, res)
+    return px, pw, vin, q, dq, ua, ytrue, y
 
 
 @njit(cache=True, nogil=True)
@@ -53,6 +296,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     vmax,
     res,
     ts,
+    dq0,
     c_phi,
     c_gy,
     c_gv,
@@ -102,7 +346,8 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     State arrays (updated in place): ``px_io`` plant states, ``pw_io`` play operators,
     ``pv_io[0]`` previous piezo voltage, ``pi_io[0]`` PI started flag, ``pi_io[1]`` DAC queue
     index, ``dbuf`` DAC queue, ``cx_io`` controller states, ``cym_io`` the previous (y_m, r).
-    ``state_max`` accumulates max |state| of (cx..., y_m).
+    ``state_max`` accumulates max |state| of (cx..., y_m). ``dq0``: a tuple of
+    max(1, ``dbuf.size``) floats that shapes the DAC queue held in registers.
     """
     n = len(p_gamma)
     m = len(c_c)
@@ -113,6 +358,10 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     pw = thr
     for i in range(nop):
         pw = tuple_setitem(pw, i, pw_io[i])
+    delay = dbuf.size
+    dq = dq0
+    for i in range(delay):
+        dq = tuple_setitem(dq, i, dbuf[i])
     cx = c_c
     smax = c_c
     for i in range(m):
@@ -124,39 +373,38 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     q = pi_io[1]
     ym_prev = cym_io[0]
     r_prev = cym_io[1]
-    delay = dbuf.size
     has_noise = noise.size > 0
     has_dist = disturbance.size > 0
     has_ff = feedforward.size > 0
     full = out_ytrue.size > 0
     for s in range(r.size):
         # --- sensor: y_k
-        ytrue = 0.0
-        for i in range(n):
-            ytrue += p_c[i] * px[i]
-        y = ytrue
-        if has_noise:
-            y = y + noise[s]
-        if res != 0.0:
-            y = res * np.floor(y / res + 0.5)
+        ytrue, y = sense(px, p_c, noise[s] if has_noise else 0.0, has_noise, res)
         # --- controller: u_k from r_k, y_k
         rk = r[s]
-        ym = ref_phi * ym_prev + ref_g0 * r_prev + ref_g1 * rk
-        v = v_ym * ym + v_r * rk
-        u = d_y * y + d_v * v
-        for i in range(m):
-            u += c_c[i] * cx[i]
-        if has_ff:
-            u += feedforward[s]
-        cmd = min(max(u, umin), umax)
-        excess = cmd - u
-        new_c = cx
-        for i in range(m):
-            acc = c_gy[i] * y + c_gv[i] * v
-            for j in range(m):
-                acc += c_phi[i * m + j] * cx[j]
-            new_c = tuple_setitem(new_c, i, acc + c_aw[i] * excess)
-        cx = new_c
+        cmd, u, ym, e, cx = controller_step(
+            cx,
+            ym_prev,
+            r_prev,
+            rk,
+            y,
+            feedforward[s] if has_ff else 0.0,
+            has_ff,
+            c_phi,
+            c_gy,
+            c_gv,
+            c_c,
+            c_aw,
+            d_y,
+            d_v,
+            ref_phi,
+            ref_g0,
+            ref_g1,
+            v_ym,
+            v_r,
+            umin,
+            umax,
+        )
         for i in range(m):
             ax = abs(cx[i])
             if ax > smax[i]:
@@ -165,7 +413,6 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         r_prev = rk
         if abs(ym) > smax_ym:
             smax_ym = abs(ym)
-        e = ym - y
         out_y[s] = y
         out_u[s] = cmd
         out_ym[s] = ym
@@ -173,53 +420,34 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         if full:
             out_ytrue[s] = ytrue
             out_uraw[s] = u
-            out_dhat[s] = h_m * ym + h_r * rk + h_e * e + h_y * y + h_u * u
+            out_dhat[s] = estimate(ym, rk, e, y, u, h_m, h_r, h_e, h_y, h_u)
         # --- plant: DAC queue, amplifier, hysteresis, linear stage
-        ua = min(max(cmd, vmin), vmax)
-        if delay > 0:
-            held = dbuf[q]
-            dbuf[q] = ua
-            q += 1
-            if q == delay:
-                q = 0
-            ua = held
-        vin = gain * ua
-        h = a0 * vin
-        if nop > 0:
-            if not started:
-                for i in range(len(thr)):
-                    w = min(vin + thr[i], 0.0)
-                    w = max(vin - thr[i], w)
-                    pw = tuple_setitem(pw, i, w)
-                    h += wgt[i] * w
-            else:
-                extra = beta * (abs(vin - vprev) / ts)
-                if vin > vprev:
-                    for i in range(len(thr)):
-                        lower = vin - (thr[i] + extra)
-                        if lower > pw[i]:
-                            pw = tuple_setitem(pw, i, lower)
-                        h += wgt[i] * pw[i]
-                elif vin < vprev:
-                    for i in range(len(thr)):
-                        upper = vin + (thr[i] + extra)
-                        if upper < pw[i]:
-                            pw = tuple_setitem(pw, i, upper)
-                        h += wgt[i] * pw[i]
-                else:
-                    for i in range(len(thr)):
-                        h += wgt[i] * pw[i]
+        px, pw, vprev, q, dq, _ = plant_step(
+            px,
+            pw,
+            vprev,
+            started,
+            q,
+            dq,
+            delay,
+            cmd,
+            disturbance[s] if has_dist else 0.0,
+            has_dist,
+            p_phi,
+            p_gamma,
+            thr,
+            wgt,
+            nop,
+            a0,
+            beta,
+            gain,
+            vmin,
+            vmax,
+            ts,
+        )
         started = True
-        vprev = vin
-        if has_dist:
-            h = h + disturbance[s]
-        new_p = px
-        for i in range(n):
-            acc = p_gamma[i] * h
-            for j in range(n):
-                acc += p_phi[i * n + j] * px[j]
-            new_p = tuple_setitem(new_p, i, acc)
-        px = new_p
+    for i in range(delay):
+        dbuf[i] = dq[i]
     for i in range(n):
         px_io[i] = px[i]
     for i in range(nop):
@@ -234,3 +462,21 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     pi_io[1] = q
     cym_io[0] = ym_prev
     cym_io[1] = r_prev
+
+
+@njit(cache=True, nogil=True)
+def pi_run(y, thr, wgt, nop, a0, out):  # type: ignore[no-untyped-def]
+    """The rate-independent PI model (beta = 0) applied to the sequence ``y`` from rest.
+
+    Each sample is :func:`play_operators` (``thr``, ``wgt`` tuples); the inverse-PI
+    feedforward of the baselines runs its inverse model through it.
+    """
+    w = thr
+    for i in range(len(w)):
+        w = tuple_setitem(w, i, 0.0)
+    y_prev = 0.0
+    for s in range(y.size):
+        yk = y[s]
+        v, w = play_operators(w, yk, y_prev, s > 0, thr, wgt, nop, a0, 0.0, 1.0)
+        y_prev = yk
+        out[s] = v

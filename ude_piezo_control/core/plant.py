@@ -31,12 +31,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ParameterError
-from .hysteresis import HysteresisParameters, PrandtlIshlinskii
+from .hysteresis import HysteresisParameters
 from .params import ParameterSet, param
 
 _N_OPERATORS = 10
@@ -337,51 +338,73 @@ class NoiseSource:
         return out
 
 
-def quantise(x: float, step: float) -> float:
-    """Round ``x`` to the nearest multiple of ``step`` (ties upwards); step 0 is no-op."""
-    if step == 0.0:
-        return x
-    return step * math.floor(x / step + 0.5)
-
-
 @dataclass
 class Plant:
-    """Sample-by-sample stepper of a :class:`PlantModel` (the plain-Python reference).
+    """Sample-by-sample stepper of a :class:`PlantModel`, from Python (what the plant node runs).
 
     ``measurement`` is y_k as the sensor reads it; ``step(u_k)`` hands the DAC the command
-    computed at sample k and advances to k + 1.
+    computed at sample k and advances to k + 1. Each sample is
+    :func:`~ude_piezo_control.core.kernel.plant_step` and
+    :func:`~ude_piezo_control.core.kernel.sense` (one call,
+    :func:`~ude_piezo_control.core.kernel.plant_sample`), the compiled loop's own functions.
     """
 
     model: PlantModel
-    _x: list[float] = field(init=False, repr=False)
-    _queue: list[float] = field(init=False, repr=False)
-    _pi: PrandtlIshlinskii = field(init=False, repr=False)
+    _x: tuple[float, ...] = field(init=False, repr=False)
+    _w: tuple[float, ...] = field(init=False, repr=False)
+    _dq: tuple[float, ...] = field(init=False, repr=False)
     _noise: NoiseSource = field(init=False, repr=False)
-    _phi: list[list[float]] = field(init=False, repr=False)
-    _gamma: list[float] = field(init=False, repr=False)
-    _c: list[float] = field(init=False, repr=False)
     step_index: int = field(init=False, default=0)
     measurement: float = field(init=False, default=0.0)
     applied_voltage_v: float = field(init=False, default=0.0)
 
     def __post_init__(self) -> None:
-        self._pi = PrandtlIshlinskii(self.model.hysteresis, self.model.sample_period_s)
-        # Python floats: indexing numpy arrays element by element is several times slower.
-        self._phi = self.model.phi.tolist()
-        self._gamma = self.model.gamma.tolist()
-        self._c = self.model.c.tolist()
+        self._load(self.model)
         self.reset()
+
+    def _load(self, m: PlantModel) -> None:
+        h = m.hysteresis
+        placeholder = [0.0] if h.operators == 0 else []
+
+        def floats(x: Any) -> NDArray[np.float64]:
+            return np.ascontiguousarray(np.ravel(np.asarray(x, dtype=np.float64)))
+
+        self._nthr = h.operators + len(placeholder)
+        self._c = floats(m.c)
+        self._params = (
+            floats(m.phi),
+            floats(m.gamma),
+            self._c,
+            floats(list(h.thresholds_v) + placeholder),
+            floats(list(h.weights_m_per_v) + placeholder),
+            h.operators,
+            float(h.linear_gain_m_per_v),
+            float(h.rate_coefficient_s),
+            float(m.amplifier_gain),
+            float(m.voltage_min_v),
+            float(m.voltage_max_v),
+            float(m.sample_period_s),
+            float(m.resolution_m),
+        )
 
     def reset(self) -> None:
         """Stage at rest at zero volts, sensor re-seeded, sample index 0."""
         m = self.model
-        self._x = [0.0] * m.order
-        self._queue = [0.0] * m.delay_samples
-        self._pi.reset()
+        self._x = (0.0,) * m.order
+        self._w = (0.0,) * self._nthr
+        self._v_prev = 0.0
+        self._started = False
+        self._dq = (0.0,) * max(1, m.delay_samples)
+        self._q = 0
         self._noise = NoiseSource(m.noise_std_m, m.noise_seed)
         self.step_index = 0
         self.applied_voltage_v = 0.0
-        self.measurement = self._measure()
+        from .kernel import sense
+
+        noise = self._noise.next()
+        ytrue, y = sense(self._x, self._c, noise, noise != 0.0, self._params[-1])
+        self._position = float(ytrue)
+        self.measurement = float(y)
 
     def retune(self, model: PlantModel) -> None:
         """Swap in new parameters between samples, keeping the physical state.
@@ -400,49 +423,39 @@ class Plant:
             raise ParameterError(
                 'plant', 'retune', 'sample period, order, DAC delay and operator count are fixed'
             )
-        w, v_prev, started = self._pi._w, self._pi._v_prev, self._pi._started
         self.model = model
-        self._pi = PrandtlIshlinskii(model.hysteresis, model.sample_period_s)
-        self._pi._w, self._pi._v_prev, self._pi._started = w, v_prev, started
-        self._phi = model.phi.tolist()
-        self._gamma = model.gamma.tolist()
-        self._c = model.c.tolist()
+        self._load(model)
         if (model.noise_std_m, model.noise_seed) != (old.noise_std_m, old.noise_seed):
             self._noise = NoiseSource(model.noise_std_m, model.noise_seed)
 
     @property
     def position_m(self) -> float:
         """True (unquantised, noise-free) position y_k in metres."""
-        c = self._c
-        y = 0.0
-        for i in range(len(self._x)):
-            y += c[i] * self._x[i]
-        return y
-
-    def _measure(self) -> float:
-        return quantise(self.position_m + self._noise.next(), self.model.resolution_m)
+        return self._position
 
     def step(self, command_v: float, input_disturbance: float = 0.0) -> float:
         """Take the command u_k, advance one sample and return the measurement y_{k+1}.
 
         ``input_disturbance`` is added to the input of the linear stage (after hysteresis).
         """
-        m = self.model
-        u = min(max(command_v, m.voltage_min_v), m.voltage_max_v)
-        if m.delay_samples:
-            self._queue.append(u)
-            u = self._queue.pop(0)
-        self.applied_voltage_v = u
-        h = self._pi.step(m.amplifier_gain * u) + input_disturbance
-        phi, gamma, x = self._phi, self._gamma, self._x
-        n = len(x)
-        new = [0.0] * n
-        for i in range(n):
-            acc = gamma[i] * h
-            for j in range(n):
-                acc += phi[i][j] * x[j]
-            new[i] = acc
-        self._x = new
+        from .kernel import plant_sample
+
+        self._x, self._w, self._v_prev, self._q, self._dq, applied, ytrue, y = plant_sample(
+            self._x,
+            self._w,
+            self._v_prev,
+            self._started,
+            self._q,
+            self._dq,
+            self.model.delay_samples,
+            float(command_v),
+            float(input_disturbance),
+            self._noise.next(),
+            *self._params,
+        )
+        self._started = True
+        self.applied_voltage_v = float(applied)
         self.step_index += 1
-        self.measurement = self._measure()
+        self._position = float(ytrue)
+        self.measurement = float(y)
         return self.measurement

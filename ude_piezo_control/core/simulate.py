@@ -194,6 +194,7 @@ class ClosedLoop:
             pm.voltage_max_v,
             pm.resolution_m,
             pm.sample_period_s,
+            (0.0,) * max(1, pm.delay_samples),  # the DAC queue's tuple (a placeholder if none)
             _floats(z.phi),
             _floats(z.gamma_y),
             _floats(z.gamma_v),
