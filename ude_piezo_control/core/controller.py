@@ -228,6 +228,12 @@ class LinearController:
             float(z.voltage_max_v),
         )
         self._estimate = tuple(float(h) for h in z.estimate)
+        # Load (or compile) the compiled step now, not at the first sample of a live loop;
+        # pure functions: nothing of the state changes.
+        from .kernel import controller_step, estimate
+
+        controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, False, *self._coefficients)
+        estimate(0.0, 0.0, 0.0, 0.0, 0.0, *self._estimate)
         self.sample_period_s = z.sample_period_s
 
     @property

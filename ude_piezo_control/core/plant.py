@@ -386,6 +386,23 @@ class Plant:
             float(m.sample_period_s),
             float(m.resolution_m),
         )
+        # Load (or compile) the compiled step now, not at the first sample of a live loop; a
+        # pure function: nothing of the state changes.
+        from .kernel import plant_sample
+
+        plant_sample(
+            (0.0,) * m.order,
+            (0.0,) * self._nthr,
+            0.0,
+            False,
+            0,
+            (0.0,) * max(1, m.delay_samples),
+            m.delay_samples,
+            0.0,
+            0.0,
+            0.0,
+            *self._params,
+        )
 
     def reset(self) -> None:
         """Stage at rest at zero volts, sensor re-seeded, sample index 0."""
