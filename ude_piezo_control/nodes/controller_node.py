@@ -73,6 +73,10 @@ import time
 from collections import deque
 from typing import Any, Sequence
 
+from rclpy.node import Node
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, UInt64
+from std_srvs.srv import Trigger
+
 from ..core.controllers import CONTROLLER_TYPES, SUMMARIES, make_stepper, parameters_class, retune
 from ..core.errors import ParameterError
 from ..core.pid import PIDParameters
@@ -200,542 +204,537 @@ def _wall_clock() -> Any:
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
-def make_node(node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwargs: Any) -> Any:
-    """Create the controller node (``argv``: the command line, for its ``--params-file``)."""
-    from rclpy.node import Node
-    from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, UInt64
-    from std_srvs.srv import Trigger
+class ControllerNode(Node):
+    """The controller; see the module docstring."""
 
-    class ControllerNode(Node):
-        """The controller; see the module docstring."""
-
-        def __init__(self) -> None:
-            super().__init__(node_name, **node_kwargs)
-            self.started_ns = time.monotonic_ns()
-            self.options = declare_common(self)
-            self.controller_type = CONTROLLER_TYPE.declare(self)
-            if self.controller_type not in CONTROLLER_TYPES:
+    def __init__(
+        self, node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwargs: Any
+    ) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self.started_ns = time.monotonic_ns()
+        self.options = declare_common(self)
+        self.controller_type = CONTROLLER_TYPE.declare(self)
+        if self.controller_type not in CONTROLLER_TYPES:
+            raise ParameterError(
+                'controller_type',
+                self.controller_type,
+                'must be one of ' + ', '.join(CONTROLLER_TYPES),
+            )
+        self.params: Any = declare_component(self, parameters_class(self.controller_type))
+        self.safety: ControllerSafety = declare_component(self, ControllerSafety)
+        self.watchdog: ControllerWatchdog = declare_component(self, ControllerWatchdog)
+        check_limits(self.params, self.safety)
+        for key, (path, value) in params_file_amplifier(argv).items():
+            if value != getattr(self.params, key):
                 raise ParameterError(
-                    'controller_type',
-                    self.controller_type,
-                    'must be one of ' + ', '.join(CONTROLLER_TYPES),
+                    key,
+                    getattr(self.params, key),
+                    (
+                        f'the plant gets {key} = {value} from {path}: the amplifier limits '
+                        'must be the same for plant and controller (put them in the /** '
+                        'section)'
+                    ),
                 )
-            self.params: Any = declare_component(self, parameters_class(self.controller_type))
-            self.safety: ControllerSafety = declare_component(self, ControllerSafety)
-            self.watchdog: ControllerWatchdog = declare_component(self, ControllerWatchdog)
-            check_limits(self.params, self.safety)
-            for key, (path, value) in params_file_amplifier(argv).items():
-                if value != getattr(self.params, key):
-                    raise ParameterError(
-                        key,
-                        getattr(self.params, key),
-                        (
-                            f'the plant gets {key} = {value} from {path}: the amplifier limits '
-                            'must be the same for plant and controller (put them in the /** '
-                            'section)'
-                        ),
-                    )
-            requested = PARAMETERS[0].declare(self)
-            try:
-                self.diagnostics_mode = diagnostics_mode(requested, self.options.mode)
-            except ValueError as exc:
-                reason = str(exc).split(': ', 1)[1]
-                raise ParameterError('diagnostics', requested, reason) from None
-            self.diagnostics = self.diagnostics_mode == 'per_sample'
-            self.controller = make_stepper(self.params)
-            self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
-            self.fault_reporter = FaultReporter(self)
-            self.faults = self.fault_reporter.faults
-            self.pub_fault = self.fault_reporter.publisher
-            self._pending: Any = None
-            self.changes_applied: list[tuple[int, dict[str, Any]]] = []
-            self.samples = 0
-            self.errors: list[str] = []
-            self._warned_no_sim_time = False
-            self._period_ns = period_ns(self.params.sample_period_s)
-            self.finished = False
-            self.exit_code = 0
-            self._ys: deque[float] = deque()
-            self._rs: deque[float] = deque()
-            self._latest_r: float | None = None
-            self.tripped: str | None = None
-            self.trips: list[tuple[int, str]] = []
-            self._rearm: str | None = None
-            self._last_y = 0.0
-            self._ramp_n = 0  # samples of the re-arm ramp left to start (0: none running)
-            self._ramp_i = 0
-            self._ramp_from = 0.0
-            qos = loop_qos(self.options.qos_reliability)
-            self._u = Float64()
-            self._ym = Float64()
-            self._e = Float64()
-            self._d = Float64()
-            fr = self.fault_reporter
-            self.pub_u = GatedPublisher(
-                self, Float64, 'voltage', qos, PARAMETERS[1].declare(self), fr
-            )
-            n_diag = PARAMETERS[2].declare(self)
-            for name in ('min_subscribers', 'min_diagnostics_subscribers'):
-                value = self.get_parameter(name).value
-                if not isinstance(value, int) or value < 0:
-                    raise ParameterError(name, value, 'must be an integer >= 0')
-            if self.diagnostics:
-                self.pub_ym = GatedPublisher(self, Float64, '~/reference_model', qos, n_diag)
-                self.pub_e = GatedPublisher(self, Float64, '~/tracking_error', qos, n_diag)
-                self.pub_d = GatedPublisher(self, Float64, '~/disturbance_estimate', qos, n_diag)
-            batch = PARAMETERS[3].declare(self)
-            self.batcher: DiagnosticsBatcher | None = None
-            if self.diagnostics_mode == 'batched':
-                if not isinstance(batch, int) or not 1 <= batch <= 1_000_000:
-                    raise ParameterError(
-                        'diagnostics_batch_samples', batch, 'must be an integer in 1..1000000'
-                    )
-                self.pub_diag = GatedPublisher(
-                    self, Float64MultiArray, '~/diagnostics', qos, n_diag
+        requested = PARAMETERS[0].declare(self)
+        try:
+            self.diagnostics_mode = diagnostics_mode(requested, self.options.mode)
+        except ValueError as exc:
+            reason = str(exc).split(': ', 1)[1]
+            raise ParameterError('diagnostics', requested, reason) from None
+        self.diagnostics = self.diagnostics_mode == 'per_sample'
+        self.controller = make_stepper(self.params)
+        self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
+        self.fault_reporter = FaultReporter(self)
+        self.faults = self.fault_reporter.faults
+        self.pub_fault = self.fault_reporter.publisher
+        self._pending: Any = None
+        self.changes_applied: list[tuple[int, dict[str, Any]]] = []
+        self.samples = 0
+        self.errors: list[str] = []
+        self._warned_no_sim_time = False
+        self._period_ns = period_ns(self.params.sample_period_s)
+        self.finished = False
+        self.exit_code = 0
+        self._ys: deque[float] = deque()
+        self._rs: deque[float] = deque()
+        self._latest_r: float | None = None
+        self.tripped: str | None = None
+        self.trips: list[tuple[int, str]] = []
+        self._rearm: str | None = None
+        self._last_y = 0.0
+        self._ramp_n = 0  # samples of the re-arm ramp left to start (0: none running)
+        self._ramp_i = 0
+        self._ramp_from = 0.0
+        qos = loop_qos(self.options.qos_reliability)
+        self._u = Float64()
+        self._ym = Float64()
+        self._e = Float64()
+        self._d = Float64()
+        fr = self.fault_reporter
+        self.pub_u = GatedPublisher(self, Float64, 'voltage', qos, PARAMETERS[1].declare(self), fr)
+        n_diag = PARAMETERS[2].declare(self)
+        for name in ('min_subscribers', 'min_diagnostics_subscribers'):
+            value = self.get_parameter(name).value
+            if not isinstance(value, int) or value < 0:
+                raise ParameterError(name, value, 'must be an integer >= 0')
+        if self.diagnostics:
+            self.pub_ym = GatedPublisher(self, Float64, '~/reference_model', qos, n_diag)
+            self.pub_e = GatedPublisher(self, Float64, '~/tracking_error', qos, n_diag)
+            self.pub_d = GatedPublisher(self, Float64, '~/disturbance_estimate', qos, n_diag)
+        batch = PARAMETERS[3].declare(self)
+        self.batcher: DiagnosticsBatcher | None = None
+        if self.diagnostics_mode == 'batched':
+            if not isinstance(batch, int) or not 1 <= batch <= 1_000_000:
+                raise ParameterError(
+                    'diagnostics_batch_samples', batch, 'must be an integer in 1..1000000'
                 )
-                self.batcher = DiagnosticsBatcher(
-                    lambda m: self.pub_diag.publish(m),
-                    Float64MultiArray,
-                    MultiArrayDimension,
-                    batch,
-                )
-            self._samples_seen = 0
-            self.lockstep = self.options.mode == 'lockstep'
-            on_y, on_r = (
-                (self._on_y, self._on_r) if self.lockstep else (self._on_y_wall, self._on_r_wall)
+            self.pub_diag = GatedPublisher(self, Float64MultiArray, '~/diagnostics', qos, n_diag)
+            self.batcher = DiagnosticsBatcher(
+                lambda m: self.pub_diag.publish(m),
+                Float64MultiArray,
+                MultiArrayDimension,
+                batch,
             )
-            self.sub_y = self.create_subscription(
-                Float64,
-                'displacement',
-                on_y,
-                qos,
-                event_callbacks=fr.subscription_events('displacement', qos),
-                raw=True,
-            )
-            self.sub_r = self.create_subscription(
-                Float64,
-                'reference',
-                on_r,
-                qos,
-                event_callbacks=fr.subscription_events('reference', qos),
-                raw=True,
-            )
-            self.bad_measurements = 0
-            self.bad_references = 0
-            self.clipped_references = 0
-            self._last_valid_r: float | None = None
-            self._held = self.safety.safe_voltage_v
-            self.pub_bad = self.create_publisher(UInt64, '~/bad_inputs', 10)
-            self._bad_msg = UInt64()
-            self.commands_sent = 0
-            self._silent = False
-            self._reference_missing = False
-            self._last_y_ns: int = self.started_ns
-            self._last_r_ns: int = self.started_ns
-            self._y_count = 0
-            self._y_count_seen = 0
-            self._r_count = 0
-            self._r_count_seen = 0
-            self._rate_window: tuple[int, int] | None = None
-            self._rate_mismatch = False
-            self.measured_period_s: float | None = None
-            self._watchdog_timer = self.create_timer(
-                WATCHDOG_PERIOD_S, self._check_inputs, clock=_wall_clock()
-            )
-            self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
-            self.add_on_set_parameters_callback(self._on_set_parameters)
-            check_overrides(self)
+        self._samples_seen = 0
+        self.lockstep = self.options.mode == 'lockstep'
+        on_y, on_r = (
+            (self._on_y, self._on_r) if self.lockstep else (self._on_y_wall, self._on_r_wall)
+        )
+        self.sub_y = self.create_subscription(
+            Float64,
+            'displacement',
+            on_y,
+            qos,
+            event_callbacks=fr.subscription_events('displacement', qos),
+            raw=True,
+        )
+        self.sub_r = self.create_subscription(
+            Float64,
+            'reference',
+            on_r,
+            qos,
+            event_callbacks=fr.subscription_events('reference', qos),
+            raw=True,
+        )
+        self.bad_measurements = 0
+        self.bad_references = 0
+        self.clipped_references = 0
+        self._last_valid_r: float | None = None
+        self._held = self.safety.safe_voltage_v
+        self.pub_bad = self.create_publisher(UInt64, '~/bad_inputs', 10)
+        self._bad_msg = UInt64()
+        self.commands_sent = 0
+        self._silent = False
+        self._reference_missing = False
+        self._last_y_ns: int = self.started_ns
+        self._last_r_ns: int = self.started_ns
+        self._y_count = 0
+        self._y_count_seen = 0
+        self._r_count = 0
+        self._r_count_seen = 0
+        self._rate_window: tuple[int, int] | None = None
+        self._rate_mismatch = False
+        self.measured_period_s: float | None = None
+        self._watchdog_timer = self.create_timer(
+            WATCHDOG_PERIOD_S, self._check_inputs, clock=_wall_clock()
+        )
+        self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        check_overrides(self)
 
-        # -- input validation -------------------------------------------------------------
-        def _valid_y(self, y: float) -> bool:
-            s = self.safety
-            if math.isfinite(y) and s.measurement_min_m <= y <= s.measurement_max_m:
-                return True
-            self.bad_measurements += 1
-            self.get_logger().warning(
-                f'invalid measurement {y!r} m (valid: {s.measurement_min_m}..'
-                f'{s.measurement_max_m}); holding {self._held} V '
-                f'[{self.bad_measurements} so far]',
-                throttle_duration_sec=1.0,
-            )
-            self._publish_bad()
-            return False
+    # -- input validation -------------------------------------------------------------
+    def _valid_y(self, y: float) -> bool:
+        s = self.safety
+        if math.isfinite(y) and s.measurement_min_m <= y <= s.measurement_max_m:
+            return True
+        self.bad_measurements += 1
+        self.get_logger().warning(
+            f'invalid measurement {y!r} m (valid: {s.measurement_min_m}..'
+            f'{s.measurement_max_m}); holding {self._held} V '
+            f'[{self.bad_measurements} so far]',
+            throttle_duration_sec=1.0,
+        )
+        self._publish_bad()
+        return False
 
-        def _clean_r(self, r: float) -> float:
-            # Called once per arriving reference message (so ~/bad_inputs counts messages).
-            s = self.safety
-            if s.reference_min_m <= r <= s.reference_max_m:  # NaN fails
-                self._last_valid_r = r
-                return r
-            if not math.isfinite(r):
-                self.bad_references += 1
-                self.get_logger().warning(
-                    f'non-finite reference {r!r} ignored', throttle_duration_sec=1.0
-                )
-                self._publish_bad()
-                return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
-            self.clipped_references += 1
-            self.get_logger().warning(
-                f'reference {r!r} m outside the travel {s.reference_min_m}..'
-                f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
-                throttle_duration_sec=1.0,
-            )
-            r = min(max(r, s.reference_min_m), s.reference_max_m)
+    def _clean_r(self, r: float) -> float:
+        # Called once per arriving reference message (so ~/bad_inputs counts messages).
+        s = self.safety
+        if s.reference_min_m <= r <= s.reference_max_m:  # NaN fails
             self._last_valid_r = r
             return r
-
-        def _publish_bad(self) -> None:
-            self._bad_msg.data = self.bad_measurements + self.bad_references
-            self.pub_bad.publish(self._bad_msg)
-
-        # -- watchdog of the inputs (wall time) -------------------------------------------
-        def _check_inputs(self) -> None:
-            # Counts, not time stamps, per sample: the watchdog notes when a count moved.
-            now = time.monotonic_ns()
-            timeout = self.safety.measurement_timeout_s
-            if self.batcher is not None:
-                # No sample for a watchdog period: the loop is idle (a lockstep run ended or
-                # stalled): the last block goes out now rather than at shutdown.
-                if self.samples == self._samples_seen and self.batcher.pending:
-                    self.batcher.flush()
-                self._samples_seen = self.samples
-            if self._r_count != self._r_count_seen:
-                self._r_count_seen = self._r_count
-                self._last_r_ns = now
-                if self._reference_missing:
-                    self._reference_missing = False
-                    self.fault_reporter.clear('reference is back: control resumed')
-            if self._y_count != self._y_count_seen:
-                self._y_count_seen = self._y_count
-                self._last_y_ns = now
-                if self._silent:
-                    self._silent = False
-                    self.fault_reporter.clear('plant is back: control resumed')
-                if not self.lockstep:
-                    self._check_rate(now)
-            else:
-                self._rate_window = None  # a gap: start measuring the rate afresh
-            self._check_reference(now, timeout)
-            self._check_qos(now, timeout)
-            silent_s = (now - self._last_y_ns) * 1e-9
-            waiting = bool(self._ys) or (
-                not self.lockstep and self._latest_r is None and self._y_count > 0
+        if not math.isfinite(r):
+            self.bad_references += 1
+            self.get_logger().warning(
+                f'non-finite reference {r!r} ignored', throttle_duration_sec=1.0
             )
-            if silent_s <= timeout or self._silent or waiting:
-                return
-            self._silent = True
-            since = 'since the start' if self._y_count == 0 else 'since the last one'
-            reason = (
-                f'plant silent: no measurement on {self.sub_y.topic_name} for '
-                f'{silent_s:.3f} s {since} (timeout {timeout} s)'
-            )
-            if not self.lockstep and self.commands_sent:
-                self._u.data = self.safety.safe_voltage_v
-                self.pub_u.publish(self._u)
-                reason += f': published the safe voltage {self.safety.safe_voltage_v} V'
-            self.fault_reporter.report(reason)
+            self._publish_bad()
+            return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
+        self.clipped_references += 1
+        self.get_logger().warning(
+            f'reference {r!r} m outside the travel {s.reference_min_m}..'
+            f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
+            throttle_duration_sec=1.0,
+        )
+        r = min(max(r, s.reference_min_m), s.reference_max_m)
+        self._last_valid_r = r
+        return r
 
-        def _check_reference(self, now: int, timeout: float) -> None:
+    def _publish_bad(self) -> None:
+        self._bad_msg.data = self.bad_measurements + self.bad_references
+        self.pub_bad.publish(self._bad_msg)
+
+    # -- watchdog of the inputs (wall time) -------------------------------------------
+    def _check_inputs(self) -> None:
+        # Counts, not time stamps, per sample: the watchdog notes when a count moved.
+        now = time.monotonic_ns()
+        timeout = self.safety.measurement_timeout_s
+        if self.batcher is not None:
+            # No sample for a watchdog period: the loop is idle (a lockstep run ended or
+            # stalled): the last block goes out now rather than at shutdown.
+            if self.samples == self._samples_seen and self.batcher.pending:
+                self.batcher.flush()
+            self._samples_seen = self.samples
+        if self._r_count != self._r_count_seen:
+            self._r_count_seen = self._r_count
+            self._last_r_ns = now
             if self._reference_missing:
-                return
-            quiet_s = (now - self._last_r_ns) * 1e-9
-            if quiet_s <= timeout:
-                return
-            if self.lockstep and self._ys:
-                what = (
-                    f'{len(self._ys)} measurement(s) wait for their reference: the loop '
-                    'stands still'
-                )
-            elif not self.lockstep and self._latest_r is None and self._y_count > 0:
-                what = f'{self._y_count} measurement(s) arrived and were not answered'
-            else:
-                return
-            self._reference_missing = True
-            since = 'since the start' if self._r_count == 0 else 'since the last one'
-            self.fault_reporter.report(
-                f'reference missing: no message on {self.sub_r.topic_name} for {quiet_s:.3f} '
-                f's {since} (timeout {timeout} s); {what}'
+                self._reference_missing = False
+                self.fault_reporter.clear('reference is back: control resumed')
+        if self._y_count != self._y_count_seen:
+            self._y_count_seen = self._y_count
+            self._last_y_ns = now
+            if self._silent:
+                self._silent = False
+                self.fault_reporter.clear('plant is back: control resumed')
+            if not self.lockstep:
+                self._check_rate(now)
+        else:
+            self._rate_window = None  # a gap: start measuring the rate afresh
+        self._check_reference(now, timeout)
+        self._check_qos(now, timeout)
+        silent_s = (now - self._last_y_ns) * 1e-9
+        waiting = bool(self._ys) or (
+            not self.lockstep and self._latest_r is None and self._y_count > 0
+        )
+        if silent_s <= timeout or self._silent or waiting:
+            return
+        self._silent = True
+        since = 'since the start' if self._y_count == 0 else 'since the last one'
+        reason = (
+            f'plant silent: no measurement on {self.sub_y.topic_name} for '
+            f'{silent_s:.3f} s {since} (timeout {timeout} s)'
+        )
+        if not self.lockstep and self.commands_sent:
+            self._u.data = self.safety.safe_voltage_v
+            self.pub_u.publish(self._u)
+            reason += f': published the safe voltage {self.safety.safe_voltage_v} V'
+        self.fault_reporter.report(reason)
+
+    def _check_reference(self, now: int, timeout: float) -> None:
+        if self._reference_missing:
+            return
+        quiet_s = (now - self._last_r_ns) * 1e-9
+        if quiet_s <= timeout:
+            return
+        if self.lockstep and self._ys:
+            what = (
+                f'{len(self._ys)} measurement(s) wait for their reference: the loop stands still'
             )
+        elif not self.lockstep and self._latest_r is None and self._y_count > 0:
+            what = f'{self._y_count} measurement(s) arrived and were not answered'
+        else:
+            return
+        self._reference_missing = True
+        since = 'since the start' if self._r_count == 0 else 'since the last one'
+        self.fault_reporter.report(
+            f'reference missing: no message on {self.sub_r.topic_name} for {quiet_s:.3f} '
+            f's {since} (timeout {timeout} s); {what}'
+        )
 
-        def _check_qos(self, now: int, timeout: float) -> None:
-            # Lockstep: a loop input that meets only incompatible publishers never arrives.
-            if not self.lockstep or self.errors:
-                return
-            counts = {'displacement': self._y_count, 'reference': self._r_count}
-            for topic, since in self.fault_reporter.starved.items():
-                if counts.get(topic) == 0 and (now - since) * 1e-9 > timeout:
-                    self._fail(
-                        f'no message on {topic} within measurement_timeout_s = '
-                        f'{timeout} s of an incompatible QoS: stopping; '
-                        + '; '.join(self.fault_reporter.incompatible.values())
-                    )
-                    return
-
-        def _check_rate(self, now: int) -> None:
-            if self._rate_window is None:
-                self._rate_window = (now, self._y_count)
-                return
-            t0, n0 = self._rate_window
-            dt, dn = (now - t0) * 1e-9, self._y_count - n0
-            if dt < RATE_WINDOW_S or dn < RATE_MIN_SAMPLES:
-                return
-            self._rate_window = (now, self._y_count)
-            period = dt / dn
-            self.measured_period_s = period
-            ts, tol = self.params.sample_period_s, self.watchdog.sample_rate_tolerance
-            ratio = period / ts
-            off = not 1.0 / (1.0 + tol) <= ratio <= 1.0 + tol
-            if off and not self._rate_mismatch:
-                self._rate_mismatch = True
-                self.fault_reporter.report(
-                    f'sample rate mismatch: {self.sub_y.topic_name} arrives every '
-                    f'{period:.4g} s on average ({dn} samples in {dt:.2f} s), but '
-                    f'sample_period_s = {ts:g} s (ratio {ratio:.3g}, tolerance '
-                    f'{1.0 / (1.0 + tol):.3g} .. {1.0 + tol:.3g}): the discrete controller does '
-                    'not match the plant'
+    def _check_qos(self, now: int, timeout: float) -> None:
+        # Lockstep: a loop input that meets only incompatible publishers never arrives.
+        if not self.lockstep or self.errors:
+            return
+        counts = {'displacement': self._y_count, 'reference': self._r_count}
+        for topic, since in self.fault_reporter.starved.items():
+            if counts.get(topic) == 0 and (now - since) * 1e-9 > timeout:
+                self._fail(
+                    f'no message on {topic} within measurement_timeout_s = '
+                    f'{timeout} s of an incompatible QoS: stopping; '
+                    + '; '.join(self.fault_reporter.incompatible.values())
                 )
-            elif not off and self._rate_mismatch:
-                self._rate_mismatch = False
-                self.fault_reporter.clear(f'sample rate matches again ({period:.4g} s)')
-
-        # -- samples ----------------------------------------------------------------------
-        # The loop's subscriptions are raw: each callback gets the serialized message.
-        def _on_y(self, msg: bytes) -> None:
-            self._y_count += 1
-            if self._rs:
-                self._compute(self._rs.popleft(), float64_data(msg))
-            else:
-                self._ys.append(float64_data(msg))
-
-        def _on_r(self, msg: bytes) -> None:
-            self._r_count += 1
-            r = float64_data(msg)
-            s = self.safety
-            if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
-                r = self._clean_r(r)
-            if self._ys:
-                self._compute(r, self._ys.popleft())
-            else:
-                self._rs.append(r)
-
-        def _on_y_wall(self, msg: bytes) -> None:
-            self._y_count += 1
-            if self._latest_r is not None:
-                self._compute(self._latest_r, float64_data(msg))
-
-        def _on_r_wall(self, msg: bytes) -> None:
-            self._r_count += 1
-            self._latest_r = self._clean_r(float64_data(msg))
-
-        def _compute(self, r: float, y: float) -> None:
-            if self.errors:
                 return
-            if self._pending is not None:
-                self._apply_pending()
-            s = self.safety
-            if self._rearm is not None:
-                if s.measurement_min_m <= y <= s.measurement_max_m:
-                    self._last_y = y  # where the stage is now: the restart starts there
-                self._do_rearm()
-            if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
-                self._check_clock()
-            c = self.controller
-            if self.tripped is not None:
+
+    def _check_rate(self, now: int) -> None:
+        if self._rate_window is None:
+            self._rate_window = (now, self._y_count)
+            return
+        t0, n0 = self._rate_window
+        dt, dn = (now - t0) * 1e-9, self._y_count - n0
+        if dt < RATE_WINDOW_S or dn < RATE_MIN_SAMPLES:
+            return
+        self._rate_window = (now, self._y_count)
+        period = dt / dn
+        self.measured_period_s = period
+        ts, tol = self.params.sample_period_s, self.watchdog.sample_rate_tolerance
+        ratio = period / ts
+        off = not 1.0 / (1.0 + tol) <= ratio <= 1.0 + tol
+        if off and not self._rate_mismatch:
+            self._rate_mismatch = True
+            self.fault_reporter.report(
+                f'sample rate mismatch: {self.sub_y.topic_name} arrives every '
+                f'{period:.4g} s on average ({dn} samples in {dt:.2f} s), but '
+                f'sample_period_s = {ts:g} s (ratio {ratio:.3g}, tolerance '
+                f'{1.0 / (1.0 + tol):.3g} .. {1.0 + tol:.3g}): the discrete controller does '
+                'not match the plant'
+            )
+        elif not off and self._rate_mismatch:
+            self._rate_mismatch = False
+            self.fault_reporter.clear(f'sample rate matches again ({period:.4g} s)')
+
+    # -- samples ----------------------------------------------------------------------
+    # The loop's subscriptions are raw: each callback gets the serialized message.
+    def _on_y(self, msg: bytes) -> None:
+        self._y_count += 1
+        if self._rs:
+            self._compute(self._rs.popleft(), float64_data(msg))
+        else:
+            self._ys.append(float64_data(msg))
+
+    def _on_r(self, msg: bytes) -> None:
+        self._r_count += 1
+        r = float64_data(msg)
+        s = self.safety
+        if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
+            r = self._clean_r(r)
+        if self._ys:
+            self._compute(r, self._ys.popleft())
+        else:
+            self._rs.append(r)
+
+    def _on_y_wall(self, msg: bytes) -> None:
+        self._y_count += 1
+        if self._latest_r is not None:
+            self._compute(self._latest_r, float64_data(msg))
+
+    def _on_r_wall(self, msg: bytes) -> None:
+        self._r_count += 1
+        self._latest_r = self._clean_r(float64_data(msg))
+
+    def _compute(self, r: float, y: float) -> None:
+        if self.errors:
+            return
+        if self._pending is not None:
+            self._apply_pending()
+        s = self.safety
+        if self._rearm is not None:
+            if s.measurement_min_m <= y <= s.measurement_max_m:
+                self._last_y = y  # where the stage is now: the restart starts there
+            self._do_rearm()
+        if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
+            self._check_clock()
+        c = self.controller
+        if self.tripped is not None:
+            self._answer_safe()
+            return
+        if self._ramp_n:
+            r = self._ramped(r)
+        if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
+            self._last_y = y
+            u = c.update(r, y)
+            reason = c.fault()
+            if reason is None and self.divergence.update(r, y):
+                d = self.divergence
+                reason = (
+                    f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
+                    f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
+                    f'({d.count * self.params.sample_period_s:.3g} s; '
+                    f'divergence_time_s = {d.time_s:g} s)'
+                )
+            if reason is not None:
+                self._trip(reason)
                 self._answer_safe()
                 return
-            if self._ramp_n:
-                r = self._ramped(r)
-            if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
-                self._last_y = y
-                u = c.update(r, y)
-                reason = c.fault()
-                if reason is None and self.divergence.update(r, y):
-                    d = self.divergence
-                    reason = (
-                        f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
-                        f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
-                        f'({d.count * self.params.sample_period_s:.3g} s; '
-                        f'divergence_time_s = {d.time_s:g} s)'
-                    )
-                if reason is not None:
-                    self._trip(reason)
-                    self._answer_safe()
-                    return
-                self._held = self._u.data = u
-            else:
-                self._u.data = self._held  # the states never see the bad sample
-            self.pub_u.publish(self._u)
-            self.commands_sent += 1
-            if self.batcher is not None:
-                self.batcher.add(
-                    self.samples, c.reference_model, c.tracking_error, c.disturbance_estimate
-                )
-            elif self.diagnostics:
-                self._ym.data = c.reference_model
-                self._e.data = c.tracking_error
-                self._d.data = c.disturbance_estimate
-                self.pub_ym.publish(self._ym)
-                self.pub_e.publish(self._e)
-                self.pub_d.publish(self._d)
-            self.samples += 1
-
-        def _ramped(self, r: float) -> float:
-            i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from
-            self._ramp_i = i + 1
-            if i + 1 >= n:
-                self._ramp_n = 0
-            return y0 + (r - y0) * (i / n)
-
-        def _answer_safe(self) -> None:
-            # Tripped: every sample is answered (lockstep needs it) with the safe voltage;
-            # the diagnostics are NaN: the controller computes nothing.
-            self._held = self._u.data = self.safety.safe_voltage_v
-            self.pub_u.publish(self._u)
-            self.commands_sent += 1
-            if self.batcher is not None:
-                self.batcher.add(self.samples, math.nan, math.nan, math.nan)
-            elif self.diagnostics:
-                self._ym.data = self._e.data = self._d.data = math.nan
-                self.pub_ym.publish(self._ym)
-                self.pub_e.publish(self._e)
-                self.pub_d.publish(self._d)
-            self.samples += 1
-
-        def _trip(self, reason: str) -> None:
-            k = self.samples
-            self.tripped = reason
-            self.trips.append((k, reason))
-            self.controller.reset()
-            self.divergence.reset()
-            self.fault_reporter.report(
-                f'{reason} at sample {k}: states reset, publishing the safe voltage '
-                f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)'
+            self._held = self._u.data = u
+        else:
+            self._u.data = self._held  # the states never see the bad sample
+        self.pub_u.publish(self._u)
+        self.commands_sent += 1
+        if self.batcher is not None:
+            self.batcher.add(
+                self.samples, c.reference_model, c.tracking_error, c.disturbance_estimate
             )
+        elif self.diagnostics:
+            self._ym.data = c.reference_model
+            self._e.data = c.tracking_error
+            self._d.data = c.disturbance_estimate
+            self.pub_ym.publish(self._ym)
+            self.pub_e.publish(self._e)
+            self.pub_d.publish(self._d)
+        self.samples += 1
 
-        def _do_rearm(self) -> None:
-            why, self._rearm = self._rearm, None
-            if self.tripped is None:
-                return
-            self.tripped = None
-            y0 = self._last_y
-            self.controller.reset(y0)
-            self.divergence.reset()
-            self._ramp_n = round(self.watchdog.rearm_ramp_s / self.params.sample_period_s)
-            self._ramp_i, self._ramp_from = 0, y0
-            self.fault_reporter.clear(
-                f're-armed by {why} at sample {self.samples}: control restarts from zero '
-                f'states, the reference ramped from the measurement {y0:.4g} m over '
-                f'{self._ramp_n} samples'
-            )
+    def _ramped(self, r: float) -> float:
+        i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from
+        self._ramp_i = i + 1
+        if i + 1 >= n:
+            self._ramp_n = 0
+        return y0 + (r - y0) * (i / n)
 
-        def _on_rearm(self, request: Any, response: Any) -> Any:
-            if self.tripped is None:
-                response.success = True
-                response.message = 'not tripped: nothing to re-arm'
-                return response
-            self._rearm = '~/rearm'
+    def _answer_safe(self) -> None:
+        # Tripped: every sample is answered (lockstep needs it) with the safe voltage;
+        # the diagnostics are NaN: the controller computes nothing.
+        self._held = self._u.data = self.safety.safe_voltage_v
+        self.pub_u.publish(self._u)
+        self.commands_sent += 1
+        if self.batcher is not None:
+            self.batcher.add(self.samples, math.nan, math.nan, math.nan)
+        elif self.diagnostics:
+            self._ym.data = self._e.data = self._d.data = math.nan
+            self.pub_ym.publish(self._ym)
+            self.pub_e.publish(self._e)
+            self.pub_d.publish(self._d)
+        self.samples += 1
+
+    def _trip(self, reason: str) -> None:
+        k = self.samples
+        self.tripped = reason
+        self.trips.append((k, reason))
+        self.controller.reset()
+        self.divergence.reset()
+        self.fault_reporter.report(
+            f'{reason} at sample {k}: states reset, publishing the safe voltage '
+            f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)'
+        )
+
+    def _do_rearm(self) -> None:
+        why, self._rearm = self._rearm, None
+        if self.tripped is None:
+            return
+        self.tripped = None
+        y0 = self._last_y
+        self.controller.reset(y0)
+        self.divergence.reset()
+        self._ramp_n = round(self.watchdog.rearm_ramp_s / self.params.sample_period_s)
+        self._ramp_i, self._ramp_from = 0, y0
+        self.fault_reporter.clear(
+            f're-armed by {why} at sample {self.samples}: control restarts from zero '
+            f'states, the reference ramped from the measurement {y0:.4g} m over '
+            f'{self._ramp_n} samples'
+        )
+
+    def _on_rearm(self, request: Any, response: Any) -> Any:
+        if self.tripped is None:
             response.success = True
-            response.message = (
-                're-armed: control restarts at the next sample (it was '
-                f'tripped by: {self.tripped})'
-            )
+            response.message = 'not tripped: nothing to re-arm'
             return response
+        self._rearm = '~/rearm'
+        response.success = True
+        response.message = (
+            f're-armed: control restarts at the next sample (it was tripped by: {self.tripped})'
+        )
+        return response
 
-        def _check_clock(self) -> None:
-            # The plant's /clock says t_k; our own count says k T_s: they disagree when the
-            # plant samples with another period (the discretisation would then be wrong).
-            clock = self.get_clock()
-            if not getattr(clock, 'ros_time_is_active', False):
-                if not self._warned_no_sim_time:
-                    self._warned_no_sim_time = True
-                    self.get_logger().debug(
-                        'lockstep without use_sim_time: this node does not check /clock '
-                        'against its sample count (our reference generator checks every tick '
-                        'against the sample period; -p use_sim_time:=true checks here too)'
-                    )
-                return
-            now = clock.now().nanoseconds
-            k = self.samples
-            if now == 0:
-                return  # no /clock (a plant that does not publish one): nothing to compare
-            if abs(now - k * self._period_ns) > CLOCK_TOLERANCE * self._period_ns:
-                self._fail(
-                    f'/clock is at {now} ns at sample {k}, but {k} samples of our '
-                    f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the '
-                    'plant runs with another sample period; stopping'
+    def _check_clock(self) -> None:
+        # The plant's /clock says t_k; our own count says k T_s: they disagree when the
+        # plant samples with another period (the discretisation would then be wrong).
+        clock = self.get_clock()
+        if not getattr(clock, 'ros_time_is_active', False):
+            if not self._warned_no_sim_time:
+                self._warned_no_sim_time = True
+                self.get_logger().debug(
+                    'lockstep without use_sim_time: this node does not check /clock '
+                    'against its sample count (our reference generator checks every tick '
+                    'against the sample period; -p use_sim_time:=true checks here too)'
                 )
+            return
+        now = clock.now().nanoseconds
+        k = self.samples
+        if now == 0:
+            return  # no /clock (a plant that does not publish one): nothing to compare
+        if abs(now - k * self._period_ns) > CLOCK_TOLERANCE * self._period_ns:
+            self._fail(
+                f'/clock is at {now} ns at sample {k}, but {k} samples of our '
+                f'T_s = {self._period_ns} ns are {k * self._period_ns} ns: the '
+                'plant runs with another sample period; stopping'
+            )
 
-        def _fail(self, reason: str) -> None:
-            self.errors.append(reason)
-            self.fault_reporter.report(reason)
-            self.exit_code = 1
-            on_finished = getattr(self, 'on_finished', None)
-            if on_finished is not None:
-                on_finished()  # the executable ends with status 1 and the reason
+    def _fail(self, reason: str) -> None:
+        self.errors.append(reason)
+        self.fault_reporter.report(reason)
+        self.exit_code = 1
+        on_finished = getattr(self, 'on_finished', None)
+        if on_finished is not None:
+            on_finished()  # the executable ends with status 1 and the reason
 
-        # -- parameters -------------------------------------------------------------------
-        def _on_set_parameters(self, params: list[Any]) -> Any:
-            names = {p.name for p in params}
-            try:
-                new = validated_change(self._pending or self.params, params)
-                if new is not self.params:
-                    make_stepper(new)  # the realisation exists (e.g. no singular design)
-                safety = validated_change(self.safety, params)
-                watchdog = validated_change(self.watchdog, params)
-                check_limits(new, safety)
-            except (ParameterError, ValueError) as exc:  # LinAlgError is a ValueError
-                return set_parameters_result(False, str(exc))
-            self.safety = safety
-            if watchdog is not self.watchdog:
-                self.watchdog = watchdog
-                self.divergence.configure(watchdog, self.params.sample_period_s)
+    # -- parameters -------------------------------------------------------------------
+    def _on_set_parameters(self, params: list[Any]) -> Any:
+        names = {p.name for p in params}
+        try:
+            new = validated_change(self._pending or self.params, params)
             if new is not self.params:
-                self._pending = new
-            ours = names & (
-                set(type(self.params).__dataclass_fields__)
-                | set(ControllerSafety.__dataclass_fields__)
-                | set(ControllerWatchdog.__dataclass_fields__)
+                make_stepper(new)  # the realisation exists (e.g. no singular design)
+            safety = validated_change(self.safety, params)
+            watchdog = validated_change(self.watchdog, params)
+            check_limits(new, safety)
+        except (ParameterError, ValueError) as exc:  # LinAlgError is a ValueError
+            return set_parameters_result(False, str(exc))
+        self.safety = safety
+        if watchdog is not self.watchdog:
+            self.watchdog = watchdog
+            self.divergence.configure(watchdog, self.params.sample_period_s)
+        if new is not self.params:
+            self._pending = new
+        ours = names & (
+            set(type(self.params).__dataclass_fields__)
+            | set(ControllerSafety.__dataclass_fields__)
+            | set(ControllerWatchdog.__dataclass_fields__)
+        )
+        if ours and self.tripped is not None:
+            self._rearm = 'a parameter change (' + ', '.join(sorted(ours)) + ')'
+        return set_parameters_result(True)
+
+    def _apply_pending(self) -> None:
+        new, self._pending = self._pending, None
+        assert new is not None
+        old = self.params.as_dict()
+        changed = {k: v for k, v in new.as_dict().items() if v != old[k]}
+        retune(self.controller, new)
+        self.params = new
+        self.changes_applied.append((self.samples, changed))
+        self.get_logger().info(
+            f'parameters applied at sample {self.samples}: '
+            + ', '.join(f'{k}={v}' for k, v in changed.items())
+        )
+
+    def flush_diagnostics(self) -> None:
+        """Publish the diagnostics collected so far (batched mode; else nothing)."""
+        if self.batcher is not None:
+            self.batcher.flush()
+
+    def final_report(self) -> None:
+        self.flush_diagnostics()
+        parts = [f'{self.samples} commands computed']
+        if self.trips:
+            parts.append(
+                f'tripped {len(self.trips)} time(s), first at sample '
+                f'{self.trips[0][0]}: {self.trips[0][1]}'
             )
-            if ours and self.tripped is not None:
-                self._rearm = 'a parameter change (' + ', '.join(sorted(ours)) + ')'
-            return set_parameters_result(True)
+        if self.tripped is not None:
+            parts.append('ended tripped (safe voltage)')
+        bad = self.bad_measurements + self.bad_references
+        if bad:
+            parts.append(f'{bad} bad input message(s)')
+        if self.faults:
+            parts.append(f'{len(self.faults)} fault report(s), last: {self.faults[-1]}')
+        sys.stderr.write(f'{self.get_name()}: ' + '; '.join(parts) + '\n')
 
-        def _apply_pending(self) -> None:
-            new, self._pending = self._pending, None
-            assert new is not None
-            old = self.params.as_dict()
-            changed = {k: v for k, v in new.as_dict().items() if v != old[k]}
-            retune(self.controller, new)
-            self.params = new
-            self.changes_applied.append((self.samples, changed))
-            self.get_logger().info(
-                f'parameters applied at sample {self.samples}: '
-                + ', '.join(f'{k}={v}' for k, v in changed.items())
-            )
 
-        def flush_diagnostics(self) -> None:
-            """Publish the diagnostics collected so far (batched mode; else nothing)."""
-            if self.batcher is not None:
-                self.batcher.flush()
-
-        def final_report(self) -> None:
-            self.flush_diagnostics()
-            parts = [f'{self.samples} commands computed']
-            if self.trips:
-                parts.append(
-                    f'tripped {len(self.trips)} time(s), first at sample '
-                    f'{self.trips[0][0]}: {self.trips[0][1]}'
-                )
-            if self.tripped is not None:
-                parts.append('ended tripped (safe voltage)')
-            bad = self.bad_measurements + self.bad_references
-            if bad:
-                parts.append(f'{bad} bad input message(s)')
-            if self.faults:
-                parts.append(f'{len(self.faults)} fault report(s), last: {self.faults[-1]}')
-            sys.stderr.write(f'{self.get_name()}: ' + '; '.join(parts) + '\n')
-
-    return ControllerNode()
+def make_node(
+    node_name: str = NODE_NAME, argv: Sequence[str] = (), **node_kwargs: Any
+) -> ControllerNode:
+    """Create the controller node (``argv``: the command line, for its ``--params-file``)."""
+    return ControllerNode(node_name, argv=argv, **node_kwargs)
 
 
 HELP_PARAMETERS = (

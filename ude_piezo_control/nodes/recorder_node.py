@@ -16,6 +16,9 @@ import importlib
 import sys
 from typing import Any
 
+from rclpy.node import Node
+
+from ..bag.cdr import decode_clock
 from ..topics import LOOP_TOPIC_TYPES
 from .common import NodeParameter, declare_common, loop_qos, parameters_help, run_node
 
@@ -41,6 +44,115 @@ FLUSH_CHECK_S = 0.25
 OWN_WRITER = object()
 
 
+class RecorderNode(Node):
+    """See the module docstring."""
+
+    def __init__(
+        self,
+        node_name: str = NODE_NAME,
+        topics: tuple[tuple[str, str], ...] | None = None,
+        writer: Any = None,
+        keep: bool = True,
+        sink: Any = None,
+        **node_kwargs: Any,
+    ) -> None:
+        super().__init__(node_name, **node_kwargs)
+        options = declare_common(self)  # validated before any file is opened
+        rel = options.qos_reliability
+        self.lockstep = options.mode == 'lockstep'
+        self.topics = tuple(topics or DEFAULT_TOPICS)
+        self.owns_writer = writer is OWN_WRITER
+        self.writer = self._open_own_bag() if self.owns_writer else writer
+        self.keep = keep
+        self.sink = sink
+        self.counts = {name: 0 for name, _ in self.topics}
+        self.payloads: dict[str, list[bytes]] = {name: [] for name, _ in self.topics}
+        self.times: dict[str, list[int]] = {name: [] for name, _ in self.topics}
+        self.now_ns = 0
+        self.finished = False
+        self.exit_code = 0
+        qos = loop_qos(rel)
+        self.subscriptions_by_topic = {}
+        for name, type_name in self.topics:
+            if self.writer is not None:
+                from ..bag.writer import offered_qos
+
+                self.writer.add_topic(name, type_name, offered_qos(qos.depth, rel))
+            cb = (
+                self._clock_callback(name)
+                if type_name == 'rosgraph_msgs/msg/Clock'
+                else self._callback(name)
+            )
+            self.subscriptions_by_topic[name] = self.create_subscription(
+                message_class(type_name), name, cb, qos, raw=True
+            )
+        if self.writer is not None and hasattr(self.writer, 'flush_if_due'):
+            # A stalled loop must not keep its last samples in the open chunk forever.
+            from rclpy.clock import Clock, ClockType
+
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(FLUSH_CHECK_S, self._flush_if_due, clock=steady)
+
+    def _open_own_bag(self) -> Any:
+        from .. import __version__
+        from ..bag.writer import BagWriter
+        from ..config import default_bag_dir
+
+        directory = PARAMETERS[0].declare(self) or default_bag_dir()
+        self.bag_directory = directory
+        bag = BagWriter(directory)
+        bag.write_run_info({'recorder': self.get_fully_qualified_name()}, __version__)
+        self.get_logger().info(f'recording into {directory}')
+        return bag
+
+    def _flush_if_due(self) -> None:
+        from ..bag.errors import BagError
+
+        if not self.writer.closed and self.writer.error is None:
+            try:
+                self.writer.flush_if_due()
+            except BagError:
+                pass  # kept as writer.error: the next write or the graph runner reports it
+
+    def matched(self) -> dict[str, int]:
+        """Publishers matched to each subscription."""
+        return {n: s.get_publisher_count() for n, s in self.subscriptions_by_topic.items()}
+
+    def _store(self, name: str, data: bytes, t: int) -> None:
+        self.counts[name] += 1
+        if self.keep:
+            self.payloads[name].append(data)
+            self.times[name].append(t)
+        if self.sink is not None:
+            self.sink(name, data, t)
+        if self.writer is not None:
+            self.writer.write(name, data, t, t)
+
+    def _callback(self, name: str) -> Any:
+        def cb(data: bytes) -> None:
+            t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
+            self._store(name, data, t)
+
+        return cb
+
+    def _clock_callback(self, name: str) -> Any:
+        def cb(data: bytes) -> None:
+            sec, nsec = decode_clock(data)
+            self.now_ns = sec * 1_000_000_000 + nsec
+            t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
+            self._store(name, data, t)
+
+        return cb
+
+    def final_report(self) -> None:
+        sys.stderr.write(
+            f'{self.get_name()}: ' + ', '.join(f'{k} {v}' for k, v in self.counts.items()) + '\n'
+        )
+        if self.owns_writer and self.writer is not None:
+            self.writer.close()
+            sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
+
+
 def make_node(
     node_name: str = NODE_NAME,
     topics: tuple[tuple[str, str], ...] | None = None,
@@ -48,7 +160,7 @@ def make_node(
     keep: bool = True,
     sink: Any = None,
     **node_kwargs: Any,
-) -> Any:
+) -> RecorderNode:
     """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
 
     ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
@@ -56,112 +168,9 @@ def make_node(
     log_time_ns)`` is called with every message received (e.g. to compute metrics as the run
     goes, in memory independent of its length).
     """
-    from rclpy.node import Node
-
-    from ..bag.cdr import decode_clock
-
-    class RecorderNode(Node):
-        """See the module docstring."""
-
-        def __init__(self) -> None:
-            super().__init__(node_name, **node_kwargs)
-            options = declare_common(self)  # validated before any file is opened
-            rel = options.qos_reliability
-            self.lockstep = options.mode == 'lockstep'
-            self.topics = tuple(topics or DEFAULT_TOPICS)
-            self.owns_writer = writer is OWN_WRITER
-            self.writer = self._open_own_bag() if self.owns_writer else writer
-            self.keep = keep
-            self.counts = {name: 0 for name, _ in self.topics}
-            self.payloads: dict[str, list[bytes]] = {name: [] for name, _ in self.topics}
-            self.times: dict[str, list[int]] = {name: [] for name, _ in self.topics}
-            self.now_ns = 0
-            self.finished = False
-            self.exit_code = 0
-            qos = loop_qos(rel)
-            self.subscriptions_by_topic = {}
-            for name, type_name in self.topics:
-                if self.writer is not None:
-                    from ..bag.writer import offered_qos
-
-                    self.writer.add_topic(name, type_name, offered_qos(qos.depth, rel))
-                cb = (
-                    self._clock_callback(name)
-                    if type_name == 'rosgraph_msgs/msg/Clock'
-                    else self._callback(name)
-                )
-                self.subscriptions_by_topic[name] = self.create_subscription(
-                    message_class(type_name), name, cb, qos, raw=True
-                )
-            if self.writer is not None and hasattr(self.writer, 'flush_if_due'):
-                # A stalled loop must not keep its last samples in the open chunk forever.
-                from rclpy.clock import Clock, ClockType
-
-                steady = Clock(clock_type=ClockType.STEADY_TIME)
-                self.create_timer(FLUSH_CHECK_S, self._flush_if_due, clock=steady)
-
-        def _open_own_bag(self) -> Any:
-            from .. import __version__
-            from ..bag.writer import BagWriter
-            from ..config import default_bag_dir
-
-            directory = PARAMETERS[0].declare(self) or default_bag_dir()
-            self.bag_directory = directory
-            bag = BagWriter(directory)
-            bag.write_run_info({'recorder': self.get_fully_qualified_name()}, __version__)
-            self.get_logger().info(f'recording into {directory}')
-            return bag
-
-        def _flush_if_due(self) -> None:
-            from ..bag.errors import BagError
-
-            if not self.writer.closed and self.writer.error is None:
-                try:
-                    self.writer.flush_if_due()
-                except BagError:
-                    pass  # kept as writer.error: the next write or the graph runner reports it
-
-        def matched(self) -> dict[str, int]:
-            """Publishers matched to each subscription."""
-            return {n: s.get_publisher_count() for n, s in self.subscriptions_by_topic.items()}
-
-        def _store(self, name: str, data: bytes, t: int) -> None:
-            self.counts[name] += 1
-            if self.keep:
-                self.payloads[name].append(data)
-                self.times[name].append(t)
-            if sink is not None:
-                sink(name, data, t)
-            if self.writer is not None:
-                self.writer.write(name, data, t, t)
-
-        def _callback(self, name: str) -> Any:
-            def cb(data: bytes) -> None:
-                t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
-                self._store(name, data, t)
-
-            return cb
-
-        def _clock_callback(self, name: str) -> Any:
-            def cb(data: bytes) -> None:
-                sec, nsec = decode_clock(data)
-                self.now_ns = sec * 1_000_000_000 + nsec
-                t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
-                self._store(name, data, t)
-
-            return cb
-
-        def final_report(self) -> None:
-            sys.stderr.write(
-                f'{self.get_name()}: '
-                + ', '.join(f'{k} {v}' for k, v in self.counts.items())
-                + '\n'
-            )
-            if self.owns_writer and self.writer is not None:
-                self.writer.close()
-                sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
-
-    return RecorderNode()
+    return RecorderNode(
+        node_name, topics=topics, writer=writer, keep=keep, sink=sink, **node_kwargs
+    )
 
 
 HELP_PARAMETERS = parameters_help((), PARAMETERS)
