@@ -193,3 +193,14 @@ def test_experiment_with_the_pid_equals_simulate_with_the_pid(tmp_path, domain_i
     analysed = _cli('analyze', str(tmp_path / 'bag'), '--json', domain_id=domain_id)
     assert {k: analysed[k] for k in keys} == {k: offline[k] for k in keys}
     assert analysed['controller_type'] == 'pid'
+
+
+def test_the_trajectory_reference_path_is_sample_exact_over_ros(tmp_path, domain_id):
+    """controller.reference_path=trajectory through the graph equals the offline loop."""
+    args = ['--set', 'controller.reference_path=trajectory', '--duration', '0.05', '--json']
+    live = _cli('experiment', *args, '--bag', str(tmp_path / 'bag'), domain_id=domain_id)
+    offline = _cli('simulate', *args, domain_id=domain_id)
+    keys = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'rma', 'stable', 'steps')
+    assert {k: live[k] for k in keys} == {k: offline[k] for k in keys}
+    # y_m = r on this path: e_m and e_r are the same error.
+    assert live['rms_error_m'] == pytest.approx(live['rms_ref_error_m'], rel=1e-6)

@@ -3,8 +3,8 @@
 The loop is the one :func:`~ude_piezo_control.core.simulate.simulate` runs, with the hysteresis
 replaced by a gain (its small-signal slope; 1 for the nominal plant b/(s + a)), and no
 saturation or quantisation. Closed-loop state, in this order: plant x (n), DAC queue (d),
-controller x_c (m), reference model (y_m,k-1, r_k-1) (2). Inputs: the reference r and an additive
-disturbance at the input of the linear stage; output: the position y.
+controller x_c (m), reference path (y_m,k-1, r_k-1, rt_k-1) (3). Inputs: the reference r and
+an additive disturbance at the input of the linear stage; output: the position y.
 """
 
 from __future__ import annotations
@@ -79,18 +79,24 @@ def closed_loop(
     g = plant.amplifier_gain * hysteresis_gain_m_per_v
     z, _ = realise(controller)
     n, d, m = plant.order, plant.delay_samples, z.order
-    size = n + d + m + 2
+    size = n + d + m + 3
     ix, iq, ic, iy = 0, n, n + d, n + d + m
     a = np.zeros((size, size))
     b = np.zeros((size, 2))
-    # Reference model (FOH): ym_k = phi s1 + g0 s2 + g1 r_k, s1 = ym_k-1, s2 = r_k-1.
-    ym_row = np.zeros(size)
-    ym_row[iy] = z.ref_phi
-    ym_row[iy + 1] = z.ref_gamma0
-    ym_r = z.ref_gamma1
-    # Controller: u = cc xc + d_y y + d_v v, v = v_ym ym + v_r r, y = cp x.
-    v_row = z.v_ym * ym_row
-    v_r = z.v_ym * ym_r + z.v_r
+    # Pre-filter: rt_k = p0 r_k + p1 s2 + q1 s3; reference model (FOH): ym_k = phi s1 + g0 s3
+    # + g1 rt_k, with s1 = ym_k-1, s2 = r_k-1, s3 = rt_k-1.
+    p0, p1, q1 = z.prefilter
+    rt_row = np.zeros(size)
+    rt_row[iy + 1] = p1
+    rt_row[iy + 2] = q1
+    rt_r = p0
+    ym_row = z.ref_gamma1 * rt_row
+    ym_row[iy] += z.ref_phi
+    ym_row[iy + 2] += z.ref_gamma0
+    ym_r = z.ref_gamma1 * rt_r
+    # Controller: u = cc xc + d_y y + d_v v, v = v_ym ym + v_r rt, y = cp x.
+    v_row = z.v_ym * ym_row + z.v_r * rt_row
+    v_r = z.v_ym * ym_r + z.v_r * rt_r
     u_row = z.d_v * v_row
     u_row[ix : ix + n] += z.d_y * plant.c
     u_row[ic : ic + m] += z.c
@@ -115,10 +121,12 @@ def closed_loop(
     a[ic : ic + m, ix : ix + n] += np.outer(z.gamma_y, plant.c)
     a[ic : ic + m] += np.outer(z.gamma_v, v_row)
     b[ic : ic + m, 0] = z.gamma_v * v_r
-    # Reference model.
+    # Reference model, previous reference, pre-filter.
     a[iy] = ym_row
     b[iy, 0] = ym_r
     b[iy + 1, 0] = 1.0
+    a[iy + 2] = rt_row
+    b[iy + 2, 0] = rt_r
     c = np.zeros(size)
     c[ix : ix + n] = plant.c
     return ClosedLoop(a, b, c, plant.sample_period_s)

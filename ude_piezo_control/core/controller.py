@@ -4,14 +4,19 @@ Every controller of the package (the UDE of eq. 9/10 in its designs, PID and PI,
 inverse-PI baseline) is, per sample k, the same difference equations with different
 coefficients — a :class:`LinearRealisation` that its parameter set builds:
 
-    y_m,k = phi_m y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k              (FOH of eq. 2)
-    v_k   = v_ym y_m,k + v_r r_k
+    rt_k  = p_0 r_k + p_1 r_k-1 + q_1 rt_k-1                         (reference pre-filter)
+    y_m,k = phi_m y_m,k-1 + gamma_0 rt_k-1 + gamma_1 rt_k            (FOH of eq. 2)
+    v_k   = v_ym y_m,k + v_r rt_k
     u*_k  = f_k + C x_k + d_y y_k + d_v v_k,       u_k = sat(u*_k)
     x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k + L (u_k - u*_k)       (anti-windup)
     e_k   = y_m,k - y_k
-    u_d^_k = h_m y_m,k + h_r r_k + h_e e_k + h_y y_k + h_u u*_k        (the UDE's estimate)
+    u_d^_k = h_m y_m,k + h_r rt_k + h_e e_k + h_y y_k + h_u u*_k       (the UDE's estimate)
 
 with f_k an optional feedforward (volts, from the reference; zero unless a design has one).
+The pre-filter is (p_0, p_1, q_1) = (1, 0, 0), rt = r, unless a design follows the trajectory
+itself: then it is the exact inverse of the discretised reference model, (1, -phi_m, -gamma_0)
+/ gamma_1, so y_m,k = r_k (a two-degree-of-freedom reference path: the reference model's lag
+no longer stands between r and y; :mod:`ude_piezo_control.core.ude`, ``reference_path``).
 The UDE has v_ym = k - a_m, v_r = b_m and (h_m, h_r, h_e, h_y, h_u) = (-a_m, b_m, k, a, -b)
 (:mod:`ude_piezo_control.core.ude`); an error-feedback PID has v = r (v_ym = 0, v_r = 1) and
 no estimate (:mod:`ude_piezo_control.baselines.pid`). Baselines have no reference model of
@@ -50,6 +55,29 @@ FloatArray = NDArray[np.float64]
 #: A command u* or a controller state beyond this (volts; 4 decades beyond any amplifier
 #: input) has exploded.
 EXPLODING_V = 1.0e6
+
+
+def reference_model_inverse(ref: tuple[float, float, float]) -> tuple[float, float, float]:
+    """(p_0, p_1, q_1) of the pre-filter that makes the FOH reference model's output y_m = r.
+
+    From y_m,k = phi y_m,k-1 + g_0 rt_k-1 + g_1 rt_k with y_m,k-1 = r_k-1: rt_k = (r_k -
+    phi r_k-1 - g_0 rt_k-1) / g_1, a causal filter with its pole at -g_0 / g_1 (ParameterError
+    when that is not well inside the unit circle: the model is then nearly a pure hold).
+    """
+    phi, g0, g1 = ref
+    if not g1 > 0.0 or not abs(g0 / g1) <= PREFILTER_POLE_MAX:
+        raise ParameterError(
+            'reference_path',
+            'trajectory',
+            f'the reference model cannot be inverted here: its inverse has a pole at '
+            f'{-g0 / g1 if g1 else float("inf"):.3g} (|pole| must be <= {PREFILTER_POLE_MAX}; '
+            'raise reference_model_pole_rad_s)',
+        )
+    return 1.0 / g1, -phi / g1, -g0 / g1
+
+
+#: Largest |pole| of the reference-model inverse accepted (it rings at Nyquist near 1).
+PREFILTER_POLE_MAX = 0.9
 
 
 def reference_model_hold(
@@ -151,6 +179,9 @@ class LinearRealisation:
     estimate: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
     #: Samples ahead of r_k that the feedforward f_k reads (0: no feedforward).
     feedforward_lookahead_samples: int = 0
+    #: (p_0, p_1, q_1) of the reference pre-filter rt_k = p_0 r_k + p_1 r_k-1 + q_1 rt_k-1
+    #: that feeds the reference model; (1, 0, 0): none, rt = r.
+    prefilter: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         m = self.c.size
@@ -202,6 +233,7 @@ class LinearController:
     _x: tuple[float, ...] = field(init=False, repr=False)
     _ym: float = field(init=False, repr=False, default=0.0)
     _r_prev: float = field(init=False, repr=False, default=0.0)
+    _rt_prev: float = field(init=False, repr=False, default=0.0)
 
     def __post_init__(self) -> None:
         self._load(self.realisation)
@@ -222,6 +254,7 @@ class LinearController:
             float(z.ref_phi),
             float(z.ref_gamma0),
             float(z.ref_gamma1),
+            *(float(x) for x in z.prefilter),
             float(z.v_ym),
             float(z.v_r),
             float(z.voltage_min_v),
@@ -232,7 +265,7 @@ class LinearController:
         # pure functions: nothing of the state changes.
         from .kernel import controller_step, estimate
 
-        controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, False, *self._coefficients)
+        controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, *self._coefficients)
         estimate(0.0, 0.0, 0.0, 0.0, 0.0, *self._estimate)
         self.sample_period_s = z.sample_period_s
 
@@ -250,6 +283,7 @@ class LinearController:
         self._x = (0.0,) * self.realisation.order
         self._ym = reference_m
         self._r_prev = reference_m
+        self._rt_prev = reference_m
         self.reference_model = 0.0
         self.tracking_error = 0.0
         self.disturbance_estimate = 0.0
@@ -321,19 +355,21 @@ class LinearController:
         from .kernel import controller_step, estimate
 
         r, y = float(reference_m), float(measurement_m)
-        cmd, u, ym, e, self._x = controller_step(
+        cmd, u, ym, e, rt, self._x = controller_step(
             self._x,
             self._ym,
             self._r_prev,
+            self._rt_prev,
             r,
             y,
             float(feedforward_v),
             feedforward_v != 0.0,
             *self._coefficients,
         )
-        dhat = estimate(ym, r, e, y, u, *self._estimate)
+        dhat = estimate(ym, rt, e, y, u, *self._estimate)
         self._ym = ym
         self._r_prev = r
+        self._rt_prev = rt
         self.reference_model = ym
         self.tracking_error = e
         self.unsaturated_command = u

@@ -175,6 +175,7 @@ def controller_step(  # type: ignore[no-untyped-def]
     cx,
     ym_prev,
     r_prev,
+    rt_prev,
     rk,
     y,
     ff,
@@ -189,6 +190,9 @@ def controller_step(  # type: ignore[no-untyped-def]
     ref_phi,
     ref_g0,
     ref_g1,
+    pf0,
+    pf1,
+    pf_q,
     v_ym,
     v_r,
     umin,
@@ -196,11 +200,13 @@ def controller_step(  # type: ignore[no-untyped-def]
 ):
     """One sample of the controller contract (:mod:`~ude_piezo_control.core.controller`).
 
-    Returns (u_k saturated, u*_k, y_m,k, e_k = y_m,k - y_k, x+); the disturbance estimate
-    of that sample is :func:`estimate`.
+    ``r_prev``, ``rt_prev``: the previous raw and pre-filtered references. Returns (u_k
+    saturated, u*_k, y_m,k, e_k = y_m,k - y_k, the pre-filtered reference rt_k, x+); the
+    disturbance estimate of that sample is :func:`estimate`.
     """
-    ym = ref_phi * ym_prev + ref_g0 * r_prev + ref_g1 * rk
-    v = v_ym * ym + v_r * rk
+    rt = pf0 * rk + pf1 * r_prev + pf_q * rt_prev
+    ym = ref_phi * ym_prev + ref_g0 * rt_prev + ref_g1 * rt
+    v = v_ym * ym + v_r * rt
     u = d_y * y + d_v * v
     m = len(cx)
     for i in range(m):
@@ -216,7 +222,7 @@ def controller_step(  # type: ignore[no-untyped-def]
             acc += c_phi[i * m + j] * cx[j]
         new_c = tuple_setitem(new_c, i, acc + c_aw[i] * excess)
     e = ym - y
-    return cmd, u, ym, e, new_c
+    return cmd, u, ym, e, rt, new_c
 
 
 @njit(cache=True, nogil=True)
@@ -307,6 +313,9 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     ref_phi,
     ref_g0,
     ref_g1,
+    pf0,
+    pf1,
+    pf_q,
     v_ym,
     v_r,
     h_m,
@@ -345,7 +354,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
 
     State arrays (updated in place): ``px_io`` plant states, ``pw_io`` play operators,
     ``pv_io[0]`` previous piezo voltage, ``pi_io[0]`` PI started flag, ``pi_io[1]`` DAC queue
-    index, ``dbuf`` DAC queue, ``cx_io`` controller states, ``cym_io`` the previous (y_m, r).
+    index, ``dbuf`` DAC queue, ``cx_io`` controller states, ``cym_io`` the previous (y_m, r, rt).
     ``state_max`` accumulates max |state| of (cx..., y_m). ``dq0``: a tuple of
     max(1, ``dbuf.size``) floats that shapes the DAC queue held in registers.
     """
@@ -373,6 +382,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     q = pi_io[1]
     ym_prev = cym_io[0]
     r_prev = cym_io[1]
+    rt_prev = cym_io[2]
     has_noise = noise.size > 0
     has_dist = disturbance.size > 0
     has_ff = feedforward.size > 0
@@ -382,10 +392,11 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         ytrue, y = sense(px, p_c, noise[s] if has_noise else 0.0, has_noise, res)
         # --- controller: u_k from r_k, y_k
         rk = r[s]
-        cmd, u, ym, e, cx = controller_step(
+        cmd, u, ym, e, rt, cx = controller_step(
             cx,
             ym_prev,
             r_prev,
+            rt_prev,
             rk,
             y,
             feedforward[s] if has_ff else 0.0,
@@ -400,6 +411,9 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
             ref_phi,
             ref_g0,
             ref_g1,
+            pf0,
+            pf1,
+            pf_q,
             v_ym,
             v_r,
             umin,
@@ -411,6 +425,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
                 smax = tuple_setitem(smax, i, ax)
         ym_prev = ym
         r_prev = rk
+        rt_prev = rt
         if abs(ym) > smax_ym:
             smax_ym = abs(ym)
         out_y[s] = y
@@ -420,7 +435,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         if full:
             out_ytrue[s] = ytrue
             out_uraw[s] = u
-            out_dhat[s] = estimate(ym, rk, e, y, u, h_m, h_r, h_e, h_y, h_u)
+            out_dhat[s] = estimate(ym, rt, e, y, u, h_m, h_r, h_e, h_y, h_u)
         # --- plant: DAC queue, amplifier, hysteresis, linear stage
         px, pw, vprev, q, dq, _ = plant_step(
             px,
@@ -462,6 +477,7 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     pi_io[1] = q
     cym_io[0] = ym_prev
     cym_io[1] = r_prev
+    cym_io[2] = rt_prev
 
 
 @njit(cache=True, nogil=True)

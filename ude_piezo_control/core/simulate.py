@@ -205,6 +205,7 @@ class ClosedLoop:
             z.ref_phi,
             z.ref_gamma0,
             z.ref_gamma1,
+            *z.prefilter,
             z.v_ym,
             z.v_r,
             *z.estimate,
@@ -218,7 +219,7 @@ class ClosedLoop:
             np.zeros(2, dtype=np.int64),
             np.zeros(pm.delay_samples),
             np.zeros(z.order),
-            np.zeros(2),
+            np.zeros(3),
             self.state_max,
         )
 

@@ -85,6 +85,7 @@ from .controller import (
     check_command_limits,
     command_limit,
     reference_model_hold,
+    reference_model_inverse,
     sample_period,
 )
 from .errors import ParameterError
@@ -163,6 +164,13 @@ class ControllerParameters(ParameterSet):
         'Feed the saturation excess back into the controller states (observer form); '
         'no effect while the command is inside its limits',
     )
+    reference_path: str = param(
+        'model',
+        "What y follows: model (the paper: the reference model's output y_m of eq. 2, lagging "
+        'r) or trajectory (a two-degree-of-freedom path: the reference model is fed the exact '
+        'inverse of itself as discretised, so y_m = r and the loop tracks r itself)',
+        choices=('model', 'trajectory'),
+    )
 
     def __post_init__(self) -> None:
         self._validate_specs()
@@ -189,6 +197,14 @@ class ControllerParameters(ParameterSet):
                     f'the Nyquist frequency {nyquist:g} Hz of T_s = {self.sample_period_s:g} s',
                 )
         self.filter()
+        if self.reference_path == 'trajectory':
+            reference_model_inverse(
+                reference_model_hold(
+                    self.reference_model_pole_rad_s,
+                    self.reference_model_gain_rad_s,
+                    self.sample_period_s,
+                )
+            )
 
     def filter(self) -> UDEFilter:
         """The UDE filter G_f these parameters describe."""
@@ -348,6 +364,11 @@ class DiscreteUDE:
             p.voltage_min_v,
             p.voltage_max_v,
             (-am, bm, p.error_gain_per_s, p.model_pole_rad_s, -p.model_gain_m_per_v_s),
+            prefilter=(
+                reference_model_inverse((self.ref_phi, self.ref_gamma0, self.ref_gamma1))
+                if p.reference_path == 'trajectory'
+                else (1.0, 0.0, 0.0)
+            ),
         )
 
     def poles(self) -> NDArray[np.complex128]:
