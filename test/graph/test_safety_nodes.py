@@ -14,18 +14,19 @@ experiment and, while it runs:
 2. sets b = 1e-3 and a = 1e9 (valid, but the states explode within samples): the controller
    trips at the sample (``exploding``), holds the safe voltage, and a valid set re-arms it:
    control comes back and tracks;
-3. multiplies k by 20: the divergence watchdog must trip at the sample where |e_r| = |r - y|
-   has been beyond its bound for divergence_time_s (found here with numpy from the recorded
-   r and y), then hold the safe voltage;
+3. multiplies k by 20: the watchdog must trip no later than its rules say (|e_r| = |r - y|
+   beyond its bound for divergence_time_s, found here with numpy from the recorded r and y;
+   the command slewing by more than command_slew_bound_v), then hold the safe voltage, the
+   stage never more than 1 um outside its travel;
 4. re-arms by ``~/rearm`` with the gain still x20: it trips again, where the rule says;
 5. sets k back (a parameter change re-arms);
 6. SIGINT to all four processes: exit 0, no traceback, final reports, a finished bag.
 
-What the x20 gain shows: the 2 um bound (above every shipped design's start-up transient,
-1.18 um) is reached ~26 samples after the change, when the 12 kHz oscillation has already taken
-the stage a few micrometres below the travel (the paper's trajectory runs at its lower edge,
-0..2 um); the trip stops the drive and the stage comes to rest, but it cannot undo that
-excursion (printed by the tests).
+What the x20 gain shows: the 2 um divergence bound (above every shipped design's start-up
+transient, 1.18 um) is reached ~26 samples after the change, when the 12 kHz oscillation has
+already taken the stage micrometres below the travel; the command's slew (0.1 V a sample,
+2.2x the largest normal change) trips within a few samples of the change, and the stage stays
+within 1 um of its travel (checked).
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ TRAVEL_M = (0.0, 38.0e-6)
 AMPLIFIER_V = (-2.0, 12.0)
 PAPER_K = 200000.0
 BOUND_M = 2.0e-6  # the controller's default divergence_bound_m
+SLEW_V = 0.1  # and command_slew_bound_v
 DIVERGENCE_TIME_S = 5.0e-5  # and divergence_time_s: 5 samples of 10 us
 GRACE_S = 0.01  # and divergence_grace_s
 RAMP = 500  # rearm_ramp_s = 5 ms: samples of the reference ramp after a re-arm
@@ -329,9 +331,10 @@ def lockstep_run(tmp_path_factory):
             f'the loop stands at {len(y)} samples ({n} awaited)'
         )
 
-    def wait_fault(word, timeout_s=60.0):
-        assert out.spin_until(lambda: any(word in f for f in faults), timeout_s), (
-            f'no {word!r} on ~/fault: {faults}'
+    def wait_fault(words, timeout_s=60.0):
+        words = (words,) if isinstance(words, str) else words
+        assert out.spin_until(lambda: any(w in f for f in faults for w in words), timeout_s), (
+            f'none of {words!r} on ~/fault: {faults}'
         )
         faults.clear()
 
@@ -356,7 +359,8 @@ def lockstep_run(tmp_path_factory):
         events['explode'] = out.set_parameters(
             '/ude_controller', atomic=True, model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9
         )
-        wait_fault('exploding')
+        # A command jumping by volts trips the slew rule before the states reach 1e6 V.
+        wait_fault(('exploding', 'command slew'))
         at_least(len(y) + 300)
         events['valid'] = out.set_parameters(
             '/ude_controller',
@@ -367,11 +371,11 @@ def lockstep_run(tmp_path_factory):
         at_least(len(y) + 3000)
         # 3. x20 gain: the divergence watchdog.
         events['x20'] = out.set_parameters('/ude_controller', error_gain_per_s=20 * PAPER_K)[0]
-        wait_fault('divergence')
+        wait_fault(('divergence', 'command slew'))
         at_least(len(y) + 300)  # stays safe
         # 4. re-armed by the service, the gain still x20: it trips again.
         events['rearm'] = out.trigger('/ude_controller/rearm')
-        wait_fault('divergence')
+        wait_fault(('divergence', 'command slew'))
         at_least(len(y) + 300)
         # 5. the paper's gain again: the parameter change re-arms the controller.
         events['k_back'] = out.set_parameters('/ude_controller', error_gain_per_s=PAPER_K)[0]
@@ -410,10 +414,14 @@ def marks(run):
         'bad': changed_at(err, 'model_pole_rad_s=1000000000.0')[0],
         'good': changed_at(err, 'model_pole_rad_s=188495')[0],
         'x20': changed_at(err, 'error_gain_per_s=4000000.0')[0],
-        'exploded': applied_at(err, '.*\\(exploding\\)'),
-        'diverged': applied_at(err, 'divergence: .*'),
+        'slewed': applied_at(err, 'command slew: .*'),
         'rearms': applied_at(err, 're-armed by .*?'),
     }
+    trips = sorted(
+        applied_at(err, '.*\\(exploding\\)') + applied_at(err, 'divergence: .*') + m['slewed']
+    )
+    m['exploded'] = [k for k in trips if m['bad'] <= k < m['good']]
+    m['diverged'] = [k for k in trips if k >= m['x20']]  # the slew rule may trip at once
     m['back'] = [k for k in changed_at(err, 'error_gain_per_s=200000.0') if k > m['x20']][0]
     return m
 
@@ -463,36 +471,47 @@ def test_exploding_state_trips_at_the_sample_and_valid_parameters_bring_control_
 
 
 def test_divergence_trips_within_the_configured_time_and_holds_safe(lockstep_run):
+    """The x20 gain trips the watchdog no later than either of its rules says, then holds.
+
+    From the recorded signals alone: the divergence rule (n consecutive samples with
+    |r - y| > 2 um) gives the latest sample the trip may come; the slew rule (a command
+    changing by more than 0.1 V) cannot be seen at its own sample (the safe voltage is
+    published instead), so every published change before the trip must be within 0.1 V.
+    """
     s = lockstep_run['signals']
     r, y, u = s['/reference'], s['/displacement'], s['/voltage']
     m = marks(lockstep_run)
-    trips, rearms = m['diverged'], m['rearms']
+    trips = m['diverged']
+    rearms = m['rearms']
     n, grace = round(DIVERGENCE_TIME_S / TS), round(GRACE_S / TS)
-    # None before the x20 gain (the start transient stays below the bound); the trip sample,
-    # from the recorded r and y alone: the end of n consecutive samples beyond 2 um.
+    # None before the x20 gain (the start transient stays below both bounds).
     assert first_trip(r[: m['bad']], y[: m['bad']], 0, BOUND_M, n, grace) is None
-    assert first_trip(r, y, m['good'], BOUND_M, n, grace, RAMP) == trips[0] > m['x20']
-    first_beyond = trips[0] - n + 1
-    assert np.all(
-        np.abs(r[first_beyond : trips[0] + 1] - y[first_beyond : trips[0] + 1]) > BOUND_M
-    )
-    assert (trips[0] - first_beyond) * TS <= DIVERGENCE_TIME_S
-    # Safe from the trip until ~/rearm; with x20 still it trips again (found the same way);
-    # safe again until the gain change re-arms it.
+    assert np.max(np.abs(np.diff(u[: m['bad']]))) <= SLEW_V
+    assert trips[0] >= m['x20']
+    latest = first_trip(r, y, m['good'], BOUND_M, n, grace, RAMP)
+    assert latest is None or trips[0] <= latest
+    assert np.all(np.abs(np.diff(u[m['x20'] - 1 : trips[0]])) <= SLEW_V)
+    # Safe from the trip until ~/rearm; with x20 still it trips again; safe again until the
+    # gain change re-arms it.
     assert lockstep_run['events']['rearm'].success
     assert rearms[1] > trips[0] and np.all(u[trips[0] : rearms[1]] == 0.0)
-    assert trips[1] == first_trip(r, y, rearms[1], BOUND_M, n, grace, RAMP)
+    assert rearms[1] < trips[1] < m['back']
+    latest = first_trip(r, y, rearms[1], BOUND_M, n, grace, RAMP)
+    assert latest is None or trips[1] <= latest
     assert rearms[2] == m['back'] and np.all(u[trips[1] : m['back']] == 0.0)
-    # After the paper's gain is back the node trips exactly where the rule says (if at all:
-    # the restart begins wherever the x20 oscillation left the stage).
-    later = first_trip(r, y, m['back'], BOUND_M, n, grace, RAMP)
-    assert trips[2:3] == ([later] if later is not None else [])
     print(
         f'\nx20 at sample {m["x20"]}: trip at {trips[0]} ({trips[0] - m["x20"]} samples '
-        f'later); re-armed at {rearms[1]}, trip at {trips[1]}; gain back at {m["back"]}'
-        f'{"" if later is None else f", tripped again at {later}"}; displacement from the '
+        f'later, {"slew" if trips[0] in m["slewed"] else "divergence"}); re-armed at '
+        f'{rearms[1]}, trip at {trips[1]}; gain back at {m["back"]}; displacement from the '
         f'x20 change on {y[m["x20"] :].min() * 1e6:.2f} .. {y[m["x20"] :].max() * 1e6:.2f} um'
     )
+
+
+def test_displacement_never_leaves_the_travel_by_more_than_1_um(lockstep_run):
+    """Issue criterion: with the x20 gain (and every other scenario step) the stage stays
+    within 1 um of its 0 .. 38 um travel at every recorded sample."""
+    y = lockstep_run['signals']['/displacement']
+    assert y.min() >= TRAVEL_M[0] - 1e-6 and y.max() <= TRAVEL_M[1] + 1e-6, (y.min(), y.max())
 
 
 def test_voltage_inside_the_amplifier_limits_at_every_sample(lockstep_run):

@@ -106,6 +106,7 @@ CONTROLLER = {
     'input_voltage_min_v': VOLT,
     'input_voltage_max_v': VOLT,
     'anti_windup': Bound('bool'),
+    'reference_path': Bound('str', choices=('model', 'trajectory')),
 }
 REFERENCE = {
     'sample_period_s': positive(1e-2),
@@ -143,6 +144,7 @@ WATCHDOG = {  # its docstrings: a bound within the 1 mm of any travel, a time up
     'divergence_time_s': between(0.0, 10.0),
     'divergence_grace_s': between(0.0, 10.0),
     'rearm_ramp_s': between(0.0, 10.0),
+    'command_slew_bound_v': between(0.0, 100.0),
     'sample_rate_tolerance': between(0.01, 100.0),
 }
 SETS: dict[str, tuple[type, dict[str, Bound]]] = {
@@ -363,6 +365,11 @@ def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values.update(
         voltage_min_v=lo, voltage_max_v=hi, input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi
     )
+    # The trajectory path needs an invertible reference model (a cross-field rule tested
+    # apart, in test/unit/test_reference_path.py): a slow one keeps the model path.
+    x = values['reference_model_pole_rad_s'] * ts
+    if values['reference_path'] == 'trajectory' and x < 0.5:
+        values['reference_path'] = 'model'
     return values
 
 

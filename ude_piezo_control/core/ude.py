@@ -91,6 +91,7 @@ from .controller import (
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
+from .plant import AMPLIFIER_INPUT_BOUND_V
 
 PI = math.pi
 #: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
@@ -447,7 +448,12 @@ class ControllerWatchdog(ParameterSet):
 
     The default bound, 2 um (5 % of the 38 um travel), lies above the start-up transient of
     every shipped design on the default plant (largest |e_r|: 1.18 um, the tuned 1100 Hz design;
-    the paper's 1100 Hz design undershoots to -0.76 um, |e_r| 0.97 um).
+    the paper's 1100 Hz design undershoots to -0.76 um, |e_r| 0.97 um). It comes too late for a
+    loop that goes unstable: with k x20 on the paper's 1100 Hz design |e_r| reaches 2 um ~26
+    samples after the change, when the stage is already micrometres below its travel. The
+    command's slew, ``command_slew_bound_v`` = 0.1 V a sample (2.2x the largest normal change,
+    0.045 V), catches it 0-11 samples after the change: measured over 33 phases of the change,
+    the stage then stays within -0.30 .. 2.00 um (the travel is 0 .. 38 um).
     """
 
     divergence_bound_m: float = param(
@@ -472,6 +478,17 @@ class ControllerWatchdog(ParameterSet):
         'from the stage), s',
         minimum=0.0,
         maximum=10.0,
+    )
+    command_slew_bound_v: float = param(
+        0.1,
+        'Largest change of the command between two consecutive samples, V; beyond it the '
+        'controller trips as for divergence (0: off). A loop gone unstable oscillates '
+        'within samples, long before |e_r| reaches divergence_bound_m; normal commands of the '
+        'shipped designs change by at most 0.045 V a sample (sines to 1450 Hz, triangles and '
+        'multisines on the model path); with reference_path:=trajectory and references with '
+        'corners (triangle, multisine) they reach 0.31 V: raise it to 0.5 V there',
+        minimum=0.0,
+        maximum=AMPLIFIER_INPUT_BOUND_V,
     )
     rearm_ramp_s: float = param(
         0.005,
@@ -500,6 +517,9 @@ def _samples(time_s: float, sample_period_s: float) -> int:
 class DivergenceMonitor:
     """Counts consecutive samples with |r - y| beyond a bound; trips after a time.
 
+    :meth:`slew` is the second rule: a command that changes by more than
+    ``command_slew_bound_v`` from one sample to the next.
+
     Armed (after construction and :meth:`reset`) at the first sample with |e_r| within
     ``divergence_bound_m``, or once ``grace_samples`` = max(1, ceil(divergence_grace_s / T_s))
     samples have gone by. Armed, ``update(r, y)`` returns True at the sample where e_r = r - y
@@ -518,12 +538,25 @@ class DivergenceMonitor:
         self.time_s = watchdog.divergence_time_s
         self.samples_needed = _samples(watchdog.divergence_time_s, sample_period_s)
         self.grace_samples = _samples(watchdog.divergence_grace_s, sample_period_s)
+        self.slew_bound_v = watchdog.command_slew_bound_v
 
     def reset(self) -> None:
         """Disarm (see the class notes) and forget the samples counted so far."""
         self.count = 0
         self.armed = False
         self.unarmed_samples = 0
+        self.previous_command_v: float | None = None
+        self.slew_v = 0.0
+
+    def slew(self, command_v: float) -> bool:
+        """One command; True when it differs from the previous one by more than the slew
+        bound (``slew_v`` holds the change). The first command after :meth:`reset` has none
+        to differ from (after a re-arm the previous one was the safe voltage)."""
+        prev, self.previous_command_v = self.previous_command_v, command_v
+        if prev is None or self.slew_bound_v == 0.0:
+            return False
+        self.slew_v = command_v - prev
+        return not -self.slew_bound_v <= self.slew_v <= self.slew_bound_v
 
     def update(self, reference_m: float, measurement_m: float) -> bool:
         """One sample; True when the watchdog trips (see the class notes)."""

@@ -544,6 +544,12 @@ class ControllerNode(Node):
             self._last_y = y
             u = c.update(r, y)
             reason = c.fault()
+            if reason is None and self.divergence.slew(u):
+                d = self.divergence
+                reason = (
+                    f'command slew: u changed by {d.slew_v:+.3g} V in one sample, beyond '
+                    f'command_slew_bound_v = {d.slew_bound_v:g} V (a loop going unstable)'
+                )
             if reason is None and self.divergence.update(r, y):
                 d = self.divergence
                 reason = (
