@@ -72,7 +72,11 @@ def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
 
     from ude_piezo_control.nodes import controller_node
 
-    ctrl = controller_node.make_node(context=context, parameter_overrides=_pid_overrides())
+    # The arithmetic under test, not the watchdog: the synthetic measurement (noise, a burst)
+    # moves the command by more than the slew rule's 0.1 V a sample.
+    ctrl = controller_node.make_node(
+        context=context, parameter_overrides=_pid_overrides(command_slew_bound_v=0.0)
+    )
     client = __import__('rclpy').create_node('pid_client', context=context)
     executor = SingleThreadedExecutor(context=context)
     try:
