@@ -100,6 +100,9 @@ def _controller_answers(domain_id, references, measurements):
 
     cfg = build_config()
     params = node_parameters(cfg, 0.01, 'wallclock', False, True)
+    # The reference jumps by tens of micrometres from one message to the next: the command
+    # follows by volts, which the watchdog's slew rule would trip on; this is about clipping.
+    params['ude_controller']['command_slew_bound_v'] = 0.0
     with InProcessGraph(params, mode='wallclock', domain_id=domain_id, nodes=('controller',)) as g:
         p = Probe(g)
         p.listen('voltage')
