@@ -23,6 +23,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from ude_piezo_control.core.errors import ParameterError
+from ude_piezo_control.core.pid import PIDParameters
 from ude_piezo_control.core.plant import PlantParameters
 from ude_piezo_control.core.reference import (
     Chirp,
@@ -147,6 +148,18 @@ WATCHDOG = {  # its docstrings: a bound within the 1 mm of any travel, a time up
     'command_slew_bound_v': between(0.0, 100.0),
     'sample_rate_tolerance': between(0.01, 100.0),
 }
+PID = {  # core/pid.py: K_p up to 1e8 V/m, times up to 1 s, the command within the amplifier
+    'sample_period_s': positive(1e-2),
+    'proportional_gain_v_per_m': positive(1e8),
+    'integral_time_s': positive(1.0),
+    'derivative_time_s': between(0.0, 1.0),
+    'derivative_filter_n': positive(1e3),
+    'tracking_time_s': positive(1e9),
+    'voltage_min_v': VOLT,
+    'voltage_max_v': VOLT,
+    'input_voltage_min_v': VOLT,
+    'input_voltage_max_v': VOLT,
+}
 SETS: dict[str, tuple[type, dict[str, Bound]]] = {
     'plant': (PlantParameters, PLANT),
     'controller': (ControllerParameters, CONTROLLER),
@@ -154,6 +167,7 @@ SETS: dict[str, tuple[type, dict[str, Bound]]] = {
     'controller_safety': (ControllerSafety, CONTROLLER_SAFETY),
     'plant_safety': (PlantSafety, PLANT_SAFETY),
     'controller_watchdog': (ControllerWatchdog, WATCHDOG),
+    'pid': (PIDParameters, PID),
 }
 
 
@@ -402,6 +416,17 @@ def ordered_pairs(
     return values
 
 
+@st.composite
+def pid_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    values = {name: draw(valid_value(b)) for name, b in PID.items()}
+    amp_lo, amp_hi = ordered(draw, VOLT)  # the amplifier's input limits
+    lo, hi = ordered(draw, between(amp_lo, amp_hi))  # the command limits within them
+    values.update(
+        voltage_min_v=lo, voltage_max_v=hi, input_voltage_min_v=amp_lo, input_voltage_max_v=amp_hi
+    )
+    return values
+
+
 VALID = {
     'plant': plant_values(),
     'controller': controller_values(),
@@ -412,6 +437,7 @@ VALID = {
     ),
     'plant_safety': ordered_pairs(PLANT_SAFETY, []),
     'controller_watchdog': ordered_pairs(WATCHDOG, []),
+    'pid': pid_values(),
 }
 
 
@@ -696,6 +722,7 @@ CONTEXT: dict[str, dict[str, Any]] = {
         'internal_model_frequency_hz': 1.0,
     },
     'reference': {'travel_min_m': -1e-3, 'travel_max_m': 1e-3},
+    'pid': {'input_voltage_min_v': -100.0, 'input_voltage_max_v': 100.0, 'sample_period_s': 1e-7},
 }
 #: (set, field) whose own bound on that side is cut by a cross-field rule (tested apart).
 UNREACHABLE = {
@@ -706,6 +733,10 @@ UNREACHABLE = {
     ('controller', 'input_voltage_min_v', 'high'),
     ('controller', 'input_voltage_max_v', 'low'),
     ('controller', 'voltage_min_v', 'low-context'),
+    ('pid', 'voltage_min_v', 'high'),
+    ('pid', 'voltage_max_v', 'low'),
+    ('pid', 'input_voltage_min_v', 'high'),
+    ('pid', 'input_voltage_max_v', 'low'),
     ('reference', 'travel_min_m', 'high'),
     ('reference', 'travel_max_m', 'low'),
     ('controller_safety', 'measurement_min_m', 'high'),
@@ -760,7 +791,7 @@ def _context(name: str, field: str, value: Any) -> dict[str, Any]:
             del values['internal_model_frequency_hz']
         elif field == 'internal_model_harmonics':
             del values['internal_model_harmonics']
-    if name == 'controller' and field.startswith('input_voltage'):
+    if name in ('controller', 'pid') and field.startswith('input_voltage'):
         values.update(
             voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
             voltage_max_v=min(12.0, value) if 'max' in field else 12.0,
