@@ -76,3 +76,20 @@ def test_a_reference_model_too_slow_to_invert_is_refused():
             reference_model_pole_rad_s=10.0,
             reference_model_gain_rad_s=10.0,
         )
+
+
+def test_a_bag_without_recorded_y_m_computes_it_through_the_trajectory_path():
+    """analyze fills in y_m from y_r when a bag lacks it: on the trajectory path that is the
+    pre-filter then the model (scipy's lfilter), equal to the stepper's y_m; the model alone
+    would be 44 nm off at 1100 Hz."""
+    from ude_piezo_control.analysis.bagrun import _reference_model
+
+    p = ControllerParameters(reference_path='trajectory')
+    r = 1e-6 * np.sin(2 * math.pi * 1100.0 * np.arange(2000) * TS)
+    ctrl = UDEController(p.discretise())
+    ym = []
+    for x in r:
+        ctrl.update(float(x), 0.0)
+        ym.append(ctrl.reference_model)
+    np.testing.assert_allclose(_reference_model(p, r), ym, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(_reference_model(p, r), r, rtol=0, atol=1e-15)

@@ -327,18 +327,24 @@ def _period_from_log_times(
 
 
 def _reference_model(ctrl: Any, r: FloatArray) -> FloatArray:
-    """y_m from y_r with the controller's reference model (2), first-order hold.
+    """y_m from y_r through the controller's reference path, from rest.
 
-    y_m,k = phi y_m,k-1 + gamma_0 r_k-1 + gamma_1 r_k from rest, as
-    `~ude_piezo_control.core.controller.LinearController.update` computes it (any type: a
-    PID's is the paper's).
+    The pre-filter rt_k = p_0 r_k + p_1 r_k-1 + q_1 rt_k-1 (the identity on the paper's path,
+    the reference model's exact inverse with ``reference_path = trajectory``), then the
+    reference model (2) with its first-order hold, y_m,k = phi y_m,k-1 + gamma_0 rt_k-1 +
+    gamma_1 rt_k, as `~ude_piezo_control.core.controller.LinearController.update` computes
+    them (any type: a PID's is the paper's).
     """
     from scipy.signal import lfilter
 
     from ..core.simulate import realise
 
     d, _ = realise(ctrl)
-    out = lfilter([d.ref_gamma1, d.ref_gamma0], [1.0, -d.ref_phi], np.asarray(r, np.float64))
+    rt = np.asarray(r, np.float64)
+    p0, p1, q1 = d.prefilter
+    if (p0, p1, q1) != (1.0, 0.0, 0.0):
+        rt = lfilter([p0, p1], [1.0, -q1], rt)
+    out = lfilter([d.ref_gamma1, d.ref_gamma0], [1.0, -d.ref_phi], rt)
     return np.asarray(out, dtype=np.float64)
 
 
@@ -705,6 +711,11 @@ def load_run(
             + f' reference model b_m/(s + a_m), a_m = '
             f'{rm.reference_model_pole_rad_s:.6g} rad/s, b_m = '
             f'{rm.reference_model_gain_rad_s:.6g} rad/s (first-order hold)'
+            + (
+                ', fed its exact inverse (reference_path = trajectory: y_m = y_r)'
+                if rm.reference_path == 'trajectory'
+                else ''
+            )
         )
     if 'command_v' not in signals:
         notes.append(

@@ -29,7 +29,6 @@ from typing import Callable, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core.controller import reference_model_hold
 from ..core.errors import ParameterError
 from ..core.hysteresis import HysteresisParameters
 from ..core.plant import PlantModel, PlantParameters
@@ -103,18 +102,6 @@ def inverse_pi_baseline(plant: PlantParameters) -> BaselineDesign:
     )
 
 
-def reference_model(params: ControllerParameters, r: FloatArray) -> FloatArray:
-    """y_m of the reference model of ``params`` (FOH of eq. 2) for the whole ``r``, from rest."""
-    from scipy.signal import lfilter
-
-    phi, g0, g1 = reference_model_hold(
-        params.reference_model_pole_rad_s,
-        params.reference_model_gain_rad_s,
-        params.sample_period_s,
-    )
-    return np.asarray(lfilter([g1, g0], [1.0, -phi], np.asarray(r, float)), dtype=np.float64)
-
-
 def feedforward_command(
     design: BaselineDesign, r_ahead: FloatArray, engine: Engine = 'compiled'
 ) -> FloatArray:
@@ -176,7 +163,6 @@ __all__ = [
     'inverse_pi_baseline',
     'linear_plant_response',
     'pid_baseline',
-    'reference_model',
     'simulate_baseline',
     'ultimate_point',
     'ziegler_nichols_pi',
