@@ -82,7 +82,10 @@ class InversePrandtlIshlinskii:
     _started: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self) -> None:
+        from ..core.kernel import play_operators
+
         self._thr, self._wgt, self._nop = _operator_tuples(self.model)
+        self._play = play_operators  # held: no import statement per sample
         self.reset()
 
     def reset(self) -> None:
@@ -93,10 +96,8 @@ class InversePrandtlIshlinskii:
 
     def step(self, y: float) -> float:
         """Feed the desired displacement y_k (m), return the voltage v_k that produces it."""
-        from ..core.kernel import play_operators
-
         y = float(y)
-        v, self._w = play_operators(
+        v, self._w = self._play(
             self._w,
             y,
             self._y_prev,

@@ -265,6 +265,7 @@ class LinearController:
         # pure functions: nothing of the state changes.
         from .kernel import controller_step, estimate
 
+        self._step, self._estimate_fn = controller_step, estimate  # held: no import per sample
         controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, *self._coefficients)
         estimate(0.0, 0.0, 0.0, 0.0, 0.0, *self._estimate)
         self.sample_period_s = z.sample_period_s
@@ -352,10 +353,8 @@ class LinearController:
         The sample is :func:`~ude_piezo_control.core.kernel.controller_step` and
         :func:`~ude_piezo_control.core.kernel.estimate`, the compiled loop's own functions.
         """
-        from .kernel import controller_step, estimate
-
         r, y = float(reference_m), float(measurement_m)
-        cmd, u, ym, e, rt, self._x = controller_step(
+        cmd, u, ym, e, rt, self._x = self._step(
             self._x,
             self._ym,
             self._r_prev,
@@ -366,7 +365,7 @@ class LinearController:
             feedforward_v != 0.0,
             *self._coefficients,
         )
-        dhat = estimate(ym, rt, e, y, u, *self._estimate)
+        dhat = self._estimate_fn(ym, rt, e, y, u, *self._estimate)
         self._ym = ym
         self._r_prev = r
         self._rt_prev = rt

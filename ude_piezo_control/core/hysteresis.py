@@ -130,6 +130,9 @@ class PrandtlIshlinskii:
             float(p.rate_coefficient_s),
             float(self.sample_period_s),
         )
+        from .kernel import play_operators
+
+        self._play = play_operators  # held: no import statement per sample
         self.reset()
 
     def reset(self) -> None:
@@ -145,10 +148,8 @@ class PrandtlIshlinskii:
 
     def step(self, v: float) -> float:
         """Feed one input sample v_k (volts) and return y_k (metres), eq. (31)-(32)."""
-        from .kernel import play_operators
-
         v = float(v)
-        y, self._w = play_operators(
+        y, self._w = self._play(
             self._w, v, self._v_prev, self._started, self._thr, self._wgt, *self._args
         )
         self._v_prev = v

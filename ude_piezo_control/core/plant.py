@@ -390,6 +390,7 @@ class Plant:
         # pure function: nothing of the state changes.
         from .kernel import plant_sample
 
+        self._sample = plant_sample  # held: no import statement per sample
         plant_sample(
             (0.0,) * m.order,
             (0.0,) * self._nthr,
@@ -455,9 +456,7 @@ class Plant:
 
         ``input_disturbance`` is added to the input of the linear stage (after hysteresis).
         """
-        from .kernel import plant_sample
-
-        self._x, self._w, self._v_prev, self._q, self._dq, applied, ytrue, y = plant_sample(
+        self._x, self._w, self._v_prev, self._q, self._dq, applied, ytrue, y = self._sample(
             self._x,
             self._w,
             self._v_prev,
