@@ -193,13 +193,13 @@ def _add_controller_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _controller_design(controller_type: str | None) -> Any:
+def _controller_design(controller_type: str, plant: Any) -> Any:
     """The design a type starts from on the configured plant (None: the type's defaults)."""
     if controller_type != 'pid':
         return None
     from .baselines.pid import ziegler_nichols_pid
 
-    return lambda plant: ziegler_nichols_pid(plant)[0].as_dict()
+    return ziegler_nichols_pid(plant)[0].as_dict()
 
 
 def _config_from(args: argparse.Namespace, *, ude_only: str | None = None) -> Any:
@@ -213,17 +213,8 @@ def _config_from(args: argparse.Namespace, *, ude_only: str | None = None) -> An
         args.overrides,
         args.frequency,
         controller_type=ctype,
-        controller_design=_controller_design(ctype),
+        controller_design=_controller_design,
     )
-    if cfg.controller_type == 'pid' and ctype is None:
-        # A config that names the type: its values on top of the Ziegler-Nichols design.
-        cfg = build_config(
-            args.preset,
-            args.config,
-            args.overrides,
-            args.frequency,
-            controller_design=_controller_design('pid'),
-        )
     if ude_only is not None and cfg.controller_type != 'ude':
         raise ParameterError(
             'controller_type', cfg.controller_type, f'{ude_only} is for the UDE controller only'

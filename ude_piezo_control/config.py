@@ -298,10 +298,11 @@ def build_config(
 ) -> RunConfig:
     """Combine, in order of precedence: preset < files < ``frequency_hz`` < overrides.
 
-    ``controller_type`` (``ude``, ``pid``; default: the files' ``controller_type``, else
-    ``ude``) picks the controller's parameter set. ``controller_design(plant)``, if given,
-    returns that type's design values for the plant built here (e.g. the Ziegler-Nichols PID):
-    they come between the preset and the files, so a file or ``--set`` still overrides them.
+    ``controller_type`` (``ude``, ``pid``; default: the ``controller_type`` the overrides or
+    files give, else ``ude``) picks the controller's parameter set.
+    ``controller_design(type, plant)``, if given, returns the design values that type starts
+    from on the plant built here (e.g. the Ziegler-Nichols PID), or None for none: they come
+    between the preset and the files, so a file or ``--set`` still overrides them.
     """
     if preset_name not in PRESETS:
         raise ParameterError('preset', preset_name, 'must be one of ' + ', '.join(PRESETS))
@@ -312,24 +313,28 @@ def build_config(
         for comp, vals in load_yaml(f).items():
             values[comp].update(vals)
         sources.append(str(f))
-    ctype = controller_type or values['controller'].get(CONTROLLER_TYPE_KEY) or 'ude'
+    ov = parse_overrides(overrides)
+    ctype = str(
+        controller_type
+        or ov['controller'].get(CONTROLLER_TYPE_KEY)
+        or values['controller'].get(CONTROLLER_TYPE_KEY)
+        or 'ude'
+    )
     if frequency_hz is not None:
         values['reference']['frequency_hz'] = frequency_hz
         if ctype == 'ude':
             values['controller']['internal_model_frequency_hz'] = frequency_hz
-    ov = parse_overrides(overrides)
     for comp, vals in ov.items():
         values[comp].update(vals)
     src = ', '.join(sources)
     plant = _build(PlantParameters, values['plant'], src)
     ctrl_values = values['controller']
-    if controller_design is not None:
-        design = {
-            k: v
-            for k, v in dict(controller_design(plant)).items()
-            if k not in ('sample_period_s',) + AMPLIFIER_KEYS
+    design = None if controller_design is None else controller_design(ctype, plant)
+    if design is not None:
+        kept = {
+            k: v for k, v in dict(design).items() if k not in ('sample_period_s',) + AMPLIFIER_KEYS
         }
-        ctrl_values = {**design, **values['controller']}  # files and --set win
+        ctrl_values = {**kept, **values['controller']}  # files and --set win
     ctrl = _build_controller(ctrl_values, controller_type, src)
     ref = _build(ReferenceParameters, values['reference'], src)
     return RunConfig(plant, ctrl, ref, preset_name)
