@@ -63,6 +63,6 @@ def retune(stepper: LinearController, params: Any) -> None:
         stepper.retune(params.discretise())
     elif isinstance(stepper, PIDController) and isinstance(params, PIDParameters):
         stepper.params = params
-        stepper.retune_realisation(params.realisation())
+        stepper.retune(params.realisation())  # I, D and the previous error keep their values
     else:
         raise ParameterError('controller', type(params).__name__, 'cannot change type')

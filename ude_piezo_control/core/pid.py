@@ -146,10 +146,6 @@ class PIDController(LinearController):
         self.params = params
         super().__init__(params.realisation(reference))
 
-    def retune_realisation(self, realisation: LinearRealisation) -> None:
-        """New gains between samples: I, D and the previous error keep their values."""
-        LinearController.retune(self, realisation, 'all')
-
     @property
     def integral_v(self) -> float:
         """I_k, volts."""
