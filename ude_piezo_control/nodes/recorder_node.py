@@ -45,7 +45,13 @@ OWN_WRITER = object()
 
 
 class RecorderNode(Node):
-    """See the module docstring."""
+    """A recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
+
+    ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
+    ``keep`` keeps every payload in memory (``payloads``) for analysis; ``sink(topic, payload,
+    log_time_ns)`` is called with every message received (e.g. to compute metrics as the run
+    goes, in memory independent of its length).
+    """
 
     def __init__(
         self,
@@ -153,24 +159,8 @@ class RecorderNode(Node):
             sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
 
 
-def make_node(
-    node_name: str = NODE_NAME,
-    topics: tuple[tuple[str, str], ...] | None = None,
-    writer: Any = None,
-    keep: bool = True,
-    sink: Any = None,
-    **node_kwargs: Any,
-) -> RecorderNode:
-    """Create a recorder of ``topics`` ((name, type) pairs; default: the loop's topics).
-
-    ``writer`` is an open :class:`~ude_piezo_control.bag.writer.BagWriter` (or None);
-    ``keep`` keeps every payload in memory (``payloads``) for analysis; ``sink(topic, payload,
-    log_time_ns)`` is called with every message received (e.g. to compute metrics as the run
-    goes, in memory independent of its length).
-    """
-    return RecorderNode(
-        node_name, topics=topics, writer=writer, keep=keep, sink=sink, **node_kwargs
-    )
+#: The factory the graph runners and the tests call (the class itself).
+make_node = RecorderNode
 
 
 HELP_PARAMETERS = parameters_help((), PARAMETERS)

@@ -257,7 +257,39 @@ class Delivery:
 
 
 class ReplayNode(Node):
-    """See the module docstring."""
+    """A replay node for ``topics`` (see the module docstring for modes and delivery).
+
+    Parameters
+    ----------
+    topics
+        What to publish, from :func:`topics_from_bag`.
+    mode
+        ``lockstep``, ``timed`` or ``fast``.
+    rate
+        Time scale of the timed mode (> 0).
+    clock
+        Also publish /clock (timed and fast modes).
+    batch
+        Messages per topic per executor turn in fast mode.
+    min_subscribers
+        Matched subscriptions per topic before the first message.
+    ack_window
+        Samples per topic sent beyond the last confirmed acknowledgement, 1 ..
+        ``LOOP_QOS_DEPTH - 1``.
+    ack_timeout_s
+        How long a full window (or the end) may wait for acknowledgement before the topic
+        stops with that reason.
+    match_timeout_s
+        How long to wait for ``min_subscribers`` (None: as long as it takes).
+    node_name, **node_kwargs
+        Passed to ``rclpy.node.Node`` (e.g. ``context``).
+
+    Returns
+    -------
+    Node
+        With ``deliveries`` (:class:`Delivery` per topic), ``finished``, ``ok``, ``exit_code``
+        (0 delivered, 1 not), :meth:`report` and an ``on_finished`` hook.
+    """
 
     def __init__(
         self,
@@ -607,62 +639,5 @@ class ReplayNode(Node):
         out.flush()
 
 
-def make_node(
-    topics: list[ReplayTopic],
-    mode: str = 'lockstep',
-    rate: float = 1.0,
-    clock: bool = False,
-    batch: int = 200,
-    min_subscribers: int = 1,
-    node_name: str = 'bag_replay',
-    ack_window: int = ACK_WINDOW,
-    ack_timeout_s: float = 10.0,
-    match_timeout_s: float | None = None,
-    **node_kwargs: Any,
-) -> ReplayNode:
-    """Create a replay node for ``topics`` (see the module docstring for modes and delivery).
-
-    Parameters
-    ----------
-    topics
-        What to publish, from :func:`topics_from_bag`.
-    mode
-        ``lockstep``, ``timed`` or ``fast``.
-    rate
-        Time scale of the timed mode (> 0).
-    clock
-        Also publish /clock (timed and fast modes).
-    batch
-        Messages per topic per executor turn in fast mode.
-    min_subscribers
-        Matched subscriptions per topic before the first message.
-    ack_window
-        Samples per topic sent beyond the last confirmed acknowledgement, 1 ..
-        ``LOOP_QOS_DEPTH - 1``.
-    ack_timeout_s
-        How long a full window (or the end) may wait for acknowledgement before the topic
-        stops with that reason.
-    match_timeout_s
-        How long to wait for ``min_subscribers`` (None: as long as it takes).
-    node_name, **node_kwargs
-        Passed to ``rclpy.node.Node`` (e.g. ``context``).
-
-    Returns
-    -------
-    Node
-        With ``deliveries`` (:class:`Delivery` per topic), ``finished``, ``ok``, ``exit_code``
-        (0 delivered, 1 not), :meth:`report` and an ``on_finished`` hook.
-    """
-    return ReplayNode(
-        topics,
-        mode=mode,
-        rate=rate,
-        clock=clock,
-        batch=batch,
-        min_subscribers=min_subscribers,
-        node_name=node_name,
-        ack_window=ack_window,
-        ack_timeout_s=ack_timeout_s,
-        match_timeout_s=match_timeout_s,
-        **node_kwargs,
-    )
+#: The factory the graph runners and the tests call (the class itself).
+make_node = ReplayNode
