@@ -204,7 +204,10 @@ def controller_step(  # type: ignore[no-untyped-def]
     saturated, u*_k, y_m,k, e_k = y_m,k - y_k, the pre-filtered reference rt_k, x+); the
     disturbance estimate of that sample is :func:`estimate`.
     """
-    rt = pf0 * rk + pf1 * r_prev + pf_q * rt_prev
+    rt = rk
+    if pf0 != 1.0 or pf1 != 0.0 or pf_q != 0.0:
+        # (a branch the loop hoists: the arithmetic of the identity path cost 5 % of its speed)
+        rt = pf0 * rk + pf1 * r_prev + pf_q * rt_prev
     ym = ref_phi * ym_prev + ref_g0 * rt_prev + ref_g1 * rt
     v = v_ym * ym + v_r * rt
     u = d_y * y + d_v * v
