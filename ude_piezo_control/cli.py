@@ -187,7 +187,8 @@ def _add_controller_option(p: argparse.ArgumentParser) -> None:
         metavar='TYPE',
         help='controller type: '
         + '; '.join(f'{k}: {v}' for k, v in SUMMARIES.items())
-        + ". pid starts from the Ziegler-Nichols design on the plant's linear model "
+        + ". pid starts from the Ziegler-Nichols design on the plant's linear model, "
+        "inverse-pi+pi from the Ziegler-Nichols PI and the plant's own hysteresis model "
         '(--set controller.proportional_gain_v_per_m=... etc. override it). Default: the '
         "config's controller_type, else ude",
     )
@@ -195,11 +196,15 @@ def _add_controller_option(p: argparse.ArgumentParser) -> None:
 
 def _controller_design(controller_type: str, plant: Any) -> Any:
     """The design a type starts from on the configured plant (None: the type's defaults)."""
-    if controller_type != 'pid':
-        return None
-    from .baselines.pid import ziegler_nichols_pid
+    if controller_type == 'pid':
+        from .baselines.pid import ziegler_nichols_pid
 
-    return ziegler_nichols_pid(plant)[0].as_dict()
+        return ziegler_nichols_pid(plant)[0].as_dict()
+    if controller_type == 'inverse-pi+pi':
+        from .baselines import inverse_pi_parameters
+
+        return inverse_pi_parameters(plant).as_dict()
+    return None
 
 
 def _config_from(args: argparse.Namespace, *, ude_only: str | None = None) -> Any:

@@ -30,12 +30,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.errors import ParameterError
-from ..core.hysteresis import HysteresisParameters
 from ..core.plant import PlantModel, PlantParameters
 from ..core.simulate import SimulationResult, run_steps, simulate
 from ..core.ude import ControllerParameters
 from .conventional_ude import conventional_ude
-from .inverse_pi import InversePIModel, InversePrandtlIshlinskii, inverse_pi_feedforward
+from .inverse_pi import (
+    InversePIModel,
+    InversePIPIParameters,
+    InversePrandtlIshlinskii,
+    inverse_pi_feedforward,
+)
 from .pid import (
     DERIVATIVE_FILTER_N,
     PIDController,
@@ -83,17 +87,29 @@ def pid_baseline(plant: PlantParameters) -> BaselineDesign:
     )
 
 
+def inverse_pi_parameters(plant: PlantParameters) -> InversePIPIParameters:
+    """The ``inverse-pi+pi`` design on ``plant``: Ziegler-Nichols PI, and the feedforward's
+    design model = the stage's rate-independent hysteresis model, d = its DAC delay."""
+    pi, _ = ziegler_nichols_pi(plant)
+    h = plant.hysteresis()
+    return InversePIPIParameters(
+        **pi.as_dict(),
+        feedforward_thresholds_v=tuple(h.thresholds_v),
+        feedforward_weights_m_per_v=tuple(h.weights_m_per_v),
+        feedforward_linear_gain_m_per_v=h.linear_gain_m_per_v,
+        feedforward_amplifier_gain=plant.amplifier_gain,
+        lookahead_samples=plant.input_delay_samples,
+    )
+
+
 def inverse_pi_baseline(plant: PlantParameters) -> BaselineDesign:
     """Inverse-PI feedforward (rate-independent inverse of the stage's model) + ZN PI."""
-    pi, up = ziegler_nichols_pi(plant)
-    h = plant.hysteresis()
-    inv = InversePIModel.of(
-        HysteresisParameters(h.thresholds_v, h.weights_m_per_v, h.linear_gain_m_per_v, 0.0)
-    )
+    params = inverse_pi_parameters(plant)
+    _, up = ziegler_nichols_pi(plant)
     return BaselineDesign(
         'inverse-pi+pi',
-        pi,
-        inv,
+        params,
+        params.inverse_model(),
         plant.amplifier_gain,
         plant.input_delay_samples,
         'closed-form inverse of the rate-independent PI model (beta = 0), '
@@ -154,6 +170,7 @@ __all__ = [
     'DERIVATIVE_FILTER_N',
     'BaselineDesign',
     'InversePIModel',
+    'InversePIPIParameters',
     'InversePrandtlIshlinskii',
     'PIDController',
     'PIDParameters',
@@ -161,6 +178,7 @@ __all__ = [
     'conventional_ude',
     'feedforward_command',
     'inverse_pi_baseline',
+    'inverse_pi_parameters',
     'linear_plant_response',
     'pid_baseline',
     'simulate_baseline',

@@ -14,6 +14,7 @@ from typing import Any
 
 from .controller import LinearController
 from .errors import ParameterError
+from .inverse_pi import InversePIPIParameters
 from .params import ParameterSet
 from .pid import PIDController, PIDParameters
 from .ude import ControllerParameters, UDEController
@@ -22,11 +23,14 @@ from .ude import ControllerParameters, UDEController
 CONTROLLER_TYPES: dict[str, type[ParameterSet]] = {
     'ude': ControllerParameters,
     'pid': PIDParameters,
+    'inverse-pi+pi': InversePIPIParameters,
 }
 #: One line per type, for --help.
 SUMMARIES = {
     'ude': 'the output-feedback UDE of eq. (9)/(10) (default: the paper gains, Section IV.B)',
     'pid': 'parallel PID/PI, derivative filter, back-calculation anti-windup (error feedback)',
+    'inverse-pi+pi': 'inverse Prandtl-Ishlinskii feedforward of the reference d samples ahead '
+    '+ PID/PI feedback',
 }
 
 
@@ -49,12 +53,23 @@ def type_of(params: ParameterSet) -> str:
 
 
 def make_stepper(params: Any) -> LinearController:
-    """The plain-Python stepper of ``params`` (validated: its realisation is built)."""
+    """The plain-Python stepper of ``params`` (validated: its realisation is built).
+
+    The feedback part only: a type with a feedforward (``inverse-pi+pi``) also gives its
+    :func:`feedforward_source`, whose f_k the caller passes to ``update``.
+    """
     if isinstance(params, ControllerParameters):
         return UDEController(params.discretise())
     if isinstance(params, PIDParameters):
         return PIDController(params)
     raise ParameterError('controller', type(params).__name__, 'is not a controller type')
+
+
+def feedforward_source(params: Any) -> Any:
+    """The feedforward stepper of a type that has one (its ``lookahead_samples``, ``step``,
+    ``run``, ``reset``), else None."""
+    make = getattr(params, 'feedforward_source', None)
+    return None if make is None else make()
 
 
 def retune(stepper: LinearController, params: Any) -> None:

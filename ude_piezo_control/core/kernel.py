@@ -484,18 +484,25 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
 
 
 @njit(cache=True, nogil=True)
-def pi_run(y, thr, wgt, nop, a0, out):  # type: ignore[no-untyped-def]
-    """The rate-independent PI model (beta = 0) applied to the sequence ``y`` from rest.
+def pi_run(y, thr, wgt, nop, a0, w_io, prev_io, out):  # type: ignore[no-untyped-def]
+    """The rate-independent PI model (beta = 0) applied to the sequence ``y``, continuing.
 
-    Each sample is :func:`play_operators` (``thr``, ``wgt`` tuples); the inverse-PI
-    feedforward of the baselines runs its inverse model through it.
+    Each sample is :func:`play_operators` (``thr``, ``wgt`` tuples). State arrays (updated in
+    place): ``w_io`` the operators, ``prev_io`` = (previous input, started flag 0/1). The
+    inverse-PI feedforward runs its inverse model through it, block by block.
     """
     w = thr
-    for i in range(len(w)):
-        w = tuple_setitem(w, i, 0.0)
-    y_prev = 0.0
+    for i in range(nop):
+        w = tuple_setitem(w, i, w_io[i])
+    y_prev = prev_io[0]
+    started = prev_io[1] != 0.0
     for s in range(y.size):
         yk = y[s]
-        v, w = play_operators(w, yk, y_prev, s > 0, thr, wgt, nop, a0, 0.0, 1.0)
+        v, w = play_operators(w, yk, y_prev, started, thr, wgt, nop, a0, 0.0, 1.0)
+        started = True
         y_prev = yk
         out[s] = v
+    for i in range(nop):
+        w_io[i] = w[i]
+    prev_io[0] = y_prev
+    prev_io[1] = 1.0 if started else 0.0

@@ -410,3 +410,41 @@ def describe(ref: Reference) -> Mapping[str, Any]:
         'type': type(ref).__name__.lower(),
         **{k: v for k, v in vars(ref).items() if not k.startswith('_')},
     }
+
+
+class SignalSamples:
+    """A signal of time by sample index, s_k = s(k T_s) (a reference r_k = y_r(k T_s), an
+    excitation voltage u_k), evaluated in blocks of ``block`` samples exactly as
+    :class:`~ude_piezo_control.core.simulate.ClosedLoop` evaluates its chunks (the same
+    expression on t = k T_s), so a node that asks for r_k gets the offline run's value.
+
+    ``on_block(t)`` (optional) sees the times of every block it computes (the reference node
+    checks them against the travel).
+    """
+
+    def __init__(
+        self,
+        reference: Callable[[FloatArray], Any],
+        sample_period_s: float,
+        block: int = 1024,
+        on_block: Callable[[FloatArray], None] | None = None,
+    ) -> None:
+        self.reference = reference
+        self.sample_period_s = float(sample_period_s)
+        self.block = int(block)
+        self.on_block = on_block
+        self._start: int | None = None
+        self._values: list[float] = []
+
+    def value_at(self, k: int) -> float:
+        """s_k (computing the block that starts at k if k is outside the current one)."""
+        start = self._start
+        if start is not None and 0 <= k - start < self.block:
+            return self._values[k - start]
+        t = np.arange(k, k + self.block, dtype=np.float64) * self.sample_period_s
+        values = np.asarray(self.reference(t), dtype=np.float64)
+        if self.on_block is not None:
+            self.on_block(t)
+        self._start = k
+        self._values = values.tolist()  # Python floats: fast to index
+        return self._values[0]

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .controller import LinearController, LinearRealisation
+from .controllers import feedforward_source
 from .errors import ParameterError
 from .plant import NoiseSource, Plant, PlantModel, PlantParameters
 from .reference import Reference
@@ -162,6 +163,9 @@ class ClosedLoop:
         if engine not in ('compiled', 'python'):
             raise ParameterError('engine', engine, "must be 'compiled' or 'python'")
         pm, z, cd = _as_models(plant, controller)
+        #: The controller's own feedforward (``inverse-pi+pi``): f_k from the reference
+        #: ``lookahead_samples`` ahead, computed chunk by chunk (None: none).
+        self.feedforward = feedforward_source(controller)
         self.plant_model = pm
         self.realisation = z
         #: The UDE design (None for other controllers).
@@ -252,6 +256,17 @@ class ClosedLoop:
         ff = np.zeros(0) if feedforward is None else np.ascontiguousarray(feedforward, float)
         if ff.size not in (0, n):
             raise ParameterError('feedforward', f'{ff.size} samples', f'needs {n} samples')
+        if self.feedforward is not None:
+            src = self.feedforward
+            x = self.reference(
+                np.arange(k0 + src.lookahead_samples, k0 + src.lookahead_samples + n) * ts
+            )
+            x = np.ascontiguousarray(x, dtype=np.float64)
+            if self.engine == 'compiled':
+                own = src.run(x)
+            else:  # sample by sample, as the controller node computes it
+                own = np.array([src.step(v) for v in x.tolist()], dtype=np.float64)
+            ff = own if ff.size == 0 else ff + own
 
         def part(x: FloatArray) -> FloatArray:
             return x[start:stop] if x.size else x

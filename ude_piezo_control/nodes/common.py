@@ -173,9 +173,10 @@ def _keep_declared_types(node: Any, names: set[str]) -> None:
     known.update(names)
 
 
-def declare_component(node: Any, cls: type[ParameterSet]) -> Any:
+def declare_component(node: Any, cls: type[ParameterSet], prefix: str = '') -> Any:
     """Declare every field of ``cls`` as a ROS parameter and build the validated object.
 
+    ``prefix``: the parameters are named ``prefix + field`` (e.g. ``reference_ahead.``).
     Raises :class:`ParameterError` (field, value, bound) when the values given at start
     (``--params-file``, ``-p``, overrides) are invalid. Float parameters keep the DOUBLE type
     whatever number is given (module notes).
@@ -183,23 +184,26 @@ def declare_component(node: Any, cls: type[ParameterSet]) -> Any:
     from rclpy.parameter import Parameter
 
     values = {}
-    floats = {f.name for f, _ in specs(cls) if _is_float_field(f.default)}
+    floats = {prefix + f.name for f, _ in specs(cls) if _is_float_field(f.default)}
     overrides = node._parameter_overrides  # noqa: SLF001 (rclpy has no public hook)
     for f, spec in specs(cls):
-        default = f.default
-        if f.name in overrides:  # -p k:=100000 arrives as an INTEGER: declare it a DOUBLE
-            overrides[f.name] = _as_declared_type(overrides[f.name], floats)
+        default, name = f.default, prefix + f.name
+        if name in overrides:  # -p k:=100000 arrives as an INTEGER: declare it a DOUBLE
+            overrides[name] = _as_declared_type(overrides[name], floats)
         if isinstance(default, tuple) and not default:
             p = node.declare_parameter(
-                f.name, Parameter.Type.DOUBLE_ARRAY, _descriptor(f.name, default, spec)
+                name, Parameter.Type.DOUBLE_ARRAY, _descriptor(name, default, spec)
             )
         else:
-            p = node.declare_parameter(
-                f.name, _ros_value(default), _descriptor(f.name, default, spec)
-            )
+            p = node.declare_parameter(name, _ros_value(default), _descriptor(name, default, spec))
         values[f.name] = _from_ros(p.value)
     _keep_declared_types(node, floats)
-    return cls.from_mapping(values)
+    try:
+        return cls.from_mapping(values)
+    except ParameterError as exc:
+        if not prefix:
+            raise
+        raise ParameterError(prefix + exc.field, exc.value, exc.bound) from None
 
 
 def declare_min_subscribers(
@@ -562,15 +566,27 @@ def _help_value(value: Any) -> str:
     return repr(value)
 
 
-def parameters_help(components: Sequence[type], extras: Sequence[NodeParameter] = ()) -> str:
-    """The ``--help`` list of a node's parameters: name, default, description with unit, bounds."""
+def parameters_help(
+    components: Sequence[type],
+    extras: Sequence[NodeParameter] = (),
+    skip: type | None = None,
+    common: bool = True,
+) -> str:
+    """The ``--help`` list of a node's parameters: name, default, description with unit, bounds.
+
+    ``skip``: leave out the fields of this class (a base class listed already); ``common``
+    False: without the parameters every node has.
+    """
     rows = []
+    skipped = set() if skip is None else {f.name for f, _ in specs(skip)}
     for cls in components:
         for f, spec in specs(cls):
+            if f.name in skipped:
+                continue
             bounds = spec.bound_text()
             text = spec.description + ('' if bounds == 'no bound' else f' ({bounds})')
             rows.append((f.name, f.default, text, spec.read_only))
-    for p in tuple(COMMON_PARAMETERS) + tuple(extras):
+    for p in (tuple(COMMON_PARAMETERS) if common else ()) + tuple(extras):
         rows.append((p.name, p.default, p.description, p.read_only))
     out = ['parameters (name = default: description, unit, bounds; [ro]: read-only):']
     for name, default, text, ro in rows:

@@ -6,7 +6,14 @@ The read-only ``controller_type`` picks the controller of the contract
 --controller pid`` gives it); the node declares that type's parameters, and everything below
 (topics, diagnostics, input checks, tripping, re-arming) is the same for every type. A PID has
 no estimator: its disturbance estimate is 0, and its y_m is the paper's reference model, so
-its e_m is measured against the UDE's target.
+its e_m is measured against the UDE's target. ``inverse-pi+pi`` (``core.inverse_pi``) adds the
+inverse-PI feedforward of the reference ``lookahead_samples`` ahead: with
+``reference_ahead_source = definition`` (how the graph runs it, lockstep only) the node
+evaluates the reference definition of its ``reference_ahead.*`` parameters (those of the
+reference generator) at t_(k+d), and uses it only for a sample whose received r_k equals the
+definition's r_k; otherwise (``causal``, wall-clock mode, a foreign or changed reference, a
+clipped or ramped sample) the feedforward takes r_k itself, d samples late; the first such
+sample is reported on ``~/fault``.
 
 Topics (relative names; SI units):
 
@@ -77,9 +84,19 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, UInt64
 from std_srvs.srv import Trigger
 
-from ..core.controllers import CONTROLLER_TYPES, SUMMARIES, make_stepper, parameters_class, retune
+from ..config import load_samples_csv
+from ..core.controllers import (
+    CONTROLLER_TYPES,
+    SUMMARIES,
+    feedforward_source,
+    make_stepper,
+    parameters_class,
+    retune,
+)
 from ..core.errors import ParameterError
+from ..core.inverse_pi import InversePIPIParameters
 from ..core.pid import PIDParameters
+from ..core.reference import ReferenceParameters, SignalSamples
 from ..core.safety import ControllerSafety
 from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor
 from ..diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
@@ -125,6 +142,16 @@ CONTROLLER_TYPE = NodeParameter(
     + '; '.join(f'{k}: {v}' for k, v in SUMMARIES.items())
     + ". Its parameters are those of the type (the list below is the UDE's; the PID's follows)",
 )
+
+REFERENCE_AHEAD = NodeParameter(
+    'reference_ahead_source',
+    'causal',
+    'Types with a feedforward of the reference ahead (inverse-pi+pi): definition (evaluate '
+    'the reference_ahead.* definition at t_(k+d), lockstep) or causal (use r_k, d samples '
+    'late)',
+)
+#: Prefix of the reference definition a look-ahead feedforward evaluates.
+AHEAD_PREFIX = 'reference_ahead.'
 
 PARAMETERS = (
     NodeParameter(
@@ -243,6 +270,11 @@ class ControllerNode(Node):
             raise ParameterError('diagnostics', requested, reason) from None
         self.diagnostics = self.diagnostics_mode == 'per_sample'
         self.controller = make_stepper(self.params)
+        self.feedforward = feedforward_source(self.params)
+        self.ahead: SignalSamples | None = None
+        self.ahead_misses = 0  # samples whose r_k was not the definition's (causal path)
+        if self.feedforward is not None:
+            self._declare_ahead()
         self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
         self.fault_reporter = FaultReporter(self)
         self.faults = self.fault_reporter.faults
@@ -542,7 +574,10 @@ class ControllerNode(Node):
             r = self._ramped(r)
         if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
             self._last_y = y
-            u = c.update(r, y)
+            if self.feedforward is None:
+                u = c.update(r, y)
+            else:
+                u = c.update(r, y, self.feedforward.step(self._feedforward_input(r)))
             reason = c.fault()
             if reason is None and self.divergence.slew(u):
                 d = self.divergence
@@ -580,6 +615,45 @@ class ControllerNode(Node):
             self.pub_d.publish(self._d)
         self.samples += 1
 
+    def _declare_ahead(self) -> None:
+        source = REFERENCE_AHEAD.declare(self)
+        if source not in ('causal', 'definition'):
+            raise ParameterError(
+                'reference_ahead_source', source, "must be 'causal' or 'definition'"
+            )
+        if source == 'causal':
+            return
+        rp = declare_component(self, ReferenceParameters, prefix=AHEAD_PREFIX)
+        if rp.sample_period_s != self.params.sample_period_s:
+            raise ParameterError(
+                AHEAD_PREFIX + 'sample_period_s',
+                rp.sample_period_s,
+                f'must equal the controller sample_period_s = {self.params.sample_period_s}',
+            )
+        if self.options.mode != 'lockstep':
+            self.get_logger().warning(
+                'reference_ahead_source = definition needs lockstep (sample k is t_k = k T_s); '
+                'in wall-clock mode the feedforward takes r_k (causal path)'
+            )
+            return
+        self.ahead = SignalSamples(rp.build(load_samples_csv), rp.sample_period_s)
+
+    def _feedforward_input(self, r: float) -> float:
+        # x_k of the feedforward: r_(k+d) from the definition while it is the reference the
+        # node receives, else r_k (module notes).
+        ahead, k = self.ahead, self.samples
+        if ahead is not None and ahead.value_at(k) == r:
+            return ahead.value_at(k + self.feedforward.lookahead_samples)
+        if ahead is not None:
+            self.ahead_misses += 1
+            if self.ahead_misses == 1:
+                self.fault_reporter.report(
+                    f'reference at sample {k} is {r!r} m, its definition '
+                    f'({AHEAD_PREFIX}*) gives {ahead.value_at(k)!r} m: the feedforward uses '
+                    'r_k (causal path, d samples late) while they differ'
+                )
+        return r
+
     def _ramped(self, r: float) -> float:
         i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from
         self._ramp_i = i + 1
@@ -607,6 +681,8 @@ class ControllerNode(Node):
         self.tripped = reason
         self.trips.append((k, reason))
         self.controller.reset()
+        if self.feedforward is not None:
+            self.feedforward.reset()
         self.divergence.reset()
         self.fault_reporter.report(
             f'{reason} at sample {k}: states reset, publishing the safe voltage '
@@ -620,6 +696,8 @@ class ControllerNode(Node):
         self.tripped = None
         y0 = self._last_y
         self.controller.reset(y0)
+        if self.feedforward is not None:
+            self.feedforward.reset()
         self.divergence.reset()
         self._ramp_n = round(self.watchdog.rearm_ramp_s / self.params.sample_period_s)
         self._ramp_i, self._ramp_from = 0, y0
@@ -749,7 +827,14 @@ HELP_PARAMETERS = (
         (CONTROLLER_TYPE, *PARAMETERS),
     )
     + "\n\nwith controller_type:=pid, these instead of the UDE's (safety, watchdog and the "
-    'others as above):\n' + parameters_help((PIDParameters,)).split('\n', 1)[1]
+    'others as above):\n'
+    + parameters_help((PIDParameters,)).split('\n', 1)[1]
+    + '\n\nwith controller_type:=inverse-pi+pi, the above and:\n'
+    + parameters_help(
+        (InversePIPIParameters,), (REFERENCE_AHEAD,), skip=PIDParameters, common=False
+    ).split('\n', 1)[1]
+    + '\n  and with reference_ahead_source:=definition every parameter of the reference\n'
+    f'  generator (reference_node --help) prefixed {AHEAD_PREFIX!r}'
 )
 
 

@@ -22,6 +22,7 @@ from std_msgs.msg import Float64
 
 from ..core.errors import ParameterError
 from ..core.excitation import Excitation, ExcitationParameters
+from ..core.reference import SignalSamples
 from .common import (
     ClockTicks,
     GatedPublisher,
@@ -58,8 +59,7 @@ class ExcitationNode(Node):
         self.finished = False
         self.exit_code = 0
         self.ticks = ClockTicks(self.period_ns)
-        self._block_start = -1
-        self._values: list[float] = []
+        self.samples = SignalSamples(self.signal, self.params.sample_period_s, BLOCK)
         self._msg = Float64()
         qos = loop_qos(self.options.qos_reliability)
         self.pub = GatedPublisher(
@@ -75,13 +75,7 @@ class ExcitationNode(Node):
 
     def value_at(self, k: int) -> float:
         """u_k = u(k T_s), computed in blocks of samples."""
-        i = k - self._block_start
-        if self._block_start < 0 or not 0 <= i < len(self._values):
-            self._block_start = k
-            t = np.arange(k, k + BLOCK) * self.params.sample_period_s
-            self._values = self.signal(t).tolist()
-            i = 0
-        return self._values[i]
+        return self.samples.value_at(k)
 
     def _on_clock(self, msg: bytes) -> None:
         if self.finished:
@@ -124,7 +118,7 @@ class ExcitationNode(Node):
         except (ParameterError, ValueError) as exc:
             return set_parameters_result(False, str(exc))
         self.params, self.signal = new, sig
-        self._block_start = -1  # the next sample is computed from the new signal
+        self.samples = SignalSamples(sig, new.sample_period_s, BLOCK)  # from the new signal
         return set_parameters_result(True)
 
     def final_report(self) -> None:

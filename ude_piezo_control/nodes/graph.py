@@ -27,6 +27,7 @@ import yaml
 from numpy.typing import NDArray
 
 from ..config import RunConfig
+from ..core.reference import ReferenceParameters
 from ..core.simulate import step_count
 from ..topics import DIAGNOSTICS_TOPIC, SIGNAL_TOPICS, diagnostics_mode, loop_topics
 from .common import ensure_localhost
@@ -160,6 +161,14 @@ def node_parameters(
         # one process: one DDS participant, matched at once
         start_settle_s=0.0 if autostart else 0.5,
     )
+    if mode == 'lockstep' and int(getattr(cfg.controller, 'lookahead_samples', 0)) > 0:
+        # The feedforward reads the reference ahead: the controller evaluates the reference
+        # generator's own definition (nodes.controller_node notes).
+        ref = ros['reference_generator']
+        ros['ude_controller']['reference_ahead_source'] = 'definition'
+        for name in ReferenceParameters.__dataclass_fields__:
+            if name in ref:
+                ros['ude_controller']['reference_ahead.' + name] = ref[name]
     extra = 1 if recording else 0
     ros['reference_generator'].update(common, use_sim_time=False, min_subscribers=1 + extra)
     ros['ude_controller'].update(

@@ -25,7 +25,7 @@ from std_msgs.msg import Float64
 
 from ..config import load_samples_csv
 from ..core.errors import ParameterError
-from ..core.reference import Reference, ReferenceParameters
+from ..core.reference import Reference, ReferenceParameters, SignalSamples
 from .common import (
     ClockTicks,
     FaultReporter,
@@ -46,7 +46,6 @@ from .common import (
 
 NODE_NAME = 'reference_generator'
 BLOCK = 1024
-NO_BLOCK = -(2**62)  # no block computed yet: every index is outside it
 #: Lockstep: with /clock incompatible (QoS), the generator stops if no tick came for this long.
 NO_TICK_TIMEOUT_S = 1.0
 #: Parameters of a shared /** section that belong to plant and controller.
@@ -70,9 +69,7 @@ class ReferenceNode(Node):
         self.errors: list[str] = []
         self.finished = False
         self.exit_code = 0
-        self._block_start = NO_BLOCK
-        self._block = np.zeros(0)
-        self._values: list[float] = []
+        self.samples = self._new_samples()
         self._msg = Float64()
         qos = loop_qos(self.options.qos_reliability)
         self.fault_reporter = FaultReporter(self)
@@ -120,13 +117,14 @@ class ReferenceNode(Node):
 
     def value_at(self, k: int) -> float:
         """r_k = y_r(k T_s), computed in blocks exactly as ``simulate`` does."""
-        i = k - self._block_start
-        if 0 <= i < BLOCK:
-            return self._values[i]
-        self._block_start = k
-        idx = np.arange(k, k + BLOCK)
-        t = idx * self.params.sample_period_s
-        self._block = np.asarray(self.reference(t), dtype=np.float64)
+        return self.samples.value_at(k)
+
+    def _new_samples(self) -> SignalSamples:
+        return SignalSamples(
+            self.reference, self.params.sample_period_s, BLOCK, on_block=self._check_travel
+        )
+
+    def _check_travel(self, t: np.ndarray) -> None:
         exceeds = getattr(self.reference, 'exceeds', None)  # only a Clipped reference
         if exceeds is not None and exceeds(t):
             self.clipped_blocks += 1
@@ -135,8 +133,6 @@ class ReferenceNode(Node):
                 f'{self.params.travel_max_m} m near t = {t[0]:.6g} s: clipped',
                 throttle_duration_sec=1.0,
             )
-        self._values = self._block.tolist()  # Python floats: fast to index
-        return self._values[k - self._block_start]
 
     def _on_clock(self, msg: bytes) -> None:
         if self.finished:
@@ -180,7 +176,7 @@ class ReferenceNode(Node):
             return set_parameters_result(False, str(exc))
         # Applied before the next sample: the callback runs between message callbacks.
         self.params, self.reference = new, ref
-        self._block_start = NO_BLOCK
+        self.samples = self._new_samples()
         return set_parameters_result(True)
 
     def final_report(self) -> None:

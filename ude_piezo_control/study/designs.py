@@ -52,8 +52,7 @@ __all__ = [
 ]
 
 PACKAGE = 'ude_piezo_control'
-#: The rows a study runs, named ``type`` or ``type:design`` (types: `core.controllers`, plus
-#: the offline-only ``inverse-pi+pi``).
+#: The rows a study runs, named ``type`` or ``type:design`` (types: `core.controllers`).
 CONTROLLERS = ('ude:paper', 'ude:tuned', 'ude:conventional', 'pid', 'inverse-pi+pi')
 #: The names these rows had before types and designs were told apart.
 RENAMED = {
