@@ -259,7 +259,7 @@ def test_silent_controller_makes_the_plant_ramp_to_safe(domain_id):
         assert plant.faults and 'no command' in plant.faults[0]
         u_pub.publish(Float64(data=3.0))
         assert g.spin_until(lambda: applied[-1][1] == 3.0, 5.0)
-        assert not plant._timed_out
+        assert not plant.command_watchdog.timed_out
     t_ns = np.array([t for t, _ in applied])
     u = np.array([v for _, v in applied])
     held = np.flatnonzero(u == start_v)

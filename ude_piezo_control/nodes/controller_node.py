@@ -77,7 +77,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections import deque
 from typing import Any, Sequence
 
 from rclpy.node import Node
@@ -98,6 +97,7 @@ from ..core.inverse_pi import InversePIPIParameters
 from ..core.pid import PIDParameters
 from ..core.reference import ReferenceParameters, SignalSamples
 from ..core.safety import ControllerSafety
+from ..core.supervision import InputGuard, SamplePairer, Supervisor
 from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor
 from ..diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
 from ..topics import diagnostics_mode
@@ -287,16 +287,20 @@ class ControllerNode(Node):
         self._period_ns = period_ns(self.params.sample_period_s)
         self.finished = False
         self.exit_code = 0
-        self._ys: deque[float] = deque()
-        self._rs: deque[float] = deque()
+        self.pairer = SamplePairer()
+        self.guard = InputGuard(self.safety)
+        self.supervisor = Supervisor(
+            self.controller,
+            self.divergence,
+            self.safety,
+            self.params.sample_period_s,
+            self.watchdog.rearm_ramp_s,
+            self.feedforward,
+            self._feedforward_input,
+        )
         self._latest_r: float | None = None
-        self.tripped: str | None = None
         self.trips: list[tuple[int, str]] = []
         self._rearm: str | None = None
-        self._last_y = 0.0
-        self._ramp_n = 0  # samples of the re-arm ramp left to start (0: none running)
-        self._ramp_i = 0
-        self._ramp_from = 0.0
         qos = loop_qos(self.options.qos_reliability)
         self._u = Float64()
         self._ym = Float64()
@@ -348,11 +352,6 @@ class ControllerNode(Node):
             event_callbacks=fr.subscription_events('reference', qos),
             raw=True,
         )
-        self.bad_measurements = 0
-        self.bad_references = 0
-        self.clipped_references = 0
-        self._last_valid_r: float | None = None
-        self._held = self.safety.safe_voltage_v
         self.pub_bad = self.create_publisher(UInt64, '~/bad_inputs', 10)
         self._bad_msg = UInt64()
         self.commands_sent = 0
@@ -374,15 +373,31 @@ class ControllerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         check_overrides(self)
 
-    # -- input validation -------------------------------------------------------------
+    # -- input validation (core.supervision.InputGuard decides; the node logs) -------
+    @property
+    def tripped(self) -> str | None:
+        """The reason of the trip in force (None: running)."""
+        return self.supervisor.tripped
+
+    @property
+    def bad_measurements(self) -> int:
+        return self.guard.bad_measurements
+
+    @property
+    def bad_references(self) -> int:
+        return self.guard.bad_references
+
+    @property
+    def clipped_references(self) -> int:
+        return self.guard.clipped_references
+
     def _valid_y(self, y: float) -> bool:
-        s = self.safety
-        if math.isfinite(y) and s.measurement_min_m <= y <= s.measurement_max_m:
+        if self.guard.measurement_ok(y):
             return True
-        self.bad_measurements += 1
+        s = self.safety
         self.get_logger().warning(
             f'invalid measurement {y!r} m (valid: {s.measurement_min_m}..'
-            f'{s.measurement_max_m}); holding {self._held} V '
+            f'{s.measurement_max_m}); holding {self.supervisor.held} V '
             f'[{self.bad_measurements} so far]',
             throttle_duration_sec=1.0,
         )
@@ -391,29 +406,23 @@ class ControllerNode(Node):
 
     def _clean_r(self, r: float) -> float:
         # Called once per arriving reference message (so ~/bad_inputs counts messages).
-        s = self.safety
-        if s.reference_min_m <= r <= s.reference_max_m:  # NaN fails
-            self._last_valid_r = r
-            return r
-        if not math.isfinite(r):
-            self.bad_references += 1
+        value, event = self.guard.reference(r)
+        if event == 'nonfinite':
             self.get_logger().warning(
                 f'non-finite reference {r!r} ignored', throttle_duration_sec=1.0
             )
             self._publish_bad()
-            return self._last_valid_r if self._last_valid_r is not None else s.reference_min_m
-        self.clipped_references += 1
-        self.get_logger().warning(
-            f'reference {r!r} m outside the travel {s.reference_min_m}..'
-            f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
-            throttle_duration_sec=1.0,
-        )
-        r = min(max(r, s.reference_min_m), s.reference_max_m)
-        self._last_valid_r = r
-        return r
+        elif event == 'clipped':
+            s = self.safety
+            self.get_logger().warning(
+                f'reference {r!r} m outside the travel {s.reference_min_m}..'
+                f'{s.reference_max_m} m: clipped [{self.clipped_references} so far]',
+                throttle_duration_sec=1.0,
+            )
+        return value
 
     def _publish_bad(self) -> None:
-        self._bad_msg.data = self.bad_measurements + self.bad_references
+        self._bad_msg.data = self.guard.refused
         self.pub_bad.publish(self._bad_msg)
 
     # -- watchdog of the inputs (wall time) -------------------------------------------
@@ -446,7 +455,7 @@ class ControllerNode(Node):
         self._check_reference(now, timeout)
         self._check_qos(now, timeout)
         silent_s = (now - self._last_y_ns) * 1e-9
-        waiting = bool(self._ys) or (
+        waiting = bool(self.pairer.waiting_measurements) or (
             not self.lockstep and self._latest_r is None and self._y_count > 0
         )
         if silent_s <= timeout or self._silent or waiting:
@@ -469,9 +478,10 @@ class ControllerNode(Node):
         quiet_s = (now - self._last_r_ns) * 1e-9
         if quiet_s <= timeout:
             return
-        if self.lockstep and self._ys:
+        if self.lockstep and self.pairer.waiting_measurements:
             what = (
-                f'{len(self._ys)} measurement(s) wait for their reference: the loop stands still'
+                f'{self.pairer.waiting_measurements} measurement(s) wait for their reference: '
+                'the loop stands still'
             )
         elif not self.lockstep and self._latest_r is None and self._y_count > 0:
             what = f'{self._y_count} measurement(s) arrived and were not answered'
@@ -529,10 +539,9 @@ class ControllerNode(Node):
     # The loop's subscriptions are raw: each callback gets the serialized message.
     def _on_y(self, msg: bytes) -> None:
         self._y_count += 1
-        if self._rs:
-            self._compute(self._rs.popleft(), float64_data(msg))
-        else:
-            self._ys.append(float64_data(msg))
+        pair = self.pairer.measurement(float64_data(msg))
+        if pair is not None:
+            self._compute(*pair)
 
     def _on_r(self, msg: bytes) -> None:
         self._r_count += 1
@@ -540,10 +549,9 @@ class ControllerNode(Node):
         s = self.safety
         if not s.reference_min_m <= r <= s.reference_max_m:  # NaN fails too
             r = self._clean_r(r)
-        if self._ys:
-            self._compute(r, self._ys.popleft())
-        else:
-            self._rs.append(r)
+        pair = self.pairer.reference(r)
+        if pair is not None:
+            self._compute(*pair)
 
     def _on_y_wall(self, msg: bytes) -> None:
         self._y_count += 1
@@ -560,56 +568,32 @@ class ControllerNode(Node):
         if self._pending is not None:
             self._apply_pending()
         s = self.safety
+        sup = self.supervisor
         if self._rearm is not None:
             if s.measurement_min_m <= y <= s.measurement_max_m:
-                self._last_y = y  # where the stage is now: the restart starts there
+                sup.last_y = y  # where the stage is now: the restart starts there
             self._do_rearm()
         if self.lockstep and (self.samples & CHECK_MASK) == CHECK_AT:
             self._check_clock()
-        c = self.controller
-        if self.tripped is not None:
-            self._answer_safe()
-            return
-        if self._ramp_n:
-            r = self._ramped(r)
-        if s.measurement_min_m <= y <= s.measurement_max_m or self._valid_y(y):
-            self._last_y = y
-            if self.feedforward is None:
-                u = c.update(r, y)
-            else:
-                u = c.update(r, y, self.feedforward.step(self._feedforward_input(r)))
-            reason = c.fault()
-            if reason is None and self.divergence.slew(u):
-                d = self.divergence
-                reason = (
-                    f'command slew: u changed by {d.slew_v:+.3g} V in one sample, beyond '
-                    f'command_slew_bound_v = {d.slew_bound_v:g} V (a loop going unstable)'
-                )
-            if reason is None and self.divergence.update(r, y):
-                d = self.divergence
-                reason = (
-                    f'divergence: |e_r| = |r - y| = {abs(r - y):.3g} m beyond '
-                    f'divergence_bound_m = {d.bound_m:g} m for {d.count} samples '
-                    f'({d.count * self.params.sample_period_s:.3g} s; '
-                    f'divergence_time_s = {d.time_s:g} s)'
-                )
-            if reason is not None:
-                self._trip(reason)
-                self._answer_safe()
-                return
-            self._held = self._u.data = u
-        else:
-            self._u.data = self._held  # the states never see the bad sample
+        valid = s.measurement_min_m <= y <= s.measurement_max_m
+        if not valid and sup.tripped is None:
+            valid = self._valid_y(y)  # counts, logs and publishes the refusal
+        u, what, reason = sup.step(r, y, valid)
+        if reason is not None:
+            self._tripped_now(reason)
+        self._u.data = u
         self.pub_u.publish(self._u)
         self.commands_sent += 1
+        c = self.controller
+        if what == 'safe':
+            # nothing computed: the diagnostics are NaN
+            ym = e = d = math.nan
+        else:
+            ym, e, d = c.reference_model, c.tracking_error, c.disturbance_estimate
         if self.batcher is not None:
-            self.batcher.add(
-                self.samples, c.reference_model, c.tracking_error, c.disturbance_estimate
-            )
+            self.batcher.add(self.samples, ym, e, d)
         elif self.diagnostics:
-            self._ym.data = c.reference_model
-            self._e.data = c.tracking_error
-            self._d.data = c.disturbance_estimate
+            self._ym.data, self._e.data, self._d.data = ym, e, d
             self.pub_ym.publish(self._ym)
             self.pub_e.publish(self._e)
             self.pub_d.publish(self._d)
@@ -654,36 +638,9 @@ class ControllerNode(Node):
                 )
         return r
 
-    def _ramped(self, r: float) -> float:
-        i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from
-        self._ramp_i = i + 1
-        if i + 1 >= n:
-            self._ramp_n = 0
-        return y0 + (r - y0) * (i / n)
-
-    def _answer_safe(self) -> None:
-        # Tripped: every sample is answered (lockstep needs it) with the safe voltage;
-        # the diagnostics are NaN: the controller computes nothing.
-        self._held = self._u.data = self.safety.safe_voltage_v
-        self.pub_u.publish(self._u)
-        self.commands_sent += 1
-        if self.batcher is not None:
-            self.batcher.add(self.samples, math.nan, math.nan, math.nan)
-        elif self.diagnostics:
-            self._ym.data = self._e.data = self._d.data = math.nan
-            self.pub_ym.publish(self._ym)
-            self.pub_e.publish(self._e)
-            self.pub_d.publish(self._d)
-        self.samples += 1
-
-    def _trip(self, reason: str) -> None:
+    def _tripped_now(self, reason: str) -> None:
         k = self.samples
-        self.tripped = reason
         self.trips.append((k, reason))
-        self.controller.reset()
-        if self.feedforward is not None:
-            self.feedforward.reset()
-        self.divergence.reset()
         self.fault_reporter.report(
             f'{reason} at sample {k}: states reset, publishing the safe voltage '
             f'{self.safety.safe_voltage_v} V until re-armed (~/rearm or a parameter change)'
@@ -691,20 +648,13 @@ class ControllerNode(Node):
 
     def _do_rearm(self) -> None:
         why, self._rearm = self._rearm, None
-        if self.tripped is None:
+        ramp = self.supervisor.rearm()
+        if ramp is None:
             return
-        self.tripped = None
-        y0 = self._last_y
-        self.controller.reset(y0)
-        if self.feedforward is not None:
-            self.feedforward.reset()
-        self.divergence.reset()
-        self._ramp_n = round(self.watchdog.rearm_ramp_s / self.params.sample_period_s)
-        self._ramp_i, self._ramp_from = 0, y0
         self.fault_reporter.clear(
             f're-armed by {why} at sample {self.samples}: control restarts from zero '
-            f'states, the reference ramped from the measurement {y0:.4g} m over '
-            f'{self._ramp_n} samples'
+            f'states, the reference ramped from the measurement {self.supervisor.last_y:.4g} m '
+            f'over {ramp} samples'
         )
 
     def _on_rearm(self, request: Any, response: Any) -> Any:
@@ -763,10 +713,11 @@ class ControllerNode(Node):
             check_limits(new, safety)
         except (ParameterError, ValueError) as exc:  # LinAlgError is a ValueError
             return set_parameters_result(False, str(exc))
-        self.safety = safety
+        self.safety = self.guard.safety = self.supervisor.safety = safety
         if watchdog is not self.watchdog:
             self.watchdog = watchdog
             self.divergence.configure(watchdog, self.params.sample_period_s)
+            self.supervisor.rearm_ramp_s = watchdog.rearm_ramp_s
         if new is not self.params:
             self._pending = new
         ours = names & (

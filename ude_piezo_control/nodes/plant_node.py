@@ -41,6 +41,7 @@ from std_msgs.msg import Float64, UInt64
 from ..core.errors import ParameterError
 from ..core.plant import Plant, PlantParameters
 from ..core.safety import PlantSafety
+from ..core.supervision import CommandWatchdog
 from .common import (
     FaultReporter,
     GatedPublisher,
@@ -152,7 +153,7 @@ class PlantNode(Node):
         self.fault_reporter = FaultReporter(self)
         self.faults = self.fault_reporter.faults
         self.errors: list[str] = []
-        self._timed_out = False
+        self.command_watchdog = CommandWatchdog(self.safety, self.params.sample_period_s)
         self._last_cmd_ns: int | None = None
         (self.duration_s, min_subs, clock_subs, autostart, self.settle_s) = (
             _declare_run_parameters(self)
@@ -328,8 +329,7 @@ class PlantNode(Node):
         if not self.lockstep:
             self._fresh = True
             self._last_cmd_ns = time.monotonic_ns()
-            if self._timed_out:
-                self._timed_out = False
+            if self.command_watchdog.command_back():
                 self.fault_reporter.clear('commands are back: following the controller again')
             return
         if self.finished:
@@ -365,19 +365,13 @@ class PlantNode(Node):
         if self._last_cmd_ns is None:
             return
         silent_s = (time.monotonic_ns() - self._last_cmd_ns) * 1e-9
-        if silent_s <= self.safety.command_timeout_s:
-            return
-        if not self._timed_out:
-            self._timed_out = True
+        self._last_cmd, first = self.command_watchdog.held_command(self._last_cmd, silent_s)
+        if first:
             self.fault_reporter.report(
                 f'no command for {silent_s:.3f} s (timeout '
                 f'{self.safety.command_timeout_s} s): ramping to '
                 f'{self.safety.safe_voltage_v} V'
             )
-        step = self.safety.safe_ramp_v_per_s * self.params.sample_period_s
-        target = self.safety.safe_voltage_v
-        u = self._last_cmd
-        self._last_cmd = min(u + step, target) if u < target else max(u - step, target)
 
     def _publish_misses(self) -> None:
         self._misses_msg.data = self.deadline_misses
@@ -398,7 +392,7 @@ class PlantNode(Node):
                 return set_parameters_result(
                     False, f'{name}: the number of play operators is fixed while running'
                 )
-        self.safety = safety
+        self.safety = self.command_watchdog.safety = safety
         if new is not self.params:
             self._pending = new
         return set_parameters_result(True)
