@@ -266,8 +266,8 @@ class LinearController:
         from .kernel import controller_step, estimate
 
         self._step, self._estimate_fn = controller_step, estimate  # held: no import per sample
-        controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, *self._coefficients)
-        estimate(0.0, 0.0, 0.0, 0.0, 0.0, *self._estimate)
+        controller_step((0.0,) * z.order, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, self._coefficients)
+        estimate(0.0, 0.0, 0.0, 0.0, 0.0, self._estimate)
         self.sample_period_s = z.sample_period_s
 
     @property
@@ -363,9 +363,9 @@ class LinearController:
             y,
             float(feedforward_v),
             feedforward_v != 0.0,
-            *self._coefficients,
+            self._coefficients,
         )
-        dhat = self._estimate_fn(ym, rt, e, y, u, *self._estimate)
+        dhat = self._estimate_fn(ym, rt, e, y, u, self._estimate)
         self._ym = ym
         self._r_prev = r
         self._rt_prev = rt

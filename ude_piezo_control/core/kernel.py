@@ -105,30 +105,11 @@ def sense(px, p_c, noise, has_noise, res):  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, nogil=True, inline='always')
-def plant_step(  # type: ignore[no-untyped-def]
-    px,
-    pw,
-    v_prev,
-    started,
-    q,
-    dq,
-    delay,
-    cmd,
-    dist,
-    has_dist,
-    p_phi,
-    p_gamma,
-    thr,
-    wgt,
-    nop,
-    a0,
-    beta,
-    gain,
-    vmin,
-    vmax,
-    ts,
-):
+def plant_step(px, pw, v_prev, started, q, dq, delay, cmd, dist, has_dist, pp):  # type: ignore[no-untyped-def]
     """Take the command u_k and advance the stage one sample.
+
+    ``pp`` = (Phi row-major, Gamma, thresholds, weights, nop, a_0, beta, amplifier gain,
+    vmin, vmax, T_s): the plant's parameters in one tuple.
 
     Amplifier input saturation to ``vmin`` .. ``vmax``, the DAC queue (the tuple ``dq`` of
     ``delay`` commands not yet applied, ``q`` its next slot; ``delay`` 0: none, ``dq`` one
@@ -139,6 +120,7 @@ def plant_step(  # type: ignore[no-untyped-def]
     function costs the loop two reference-count calls per sample (measured: 0.75-0.8 of the
     fused loop's speed).
     """
+    p_phi, p_gamma, thr, wgt, nop, a0, beta, gain, vmin, vmax, ts = pp
     ua = min(max(cmd, vmin), vmax)
     if delay > 0:
         held = dq[q]
@@ -162,48 +144,30 @@ def plant_step(  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, nogil=True, inline='always')
-def estimate(ym, rk, e, y, u, h_m, h_r, h_e, h_y, h_u):  # type: ignore[no-untyped-def]
-    """The controller's disturbance estimate h_m y_m + h_r r + h_e e + h_y y + h_u u*.
+def estimate(ym, rk, e, y, u, est):  # type: ignore[no-untyped-def]
+    """The controller's disturbance estimate h_m y_m + h_r r + h_e e + h_y y + h_u u*, with
+    ``est`` = (h_m, h_r, h_e, h_y, h_u).
 
     For the UDE (eq. 7 with u_d -> its estimate): -a_m y_m + b_m r + k e + a y - b u*.
     """
+    h_m, h_r, h_e, h_y, h_u = est
     return h_m * ym + h_r * rk + h_e * e + h_y * y + h_u * u
 
 
 @njit(cache=True, nogil=True, inline='always')
-def controller_step(  # type: ignore[no-untyped-def]
-    cx,
-    ym_prev,
-    r_prev,
-    rt_prev,
-    rk,
-    y,
-    ff,
-    has_ff,
-    c_phi,
-    c_gy,
-    c_gv,
-    c_c,
-    c_aw,
-    d_y,
-    d_v,
-    ref_phi,
-    ref_g0,
-    ref_g1,
-    pf0,
-    pf1,
-    pf_q,
-    v_ym,
-    v_r,
-    umin,
-    umax,
-):
+def controller_step(cx, ym_prev, r_prev, rt_prev, rk, y, ff, has_ff, cc):  # type: ignore[no-untyped-def]
     """One sample of the controller contract (:mod:`~ude_piezo_control.core.controller`).
 
-    ``r_prev``, ``rt_prev``: the previous raw and pre-filtered references. Returns (u_k
-    saturated, u*_k, y_m,k, e_k = y_m,k - y_k, the pre-filtered reference rt_k, x+); the
+    ``r_prev``, ``rt_prev``: the previous raw and pre-filtered references; ``cc`` = (Phi
+    row-major, Gamma_y, Gamma_v, C, L, d_y, d_v, the reference model's phi, g0, g1, the
+    pre-filter's p0, p1, q1, v_ym, v_r, umin, umax): the coefficients in one tuple. Returns
+    (u_k saturated, u*_k, y_m,k, e_k = y_m,k - y_k, the pre-filtered reference rt_k, x+); the
     disturbance estimate of that sample is :func:`estimate`.
     """
+    (
+        c_phi, c_gy, c_gv, c_c, c_aw, d_y, d_v, ref_phi, ref_g0, ref_g1,
+        pf0, pf1, pf_q, v_ym, v_r, umin, umax,
+    ) = cc  # fmt: skip
     rt = rk
     if pf0 != 1.0 or pf1 != 0.0 or pf_q != 0.0:
         # (a branch the loop hoists: the arithmetic of the identity path cost 5 % of its speed)
@@ -229,58 +193,14 @@ def controller_step(  # type: ignore[no-untyped-def]
 
 
 @njit(cache=True, nogil=True)
-def plant_sample(  # type: ignore[no-untyped-def]
-    px,
-    pw,
-    v_prev,
-    started,
-    q,
-    dq,
-    delay,
-    cmd,
-    dist,
-    noise,
-    p_phi,
-    p_gamma,
-    p_c,
-    thr,
-    wgt,
-    nop,
-    a0,
-    beta,
-    gain,
-    vmin,
-    vmax,
-    ts,
-    res,
-):
+def plant_sample(px, pw, v_prev, started, q, dq, delay, cmd, dist, noise, pp, p_c, res):  # type: ignore[no-untyped-def]
     """:func:`plant_step` then :func:`sense`, in one call from Python (the plant stepper's).
 
     Returns (x+, w+, v_k, q+, dq+, the applied voltage, the new true position, the new
     reading).
     """
     px, pw, vin, q, dq, ua = plant_step(
-        px,
-        pw,
-        v_prev,
-        started,
-        q,
-        dq,
-        delay,
-        cmd,
-        dist,
-        dist != 0.0,
-        p_phi,
-        p_gamma,
-        thr,
-        wgt,
-        nop,
-        a0,
-        beta,
-        gain,
-        vmin,
-        vmax,
-        ts,
+        px, pw, v_prev, started, q, dq, delay, cmd, dist, dist != 0.0, pp
     )
     ytrue, y = sense(px, p_c, noise, noise != 0.0, res)
     return px, pw, vin, q, dq, ua, ytrue, y
@@ -292,42 +212,12 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     noise,
     disturbance,
     feedforward,
-    p_phi,
-    p_gamma,
+    pp,
     p_c,
-    thr,
-    wgt,
-    nop,
-    a0,
-    beta,
-    gain,
-    vmin,
-    vmax,
     res,
-    ts,
     dq0,
-    c_phi,
-    c_gy,
-    c_gv,
-    c_c,
-    c_aw,
-    d_y,
-    d_v,
-    ref_phi,
-    ref_g0,
-    ref_g1,
-    pf0,
-    pf1,
-    pf_q,
-    v_ym,
-    v_r,
-    h_m,
-    h_r,
-    h_e,
-    h_y,
-    h_u,
-    umin,
-    umax,
+    cc,
+    est,
     px_io,
     pw_io,
     pv_io,
@@ -346,11 +236,12 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
 ):
     """Run ``r.size`` samples of the loop, writing one output per sample.
 
-    Parameters (tuples, row-major for the matrices): ``p_phi`` (n * n), ``p_gamma``, ``p_c``
-    (n) of the linear stage; ``thr``, ``wgt`` the play operators' thresholds and weights, of
-    which the first ``nop`` are real (a model without operators passes one placeholder each,
-    never read: numba cannot index an empty tuple); ``c_phi`` (m * m), ``c_gy``, ``c_gv``,
-    ``c_c``, ``c_aw`` (m) of the controller. ``noise`` empty: no sensor noise;
+    Parameters (tuples, row-major for the matrices): ``pp`` the plant's of :func:`plant_step`
+    (Phi n * n, Gamma n, thresholds and weights of the play operators, of which the first
+    ``nop`` are real: a model without operators passes one placeholder each, never read, as
+    numba cannot index an empty tuple), ``p_c`` (n) and ``res`` of the sensor; ``cc`` the
+    controller's of :func:`controller_step` (Phi m * m, Gamma_y, Gamma_v, C, L of m each, ...),
+    ``est`` those of :func:`estimate`. ``noise`` empty: no sensor noise;
     ``disturbance`` empty: none; ``feedforward`` (f_k of
     :mod:`~ude_piezo_control.core.controller`) empty: none. ``out_ytrue``, ``out_dhat`` and
     ``out_uraw`` empty: not written (the other four outputs always are).
@@ -361,6 +252,8 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     ``state_max`` accumulates max |state| of (cx..., y_m). ``dq0``: a tuple of
     max(1, ``dbuf.size``) floats that shapes the DAC queue held in registers.
     """
+    p_gamma, thr, nop = pp[1], pp[2], pp[4]
+    c_c = cc[3]
     n = len(p_gamma)
     m = len(c_c)
     # Chunk state into tuples (the parameter tuples give their lengths).
@@ -396,32 +289,9 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         # --- controller: u_k from r_k, y_k
         rk = r[s]
         cmd, u, ym, e, rt, cx = controller_step(
-            cx,
-            ym_prev,
-            r_prev,
-            rt_prev,
-            rk,
-            y,
-            feedforward[s] if has_ff else 0.0,
-            has_ff,
-            c_phi,
-            c_gy,
-            c_gv,
-            c_c,
-            c_aw,
-            d_y,
-            d_v,
-            ref_phi,
-            ref_g0,
-            ref_g1,
-            pf0,
-            pf1,
-            pf_q,
-            v_ym,
-            v_r,
-            umin,
-            umax,
-        )
+            cx, ym_prev, r_prev, rt_prev, rk, y,
+            feedforward[s] if has_ff else 0.0, has_ff, cc,
+        )  # fmt: skip
         for i in range(m):
             ax = abs(cx[i])
             if ax > smax[i]:
@@ -438,31 +308,12 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
         if full:
             out_ytrue[s] = ytrue
             out_uraw[s] = u
-            out_dhat[s] = estimate(ym, rt, e, y, u, h_m, h_r, h_e, h_y, h_u)
+            out_dhat[s] = estimate(ym, rt, e, y, u, est)
         # --- plant: DAC queue, amplifier, hysteresis, linear stage
         px, pw, vprev, q, dq, _ = plant_step(
-            px,
-            pw,
-            vprev,
-            started,
-            q,
-            dq,
-            delay,
-            cmd,
-            disturbance[s] if has_dist else 0.0,
-            has_dist,
-            p_phi,
-            p_gamma,
-            thr,
-            wgt,
-            nop,
-            a0,
-            beta,
-            gain,
-            vmin,
-            vmax,
-            ts,
-        )
+            px, pw, vprev, started, q, dq, delay, cmd,
+            disturbance[s] if has_dist else 0.0, has_dist, pp,
+        )  # fmt: skip
         started = True
     for i in range(delay):
         dbuf[i] = dq[i]

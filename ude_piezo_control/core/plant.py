@@ -372,18 +372,20 @@ class Plant:
         self._nthr = h.operators + len(placeholder)
         self._c = floats(m.c)
         self._params = (
-            floats(m.phi),
-            floats(m.gamma),
+            (
+                floats(m.phi),
+                floats(m.gamma),
+                floats(list(h.thresholds_v) + placeholder),
+                floats(list(h.weights_m_per_v) + placeholder),
+                h.operators,
+                float(h.linear_gain_m_per_v),
+                float(h.rate_coefficient_s),
+                float(m.amplifier_gain),
+                float(m.voltage_min_v),
+                float(m.voltage_max_v),
+                float(m.sample_period_s),
+            ),
             self._c,
-            floats(list(h.thresholds_v) + placeholder),
-            floats(list(h.weights_m_per_v) + placeholder),
-            h.operators,
-            float(h.linear_gain_m_per_v),
-            float(h.rate_coefficient_s),
-            float(m.amplifier_gain),
-            float(m.voltage_min_v),
-            float(m.voltage_max_v),
-            float(m.sample_period_s),
             float(m.resolution_m),
         )
         # Load (or compile) the compiled step now, not at the first sample of a live loop; a

@@ -184,10 +184,9 @@ class ClosedLoop:
         nop = hp.operators
         placeholder = (0.0,) if nop == 0 else ()
         self._noise = NoiseSource(pm.noise_std_m, pm.noise_seed)
-        self._params = (
+        plant_params = (
             _floats(pm.phi),
             _floats(pm.gamma),
-            _floats(pm.c),
             _floats(hp.thresholds_v) + placeholder,
             _floats(hp.weights_m_per_v) + placeholder,
             nop,
@@ -196,9 +195,9 @@ class ClosedLoop:
             pm.amplifier_gain,
             pm.voltage_min_v,
             pm.voltage_max_v,
-            pm.resolution_m,
             pm.sample_period_s,
-            (0.0,) * max(1, pm.delay_samples),  # the DAC queue's tuple (a placeholder if none)
+        )
+        controller_coefficients = (
             _floats(z.phi),
             _floats(z.gamma_y),
             _floats(z.gamma_v),
@@ -212,9 +211,16 @@ class ClosedLoop:
             *z.prefilter,
             z.v_ym,
             z.v_r,
-            *z.estimate,
             z.voltage_min_v,
             z.voltage_max_v,
+        )
+        self._params = (
+            plant_params,
+            _floats(pm.c),
+            pm.resolution_m,
+            (0.0,) * max(1, pm.delay_samples),  # the DAC queue's tuple (a placeholder if none)
+            controller_coefficients,
+            tuple(float(h) for h in z.estimate),
         )
         self._state = (
             np.zeros(pm.order),
