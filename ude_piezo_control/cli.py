@@ -53,11 +53,20 @@ def format_metrics(m: dict[str, Any], title: str) -> str:
         title,
         f'steady-state window: last {m["window_s"]:.4g} s of {m["steps"]} steps'
         f' at T_s = {m["sample_period_s"] * 1e6:g} us',
-        f'{"":24s}{"e = y_m - y":>15s}{"e_r = y_r - y":>17s}',
-        f'{"RMS":24s}{_nm(m["rms_error_m"]):>15s}{_nm(m["rms_ref_error_m"]):>17s}',
-        f'{"max |.|":24s}{_nm(m["max_abs_error_m"]):>15s}{_nm(m["max_abs_ref_error_m"]):>17s}',
-        f'{"RMA (max|e| / p-p y_r)":24s}{rma_text:>15s}',
+        f'{"":24s}{"e_r = y_r - y":>15s}{"e_m = y_m - y":>17s}',
+        f'{"RMS":24s}{_nm(m["rms_ref_error_m"]):>15s}{_nm(m["rms_error_m"]):>17s}',
+        f'{"max |.|":24s}{_nm(m["max_abs_ref_error_m"]):>15s}{_nm(m["max_abs_error_m"]):>17s}',
+        f'{"RMA (max|e_m| / p-p y_r)":24s}{"":>15s}{rma_text:>17s}',
     ]
+    if 'startup_max_abs_ref_error_m' in m:
+        settle = m['settling_time_s']
+        lines += [
+            f'{"start-up max |e_r|":24s}{_nm(m["startup_max_abs_ref_error_m"]):>15s}'
+            '  (first 10 ms)',
+            f'{"settling time":24s}'
+            + (f'{settle * 1e3:12.2f} ms' if settle is not None else f'{"not settled":>15s}')
+            + '  (e_r per period within 2x its steady RMS)',
+        ]
     st = m['stable']
     lines.append(f'{"stable":24s}{"yes" if st else ("NO" if st is False else "undecided"):>15s}')
     if m.get('stable_reason'):

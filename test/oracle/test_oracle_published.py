@@ -143,8 +143,17 @@ def test_readme_simulate_row(what, command, result):
         'max_abs_error_m': re.search(rf'max ({NUMBER}) nm', claims),
         'rma': re.search(rf'RMA ({NUMBER}) %', claims),
         'rms_ref_error_m': re.search(rf'RMS e_r ({NUMBER}) nm', claims),
+        'startup_max_abs_ref_error_m': re.search(rf'start-up ({NUMBER}) nm', claims),
+        'settling_time_s': re.search(rf'settles in ({NUMBER}) ms', claims),
     }
-    scale = {'rms_error_m': 1e9, 'max_abs_error_m': 1e9, 'rma': 100.0, 'rms_ref_error_m': 1e9}
+    scale = {
+        'rms_error_m': 1e9,
+        'max_abs_error_m': 1e9,
+        'rma': 100.0,
+        'rms_ref_error_m': 1e9,
+        'startup_max_abs_ref_error_m': 1e9,
+        'settling_time_s': 1e3,
+    }
     stable = (
         False
         if re.search(r'\bunstable\b', claims)

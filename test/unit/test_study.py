@@ -19,6 +19,8 @@ ROW_KEYS = {
     'max_abs_error_m',
     'rma',
     'rms_ref_error_m',
+    'startup_max_abs_ref_error_m',
+    'settling_time_s',
     'stable',
     'stable_reason',
     'linear_stable',

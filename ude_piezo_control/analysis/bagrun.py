@@ -51,7 +51,7 @@ from ..core.reference import ReferenceParameters
 from ..core.simulate import SimulationResult
 from ..core.ude import ControllerParameters
 from ..topics import DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, PER_SAMPLE_DIAGNOSTICS, SIGNAL_TOPICS
-from .metrics import tracking_metrics
+from .metrics import StartupTracker, tracking_metrics
 from .pairing import Pairing, PairingError, pair_by_log_time, pair_by_sample
 
 __all__ = [
@@ -752,10 +752,19 @@ def _paired_ref_error(run: RecordedRun, window_s: float) -> dict[str, Any]:
     length = min(n, max(1, int(round(window_s / run.sample_period_s))))
     e_r = s['reference_m'][n - length :] - s['measurement_m'][n - length :]
     if not np.all(np.isfinite(e_r)):
-        return {'rms_ref_error_m': math.inf, 'max_abs_ref_error_m': math.inf}
+        return {
+            'rms_ref_error_m': math.inf,
+            'max_abs_ref_error_m': math.inf,
+            'startup_max_abs_ref_error_m': math.inf,
+            'settling_time_s': None,
+        }
+    rms = float(np.sqrt(np.mean(np.square(e_r))))
+    startup = StartupTracker(run.sample_period_s, run.period_s)
+    startup.update(s['reference_m'] - s['measurement_m'])  # from the first paired sample
     return {
-        'rms_ref_error_m': float(np.sqrt(np.mean(np.square(e_r)))),
+        'rms_ref_error_m': rms,
         'max_abs_ref_error_m': float(np.max(np.abs(e_r))),
+        **startup.result(rms),
     }
 
 

@@ -49,6 +49,19 @@ simulated stage): quantisation alone (LSB / sqrt(12) = 0.35 nm RMS when it does 
 never makes a run unstable, nor does the sub-nanometre residue of a good design. Every statistic
 is accumulated block by block (``analysis.stability.StabilityAccumulator``): O(one period +
 number of blocks) memory, fed in chunks of any size.
+
+Start-up (:class:`StartupTracker`)
+----------------------------------
+``startup_max_abs_ref_error_m`` is max |e_r| over the first ``STARTUP_S`` = 10 ms of the run
+(all of it if shorter), against the reference actually commanded. ``settling_time_s`` is
+measured on the same blocks as above but from t = 0 (block i = samples round(i B / T_s) ..
+round((i + 1) B / T_s) - 1, B one reference period or 1 ms): the start of the first block
+from which every complete block's RMS e_r is at most ``SETTLING_FACTOR`` = 2 times the
+steady-state RMS e_r (``rms_ref_error_m``); 0 if every block is; None when the last complete
+block is still beyond it (not settled) or no block is complete. The record of the blocks is a
+stack of strictly decreasing block RMS values (each block that exceeds every later one), so
+the settling time for any steady-state value is read off at the end without keeping every
+block.
 """
 
 from __future__ import annotations
@@ -60,7 +73,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .stability import stability_verdict
+from .stability import BLOCK_S, stability_verdict
 
 FloatArray = NDArray[np.float64]
 
@@ -91,6 +104,81 @@ def steady_state_window(
             length = int(round(whole * per))
     length = max(1, min(length, steps))
     return Window(steps - length, steps, sample_period_s)
+
+
+#: The start-up error is the largest |e_r| in this first part of a run, s.
+STARTUP_S = 0.010
+#: Settled: every later block's RMS e_r within this factor of the steady-state RMS e_r.
+SETTLING_FACTOR = 2.0
+
+
+class StartupTracker:
+    """Start-up max |e_r| and the settling time (module notes), fed e_r in order, streaming."""
+
+    def __init__(self, sample_period_s: float, period_s: float | None = None) -> None:
+        self.sample_period_s = float(sample_period_s)
+        self.block_s = period_s if period_s is not None and period_s > 0.0 else BLOCK_S
+        self._startup_n = max(1, int(round(STARTUP_S / self.sample_period_s)))
+        self._pos = 0
+        self._startup_max = 0.0
+        self.finite = True
+        self._block = 0  # index of the block being filled
+        self._acc = 0.0  # its sum of e_r^2 so far
+        #: (block index, its RMS e_r), RMS strictly decreasing: each block above all later.
+        self._records: list[tuple[int, float]] = []
+
+    def _boundary(self, i: int) -> int:
+        return int(round(i * self.block_s / self.sample_period_s))
+
+    def update(self, ref_error_m: FloatArray) -> None:
+        """Add the next samples of e_r = y_r - y."""
+        er = np.asarray(ref_error_m, dtype=np.float64)
+        n = er.size
+        if n == 0:
+            return
+        k0 = self._pos
+        if not np.all(np.isfinite(er)):
+            self.finite = False
+        if k0 < self._startup_n and self.finite:
+            head = er[: self._startup_n - k0]
+            self._startup_max = max(self._startup_max, float(np.max(np.abs(head))))
+        i = 0
+        while i < n:
+            end = self._boundary(self._block + 1) - k0
+            seg = er[i : min(end, n)]
+            self._acc += float(np.dot(seg, seg))
+            i += seg.size
+            if i == end:
+                start = self._boundary(self._block)
+                self._record(self._block, math.sqrt(self._acc / (end + k0 - start)))
+                self._block += 1
+                self._acc = 0.0
+        self._pos = k0 + n
+
+    def _record(self, block: int, rms: float) -> None:
+        records = self._records
+        while records and records[-1][1] <= rms:
+            records.pop()
+        records.append((block, rms))
+
+    def result(self, steady_rms_ref_error_m: float) -> dict[str, float | None]:
+        """``startup_max_abs_ref_error_m`` and ``settling_time_s`` for this steady state."""
+        if not self.finite:
+            return {'startup_max_abs_ref_error_m': math.inf, 'settling_time_s': None}
+        out: dict[str, float | None] = {'startup_max_abs_ref_error_m': self._startup_max}
+        complete = self._block  # blocks 0 .. complete - 1 are complete
+        bound = SETTLING_FACTOR * steady_rms_ref_error_m
+        if complete == 0 or not math.isfinite(bound):
+            out['settling_time_s'] = None
+            return out
+        beyond = [b for b, v in self._records if v > bound]
+        if not beyond:
+            out['settling_time_s'] = 0.0
+        elif beyond[-1] == complete - 1:
+            out['settling_time_s'] = None  # the last complete block is still beyond
+        else:
+            out['settling_time_s'] = self._boundary(beyond[-1] + 1) * self.sample_period_s
+        return out
 
 
 def _rms(x: FloatArray) -> float:
@@ -201,6 +289,9 @@ def tracking_metrics(
         'window_start_s': w.start * sample_period_s,
     }
     out.update(verdict)
+    startup = StartupTracker(sample_period_s, period_s)
+    startup.update(reference_m - measurement_m)
+    out.update(startup.result(out['rms_ref_error_m']))
     return out
 
 

@@ -38,7 +38,7 @@ from ..core.simulate import (
     signal_buffers,
 )
 from . import stability
-from .metrics import steady_state_window
+from .metrics import StartupTracker, steady_state_window
 from .pairwise import PairwiseSum
 
 FloatArray = NDArray[np.float64]
@@ -104,6 +104,7 @@ class TrackingAccumulator:
         self._ref_hi = np.float64(-np.inf)
         self._run_lo = math.inf  # extent of the run's finite reference values
         self._run_hi = -math.inf
+        self._startup = StartupTracker(self.sample_period_s, period_s)
 
     @property
     def samples(self) -> int:
@@ -143,6 +144,7 @@ class TrackingAccumulator:
         if rf.size:
             self._run_lo = min(self._run_lo, float(np.min(rf)))
             self._run_hi = max(self._run_hi, float(np.max(rf)))
+        self._startup.update(r - y)
         lo = max(self.window.start - self._pos, 0)
         self._pos += n
         if lo >= n:
@@ -218,6 +220,7 @@ class TrackingAccumulator:
             'window_start_s': w.start * self.sample_period_s,
         }
         out.update(verdict)
+        out.update(self._startup.result(out['rms_ref_error_m']))
         return out
 
 

@@ -266,7 +266,40 @@ class Clipped:
         return self.inner.period_s
 
 
-Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled | Clipped
+@dataclass(frozen=True)
+class RampIn:
+    """A soft start of another reference: y_r(t) w(t), w = (1 - cos(pi t / T)) / 2 for
+    0 <= t < T and 1 from T on (the reference itself, bit for bit).
+
+    The stage starts at rest at 0 m while the paper's sine starts at 0 m with zero slope but
+    full curvature; ramping the whole reference in over a few periods (``ramp_in_s`` = T)
+    keeps the controller's start-up transient small. Start-up errors are measured against
+    this ramped reference, and the ramp's length counts in the settling time.
+    """
+
+    inner: 'Reference'
+    duration_s: float
+
+    def __call__(self, t: ArrayLike) -> FloatArray:
+        t = np.asarray(t, dtype=np.float64)
+        x = np.asarray(self.inner(t), dtype=np.float64)
+        if t.ndim == 0:
+            if t < self.duration_s:
+                return x * (0.5 - 0.5 * np.cos(math.pi * t / self.duration_s))
+            return x
+        ramp = t < self.duration_s
+        if np.any(ramp):
+            x = np.array(x, dtype=np.float64)  # not the inner reference's own buffer
+            x[ramp] *= 0.5 - 0.5 * np.cos(math.pi * t[ramp] / self.duration_s)
+        return x
+
+    @property
+    def period_s(self) -> float | None:
+        """The inner reference's period."""
+        return self.inner.period_s
+
+
+Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled | Clipped | RampIn
 
 WAVEFORMS = ('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
 #: Bounds of ReferenceParameters (module notes).
@@ -332,6 +365,13 @@ class ReferenceParameters(ParameterSet):
         maximum=LENGTH_BOUND_M,
     )
     samples_file: str = param('', 'CSV file of (time_s, reference_m) rows for waveform samples')
+    ramp_in_s: float = param(
+        0.0,
+        'Soft start: the reference is ramped in by (1 - cos(pi t / T)) / 2 over this time T, '
+        's (0: none)',
+        minimum=0.0,
+        maximum=TIME_MAX_S,
+    )
     travel_min_m: float = param(
         0.0,
         'Lower end of the stage travel: the reference is clipped to it, m',
@@ -373,6 +413,10 @@ class ReferenceParameters(ParameterSet):
 
     def build_unclipped(self, load_samples: Callable[[str], Sampled] | None = None) -> Reference:
         """The reference these parameters describe (``load_samples`` reads a CSV file)."""
+        shape = self._shape(load_samples)
+        return RampIn(shape, self.ramp_in_s) if self.ramp_in_s > 0.0 else shape
+
+    def _shape(self, load_samples: Callable[[str], Sampled] | None) -> Reference:
         w = self.waveform
         if w == 'sine':
             return Sine(self.frequency_hz, self.amplitude_m, self.offset_m, self.phase_rad)

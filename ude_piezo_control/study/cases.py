@@ -31,7 +31,14 @@ __all__ = [
     'run_duration_s',
 ]
 
-METRICS = ('rms_error_m', 'max_abs_error_m', 'rma', 'rms_ref_error_m')
+METRICS = (
+    'rms_ref_error_m',
+    'rms_error_m',
+    'max_abs_error_m',
+    'rma',
+    'startup_max_abs_ref_error_m',
+    'settling_time_s',
+)
 #: Every sweep and map run is long enough for a stability verdict: its window holds at least
 #: this many reference periods (and 10 ms; :func:`run_duration_s`).
 MIN_PERIODS = 10
@@ -44,6 +51,8 @@ NOTES = [
     'e_r = y_r - y against the raw reference (floor |1 - H_m(jw)| A / sqrt(2) for a loop '
     'that tracks y_m exactly).',
     'metrics over the steady-state window: the second half of the run, whole periods.',
+    'start-up: max |e_r| over the first 10 ms; settling: the start of the first reference '
+    "period from which every period's RMS e_r is within 2x the steady-state RMS e_r.",
 ]
 
 #: The keys of one row of ``compare`` and of the frequency sweep, in order.

@@ -21,6 +21,11 @@ def _fmt(x: Any, scale: float, unit: str, width: int = 10) -> str:
     return f'{x * scale:{width}.2f}{unit}'
 
 
+def _settle(t: float | None) -> str:
+    """A settling time in ms, or 'no' (not settled within the run)."""
+    return 'no' if t is None or not math.isfinite(t) else f'{t * 1e3:.1f} ms'
+
+
 def _verdict(stable: bool | None) -> str:
     return 'yes' if stable else ('NO' if stable is False else '?')
 
@@ -30,10 +35,11 @@ def _yes(x: bool | None) -> str:
 
 
 def format_compare(result: dict[str, Any]) -> str:
-    """The compare table: controller x frequency x (RMS e_m, max |e_m|, RMA, RMS e_r)."""
+    """The compare table: controller x frequency x (RMS e_r, RMS e_m, max |e_m|, RMA, start-up
+    max |e_r|, settling time)."""
     head = (
-        f'{"controller":28s}{"f / Hz":>8s}{"RMS e_m":>13s}{"max |e_m|":>13s}{"RMA":>10s}'
-        f'{"RMS e_r":>13s}{"stable":>8s}'
+        f'{"controller":28s}{"f / Hz":>8s}{"RMS e_r":>13s}{"RMS e_m":>13s}{"max |e_m|":>13s}'
+        f'{"RMA":>10s}{"start-up":>13s}{"settle":>10s}{"stable":>8s}'
     )
     lines = [
         f'controllers on the {result["preset"]} plant, {result["duration_s"]:g} s per run '
@@ -44,9 +50,11 @@ def format_compare(result: dict[str, Any]) -> str:
     for r in result['rows']:
         lines.append(
             f'{LABELS.get(r["controller"], r["controller"]):28s}'
-            f'{r["frequency_hz"]:8g}{_fmt(r["rms_error_m"], 1e9, " nm")}'
+            f'{r["frequency_hz"]:8g}{_fmt(r["rms_ref_error_m"], 1e9, " nm")}'
+            f'{_fmt(r["rms_error_m"], 1e9, " nm")}'
             f'{_fmt(r["max_abs_error_m"], 1e9, " nm")}{_fmt(r["rma"], 100, " %", 8)}'
-            f'{_fmt(r["rms_ref_error_m"], 1e9, " nm")}'
+            f'{_fmt(r["startup_max_abs_ref_error_m"], 1e9, " nm")}'
+            f'{_settle(r["settling_time_s"]):>10s}'
             f'{_verdict(r["stable"]):>8s}'
         )
     lines.append('')
@@ -71,9 +79,11 @@ def format_sweep(result: dict[str, Any]) -> str:
     ]
     stable = sweep_series(result, 'stable')
     for key, title, scale, unit in (
-        ('rms_error_m', 'RMS e_m = y_m - y', 1e9, 'nm'),
         ('rms_ref_error_m', 'RMS e_r = y_r - y', 1e9, 'nm'),
+        ('rms_error_m', 'RMS e_m = y_m - y', 1e9, 'nm'),
         ('rma', 'RMA = max|e_m| / p-p y_r', 100.0, '%'),
+        ('startup_max_abs_ref_error_m', 'start-up max |e_r| (first 10 ms)', 1e9, 'nm'),
+        ('settling_time_s', 'settling time (e_r within 2x its RMS; inf: not settled)', 1e3, 'ms'),
     ):
         series = sweep_series(result, key)
         lines.append('')
