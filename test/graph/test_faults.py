@@ -66,7 +66,7 @@ def test_non_finite_and_out_of_range_measurements_hold_a_safe_output(domain_id):
             lambda: (
                 y_pub.get_subscription_count()
                 and r_pub.get_subscription_count()
-                and ctrl.pub_u.publisher.get_subscription_count()
+                and ctrl.pub_u.subscription_count()
             ),
             10.0,
         )
@@ -117,7 +117,7 @@ def _controller_answers(domain_id, references, measurements):
             lambda: (
                 y_pub.get_subscription_count()
                 and r_pub.get_subscription_count()
-                and ctrl.pub_u.publisher.get_subscription_count()
+                and ctrl.pub_u.subscription_count()
                 and ctrl.pub_ym.publisher.get_subscription_count()
                 and ctrl.pub_bad.get_subscription_count()
             ),
@@ -207,9 +207,7 @@ def test_silent_plant_gets_the_safe_voltage_and_resumes(domain_id):
         y_pub, r_pub = p.publisher('displacement'), p.publisher('reference')
         ctrl = g.controller
         assert g.spin_until(
-            lambda: (
-                y_pub.get_subscription_count() and ctrl.pub_u.publisher.get_subscription_count()
-            ),
+            lambda: y_pub.get_subscription_count() and ctrl.pub_u.subscription_count(),
             10.0,
         )
         r_pub.publish(Float64(data=1e-6))

@@ -103,7 +103,7 @@ def test_the_node_feeds_the_reference_ahead_forward_and_falls_back_to_r_k(contex
         while (
             pub_r.get_subscription_count() < 1
             or pub_y.get_subscription_count() < 1
-            or ctrl.pub_u.publisher.get_subscription_count() < 1
+            or ctrl.pub_u.subscription_count() < 1
         ):
             executor.spin_once(timeout_sec=0.05)
             assert time.monotonic() < deadline, 'the client and the node did not match'

@@ -98,7 +98,7 @@ def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
         while (
             pub_r.get_subscription_count() < 1
             or pub_y.get_subscription_count() < 1
-            or ctrl.pub_u.publisher.get_subscription_count() < 1
+            or ctrl.pub_u.subscription_count() < 1
         ):
             executor.spin_once(timeout_sec=0.05)
             assert time.monotonic() < deadline, 'the client and the node did not match'

@@ -441,6 +441,13 @@ class GatedPublisher:
     in lockstep that would stall the loop at its first sample. Once the gate is open,
     ``publish`` *is* the rclpy publisher's own method: no cost per message afterwards.
     ``faults`` (a :class:`FaultReporter`) reports incompatible QoS of the topic.
+
+    ``create_when`` (optional): the DDS publisher itself is created only once this is true
+    (checked every 10 ms). The controller creates its ``voltage`` publisher once its own
+    subscriptions have found their publishers: the plant, which starts the lockstep loop only
+    when it sees that publisher, then cannot tick before the controller can hear the first
+    reference and measurement (a reader that discovers a writer after its first sample never
+    gets that sample, and the loop would stall at sample 0).
     """
 
     def __init__(
@@ -451,16 +458,31 @@ class GatedPublisher:
         qos: Any,
         min_subscribers: int = 1,
         faults: 'FaultReporter | None' = None,
+        create_when: Callable[[], bool] | None = None,
     ) -> None:
-        events = faults.publisher_events(topic, qos) if faults is not None else None
-        self.publisher = node.create_publisher(msg_type, topic, qos, event_callbacks=events)
+        self._args = (msg_type, topic, qos, faults)
+        self.publisher: Any = None
         self.min_subscribers = min_subscribers
         self.backlog: deque[Any] = deque()
         self._node = node
         self._timer: Any = None
+        self._create_when = create_when
         self.open = False
-        if min_subscribers <= 0:
+        if create_when is None or create_when():
+            self._create()
+        else:
+            self._timer = node.create_timer(0.01, self._retry, clock=_steady())
+
+    def _create(self) -> None:
+        msg_type, topic, qos, faults = self._args
+        events = faults.publisher_events(topic, qos) if faults is not None else None
+        self.publisher = self._node.create_publisher(msg_type, topic, qos, event_callbacks=events)
+        if self.min_subscribers <= 0 and not self.backlog:
             self._open()
+
+    def subscription_count(self) -> int:
+        """Matched subscriptions (0 while the publisher is not created yet)."""
+        return 0 if self.publisher is None else int(self.publisher.get_subscription_count())
 
     def _open(self) -> None:
         self.open = True
@@ -468,7 +490,11 @@ class GatedPublisher:
 
     def publish(self, msg: Any) -> None:
         """Publish now, or queue (a copy) until the gate opens."""
-        if not self.backlog and self.publisher.get_subscription_count() >= self.min_subscribers:
+        if (
+            self.publisher is not None
+            and not self.backlog
+            and self.publisher.get_subscription_count() >= self.min_subscribers
+        ):
             self._open()
             self.publisher.publish(msg)
             return
@@ -476,22 +502,34 @@ class GatedPublisher:
         if self._timer is None:
             # On the steady clock: with use_sim_time a ROS-time timer waits for /clock to
             # advance, which in lockstep waits for this very message (a start-up deadlock).
-            from rclpy.clock import Clock, ClockType
-
-            self._timer = self._node.create_timer(
-                0.002, self._retry, clock=Clock(clock_type=ClockType.STEADY_TIME)
-            )
+            self._timer = self._node.create_timer(0.002, self._retry, clock=_steady())
 
     def _retry(self) -> None:
+        if self.publisher is None:
+            if self._create_when is not None and not self._create_when():
+                return
+            self._create()
+            if self.open:
+                self._stop_timer()
+                return
         if self.publisher.get_subscription_count() < self.min_subscribers:
             return
         while self.backlog:
             self.publisher.publish(self.backlog.popleft())
         self._open()
+        self._stop_timer()
+
+    def _stop_timer(self) -> None:
         if self._timer is not None:
             self._timer.cancel()
             self._node.destroy_timer(self._timer)
             self._timer = None
+
+
+def _steady() -> Any:
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 def _copy(msg: Any) -> Any:

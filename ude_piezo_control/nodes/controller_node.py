@@ -307,7 +307,17 @@ class ControllerNode(Node):
         self._e = Float64()
         self._d = Float64()
         fr = self.fault_reporter
-        self.pub_u = GatedPublisher(self, Float64, 'voltage', qos, PARAMETERS[1].declare(self), fr)
+        # Lockstep: the voltage publisher exists once both inputs have found their publishers
+        # (GatedPublisher notes): the plant does not tick before this node can hear sample 0.
+        self.pub_u = GatedPublisher(
+            self,
+            Float64,
+            'voltage',
+            qos,
+            PARAMETERS[1].declare(self),
+            fr,
+            create_when=self._inputs_found if self.options.mode == 'lockstep' else None,
+        )
         n_diag = PARAMETERS[2].declare(self)
         for name in ('min_subscribers', 'min_diagnostics_subscribers'):
             value = self.get_parameter(name).value
@@ -372,6 +382,10 @@ class ControllerNode(Node):
         self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         check_overrides(self)
+
+    def _inputs_found(self) -> bool:
+        subs = [getattr(self, name, None) for name in ('sub_r', 'sub_y')]
+        return all(s is not None and s.get_publisher_count() >= 1 for s in subs)
 
     # -- input validation (core.supervision.InputGuard decides; the node logs) -------
     @property
