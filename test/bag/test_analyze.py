@@ -243,13 +243,20 @@ def test_fig6_axes_labels_and_lines(two_runs: list[RecordedRun]) -> None:
         assert err.get_ylabel() == 'tracking error $e$ (nm)'
         rms_nm = run_metrics(run)['rms_error_m'] * 1e9
         assert f_text in err.get_title() and f'RMS {rms_nm:.2f} nm' in err.get_title()
-        # The plotted error is y_m - y in nm over the last periods of the window.
-        e_line = err.lines[0]
+        # The plotted errors are y_r - y and y_m - y in nm over the last periods of the window.
+        er_line, e_line = err.lines[:2]
+        assert [er_line.get_label(), e_line.get_label()] == ['$e_r = y_r - y$', '$e = y_m - y$']
+        rms_r_nm = run_metrics(run)['rms_ref_error_m'] * 1e9
+        assert f'RMS $e_r$ {rms_r_nm:.2f} nm' in err.get_title()
         n = run.steps
         shown = e_line.get_ydata()
         s = run.signals
         assert np.allclose(
             shown, (s['reference_model_m'] - s['measurement_m'])[n - shown.size :] * 1e9
+        )
+        shown_r = er_line.get_ydata()
+        assert np.allclose(
+            shown_r, (s['reference_m'] - s['measurement_m'])[n - shown_r.size :] * 1e9
         )
         assert (bode.get_xscale(), bode.get_xlabel(), bode.get_ylabel()) == (
             'log',

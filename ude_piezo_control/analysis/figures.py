@@ -142,13 +142,22 @@ def _row(axes: Sequence[Any], run: RecordedRun, periods: float) -> None:
 
     ax = axes[2]
     e = ym - y
+    rms_r = m.get('rms_ref_error_m')
+    ref_text = ''
+    if yr is not None:
+        # e_r first: where the stage is against where it was told to be (README, metrics)
+        ax.plot(
+            t_ms[shown], (yr - y)[shown] * nm, color='tab:purple', lw=1.0, label='$e_r = y_r - y$'
+        )
+        if rms_r is not None and math.isfinite(rms_r):
+            ref_text = f'RMS $e_r$ {rms_r * nm:.2f} nm, '
     ax.plot(t_ms[shown], e[shown] * nm, color='tab:red', lw=1.0, label='$e = y_m - y$')
     ax.axhline(0.0, color='0.6', lw=0.6)
     ax.set_xlabel('time $t$ (ms)')
     ax.set_ylabel('tracking error $e$ (nm)')
     rma = m.get('rma')
     rma_text = f', RMA {rma * 100:.2f} %' if rma is not None and math.isfinite(rma) else ''
-    ax.set_title(f'Tracking error, {f_text}\nRMS {rms_text}{rma_text}')
+    ax.set_title(f'Tracking error, {f_text}\n{ref_text}RMS {rms_text}{rma_text}')
     ax.legend(loc='upper right', fontsize=8, framealpha=0.85)
 
     ax = axes[3]
