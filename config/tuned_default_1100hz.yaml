@@ -1,9 +1,8 @@
-# ude-piezo design --tune --preset default --frequency 1100: RMS e_m 20.72 nm (paper gains 34.67 nm)
+# ude-piezo design --tune --preset default --frequency 1100 --set controller.reference_path=trajectory --set reference.ramp_in_s=0.02 --tune-duration 0.1 --startup-weight 0.05
+# (tuning run of 0.1 s) RMS e_m 21.98 nm, RMS e_r 21.98 nm, start-up max |e_r| 316.2 nm (paper gains: RMS e_m 34.79 nm)
 /**:
   ros__parameters:
     sample_period_s: 1.0e-05
-    input_voltage_min_v: -2.0  # the amplifier's input limits (hardware, as the plant's)
-    input_voltage_max_v: 12.0
 reference_generator:
   ros__parameters:
     waveform: 'sine'
@@ -17,18 +16,24 @@ reference_generator:
     multisine_frequencies_hz: [100.0, 300.0]
     multisine_amplitudes_m: [1.0e-06, 2.0e-07]
     samples_file: ''
+    ramp_in_s: 0.02
+    travel_min_m: 0.0
+    travel_max_m: 3.8e-05
 ude_controller:
   ros__parameters:
     model_pole_rad_s: 188495.5592153876
     model_gain_m_per_v_s: 0.8168140899333463
     reference_model_pole_rad_s: 157079.63267948964
     reference_model_gain_rad_s: 157079.63267948964
-    error_gain_per_s: 138128.19915102315
-    filter_alpha_rad_s: 176.62455119059715
+    error_gain_per_s: 149447.72545846918
+    filter_alpha_rad_s: 514.5774192406324
     internal_model_frequency_hz: 1100.0
     internal_model_harmonics: [1]
-    internal_model_alpha_rad_s: [428.5597708119638]
-    internal_model_beta_rad2_s2: [42808136.44968317]
+    internal_model_alpha_rad_s: [511.85565131575777]
+    internal_model_beta_rad2_s2: [41206352.33824909]
     voltage_min_v: -2.0
     voltage_max_v: 12.0
+    input_voltage_min_v: -2.0
+    input_voltage_max_v: 12.0
     anti_windup: true
+    reference_path: 'trajectory'

@@ -466,10 +466,14 @@ def cmd_design(args: argparse.Namespace) -> int:
     cfg = _config_from(args, ude_only='ude-piezo design')
     tuned = None
     if args.tune:
-        from .design.tune import tune, write_tuned_yaml
+        from .core.errors import ParameterError
+        from .design.tune import STARTUP_WEIGHT, tune, write_tuned_yaml
 
         freq = cfg.reference.frequency_hz
         harmonics = args.harmonics
+        weight = STARTUP_WEIGHT if args.startup_weight is None else args.startup_weight
+        if not (math.isfinite(weight) and weight >= 0.0):
+            raise ParameterError('startup_weight', weight, 'must be >= 0')
         params, info = tune(
             cfg,
             freq,
@@ -478,15 +482,28 @@ def cmd_design(args: argparse.Namespace) -> int:
             time_limit_s=args.time_limit,
             gain_margin_db=args.gain_margin,
             phase_margin_deg=args.phase_margin,
+            duration_s=args.tune_duration,
+            startup_weight=weight,
         )
+        if not info['feasible']:
+            sys.stderr.write(
+                f'error: tuning found no design: {info["message"]} ({info["evaluations"]} '
+                'evaluations); nothing written\n'
+            )
+            return 1
         cfg = type(cfg)(cfg.plant, params, cfg.reference, cfg.preset)
         out = args.output or f'config/tuned_{cfg.preset}_{freq:g}hz.yaml'
         write_tuned_yaml(
             cfg,
             out,
             comment=(
-                f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}: '
-                f'RMS e_m {info["rms_error_m"] * 1e9:.2f} nm (paper gains '
+                f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}'
+                + ''.join(f' --set {o}' for o in args.overrides or ())
+                + f' --tune-duration {args.tune_duration:g} --startup-weight {weight:g}\n'
+                f'(tuning run of {args.tune_duration:g} s) RMS e_m '
+                f'{info["rms_error_m"] * 1e9:.2f} nm, RMS e_r '
+                f'{info["rms_ref_error_m"] * 1e9:.2f} nm, start-up max |e_r| '
+                f'{info["startup_max_abs_ref_error_m"] * 1e9:.1f} nm (paper gains: RMS e_m '
                 f'{info["paper_rms_error_m"] * 1e9:.2f} nm)'
             ),
         )
@@ -811,6 +828,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=30.0,
         metavar='DEG',
         help='required phase margin (default 30 deg)',
+    )
+    p.add_argument(
+        '--startup-weight',
+        type=float,
+        default=None,
+        metavar='W',
+        help="weight of the whole run's RMS e_r (start-up included) in the tuning objective "
+        'RMS e_m + W RMS_run e_r (default 0.05; 0: the steady state only)',
+    )
+    p.add_argument(
+        '--tune-duration',
+        type=positive_seconds_arg,
+        default=0.1,
+        metavar='S',
+        help='simulated seconds of each tuning run (default 0.1; the steady state is its '
+        'second half, so a reference.ramp_in_s soft start must end before it)',
     )
     p.add_argument(
         '--output', metavar='FILE', help='tuned YAML (default: config/tuned_<preset>_<f>hz.yaml)'

@@ -23,6 +23,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from ude_piezo_control.core.errors import ParameterError
+from ude_piezo_control.core.inverse_pi import InversePIPIParameters
 from ude_piezo_control.core.pid import PIDParameters
 from ude_piezo_control.core.plant import PlantParameters
 from ude_piezo_control.core.reference import (
@@ -124,6 +125,7 @@ REFERENCE = {
     'multisine_frequencies_hz': between(1e-3, 1e6, 'floats'),
     'multisine_amplitudes_m': between(-1e-3, 1e-3, 'floats'),
     'samples_file': Bound('str'),
+    'ramp_in_s': between(0.0, 1e6),
     'travel_min_m': METRE,
     'travel_max_m': METRE,
 }
@@ -160,6 +162,14 @@ PID = {  # core/pid.py: K_p up to 1e8 V/m, times up to 1 s, the command within t
     'input_voltage_min_v': VOLT,
     'input_voltage_max_v': VOLT,
 }
+INVERSE_PI = {  # core/inverse_pi.py: the PID's, and a design model like the plant's PI model
+    **PID,
+    'feedforward_thresholds_v': between(0.0, 1000.0, 'floats'),
+    'feedforward_weights_m_per_v': Bound('floats', 0.0, 1e-5, low_open=True),
+    'feedforward_linear_gain_m_per_v': between(1e-12, 1e-5),  # the inverse divides by it
+    'feedforward_amplifier_gain': between(0.1, 1000.0),
+    'lookahead_samples': Bound('int', 0, 100),
+}
 SETS: dict[str, tuple[type, dict[str, Bound]]] = {
     'plant': (PlantParameters, PLANT),
     'controller': (ControllerParameters, CONTROLLER),
@@ -168,6 +178,7 @@ SETS: dict[str, tuple[type, dict[str, Bound]]] = {
     'plant_safety': (PlantSafety, PLANT_SAFETY),
     'controller_watchdog': (ControllerWatchdog, WATCHDOG),
     'pid': (PIDParameters, PID),
+    'inverse_pi': (InversePIPIParameters, INVERSE_PI),
 }
 
 
@@ -427,6 +438,29 @@ def pid_values(draw: Callable[..., Any]) -> dict[str, Any]:
     return values
 
 
+@st.composite
+def inverse_pi_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    values = draw(pid_values())
+    n = draw(st.integers(0, 5))
+    element = INVERSE_PI['feedforward_thresholds_v']
+    thresholds = sorted(
+        draw(st.lists(finite(Bound('float', element.low, element.high)), min_size=n, max_size=n))
+    )
+    weights = draw(
+        st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n, max_size=n)
+    )
+    values.update(
+        feedforward_thresholds_v=tuple(thresholds),
+        feedforward_weights_m_per_v=tuple(weights),
+        feedforward_linear_gain_m_per_v=draw(
+            valid_value(INVERSE_PI['feedforward_linear_gain_m_per_v'])
+        ),
+        feedforward_amplifier_gain=draw(valid_value(INVERSE_PI['feedforward_amplifier_gain'])),
+        lookahead_samples=draw(valid_value(INVERSE_PI['lookahead_samples'])),
+    )
+    return values
+
+
 VALID = {
     'plant': plant_values(),
     'controller': controller_values(),
@@ -438,6 +472,7 @@ VALID = {
     'plant_safety': ordered_pairs(PLANT_SAFETY, []),
     'controller_watchdog': ordered_pairs(WATCHDOG, []),
     'pid': pid_values(),
+    'inverse_pi': inverse_pi_values(),
 }
 
 
@@ -723,6 +758,11 @@ CONTEXT: dict[str, dict[str, Any]] = {
     },
     'reference': {'travel_min_m': -1e-3, 'travel_max_m': 1e-3},
     'pid': {'input_voltage_min_v': -100.0, 'input_voltage_max_v': 100.0, 'sample_period_s': 1e-7},
+    'inverse_pi': {
+        'input_voltage_min_v': -100.0,
+        'input_voltage_max_v': 100.0,
+        'sample_period_s': 1e-7,
+    },
 }
 #: (set, field) whose own bound on that side is cut by a cross-field rule (tested apart).
 UNREACHABLE = {
@@ -737,6 +777,10 @@ UNREACHABLE = {
     ('pid', 'voltage_max_v', 'low'),
     ('pid', 'input_voltage_min_v', 'high'),
     ('pid', 'input_voltage_max_v', 'low'),
+    ('inverse_pi', 'voltage_min_v', 'high'),
+    ('inverse_pi', 'voltage_max_v', 'low'),
+    ('inverse_pi', 'input_voltage_min_v', 'high'),
+    ('inverse_pi', 'input_voltage_max_v', 'low'),
     ('reference', 'travel_min_m', 'high'),
     ('reference', 'travel_max_m', 'low'),
     ('controller_safety', 'measurement_min_m', 'high'),
@@ -791,13 +835,17 @@ def _context(name: str, field: str, value: Any) -> dict[str, Any]:
             del values['internal_model_frequency_hz']
         elif field == 'internal_model_harmonics':
             del values['internal_model_harmonics']
-    if name in ('controller', 'pid') and field.startswith('input_voltage'):
+    if name in ('controller', 'pid', 'inverse_pi') and field.startswith('input_voltage'):
         values.update(
             voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
             voltage_max_v=min(12.0, value) if 'max' in field else 12.0,
         )
     if name == 'plant' and field == 'hysteresis_thresholds_v':
         values['hysteresis_weights_m_per_v'] = (1e-8,)
+    if name == 'inverse_pi' and field == 'feedforward_thresholds_v':
+        values['feedforward_weights_m_per_v'] = (1e-8,)
+    if name == 'inverse_pi' and field == 'feedforward_weights_m_per_v':
+        values['feedforward_thresholds_v'] = (0.0,)
     if name == 'plant' and field == 'hysteresis_weights_m_per_v':
         values['hysteresis_thresholds_v'] = (0.0,)
     return {**values, field: value}

@@ -25,6 +25,8 @@ def test_settles_at_the_start_of_the_block_after_the_last_one_beyond_twice_the_r
     assert got['settling_time_s'] == pytest.approx(9e-3)
     assert t.result(3.0)['settling_time_s'] == pytest.approx(3e-3)  # 4.12 <= 6 now
     assert t.result(100.0)['settling_time_s'] == 0.0
+    # RMS over the whole run: (250 x 100 + 1600 + 1749 x 1) / 2000
+    assert got['run_rms_ref_error_m'] == pytest.approx(math.sqrt((25000 + 1600 + 1749) / 2000))
 
 
 def test_the_start_up_maximum_is_taken_over_the_first_10_ms_only():
@@ -64,10 +66,10 @@ def test_blocks_of_a_fractional_period_start_at_rounded_sample_indices():
 def test_chunks_of_any_size_give_the_whole_run_s_answer():
     rng = np.random.default_rng(5)
     er = np.exp(-np.arange(20000) / 3000.0) * rng.normal(size=20000) + 0.1 * rng.normal(size=20000)
-    whole = StartupTracker(TS, 1.0 / 1100.0)
+    whole = StartupTracker(TS, 1.0 / 1100.0, er.size)
     whole.update(er)
     for _ in range(5):
-        t = StartupTracker(TS, 1.0 / 1100.0)
+        t = StartupTracker(TS, 1.0 / 1100.0, er.size)
         cuts = np.sort(rng.integers(0, er.size, size=40))
         for part in np.split(er, cuts):
             t.update(part)
@@ -80,7 +82,11 @@ def test_a_non_finite_run_has_an_infinite_start_up_error_and_no_settling():
     er[300] = math.nan
     t = StartupTracker(TS, 1e-3)
     t.update(er)
-    assert t.result(1.0) == {'startup_max_abs_ref_error_m': math.inf, 'settling_time_s': None}
+    assert t.result(1.0) == {
+        'startup_max_abs_ref_error_m': math.inf,
+        'settling_time_s': None,
+        'run_rms_ref_error_m': math.inf,
+    }
 
 
 def test_tracking_metrics_reports_both_against_the_reference_commanded():

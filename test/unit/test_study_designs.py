@@ -134,13 +134,24 @@ def _compare_result() -> dict:
         'max_abs_error_m': 5.6789e-8,
         'rma': 0.0321,
         'rms_ref_error_m': 9.87e-9,
+        'startup_max_abs_ref_error_m': 4.321e-7,
+        'settling_time_s': 0.0125,
         'stable': False,
         'stable_reason': 'envelope grows',
     }
     return {
         'preset': 'default',
         'duration_s': 0.1,
-        'rows': [row, {**row, 'controller': 'ude:tuned', 'rms_error_m': math.inf, 'stable': None}],
+        'rows': [
+            row,
+            {
+                **row,
+                'controller': 'ude:tuned',
+                'rms_error_m': math.inf,
+                'settling_time_s': None,
+                'stable': None,
+            },
+        ],
         'designs': {'pid@300': 'rule'},
         'notes': ['a note'],
     }
@@ -151,7 +162,7 @@ def _columns(table: str, header_start: str) -> list[dict[str, str]]:
     lines = table.splitlines()
     h = next(i for i, ln in enumerate(lines) if ln.startswith(header_start))
     head = lines[h]
-    names = ['RMS e_m', 'max |e_m|', 'RMA', 'RMS e_r', 'stable']
+    names = ['RMS e_r', 'RMS e_m', 'max |e_m|', 'RMA', 'start-up', 'settle', 'stable']
     ends = [head.index(n) + len(n) for n in names]
     starts = [28 + 8] + ends[:-1]
     rows = []
@@ -170,9 +181,11 @@ def test_compare_table_puts_each_value_under_its_heading():
         'max |e_m|': '56.79 nm',
         'RMA': '3.21 %',
         'RMS e_r': '9.87 nm',
+        'start-up': '432.10 nm',
+        'settle': '12.5 ms',
         'stable': 'NO',
     }
-    assert tuned['RMS e_m'] == 'inf' and tuned['stable'] == '?'
+    assert tuned['RMS e_m'] == 'inf' and tuned['stable'] == '?' and tuned['settle'] == 'no'
     assert table.splitlines()[3].startswith('PID (Ziegler-Nichols)       ')
     assert 'not stable:\n  pid at 300 Hz: envelope grows\n  ude:tuned at 300 Hz:' in table
 
@@ -188,6 +201,8 @@ def test_sweep_table_marks_and_units():
                     'rms_error_m': rms * f / 100.0,
                     'rms_ref_error_m': 7.0e-9,
                     'rma': 0.015,
+                    'startup_max_abs_ref_error_m': 3.0e-7,
+                    'settling_time_s': 0.02 if c == 'pid' else None,
                     'stable': stable if f == 100.0 else None,
                 }
             )
@@ -207,6 +222,10 @@ def test_sweep_table_marks_and_units():
     assert lines[j + 2].split() == ['100', '1.50', '1.50*']
     k = lines.index('RMS e_r = y_r - y (nm)')
     assert lines[k + 1].split() == ['f', '/', 'Hz', 'pid', 'ude:tuned']
+    s = lines.index('settling time (e_r within 2x its RMS; inf: not settled) (ms)')
+    assert lines[s + 2].split() == ['100', '20.00', 'inf*']
+    u = lines.index('start-up max |e_r| (first 10 ms) (nm)')
+    assert lines[u + 2].split() == ['100', '300.00', '300.00*']
 
 
 def test_map_table_rows_are_dampings_columns_resonances():

@@ -757,6 +757,7 @@ def _paired_ref_error(run: RecordedRun, window_s: float) -> dict[str, Any]:
             'max_abs_ref_error_m': math.inf,
             'startup_max_abs_ref_error_m': math.inf,
             'settling_time_s': None,
+            'run_rms_ref_error_m': math.inf,
         }
     rms = float(np.sqrt(np.mean(np.square(e_r))))
     startup = StartupTracker(run.sample_period_s, run.period_s)

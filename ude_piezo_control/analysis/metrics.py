@@ -115,11 +115,18 @@ SETTLING_FACTOR = 2.0
 class StartupTracker:
     """Start-up max |e_r| and the settling time (module notes), fed e_r in order, streaming."""
 
-    def __init__(self, sample_period_s: float, period_s: float | None = None) -> None:
+    def __init__(
+        self, sample_period_s: float, period_s: float | None = None, steps: int | None = None
+    ) -> None:
+        from .pairwise import PairwiseSum
+
         self.sample_period_s = float(sample_period_s)
+        # the run's length, if known: its RMS e_r is then numpy's to the bit, however fed
+        self._pairwise = PairwiseSum(steps) if steps else None
         self.block_s = period_s if period_s is not None and period_s > 0.0 else BLOCK_S
         self._startup_n = max(1, int(round(STARTUP_S / self.sample_period_s)))
         self._pos = 0
+        self._sum_sq = 0.0  # of e_r over the whole run
         self._startup_max = 0.0
         self.finite = True
         self._block = 0  # index of the block being filled
@@ -142,6 +149,10 @@ class StartupTracker:
         if k0 < self._startup_n and self.finite:
             head = er[: self._startup_n - k0]
             self._startup_max = max(self._startup_max, float(np.max(np.abs(head))))
+        if self._pairwise is not None:
+            self._pairwise.add(np.square(er))
+        elif self.finite:
+            self._sum_sq += float(np.dot(er, er))
         i = 0
         while i < n:
             end = self._boundary(self._block + 1) - k0
@@ -155,6 +166,12 @@ class StartupTracker:
                 self._acc = 0.0
         self._pos = k0 + n
 
+    def _run_rms(self) -> float | None:
+        if not self._pos:
+            return None
+        total = self._pairwise.total if self._pairwise is not None else self._sum_sq
+        return math.sqrt(total / self._pos)
+
     def _record(self, block: int, rms: float) -> None:
         records = self._records
         while records and records[-1][1] <= rms:
@@ -162,14 +179,20 @@ class StartupTracker:
         records.append((block, rms))
 
     def result(self, steady_rms_ref_error_m: float) -> dict[str, float | None]:
-        """``startup_max_abs_ref_error_m`` and ``settling_time_s`` for this steady state."""
+        """``startup_max_abs_ref_error_m``, ``settling_time_s`` for this steady state, and
+        ``run_rms_ref_error_m`` (RMS e_r over the whole run, start-up included)."""
         if not self.finite:
-            return {'startup_max_abs_ref_error_m': math.inf, 'settling_time_s': None}
+            return {
+                'startup_max_abs_ref_error_m': math.inf,
+                'settling_time_s': None,
+                'run_rms_ref_error_m': math.inf,
+            }
         out: dict[str, float | None] = {'startup_max_abs_ref_error_m': self._startup_max}
         complete = self._block  # blocks 0 .. complete - 1 are complete
         bound = SETTLING_FACTOR * steady_rms_ref_error_m
         if complete == 0 or not math.isfinite(bound):
             out['settling_time_s'] = None
+            out['run_rms_ref_error_m'] = self._run_rms()
             return out
         beyond = [b for b, v in self._records if v > bound]
         if not beyond:
@@ -178,6 +201,7 @@ class StartupTracker:
             out['settling_time_s'] = None  # the last complete block is still beyond
         else:
             out['settling_time_s'] = self._boundary(beyond[-1] + 1) * self.sample_period_s
+        out['run_rms_ref_error_m'] = self._run_rms()
         return out
 
 
@@ -289,7 +313,7 @@ def tracking_metrics(
         'window_start_s': w.start * sample_period_s,
     }
     out.update(verdict)
-    startup = StartupTracker(sample_period_s, period_s)
+    startup = StartupTracker(sample_period_s, period_s, steps)
     startup.update(reference_m - measurement_m)
     out.update(startup.result(out['rms_ref_error_m']))
     return out

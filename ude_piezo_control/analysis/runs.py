@@ -185,6 +185,7 @@ def wallclock_metrics(cfg: RunConfig, sig: dict[str, Any], ref: Reference) -> di
     m['max_abs_ref_error_m'] = None
     m['startup_max_abs_ref_error_m'] = None  # e_r needs the reference of each command
     m['settling_time_s'] = None
+    m['run_rms_ref_error_m'] = None
     m['rma'] = m['max_abs_error_m'] / float(np.ptp(ym[n // 2 : n])) if n > 1 else None
     m['steps'] = int(sig['measurement_m'].size)
     m['commands'] = int(n)

@@ -104,7 +104,7 @@ class TrackingAccumulator:
         self._ref_hi = np.float64(-np.inf)
         self._run_lo = math.inf  # extent of the run's finite reference values
         self._run_hi = -math.inf
-        self._startup = StartupTracker(self.sample_period_s, period_s)
+        self._startup = StartupTracker(self.sample_period_s, period_s, self.steps)
 
     @property
     def samples(self) -> int:

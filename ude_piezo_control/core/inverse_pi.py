@@ -25,6 +25,7 @@ Where the reference ahead comes from:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -84,9 +85,23 @@ class InversePIModel:
         for i in range(len(r)):
             thresholds.append(a0 * r[i] + sum(a[j] * (r[i] - r[j]) for j in range(i)))
             s_i = s_prev + a[i]
-            weights.append(-a[i] / (s_i * s_prev))
+            product = s_i * s_prev
+            if not product > 0.0:  # the slopes underflow: no finite inverse
+                raise ParameterError(
+                    'linear_gain_m_per_v',
+                    a0,
+                    f'the slopes a_0 + a_1 + ... are too small to invert (product {product!r})',
+                )
+            weights.append(-a[i] / product)
             s_prev = s_i
-        return InversePIModel(tuple(thresholds), tuple(weights), 1.0 / a0)
+        inverse = InversePIModel(tuple(thresholds), tuple(weights), 1.0 / a0)
+        if not all(
+            math.isfinite(x) for x in (*inverse.weights_v_per_m, inverse.linear_gain_v_per_m)
+        ):
+            raise ParameterError(
+                'linear_gain_m_per_v', a0, 'the inverse PI model is not finite (gains too small)'
+            )
+        return inverse
 
 
 @dataclass
@@ -194,9 +209,9 @@ class InversePIPIParameters(PIDParameters):
     )
     feedforward_linear_gain_m_per_v: float = param(
         0.1311e-6,
-        'Design model of the feedforward: linear term a_0 of the PI model, m per piezo volt',
-        minimum=0.0,
-        exclusive_minimum=True,
+        'Design model of the feedforward: linear term a_0 of the PI model, m per piezo volt '
+        '(at least 1 pm/V: the inverse divides by it)',
+        minimum=1.0e-12,
         maximum=1.0e-5,
         read_only=True,
     )

@@ -1,9 +1,13 @@
 """Auto-tuning of k and the UDE filter (alpha, alpha_n, beta_n) under a robustness margin.
 
-Objective: the RMS of e_m = y_m - y over the steady-state window of a short compiled
-:func:`~ude_piezo_control.core.simulate.simulate` of the nominal plant (the nonlinear loop:
-hysteresis, saturation, quantisation, DAC delay), reference y_r = offset + A sin(w t + phase)
-of the configuration at the tuning frequency.
+Objective: log10 of RMS e_m + w_run RMS_run e_r (nm), where RMS e_m = y_m - y is over the
+steady-state window of a short compiled :func:`~ude_piezo_control.core.simulate.simulate` of
+the nominal plant (the nonlinear loop: hysteresis, saturation, quantisation, DAC delay),
+reference y_r = offset + A sin(w t + phase) of the configuration at the tuning frequency (its
+``ramp_in_s`` soft start too), and RMS_run e_r = y_r - y is over the *whole* run, start-up
+included: with ``startup_weight`` w_run = 0 (the tuner before issue 14) the steady state alone
+is scored and the tuned designs bought it with a 30x larger start-up error at 100 Hz.
+With ``controller.reference_path = trajectory`` y_m = y_r and both terms are e_r.
 
 Constraint (the stated margin): on every plant of a robustness set (by default damping ratio
 {0.05, 0.15, 0.2} x resonance {0.8, 1, 1.2} x fn, which contains the presets default,
@@ -50,6 +54,9 @@ ROBUST_SET: tuple[tuple[float, float], ...] = tuple(
 
 #: Resonance the factors of :data:`ROBUST_SET` multiply (the presets' nominal fn, DESIGN.md 5).
 NOMINAL_RESONANCE_HZ = 2900.0
+
+#: w_run of the objective: the whole run's RMS e_r counts with this weight (module notes).
+STARTUP_WEIGHT = 0.05
 
 LOG_BOUNDS = {
     'k': (1.0e3, 1.0e6),
@@ -232,6 +239,7 @@ def tune(
     duration_s: float = 0.1,
     seed: int = 0,
     initial: ControllerParameters | None = None,
+    startup_weight: float = STARTUP_WEIGHT,
 ) -> tuple[ControllerParameters, dict[str, Any]]:
     """Tune k, alpha, alpha_n, beta_n for a plant and reference frequency (module notes).
 
@@ -256,6 +264,8 @@ def tune(
     seed
         Seeds the perturbation of the initial simplex (the search is deterministic for a seed,
         up to the wall-clock limit).
+    startup_weight
+        w_run of the objective (module notes); 0 scores the steady state only.
 
     Returns
     -------
@@ -297,7 +307,10 @@ def tune(
         m = tracking_rms(cfg, p, duration_s)
         if not m['stable'] or not math.isfinite(m['rms_error_m']):
             return 10.0
-        s = math.log10(m['rms_error_m'] * 1e9)
+        run_rms = m['run_rms_ref_error_m']
+        if startup_weight > 0.0 and not (run_rms is not None and math.isfinite(run_rms)):
+            return 10.0
+        s = math.log10((m['rms_error_m'] + startup_weight * (run_rms or 0.0)) * 1e9)
         if s < best['score']:
             best.update(score=s, params=p, rms=m['rms_error_m'], robust=r, metrics=m)
         return s
@@ -370,6 +383,11 @@ def tune(
         'rms_error_m': best['rms'],
         'rma': best['metrics']['rma'],
         'rms_ref_error_m': best['metrics']['rms_ref_error_m'],
+        'startup_max_abs_ref_error_m': best['metrics']['startup_max_abs_ref_error_m'],
+        'settling_time_s': best['metrics']['settling_time_s'],
+        'run_rms_ref_error_m': best['metrics']['run_rms_ref_error_m'],
+        'startup_weight': startup_weight,
+        'duration_s': duration_s,
         'paper_rms_error_m': paper['rms_error_m'],
         'paper_stable': paper['stable'],
         'controller': tuned.as_dict(),
