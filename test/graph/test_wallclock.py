@@ -170,5 +170,11 @@ def test_late_commands_are_counted_as_deadline_misses(domain_id, qos):
             missed,
             on_time,
         )
-        assert plant.commands_received == (seen[0] + 1) // 2 == [t for t, _ in log].count('u')
+        published = (seen[0] + 1) // 2
+        received = [t for t, _ in log].count('u')
+        assert plant.commands_received == received
+        if qos == 'reliable':
+            assert received == published
+        else:  # best effort may drop a message on a loaded machine: never more, hardly fewer
+            assert published - 3 <= received <= published
         assert plant.options.qos_reliability == qos
