@@ -172,24 +172,19 @@ def _cli(*args, domain_id):
 def test_experiment_with_the_pid_equals_simulate_with_the_pid(tmp_path, domain_id, processes):
     """The issue's check: the PID through the graph is sample-exact with the offline loop."""
     extra = ['--processes'] if processes else []
+    bag = [] if processes else ['--bag', str(tmp_path / 'bag')]
     live = _cli(
-        'experiment',
-        '--controller',
-        'pid',
-        '--duration',
-        '0.1',
-        '--json',
-        '--bag',
-        str(tmp_path / 'bag'),
-        *extra,
+        'experiment', '--controller', 'pid', '--duration', '0.1', '--json', *bag, *extra,
         domain_id=domain_id,
-    )
+    )  # fmt: skip
     offline = _cli(
         'simulate', '--controller', 'pid', '--duration', '0.1', '--json', domain_id=domain_id
     )
     keys = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'rma', 'stable', 'steps')
     assert {k: live[k] for k in keys} == {k: offline[k] for k in keys}
     assert live['controller_type'] == offline['controller_type'] == 'pid'
+    if processes:
+        return  # the same run in other processes: the UDE and the bag are checked once below
     # Not the UDE by another name: the Ziegler-Nichols PID tracks 1100 Hz far worse.
     ude = _cli('simulate', '--duration', '0.1', '--json', domain_id=domain_id)
     assert ude['controller_type'] == 'ude'
