@@ -124,7 +124,10 @@ def test_killed_cli_leaves_no_node_process_or_directory(tmp_path: Path, domain_i
         assert len(nodes) == 3, nodes
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
-        gone = wait_for(lambda: not any(alive(p) for p in nodes), 2.0)
+        # Each node gets SIGTERM from the kernel (PR_SET_PDEATHSIG) and ends with its final
+        # report and rclpy's shutdown: within 2 s here, but more on a loaded machine (a
+        # clean-clone CI run); what matters is that none outlives its parent.
+        gone = wait_for(lambda: not any(alive(p) for p in nodes), 10.0)
         left = [p for p in nodes if alive(p)]
     finally:
         if proc.poll() is None:
