@@ -21,12 +21,21 @@ def test_long_run_records_every_message(tmp_path, domain_id):
     cfg = build_config(frequency_hz=1100.0)
     m = experiment_run(cfg, 0.2, bag_dir=str(tmp_path / 'run'), domain_id=domain_id)
     loop = ('/clock', '/reference', '/displacement', '/voltage')
-    # The diagnostics go out in blocks of 1000 samples: 20 messages.
-    assert m['recorded'] == {**{t: 20000 for t in loop}, '/ude_controller/diagnostics': 20}
+    # The diagnostics go out in blocks of 1000 samples: 20 messages, or a few more when the
+    # loop paused for 50 ms on a loaded machine and the controller sent a partial block early
+    # (seen in a clean-clone CI run: 21); every sample is in exactly one block either way.
+    blocks = m['recorded']['/ude_controller/diagnostics']
+    assert m['recorded'] == {**{t: 20000 for t in loop}, '/ude_controller/diagnostics': blocks}
+    assert 20 <= blocks <= 40
     bag = read_bag(str(tmp_path / 'run'))
     assert {t: d.count for t, d in bag.topics.items()} == m['recorded']
     info = bag.bag_info
-    assert info['message_count'] == 4 * 20000 + 20
+    assert info['message_count'] == 4 * 20000 + blocks
+    from ude_piezo_control.analysis.bagrun import load_run
+
+    run = load_run(str(tmp_path / 'run'))
+    assert run.signals['reference_model_m'].size == 20000
+    assert np.all(np.isfinite(run.signals['tracking_error_m']))
 
 
 def test_experiment_bag_opens_in_rosbags_and_mcap_ros2(tmp_path, domain_id):
