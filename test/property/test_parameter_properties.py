@@ -337,6 +337,18 @@ def ordered(draw: Callable[..., Any], bound: Bound) -> tuple[float, float]:
     return lo, hi
 
 
+def pi_model_lists(draw: Callable[..., Any], element: Bound) -> tuple[list[float], list[float]]:
+    """Sorted thresholds within ``element`` and as many weights in (0, 1e-5]: a PI model."""
+    n = draw(st.integers(0, 5))
+    thresholds = sorted(
+        draw(st.lists(finite(Bound('float', element.low, element.high)), min_size=n, max_size=n))
+    )
+    weights = draw(
+        st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n, max_size=n)
+    )
+    return thresholds, weights
+
+
 @st.composite
 def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = {
@@ -344,14 +356,7 @@ def plant_values(draw: Callable[..., Any]) -> dict[str, Any]:
         for name, b in PLANT.items()
         if not name.startswith('hysteresis_t') and not name.startswith('hysteresis_w')
     }
-    n = draw(st.integers(0, 5))
-    element = PLANT['hysteresis_thresholds_v']
-    thresholds = sorted(
-        draw(st.lists(finite(Bound('float', element.low, element.high)), min_size=n, max_size=n))
-    )
-    weights = draw(
-        st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n, max_size=n)
-    )
+    thresholds, weights = pi_model_lists(draw, PLANT['hysteresis_thresholds_v'])
     lo, hi = ordered(draw, VOLT)
     values.update(
         hysteresis_thresholds_v=tuple(thresholds),
@@ -441,14 +446,7 @@ def pid_values(draw: Callable[..., Any]) -> dict[str, Any]:
 @st.composite
 def inverse_pi_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = draw(pid_values())
-    n = draw(st.integers(0, 5))
-    element = INVERSE_PI['feedforward_thresholds_v']
-    thresholds = sorted(
-        draw(st.lists(finite(Bound('float', element.low, element.high)), min_size=n, max_size=n))
-    )
-    weights = draw(
-        st.lists(finite(Bound('float', 0.0, 1e-5, low_open=True)), min_size=n, max_size=n)
-    )
+    thresholds, weights = pi_model_lists(draw, INVERSE_PI['feedforward_thresholds_v'])
     values.update(
         feedforward_thresholds_v=tuple(thresholds),
         feedforward_weights_m_per_v=tuple(weights),
