@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ude_piezo_control.bag.cdr import encode_clock_ns, encode_float64
+from ude_piezo_control.bag.cdr import CLOCK, FLOAT64, typestore
 from ude_piezo_control.bag.writer import BagWriter
 
 Y_TOPIC = '/plant/y'
@@ -14,6 +14,20 @@ U_TOPIC = '/controller/u'
 CLOCK_TOPIC = '/clock'
 PERIOD_NS = 100_000  # 10 kHz
 START_NS = 1_700_000_000_000_000_000
+
+
+def float64_cdr(value: float) -> bytes:
+    """A ``std_msgs/msg/Float64`` CDR payload, by rosbags' serializer."""
+    store = typestore()
+    return bytes(store.serialize_cdr(store.types[FLOAT64](data=value), FLOAT64))
+
+
+def clock_cdr(time_ns: int) -> bytes:
+    """A ``rosgraph_msgs/msg/Clock`` CDR payload (floor seconds, as ROS splits a time)."""
+    store = typestore()
+    sec, nanosec = divmod(int(time_ns), 1_000_000_000)
+    stamp = store.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+    return bytes(store.serialize_cdr(store.types[CLOCK](clock=stamp), CLOCK))
 
 
 def y_value(i: int) -> float:
@@ -30,7 +44,7 @@ def write_sample_bag(directory: Path, n: int = 1000, **kwargs: object) -> Path:
         bag.write_run_info({'plant': {'gain_m_per_v': 1.5e-6}, 'sample_period_s': 1e-4}, '0.1.0')
         for i in range(n):
             t = START_NS + i * PERIOD_NS
-            bag.write(CLOCK_TOPIC, encode_clock_ns(t), t, t)
-            bag.write(Y_TOPIC, encode_float64(y_value(i)), t, t - 7_000)
-            bag.write(U_TOPIC, encode_float64(-float(i)), t + 1, t - 3_000)
+            bag.write(CLOCK_TOPIC, clock_cdr(t), t, t)
+            bag.write(Y_TOPIC, float64_cdr(y_value(i)), t, t - 7_000)
+            bag.write(U_TOPIC, float64_cdr(-float(i)), t + 1, t - 3_000)
     return directory

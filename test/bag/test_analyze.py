@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from bag_samples import float64_cdr
 from foreign_bags import write_timed_bag
 
 from ude_piezo_control.analysis.bagrun import (
@@ -21,7 +22,6 @@ from ude_piezo_control.analysis.bagrun import (
     run_metrics,
 )
 from ude_piezo_control.analysis.runs import build_reference, simulate_run
-from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.config import build_config
 from ude_piezo_control.core.simulate import SimulationResult, simulate
@@ -126,7 +126,7 @@ def write_rosbags_bag(
                 data = (
                     store.serialize_cdr(float64(data=v), conn.msgtype)
                     if use_typestore
-                    else encode_float64(v)
+                    else float64_cdr(v)
                 )
                 writer.write(conn, start_ns + k * period_ns, data)
     return path

@@ -23,9 +23,16 @@ from typing import Any, Callable
 
 import numpy as np
 import pytest
-from bag_samples import CLOCK_TOPIC, U_TOPIC, Y_TOPIC, write_sample_bag
+from bag_samples import (
+    CLOCK_TOPIC,
+    U_TOPIC,
+    Y_TOPIC,
+    clock_cdr,
+    float64_cdr,
+    write_sample_bag,
+)
 
-from ude_piezo_control.bag.cdr import CDR_LE_HEADER, encode_clock_ns, encode_float64
+from ude_piezo_control.bag.cdr import CDR_LE_HEADER
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import BagContents, read_bag, resolve_bag_files
 from ude_piezo_control.bag.writer import BagWriter, write_metadata_yaml
@@ -203,7 +210,7 @@ def test_small_chunks_and_batch_writes(
         w.write_float64_values('/a', np.sin(np.arange(n)), t)
         w.write_float64_values('/b', -np.arange(n, dtype=float), t + 3, t)
         for k in range(0, n, 7):
-            w.write('/clock', encode_clock_ns(int(t[k])), int(t[k]))
+            w.write('/clock', clock_cdr(int(t[k])), int(t[k]))
     got = compare(tmp_path / 'b', keep_payloads=True)
     assert isinstance(got, BagContents)
     assert got['/empty'].count == 0 and got['/a'].count == n
@@ -214,7 +221,7 @@ def test_out_of_order_times_are_sorted_the_same(tmp_path: Path) -> None:
     with BagWriter(tmp_path / 'o', chunk_size=100) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i, t in enumerate(times):
-            bag.write('/y', encode_float64(float(i)), t, 1000 - i)
+            bag.write('/y', float64_cdr(float(i)), t, 1000 - i)
     got = compare(tmp_path / 'o', keep_payloads=True)
     assert isinstance(got, BagContents)
     assert got['/y'].log_time_ns.tolist() == sorted(times)
@@ -230,15 +237,15 @@ def test_mixed_payload_sizes(tmp_path: Path) -> None:
         w.add_topic('/z', 'std_msgs/msg/Float64')
         for k in range(3000):
             t = 1000 * k
-            w.write('/clock', encode_clock_ns(t) + b'\0\0\0\0', t)
-            w.write('/y', encode_float64(k * 0.25), t)
+            w.write('/clock', clock_cdr(t) + b'\0\0\0\0', t)
+            w.write('/y', float64_cdr(k * 0.25), t)
             if k < 1000:  # a period of 3 records: 16 + 12 + 12 byte payloads
-                w.write('/z', encode_float64(k), t + 1)
+                w.write('/z', float64_cdr(k), t + 1)
                 continue
             if k % 5 == 0:
                 w.write('/blob', CDR_LE_HEADER + rng.bytes(int(rng.integers(0, 40))), t)
             if k % 3 == 0:  # /z in some samples only: the pattern breaks up
-                w.write('/z', encode_float64(-k), t + 1)
+                w.write('/z', float64_cdr(-k), t + 1)
     got = compare(tmp_path / 'm')
     assert isinstance(got, BagContents)
     assert got['/blob'].values is None and got['/blob'].payloads is not None
@@ -255,8 +262,8 @@ def test_bad_cdr_payload_gives_the_same_error(tmp_path: Path) -> None:
             w.add_topic('/y', 'std_msgs/msg/Float64')
             w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
             for k in range(100):
-                w.write('/y', payload if k == 57 else encode_float64(k), k)
-                w.write('/clock', payload if k == 58 else encode_clock_ns(k), k)
+                w.write('/y', payload if k == 57 else float64_cdr(k), k)
+                w.write('/clock', payload if k == 58 else clock_cdr(k), k)
         got = compare(tmp_path / name)
         assert isinstance(got, BagError) and 'topic /y' in str(got)
         got = compare(tmp_path / name, topics=['/clock'])
@@ -284,7 +291,7 @@ def test_multi_file_bag(tmp_path: Path) -> None:
                 chans[k % 2],
                 log_time=10 * (n + k),
                 publish_time=0,
-                data=encode_float64(n + k),
+                data=float64_cdr(n + k),
                 sequence=k,
             )
         mw.finish()
@@ -339,11 +346,11 @@ def test_mcap_package_writer(
         schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg', b'float64 data\n')
         a = mw.register_channel('/a', 'cdr', schema)
         for k in range(500):
-            mw.add_message(a, log_time=k, publish_time=k, data=encode_float64(k), sequence=k)
+            mw.add_message(a, log_time=k, publish_time=k, data=float64_cdr(k), sequence=k)
             if k == 250:  # a new channel in the middle of a chunk
                 b = mw.register_channel('/b', 'cdr', schema, metadata={'x': 'y'})
             if k > 250:
-                mw.add_message(b, log_time=k, publish_time=k, data=encode_float64(-k), sequence=k)
+                mw.add_message(b, log_time=k, publish_time=k, data=float64_cdr(-k), sequence=k)
         mw.add_metadata('extra', {'k': 'v'})
         mw.finish()
     got = compare(path, keep_payloads=True)
@@ -582,16 +589,14 @@ def test_experiment_sized_bag(
         '/ude_controller/tracking_error': 'tracking_error_m',
         '/ude_controller/disturbance_estimate': 'disturbance_estimate',
     }
-    from ude_piezo_control.bag.cdr import encode_float64_many
-
     cols = []
     for topic, _type in DEFAULT_TOPICS:
         cols.append(
             (
                 topic,
-                [encode_clock_ns(int(t)) for t in times]
+                [clock_cdr(int(t)) for t in times]
                 if topic == '/clock'
-                else encode_float64_many(getattr(result, fields[topic])),
+                else [float64_cdr(v) for v in getattr(result, fields[topic]).tolist()],
             )
         )
     with BagWriter(tmp_path / 'exp', compression=compression) as w:

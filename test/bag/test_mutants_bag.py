@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from bag_samples import float64_cdr
 
-from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.writer import BagWriter
 
 
@@ -26,7 +26,7 @@ def test_a_one_byte_chunk_size_puts_every_message_in_its_own_chunk(tmp_path: Pat
     with BagWriter(tmp_path / 'bag', chunk_size=1, progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i in range(5):
-            bag.write('/y', encode_float64(float(i)), 10 + i)
+            bag.write('/y', float64_cdr(float(i)), 10 + i)
     with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -44,7 +44,7 @@ def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(tmp_pa
 
     bag = BagWriter(tmp_path / 'bag', progress_interval_s=None)
     bag.add_topic('/y', 'std_msgs/msg/Float64')
-    bag.write('/y', encode_float64(1.0), 10)
+    bag.write('/y', float64_cdr(1.0), 10)
 
     def disk_full(data: object) -> int:
         raise OSError(errno.ENOSPC, 'No space left on device')
@@ -55,10 +55,10 @@ def test_after_a_failed_write_writes_raise_or_return_as_defer_errors_says(tmp_pa
     assert bag.error is first.value
     assert 'disk full' in str(first.value)  # ENOSPC is named as such
     with pytest.raises(BagError) as again:
-        bag.write('/y', encode_float64(2.0), 11)
+        bag.write('/y', float64_cdr(2.0), 11)
     assert again.value is first.value
     bag.defer_errors = True
-    assert bag.write('/y', encode_float64(3.0), 12) is None
+    assert bag.write('/y', float64_cdr(3.0), 12) is None
     assert bag.error is first.value
 
 
@@ -132,7 +132,7 @@ def test_chunks_of_messages_at_time_zero_end_at_zero(tmp_path: Path) -> None:
     with BagWriter(tmp_path / 'bag', chunk_size=1, progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i in range(3):
-            bag.write('/y', encode_float64(float(i)), 0)
+            bag.write('/y', float64_cdr(float(i)), 0)
     with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -159,7 +159,7 @@ def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path
     with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for i, t in enumerate(times):
-            bag.write('/y', encode_float64(float(i)), t)
+            bag.write('/y', float64_cdr(float(i)), t)
     data = next((tmp_path / 'bag').glob('*.mcap')).read_bytes()
     pos, chunk, index = 8, None, None
     while pos < len(data) - 8:
@@ -189,8 +189,8 @@ def test_a_chunk_of_log_times_beyond_2_63_keeps_its_start_time(tmp_path: Path) -
     t0 = 2**63 + 5
     with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
-        bag.write('/y', encode_float64(1.0), t0)
-        bag.write('/y', encode_float64(2.0), t0 + 7)
+        bag.write('/y', float64_cdr(1.0), t0)
+        bag.write('/y', float64_cdr(2.0), t0 + 7)
     with open(next((tmp_path / 'bag').glob('*.mcap')), 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None

@@ -25,14 +25,16 @@ WRITTEN = CHUNKS * PER_CHUNK + 1234  # the last 1234 sit in the open chunk when 
 CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, sys.argv[2])
-    from ude_piezo_control.bag.cdr import encode_float64
+    from ude_piezo_control.bag.cdr import typestore
     from ude_piezo_control.bag.writer import BagWriter
     writer = BagWriter(sys.argv[1], flush_interval_s=None)  # chunks by size only
     writer.add_topic('/plant/y', 'std_msgs/msg/Float64')
     writer.add_topic('/idle', 'std_msgs/msg/Float64')
     writer.write_run_info({'sample_period_s': 1e-4}, '0.1.0')
+    store, float64 = typestore(), 'std_msgs/msg/Float64'
     for i in range(int(sys.argv[3])):
-        writer.write('/plant/y', encode_float64(float(i)), 1_000 + 100 * i, 900 + 100 * i)
+        y = bytes(store.serialize_cdr(store.types[float64](data=float(i)), float64))
+        writer.write('/plant/y', y, 1_000 + 100 * i, 900 + 100 * i)
     writer.checkpoint()
     print('written', flush=True)
     sys.stdin.read()  # block until killed; the writer is never closed

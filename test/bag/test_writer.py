@@ -21,11 +21,11 @@ from bag_samples import (
     START_NS,
     U_TOPIC,
     Y_TOPIC,
+    float64_cdr,
     write_sample_bag,
     y_value,
 )
 
-from ude_piezo_control.bag.cdr import encode_float64
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.writer import BagWriter, offered_qos, qos_text
 
@@ -238,7 +238,7 @@ def test_custom_qos_reaches_rosbags(tmp_path: Path) -> None:
 
     with BagWriter(tmp_path / 'q') as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64', offered_qos(1, 'best_effort'))
-        bag.write('/y', encode_float64(2.0), 5)
+        bag.write('/y', float64_cdr(2.0), 5)
     with Reader(tmp_path / 'q') as reader:
         qos = reader.connections[0].ext.offered_qos_profiles[0]
         assert (qos.reliability.name, qos.depth) == ('BEST_EFFORT', 1)
@@ -290,17 +290,17 @@ def test_a_chunk_closes_after_flush_interval_s(tmp_path: Path) -> None:
     path = tmp_path / 'f' / 'f_0.mcap'
     bag = BagWriter(tmp_path / 'f', flush_interval_s=0.2, progress_interval_s=None)
     bag.add_topic('/y', 'std_msgs/msg/Float64')
-    bag.write('/y', encode_float64(1.0), 10)
-    bag.write('/y', encode_float64(2.0), 20)
+    bag.write('/y', float64_cdr(1.0), 10)
+    bag.write('/y', float64_cdr(2.0), 20)
     assert messages_on_disk(path) == 0  # the open chunk is held in memory
     time.sleep(0.25)
     bag.flush_if_due()  # the recorder's timer calls this
     assert messages_on_disk(path) == 2
-    bag.write('/y', encode_float64(3.0), 30)
+    bag.write('/y', float64_cdr(3.0), 30)
     bag.flush_if_due()
     assert messages_on_disk(path) == 2  # a new chunk, not old enough yet
     time.sleep(0.25)
-    bag.write('/y', encode_float64(4.0), 40)  # every write checks the age too
+    bag.write('/y', float64_cdr(4.0), 40)  # every write checks the age too
     assert messages_on_disk(path) == 4
     bag.close()
     assert messages_on_disk(path) == 4
@@ -331,7 +331,7 @@ def test_batch_writes_give_the_same_file_as_single_writes(tmp_path: Path) -> Non
     with BagWriter(tmp_path / 'a', **kw) as bag:  # type: ignore[arg-type]
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for v, t in zip(values, times):
-            bag.write('/y', encode_float64(float(v)), int(t), int(t) - 5)
+            bag.write('/y', float64_cdr(float(v)), int(t), int(t) - 5)
     with BagWriter(tmp_path / 'b', **kw) as bag:  # type: ignore[arg-type]
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         bag.write_float64_values('/y', values[:777], times[:777], times[:777] - 5)
@@ -349,15 +349,15 @@ def test_writer_refuses_misuse(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match='already registered'):
             bag.add_topic('/y', 'std_msgs/msg/Float64')
         with pytest.raises(ValueError, match="'/nope' is not registered"):
-            bag.write('/nope', encode_float64(1.0), 1)
+            bag.write('/nope', float64_cdr(1.0), 1)
         with pytest.raises(ValueError, match='uint64'):
-            bag.write('/y', encode_float64(1.0), -1)
+            bag.write('/y', float64_cdr(1.0), -1)
         with pytest.raises(ValueError, match='reserved'):
             bag.add_metadata('rosbag2', {})
-        bag.write('/y', encode_float64(1.0), 1)
+        bag.write('/y', float64_cdr(1.0), 1)
         assert bag.counts == {'/y': 1}
     with pytest.raises(ValueError, match='closed'):
-        bag.write('/y', encode_float64(1.0), 2)
+        bag.write('/y', float64_cdr(1.0), 2)
     assert not (tmp_path / 'w' / 'w_0.mcap.progress.json').exists()
 
 
@@ -368,7 +368,7 @@ def test_messages_out_of_order_are_indexed_in_time_order(tmp_path: Path) -> None
     with BagWriter(tmp_path / 'o') as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         for t in times:
-            bag.write('/y', encode_float64(t / 10), t)
+            bag.write('/y', float64_cdr(t / 10), t)
     got = _rosbags_values(tmp_path / 'o')['/y']
     assert got == [(10, 1.0), (20, 2.0), (30, 3.0), (40, 4.0), (50, 5.0)]
     back = read_bag(tmp_path / 'o')['/y']

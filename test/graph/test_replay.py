@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ude_piezo_control.bag.cdr import encode_float64
+from ude_piezo_control.bag.cdr import FLOAT64, typestore
 from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.bag.writer import BagWriter
 from ude_piezo_control.config import build_config
@@ -149,6 +149,7 @@ def write_our_bag(
     ``gap_ns`` is added to the log times of all samples but the first, ``last_gap_ns`` to the
     last one's.
     """
+    store = typestore()
     with BagWriter(path) as bag:
         for name in topics:
             bag.add_topic(name, 'std_msgs/msg/Float64')
@@ -160,7 +161,8 @@ def write_our_bag(
                 + (last_gap_ns if k == n - 1 else 0)
             )
             for j, name in enumerate(topics):
-                bag.write(name, encode_float64(value(k) + j), t, t)
+                y = store.serialize_cdr(store.types[FLOAT64](data=value(k) + j), FLOAT64)
+                bag.write(name, bytes(y), t, t)
     return path
 
 

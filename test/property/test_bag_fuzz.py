@@ -21,7 +21,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ude_piezo_control.bag.cdr import encode_clock_ns, encode_float64
+from ude_piezo_control.bag.cdr import CLOCK, FLOAT64, typestore
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag
 from ude_piezo_control.bag.writer import BagWriter
@@ -47,10 +47,15 @@ def write_ours(directory: Path) -> Path:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
         bag.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
         bag.write_run_info({'plant': {'gain': 1.5}}, '0.1.0')
+        store = typestore()
         for i in range(N):
             t = T0_NS + i * PERIOD_NS
-            bag.write('/clock', encode_clock_ns(t), t)
-            bag.write('/y', encode_float64(y_value(i)), t)
+            stamp = store.types['builtin_interfaces/msg/Time'](sec=t // 10**9, nanosec=t % 10**9)
+            bag.write(
+                '/clock', bytes(store.serialize_cdr(store.types[CLOCK](clock=stamp), CLOCK)), t
+            )
+            y = store.types[FLOAT64](data=y_value(i))
+            bag.write('/y', bytes(store.serialize_cdr(y, FLOAT64)), t)
     return next(directory.glob('*.mcap'))
 
 

@@ -1,10 +1,9 @@
-"""CDR payloads (bag/cdr.py) against rclpy's serializer, and on arbitrary bytes.
+"""Our CDR decoders (bag/cdr.py) on what rclpy's serializer (the rosidl C typesupport) writes,
+and on arbitrary bytes.
 
-Our encoders call rosbags' serializer, so they are checked against rclpy's
-(``rclpy.serialization.serialize_message``, the rosidl C typesupport: another implementation):
-every float64 and every int32/uint32 clock field is encoded exactly as rclpy does, decodes back
-bit for bit (by our decoder and by rosbags'), and arbitrary bytes give a value or a
-`CdrError`, never another exception.
+Every float64 and every int32/uint32 clock field serialised by rclpy decodes bit for bit
+(rosbags' serializer, which the recorder's payloads and the tests use, writes the same bytes),
+and arbitrary bytes give a value or a `CdrError`, never another exception.
 """
 
 from __future__ import annotations
@@ -37,55 +36,32 @@ def bits(x: float) -> bytes:
 
 
 @given(ANY_FLOAT)
-def test_float64_is_rclpy_cdr_and_round_trips(store, value: float) -> None:  # type: ignore
+def test_float64_from_rclpy_and_rosbags_decodes_bit_for_bit(store, value: float) -> None:  # type: ignore
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64
 
     theirs = bytes(serialize_message(Float64(data=value)))
-    ours = cdr.encode_float64(value)
-    assert ours == theirs
-    assert bits(cdr.decode_float64(ours)) == bits(value)
-    assert bits(store.deserialize_cdr(ours, 'std_msgs/msg/Float64').data) == bits(value)
+    assert bytes(store.serialize_cdr(store.types[cdr.FLOAT64](data=value), cdr.FLOAT64)) == theirs
+    assert bits(cdr.decode_float64(theirs)) == bits(value)
 
 
 @given(st.lists(ANY_FLOAT, max_size=20))
-def test_float64_many_equals_one_by_one(values: list[float]) -> None:
-    array = np.array(values, dtype=np.float64)
-    payloads = cdr.encode_float64_many(array)
-    assert payloads == [cdr.encode_float64(v) for v in values]
-    decoded = cdr.decode_float64_many(b''.join(payloads), len(values))
-    assert decoded.tobytes() == array.tobytes()
+def test_float64_many_equals_one_by_one(store, values: list[float]) -> None:  # type: ignore
+    payloads = [store.serialize_cdr(store.types[cdr.FLOAT64](data=v), cdr.FLOAT64) for v in values]
+    decoded = cdr.decode_float64_many(b''.join(bytes(p) for p in payloads), len(values))
+    assert decoded.tobytes() == np.array(values, dtype=np.float64).tobytes()
 
 
 @given(INT32, UINT32)
-def test_clock_is_rclpy_cdr_and_round_trips(sec: int, nanosec: int) -> None:
+def test_clock_from_rclpy_decodes(sec: int, nanosec: int) -> None:
     from builtin_interfaces.msg import Time
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
 
     theirs = bytes(serialize_message(Clock(clock=Time(sec=sec, nanosec=nanosec))))
-    assert cdr.encode_clock(sec, nanosec) == theirs
     assert cdr.decode_clock(theirs) == (sec, nanosec)
-
-
-@given(st.integers(-(2**80), 2**80), st.integers(-(2**40), 2**40))
-def test_clock_out_of_range_is_a_cdr_error(sec: int, nanosec: int) -> None:
-    valid = -(2**31) <= sec < 2**31 and 0 <= nanosec < 2**32
-    if valid:
-        assert len(cdr.encode_clock(sec, nanosec)) == cdr.CLOCK_SIZE
-    else:
-        with pytest.raises(CdrError):
-            cdr.encode_clock(sec, nanosec)
-
-
-@given(st.integers(-(2**70), 2**70))
-def test_clock_ns_splits_like_ros_or_refuses(time_ns: int) -> None:
-    sec, nanosec = time_ns // 10**9, time_ns % 10**9  # floor seconds, 0 <= nanosec < 1e9
-    if -(2**31) <= sec < 2**31:
-        assert cdr.decode_clock(cdr.encode_clock_ns(time_ns)) == (sec, nanosec)
-    else:
-        with pytest.raises(CdrError):
-            cdr.encode_clock_ns(time_ns)
+    rows = np.frombuffer(theirs, np.uint8).reshape(1, 12)
+    assert cdr.decode_rows(rows, cdr.CLOCK).tolist() == [sec * 1_000_000_000 + nanosec]
 
 
 @given(st.binary(max_size=24), st.sampled_from([bytes, bytearray, memoryview]))

@@ -20,7 +20,7 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
-from ude_piezo_control.bag.cdr import encode_float64
+from ude_piezo_control.bag.cdr import FLOAT64, typestore
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag, resolve_bag_files
 from ude_piezo_control.bag.writer import BagWriter
@@ -65,8 +65,10 @@ def bag() -> Iterator[Bag]:
     try:
         with BagWriter(root / 'bag', progress_interval_s=None) as w:
             w.add_topic('/y', 'std_msgs/msg/Float64')
+            store = typestore()
             for i in range(N):
-                w.write('/y', encode_float64(float(i)), 1000 + i)
+                y = store.serialize_cdr(store.types[FLOAT64](data=float(i)), FLOAT64)
+                w.write('/y', bytes(y), 1000 + i)
         yield Bag(root / 'bag')
     finally:
         shutil.rmtree(root, ignore_errors=True)

@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
-from .cdr import encode_float64, typestore
+from .cdr import FLOAT64, typestore
 from .errors import BagError
 
 __all__ = [
@@ -377,8 +377,10 @@ class BagWriter:
             if publish_time_ns is None
             else self._times(topic, 'publish_time_ns', publish_time_ns, n)
         )
+        store = typestore()
+        message, serialize = store.types[FLOAT64], store.serialize_cdr
         for v, t, p in zip(flat.tolist(), log, pub):
-            self.write(topic, encode_float64(v), t, p)
+            self.write(topic, bytes(serialize(message(data=v), FLOAT64)), t, p)
 
     def flush_if_due(self) -> None:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""

@@ -58,7 +58,6 @@ from rclpy.node import Node
 from rclpy.qos import QoSReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
-from ..bag.cdr import encode_clock_ns
 from .common import LOOP_QOS_DEPTH, loop_qos
 from .recorder_node import message_class
 
@@ -531,7 +530,9 @@ class ReplayNode(Node):
             return
         if self._room(d, self._clock_pub, 1):
             assert self._clock_pub is not None
-            self._clock_pub.publish(encode_clock_ns(max(0, t_ns - self._t0_log)))
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(max(0, t_ns - self._t0_log), 10**9)
+            self._clock_pub.publish(msg)
             self._clock_last = t_ns
             d.published += 1
 
