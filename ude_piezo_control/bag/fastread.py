@@ -20,11 +20,11 @@ saying what; the reader reports it as a `BagError` naming the file.
 
 from __future__ import annotations
 
+import io
 import struct
-import zlib
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, BinaryIO, Callable, Iterator, Mapping, Sequence
+from typing import Any, BinaryIO, Iterator, Mapping, Sequence
 
 import numpy as np
 from mcap.opcode import Opcode
@@ -49,8 +49,6 @@ __all__ = [
 _MESSAGE_FIXED = 22
 _HEAD = struct.Struct('<BQ')  # opcode, record length
 _FOOTER = struct.Struct('<BQQQI')  # opcode, length, summary start, summary offset start, crc
-_CHUNK_FIXED = struct.Struct('<QQQII')  # start, end, uncompressed size, crc, compression length
-_U64 = struct.Struct('<Q')
 # Message records looked at one by one before a run is tried: a period of up to half this many
 # records (7 topics interleaved with different payload sizes: period 7) is recognised.
 _WINDOW = 32
@@ -146,45 +144,22 @@ def _message_dtype(payload_size: int) -> np.dtype[Any]:
     return np.dtype([*fields, ('log', '<u8'), ('pub', '<u8'), ('data', 'u1', (payload_size,))])
 
 
-def _decompressor(compression: str) -> Callable[[bytes, int], bytes] | None:
-    if compression == '':
-        return None
-    if compression == 'zstd':
-        import zstandard
-
-        return lambda data, size: zstandard.decompress(data, size)
-    if compression == 'lz4':
-        try:
-            import lz4.frame
-        except ImportError:
-            raise McapFormatError('lz4 chunk and no lz4 package') from None
-        return lambda data, size: lz4.frame.decompress(data)
-    raise McapFormatError(f'chunk compression {compression!r} is not supported')
-
-
 def chunk_records(handle: BinaryIO, start: int, length: int) -> bytes:
-    """The (decompressed, CRC-checked) records of the chunk record at ``start``."""
+    """The records of the chunk record at ``start``, decompressed and CRC-checked by mcap."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+    from mcap.stream_reader import get_chunk_data_stream
+
     handle.seek(start + _HEAD.size)
-    raw = handle.read(length)
-    _, _, size, crc, name_length = _CHUNK_FIXED.unpack_from(raw)
-    pos = _CHUNK_FIXED.size
-    if pos + name_length + _U64.size > length:
-        raise McapFormatError(f'chunk at {start}: compression name runs past the chunk')
-    compression = raw[pos : pos + name_length].decode('utf-8')
-    pos += name_length
-    (data_length,) = _U64.unpack_from(raw, pos)
-    pos += _U64.size
-    if pos + data_length != length:
-        raise McapFormatError(f'chunk at {start}: records do not fill the chunk record')
-    decompress = _decompressor(compression)
-    data = raw[pos:] if decompress is None else decompress(raw[pos:], size)
-    if len(data) != size:
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(handle.read(length))))
+    if chunk.compression not in ('', 'zstd', 'lz4'):  # mcap would take it as uncompressed
+        raise McapFormatError(f'chunk at {start}: compression {chunk.compression!r} unsupported')
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    if size != chunk.uncompressed_size:
         raise McapFormatError(
-            f'chunk at {start}: {len(data)} bytes of records, header says {size}'
+            f'chunk at {start}: {size} bytes of records, header says {chunk.uncompressed_size}'
         )
-    if crc != 0 and zlib.crc32(data) != crc:
-        raise McapFormatError(f'chunk at {start}: CRC mismatch')
-    return data
+    return bytes(stream.read(size))
 
 
 def _period(lengths: Sequence[int]) -> int:
