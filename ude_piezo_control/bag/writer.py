@@ -1,27 +1,17 @@
-"""Write rosbag2 bag directories (one MCAP file plus ``metadata.yaml``) through the libraries.
+"""Write rosbag2 bag directories: ``<dir>/<dir>_0.mcap`` (profile ros2, ros2msg schemas, cdr
+channels), ``metadata.yaml`` (version 9, on close) and, while writing, the message counts in
+``<dir>_0.mcap.progress.json`` (for `recover`'s loss report).
 
-Layout (``<dir>`` = the directory's name)::
+Records are written by ``mcap.writer.Writer``; schema texts and RIHS01 hashes come from
+``rosbags.typesys``, QoS profiles are rosbags' ``Qos`` dumped by ``dump_qos_v9``.  Not
+``rosbags.rosbag2.Writer``: it writes metadata records only on close (the run info would not
+survive a SIGKILL), publish time = log time, no type hashes or chunk CRCs, and fixed 1 MiB chunks.
 
-    <dir>/<dir>_0.mcap                  profile ros2, ros2msg schemas, cdr channels
-    <dir>/metadata.yaml                 rosbag2_bagfile_information, version 9 (on close)
-    <dir>/<dir>_0.mcap.progress.json    message counts while writing; removed on close
-
-The records are written by ``mcap.writer.Writer``; schema texts and RIHS01 type hashes come from
-``rosbags.typesys`` (``generate_msgdef``, ``hash_rihs01`` of the Jazzy store), QoS profiles are
-``rosbags.interfaces.Qos`` dumped by rosbags' ``dump_qos_v9``.  Why not ``rosbags.rosbag2.Writer``
-(which would need no code of ours at all): its MCAP storage writes metadata records only in
-``close()``, so the run info would not survive a SIGKILL; it writes ``publish_time = log_time``,
-no ``topic_type_hash`` channel metadata, no chunk CRCs, and closes chunks at a fixed 1 MiB.  With
-``mcap``'s Writer the run info is a metadata record written and flushed when the bag opens.
-
-What is ours: the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.
-Messages of the open chunk are held here and handed to mcap when the chunk closes, sorted by log
-time if they arrived out of order (so that mcap's message indexes are sorted, as the MCAP spec's
-indexed readers expect).  A chunk closes when its message records reach ``chunk_size`` bytes
-(768 KiB, rosbag2's default) or ``flush_interval_s`` after the chunk's first message, whichever
-comes first; so a SIGKILL loses at most the open chunk: at most ``chunk_size`` bytes of message
-records and at most ``flush_interval_s`` of recording (see `ude_piezo_control.bag.recover`).
-Schemas and channels sit in the first chunk (mcap's Writer puts them into the open chunk).
+Ours: the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.  The open
+chunk's messages are held here and handed to mcap, sorted by log time, when the chunk closes: at
+``chunk_size`` bytes of message records (768 KiB, rosbag2's default) or ``flush_interval_s`` after
+its first message.  A SIGKILL so loses at most the open chunk.  Schemas and channels sit in the
+first chunk (mcap's Writer puts them into the open chunk).
 """
 
 from __future__ import annotations
@@ -42,17 +32,7 @@ from numpy.typing import ArrayLike
 from .cdr import FLOAT64, typestore
 from .errors import BagError
 
-__all__ = [
-    'BagWriter',
-    'DEFAULT_CHUNK_SIZE',
-    'PARAMETERS_METADATA',
-    'PROGRESS_SUFFIX',
-    'VERSION_METADATA',
-    'bag_file_name',
-    'offered_qos',
-    'qos_text',
-    'write_metadata_yaml',
-]
+__all__ = ['BagWriter', 'bag_file_name', 'offered_qos', 'qos_text', 'write_metadata_yaml']
 
 DEFAULT_CHUNK_SIZE = 768 * 1024
 PARAMETERS_METADATA = 'ude_piezo_control.parameters'
@@ -77,17 +57,15 @@ def offered_qos(
     lease); policies by the names rosbag2 writes (``reliable``, ``best_effort``, ...)."""
     from rosbags import interfaces as i
 
-    infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
-
     def policy(kind: Any, field: str, name: str) -> Any:
-        try:
-            return kind[name.upper()]
-        except KeyError:
+        if name.upper() not in kind.__members__:
             known = ', '.join(m.lower() for m in kind.__members__)
-            raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}') from None
+            raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}')
+        return kind[name.upper()]
 
     if depth < 0:
         raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
+    infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
     return i.Qos(
         policy(i.QosHistory, 'history', history),
         int(depth),
@@ -145,31 +123,14 @@ def _jsonable(value: Any) -> Any:
 class BagWriter:
     """Context manager writing one rosbag2 (MCAP storage) bag directory.
 
-    Parameters
-    ----------
-    directory : str or Path
-        Bag directory; created if missing.  It must not already hold the bag file or a
-        ``metadata.yaml``.
-    chunk_size : int
-        Bytes of message records at which a chunk is closed (rosbag2: 768 KiB).
-    compression : {None, 'zstd'}
-        Chunk compression; rosbag2's default is none.
-    custom_data : mapping of str to str, optional
-        ``custom_data`` of ``metadata.yaml``.
-    file_name : str, optional
-        Name of the MCAP file inside ``directory``; default ``<dir>_0.mcap``.
-    write_metadata_yaml : bool
-        Write ``metadata.yaml`` on close (False leaves a bare, finished ``.mcap`` file).
-    progress_interval_s : float or None
-        How often (at most) the per-topic message counts go to the progress file, so that
-        `recover` can tell how many messages a killed writer lost; None disables it.
-    listed_file_name : str, optional
-        File name to list in ``metadata.yaml`` when the file is renamed after closing (as
-        `recover` does); default the real name.
-    flush_interval_s : float or None
-        Close the open chunk this long after its first message even if it is small (checked
-        on `write` and `flush_if_due`); None: only by size.
-
+    ``directory`` is created if missing and must not hold the bag file or a ``metadata.yaml``.
+    ``compression``: None (rosbag2's default) or ``'zstd'``.  ``file_name`` (default
+    ``<dir>_0.mcap``) and ``listed_file_name`` (the name ``metadata.yaml`` lists, default the
+    real one; `recover` renames its output) name the file; ``write_metadata_yaml=False`` leaves
+    a bare, finished ``.mcap``.  The progress file is written at most every
+    ``progress_interval_s`` (None: never); a chunk closes at ``chunk_size`` bytes of message
+    records or ``flush_interval_s`` after its first message (checked on `write` and
+    `flush_if_due`; None: by size only).
     """
 
     def __init__(
@@ -178,7 +139,6 @@ class BagWriter:
         *,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str | None = None,
-        custom_data: Mapping[str, str] | None = None,
         file_name: str | None = None,
         write_metadata_yaml: bool = True,
         progress_interval_s: float | None = 0.5,
@@ -197,27 +157,27 @@ class BagWriter:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / (file_name or bag_file_name(self.directory))
-        self.metadata_path = self.directory / 'metadata.yaml'
         self.progress_path = self.path.with_name(self.path.name + PROGRESS_SUFFIX)
         self._listed_name = listed_file_name or self.path.name
-        if write_metadata_yaml and self.metadata_path.exists():
-            raise BagError(self.metadata_path, 'already exists; refusing to overwrite a bag')
+        self._write_yaml = write_metadata_yaml
+        if write_metadata_yaml and (self.directory / 'metadata.yaml').exists():
+            raise BagError(
+                self.directory / 'metadata.yaml', 'already exists; refusing to overwrite a bag'
+            )
         try:
             self._file = open(self.path, 'xb')
         except FileExistsError:
             raise BagError(self.path, 'already exists; refusing to overwrite a bag') from None
-        self.custom_data: dict[str, str] = dict(custom_data or {})
-        self._write_yaml = write_metadata_yaml
+        self.custom_data: dict[str, str] = {}  # of metadata.yaml
         self._chunk_size = int(chunk_size)
         self._progress_ns = None if progress_interval_s is None else int(progress_interval_s * 1e9)
         self._flush_ns = None if flush_interval_s is None else int(flush_interval_s * 1e9)
         #: The first write error (a `BagError` naming the bag); nothing is written after it.
         self.error: BagError | None = None
-        #: When True, `write` after a failed write returns instead of raising, so that a
-        #: subscription callback does not die mid-sample; whoever runs the recorder checks
-        #: `error` (the graph runner does, between spins).
+        #: When True, `write` after a failed write returns instead of raising (a subscription
+        #: callback must not die mid-sample); whoever runs the recorder checks `error`.
         self.defer_errors = False
-        self._closed = False
+        self.closed = False
         self._info: dict[str, Any] | None = None
         self._topics: dict[str, _Topic] = {}
         self._lookup = self._topics  # emptied on close
@@ -225,9 +185,8 @@ class BagWriter:
         self._pending: list[tuple[int, int, int, int, bytes]] = []
         self._pending_bytes = 0
         self._in_order = True
-        self._last_log = -1
-        self._start = self._end = -1
-        self._flush_due = self._progress_due = self._next_due = _U64  # monotonic ns
+        self._last_log = self._start = self._end = -1
+        self._flush_due = self._progress_due = _U64  # monotonic ns
         self._mcap = Writer(
             self._file,
             chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
@@ -261,9 +220,8 @@ class BagWriter:
 
         ``type_name`` is ``pkg/msg/Name`` (or ``pkg/Name``); ``qos`` one rosbags ``Qos``, a
         sequence of them, or an ``offered_qos_profiles`` string (default `offered_qos` ()).
-        The schema text and RIHS01 hash default to rosbags' ``generate_msgdef`` and
-        ``hash_rihs01`` (Jazzy store); a type not in the store needs ``definition`` (its hash
-        is then ``''`` unless given).  ValueError for a second registration or a closed writer.
+        Schema text and RIHS01 hash default to rosbags' (Jazzy store); a type not in the store
+        needs ``definition`` (its hash is then ``''`` unless given).
         """
         self._check_open()
         if not name:
@@ -282,11 +240,10 @@ class BagWriter:
             raise ValueError(f"type {full!r} is not in rosbags' Jazzy store; give its definition")
         if full not in self._schemas:
             if definition is None:
-                definition, definition_encoding = store.generate_msgdef(full, ros_version=2)
+                definition = str(store.generate_msgdef(full, ros_version=2)[0])
                 definition_encoding = 'ros2msg'
-            data = definition.encode('utf-8')
             self._schemas[full] = self._io(
-                self._mcap.register_schema, full, definition_encoding, data
+                self._mcap.register_schema, full, definition_encoding, definition.encode()
             )
         digest = type_description_hash
         if digest is None:
@@ -307,11 +264,9 @@ class BagWriter:
         self._io(self._file.flush)  # in the file now: it survives a SIGKILL
 
     def write_run_info(self, parameters: Mapping[str, Any], package_version: str) -> None:
-        """Store the run's parameters (JSON per key, numpy accepted) and the package version.
-
-        Metadata records `PARAMETERS_METADATA` and `VERSION_METADATA`, in the file when this
-        returns (they survive a SIGKILL); the version also goes into ``custom_data``.
-        """
+        """Store the run's parameters (JSON per key, numpy accepted) and the package version as
+        the metadata records `PARAMETERS_METADATA` and `VERSION_METADATA`, in the file when this
+        returns (they survive a SIGKILL); the version also goes into ``custom_data``."""
         entries = {
             str(k): json.dumps(v, sort_keys=True, default=_jsonable) for k, v in parameters.items()
         }
@@ -326,7 +281,7 @@ class BagWriter:
         log_time_ns: int,
         publish_time_ns: int | None = None,
     ) -> None:
-        """Append one message: its CDR bytes unchanged, receive and send times in ns (uint64).
+        """Append one message: its CDR bytes, receive and send times in ns (uint64).
 
         ValueError for an unknown topic, a closed writer or a time outside uint64; `BagError`
         if writing failed now or before (unless `defer_errors`).
@@ -352,13 +307,12 @@ class BagWriter:
         now = time.monotonic_ns()
         if not self._pending and self._flush_ns is not None:
             self._flush_due = now + self._flush_ns
-            self._next_due = min(self._flush_due, self._progress_due)
         self._pending.append((log_time_ns, topic_.id, pub, topic_.count & 0xFFFFFFFF, payload))
         topic_.count += 1
         self._pending_bytes += _MESSAGE_OVERHEAD + len(payload)
         if self._pending_bytes >= self._chunk_size:
             self._deferred(self._close_chunk)
-        elif now >= self._next_due:
+        elif now >= self._flush_due or now >= self._progress_due:
             self._deferred(self.flush_if_due)
 
     def write_float64_values(
@@ -370,12 +324,11 @@ class BagWriter:
     ) -> None:
         """`write` of ``std_msgs/msg/Float64`` messages given as numbers and integer ns times."""
         flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
-        n = flat.size
-        log = self._times(topic, 'log_time_ns', log_time_ns, n)
+        log = self._times(topic, 'log_time_ns', log_time_ns, flat.size)
         pub = (
             log
             if publish_time_ns is None
-            else self._times(topic, 'publish_time_ns', publish_time_ns, n)
+            else self._times(topic, 'publish_time_ns', publish_time_ns, flat.size)
         )
         store = typestore()
         message, serialize = store.types[FLOAT64], store.serialize_cdr
@@ -411,17 +364,12 @@ class BagWriter:
         """Messages written so far, all topics."""
         return sum(t.count for t in self._topics.values())
 
-    @property
-    def closed(self) -> bool:
-        """Whether `close` has run."""
-        return self._closed
-
     def close(self) -> None:
         """Write the last chunk, the ``rosbag2`` record, summary and footer, ``metadata.yaml``.
 
         Idempotent.  After a write error only the file is closed (left for `recover`).
         """
-        if self._closed:
+        if self.closed:
             return
         try:
             if self.error is None:
@@ -433,7 +381,7 @@ class BagWriter:
                 self._io(self._file.flush)
                 self._io(os.fsync, self._file.fileno())
         finally:
-            self._closed, self._lookup = True, {}
+            self.closed, self._lookup = True, {}
             try:
                 self._file.close()
             except OSError:  # the buffer after a write error: the file is left for `recover`
@@ -452,11 +400,11 @@ class BagWriter:
         return self._info
 
     def _check_open(self) -> None:
-        if self._closed:
+        if self.closed:
             raise ValueError(f'{self.path}: bag writer is closed')
 
     def _unknown(self, topic: str) -> ValueError:
-        if self._closed:
+        if self.closed:
             return ValueError(f'{self.path}: bag writer is closed')
         known = ', '.join(sorted(self._topics)) or 'none'
         return ValueError(f'topic {topic!r} is not registered (registered: {known})')
@@ -479,7 +427,17 @@ class BagWriter:
         try:
             return action(*args)
         except OSError as exc:
-            self.error = self._write_failure(exc)
+            displacement = self._topics.get('/displacement')
+            held = f'{self.message_count} messages' + (
+                f' ({displacement.count} samples)' if displacement is not None else ''
+            )
+            self.error = BagError(
+                self.directory,
+                f'{"disk full" if exc.errno == errno.ENOSPC else "write failed"} after {held}: '
+                f'{exc.strerror or exc}; the bag is unfinished: `ude-piezo bag recover '
+                f'{self.directory}` (where there is room: copy the directory first) rescues '
+                'every complete chunk',
+            )
             raise self.error from None
 
     def _deferred(self, action: Any) -> None:
@@ -488,20 +446,6 @@ class BagWriter:
         except BagError:
             if not self.defer_errors:
                 raise
-
-    def _write_failure(self, exc: OSError) -> BagError:
-        """One line for a failed write: the bag, what it holds, and what to do next."""
-        displacement = self._topics.get('/displacement')
-        what = 'disk full' if exc.errno == errno.ENOSPC else 'write failed'
-        held = f'{self.message_count} messages' + (
-            f' ({displacement.count} samples)' if displacement is not None else ''
-        )
-        return BagError(
-            self.directory,
-            f'{what} after {held}: {exc.strerror or exc}; the bag is '
-            f'unfinished: `ude-piezo bag recover {self.directory}` (where there is '
-            'room: copy the directory first) rescues every complete chunk',
-        )
 
     def _close_chunk(self) -> None:
         """Hand the open chunk's messages (sorted by log time) to mcap and write the chunk."""
@@ -516,14 +460,20 @@ class BagWriter:
             self._start = first if self._start < 0 else min(self._start, first)
             self._end = max(self._end, last)
             self._pending, self._pending_bytes, self._in_order = [], 0, True
-            self._flush_due = self._next_due = _U64
+            self._flush_due = _U64
             self._io(self._mcap.flush)
         self._write_progress()
 
     def _bag_information(self) -> dict[str, Any]:
         start, end = (self._start, self._end) if self._end >= 0 else (0, 0)
-        count = self.message_count
-        name = self._listed_name
+        count, name = self.message_count, self._listed_name
+
+        def span() -> dict[str, Any]:  # fresh dicts: no YAML anchors
+            return {
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'duration': {'nanoseconds': end - start},
+            }
+
         topics = [
             {
                 'topic_metadata': {
@@ -537,13 +487,6 @@ class BagWriter:
             }
             for t in self._topics.values()
         ]
-
-        def span() -> dict[str, Any]:  # fresh dicts: no YAML anchors
-            return {
-                'starting_time': {'nanoseconds_since_epoch': start},
-                'duration': {'nanoseconds': end - start},
-            }
-
         return {
             'version': 9,
             'storage_identifier': 'mcap',
@@ -559,16 +502,12 @@ class BagWriter:
         }
 
     def _write_progress(self, now: int | None = None) -> None:
-        if self._progress_ns is None or self._closed:
+        if self._progress_ns is None or self.closed:
             return
         now = time.monotonic_ns() if now is None else now
         self._progress_due = now + self._progress_ns
-        self._next_due = min(self._progress_due, self._flush_due if self._pending else _U64)
-        state = {
-            'file': self.path.name,
-            'message_counts': self.counts,
-            'bytes_flushed': self._file.tell(),
-        }
+        state: dict[str, Any] = {'file': self.path.name, 'message_counts': self.counts}
+        state['bytes_flushed'] = self._file.tell()
         tmp = self.progress_path.with_name('.' + self.progress_path.name + '.tmp')
         try:
             tmp.write_text(json.dumps(state), encoding='utf-8')
