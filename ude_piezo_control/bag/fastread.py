@@ -1,34 +1,30 @@
-"""MCAP records parsed with numpy: the framing that `read_bag` and `recover` walk, and the
-message records of a chunk cut out without a Python step per message.
+"""MCAP records parsed with numpy: the top-level framing that `read_bag` and `recover` walk
+(`records`, `footer`), and `Collector.scan`, which cuts the message records out of a chunk
+without a Python step per message.
 
-`records` frames the top-level records of a file by their lengths, `footer` finds the footer,
-`chunk_records` decompresses a chunk (zstd, lz4) and checks its CRC, and `Collector.scan` cuts
-the message records out of a chunk's records:
-
-- a run of message records whose lengths repeat with a short period (one 43-byte record per
-  message when every payload is 12 bytes, as `BagWriter` writes a loop run) is verified and read
-  through a strided structured view;
-- anything else (messages of irregular sizes, records of other kinds) is walked record by
-  record, the message records being gathered with numpy afterwards; schema, channel and unknown
-  records are skipped by their length (the summary lists every channel).
-
-Every message is kept, in record order per channel, as `Piece` arrays.  Whatever is not a
-well-formed record (unknown compression, CRC mismatch, a record running past its chunk, a
-message of a channel the summary does not list, a time >= 2**63, ...) raises `McapFormatError`
-saying what; the reader reports it as a `BagError` naming the file.
+A run of message records whose lengths repeat with a short period (one 43-byte record per message
+when every payload is 12 bytes, as a loop run is recorded) is verified and read through a strided
+structured view; anything else is walked record by record and the messages gathered with numpy
+afterwards (schema, channel and unknown records are skipped by their length).  Messages are kept
+per channel in record order, as `Piece` arrays.  What is not well-formed (a record running past
+its chunk, a channel the summary does not list, a time >= 2**63, ...) raises `McapFormatError`.
 """
 
 from __future__ import annotations
 
 import io
 import struct
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any, BinaryIO, Iterator, Mapping, Sequence
 
 import numpy as np
 from mcap.opcode import Opcode
 from numpy.typing import NDArray
+
+from .errors import BagError
 
 OP_CHUNK, OP_MESSAGE = int(Opcode.CHUNK), int(Opcode.MESSAGE)
 OP_FOOTER, OP_DATA_END = int(Opcode.FOOTER), int(Opcode.DATA_END)
@@ -36,13 +32,12 @@ MAGIC = b'\x89MCAP0\r\n'
 
 __all__ = [
     'Collector',
-    'MAGIC',
     'McapFormatError',
     'Piece',
     'chunk_records',
     'footer',
+    'open_mcap',
     'records',
-    'rows_to_bytes',
 ]
 
 # opcode, length | channel id, sequence, log time, publish time: the fixed part of a message
@@ -61,17 +56,8 @@ class McapFormatError(ValueError):
 
 @dataclass
 class Piece:
-    """Consecutive messages of one channel (record order).
-
-    Attributes
-    ----------
-    log, pub : ndarray of uint64
-        Log and publish times, ns (all < 2**63).
-    rows : ndarray of uint8, shape (n, size), or None
-        The payloads when they all have the same size.
-    blobs : list of bytes or None
-        The payloads otherwise.
-    """
+    """Consecutive messages of one channel: log and publish times (uint64 ns, < 2**63), the
+    payloads as the rows of an (n, size) uint8 array when all have one size, else as ``blobs``."""
 
     log: NDArray[np.uint64]
     pub: NDArray[np.uint64]
@@ -95,6 +81,21 @@ def rows_to_bytes(rows: NDArray[np.uint8]) -> list[bytes]:
         return [b''] * count
     blob = rows.tobytes()
     return [blob[i : i + size] for i in range(0, count * size, size)]
+
+
+@contextmanager
+def open_mcap(path: Path) -> Iterator[tuple[BinaryIO, int]]:
+    """The file, open, and its size; BagError if it cannot be opened or is not MCAP."""
+    try:
+        handle = open(path, 'rb')
+    except OSError as exc:
+        raise BagError(path, f'cannot open ({exc.strerror})') from None
+    with handle:
+        size = handle.seek(0, 2)
+        handle.seek(0)
+        if handle.read(len(MAGIC)) != MAGIC:
+            raise BagError(path, 'is not an MCAP file (bad magic at the start)')
+        yield handle, size
 
 
 def footer(handle: BinaryIO, size: int) -> tuple[int, int] | None:

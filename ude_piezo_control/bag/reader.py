@@ -1,27 +1,22 @@
 """Read finished rosbag2 MCAP bags into numpy arrays, one set per topic.
 
-Accepts a bag directory (with ``metadata.yaml``, or holding exactly one ``.mcap`` file) or a bare
-``.mcap`` file, written by `BagWriter`, rosbag2, rosbags or mcap's Writer.  Unfinished files (no
-footer, as a SIGKILLed writer leaves them) are refused with a `BagError` pointing to `recover`.
-
-The summary (channels, statistics, metadata) is read with the ``mcap`` package, after the
-footer's summary CRC is checked (mcap does not check it); the data section is walked record by
-record with `fastread`, whose numpy parsing reads a 7e6-message loop run in about 1 s where
-mcap's ``iter_messages`` takes 50 s.  Each topic comes out in log-time order (a stable sort:
-same-time messages keep their file order; those of two channels of one topic, channel by
-channel).  Every damaged or unexpected record, and every error of the ``mcap`` package, is a
-`BagError` naming the file; so is a message count per channel other than the statistics
-record's (a damaged record length in a file without chunk CRCs would otherwise lose messages
-silently).
+A bag directory (``metadata.yaml``, or exactly one ``.mcap`` file) or a bare ``.mcap``, written
+by `BagWriter`, rosbag2, rosbags or mcap's Writer.  The summary (channels, statistics, metadata)
+is read by ``mcap`` after the footer's summary CRC is checked (mcap does not); the data section
+is walked by `fastread` (a 7e6-message loop run in about 1 s; mcap's ``iter_messages`` takes
+50 s).  Each topic comes out in log-time order (a stable sort).  An unfinished file (no footer,
+as a SIGKILLed writer leaves it), a damaged record, any error of ``mcap``, and a message count
+per channel other than the statistics record's are a `BagError` naming the file.
 """
 
 from __future__ import annotations
 
 import json
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import yaml
@@ -32,19 +27,9 @@ from .cdr import CLOCK, FLOAT64
 from .errors import BagError
 from .writer import PARAMETERS_METADATA, VERSION_METADATA
 
-__all__ = [
-    'BagContents',
-    'FLOAT64',
-    'CLOCK',
-    'ProgressCallback',
-    'TopicData',
-    'read_bag',
-    'resolve_bag_files',
-]
+__all__ = ['BagContents', 'CLOCK', 'FLOAT64', 'TopicData', 'read_bag', 'resolve_bag_files']
 
 ProgressCallback = Callable[[int, int], None]
-"""Called as ``progress(messages_read, messages_total)`` while reading."""
-
 _PROGRESS_EVERY = 16384
 _RECOVER_HINT = '`ude-piezo bag recover` rewrites the intact chunks'
 
@@ -77,10 +62,9 @@ class TopicData:
 
 @dataclass(frozen=True)
 class BagContents:
-    """Everything `read_bag` found: the path read, its MCAP files, the topics (in channel
-    order), every metadata record by name, the run's parameters and package version (from
-    `BagWriter.write_run_info`; empty / None if not recorded) and ``metadata.yaml``'s
-    ``rosbag2_bagfile_information`` (None without one)."""
+    """What `read_bag` found: the path, its MCAP files, the topics (in channel order), every
+    metadata record by name, the run info of `BagWriter.write_run_info` (empty / None if not
+    recorded) and ``metadata.yaml``'s ``rosbag2_bagfile_information`` (None without one)."""
 
     path: Path
     files: list[Path]
@@ -111,6 +95,9 @@ def _load_metadata_yaml(path: Path) -> dict[str, Any]:
     info = loaded.get('rosbag2_bagfile_information') if isinstance(loaded, dict) else None
     if not isinstance(info, dict):
         raise BagError(path, 'has no rosbag2_bagfile_information mapping')
+    storage = info.get('storage_identifier')
+    if storage != 'mcap':
+        raise BagError(path, f'storage_identifier is {storage!r}; only mcap bags are read')
     return info
 
 
@@ -126,57 +113,53 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
     if not path.is_dir():
         raise BagError(path, 'is neither a file nor a directory')
     meta = path / 'metadata.yaml'
-    if meta.is_file():
-        info = _load_metadata_yaml(meta)
-        storage = info.get('storage_identifier')
-        if storage != 'mcap':
-            raise BagError(meta, f'storage_identifier is {storage!r}; only mcap bags are read')
-        names = info.get('relative_file_paths')
-        if names is None or names == []:
-            raise BagError(meta, 'relative_file_paths is empty')
-        if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+    if not meta.is_file():
+        found = sorted(path.glob('*.mcap'))
+        if len(found) != 1:
+            raise BagError(path, f'has no metadata.yaml and {len(found)} .mcap files (need one)')
+        return found, None
+    info = _load_metadata_yaml(meta)
+    names = info.get('relative_file_paths')
+    if names is None or names == []:
+        raise BagError(meta, 'relative_file_paths is empty')
+    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+        raise BagError(
+            meta,
+            'relative_file_paths must be a list of file names, not '
+            f'{type(names).__name__} {str(names)[:60]!r}',
+        )
+    doubled = sorted({n for n in names if names.count(n) > 1})
+    if doubled:
+        raise BagError(
+            meta,
+            f'relative_file_paths lists {", ".join(doubled)} more than once (its messages '
+            'would be read twice)',
+        )
+    files = [path / n for n in names]
+    for f in files:
+        if not f.is_file():
+            raise BagError(f, 'listed in metadata.yaml but missing')
+    listed = {f.resolve() for f in files}
+    unlisted = sorted(f.name for f in path.glob('*.mcap') if f.resolve() not in listed)
+    if unlisted:
+        raise BagError(
+            meta,
+            f'does not list {", ".join(unlisted)}, which lies in the bag directory: add it to '
+            'relative_file_paths, or remove it, or read the .mcap file by name',
+        )
+    for key, kind in (
+        ('message_count', int),
+        ('topics_with_message_count', list),
+        ('version', int),
+    ):
+        value = info.get(key)
+        if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
             raise BagError(
                 meta,
-                'relative_file_paths must be a list of file names, not '
-                f'{type(names).__name__} {str(names)[:60]!r}',
+                f'{key} must be {"an integer" if kind is int else "a list"}'
+                f', not {type(value).__name__} {str(value)[:60]!r}',
             )
-        doubled = sorted({n for n in names if names.count(n) > 1})
-        if doubled:
-            raise BagError(
-                meta,
-                f'relative_file_paths lists {", ".join(doubled)} more than '
-                'once (its messages would be read twice)',
-            )
-        files = [path / n for n in names]
-        for f in files:
-            if not f.is_file():
-                raise BagError(f, 'listed in metadata.yaml but missing')
-        listed = {f.resolve() for f in files}
-        unlisted = sorted(f.name for f in path.glob('*.mcap') if f.resolve() not in listed)
-        if unlisted:
-            raise BagError(
-                meta,
-                f'does not list {", ".join(unlisted)}, which lies in the bag '
-                'directory: add it to relative_file_paths, or remove it, or read '
-                'the .mcap file by name',
-            )
-        for key, kind in (
-            ('message_count', int),
-            ('topics_with_message_count', list),
-            ('version', int),
-        ):
-            value = info.get(key)
-            if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
-                raise BagError(
-                    meta,
-                    f'{key} must be {"an integer" if kind is int else "a list"}'
-                    f', not {type(value).__name__} {str(value)[:60]!r}',
-                )
-        return files, info
-    found = sorted(path.glob('*.mcap'))
-    if len(found) != 1:
-        raise BagError(path, f'has no metadata.yaml and {len(found)} .mcap files (need one)')
-    return found, None
+    return files, info
 
 
 class _Topic:
@@ -188,7 +171,7 @@ class _Topic:
 
 
 class _Progress:
-    """Calls ``progress`` at every multiple of 16384 messages read, and at the end."""
+    """Calls ``progress(done, total)`` at every multiple of 16384 messages read, and at the end."""
 
     def __init__(self, callback: ProgressCallback | None, total_hint: int | None) -> None:
         self.callback, self.total_hint = callback, total_hint
@@ -217,22 +200,6 @@ def _parsing(path: Path) -> Iterator[None]:
         ) from None
 
 
-def _check_summary_crc(path: Path, handle: Any, summary_start: int, crc: int, size: int) -> None:
-    """The footer's summary CRC against the summary section (0: the writer wrote none).
-
-    It covers the summary section and the footer up to its summary_crc field; mcap's reader does
-    not check it, and a damaged Channel record there would rename a topic.
-    """
-    if crc == 0 or summary_start == 0:
-        return
-    import zlib
-
-    handle.seek(summary_start)
-    covered = handle.read(size - len(fastread.MAGIC) - 4 - summary_start)
-    if zlib.crc32(covered) != crc:
-        raise BagError(path, f'summary section fails its CRC (a damaged file); {_RECOVER_HINT}')
-
-
 def _read_file(
     path: Path,
     wanted: set[str] | None,
@@ -242,15 +209,7 @@ def _read_file(
 ) -> None:
     from mcap.reader import make_reader
 
-    try:
-        handle = open(path, 'rb')
-    except OSError as exc:
-        raise BagError(path, f'cannot open ({exc.strerror})') from None
-    with handle:
-        size = handle.seek(0, 2)
-        handle.seek(0)
-        if handle.read(len(fastread.MAGIC)) != fastread.MAGIC:
-            raise BagError(path, 'is not an MCAP file (bad magic at the start)')
+    with fastread.open_mcap(path) as (handle, size):
         found = fastread.footer(handle, size)
         if found is None:
             raise BagError(
@@ -259,33 +218,35 @@ def _read_file(
                 'ude_piezo_control.bag.recover can rewrite its complete chunks',
             )
         summary_start, crc = found
-        _check_summary_crc(path, handle, summary_start, crc, size)
+        if crc != 0 and summary_start != 0:  # mcap does not check it; 0: none written
+            handle.seek(summary_start)  # it covers the footer up to its summary_crc field
+            if zlib.crc32(handle.read(size - len(fastread.MAGIC) - 4 - summary_start)) != crc:
+                raise BagError(
+                    path, f'summary section fails its CRC (a damaged file); {_RECOVER_HINT}'
+                )
         with _parsing(path):
             handle.seek(0)
             reader = make_reader(handle)
             summary = reader.get_summary()
             if summary is None:
                 raise BagError(path, 'has no summary section')
-            for record in reader.iter_metadata():
-                metadata[record.name] = dict(record.metadata)
+            metadata.update((r.name, dict(r.metadata)) for r in reader.iter_metadata())
         stats = summary.statistics
         if progress.total_hint is None:
             progress.total = progress.done + (stats.message_count if stats else 0)
         by_channel: dict[int, _Topic | None] = {}
         for channel_id, channel in summary.channels.items():
-            if wanted is not None and channel.topic not in wanted:
-                by_channel[channel_id] = None
-                continue
-            schema = summary.schemas.get(channel.schema_id)
-            topic = topics.get(channel.topic)
-            if topic is None:
-                topic = topics[channel.topic] = _Topic(
-                    channel.topic,
-                    schema.name if schema is not None else '',
-                    channel.metadata.get('offered_qos_profiles', ''),
-                    channel.metadata.get('topic_type_hash', ''),
-                )
-            by_channel[channel_id] = topic
+            by_channel[channel_id] = None
+            if wanted is None or channel.topic in wanted:
+                schema = summary.schemas.get(channel.schema_id)
+                if channel.topic not in topics:
+                    topics[channel.topic] = _Topic(
+                        channel.topic,
+                        schema.name if schema is not None else '',
+                        channel.metadata.get('offered_qos_profiles', ''),
+                        channel.metadata.get('topic_type_hash', ''),
+                    )
+                by_channel[channel_id] = topics[channel.topic]
         collector = fastread.Collector({c: t is not None for c, t in by_channel.items()})
         end = summary_start or size - len(fastread.MAGIC) - 29
         reached = len(fastread.MAGIC)
@@ -304,32 +265,20 @@ def _read_file(
             progress.add(collector.count - before)  # outside: what it raises, it raises
         if reached != end:
             raise BagError(path, f'corrupt MCAP data (the record at {reached} runs past the data)')
-        for channel_id, pieces in collector.pieces.items():
-            by_channel[channel_id].pieces.extend(pieces)  # type: ignore[union-attr]
-        _check_statistics(path, stats, by_channel, collector.pieces)
-
-
-def _check_statistics(
-    path: Path,
-    stats: Any,
-    by_channel: Mapping[int, _Topic | None],
-    pieces: Mapping[int, list[fastread.Piece]],
-) -> None:
-    """Messages read per channel against the file's statistics record: a damaged record length
-    in a file without chunk CRCs would otherwise lose messages silently."""
-    if stats is None:
-        return
-    short = []
+    short = []  # a damaged record length in a file without chunk CRCs must not lose messages
     for channel_id, topic in by_channel.items():
-        listed = stats.channel_message_counts.get(channel_id)
-        got = sum(p.count for p in pieces.get(channel_id, []))
-        if topic is not None and listed is not None and listed != got:
-            short.append(f'{topic.name} {got} of {listed}')
+        pieces = collector.pieces.get(channel_id, [])
+        if topic is not None:
+            topic.pieces.extend(pieces)
+            listed = stats.channel_message_counts.get(channel_id) if stats else None
+            got = sum(p.count for p in pieces)
+            if listed is not None and listed != got:
+                short.append(f'{topic.name} {got} of {listed}')
     if short:
         raise BagError(
             path,
-            'the chunks hold other message counts than the statistics record '
-            f'lists ({", ".join(short)}): a damaged file; {_RECOVER_HINT}',
+            'the chunks hold other message counts than the statistics record lists '
+            f'({", ".join(short)}): a damaged file; {_RECOVER_HINT}',
         )
 
 
@@ -367,14 +316,7 @@ def _decode(topic: _Topic, keep_payloads: bool, source: Path) -> TopicData:
     if keep_payloads or values is None:
         payloads = fastread.rows_to_bytes(rows) if blobs is None else blobs
     return TopicData(
-        name=topic.name,
-        type_name=topic.type_name,
-        offered_qos_profiles=topic.qos,
-        type_description_hash=topic.hash,
-        log_time_ns=log,
-        publish_time_ns=pub,
-        values=values,
-        payloads=payloads,
+        topic.name, topic.type_name, topic.qos, topic.hash, log, pub, values, payloads
     )
 
 
@@ -385,52 +327,33 @@ def read_bag(
     progress: ProgressCallback | None = None,
     keep_payloads: bool = False,
 ) -> BagContents:
-    """Read a finished bag into per-topic numpy arrays.
+    """Read a finished bag (directory or ``.mcap`` file) into per-topic numpy arrays.
 
-    Parameters
-    ----------
-    path : str or Path
-        Bag directory or ``.mcap`` file.
-    topics : iterable of str, optional
-        Only these topics (default: all).
-    progress : callable, optional
-        ``progress(messages_read, messages_total)``, called every 16384 messages and at the end;
-        e.g. ``lambda n, total: bar.update(n - bar.n)`` for a tqdm bar with ``total=total``.
-        What it raises ends the read unchanged.
-    keep_payloads : bool
-        Also keep the raw CDR payloads of topics that have decoded `TopicData.values`.
-
-    Returns
-    -------
-    BagContents
-        Topics, metadata records and the run info.
-
-    Raises
-    ------
-    BagError
-        If the bag is missing, unfinished, truncated or corrupt (the message names the file).
+    ``topics``: only these (default all).  ``progress(messages_read, messages_total)`` is
+    called every 16384 messages and at the end (e.g. ``lambda n, total: bar.update(n - bar.n)``
+    for a tqdm bar); what it raises ends the read unchanged.  ``keep_payloads``: also keep the
+    raw CDR payloads of topics with decoded `TopicData.values`.  `BagError` (naming the file)
+    if the bag is missing, unfinished, truncated or corrupt.
     """
     root = Path(path)
     files, info = resolve_bag_files(root)
     wanted = None if topics is None else set(topics)
     found: dict[str, _Topic] = {}
     metadata: dict[str, dict[str, str]] = {}
-    total_hint: int | None = None
+    total_hint = None
     if info is not None and len(files) > 1 and isinstance(info.get('message_count'), int):
         total_hint = int(info['message_count'])
     counter = _Progress(progress, total_hint)
     for file in files:
         _read_file(file, wanted, found, metadata, counter)
     counter.report(counter.done)
-    hashes: Mapping[str, str] = {}
-    if info is not None:
-        hashes = {
-            str(t['topic_metadata']['name']): str(
-                t['topic_metadata'].get('type_description_hash') or ''
-            )
-            for t in info.get('topics_with_message_count') or []
-            if isinstance(t, dict) and isinstance(t.get('topic_metadata'), dict)
-        }
+    entries = (info or {}).get('topics_with_message_count') or []
+    listed = [t.get('topic_metadata') for t in entries if isinstance(t, dict)]
+    hashes = {
+        str(m['name']): str(m.get('type_description_hash') or '')
+        for m in listed
+        if isinstance(m, dict)
+    }
     for topic in found.values():
         topic.hash = topic.hash or hashes.get(topic.name, '')
     decoded = {name: _decode(topic, keep_payloads, files[0]) for name, topic in found.items()}
@@ -441,12 +364,4 @@ def read_bag(
         except ValueError:
             parameters[key] = text
     version = metadata.get(VERSION_METADATA, {}).get('package_version')
-    return BagContents(
-        path=root,
-        files=files,
-        topics=decoded,
-        metadata=metadata,
-        parameters=parameters,
-        package_version=version,
-        bag_info=info,
-    )
+    return BagContents(root, files, decoded, metadata, parameters, version, info)
