@@ -2,17 +2,13 @@
 with a damaged chunk, into a finished bag.
 
 A killed writer leaves no summary and no footer, so the seeking readers (mcap's, mcap-ros2's,
-rosbags) refuse the file.  Its records are still there up to the last complete one: the
-records are walked in file order, each complete top-level record is parsed and CRC-checked with
-mcap's `StreamReader`, and schemas, channels, metadata and the messages of every intact chunk
-are written again with `BagWriter`.  The chunk that was open when the writer died never reached
-the file and is lost; a record cut short at the end is counted as unreadable tail.  A
-finished file is left alone only if every chunk decompresses to its stated size and CRC;
-otherwise its intact chunks are rewritten the same way, and its statistics record says how
-many messages the damaged ones held.
-
-Nothing is deleted: the damaged file is renamed ``<name>.damaged`` (``.damaged.1``, ... if that
-exists), as are its progress file and an old ``metadata.yaml``.
+rosbags) refuse the file.  Its complete top-level records are walked in file order, each parsed
+and CRC-checked by mcap's `StreamReader`, and the schemas, channels, metadata and messages of
+every intact chunk are written again with `BagWriter`.  The chunk that was open when the writer
+died never reached the file; a record cut short at the end is unreadable tail.  A finished file
+is left alone only if every chunk passes its CRC; otherwise its intact chunks are rewritten and
+its statistics record says how many messages the damaged ones held.  Nothing is deleted: the
+damaged file, its progress file and an old ``metadata.yaml`` are renamed ``<name>.damaged``.
 """
 
 from __future__ import annotations
@@ -28,7 +24,7 @@ from typing import Any, BinaryIO, Iterator
 from mcap.opcode import Opcode
 
 from .errors import BagError
-from .fastread import MAGIC, OP_CHUNK, OP_FOOTER, footer, records
+from .fastread import MAGIC, OP_CHUNK, OP_FOOTER, footer, open_mcap, records
 from .writer import (
     PROGRESS_SUFFIX,
     VERSION_METADATA,
@@ -48,14 +44,12 @@ _KEPT |= {int(Opcode.MESSAGE), OP_CHUNK}
 class RecoveryReport:
     """What `recover` found and wrote.
 
-    ``source`` is the damaged file under its new ``.damaged`` name (its own name if nothing
-    was rewritten), ``output`` the finished file written in its place.  ``recovered``: messages
-    per topic written; ``expected``: the counts the killed writer's progress file (or a finished
-    file's statistics, ``expected_source``) lists; ``lost_at_least``: ``expected - recovered``
-    where positive (a lower bound: the writer may have written more after its last progress
-    update).  Chunks rewritten / skipped as damaged, messages without a channel, file size,
-    bytes up to the last complete record and the cut-short tail, whether the file had a footer,
-    the metadata records carried over and every file renamed (old -> new) complete it.
+    ``source`` is the damaged file under its ``.damaged`` name (its own name if nothing was
+    rewritten), ``output`` the finished file written in its place.  ``recovered``: messages per
+    topic written; ``expected``: the counts of the killed writer's progress file (or of a
+    finished file's statistics, ``expected_source``); ``lost_at_least``: ``expected -
+    recovered`` where positive (a lower bound: the writer may have written more after its last
+    progress update).
     """
 
     source: Path
@@ -68,9 +62,9 @@ class RecoveryReport:
     recovered: dict[str, int] = field(default_factory=dict)
     chunks_recovered: int = 0
     chunks_damaged: int = 0
-    orphan_messages: int = 0
+    orphan_messages: int = 0  # without a channel
     metadata_records: list[str] = field(default_factory=list)
-    renamed: dict[str, str] = field(default_factory=dict)
+    renamed: dict[str, str] = field(default_factory=dict)  # old -> new name
 
     @property
     def rewritten(self) -> bool:
@@ -101,8 +95,7 @@ class RecoveryReport:
             f'{self.unreadable_tail_bytes} unreadable at the tail'
         ]
         if not self.rewritten:
-            lines.append('  already finished; nothing rewritten')
-            return '\n'.join(lines)
+            return '\n'.join([*lines, '  already finished; nothing rewritten'])
         lines.append(
             f'  -> {self.output}: {self.total_recovered} messages from '
             f'{self.chunks_recovered} chunks ({self.chunks_damaged} damaged chunks, '
@@ -113,38 +106,31 @@ class RecoveryReport:
                 f'  the file was finished, but {self.chunks_damaged} chunk(s) failed '
                 'their CRC or did not parse: their messages are lost'
             )
-        said = (
-            'writer had recorded'
-            if self.expected_source != 'statistics'
-            else "file's statistics listed"
-        )
+        said = 'writer had recorded'
+        if self.expected_source == 'statistics':
+            said = "file's statistics listed"
+        lost = self.lost_at_least or {}
         for topic, n in self.recovered.items():
             line = f'  {topic}: {n} recovered'
             if self.expected is not None and topic in self.expected:
-                line += (
-                    f', {said} {self.expected[topic]}, '
-                    f'lost >= {(self.lost_at_least or {}).get(topic, 0)}'
-                )
+                line += f', {said} {self.expected[topic]}, lost >= {lost.get(topic, 0)}'
             lines.append(line)
         return '\n'.join(lines)
 
 
 def _unique(path: Path) -> Path:
-    if not path.exists():
-        return path
-    k = 1
-    while path.with_name(f'{path.name}.{k}').exists():
+    k, candidate = 0, path
+    while candidate.exists():
         k += 1
-    return path.with_name(f'{path.name}.{k}')
+        candidate = path.with_name(f'{path.name}.{k}')
+    return candidate
 
 
 def _locate(path: Path) -> tuple[Path, Path, bool]:
     """The MCAP file, its directory, and whether the directory is a bag directory."""
     if path.is_dir():
         candidate = path / bag_file_name(path)
-        if candidate.is_file():
-            return candidate, path, True
-        found = sorted(path.glob('*.mcap'))
+        found = [candidate] if candidate.is_file() else sorted(path.glob('*.mcap'))
         if len(found) != 1:
             raise BagError(path, f'has {len(found)} .mcap files; name the one to recover')
         return found[0], path, True
@@ -155,31 +141,24 @@ def _locate(path: Path) -> tuple[Path, Path, bool]:
     raise BagError(path, 'no such bag file or directory')
 
 
-def _parse(raw: bytes) -> list[Any]:
-    """Records of one complete top-level record (a chunk yields its inner records), parsed and
-    CRC-checked by mcap's stream reader."""
+def _walk(handle: BinaryIO, size: int) -> Iterator[tuple[int, int, list[Any] | None]]:
+    """``(opcode, end offset, records)`` of every complete top-level record up to the footer:
+    the records of a kind carried over (a chunk's inner records), parsed and CRC-checked by
+    mcap's stream reader, ``[]`` for other kinds, None for one that does not parse."""
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
 
-    out: list[Any] = []
-    reader = StreamReader(io.BytesIO(raw), skip_magic=True, validate_crcs=True)
-    try:
-        for record in reader.records:
-            out.append(record)
-    except EndOfFile:
-        pass
-    return out
-
-
-def _walk(handle: BinaryIO, size: int) -> Iterator[tuple[int, int, list[Any] | None]]:
-    """``(opcode, end offset, records)`` of every complete top-level record up to the footer;
-    records of a kind not carried over are ``[]``, those that do not parse None."""
     for opcode, offset, length in records(handle, len(MAGIC), size):
         parsed: list[Any] | None = []
         if opcode in _KEPT:
             handle.seek(offset)
+            raw = io.BytesIO(handle.read(9 + length))
+            reader = StreamReader(raw, skip_magic=True, validate_crcs=True)
+            parsed = []
             try:
-                parsed = _parse(handle.read(9 + length))
+                parsed.extend(reader.records)
+            except EndOfFile:
+                pass
             except Exception:  # noqa: BLE001 - a damaged record is skipped, not fatal
                 parsed = None
         yield opcode, offset + 9 + length, parsed
@@ -189,64 +168,40 @@ def _walk(handle: BinaryIO, size: int) -> Iterator[tuple[int, int, list[Any] | N
 
 def _read_progress(path: Path) -> dict[str, int] | None:
     try:
-        state = json.loads(path.read_text(encoding='utf-8'))
-        counts = state['message_counts']
+        counts = json.loads(path.read_text(encoding='utf-8'))['message_counts']
         return {str(k): int(v) for k, v in counts.items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 
 
 def recover(path: str | Path) -> RecoveryReport:
-    """Rewrite the complete chunks of an unfinished MCAP bag into a finished bag.
+    """Rewrite the complete chunks of an unfinished MCAP bag (a bag directory, or the
+    ``.mcap`` file inside one or bare) into a finished bag; the `RecoveryReport` says what was
+    recovered and lost.  BagError if the path does not exist or is not an MCAP file.
 
-    Parameters
-    ----------
-    path : str or Path
-        A bag directory, or the ``.mcap`` file (inside a bag directory or bare).
-
-    Returns
-    -------
-    RecoveryReport
-        Messages recovered per topic, known losses, unreadable tail size, files renamed.
-
-    Raises
-    ------
-    BagError
-        If the path does not exist or is not an MCAP file at all.
-
-    Notes
-    -----
     In a bag directory the output is ``<dir>/<dir>_0.mcap`` (the damaged file's name) and a new
     ``metadata.yaml``; a bare file is replaced by a finished file of the same name only.  The
-    output is written under a temporary name first and renamed into place at the end, so an
+    output is written under a temporary name and renamed into place at the end, so an
     interrupted recovery leaves the damaged file untouched.  Messages keep their file order.
     """
-
     mcap_path, directory, in_bag = _locate(Path(path))
-    size = mcap_path.stat().st_size
-    try:
-        handle = open(mcap_path, 'rb')
-    except OSError as exc:
-        raise BagError(mcap_path, f'cannot open ({exc.strerror})') from None
-    with handle:
-        if handle.read(len(MAGIC)) != MAGIC:
-            raise BagError(mcap_path, 'is not an MCAP file (bad magic at the start)')
+    with open_mcap(mcap_path) as (handle, size):
         metadata_yaml = directory / 'metadata.yaml'
         progress_path = mcap_path.with_name(mcap_path.name + PROGRESS_SUFFIX)
         expected = _read_progress(progress_path) if progress_path.is_file() else None
         expected_source = 'progress file' if expected is not None else None
         finished = footer(handle, size) is not None
-        bad_chunks = 0
-        if finished:  # chunks failing their CRC, plus 1 if framing stops before the footer
+        intact = finished
+        if finished:  # every chunk passes its CRC and the framing reaches the footer
             walked = [(op, parsed is None) for op, _, parsed in _walk(handle, size)]
-            bad_chunks = sum(op == OP_CHUNK and bad for op, bad in walked)
-            bad_chunks += not walked or walked[-1][0] != OP_FOOTER
-        if bad_chunks:
+            intact = not any(op == OP_CHUNK and bad for op, bad in walked)
+            intact = intact and bool(walked) and walked[-1][0] == OP_FOOTER
+        if finished and not intact:
             # A finished file with a damaged chunk: its statistics say what should be there.
-            counts = _statistics_counts(mcap_path)
+            counts = _statistics_counts(handle)
             if counts is not None:
                 expected, expected_source = counts, 'statistics'
-        if finished and not bad_chunks and (metadata_yaml.is_file() or not in_bag):
+        if intact and (metadata_yaml.is_file() or not in_bag):
             return RecoveryReport(mcap_path, None, size, size, True, expected)
 
         damaged = _unique(mcap_path.with_name(mcap_path.name + '.damaged'))
@@ -315,11 +270,11 @@ def _check_room(directory: Path, needed: int) -> None:
 def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
     """Write the intact records of ``handle`` with ``writer``; the `RecoveryReport` fields of
     what was found."""
-    from mcap.records import Channel, Chunk, Message, Metadata, Schema
+    from mcap.records import Channel, Message, Metadata, Schema
 
     schemas: dict[int, Any] = {}
     topics: dict[int, str] = {}
-    pending: dict[int, Any] = {}
+    pending: dict[int, Any] = {}  # channels whose schema has not been seen yet
     recovered: dict[str, int] = {}
     metadata_names: list[str] = []
     found: dict[str, Any] = {'chunks_recovered': 0, 'chunks_damaged': 0, 'orphan_messages': 0}
@@ -343,30 +298,6 @@ def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
         topics[ch.id] = ch.topic
         recovered.setdefault(ch.topic, 0)
 
-    def take(record: Any) -> None:
-        if isinstance(record, Schema):
-            schemas.setdefault(record.id, record)
-            for cid, ch in list(pending.items()):
-                if ch.schema_id == record.id:
-                    del pending[cid]
-                    add_channel(ch)
-        elif isinstance(record, Channel):
-            if record.id not in topics:
-                add_channel(record)
-        elif isinstance(record, Message):
-            topic = topics.get(record.channel_id)
-            if topic is None:
-                found['orphan_messages'] += 1
-                return
-            writer.write(topic, record.data, record.log_time, record.publish_time)
-            recovered[topic] += 1
-        elif isinstance(record, Metadata) and record.name != 'rosbag2':
-            writer.add_metadata(record.name, dict(record.metadata))
-            metadata_names.append(record.name)
-            if record.name == VERSION_METADATA and 'package_version' in record.metadata:
-                version = record.metadata['package_version']
-                writer.custom_data['ude_piezo_control.package_version'] = version
-
     for opcode, end, parsed in _walk(handle, size):
         found['readable_bytes'] = end
         if opcode == OP_FOOTER:
@@ -375,18 +306,35 @@ def _copy(handle: BinaryIO, size: int, writer: BagWriter) -> dict[str, Any]:
         if opcode == OP_CHUNK:
             found['chunks_damaged' if parsed is None else 'chunks_recovered'] += 1
         for record in parsed or []:
-            if not isinstance(record, Chunk):
-                take(record)
+            if isinstance(record, Schema):
+                schemas.setdefault(record.id, record)
+                for ch in [c for c in pending.values() if c.schema_id == record.id]:
+                    add_channel(pending.pop(ch.id))
+            elif isinstance(record, Channel) and record.id not in topics:
+                add_channel(record)
+            elif isinstance(record, Message):
+                topic = topics.get(record.channel_id)
+                if topic is None:
+                    found['orphan_messages'] += 1
+                    continue
+                writer.write(topic, record.data, record.log_time, record.publish_time)
+                recovered[topic] += 1
+            elif isinstance(record, Metadata) and record.name != 'rosbag2':
+                writer.add_metadata(record.name, dict(record.metadata))
+                metadata_names.append(record.name)
+                if record.name == VERSION_METADATA and 'package_version' in record.metadata:
+                    version = record.metadata['package_version']
+                    writer.custom_data['ude_piezo_control.package_version'] = version
     return found
 
 
-def _statistics_counts(path: Path) -> dict[str, int] | None:
+def _statistics_counts(handle: BinaryIO) -> dict[str, int] | None:
     """Messages per topic that a finished file's statistics record lists (None: unreadable)."""
-    try:
-        from mcap.reader import make_reader
+    from mcap.reader import make_reader
 
-        with open(path, 'rb') as f:
-            summary = make_reader(f).get_summary()
+    try:
+        handle.seek(0)
+        summary = make_reader(handle).get_summary()
         if summary is None or summary.statistics is None:
             return None
         return {
