@@ -39,8 +39,8 @@ def main():
             overrides=[f'{c}.sample_period_s={ts}' for c in ('plant', 'controller', 'reference')]
             + [
                 f'controller.error_gain_per_s={0.2 * rate}',
-                f'controller.model_pole_rad_s={0.1 * rate}',
-                'controller.model_gain_m_per_v_s=80.0',
+                f'design_model.first_order_pole_rad_s={0.1 * rate}',
+                'design_model.first_order_gain_m_per_v_s=80.0',
                 'controller.internal_model_harmonics=[]',
                 'controller.internal_model_alpha_rad_s=[]',
                 'controller.internal_model_beta_rad2_s2=[]',

@@ -14,8 +14,9 @@ reference_generator:
     phase_rad: -1.5707963267948966
 ude_controller:
   ros__parameters:
-    model_pole_rad_s: 188495.5592153876  # a = 60000 pi
-    model_gain_m_per_v_s: 0.8168140899333463  # b = 260000 pi um/(V s)
+    design_model:
+      first_order_pole_rad_s: 188495.5592153876  # a = 60000 pi
+      first_order_gain_m_per_v_s: 0.8168140899333463  # b = 260000 pi um/(V s)
     reference_model_pole_rad_s: 157079.63267948964  # a_m = 50000 pi
     reference_model_gain_rad_s: 157079.63267948964  # b_m = 50000 pi
     error_gain_per_s: 200000.0  # k

@@ -21,8 +21,9 @@ reference_generator:
     travel_max_m: 3.8e-05
 ude_controller:
   ros__parameters:
-    model_pole_rad_s: 188495.5592153876
-    model_gain_m_per_v_s: 0.8168140899333463
+    design_model:
+      first_order_pole_rad_s: 188495.5592153876
+      first_order_gain_m_per_v_s: 0.8168140899333463
     reference_model_pole_rad_s: 157079.63267948964
     reference_model_gain_rad_s: 157079.63267948964
     error_gain_per_s: 208212.3899098536

@@ -8,12 +8,14 @@ command limits must lie within; plant and controller must agree on them, or the 
 is refused, as the controller node refuses to start). Unknown node names and unknown parameter
 names are errors, never silently ignored. Overrides name a component and a field:
 ``plant.damping_ratio=0.1``, ``controller.error_gain_per_s=1.0e5``,
-``reference.waveform=triangle`` (the node names work as prefixes too).
+``reference.waveform=triangle`` (the node names work as prefixes too). The controller's design
+model (:mod:`~ude_piezo_control.core.design_model`) is a section of its own: a ``design_model:``
+mapping under ``ude_controller``'s parameters (or dotted keys ``design_model.<field>``), and
+``--set design_model.<field>=VALUE``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import math
 from dataclasses import dataclass
@@ -23,8 +25,9 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from .core.controllers import CONTROLLER_TYPES, parameters_class, type_of
+from .core.design_model import SECTION as DESIGN_MODEL
 from .core.errors import ParameterError
-from .core.params import ParameterSet
+from .core.params import ParameterSet, flatten_sections, parameter_names
 from .core.plant import PRESETS, PlantParameters, preset
 from .core.reference import ReferenceParameters, Sampled, sampled_from_rows
 from .core.ude import ControllerParameters
@@ -154,28 +157,32 @@ def _component(name: str) -> str:
     )
 
 
+def _classes(component: str, controller_type: str | None = None) -> list[Any]:
+    if component != 'controller':
+        return [COMPONENTS[component]]
+    if controller_type is None:
+        return list(CONTROLLER_TYPES.values())
+    return [parameters_class(controller_type)]
+
+
 def _field_names(component: str, controller_type: str | None = None) -> list[str]:
     """The keys of a component; the controller's: of its type, or of any type (None)."""
-    if component != 'controller':
-        cls: Any = COMPONENTS[component]  # a ParameterSet subclass: a dataclass
-        return [f.name for f in dataclasses.fields(cls)]
-    classes: list[Any] = (
-        list(CONTROLLER_TYPES.values())
-        if controller_type is None
-        else [parameters_class(controller_type)]
-    )
-    names = [CONTROLLER_TYPE_KEY]
-    for c in classes:
-        names += [f.name for f in dataclasses.fields(c) if f.name not in names]
+    names = [CONTROLLER_TYPE_KEY] if component == 'controller' else []
+    for c in _classes(component, controller_type):
+        names += [n for n in parameter_names(c) if n not in names]
     return names
 
 
 def _check_key(component: str, key: str, where: str) -> None:
     names = _field_names(component)
     if key not in names:
-        raise ConfigError(
-            f'{where}: unknown parameter {key!r} of {component}' + _suggest(key, names)
+        renamed = {k: v for c in _classes(component) for k, v in c.RENAMED.items()}
+        hint = (
+            f' (renamed to {renamed[key]!r}: the design model is a section of its own)'
+            if key in renamed
+            else _suggest(key, names)
         )
+        raise ConfigError(f'{where}: unknown parameter {key!r} of {component}{hint}')
 
 
 def _numeric_hint(value: Any) -> str:
@@ -220,7 +227,7 @@ def load_yaml(path: str | Path) -> dict[str, dict[str, Any]]:
         params = body['ros__parameters'] or {}
         if not isinstance(params, dict):
             raise ConfigError(f'{p}: {node}.ros__parameters must be a mapping')
-        for key, value in params.items():
+        for key, value in flatten_sections(params).items():
             if key in COMMON_KEYS:
                 continue
             if len(targets) == 1:
@@ -247,6 +254,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
             raise ConfigError(
                 f'--set {item!r}: the key needs a component, e.g. plant.damping_ratio'
             )
+        if comp == DESIGN_MODEL:  # the controller's section: controller.design_model.<field>
+            comp, name = 'controller', key.strip()
         comp = _component(comp)
         _check_key(comp, name, f'--set {key}')
         out[comp][name] = parse_value(value)

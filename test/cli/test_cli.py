@@ -69,7 +69,10 @@ def test_simulate_table_and_unstable_preset():
     'args, needle',
     [
         (['simulate', '--set', 'plant.damping_ratio=-1'], 'damping_ratio'),
-        (['simulate', '--set', 'controller.model_gain_m_per_v_s=0'], 'model_gain_m_per_v_s'),
+        (
+            ['simulate', '--set', 'design_model.first_order_gain_m_per_v_s=0'],
+            'first_order_gain_m_per_v_s',
+        ),
         (['simulate', '--frequency', 'fast'], '--frequency'),
         (['simulate', '--duration', '-1'], '--duration'),
         (['simulate', '--config', '/nonexistent.yaml'], 'nonexistent.yaml'),

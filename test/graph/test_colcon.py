@@ -179,7 +179,10 @@ def _check_built_copy_is_imported(prefix: Path, env: dict[str, str], cwd: Path) 
 
 def _check_invalid_parameters_exit_2(lib: Path, env: dict[str, str], cwd: Path) -> None:
     cases = {
-        'controller_node': ('model_gain_m_per_v_s:=0.0', 'model_gain_m_per_v_s'),
+        'controller_node': (
+            'design_model.first_order_gain_m_per_v_s:=0.0',
+            'design_model.first_order_gain_m_per_v_s',
+        ),
         'plant_node': ('mode:=bogus', 'mode'),
         'reference_node': ('mode:=bogus', 'mode'),
     }

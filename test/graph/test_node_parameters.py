@@ -159,7 +159,11 @@ def test_mismatched_sample_periods_are_reported(domain_id):
 @pytest.mark.parametrize(
     'exe, arg, needle',
     [
-        ('controller_node', 'model_gain_m_per_v_s:=0.0', 'model_gain_m_per_v_s'),
+        (
+            'controller_node',
+            'design_model.first_order_gain_m_per_v_s:=0.0',
+            'design_model.first_order_gain_m_per_v_s',
+        ),
         ('plant_node', 'input_voltage_min_v:=20.0', 'input_voltage_min_v'),
         ('reference_node', 'waveform:=square', 'waveform'),
         ('controller_node', 'error_gain_per_s:=fast', 'error_gain_per_s'),

@@ -357,7 +357,12 @@ def lockstep_run(tmp_path_factory):
         at_least(len(y) + 1000)
         # 2. b = 1e-3 m/(V s), a = 1e9 rad/s: valid, but the states explode.
         events['explode'] = out.set_parameters(
-            '/ude_controller', atomic=True, model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9
+            '/ude_controller',
+            atomic=True,
+            **{
+                'design_model.first_order_gain_m_per_v_s': 1e-3,
+                'design_model.first_order_pole_rad_s': 1e9,
+            },
         )
         # A command jumping by volts trips the slew rule before the states reach 1e6 V.
         wait_fault(('exploding', 'command slew'))
@@ -365,8 +370,10 @@ def lockstep_run(tmp_path_factory):
         events['valid'] = out.set_parameters(
             '/ude_controller',
             atomic=True,
-            model_gain_m_per_v_s=0.26 * math.pi,
-            model_pole_rad_s=60000.0 * math.pi,
+            **{
+                'design_model.first_order_gain_m_per_v_s': 0.26 * math.pi,
+                'design_model.first_order_pole_rad_s': 60000.0 * math.pi,
+            },
         )
         at_least(len(y) + 3000)
         # 3. x20 gain: the divergence watchdog.
@@ -411,8 +418,8 @@ def marks(run):
     """Sample numbers of the scenario's steps, from the controller's log."""
     err = run['results']['controller_node'][1]
     m = {
-        'bad': changed_at(err, 'model_pole_rad_s=1000000000.0')[0],
-        'good': changed_at(err, 'model_pole_rad_s=188495')[0],
+        'bad': changed_at(err, 'design_model.first_order_pole_rad_s=1000000000.0')[0],
+        'good': changed_at(err, 'design_model.first_order_pole_rad_s=188495')[0],
         'x20': changed_at(err, 'error_gain_per_s=4000000.0')[0],
         'slewed': applied_at(err, 'command slew: .*'),
         'rearms': applied_at(err, 're-armed by .*?'),
@@ -772,7 +779,7 @@ def test_help_of_every_executable_lists_its_parameters_with_defaults(tmp_path, d
         out.close()
     for exe_name, h in helps.items():
         assert h.returncode == 0 and 'Traceback' not in h.stderr
-        listed = dict(re.findall(r'^  (\w+) = (\S+)', h.stdout, re.M))
+        listed = dict(re.findall(r'^  ([\w.]+) = (\S+)', h.stdout, re.M))
         own = [
             n
             for n in declared[exe_name]

@@ -99,9 +99,12 @@ def nominal_responses(
     from ude_piezo_control.core.simulate import simulate
     from ude_piezo_control.core.ude import ControllerParameters
 
-    p = ControllerParameters(internal_model_frequency_hz=f_im, sample_period_s=ts)
-    b = p.model_gain_m_per_v_s
-    plant = PlantModel.first_order(p.model_pole_rad_s, b, ts, delay)
+    # the paper's loop: without the internal-model correction (it has a test of its own)
+    p = ControllerParameters(
+        internal_model_frequency_hz=f_im, sample_period_s=ts, internal_model_correction=False
+    )
+    b = p.first_order_gain_m_per_v_s
+    plant = PlantModel.first_order(p.first_order_pole_rad_s, b, ts, delay)
     start = round(_SETTLE_S / ts)
     steps = start + round(max(1.0 / fr, 2e-3) / ts)
     t = np.arange(steps) * ts
@@ -180,8 +183,8 @@ def paper_loop(
 def paper_loop_of(p: Any) -> PaperLoop:
     """`paper_loop` for a ``ControllerParameters`` (reads its fields, nothing else)."""
     return paper_loop(
-        p.model_pole_rad_s,
-        p.model_gain_m_per_v_s,
+        p.first_order_pole_rad_s,
+        p.first_order_gain_m_per_v_s,
         p.reference_model_pole_rad_s,
         p.reference_model_gain_rad_s,
         p.error_gain_per_s,

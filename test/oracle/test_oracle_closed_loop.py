@@ -42,7 +42,11 @@ from ude_piezo_control.core.ude import ControllerParameters
 
 @functools.cache
 def params(f_im, ts=1.0e-5):
-    return ControllerParameters(internal_model_frequency_hz=f_im, sample_period_s=ts)
+    # The paper's loop as the oracle discretises it: without the internal-model correction
+    # (which changes the v-path residues only; test/unit/test_internal_model_correction.py).
+    return ControllerParameters(
+        internal_model_frequency_hz=f_im, sample_period_s=ts, internal_model_correction=False
+    )
 
 
 def measure(p, delay, fr, engine='compiled'):
@@ -64,7 +68,7 @@ def discrete_blocks(p):
     loop = paper_loop_cached(p)
     s = ct.tf('s')
     return (
-        ct.c2d(ct.ss(p.model_gain_m_per_v_s / (s + p.model_pole_rad_s)), ts, 'zoh'),
+        ct.c2d(ct.ss(p.first_order_gain_m_per_v_s / (s + p.first_order_pole_rad_s)), ts, 'zoh'),
         ct.c2d(ct.ss(loop.ky), ts, 'zoh'),
         ct.c2d(ct.ss(loop.kv), ts, 'zoh'),
         ct.c2d(ct.ss(loop.hm), ts, 'foh'),
@@ -81,7 +85,7 @@ def discrete_oracle(p, delay, fr):
         hm(z)
     ) + p.reference_model_gain_rad_s
     y_r = pz * z ** (-delay) * complex(kv(z)) * v / (1.0 - loop_gain)
-    y_ud = pz / (1.0 - loop_gain) / p.model_gain_m_per_v_s
+    y_ud = pz / (1.0 - loop_gain) / p.first_order_gain_m_per_v_s
     return y_r, y_ud
 
 

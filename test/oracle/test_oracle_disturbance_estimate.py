@@ -62,14 +62,16 @@ def run(pp, cp, f, steps, engine):
     res = simulate(pp, cp, Sine(f), steps=steps, engine=engine)
     assert np.array_equal(res.command_v, res.unsaturated_command_v), 'saturated: not eq. (5)'
     x = lumped_disturbance(pp, res)
-    a, b = cp.model_pole_rad_s, cp.model_gain_m_per_v_s
+    a, b = cp.first_order_pole_rad_s, cp.first_order_gain_m_per_v_s
     ud = x[:, 1] + a * x[:, 0] - b * res.command_v
     return res, ud
 
 
 def tolerance(cp, pp, omega, ud_amp):
     lsb = pp.sensor_resolution_m
-    return abs(cp.model_pole_rad_s + 1j * omega) * lsb / abs(ud_amp) + (omega * TS) ** 2 / 12.0
+    return (
+        abs(cp.first_order_pole_rad_s + 1j * omega) * lsb / abs(ud_amp) + (omega * TS) ** 2 / 12.0
+    )
 
 
 def check(ratio, eps, what):
@@ -121,7 +123,7 @@ def test_estimate_at_each_internal_model_harmonic_tuned_design(engine):
     for n, w, e, u in zip(cp.internal_model_harmonics, omegas, est, true, strict=True):
         g = complex(gf(1j * w))
         assert abs(g - 1.0) < 1e-6  # eq. (10): G_f(j n w) = 1
-        eps = abs(cp.model_pole_rad_s + 1j * w) * pp.sensor_resolution_m / abs(u)
+        eps = abs(cp.first_order_pole_rad_s + 1j * w) * pp.sensor_resolution_m / abs(u)
         check(e / (g * u), eps, f'harmonic {n} ({n * f:g} Hz), {engine}')
 
 
@@ -143,7 +145,7 @@ def test_estimate_satisfies_the_control_law_every_sample(engine):
     hm = ct.ss(ct.c2d(paper_loop_of(cp).hm, TS, 'foh'))
     ym = np.ravel(signal.dlsim((hm.A, hm.B, hm.C, hm.D, TS), res.reference_m)[1])
     y, r, u = res.measurement_m, res.reference_m, res.unsaturated_command_v
-    a, b, k = cp.model_pole_rad_s, cp.model_gain_m_per_v_s, cp.error_gain_per_s
+    a, b, k = cp.first_order_pole_rad_s, cp.first_order_gain_m_per_v_s, cp.error_gain_per_s
     am, bm = cp.reference_model_pole_rad_s, cp.reference_model_gain_rad_s
     rhs = -am * ym + bm * r + k * (ym - y) + a * y - res.disturbance_estimate
     np.testing.assert_allclose(b * u, rhs, rtol=0, atol=1e-9)

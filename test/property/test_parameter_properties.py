@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from ude_piezo_control.core.errors import ParameterError
 from ude_piezo_control.core.inverse_pi import InversePIPIParameters
+from ude_piezo_control.core.params import parameter_names
 from ude_piezo_control.core.pid import PIDParameters
 from ude_piezo_control.core.plant import PlantParameters
 from ude_piezo_control.core.reference import (
@@ -91,10 +92,19 @@ PLANT = {
     'sensor_noise_std_m': between(0.0, 1e-6),
     'noise_seed': Bound('int', 0),
 }
+DESIGN_MODEL = {  # core/design_model.py, carried by the UDE and the inverse-PI type
+    'first_order_pole_rad_s': RATE,
+    'first_order_gain_m_per_v_s': between(-1e3, 1e3, gap=(-1e-3, 1e-3)),  # either sign
+    'hysteresis_thresholds_v': between(0.0, 1000.0, 'floats'),
+    'hysteresis_weights_m_per_v': Bound('floats', 0.0, 1e-5, low_open=True),
+    'hysteresis_linear_gain_m_per_v': between(1e-12, 1e-5),  # an inverse divides by it
+    'amplifier_gain': between(0.1, 1000.0),
+    'resonance_frequency_hz': between(10.0, 1e6),
+    'damping_ratio': positive(10.0),
+}
 CONTROLLER = {
     'sample_period_s': positive(1e-2),
-    'model_pole_rad_s': RATE,
-    'model_gain_m_per_v_s': between(-1e3, 1e3, gap=(-1e-3, 1e-3)),  # either sign
+    **DESIGN_MODEL,
     'reference_model_pole_rad_s': RATE,
     'reference_model_gain_rad_s': RATE,
     'error_gain_per_s': RATE,
@@ -109,6 +119,7 @@ CONTROLLER = {
     'input_voltage_max_v': VOLT,
     'anti_windup': Bound('bool'),
     'reference_path': Bound('str', choices=('model', 'trajectory')),
+    'internal_model_correction': Bound('bool'),
 }
 REFERENCE = {
     'sample_period_s': positive(1e-2),
@@ -164,10 +175,7 @@ PID = {  # core/pid.py: K_p up to 1e8 V/m, times up to 1 s, the command within t
 }
 INVERSE_PI = {  # core/inverse_pi.py: the PID's, and a design model like the plant's PI model
     **PID,
-    'feedforward_thresholds_v': between(0.0, 1000.0, 'floats'),
-    'feedforward_weights_m_per_v': Bound('floats', 0.0, 1e-5, low_open=True),
-    'feedforward_linear_gain_m_per_v': between(1e-12, 1e-5),  # the inverse divides by it
-    'feedforward_amplifier_gain': between(0.1, 1000.0),
+    **DESIGN_MODEL,
     'lookahead_samples': Bound('int', 0, 100),
 }
 SETS: dict[str, tuple[type, dict[str, Bound]]] = {
@@ -186,6 +194,12 @@ def test_the_table_names_every_field() -> None:
     """A field added to a parameter set without a bound here fails (so every field is drawn)."""
     for name, (cls, table) in SETS.items():
         assert set(_field_names(cls)) <= set(table), name
+
+
+def outside_name(cls: type, field: str) -> str:
+    """The name a field has in errors, ROS and YAML (design_model.<field> for the design
+    model's)."""
+    return {f: n for n, f in parameter_names(cls).items()}[field]
 
 
 def _field_names(cls: type) -> list[str]:
@@ -372,8 +386,9 @@ def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = {
         name: draw(valid_value(b))
         for name, b in CONTROLLER.items()
-        if not name.startswith('internal_model')
+        if not name.startswith('internal_model') and name not in DESIGN_MODEL
     }
+    values.update(design_model_values(draw))
     ts = values['sample_period_s'] = draw(st.floats(1e-9, 1e-2, allow_nan=False))
     n = draw(st.integers(0, 3))
     harmonics = draw(st.lists(st.integers(1, 9), min_size=n, max_size=n, unique=True))
@@ -443,19 +458,25 @@ def pid_values(draw: Callable[..., Any]) -> dict[str, Any]:
     return values
 
 
+def design_model_values(draw: Callable[..., Any]) -> dict[str, Any]:
+    """A valid design model: a PI model (sorted thresholds, one weight each) and the rest."""
+    values = {
+        name: draw(valid_value(b))
+        for name, b in DESIGN_MODEL.items()
+        if not name.startswith(('hysteresis_t', 'hysteresis_w'))
+    }
+    thresholds, weights = pi_model_lists(draw, DESIGN_MODEL['hysteresis_thresholds_v'])
+    values.update(
+        hysteresis_thresholds_v=tuple(thresholds), hysteresis_weights_m_per_v=tuple(weights)
+    )
+    return values
+
+
 @st.composite
 def inverse_pi_values(draw: Callable[..., Any]) -> dict[str, Any]:
     values = draw(pid_values())
-    thresholds, weights = pi_model_lists(draw, INVERSE_PI['feedforward_thresholds_v'])
-    values.update(
-        feedforward_thresholds_v=tuple(thresholds),
-        feedforward_weights_m_per_v=tuple(weights),
-        feedforward_linear_gain_m_per_v=draw(
-            valid_value(INVERSE_PI['feedforward_linear_gain_m_per_v'])
-        ),
-        feedforward_amplifier_gain=draw(valid_value(INVERSE_PI['feedforward_amplifier_gain'])),
-        lookahead_samples=draw(valid_value(INVERSE_PI['lookahead_samples'])),
-    )
+    values.update(design_model_values(draw))
+    values['lookahead_samples'] = draw(valid_value(INVERSE_PI['lookahead_samples']))
     return values
 
 
@@ -508,8 +529,9 @@ def test_one_invalid_field_is_refused_naming_it(name: str) -> None:
         field, value, index = case
         with pytest.raises(ParameterError) as info:
             cls(**{field: value})
-        expected = field if index is None else f'{field}[{index}]'
-        assert info.value.field in (field, expected), (info.value.field, field, value)
+        name = outside_name(cls, field)
+        expected = name if index is None else f'{name}[{index}]'
+        assert info.value.field in (name, expected), (info.value.field, field, value)
         assert str(info.value).startswith(info.value.field)
 
     check()
@@ -603,8 +625,8 @@ def test_amplitudes_beyond_the_travel_are_refused(data: st.DataObject) -> None:
 def test_a_zero_model_gain_is_refused() -> None:
     for zero in (0.0, -0.0, 0):
         with pytest.raises(ParameterError) as info:
-            ControllerParameters(model_gain_m_per_v_s=zero)
-        assert info.value.field == 'model_gain_m_per_v_s'
+            ControllerParameters(first_order_gain_m_per_v_s=zero)
+        assert info.value.field == 'design_model.first_order_gain_m_per_v_s'
 
 
 @given(st.integers(1, 4), st.integers(0, 4))
@@ -838,13 +860,9 @@ def _context(name: str, field: str, value: Any) -> dict[str, Any]:
             voltage_min_v=max(-2.0, value) if 'min' in field else -2.0,
             voltage_max_v=min(12.0, value) if 'max' in field else 12.0,
         )
-    if name == 'plant' and field == 'hysteresis_thresholds_v':
+    if field == 'hysteresis_thresholds_v':  # the plant's and every design model's
         values['hysteresis_weights_m_per_v'] = (1e-8,)
-    if name == 'inverse_pi' and field == 'feedforward_thresholds_v':
-        values['feedforward_weights_m_per_v'] = (1e-8,)
-    if name == 'inverse_pi' and field == 'feedforward_weights_m_per_v':
-        values['feedforward_thresholds_v'] = (0.0,)
-    if name == 'plant' and field == 'hysteresis_weights_m_per_v':
+    if field == 'hysteresis_weights_m_per_v':
         values['hysteresis_thresholds_v'] = (0.0,)
     return {**values, field: value}
 
@@ -861,4 +879,4 @@ def test_each_documented_bound_is_exactly_where_it_is(
     else:
         with pytest.raises(ParameterError) as info:
             cls(**values)
-        assert info.value.field.split('[')[0] == field
+        assert info.value.field.split('[')[0] == outside_name(cls, field)

@@ -15,7 +15,7 @@ import pytest
 
 from ude_piezo_control.config import ConfigError, build_config
 from ude_piezo_control.core.errors import ParameterError
-from ude_piezo_control.core.params import specs
+from ude_piezo_control.core.params import parameter_names, specs
 from ude_piezo_control.core.plant import Plant, PlantParameters, preset
 from ude_piezo_control.core.reference import ReferenceParameters
 from ude_piezo_control.core.ude import (
@@ -42,7 +42,11 @@ from ude_piezo_control.core.ude import (
             dict(internal_model_frequency_hz=1e-9),
             'internal_model_frequency_hz',
         ),
-        (ControllerParameters, dict(model_gain_m_per_v_s=1e-300), 'model_gain_m_per_v_s'),
+        (
+            ControllerParameters,
+            dict(first_order_gain_m_per_v_s=1e-300),
+            'design_model.first_order_gain_m_per_v_s',
+        ),
         (ReferenceParameters, dict(amplitude_m=1e308), 'amplitude_m'),
         (ReferenceParameters, dict(amplitude_m=38.1e-6), 'amplitude_m'),
         (
@@ -66,8 +70,8 @@ def test_red_team_values_are_refused_with_the_field(cls, values, field):
         (ControllerParameters, 'error_gain_per_s', 1.0, 0.99),
         (ControllerParameters, 'reference_model_pole_rad_s', 1.0e9, 1.01e9),
         (ControllerParameters, 'filter_alpha_rad_s', 1.0, 0.5),
-        (ControllerParameters, 'model_gain_m_per_v_s', -1.0e-3, -0.99e-3),  # either sign
-        (ControllerParameters, 'model_gain_m_per_v_s', 1.0e3, 1.01e3),
+        (ControllerParameters, 'first_order_gain_m_per_v_s', -1.0e-3, -0.99e-3),  # either sign
+        (ControllerParameters, 'first_order_gain_m_per_v_s', 1.0e3, 1.01e3),
         (PlantParameters, 'sensor_noise_std_m', 1.0e-6, 1.01e-6),
         (PlantParameters, 'sensor_resolution_m', 1.0e-15, 0.9e-15),
         (PlantParameters, 'resonance_frequency_hz', 1.0e6, 1.01e6),
@@ -79,7 +83,8 @@ def test_bounds_are_the_documented_ones(cls, field, inside, outside):
     cls(**{field: inside})
     with pytest.raises(ParameterError) as err:
         cls(**{field: outside})
-    assert err.value.field == field
+    # named as outside Python: design-model fields as design_model.<field>
+    assert err.value.field == {f: n for n, f in parameter_names(cls).items()}[field]
 
 
 def test_every_physical_field_is_bounded_on_both_sides():
@@ -106,7 +111,7 @@ def test_the_paper_design_and_the_shipped_configs_are_inside_the_bounds():
     c = ControllerParameters()
     # Three decades either side of the paper's gains are accepted.
     for name in (
-        'model_pole_rad_s',
+        'first_order_pole_rad_s',
         'reference_model_pole_rad_s',
         'error_gain_per_s',
         'filter_alpha_rad_s',
@@ -195,7 +200,9 @@ def test_fault_names_a_non_finite_or_exploding_sample():
     assert 'not finite' in ctrl.fault()
     # Valid but explosive: b = 1e-3 m/(V s) with a = 1e9 rad/s on the default stage.
     bad = UDEController(
-        ControllerParameters(model_gain_m_per_v_s=1e-3, model_pole_rad_s=1e9).discretise()
+        ControllerParameters(
+            first_order_gain_m_per_v_s=1e-3, first_order_pole_rad_s=1e9
+        ).discretise()
     )
     plant = Plant(preset('default').model())
     for k in range(50):  # noqa: B007 - k is the step it tripped at, read after the loop

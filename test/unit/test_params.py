@@ -32,8 +32,16 @@ CONFIG = Path(__file__).resolve().parents[2] / 'config'
         ),
         (PlantParameters, dict(resonance_frequency_hz=math.nan), 'resonance_frequency_hz'),
         (PlantParameters, dict(input_delay_samples=1.5), 'input_delay_samples'),
-        (ControllerParameters, dict(model_gain_m_per_v_s=0.0), 'model_gain_m_per_v_s'),
-        (ControllerParameters, dict(model_pole_rad_s=-1.0), 'model_pole_rad_s'),
+        (
+            ControllerParameters,
+            dict(first_order_gain_m_per_v_s=0.0),
+            'design_model.first_order_gain_m_per_v_s',
+        ),
+        (
+            ControllerParameters,
+            dict(first_order_pole_rad_s=-1.0),
+            'design_model.first_order_pole_rad_s',
+        ),
         (ControllerParameters, dict(error_gain_per_s=0.0), 'error_gain_per_s'),
         (ControllerParameters, dict(filter_alpha_rad_s=-5.0), 'filter_alpha_rad_s'),
         (
@@ -98,7 +106,7 @@ def test_paper_yaml_files_are_the_paper_gains():
         cfg = build_config(files=[CONFIG / f'paper_{int(f)}hz.yaml'])
         assert cfg.controller == ControllerParameters(internal_model_frequency_hz=f)
         assert cfg.reference.frequency_hz == f
-        assert cfg.controller.model_gain_m_per_v_s == pytest.approx(260000 * math.pi * 1e-6)
+        assert cfg.controller.first_order_gain_m_per_v_s == pytest.approx(260000 * math.pi * 1e-6)
         assert cfg.controller.internal_model_beta_rad2_s2[0] == pytest.approx(810000 * math.pi**2)
 
 

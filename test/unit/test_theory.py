@@ -17,7 +17,7 @@ FREQS = [100.0, 1100.0]
 
 def nominal(p, delay=0):
     return PlantModel.first_order(
-        p.model_pole_rad_s, p.model_gain_m_per_v_s, p.sample_period_s, delay
+        p.first_order_pole_rad_s, p.first_order_gain_m_per_v_s, p.sample_period_s, delay
     )
 
 
@@ -28,7 +28,7 @@ def paper(f, **kw):
 def eq9_ky(p, s):
     """U/Y of eq. (9) evaluated directly from G_f (an oracle independent of the realisation)."""
     gf = p.filter().gf(s)
-    a, b, k = p.model_pole_rad_s, p.model_gain_m_per_v_s, p.error_gain_per_s
+    a, b, k = p.first_order_pole_rad_s, p.first_order_gain_m_per_v_s, p.error_gain_per_s
     return (a - s * gf / (1 - gf) - k / (1 - gf)) / b
 
 
@@ -42,7 +42,7 @@ def test_realisation_matches_eq9(f):
         assert ky == pytest.approx(eq9_ky(p, s), rel=1e-9)
         # V path: D/N / b = 1 / (b (1 - G_f)).
         assert kv == pytest.approx(
-            1 / (p.model_gain_m_per_v_s * p.filter().one_minus_gf(s)), rel=1e-9
+            1 / (p.first_order_gain_m_per_v_s * p.filter().one_minus_gf(s)), rel=1e-9
         )
 
 
@@ -51,7 +51,7 @@ def test_theorem3_continuous_poles_are_minus_k_and_filter_poles(f):
     # Continuous loop with b/(s+a): char. polynomial (s + k) D(s) (and -a_m of y_m).
     p = paper(f)
     c = ContinuousUDE.realise(p)
-    a, b = p.model_pole_rad_s, p.model_gain_m_per_v_s
+    a, b = p.first_order_pole_rad_s, p.first_order_gain_m_per_v_s
     m = c.a.shape[0]
     big = np.zeros((m + 1, m + 1))
     big[0, 0] = -a + b * c.d_y
@@ -99,7 +99,7 @@ def test_eq22_tracking_and_eq23_disturbance(f):
     hm = p.reference_model_gain_rad_s / (s + p.reference_model_pole_rad_s)
     hd = p.filter().one_minus_gf(s) / (s + p.error_gain_per_s)
     # The disturbance u_d of eq. (5) enters as y' = -a y + b u + u_d, i.e. u_d/b at our input.
-    y_ud = resp[:, 1] / p.model_gain_m_per_v_s
+    y_ud = resp[:, 1] / p.first_order_gain_m_per_v_s
     db = lambda x: 20 * np.log10(np.abs(x))  # noqa: E731
     assert np.max(np.abs(db(resp[:, 0] / hm))) < 1.0
     assert np.max(np.abs(db(y_ud / hd))) < 1.0
@@ -122,7 +122,7 @@ def test_gf_unity_at_internal_model_and_hd_below_minus_120_db(f):
     assert np.min(np.abs(d.poles() - 1.0)) < 1e-12
     # ... so |y/u_d| at w is far below the -120 dB of condition (25) with delta = 1e-6.
     loop = closed_loop(nominal(p, 1), d)
-    y_ud = loop.frequency_response([f])[0, 1] / p.model_gain_m_per_v_s
+    y_ud = loop.frequency_response([f])[0, 1] / p.first_order_gain_m_per_v_s
     assert 20 * math.log10(abs(y_ud)) < -120.0
 
 
@@ -131,6 +131,7 @@ def test_discrete_blocks_are_the_exact_zoh_of_the_continuous_realisation():
         internal_model_harmonics=(1, 3, 5),
         internal_model_alpha_rad_s=(5000.0, 8000.0, 9000.0),
         internal_model_beta_rad2_s2=(4e7, 9e7, 2e8),
+        internal_model_correction=False,
     )
     c = ContinuousUDE.realise(p)
     d = p.discretise()
@@ -145,6 +146,23 @@ def test_discrete_blocks_are_the_exact_zoh_of_the_continuous_realisation():
     np.testing.assert_allclose(d.gamma_v, e[:n, n + 1], rtol=1e-10, atol=1e-20)
 
 
+def test_the_internal_model_correction_leaves_the_feedback_path_alone():
+    # Only the v-path (the reference's) changes: phi, the y-path and the command's output
+    # matrices are those of the uncorrected controller, so the loop's poles are too.
+    kw = dict(
+        internal_model_harmonics=(1, 3),
+        internal_model_alpha_rad_s=(5000.0, 8000.0),
+        internal_model_beta_rad2_s2=(4e7, 9e7),
+    )
+    on = ControllerParameters(**kw).discretise()
+    off = ControllerParameters(**kw, internal_model_correction=False).discretise()
+    for name in ('phi', 'gamma_y', 'c', 'gamma_aw'):
+        np.testing.assert_array_equal(getattr(on, name), getattr(off, name), err_msg=name)
+    assert on.d_y == off.d_y and on.d_v == off.d_v
+    assert on.gamma_v[0] == off.gamma_v[0]  # the integrator: F = 1 at DC
+    assert 0 < np.max(np.abs(on.gamma_v - off.gamma_v)) < 1e-2 * np.max(np.abs(off.gamma_v))
+
+
 def test_time_domain_disturbance_at_w_is_rejected():
     # Theorem 6: a sinusoidal u_d at w leaves no steady error (nominal plant, 1-sample delay).
     f = 1100.0
@@ -153,7 +171,7 @@ def test_time_domain_disturbance_at_w_is_rejected():
     steps = 4000
     t = np.arange(steps) * ts
     amp = 1.0  # u_d amplitude in m/s
-    dist = amp * np.sin(2 * np.pi * f * t) / p.model_gain_m_per_v_s
+    dist = amp * np.sin(2 * np.pi * f * t) / p.first_order_gain_m_per_v_s
     zero = lambda tt: np.zeros_like(tt)  # noqa: E731
     res = simulate(nominal(p, 1), p, zero, steps=steps, engine='compiled', disturbance=dist)
     early = np.max(np.abs(res.position_m[:200]))

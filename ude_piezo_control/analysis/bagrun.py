@@ -33,7 +33,6 @@ Nothing here imports rclpy or matplotlib.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +45,7 @@ from ..bag.errors import BagError
 from ..config import RunConfig
 from ..core.controllers import parameters_class
 from ..core.errors import ParameterError
+from ..core.params import parameter_names
 from ..core.plant import PlantParameters
 from ..core.reference import ReferenceParameters
 from ..core.simulate import SimulationResult
@@ -226,7 +226,7 @@ def _config_from_run_info(path: Path, info: Mapping[str, Any]) -> RunConfig:
                 cls = parameters_class(str(values.get('controller_type', 'ude')))
             except ParameterError as exc:
                 raise BagError(path, f'run info: {node}: {exc}') from None
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = set(parameter_names(cls)) | set(getattr(cls, 'RENAMED', {}))
         try:
             parts[comp] = cls.from_mapping({k: v for k, v in values.items() if k in names})
         except (ParameterError, TypeError) as exc:

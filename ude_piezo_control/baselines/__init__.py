@@ -94,10 +94,10 @@ def inverse_pi_parameters(plant: PlantParameters) -> InversePIPIParameters:
     h = plant.hysteresis()
     return InversePIPIParameters(
         **pi.as_dict(),
-        feedforward_thresholds_v=tuple(h.thresholds_v),
-        feedforward_weights_m_per_v=tuple(h.weights_m_per_v),
-        feedforward_linear_gain_m_per_v=h.linear_gain_m_per_v,
-        feedforward_amplifier_gain=plant.amplifier_gain,
+        hysteresis_thresholds_v=tuple(h.thresholds_v),
+        hysteresis_weights_m_per_v=tuple(h.weights_m_per_v),
+        hysteresis_linear_gain_m_per_v=h.linear_gain_m_per_v,
+        amplifier_gain=plant.amplifier_gain,
         lookahead_samples=plant.input_delay_samples,
     )
 

@@ -5,8 +5,8 @@ baseline); the contract's feedforward is
 
     f_k = H^-1[x](k) / G,    x_k = r_(k+d)  (the reference d samples ahead, d = the DAC delay)
 
-the inverse of a rate-independent Prandtl-Ishlinskii model of the stage (the *design model*:
-thresholds, weights and linear term of its own, defaulting to the nominal P-753) applied to
+the inverse of a rate-independent Prandtl-Ishlinskii model of the stage (the hysteresis of the
+controller's *design model*, ``design_model.*``, defaulting to the nominal P-753) applied to
 the reference ``lookahead_samples`` ahead, divided by the amplifier gain G. The reference is
 a known function of time, so looking d samples ahead is causal and cancels the DAC delay.
 
@@ -27,16 +27,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import ClassVar, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .design_model import check_design_model, design_field
 from .errors import ParameterError
 from .hysteresis import HysteresisParameters
 from .params import param
 from .pid import PIDParameters
-from .plant import DEFAULT_THRESHOLDS_V, DEFAULT_WEIGHTS_M_PER_V
 
 FloatArray = NDArray[np.float64]
 
@@ -188,40 +188,27 @@ class InversePIPIParameters(PIDParameters):
     """PID/PI feedback (:class:`~ude_piezo_control.core.pid.PIDParameters`) plus the inverse-PI
     feedforward of its own design model (module notes).
 
-    The feedforward's parameters are read-only over ROS: a new design model would restart
-    the inverse's operators from rest in mid-run (the feedback gains stay tunable).
+    The feedforward's model is the design model's hysteresis and amplifier gain
+    (``design_model.*``, :mod:`~ude_piezo_control.core.design_model`), read-only over ROS: a
+    new model would restart the inverse's operators from rest in mid-run (the feedback gains
+    stay tunable).
     """
 
-    feedforward_thresholds_v: tuple[float, ...] = param(
-        DEFAULT_THRESHOLDS_V,
-        'Design model of the feedforward: play-operator thresholds on the piezo voltage, V',
-        minimum=0.0,
-        maximum=1000.0,
-        read_only=True,
-    )
-    feedforward_weights_m_per_v: tuple[float, ...] = param(
-        DEFAULT_WEIGHTS_M_PER_V,
-        'Design model of the feedforward: play-operator weights, m per piezo volt',
-        minimum=0.0,
-        exclusive_minimum=True,
-        maximum=1.0e-5,
-        read_only=True,
-    )
-    feedforward_linear_gain_m_per_v: float = param(
-        0.1311e-6,
-        'Design model of the feedforward: linear term a_0 of the PI model, m per piezo volt '
-        '(at least 1 pm/V: the inverse divides by it)',
-        minimum=1.0e-12,
-        maximum=1.0e-5,
-        read_only=True,
-    )
-    feedforward_amplifier_gain: float = param(
-        10.0,
-        'Amplifier gain G the feedforward divides by, V/V',
-        minimum=0.1,
-        maximum=1000.0,
-        read_only=True,
-    )
+    RENAMED: ClassVar[Mapping[str, str]] = {
+        'feedforward_thresholds_v': 'design_model.hysteresis_thresholds_v',
+        'feedforward_weights_m_per_v': 'design_model.hysteresis_weights_m_per_v',
+        'feedforward_linear_gain_m_per_v': 'design_model.hysteresis_linear_gain_m_per_v',
+        'feedforward_amplifier_gain': 'design_model.amplifier_gain',
+    }
+
+    first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
+    first_order_gain_m_per_v_s: float = design_field('first_order_gain_m_per_v_s')
+    hysteresis_thresholds_v: tuple[float, ...] = design_field('hysteresis_thresholds_v')
+    hysteresis_weights_m_per_v: tuple[float, ...] = design_field('hysteresis_weights_m_per_v')
+    hysteresis_linear_gain_m_per_v: float = design_field('hysteresis_linear_gain_m_per_v')
+    amplifier_gain: float = design_field('amplifier_gain')
+    resonance_frequency_hz: float = design_field('resonance_frequency_hz')
+    damping_ratio: float = design_field('damping_ratio')
     lookahead_samples: int = param(
         1,
         'd: the feedforward reads the reference this many samples ahead (the DAC delay)',
@@ -236,19 +223,12 @@ class InversePIPIParameters(PIDParameters):
 
     def inverse_model(self) -> InversePIModel:
         """The inverse of the feedforward's design model (rate-independent)."""
-        return InversePIModel.of(
-            HysteresisParameters(
-                self.feedforward_thresholds_v,
-                self.feedforward_weights_m_per_v,
-                self.feedforward_linear_gain_m_per_v,
-                0.0,
-            )
-        )
+        return InversePIModel.of(check_design_model(self))
 
     def feedforward_source(self) -> InversePIFeedforward:
         """A fresh feedforward stepper (from rest)."""
         return InversePIFeedforward(
-            self.inverse_model(), self.feedforward_amplifier_gain, self.lookahead_samples
+            self.inverse_model(), self.amplifier_gain, self.lookahead_samples
         )
 
 

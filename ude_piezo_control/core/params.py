@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Iterator, Mapping, TypeVar
+from typing import Any, ClassVar, Iterator, Mapping, TypeVar
 
 from .errors import ParameterError
 
@@ -85,9 +85,38 @@ class Spec:
             raise ParameterError(name, value, self.bound_text())
 
 
-def param(default: Any, description: str, **kwargs: Any) -> Any:
-    """Declare a dataclass field with a :class:`Spec` in its metadata."""
-    return dataclasses.field(default=default, metadata={'spec': Spec(description, **kwargs)})
+def param(default: Any, description: str, *, section: str = '', **kwargs: Any) -> Any:
+    """Declare a dataclass field with a :class:`Spec` in its metadata.
+
+    ``section``: the field belongs to a named group of parameters (e.g. ``design_model``):
+    outside Python (ROS, YAML, ``--set``, bags) it is called ``section.field``.
+    """
+    metadata = {'spec': Spec(description, **kwargs), 'section': section}
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def parameter_name(f: dataclasses.Field[Any]) -> str:
+    """The name of a field outside Python: ``section.field``, or the field's own name."""
+    section = f.metadata.get('section', '')
+    return f'{section}.{f.name}' if section else f.name
+
+
+def parameter_names(cls: type) -> dict[str, str]:
+    """{name outside Python: field name} of a parameter dataclass, in field order."""
+    return {parameter_name(f): f.name for f, _ in specs(cls)}
+
+
+def flatten_sections(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Turn nested mappings ``{'design_model': {'x': 1}}`` into ``{'design_model.x': 1}`` (a
+    ROS parameter file may write a section either way)."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping):
+            for sub, v in flatten_sections(value).items():
+                out[f'{key}.{sub}'] = v
+        else:
+            out[key] = value
+    return out
 
 
 def specs(cls: type) -> Iterator[tuple[dataclasses.Field[Any], Spec]]:
@@ -132,18 +161,25 @@ def _coerce(name: str, value: Any, default: Any) -> Any:
 class ParameterSet:
     """Mixin for frozen parameter dataclasses: validation, conversion and updates."""
 
+    #: Names this set was known by in earlier versions: {old name: name}. Accepted by
+    #: :meth:`from_mapping` (bags recorded by an earlier version); the configuration loader
+    #: refuses them with the new name.
+    RENAMED: ClassVar[Mapping[str, str]] = {}
+
     def _validate_specs(self) -> None:
         for f, spec in specs(type(self)):
-            value = _coerce(f.name, getattr(self, f.name), f.default)
+            name = parameter_name(f)
+            value = _coerce(name, getattr(self, f.name), f.default)
             object.__setattr__(self, f.name, value)
-            spec.check(f.name, value)
+            spec.check(name, value)
 
     def as_dict(self) -> dict[str, Any]:
-        """Return the parameters as a plain dict (tuples become lists)."""
+        """The parameters as a plain dict by their names outside Python (tuples become
+        lists)."""
         out: dict[str, Any] = {}
         for f, _ in specs(type(self)):
             value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
+            out[parameter_name(f)] = list(value) if isinstance(value, tuple) else value
         return out
 
     def replace(self: T, **changes: Any) -> T:
@@ -156,13 +192,18 @@ class ParameterSet:
 
     @classmethod
     def from_mapping(cls: type[T], values: Mapping[str, Any]) -> T:
-        """Build from a mapping of parameter names to values; unknown names are refused."""
-        names = {f.name for f, _ in specs(cls)}
-        for key in values:
-            if key not in names:
+        """Build from a mapping of parameter names (outside Python, sections nested or
+        dotted, or an earlier version's names) to values; unknown names are refused."""
+        names = parameter_names(cls)
+        renamed: Mapping[str, str] = getattr(cls, 'RENAMED', {})
+        fields: dict[str, Any] = {}
+        for key, value in flatten_sections(values).items():
+            name = renamed.get(key, key)
+            if name not in names:
                 raise ParameterError(
                     key,
-                    values[key],
+                    value,
                     f'unknown parameter of {cls.__name__}; known: ' + ', '.join(sorted(names)),
                 )
-        return cls(**dict(values))
+            fields[names[name]] = value
+        return cls(**fields)

@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -88,6 +88,7 @@ from .controller import (
     reference_model_inverse,
     sample_period,
 )
+from .design_model import check_design_model, design_field
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
@@ -96,8 +97,6 @@ from .plant import AMPLIFIER_INPUT_BOUND_V
 PI = math.pi
 #: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
 RATE_MIN_RAD_S, RATE_MAX_RAD_S = 1.0, 1.0e9
-#: Range of |b|, m/(V s).
-MODEL_GAIN_MIN, MODEL_GAIN_MAX = 1.0e-3, 1.0e3
 
 
 def _rate(default: float, text: str) -> Any:
@@ -109,18 +108,25 @@ class ControllerParameters(ParameterSet):
     """Parameters of the UDE controller (node ``ude_controller``); defaults: Section IV.B.
 
     The model b / (s + a) is in SI units: y in metres, u in volts, so b is in m/(V s)
-    (the paper's b = 260000 pi um/(V s) is 0.26 pi m/(V s)).
+    (the paper's b = 260000 pi um/(V s) is 0.26 pi m/(V s)). It is part of the controller's
+    design model (``design_model.*``, :mod:`~ude_piezo_control.core.design_model`), which
+    carries the stage's hysteresis and resonance as well (for the tuner).
     """
 
+    RENAMED: ClassVar[Mapping[str, str]] = {
+        'model_pole_rad_s': 'design_model.first_order_pole_rad_s',
+        'model_gain_m_per_v_s': 'design_model.first_order_gain_m_per_v_s',
+    }
+
     sample_period_s: float = sample_period('Sample period of the controller in seconds')
-    model_pole_rad_s: float = _rate(60000.0 * PI, 'a of the first-order model b/(s+a), rad/s')
-    model_gain_m_per_v_s: float = param(
-        0.26 * PI,
-        'b of the first-order model b/(s+a), m/(V s); sign of the plant gain, '
-        f'{MODEL_GAIN_MIN:g} <= |b| <= {MODEL_GAIN_MAX:g}',
-        minimum=-MODEL_GAIN_MAX,
-        maximum=MODEL_GAIN_MAX,
-    )
+    first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
+    first_order_gain_m_per_v_s: float = design_field('first_order_gain_m_per_v_s')
+    hysteresis_thresholds_v: tuple[float, ...] = design_field('hysteresis_thresholds_v')
+    hysteresis_weights_m_per_v: tuple[float, ...] = design_field('hysteresis_weights_m_per_v')
+    hysteresis_linear_gain_m_per_v: float = design_field('hysteresis_linear_gain_m_per_v')
+    amplifier_gain: float = design_field('amplifier_gain')
+    resonance_frequency_hz: float = design_field('resonance_frequency_hz')
+    damping_ratio: float = design_field('damping_ratio')
     reference_model_pole_rad_s: float = _rate(
         50000.0 * PI, 'a_m of the reference model (2), rad/s'
     )
@@ -173,14 +179,16 @@ class ControllerParameters(ParameterSet):
         choices=('model', 'trajectory'),
     )
 
+    internal_model_correction: bool = param(
+        True,
+        'Make y follow the discrete reference model exactly at the internal-model frequencies '
+        '(the v-path residues scaled by 1/F, see internal_model_correction); false: the '
+        "paper's continuous target, which the discrete model misses by O((w T_s)^2)",
+    )
+
     def __post_init__(self) -> None:
         self._validate_specs()
-        if not abs(self.model_gain_m_per_v_s) >= MODEL_GAIN_MIN:
-            raise ParameterError(
-                'model_gain_m_per_v_s',
-                self.model_gain_m_per_v_s,
-                f'must be nonzero with |b| >= {MODEL_GAIN_MIN:g}',
-            )
+        check_design_model(self)
         check_command_limits(self)
         n = len(self.internal_model_harmonics)
         for name in ('internal_model_alpha_rad_s', 'internal_model_beta_rad2_s2'):
@@ -266,7 +274,7 @@ class ContinuousUDE:
     @staticmethod
     def realise(p: ControllerParameters) -> 'ContinuousUDE':
         """Integrator and rotation blocks with the residues of the y- and v-paths."""
-        b = p.model_gain_m_per_v_s
+        b = p.first_order_gain_m_per_v_s
         gf = p.filter()
         integrator, resonators = _modal_blocks(p, gf)
         n = gf.order
@@ -283,7 +291,7 @@ class ContinuousUDE:
             c[j + 1] = 1.0
             by[j], by[j + 1] = -2.0 * ry.imag / b, 2.0 * ry.real / b
             bv[j], bv[j + 1] = -2.0 * rv.imag / b, 2.0 * rv.real / b
-        d_y = (p.model_pole_rad_s - p.error_gain_per_s - gf.d_leading_sum()) / b
+        d_y = (p.first_order_pole_rad_s - p.error_gain_per_s - gf.d_leading_sum()) / b
         return ContinuousUDE(a, by, bv, c, d_y, 1.0 / b)
 
     def transfer(self, s: complex) -> tuple[complex, complex]:
@@ -335,6 +343,14 @@ class DiscreteUDE:
                 g[j], g[j + 1] = q1 / om, -q0 / om
         # First-order hold (exact for r linear between samples), see the module notes.
         ref = reference_model_hold(p.reference_model_pole_rad_s, p.reference_model_gain_rad_s, ts)
+        if p.internal_model_correction:
+            for j in range(1, n, 2):
+                corr = internal_model_correction(p, ref, float(cont.a[j + 1, j]))
+                # [[Re, -Im], [Im, Re]] commutes with the rotation block and multiplies the
+                # residue at z = exp(+j n w T_s) by corr (at the conjugate pole by conj(corr)).
+                g0, g1 = gv[j], gv[j + 1]
+                gv[j] = corr.real * g0 - corr.imag * g1
+                gv[j + 1] = corr.imag * g0 + corr.real * g1
         c = cont.c.copy()
         aw = anti_windup_gain(phi, c, p) if p.anti_windup else np.zeros(n)
         return DiscreteUDE(p, phi, gy, gv, c, cont.d_y, cont.d_v, *ref, aw)
@@ -364,7 +380,7 @@ class DiscreteUDE:
             self.ref_gamma1,
             p.voltage_min_v,
             p.voltage_max_v,
-            (-am, bm, p.error_gain_per_s, p.model_pole_rad_s, -p.model_gain_m_per_v_s),
+            (-am, bm, p.error_gain_per_s, p.first_order_pole_rad_s, -p.first_order_gain_m_per_v_s),
             prefilter=(
                 reference_model_inverse((self.ref_phi, self.ref_gamma0, self.ref_gamma1))
                 if p.reference_path == 'trajectory'
@@ -383,6 +399,28 @@ class DiscreteUDE:
         ky = self.c @ np.linalg.solve(m, self.gamma_y) + self.d_y
         kv = self.c @ np.linalg.solve(m, self.gamma_v) + self.d_v
         return complex(ky), complex(kv)
+
+
+def internal_model_correction(
+    p: ControllerParameters, ref: tuple[float, float, float], om: float
+) -> complex:
+    """The factor on the v-path's residue at n w that makes y follow the *discrete* y_m there.
+
+    At a root z_0 = exp(j n w T_s) of the internal model the loop forces the mode's input to
+    zero: Y = V / (j n w + k) (the continuous residue ratio, kept by the ZOH). The controller's
+    v = (k - a_m) y_m + b_m rt, and the FOH reference model gives y_m = H_d(z) rt, so
+    Y = F Y_m with F = [(k - a_m) + b_m / H_d(z_0)] / (j n w + k): 1 for the continuous
+    H = b_m / (s + a_m), but H_d differs from it by O((w T_s)^2), which leaves a small error at
+    w (0.31 nm RMS at 1100 Hz on the trajectory path). Scaling the residue by 1/F makes
+    Y = Y_m exactly at every internal-model frequency (and y = r on the trajectory path).
+    Only the v-path, which carries the reference, changes: the loop's stability does not.
+    At DC (the integrator) F = 1 already: the FOH keeps the DC gain b_m / a_m.
+    """
+    phi, g0, g1 = ref
+    z = complex(math.cos(om * p.sample_period_s), math.sin(om * p.sample_period_s))
+    h_d = (g1 + g0 / z) / (1.0 - phi / z)
+    k, am, bm = p.error_gain_per_s, p.reference_model_pole_rad_s, p.reference_model_gain_rad_s
+    return (1j * om + k) / ((k - am) + bm / h_d)
 
 
 def anti_windup_gain(

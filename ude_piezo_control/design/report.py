@@ -184,7 +184,7 @@ def disturbance_response(
     """H_d = y / u_d of the discrete closed loop at ``frequency_hz`` (module notes)."""
     cl = closed_loop(plant, controller, hysteresis_gain_m_per_v)
     g = plant.amplifier_gain * hysteresis_gain_m_per_v
-    b = controller.params.model_gain_m_per_v_s
+    b = controller.params.first_order_gain_m_per_v_s
     return np.asarray(cl.frequency_response(frequency_hz)[:, 1] * g / b)
 
 

@@ -433,10 +433,17 @@ def write_tuned_yaml(cfg: RunConfig, path: str | Path, *, comment: str = '') -> 
     ]
     for node, comp in (('reference_generator', cfg.reference), ('ude_controller', cfg.controller)):
         lines += [f'{node}:', '  ros__parameters:']
+        sections: dict[str, list[str]] = {}
         for k, v in comp.as_dict().items():
             if k == 'sample_period_s':
                 continue
-            lines.append(f'    {k}: {_yaml_value(v)}')
+            section, dot, name = k.rpartition('.')
+            if dot:  # a section of its own (the design model): a nested mapping
+                sections.setdefault(section, []).append(f'      {name}: {_yaml_value(v)}')
+            else:
+                lines.append(f'    {k}: {_yaml_value(v)}')
+        for section, rows in sections.items():
+            lines += [f'    {section}:', *rows]
     out.write_text('\n'.join(lines) + '\n')
     return out
 

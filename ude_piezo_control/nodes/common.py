@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence, TypeVar
 
 from ..core.errors import ParameterError
-from ..core.params import ParameterSet, Spec, specs
+from ..core.params import ParameterSet, Spec, parameter_name, parameter_names, specs
 
 #: A parameter set of one component (validated_change returns the same class).
 PS = TypeVar('PS', bound=ParameterSet)
@@ -184,10 +184,10 @@ def declare_component(node: Any, cls: type[ParameterSet], prefix: str = '') -> A
     from rclpy.parameter import Parameter
 
     values = {}
-    floats = {prefix + f.name for f, _ in specs(cls) if _is_float_field(f.default)}
+    floats = {prefix + parameter_name(f) for f, _ in specs(cls) if _is_float_field(f.default)}
     overrides = node._parameter_overrides  # noqa: SLF001 (rclpy has no public hook)
     for f, spec in specs(cls):
-        default, name = f.default, prefix + f.name
+        default, name = f.default, prefix + parameter_name(f)
         if name in overrides:  # -p k:=100000 arrives as an INTEGER: declare it a DOUBLE
             overrides[name] = _as_declared_type(overrides[name], floats)
         if isinstance(default, tuple) and not default:
@@ -196,7 +196,7 @@ def declare_component(node: Any, cls: type[ParameterSet], prefix: str = '') -> A
             )
         else:
             p = node.declare_parameter(name, _ros_value(default), _descriptor(name, default, spec))
-        values[f.name] = _from_ros(p.value)
+        values[parameter_name(f)] = _from_ros(p.value)
     _keep_declared_types(node, floats)
     try:
         return cls.from_mapping(values)
@@ -285,11 +285,11 @@ def check_params_files(argv: Sequence[str], known: Sequence[str]) -> list[str]:
 
 def validated_change(current: PS, params: Sequence[Any]) -> PS:
     """Apply ROS parameter changes to a parameter object or raise ParameterError."""
-    names = {f.name for f, _ in specs(type(current))}
+    names = parameter_names(type(current))
     changes = {}
     for p in params:
         if p.name in names:
-            changes[p.name] = _from_ros(p.value)
+            changes[names[p.name]] = _from_ros(p.value)
     if not changes:
         return current
     return current.replace(**changes)
@@ -607,23 +607,23 @@ def _help_value(value: Any) -> str:
 def parameters_help(
     components: Sequence[type],
     extras: Sequence[NodeParameter] = (),
-    skip: type | None = None,
+    skip: Sequence[type] = (),
     common: bool = True,
 ) -> str:
     """The ``--help`` list of a node's parameters: name, default, description with unit, bounds.
 
-    ``skip``: leave out the fields of this class (a base class listed already); ``common``
+    ``skip``: leave out the fields of these classes (listed already); ``common``
     False: without the parameters every node has.
     """
     rows = []
-    skipped = set() if skip is None else {f.name for f, _ in specs(skip)}
+    skipped = {f.name for cls in skip for f, _ in specs(cls)}
     for cls in components:
         for f, spec in specs(cls):
             if f.name in skipped:
                 continue
             bounds = spec.bound_text()
             text = spec.description + ('' if bounds == 'no bound' else f' ({bounds})')
-            rows.append((f.name, f.default, text, spec.read_only))
+            rows.append((parameter_name(f), f.default, text, spec.read_only))
     for p in (tuple(COMMON_PARAMETERS) if common else ()) + tuple(extras):
         rows.append((p.name, p.default, p.description, p.read_only))
     out = ['parameters (name = default: description, unit, bounds; [ro]: read-only):']

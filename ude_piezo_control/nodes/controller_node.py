@@ -92,8 +92,10 @@ from ..core.controllers import (
     parameters_class,
     retune,
 )
+from ..core.design_model import DesignModel
 from ..core.errors import ParameterError
 from ..core.inverse_pi import InversePIPIParameters
+from ..core.params import parameter_names
 from ..core.pid import PIDParameters
 from ..core.reference import ReferenceParameters, SignalSamples
 from ..core.safety import ControllerSafety
@@ -735,9 +737,9 @@ class ControllerNode(Node):
         if new is not self.params:
             self._pending = new
         ours = names & (
-            set(type(self.params).__dataclass_fields__)
-            | set(ControllerSafety.__dataclass_fields__)
-            | set(ControllerWatchdog.__dataclass_fields__)
+            set(parameter_names(type(self.params)))
+            | set(parameter_names(ControllerSafety))
+            | set(parameter_names(ControllerWatchdog))
         )
         if ours and self.tripped is not None:
             self._rearm = 'a parameter change (' + ', '.join(sorted(ours)) + ')'
@@ -796,7 +798,10 @@ HELP_PARAMETERS = (
     + parameters_help((PIDParameters,)).split('\n', 1)[1]
     + '\n\nwith controller_type:=inverse-pi+pi, the above and:\n'
     + parameters_help(
-        (InversePIPIParameters,), (REFERENCE_AHEAD,), skip=PIDParameters, common=False
+        (InversePIPIParameters,),
+        (REFERENCE_AHEAD,),
+        skip=(PIDParameters, DesignModel),
+        common=False,
     ).split('\n', 1)[1]
     + '\n  and with reference_ahead_source:=definition every parameter of the reference\n'
     f'  generator (reference_node --help) prefixed {AHEAD_PREFIX!r}'
