@@ -316,9 +316,9 @@ def excitation_from(args: argparse.Namespace, cfg: Any) -> Any:
                 'param', item, 'must be KEY=VALUE with KEY one of ' + ', '.join(sorted(fields))
             )
         values[key] = parse_value(text)
-    for key in ('offset_v', 'amplitude_v', 'f_min_hz', 'f_max_hz', 'period_s', 'frequency_hz'):
-        if isinstance(values.get(key), int):
-            values[key] = float(values[key])
+    for f in dataclasses.fields(ExcitationParameters):
+        if f.type in (float, 'float') and isinstance(values.get(f.name), int):
+            values[f.name] = float(values[f.name])
     return ExcitationParameters(**values)
 
 
@@ -358,24 +358,24 @@ def cmd_identify(args: argparse.Namespace) -> int:
     """Models of the stage from identification bags (resonance, PI hysteresis)."""
     import yaml
 
-    from .analysis.identify_runs import identify_bags, plant_section
+    from .analysis.identify_runs import IdentificationError, config_document, identify_bags
     from .bag.errors import BagError
 
     try:
         result = identify_bags(args.bags, plots_dir=args.plots)
-    except BagError as exc:
+    except (BagError, IdentificationError) as exc:
         sys.stderr.write(f'ude-piezo identify: error: {exc}\n')
         return 2
     if args.write_config:
-        sec = plant_section(result)
-        if not sec:
+        doc = config_document(result)
+        if not doc['piezo_plant']['ros__parameters']:
             sys.stderr.write('ude-piezo identify: error: nothing identified to write\n')
             return 2
         Path(args.write_config).write_text(
             '# Identified by ude-piezo identify from: '
             + ', '.join(b['path'] for b in result['bags'])
             + '\n'
-            + yaml.safe_dump({'piezo_plant': {'ros__parameters': sec}}, sort_keys=False)
+            + yaml.safe_dump(doc, sort_keys=False)
         )
         result['config'] = args.write_config
     if args.json:
@@ -392,14 +392,16 @@ def cmd_identify(args: argparse.Namespace) -> int:
         )
     if hyst:
         print(
-            f'PI hysteresis: {len(hyst["hysteresis_weights_m_per_v"])} operators, fit error '
+            f'PI hysteresis: {len(hyst["hysteresis_weights_m_per_v"])} operators, rate '
+            f'coefficient {hyst["hysteresis_rate_coefficient_s"] * 1e6:.3g} us, small-signal '
+            f'gain {hyst["small_signal_gain_m_per_v"] * 1e6:.4g} um/V, fit error '
             f'{hyst["fit_rms_error_percent"]:.3g} % RMS of p-p'
-            + (f', on {val["bag"]}: {val["rms_error_percent"]:.3g} % RMS' if val else '')
+            + (f', held out ({val["bag"]}): {val["rms_error_percent"]:.3g} % RMS' if val else '')
         )
     for note in result['notes']:
         print(f'note: {note}')
     if args.write_config:
-        print(f'plant section written to {args.write_config}')
+        print(f'plant and design-model sections written to {args.write_config}')
     for path in result.get('plots', []):
         print(f'figure: {path}')
     return 0
@@ -484,6 +486,8 @@ def cmd_design(args: argparse.Namespace) -> int:
             phase_margin_deg=args.phase_margin,
             duration_s=args.tune_duration,
             startup_weight=weight,
+            seed=args.seed,
+            first_order=args.first_order,
         )
         if not info['feasible']:
             sys.stderr.write(
@@ -498,9 +502,12 @@ def cmd_design(args: argparse.Namespace) -> int:
             out,
             comment=(
                 f'ude-piezo design --tune --preset {cfg.preset} --frequency {freq:g}'
+                + ''.join(f' --config {c}' for c in args.config or ())
                 + ''.join(f' --set {o}' for o in args.overrides or ())
-                + f' --tune-duration {args.tune_duration:g} --startup-weight {weight:g}\n'
-                f'(tuning run of {args.tune_duration:g} s) RMS e_m '
+                + f' --tune-duration {args.tune_duration:g} --startup-weight {weight:g}'
+                f' --budget {args.budget} --seed {args.seed} --first-order {args.first_order}\n'
+                f'(tuning run of {args.tune_duration:g} s, stopped by {info["stopped_by"]}) '
+                'RMS e_m '
                 f'{info["rms_error_m"] * 1e9:.2f} nm, RMS e_r '
                 f'{info["rms_ref_error_m"] * 1e9:.2f} nm, start-up max |e_r| '
                 f'{info["startup_max_abs_ref_error_m"] * 1e9:.1f} nm (paper gains: RMS e_m '
@@ -752,16 +759,21 @@ def build_parser() -> argparse.ArgumentParser:
             'From bags with /voltage and /displacement (ude-piezo excite, or any producer: '
             'paired by time otherwise): the H1 frequency response with coherence and a ZOH '
             'resonance fit (natural frequency, damping, gain, delay, ~95 %% intervals, fit '
-            'error in dB) from a broadband record; PI hysteresis weights by NNLS from a slow '
-            'sine record (in the recorded volts), validated on a second one. '
-            '--write-config writes a piezo_plant section (ude-piezo simulate --config FILE). '
+            'error in dB, a test for a second mode) from the first broadband record; '
+            'rate-dependent PI hysteresis weights by NNLS from the slow-sine records (in the '
+            'recorded volts; the rate coefficient when they have two frequencies or more), '
+            'through the identified resonance, the LAST sine record held out and predicted. '
+            '--write-config writes a piezo_plant section (ude-piezo simulate --config FILE) '
+            'and the controller design model (ude_controller design_model.*). '
             'See ude_piezo_control/analysis/identify_runs.py.'
         ),
     )
     p.add_argument('bags', nargs='+', metavar='BAG', help='bag directories or .mcap files')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument(
-        '--write-config', metavar='FILE', help='write the identified piezo_plant section'
+        '--write-config',
+        metavar='FILE',
+        help='write the identified piezo_plant section and design_model of ude_controller',
     )
     p.add_argument(
         '--plots',
@@ -813,7 +825,16 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=55.0,
         metavar='S',
-        help='tuning wall-time limit (default 55 s)',
+        help='tuning wall-time limit (default 55 s; 0: none, so the budget alone ends the '
+        'search and two tunes with the same seed and budget give the same design)',
+    )
+    p.add_argument('--seed', type=int, default=0, help='seed of the initial simplex (default 0)')
+    p.add_argument(
+        '--first-order',
+        choices=('derive', 'keep'),
+        default='derive',
+        help="a, b of the first-order model: derive them from the design model by the paper's "
+        'Remark 5 (default), or keep the configured ones',
     )
     p.add_argument(
         '--gain-margin',

@@ -307,3 +307,172 @@ def test_pi_refuses_odd_input():
         identify.fit_pi_hysteresis([0.0, 1.0, 0.0], [1.0, 1.0, 1.0])
     with pytest.raises(ValueError, match='equal length'):
         identify.validate_pi(None, [0.0, 1.0], [0.0])
+
+
+# ------------------------------------------------------------------ issue 16: rate, modes, presets
+@pytest.mark.parametrize('zeta', [0.05, 0.15, 1.0, 1.7])
+@pytest.mark.parametrize('fn_hz', [300.0, 2900.0, 20000.0])
+def test_zoh_response_is_scipys_zoh_discretisation(fn_hz, zeta):
+    wn = 2 * math.pi * fn_hz
+    num, den, _ = signal.cont2discrete(([wn * wn], [1.0, 2 * zeta * wn, wn * wn]), TS, 'zoh')
+    f = np.geomspace(10.0, 0.49 / TS, 300)
+    _, h = signal.freqz(np.ravel(num), den, worN=f, fs=1 / TS)
+    got = identify.zoh_resonance_response(f, fn_hz, zeta, 1.0, 3 * TS, TS)
+    np.testing.assert_allclose(got, h * np.exp(-2j * np.pi * f * 3 * TS), rtol=1e-6)
+
+
+def test_rate_dependent_play_by_hand():
+    # r = 0.5, beta / T = 0.25: thresholds 0.5 + 0.25 |dv| per sample
+    v = [0.0, 1.0, 3.0, 2.0, 2.0, 4.0, 1.0]
+    # k1: 1 - 0.75 = 0.25; k2: 3 - 1.0 = 2; k3: falls, 2 + 0.75 = 2.75 not below 2: stays;
+    # k4: no motion; k5: 4 - 1.0 = 3; k6: 1 + 0.5 + 0.75 = 2.25 below 3
+    w = identify.play_operators(v, [0.5], rate_coefficient_s=0.25e-5, sample_period_s=1e-5)
+    np.testing.assert_allclose(w[:, 0], [0.0, 0.25, 2.0, 2.0, 2.0, 3.0, 2.25])
+
+
+def our_rate_dependent_records(beta, frequencies=(20.0, 100.0)):
+    """Loops of our plant's PI model (piezo volts, 0 .. 90 V) at two frequencies, from rest."""
+    from ude_piezo_control.core.hysteresis import HysteresisParameters, PrandtlIshlinskii
+    from ude_piezo_control.core.plant import preset
+
+    p = preset('default')
+    params = HysteresisParameters(
+        p.hysteresis_thresholds_v,
+        p.hysteresis_weights_m_per_v,
+        p.hysteresis_linear_gain_m_per_v,
+        beta,
+    )
+    out = []
+    for f in frequencies:
+        v = slow_sine(45.0, round(1 / (f * TS)), 2)
+        out.append((v, PrandtlIshlinskii(params, TS).run(v)))
+    return out, p
+
+
+@pytest.mark.parametrize('beta', [1.5e-5, 4.0e-5, 0.0])
+def test_pi_fit_recovers_the_rate_coefficient_from_loops_at_two_frequencies(beta):
+    recs, p = our_rate_dependent_records(beta)
+    model = identify.fit_pi(
+        recs, sample_period_s=TS, fit_rate=True, thresholds_v=p.hysteresis_thresholds_v
+    )
+    print(beta, model.rate_coefficient_s, model.rms_error_percent)
+    assert model.rate_coefficient_s == pytest.approx(beta, rel=0.02, abs=1e-7)
+    want = np.array(p.hysteresis_weights_m_per_v)
+    got = np.array(model.weights_m_per_v)
+    if beta == 0.0:  # threshold 0 is the identity: its weight is in the linear term
+        want[0], got[0] = 0.0, 0.0
+    np.testing.assert_allclose(got[1:], want[1:], rtol=0.02)
+    assert model.small_signal_gain_m_per_v == pytest.approx(
+        p.hysteresis_linear_gain_m_per_v + p.hysteresis_weights_m_per_v[0], rel=0.02
+    )
+    assert model.rms_error_percent < 0.05
+    # the rate-independent fit of the same loops is measurably worse when beta > 0
+    static = identify.fit_pi(recs, sample_period_s=TS, thresholds_v=p.hysteresis_thresholds_v)
+    if beta > 0.0:
+        assert static.rms_error_percent > 5 * model.rms_error_percent
+
+
+def test_pi_fit_through_the_resonance_predicts_fast_loops():
+    """Loops at 200 and 500 Hz are opened by the resonance's lag (scipy's ZOH resonance applied
+    to the PI output); fitting through that resonance predicts a third record, quasi-static
+    fitting does not."""
+    recs, p = our_rate_dependent_records(1.5e-5, (200.0, 500.0, 300.0))
+    b, a = discrete_truth(2900.0, 0.15, 1.0, 1)
+    recs = [(v, signal.lfilter(b, a, h)) for v, h in recs]
+    dyn = identify.resonance_filter(2900.0, 0.15, 1, TS)
+    with_dyn = identify.fit_pi(recs[:2], sample_period_s=TS, fit_rate=True, dynamics=dyn)
+    without = identify.fit_pi(recs[:2], sample_period_s=TS, fit_rate=True)
+    v1 = identify.validate_pi(with_dyn, *recs[2], dynamics=dyn)
+    v0 = identify.validate_pi(without, *recs[2])
+    print(
+        'held out %: through the resonance',
+        v1.rms_error_percent,
+        'quasi-static',
+        v0.rms_error_percent,
+    )
+    assert v1.rms_error_percent < 0.1
+    assert v0.rms_error_percent > 3 * v1.rms_error_percent
+
+
+def two_mode_truth(fn1, z1, fn2, z2, rel, gain=1.0e-6):
+    """(b, a) in z of K [G1 + rel G2], each G_i = wn_i^2 / (s^2 + 2 z_i wn_i s + wn_i^2), ZOH."""
+    w1, w2 = 2 * math.pi * fn1, 2 * math.pi * fn2
+    d1, d2 = [1.0, 2 * z1 * w1, w1 * w1], [1.0, 2 * z2 * w2, w2 * w2]
+    num = np.polyadd(np.polymul([gain * w1 * w1], d2), np.polymul([rel * gain * w2 * w2], d1))
+    b, a, _ = signal.cont2discrete((num, np.polymul(d1, d2)), TS, method='zoh')
+    return np.ravel(b), np.ravel(a)
+
+
+@pytest.mark.parametrize('rel', [0.0, 0.03])
+def test_a_second_mode_is_found_only_when_there_is_one(rel):
+    b, a = two_mode_truth(2000.0, 0.1, 7000.0, 0.03, rel)
+    rng = np.random.default_rng(1)
+    u = rng.standard_normal(2**17)
+    y = signal.lfilter(b, a, u)
+    y += 0.01 * np.std(y) * rng.standard_normal(y.size)
+    resp = identify.frequency_response(u, y, TS, nperseg=4096)
+    args = (resp.freq_hz, resp.response_m_per_v, resp.coherence)
+    fit = identify.fit_resonance(*args, TS, band_hz=(100.0, 12000.0))
+    check = identify.second_mode_check(*args, fit, window_enbw_bins=resp.window_enbw_bins)
+    print(check)
+    assert check.demanded is (rel > 0)
+    if rel:
+        assert check.natural_frequency_hz == pytest.approx(7000.0, rel=0.01)
+        assert check.damping_ratio == pytest.approx(0.03, rel=0.1)
+        assert check.relative_gain == pytest.approx(rel, rel=0.05)
+        assert check.first_mode_hz == pytest.approx(2000.0, rel=0.01)
+        assert check.first_damping_ratio == pytest.approx(0.1, rel=0.1)
+        assert check.first_static_gain_m_per_v == pytest.approx(1e-6, rel=0.02)
+    else:
+        assert check.reasons
+
+
+def test_bins_a_multisine_does_not_excite_are_left_out():
+    rng = np.random.default_rng(2)
+    period = 2000
+    u = multisine(period, 4, 8000.0, rng)
+    lines = np.zeros(period // 2 + 1, bool)
+    lines[1 : int(8000.0 * period * TS) + 1] = True
+    y = signal.lfilter(*discrete_truth(2900.0, 0.15, 2e-6, 1), u)
+    y = y + 1e-9 * rng.standard_normal(y.size)
+    resp = identify.frequency_response(u, y, TS, nperseg=period, window='boxcar')
+    assert np.all(np.isfinite(resp.response_m_per_v[lines]))
+    off = ~lines
+    off[0] = False
+    assert np.all(resp.coherence[off] == 0.0) and np.all(np.isnan(resp.response_m_per_v[off]))
+
+
+def small_signal_truth(p):
+    """By hand: after the ramp, a +-0.1 V swing at the amplifier input (+-1 V on the piezo) moves
+    only the threshold-0 operator (the next, r = 3 V, needs a 6 V reversal): G (a0 + a_1)."""
+    return p.amplifier_gain * (p.hysteresis_linear_gain_m_per_v + p.hysteresis_weights_m_per_v[0])
+
+
+@pytest.mark.parametrize('name', ['default', 'low-damping', 'fn-low', 'fn-high'])
+def test_presets_with_sensor_noise_meet_the_identification_targets(name):
+    """Issue 16 item 3 offline (the samples ``ude-piezo excite`` records, test_excite): the
+    standard runs of IDENTIFICATION_RUNS on each preset with 0.5 nm RMS sensor noise."""
+    from ude_piezo_control.analysis.identify_runs import identify_records, make_record
+    from ude_piezo_control.core.excitation import identification_runs, open_loop_run
+    from ude_piezo_control.core.plant import preset
+
+    p = preset(name, sensor_noise_std_m=0.5e-9)
+    recs = [
+        make_record(*open_loop_run(p, exc, duration), TS, exc, path=label)
+        for label, exc, duration in identification_runs(TS)
+    ]
+    res = identify_records(recs)
+    lin, hyst, val = res['linear'], res['hysteresis'], res['validation']
+    print(
+        name, {k: lin[k] for k in ('natural_frequency_hz', 'damping_ratio', 'static_gain_m_per_v')}
+    )
+    print(hyst['hysteresis_rate_coefficient_s'], hyst['small_signal_gain_m_per_v'], val)
+    assert lin['natural_frequency_hz'] == pytest.approx(p.resonance_frequency_hz, rel=0.01)
+    assert lin['damping_ratio'] == pytest.approx(p.damping_ratio, rel=0.10)
+    assert lin['static_gain_m_per_v'] == pytest.approx(small_signal_truth(p), rel=0.02)
+    assert abs(lin['delay_s'] - p.input_delay_samples * TS) < TS  # one DAC sample
+    assert not lin['second_mode']['demanded']
+    assert val['rms_error_percent'] <= 1.0
+    assert val['bag'] == identification_runs(TS)[-1][0]
+    # beta: the fitted value is not a target, but it is the plant's order of magnitude
+    assert 0.5 < hyst['hysteresis_rate_coefficient_s'] / p.hysteresis_rate_coefficient_s < 2.0

@@ -57,17 +57,23 @@ def bode(resp: Any, fit: Any, path: Path) -> Path:
     return path
 
 
-def loops(records: Sequence[dict[str, Any]], model: Any, path: Path) -> Path:
-    """Measured displacement against the command, and the PI model's prediction, per record."""
+def loops(records: Sequence[dict[str, Any]], fitted: Any, path: Path) -> Path:
+    """Measured displacement against the command, and the PI model's prediction, per record.
+
+    ``fitted``: (model, dynamics) as ``identify_bags`` fitted them; the last record is the
+    held-out one when there are several.
+    """
+    model, dynamics = fitted
     fig = _figure(5.0 * len(records), 4.5)
     axes = np.atleast_1d(fig.subplots(1, len(records)))
-    for ax, rec in zip(axes, records):
+    for i, (ax, rec) in enumerate(zip(axes, records)):
         u, y = rec['u_v'], rec['y_m']
         ax.plot(u, y * 1e6, '-', lw=1.0, label='measured')
-        ax.plot(u, model.predict(u) * 1e6, '--', lw=1.0, label='PI model')
+        ax.plot(u, model.predict(u, dynamics) * 1e6, '--', lw=1.0, label='PI model')
         ax.set_xlabel('command (V)')
         ax.set_ylabel('displacement (um)')
-        ax.set_title(Path(rec['path']).name)
+        held = len(records) > 1 and i == len(records) - 1
+        ax.set_title(Path(rec['path']).name + (' (held out)' if held else ' (fitted)'))
         ax.grid(True, alpha=0.3)
         ax.legend(loc='upper left')
     fig.tight_layout()
