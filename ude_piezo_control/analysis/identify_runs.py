@@ -14,7 +14,9 @@ commands with the measurements, and fits what the records support
   the test whether the data demand a second mode (`second_mode_check`; if they do, the first
   mode's numbers are those of the two-mode fit). The excitation's ramp-in is dropped; a
   multisine is analysed over whole periods with a boxcar window (one more period, the
-  transient, dropped), the others with Welch's Hann-windowed segments. Its static gain is the
+  transient, dropped), the others with Welch's Hann-windowed segments. In a bag without run
+  info a command whose end is periodic (`periodic_part`) is taken as a multisine of that
+  period. Its static gain is the
   small-signal gain dy/du around the operating point (the hysteresis acting as a local gain);
 - the hysteresis, from bags whose excitation is a slow ``sine``: PI weights by NNLS on every
   such bag but the last, which is held out and predicted (with a single sine bag: fitted, not
@@ -129,15 +131,44 @@ def _main_frequency(u: FloatArray, ts: float) -> float:
 
 
 def _guess_signal(u: FloatArray, ts: float) -> str:
-    """A bag without run info: 'sine' when one spectral line below 100 Hz dominates."""
-    x = u - np.mean(u)
+    """A bag without run info: 'sine' when one spectral line at or below 200 Hz holds 80 % of
+    the power of the record after its first fifth (where a ramp-in would be)."""
+    x = u[u.size // 5 :]
+    x = x - np.mean(x)
     if x.size < 16 or not np.any(x):
         return 'unknown'
-    spec = np.abs(np.fft.rfft(x * np.hanning(x.size)))
+    spec = np.abs(np.fft.rfft(x * np.hanning(x.size))) ** 2
     f = np.fft.rfftfreq(x.size, ts)
     k = int(np.argmax(spec[1:])) + 1
-    share = float(spec[k] ** 2 / np.sum(spec**2))
-    return 'sine' if f[k] < 100.0 and share > 0.5 else 'broadband'
+    share = float(np.sum(spec[max(k - 1, 1) : k + 2]) / np.sum(spec[1:]))
+    return 'sine' if f[k] <= 200.0 and share > 0.8 else 'broadband'
+
+
+def periodic_part(u: FloatArray) -> tuple[int, int] | None:
+    """(first sample, period) of the periodic end of a command, or None if it is not periodic.
+
+    The period P is the shortest lag (16 .. a quarter of the record) at which the last P
+    samples repeat the P before them (within 1e-9 of the command's peak-to-peak); the
+    periodic part then goes back period by period as long as each equals the last. A bag
+    without run info holding a multisine is so analysed like ours: over whole periods.
+    """
+    n = u.size
+    tol = 1e-9 * max(float(np.ptp(u)), 1e-300)
+    tail = u[n // 2 :] - np.mean(u[n // 2 :])
+    if tail.size < 64 or not np.any(tail):
+        return None
+    m = tail.size
+    ac = np.fft.irfft(np.abs(np.fft.rfft(tail, 2 * m)) ** 2)[: m // 2]
+    ac = ac * m / (m - np.arange(ac.size))  # per overlapping sample
+    lags = np.flatnonzero(ac[: n // 4 + 1] > 0.9 * ac[0])  # candidates; equality decides
+    for lag in lags[lags >= 16]:
+        p = int(lag)
+        if np.max(np.abs(u[n - p :] - u[n - 2 * p : n - p])) <= tol:
+            start = n - 2 * p
+            while start - p >= 0 and np.max(np.abs(u[start - p : start] - u[n - p :])) <= tol:
+                start -= p
+            return start, p
+    return None
 
 
 def _linear(rec: dict[str, Any], plots: list[Any] | None = None) -> dict[str, Any]:
@@ -157,6 +188,15 @@ def _linear(rec: dict[str, Any], plots: list[Any] | None = None) -> dict[str, An
         u, y = u[first:whole], y[first:whole]
         resp = frequency_response(u, y, ts, nperseg=per, window='boxcar')
         band = (float(exc['f_min_hz']), float(exc['f_max_hz']))
+    elif (
+        not exc
+        and (found := periodic_part(u)) is not None
+        and (u.size - found[0]) >= (3 * found[1])
+    ):
+        first, per = found[0] + found[1], found[1]  # one period of transient dropped
+        whole = first + ((u.size - first) // per) * per
+        u, y = u[first:whole], y[first:whole]
+        resp = frequency_response(u, y, ts, nperseg=per, window='boxcar')
     else:
         u, y = u[skip:], y[skip:]
         if u.size < MIN_SAMPLES:
