@@ -15,17 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = [
-    'CDR_LE_HEADER',
-    'CLOCK',
-    'CdrError',
-    'FLOAT64',
-    'decode_clock',
-    'decode_float64',
-    'decode_float64_many',
-    'decode_rows',
-    'typestore',
-]
+__all__ = ['CdrError', 'decode_clock', 'decode_float64', 'decode_float64_many', 'typestore']
 
 FLOAT64 = 'std_msgs/msg/Float64'
 CLOCK = 'rosgraph_msgs/msg/Clock'
@@ -74,8 +64,9 @@ def decode_rows(rows: NDArray[np.uint8], type_name: str) -> NDArray[Any] | None:
         return None
     names = ['header', 'data'] if float64 else ['header', 'sec', 'nanosec']
     formats = ['<u4', '<f8'] if float64 else ['<u4', '<i4', '<u4']
-    layout = {'names': names, 'formats': formats, 'offsets': [0, 4, 8][: len(names)]}
-    fields = rows.view(np.dtype({**layout, 'itemsize': size})).reshape(count)
+    offsets = [0, 4, 8][: len(names)]
+    layout = np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': size})
+    fields = rows.view(layout).reshape(count)
     if not bool(np.all(fields['header'] == _HEADER_U32)):
         return None
     if float64:

@@ -8,15 +8,8 @@ __all__ = ['BagError']
 
 
 class BagError(ValueError):
-    """A bag file or directory is missing, unfinished, truncated or corrupt.
-
-    Parameters
-    ----------
-    path : str or Path
-        The file (or directory) concerned; it starts the message.
-    problem : str
-        What is wrong with it.
-    """
+    """A bag file or directory (``path``, which starts the message) is missing, unfinished,
+    truncated or corrupt: ``problem``."""
 
     def __init__(self, path: str | Path, problem: str) -> None:
         self.path = Path(path)

@@ -30,15 +30,7 @@ OP_CHUNK, OP_MESSAGE = int(Opcode.CHUNK), int(Opcode.MESSAGE)
 OP_FOOTER, OP_DATA_END = int(Opcode.FOOTER), int(Opcode.DATA_END)
 MAGIC = b'\x89MCAP0\r\n'
 
-__all__ = [
-    'Collector',
-    'McapFormatError',
-    'Piece',
-    'chunk_records',
-    'footer',
-    'open_mcap',
-    'records',
-]
+__all__ = ['Collector', 'McapFormatError', 'chunk_records', 'footer', 'open_mcap', 'records']
 
 # opcode, length | channel id, sequence, log time, publish time: the fixed part of a message
 _MESSAGE_FIXED = 22

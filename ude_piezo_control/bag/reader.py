@@ -36,14 +36,10 @@ _RECOVER_HINT = '`ude-piezo bag recover` rewrites the intact chunks'
 
 @dataclass(frozen=True)
 class TopicData:
-    """The messages of one topic, in log-time order.
-
-    ``offered_qos_profiles`` is the channel's metadata string, ``type_description_hash`` the
-    RIHS01 hash of the channel or ``metadata.yaml`` (``''`` if neither has one); times are int64
-    ns; ``values`` holds ``data`` (float64) of ``std_msgs/msg/Float64``, the time in ns (int64)
-    of ``rosgraph_msgs/msg/Clock``, None for other types, whose raw CDR ``payloads`` are kept
-    (for every type with ``keep_payloads``).
-    """
+    """The messages of one topic, in log-time order: the channel's QoS metadata string, the
+    RIHS01 hash of the channel or ``metadata.yaml`` (``''`` if none), int64 ns times, ``values``
+    (Float64 ``data`` as float64, a Clock's time in int64 ns; None for other types, whose raw CDR
+    ``payloads`` are kept, as for every type with ``keep_payloads``)."""
 
     name: str
     type_name: str

@@ -1,14 +1,11 @@
-"""Rewrite what is readable of an MCAP bag whose writer died (SIGKILL), or of a finished file
-with a damaged chunk, into a finished bag.
+"""Rewrite what is readable of an MCAP bag whose writer died (SIGKILL: no summary, no footer,
+refused by every seeking reader), or of a finished file with a damaged chunk, into a finished bag.
 
-A killed writer leaves no summary and no footer, so the seeking readers (mcap's, mcap-ros2's,
-rosbags) refuse the file.  Its complete top-level records are walked in file order, each parsed
-and CRC-checked by mcap's `StreamReader`, and the schemas, channels, metadata and messages of
-every intact chunk are written again with `BagWriter`.  The chunk that was open when the writer
-died never reached the file; a record cut short at the end is unreadable tail.  A finished file
-is left alone only if every chunk passes its CRC; otherwise its intact chunks are rewritten and
-its statistics record says how many messages the damaged ones held.  Nothing is deleted: the
-damaged file, its progress file and an old ``metadata.yaml`` are renamed ``<name>.damaged``.
+The complete top-level records are walked in file order, each parsed and CRC-checked by mcap's
+`StreamReader`; the schemas, channels, metadata and messages of every intact chunk are written
+again with `BagWriter`.  A finished file is left alone if every chunk passes its CRC; otherwise
+its statistics record says what the damaged chunks held.  Nothing is deleted: the damaged file,
+its progress file and an old ``metadata.yaml`` are renamed ``<name>.damaged``.
 """
 
 from __future__ import annotations
@@ -42,15 +39,10 @@ _KEPT |= {int(Opcode.MESSAGE), OP_CHUNK}
 
 @dataclass(frozen=True)
 class RecoveryReport:
-    """What `recover` found and wrote.
-
-    ``source`` is the damaged file under its ``.damaged`` name (its own name if nothing was
-    rewritten), ``output`` the finished file written in its place.  ``recovered``: messages per
-    topic written; ``expected``: the counts of the killed writer's progress file (or of a
-    finished file's statistics, ``expected_source``); ``lost_at_least``: ``expected -
-    recovered`` where positive (a lower bound: the writer may have written more after its last
-    progress update).
-    """
+    """What `recover` found and wrote: ``source`` is the damaged file under its ``.damaged``
+    name (its own if nothing was rewritten), ``output`` the file written in its place;
+    ``recovered`` the messages per topic written, ``expected`` the counts of the killed writer's
+    progress file (or a finished file's statistics: ``expected_source``)."""
 
     source: Path
     output: Path | None
@@ -175,14 +167,10 @@ def _read_progress(path: Path) -> dict[str, int] | None:
 
 
 def recover(path: str | Path) -> RecoveryReport:
-    """Rewrite the complete chunks of an unfinished MCAP bag (a bag directory, or the
-    ``.mcap`` file inside one or bare) into a finished bag; the `RecoveryReport` says what was
-    recovered and lost.  BagError if the path does not exist or is not an MCAP file.
-
-    In a bag directory the output is ``<dir>/<dir>_0.mcap`` (the damaged file's name) and a new
-    ``metadata.yaml``; a bare file is replaced by a finished file of the same name only.  The
-    output is written under a temporary name and renamed into place at the end, so an
-    interrupted recovery leaves the damaged file untouched.  Messages keep their file order.
+    """Rewrite the complete chunks of an unfinished MCAP bag (a bag directory, or a ``.mcap``
+    file in one or bare) into a finished file of the same name (and, in a bag directory, a new
+    ``metadata.yaml``), in file order; BagError if the path is missing or not MCAP.  The output
+    is renamed into place at the end: an interrupted recovery leaves the damaged file untouched.
     """
     mcap_path, directory, in_bag = _locate(Path(path))
     with open_mcap(mcap_path) as (handle, size):

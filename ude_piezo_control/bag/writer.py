@@ -2,16 +2,12 @@
 channels), ``metadata.yaml`` (version 9, on close) and, while writing, the message counts in
 ``<dir>_0.mcap.progress.json`` (for `recover`'s loss report).
 
-Records are written by ``mcap.writer.Writer``; schema texts and RIHS01 hashes come from
-``rosbags.typesys``, QoS profiles are rosbags' ``Qos`` dumped by ``dump_qos_v9``.  Not
-``rosbags.rosbag2.Writer``: it writes metadata records only on close (the run info would not
-survive a SIGKILL), publish time = log time, no type hashes or chunk CRCs, and fixed 1 MiB chunks.
-
-Ours: the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.  The open
-chunk's messages are held here and handed to mcap, sorted by log time, when the chunk closes: at
-``chunk_size`` bytes of message records (768 KiB, rosbag2's default) or ``flush_interval_s`` after
-its first message.  A SIGKILL so loses at most the open chunk.  Schemas and channels sit in the
-first chunk (mcap's Writer puts them into the open chunk).
+Records are written by mcap's Writer, schema texts and RIHS01 hashes come from rosbags' typesys,
+QoS profiles are rosbags' ``Qos`` (why not ``rosbags.rosbag2.Writer``: see the README).  Ours:
+the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.  The open chunk's
+messages are held here and handed to mcap, sorted by log time, when the chunk closes: at
+``chunk_size`` bytes of message records or ``flush_interval_s`` after its first message, which
+bounds what a SIGKILL loses.
 """
 
 from __future__ import annotations
