@@ -78,6 +78,40 @@ def _retune_task(f: float) -> dict[str, Any]:
     }
 
 
+def identification_rows() -> list[dict[str, Any]]:
+    """Issue 16 item 3: the standard identification runs on each preset with 0.5 nm RMS sensor
+    noise, offline (`open_loop_run`: the samples ``ude-piezo excite`` records in lockstep,
+    checked equal by test/graph/test_excite.py), identified by ``identify_records`` (what
+    ``ude-piezo identify`` runs on the bags)."""
+    from ude_piezo_control.analysis.identify_runs import identify_records, make_record
+    from ude_piezo_control.core.excitation import identification_runs, open_loop_run
+    from ude_piezo_control.core.plant import PRESETS, preset
+
+    rows = []
+    for name in PRESETS:
+        p = preset(name, sensor_noise_std_m=0.5e-9)
+        ts = p.sample_period_s
+        recs = [
+            make_record(*open_loop_run(p, exc, d), ts, exc, path=label)
+            for label, exc, d in identification_runs(ts)
+        ]
+        t0 = time.monotonic()
+        res = identify_records(recs)
+        gain = p.amplifier_gain * (
+            p.hysteresis_linear_gain_m_per_v + p.hysteresis_weights_m_per_v[0]
+        )
+        rows.append(
+            {
+                'preset': name,
+                'true': (p.resonance_frequency_hz, p.damping_ratio, gain),
+                'beta_true': p.hysteresis_rate_coefficient_s,
+                'result': res,
+                'elapsed_s': time.monotonic() - t0,
+            }
+        )
+    return rows
+
+
 def tuned_reports() -> list[dict[str, Any]]:
     """Design report (linear, python-control) of each tuned file on each preset."""
     import dataclasses
@@ -139,6 +173,9 @@ def main() -> int:
             f'docs/figures/robustness_{f}hz.png',
         )
     reports = tuned_reports()
+    t_ident = time.monotonic()
+    ident = identification_rows()
+    sys.stderr.write(f'identification: {time.monotonic() - t_ident:.1f} s\n')
 
     # --- targets
     rows = {(r['controller'], r['frequency_hz']): r for r in comp['rows']}
@@ -352,6 +389,66 @@ def main() -> int:
         "resonance comes closer to the error's harmonics (at 1100 Hz: fn rising towards 3f = "
         '3.3 kHz; at 100 Hz: fn falling, lower damping) for stability over the whole grid.\n'
     )
+
+    w('## System identification on the presets (issue 16)\n')
+    w(
+        'The standard runs of `identification_runs` (ude_piezo_control/core/excitation.py: a '
+        '+-0.1 V multisine around 5 V over 50 .. 8000 Hz, sines over 0.5 .. 9.5 V at 20 and '
+        '100 Hz, a held-out sine over 1 .. 7 V at 50 Hz, each with a 10 ms ramp-in from rest) '
+        'on each preset with 0.5 nm RMS sensor noise, identified as `ude-piezo identify` does '
+        '(library call on the offline samples, which equal what `ude-piezo excite` records in '
+        'lockstep). Through the ROS graph, per preset: `ude-piezo excite --preset P --set '
+        'plant.sensor_noise_std_m=5e-10 --signal multisine --param offset_v=5 --param '
+        'amplitude_v=0.1 --param f_min_hz=50 --param f_max_hz=8000 --param tones=60 --param '
+        'period_s=0.02 --duration 0.1 --bag ms` (and the three sines), then `ude-piezo identify '
+        'ms s20 s100 s50`. Small-signal gain: true = G (a_0 + a_1), the slope of a slow small '
+        'motion after a reversal (only the threshold-0 operator moves); identified = the static '
+        'gain of the resonance fit of the multisine. Targets: fn 1 %, zeta 10 %, gain 2 %, '
+        'held-out loop <= 1 % of its peak-to-peak.\n'
+    )
+    w(
+        '| preset | fn true / identified | zeta true / identified | gain true / identified '
+        '(um/V) | delay | beta true / fitted | PI slope | held-out RMS (% p-p) | targets |'
+    )
+    w('|---|---|---|---|---|---|---|---|---|')
+    for row in ident:
+        fn, zeta, gain = row['true']
+        lin, hyst, val = (row['result'][k] for k in ('linear', 'hysteresis', 'validation'))
+        e_fn = lin['natural_frequency_hz'] / fn - 1
+        e_z = lin['damping_ratio'] / zeta - 1
+        e_k = lin['static_gain_m_per_v'] / gain - 1
+        ok = abs(e_fn) <= 0.01 and abs(e_z) <= 0.10 and abs(e_k) <= 0.02
+        ok = ok and val['rms_error_percent'] <= 1.0
+        w(
+            f'| {row["preset"]} | {fn:.0f} / {lin["natural_frequency_hz"]:.1f} Hz '
+            f'({e_fn * 100:+.2f} %) | {zeta:.3f} / {lin["damping_ratio"]:.4f} '
+            f'({e_z * 100:+.2f} %) | {gain * 1e6:.4f} / {lin["static_gain_m_per_v"] * 1e6:.4f} '
+            f'({e_k * 100:+.2f} %) | {lin["delay_s"] * 1e6:.1f} us | '
+            f'{row["beta_true"] * 1e6:.1f} / {hyst["hysteresis_rate_coefficient_s"] * 1e6:.1f} us '
+            f'| {(hyst["small_signal_gain_m_per_v"] / gain - 1) * 100:+.2f} % | '
+            f'{val["rms_error_percent"]:.3f} | {yes(ok)} |'
+        )
+    w('')
+    w(
+        '- The delay comes out ~4.5 us above the true one DAC sample (10 us): the rate-dependent '
+        'thresholds beta |dv/dt| delay the threshold-0 operator by about beta = 15 us on its '
+        'share (a third) of the small-signal gain. The fit takes it as delay; it is the one '
+        'model error left in fn and the gain (the table).'
+    )
+    w(
+        "- PI slope: the identified PI model's own small-signal slope (a_0 plus the "
+        'threshold-0 operator) against the true one; its threshold grid (P/40 = 0.225 V) is '
+        "not the plant's (0.3 V), so the slope after a reversal is an average over the first "
+        'grid step. Second mode demanded (criteria in `second_mode_check`): '
+        + (
+            ', '.join(
+                r['preset'] for r in ident if r['result']['linear']['second_mode']['demanded']
+            )
+            or 'on no preset'
+        )
+        + '.'
+    )
+    w('')
 
     w('## Tuned designs\n')
     w(
