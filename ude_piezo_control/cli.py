@@ -505,7 +505,8 @@ def cmd_design(args: argparse.Namespace) -> int:
                 + ''.join(f' --config {c}' for c in args.config or ())
                 + ''.join(f' --set {o}' for o in args.overrides or ())
                 + f' --tune-duration {args.tune_duration:g} --startup-weight {weight:g}'
-                f' --budget {args.budget} --seed {args.seed} --first-order {args.first_order}\n'
+                f' --budget {args.budget} --time-limit {args.time_limit:g} --seed {args.seed}'
+                f' --first-order {args.first_order}\n'
                 f'(tuning run of {args.tune_duration:g} s, stopped by {info["stopped_by"]}) '
                 'RMS e_m '
                 f'{info["rms_error_m"] * 1e9:.2f} nm, RMS e_r '

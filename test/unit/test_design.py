@@ -9,6 +9,8 @@ import pytest
 from ude_piezo_control.analysis.linear import closed_loop
 from ude_piezo_control.analysis.runs import simulate_run
 from ude_piezo_control.config import build_config
+from ude_piezo_control.core.design_model import DesignModel
+from ude_piezo_control.core.plant import PlantParameters
 from ude_piezo_control.core.ude import ControllerParameters
 from ude_piezo_control.design.report import (
     design_report,
@@ -20,6 +22,8 @@ from ude_piezo_control.design.report import (
 from ude_piezo_control.design.tune import (
     _Loops,
     default_harmonics,
+    large_signal_gains,
+    model_plant,
     robust_plants,
     tune,
     write_tuned_yaml,
@@ -181,18 +185,60 @@ def test_tuned_design_is_robust_and_beats_the_paper(tuned):
     assert mine < 0.8 * paper
 
 
-def test_tune_checks_every_plant_of_the_set():
-    plants = robust_plants(build_config('default').plant)
+def _set_of(plants):
+    return {(round(p.damping_ratio, 12), round(p.resonance_frequency_hz, 9)) for p in plants}
+
+
+def test_tune_checks_every_plant_of_the_set_around_the_design_model():
+    plant = build_config('default').plant
+    plants = robust_plants(model_plant(plant, DesignModel()))
     assert len(plants) == 9
-    # Resonators only well below the lowest resonance (0.8 x 2900 Hz) of the set.
-    assert default_harmonics(100.0, plants[0]) == (1, 3, 5)
-    assert default_harmonics(1100.0, plants[0]) == (1,)
-    assert {(p.damping_ratio, p.resonance_frequency_hz) for p in plants} >= {
-        (0.15, 2900.0),
-        (0.05, 2900.0),
-        (0.15, 2320.0),
-        (0.15, 3480.0),
-    }
+    # On the nominal model the set contains the presets (default, low-damping, fn-low, fn-high).
+    assert _set_of(plants) >= {(0.15, 2900.0), (0.05, 2900.0), (0.15, 2320.0), (0.15, 3480.0)}
+    # Resonators only well below the lowest resonance of the set (by hand: 0.8 x 2900 / 2 =
+    # 1160 Hz; at 300 Hz the 3rd harmonic, 900 Hz, is in, the 5th, 1500 Hz, out).
+    assert default_harmonics(100.0, 2900.0) == (1, 3, 5)
+    assert default_harmonics(300.0, 2900.0) == (1, 3)
+    assert default_harmonics(1100.0, 2900.0) == (1,)
+    # Another design model moves the set and the harmonics with it (0.8 x 2000 / 2 = 800 Hz).
+    other = DesignModel(resonance_frequency_hz=2000.0, damping_ratio=0.3)
+    moved = robust_plants(model_plant(plant, other))
+    assert _set_of(moved) == {(z, f) for z in (0.1, 0.3, 0.4) for f in (1600.0, 2000.0, 2400.0)}
+    assert default_harmonics(300.0, 2000.0) == (1,)
+    # The model's hysteresis, not the plant's, sets the slopes of the robustness check.
+    steep = DesignModel(hysteresis_linear_gain_m_per_v=0.2e-6)
+    assert large_signal_gains(model_plant(plant, steep))[0] == pytest.approx(
+        0.2e-6 + 6.55e-8
+    )  # a_0 + a_1
+
+
+def test_the_tuner_follows_the_design_model_and_two_tunes_agree():
+    cfg = build_config(
+        'default',
+        frequency_hz=300.0,
+        overrides=[
+            'design_model.resonance_frequency_hz=2000',
+            'design_model.damping_ratio=0.3',
+            'design_model.hysteresis_linear_gain_m_per_v=0.2e-6',
+        ],
+    )
+    kw = dict(budget=12, time_limit_s=0.0, duration_s=0.1, seed=3)
+    p1, r1 = tune(cfg, 300.0, **kw)
+    p2, r2 = tune(cfg, 300.0, **kw)
+    assert r1['feasible'] and r1['stopped_by'] in ('budget', 'converged')
+    assert p1 == p2  # a fixed budget and seed, no wall clock: the same design
+    assert _set_of(
+        PlantParameters(damping_ratio=z, resonance_frequency_hz=f)
+        for z, f in r1['margin_rule']['robust_plants']
+    ) == {(z, f) for z in (0.1, 0.3, 0.4) for f in (1600.0, 2000.0, 2400.0)}
+    assert p1.internal_model_harmonics == (1,)
+    # a, b by Remark 5 from the design model, by hand: b/a = 1.25 x 10 x (0.2 + 0.21217) um/V
+    assert p1.first_order_pole_rad_s == 60000.0 * math.pi
+    assert p1.first_order_gain_m_per_v_s / p1.first_order_pole_rad_s == pytest.approx(
+        1.25 * 10.0 * (0.2e-6 + 0.21216596e-6), rel=1e-6
+    )
+    kept, _ = tune(cfg, 300.0, first_order='keep', **kw)
+    assert kept.first_order_gain_m_per_v_s == cfg.controller.first_order_gain_m_per_v_s
 
 
 def test_tuned_yaml_round_trip(tuned, tmp_path):

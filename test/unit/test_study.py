@@ -192,9 +192,9 @@ def test_rescale_design_moves_the_internal_model():
     p = study.load_controller(study.tuned_yaml('default', 100.0))
     assert p.internal_model_harmonics == (1, 3, 5)
     cfg = build_config('default')
-    same = study.rescale_design(p, 100.0, cfg.plant)
+    same = study.rescale_design(p, 100.0)
     assert same == p
-    moved = study.rescale_design(p, 300.0, cfg.plant)
+    moved = study.rescale_design(p, 300.0)
     # 5 x 300 Hz is above half the lowest resonance of the robustness set (1160 Hz).
     assert moved.internal_model_harmonics == (1, 3)
     assert moved.internal_model_beta_rad2_s2[1] == pytest.approx(

@@ -71,7 +71,7 @@ def test_a_config_folder_in_the_working_directory_is_not_read(decoy_cwd):
     # not the working directory's tuned_default_700hz.yaml.
     moved = designer.design('ude:tuned', 700.0)
     assert moved.source.startswith('rescaled from ') and 'tuned_default_1100hz' in moved.source
-    assert moved.ude == study.rescale_design(package_1100, 700.0, build_config('default').plant)
+    assert moved.ude == study.rescale_design(package_1100, 700.0)
 
 
 def test_explicit_dirs_replace_the_package_config(decoy_cwd):

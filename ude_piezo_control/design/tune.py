@@ -9,9 +9,19 @@ included: with ``startup_weight`` w_run = 0 (the tuner before issue 14) the stea
 is scored and the tuned designs bought it with a 30x larger start-up error at 100 Hz.
 With ``controller.reference_path = trajectory`` y_m = y_r and both terms are e_r.
 
+The tuner follows the model it is given: the controller's *design model* (``design_model.*``,
+:mod:`~ude_piezo_control.core.design_model`; by default the nominal P-753), never the preset's
+numbers. The robustness set is built around the design model's resonance fn and damping zeta,
+the hysteresis slopes are the design model's, and a, b of the first-order model are derived
+from it by Remark 5 (:func:`~ude_piezo_control.core.design_model.first_order_model`; with
+``first_order='keep'`` the configured a, b stay). The objective's simulation runs on the
+configured plant: for a real stage, the identified model written as both plant and design model
+(``ude-piezo identify --write-config``).
+
 Constraint (the stated margin): on every plant of a robustness set (by default damping ratio
-{0.05, 0.15, 0.2} x resonance {0.8, 1, 1.2} x fn, which contains the presets default,
-low-damping, fn-low and fn-high) and at every hysteresis slope of the large-signal range
+{1/3, 1, 4/3} x zeta x resonance {0.8, 1, 1.2} x fn: on the nominal model {0.05, 0.15, 0.2} x
+{2320, 2900, 3480} Hz, which contains the presets default, low-damping, fn-low and fn-high) and
+at every hysteresis slope of the large-signal range
 a_0 + a_1 .. a_0 + sum a_i (three points), the linear loop of design/linear.py is stable, its
 upward gain margin is >= ``gain_margin_db``, its downward gain margin (if any) <=
 -``gain_margin_db``, and its phase margin (smallest |PM| over the gain crossings) >=
@@ -26,8 +36,11 @@ Search: Nelder-Mead (scipy.optimize) on log-parameters,
 
 from the best point of a small grid over k (the robustness knob) with a weak internal model
 (:func:`initial_design`), with a fixed budget
-of evaluations and a wall-clock limit. Infeasible points score 10 + (size of the violation),
-above every feasible one (log10 of the RMS error in nm), so the simplex is pushed back inside.
+of evaluations and a wall-clock limit (0: none). For a seed and a budget the search is
+deterministic as long as the budget, not the wall clock, ends it (the report's ``stopped_by``
+says which): two tunes are then comparable. Infeasible points score 10 + (size of the
+violation), above every feasible one (log10 of the RMS error in nm), so the simplex is pushed
+back inside.
 """
 
 from __future__ import annotations
@@ -43,17 +56,18 @@ from numpy.typing import NDArray
 
 from ..analysis.linear import closed_loop
 from ..config import RunConfig, build_config
+from ..core.design_model import DesignModel, first_order_model
+from ..core.errors import ParameterError
 from ..core.plant import PlantParameters
 from ..core.ude import ControllerParameters, DiscreteUDE
 from .report import GAIN_MARGIN_DB, PHASE_MARGIN_DEG
 
-#: (damping ratio, resonance factor) of the robustness set.
+#: (damping factor, resonance factor) of the robustness set: multiples of the design model's
+#: damping ratio and resonance frequency (on the nominal model: zeta 0.05, 0.15, 0.2 x fn 2320,
+#: 2900, 3480 Hz, which contains the four presets).
 ROBUST_SET: tuple[tuple[float, float], ...] = tuple(
-    (z, f) for z in (0.05, 0.15, 0.2) for f in (0.8, 1.0, 1.2)
+    (z, f) for z in (1.0 / 3.0, 1.0, 4.0 / 3.0) for f in (0.8, 1.0, 1.2)
 )
-
-#: Resonance the factors of :data:`ROBUST_SET` multiply (the presets' nominal fn, DESIGN.md 5).
-NOMINAL_RESONANCE_HZ = 2900.0
 
 #: w_run of the objective: the whole run's RMS e_r counts with this weight (module notes).
 STARTUP_WEIGHT = 0.05
@@ -66,12 +80,29 @@ LOG_BOUNDS = {
 }
 
 
+def model_plant(plant: PlantParameters, model: DesignModel) -> PlantParameters:
+    """The stage as the design model describes it: its resonance, damping, hysteresis (rate
+    independent) and amplifier gain; sample period, DAC delay and limits from ``plant``."""
+    return plant.replace(
+        resonance_frequency_hz=model.resonance_frequency_hz,
+        damping_ratio=model.damping_ratio,
+        hysteresis_thresholds_v=model.hysteresis_thresholds_v,
+        hysteresis_weights_m_per_v=model.hysteresis_weights_m_per_v,
+        hysteresis_linear_gain_m_per_v=model.hysteresis_linear_gain_m_per_v,
+        hysteresis_rate_coefficient_s=0.0,
+        amplifier_gain=model.amplifier_gain,
+    )
+
+
 def robust_plants(
     base: PlantParameters, cases: Sequence[tuple[float, float]] = ROBUST_SET
 ) -> list[PlantParameters]:
-    """The plants of the robustness set, varied from ``base``."""
+    """The plants of the robustness set: ``base``'s damping and resonance times the factors."""
     return [
-        base.replace(damping_ratio=z, resonance_frequency_hz=f * NOMINAL_RESONANCE_HZ)
+        base.replace(
+            damping_ratio=z * base.damping_ratio,
+            resonance_frequency_hz=f * base.resonance_frequency_hz,
+        )
         for z, f in cases
     ]
 
@@ -218,11 +249,12 @@ def initial_design(base: ControllerParameters, harmonics: Sequence[int]) -> Cont
 
 def default_harmonics(
     frequency_hz: float,
-    plant: PlantParameters,
+    resonance_hz: float,
     robust_set: Sequence[tuple[float, float]] = ROBUST_SET,
 ) -> tuple[int, ...]:
-    """Harmonics of 1, 3, 5 with n f below half the lowest resonance of the set (1 always)."""
-    fmin = min(f for _, f in robust_set) * NOMINAL_RESONANCE_HZ
+    """Harmonics of 1, 3, 5 with n f below half the lowest resonance of the set around
+    ``resonance_hz`` (the design model's; 1 always)."""
+    fmin = min(f for _, f in robust_set) * resonance_hz
     return tuple(n for n in (1, 3, 5) if n == 1 or n * frequency_hz < 0.5 * fmin)
 
 
@@ -240,14 +272,15 @@ def tune(
     seed: int = 0,
     initial: ControllerParameters | None = None,
     startup_weight: float = STARTUP_WEIGHT,
+    first_order: str = 'derive',
 ) -> tuple[ControllerParameters, dict[str, Any]]:
     """Tune k, alpha, alpha_n, beta_n for a plant and reference frequency (module notes).
 
     Parameters
     ----------
     cfg_or_preset
-        A configuration (plant, reference amplitude/offset, a, b, a_m, b_m kept) or a preset
-        name.
+        A configuration (plant, design model, reference amplitude/offset, a_m, b_m kept) or a
+        preset name.
     frequency_hz
         Reference and internal-model frequency.
     harmonics
@@ -266,6 +299,10 @@ def tune(
         up to the wall-clock limit).
     startup_weight
         w_run of the objective (module notes); 0 scores the steady state only.
+    first_order
+        ``'derive'``: a, b from the design model by Remark 5; ``'keep'``: as configured.
+    time_limit_s
+        0: no wall-clock limit (the budget alone ends the search: reproducible).
 
     Returns
     -------
@@ -277,9 +314,23 @@ def tune(
 
     t0 = time.monotonic()
     cfg = _config(cfg_or_preset, frequency_hz)
+    if first_order not in ('derive', 'keep'):
+        raise ParameterError('first_order', first_order, "must be 'derive' or 'keep'")
+    model = DesignModel.of(cfg.controller)
+    configured = cfg.controller  # the paper's gains (or the file's) for the comparison
+    if first_order == 'derive':
+        a, b = first_order_model(model)
+        cfg = dataclasses.replace(
+            cfg,
+            controller=cfg.controller.replace(
+                first_order_pole_rad_s=a, first_order_gain_m_per_v_s=b
+            ),
+        )
+    modelled = model_plant(cfg.plant, model)
     if harmonics is None:
-        harmonics = default_harmonics(frequency_hz, cfg.plant, robust_set)
-    loops = _Loops(robust_plants(cfg.plant, robust_set), large_signal_gains(cfg.plant))
+        harmonics = default_harmonics(frequency_hz, model.resonance_frequency_hz, robust_set)
+    plants = robust_plants(modelled, robust_set)
+    loops = _Loops(plants, large_signal_gains(modelled))
     start = initial if initial is not None else initial_design(cfg.controller, harmonics)
     evals = {'n': 0}
     best: dict[str, Any] = {'score': math.inf, 'params': None, 'rms': math.inf, 'robust': None}
@@ -334,8 +385,14 @@ def tune(
     class _Stop(Exception):
         pass
 
+    stopped = {'by': 'converged'}
+
     def guarded(x: NDArray[np.float64]) -> float:
-        if evals['n'] >= budget or time.monotonic() - t0 > time_limit_s:
+        if evals['n'] >= budget:
+            stopped['by'] = 'budget'
+            raise _Stop
+        if time_limit_s > 0.0 and time.monotonic() - t0 > time_limit_s:
+            stopped['by'] = 'time limit'
             raise _Stop
         return score(x)
 
@@ -355,11 +412,12 @@ def tune(
         pass
     elapsed = time.monotonic() - t0
     paper = tracking_rms(
-        cfg, cfg.controller.replace(internal_model_frequency_hz=float(frequency_hz)), duration_s
+        cfg, configured.replace(internal_model_frequency_hz=float(frequency_hz)), duration_s
     )
     if best['params'] is None:
         return start, {
             'feasible': False,
+            'stopped_by': stopped['by'],
             'evaluations': evals['n'],
             'elapsed_s': elapsed,
             'frequency_hz': frequency_hz,
@@ -373,10 +431,15 @@ def tune(
         'harmonics': list(harmonics),
         'evaluations': evals['n'],
         'elapsed_s': elapsed,
+        'stopped_by': stopped['by'],
+        'seed': seed,
+        'budget': budget,
+        'first_order': first_order,
         'margin_rule': {
             'gain_margin_db': gain_margin_db,
             'phase_margin_deg': phase_margin_deg,
             'robust_set': [list(c) for c in robust_set],
+            'robust_plants': [[p.damping_ratio, p.resonance_frequency_hz] for p in plants],
             'hysteresis_gains_m_per_v': loops.gains,
         },
         'robustness': best['robust'],
@@ -453,6 +516,7 @@ __all__ = [
     'default_harmonics',
     'initial_design',
     'large_signal_gains',
+    'model_plant',
     'robust_plants',
     'tracking_rms',
     'tune',

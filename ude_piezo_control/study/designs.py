@@ -31,7 +31,6 @@ from typing import Any, Callable, Iterable, Sequence
 from ..baselines import BaselineDesign, conventional_ude, inverse_pi_baseline, pid_baseline
 from ..config import ConfigError, RunConfig, build_config
 from ..core.errors import ParameterError
-from ..core.plant import PlantParameters
 from ..core.ude import ControllerParameters
 
 __all__ = [
@@ -193,21 +192,20 @@ def load_controller(path: Path) -> ControllerParameters:
 # --- tuned designs ----------------------------------------------------------------------------
 
 
-def rescale_design(
-    params: ControllerParameters, frequency_hz: float, plant: PlantParameters
-) -> ControllerParameters:
+def rescale_design(params: ControllerParameters, frequency_hz: float) -> ControllerParameters:
     """Move a tuned design to another reference frequency.
 
     k and alpha are kept; each resonator keeps its damping: alpha_n scales with f and beta_n
     with f^2 (the factor (s^2 + (n w)^2) / (s^2 + alpha_n s + beta_n) keeps its shape on a
     log-frequency axis); harmonics that :func:`~ude_piezo_control.design.tune.default_harmonics`
     would not use at the new frequency (n f above half the lowest resonance of the robustness
-    set) are dropped. This is *not* a tuned design; results say so.
+    set around the design model's resonance) are dropped. This is *not* a tuned design;
+    results say so.
     """
     from ..design.tune import default_harmonics
 
     ratio = frequency_hz / params.internal_model_frequency_hz
-    allowed = set(default_harmonics(frequency_hz, plant))
+    allowed = set(default_harmonics(frequency_hz, params.resonance_frequency_hz))
     keep = [i for i, n in enumerate(params.internal_model_harmonics) if n in allowed]
     return params.replace(
         internal_model_frequency_hz=float(frequency_hz),
@@ -266,7 +264,7 @@ def tuned_design(
     return Design(
         'ude:tuned',
         frequency_hz,
-        ude=rescale_design(base, frequency_hz, cfg.plant),
+        ude=rescale_design(base, frequency_hz),
         source=f'rescaled from {_short(files[f0])}',
     )
 
