@@ -78,6 +78,58 @@ def _retune_task(f: float) -> dict[str, Any]:
     }
 
 
+#: Issue 16 item 3: the designs tuned on the identified and on the true models, per frequency:
+#: (soft start of the reference, tuning run length), as the shipped designs were tuned.
+IDENTIFIED_TUNES = {1100.0: (0.02, 0.1), 100.0: (0.05, 0.3)}
+
+
+def identified_design_rows(ident: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Tune on each preset's identified model (the ``--write-config`` file: plant and design
+    model), and on the true model (the preset, its resonance and damping as the design model);
+    run both designs on the true plant (0.5 s, trajectory path, soft start)."""
+    import dataclasses
+    import tempfile
+
+    import yaml
+
+    from ude_piezo_control.analysis.identify_runs import config_document
+    from ude_piezo_control.analysis.runs import simulate_run
+    from ude_piezo_control.config import build_config
+    from ude_piezo_control.design.tune import tune
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for row in ident:
+            name = row['preset']
+            path = Path(tmp) / f'identified_{name}.yaml'
+            path.write_text(yaml.safe_dump(config_document(row['result'])))
+            for f, (ramp, tune_s) in IDENTIFIED_TUNES.items():
+                common = ['controller.reference_path=trajectory', f'reference.ramp_in_s={ramp}']
+                true = build_config(name, overrides=common, frequency_hz=f)
+                truth = [
+                    f'design_model.resonance_frequency_hz={true.plant.resonance_frequency_hz!r}',
+                    f'design_model.damping_ratio={true.plant.damping_ratio!r}',
+                ]
+                cfgs = {
+                    'identified': build_config(
+                        'default', files=[path], overrides=common, frequency_hz=f
+                    ),
+                    'true': build_config(name, overrides=common + truth, frequency_hz=f),
+                }
+                out: dict[str, Any] = {'preset': name, 'frequency_hz': f}
+                for which, cfg in cfgs.items():
+                    params, info = tune(cfg, f, time_limit_s=0.0, duration_s=tune_s)
+                    m = simulate_run(dataclasses.replace(true, controller=params), 0.5)
+                    out[which] = {
+                        'feasible': info['feasible'],
+                        'harmonics': list(params.internal_model_harmonics),
+                        'rms_ref_error_m': m['rms_ref_error_m'],
+                        'stable': m['stable'],
+                    }
+                rows.append(out)
+    return rows
+
+
 def identification_rows() -> list[dict[str, Any]]:
     """Issue 16 item 3: the standard identification runs on each preset with 0.5 nm RMS sensor
     noise, offline (`open_loop_run`: the samples ``ude-piezo excite`` records in lockstep,
@@ -176,6 +228,9 @@ def main() -> int:
     t_ident = time.monotonic()
     ident = identification_rows()
     sys.stderr.write(f'identification: {time.monotonic() - t_ident:.1f} s\n')
+    t_ident = time.monotonic()
+    ident_designs = identified_design_rows(ident)
+    sys.stderr.write(f'designs on the identified models: {time.monotonic() - t_ident:.1f} s\n')
 
     # --- targets
     rows = {(r['controller'], r['frequency_hz']): r for r in comp['rows']}
@@ -448,6 +503,36 @@ def main() -> int:
         )
         + '.'
     )
+    w('')
+    w(
+        "Designs on the identified models (item 3): each preset's identification written as "
+        '`ude-piezo identify --write-config` writes it (plant and design model), tuned there '
+        '(`tune()` as `ude-piezo design --tune --config FILE --time-limit 0`: robustness set '
+        'around the identified resonance and damping, a and b derived from the identified '
+        'model), and run on the true plant; against the design tuned on the true model (the '
+        'preset, its resonance and damping as the design model). Trajectory path and soft start '
+        'as the shipped designs, 0.5 s runs, RMS e_r on the true plant. Target: within 1.2x, '
+        'stable.\n'
+    )
+    w(
+        '| preset | f | tuned on identified | tuned on true model | ratio | harmonics '
+        '(identified / true) | target |'
+    )
+    w('|---|---|---|---|---|---|---|')
+    for r in ident_designs:
+        a, b = r['identified'], r['true']
+        ratio = a['rms_ref_error_m'] / b['rms_ref_error_m']
+        ok = a['feasible'] and b['feasible'] and a['stable'] and ratio <= 1.2
+        flags = ''.join(
+            f' ({k}: no feasible design, the initial one run)'
+            for k, v in (('identified', a), ('true', b))
+            if not v['feasible']
+        )
+        w(
+            f'| {r["preset"]} | {r["frequency_hz"]:g} Hz | {nm(a["rms_ref_error_m"])} '
+            f'{"stable" if a["stable"] else "UNSTABLE"} | {nm(b["rms_ref_error_m"])} | '
+            f'{ratio:.3f} | {a["harmonics"]} / {b["harmonics"]}{flags} | {yes(ok)} |'
+        )
     w('')
 
     w('## Tuned designs\n')

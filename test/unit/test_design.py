@@ -250,3 +250,22 @@ def test_tuned_yaml_round_trip(tuned, tmp_path):
     back = build_config(files=[path])
     assert back.controller == params
     assert back.reference == cfg.reference
+
+
+def test_the_tuner_drops_a_harmonic_that_no_point_of_the_robustness_set_allows():
+    # A lightly damped design model (zeta 0.05: the set goes down to 0.0167) at 100 Hz: with
+    # 1, 3, 5 no point keeps the margin on every plant, with 1, 3 one does.
+    cfg = build_config(
+        'low-damping',
+        frequency_hz=100.0,
+        overrides=['design_model.damping_ratio=0.05', 'reference.ramp_in_s=0.05'],
+    )
+    params, info = tune(cfg, 100.0, budget=300, time_limit_s=0.0, duration_s=0.3)
+    assert info['feasible'] and info['dropped_harmonics'] == [5]
+    assert params.internal_model_harmonics == (1, 3)
+    # With a budget too small for any, it goes down to the fundamental and says so.
+    _, poor = tune(cfg, 100.0, budget=6, time_limit_s=0.0, duration_s=0.3)
+    assert poor['dropped_harmonics'] == [5, 3]
+    # Harmonics the caller names are never dropped.
+    _, fixed = tune(cfg, 100.0, harmonics=(1, 3, 5), budget=12, time_limit_s=0.0, duration_s=0.3)
+    assert not fixed['feasible'] and 'dropped_harmonics' not in fixed

@@ -273,6 +273,7 @@ def tune(
     initial: ControllerParameters | None = None,
     startup_weight: float = STARTUP_WEIGHT,
     first_order: str = 'derive',
+    _may_drop: bool = False,
 ) -> tuple[ControllerParameters, dict[str, Any]]:
     """Tune k, alpha, alpha_n, beta_n for a plant and reference frequency (module notes).
 
@@ -287,7 +288,9 @@ def tune(
         Harmonics n of the internal model (eq. 10). Default (:func:`default_harmonics`):
         those of 1, 3, 5 with n f below half the lowest resonance of the robustness set; a
         resonator near or above the resonance cannot keep the margin while fn moves by
-        +-20 % (measured: [1, 5] and [1, 3, 5] at 1100 Hz find no feasible point).
+        +-20 % (measured: [1, 5] and [1, 3, 5] at 1100 Hz find no feasible point). If no
+        point of the default set is feasible, the highest harmonic is dropped and the search
+        run again (``dropped_harmonics`` in the report), down to [1].
     gain_margin_db, phase_margin_deg
         The robustness margin required on every plant of ``robust_set`` and every slope of the
         large-signal hysteresis range.
@@ -327,6 +330,7 @@ def tune(
             ),
         )
     modelled = model_plant(cfg.plant, model)
+    chosen = harmonics is None or _may_drop
     if harmonics is None:
         harmonics = default_harmonics(frequency_hz, model.resonance_frequency_hz, robust_set)
     plants = robust_plants(modelled, robust_set)
@@ -414,6 +418,28 @@ def tune(
     paper = tracking_rms(
         cfg, configured.replace(internal_model_frequency_hz=float(frequency_hz)), duration_s
     )
+    if best['params'] is None and chosen and len(harmonics) > 1 and initial is None:
+        # The harmonics were the tuner's choice: try again without the highest one (a
+        # resonator at n f costs margin; on a lightly damped model 1, 3, 5 may find no point).
+        params, report = tune(
+            cfg_or_preset,
+            frequency_hz,
+            harmonics=tuple(harmonics[:-1]),
+            gain_margin_db=gain_margin_db,
+            phase_margin_deg=phase_margin_deg,
+            robust_set=robust_set,
+            budget=budget,
+            time_limit_s=max(0.0, time_limit_s - elapsed) if time_limit_s > 0.0 else 0.0,
+            duration_s=duration_s,
+            seed=seed,
+            startup_weight=startup_weight,
+            first_order=first_order,
+            _may_drop=True,
+        )
+        dropped = [int(n) for n in harmonics[len(harmonics) - 1 :]]
+        report['dropped_harmonics'] = dropped + report.get('dropped_harmonics', [])
+        report['evaluations'] += evals['n']
+        return params, report
     if best['params'] is None:
         return start, {
             'feasible': False,
