@@ -333,7 +333,9 @@ def cmd_excite(args: argparse.Namespace) -> int:
     bag = args.bag or default_bag_dir(prefix='excite')
     try:
         with stop_on_signals():
-            out = excite_run(cfg, exc, args.duration, bag_dir=bag, domain_id=args.domain_id)
+            out = excite_run(
+                cfg, exc, args.duration, bag_dir=bag, domain_id=args.domain_id, mode=args.mode
+            )
     except RunInterrupted as err:
         sys.stderr.write(f'ude-piezo excite: {err}; bag {bag} closed\n')
         return err.exit_status
@@ -350,6 +352,8 @@ def cmd_excite(args: argparse.Namespace) -> int:
             f'{out["steps"] / out["wall_s"]:.0f} steps/s'
         )
         print('recorded: ' + ', '.join(f'{k} {v}' for k, v in out['recorded'].items()))
+        if out.get('deadline_misses') is not None:
+            print(f'wall clock: {out["deadline_misses"]} deadline misses of the plant')
         print(f'bag: {bag}')
     return 0
 
@@ -721,8 +725,12 @@ def build_parser() -> argparse.ArgumentParser:
         help='drive the simulated stage open loop with an excitation, recorded (identification)',
         description=(
             'Identification run: the plant node and an excitation_source node (in place of the '
-            'controller) in lockstep over ROS topics; the recorder writes /clock, /voltage and '
-            '/displacement. Signals (ude_piezo_control/core/excitation.py): multisine '
+            'controller) over ROS topics, in lockstep (every sample exchanged) or wall clock '
+            '(--mode wallclock: each node on its own timer, as against a stage driver; give a '
+            'sample period rclpy can keep, e.g. 1 ms: --set C.sample_period_s=1e-3 for C = plant, '
+            'controller and reference); the recorder '
+            'writes /clock (lockstep), /voltage and /displacement. Signals '
+            '(ude_piezo_control/core/excitation.py): multisine '
             '(Schroeder phases, on the frequency grid of --param period_s), random_phase, '
             'chirp (logarithmic), prbs (15-bit maximum-length), sine (slow, for the hysteresis '
             'loop). The command stays within the amplifier input limits. Against an outside '
@@ -746,6 +754,12 @@ def build_parser() -> argparse.ArgumentParser:
         help='an excitation parameter, e.g. amplitude_v=0.5, offset_v=3.0, f_min_hz=50, '
         'f_max_hz=10000, tones=60, period_s=0.02, frequency_hz=10, hold_s=2e-5, seed=0; '
         'repeatable (excitation_node --help lists them with units)',
+    )
+    p.add_argument(
+        '--mode',
+        choices=['lockstep', 'wallclock'],
+        default='lockstep',
+        help='timing mode (default: lockstep)',
     )
     p.add_argument(
         '--bag', metavar='DIR', help='bag directory (default: a new runs/excite-<time>)'

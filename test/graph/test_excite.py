@@ -80,3 +80,37 @@ def test_an_excitation_beyond_the_amplifier_is_refused_with_one_line(tmp_path):
         CLI + ['excite', '--param', 'loudness=3'], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 2 and 'KEY one of' in r.stderr
+
+
+def test_a_wallclock_excitation_is_recorded_with_log_times_and_identified_by_them(
+    tmp_path, domain_id
+):
+    # Wall clock, as against an outside stage driver: both nodes on their own timers (1 ms),
+    # no /clock. The bag's log times must be the wall clock's (they were all 0 once: the
+    # recorder took /clock's), and identify pairs command and displacement by them.
+    from ude_piezo_control.analysis.identify_runs import identify_bags
+
+    ts = 1e-3
+    cfg = build_config(
+        frequency_hz=10.0,
+        overrides=[f'{c}.sample_period_s={ts}' for c in ('plant', 'controller', 'reference')],
+    )
+    exc = ExcitationParameters(
+        signal='sine', frequency_hz=2.0, offset_v=5.0, amplitude_v=4.0, f_max_hz=400.0
+    )
+    bag = tmp_path / 'w'
+    out = excite_run(cfg, exc, 2.0, bag_dir=str(bag), domain_id=domain_id, mode='wallclock')
+    assert out['mode'] == 'wallclock' and out['deadline_misses'] is not None
+    got = read(bag)
+    assert '/clock' not in got
+    for topic in ('/voltage', '/displacement'):
+        t = np.array(got[topic][0], dtype=np.int64)
+        assert t.size > 1000, topic  # ~2000 samples in 2 s
+        assert np.all(np.diff(t) >= 0) and 1.5e9 < t[-1] - t[0] < 4e9, topic
+    u = np.array(got['/voltage'][1])
+    # from rest (the ramp-in), then offset +- amplitude
+    assert u[0] == 0.0 and u.min() >= 0.0 and u.max() <= 9.0 + 1e-9
+    assert u[100:].min() >= 1.0 - 1e-9
+    res = identify_bags([bag])
+    assert res['bags'][0]['pairing'] == 'log_time'
+    assert res['hysteresis']['fit_rms_error_percent'] < 2.0, res['hysteresis']

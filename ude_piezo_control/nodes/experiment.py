@@ -106,13 +106,20 @@ def excite_run(
     *,
     bag_dir: str,
     domain_id: int | None = None,
+    mode: str = 'lockstep',
 ) -> dict[str, Any]:
-    """Drive the simulated stage open loop with ``excitation`` (lockstep) and record it.
+    """Drive the simulated stage open loop with ``excitation`` and record it.
 
     The plant of ``cfg`` and an ``excitation_source`` node (`ExcitationParameters`) run in one
     process; the recorder writes ``/clock``, ``/voltage`` and ``/displacement`` to ``bag_dir``
     (the run info holds both nodes' parameters). Returns the counts, the crest factor, the
-    wall time and the bag; raises `GraphError` if a message was lost.
+    wall time and the bag.
+
+    ``lockstep``: every sample exchanged (`GraphError` if a message was lost). ``wallclock``:
+    the plant samples on its timer and the excitation publishes on its own, as against an
+    outside stage driver; there is no /clock, commands and displacements are paired by log
+    time in ``identify``, and the plant's deadline misses are returned. At 100 kHz rclpy
+    cannot keep up (DESIGN.md): give a sample period it can (e.g. 1 ms).
     """
     from .. import __version__
     from ..bag.writer import BagWriter
@@ -122,11 +129,14 @@ def excite_run(
     ts = cfg.sample_period_s
     if abs(excitation.sample_period_s - ts) > 1e-15:
         excitation = excitation.replace(sample_period_s=ts)
+    if mode not in ('lockstep', 'wallclock'):
+        raise ValueError(f"mode must be 'lockstep' or 'wallclock', not {mode!r}")
+    lockstep = mode == 'lockstep'
     steps = step_count(duration_s, ts)
-    plant = node_parameters(cfg, duration_s, 'lockstep', True, True)['piezo_plant']
-    # The recorder hears displacement; excitation and recorder hear /clock.
-    plant.update(min_subscribers=1, min_clock_subscribers=2, start_settle_s=0.0)
-    exc = dict(excitation.as_dict(), mode='lockstep', qos_reliability='reliable')
+    plant = node_parameters(cfg, duration_s, mode, True, True)['piezo_plant']
+    # The recorder hears displacement; in lockstep excitation and recorder hear /clock.
+    plant.update(min_subscribers=1, min_clock_subscribers=2 if lockstep else 0, start_settle_s=0.0)
+    exc = dict(excitation.as_dict(), mode=mode, qos_reliability='reliable')
     exc['min_subscribers'] = 2  # the plant and the recorder
     params = {'piezo_plant': plant, 'excitation_source': exc}
     writer = BagWriter(bag_dir)
@@ -134,21 +144,31 @@ def excite_run(
         writer.write_run_info({'nodes': params, 'preset': cfg.preset}, __version__)
         with InProcessGraph(
             params,
+            mode=mode,  # the recorder's too: wall-clock log times, not /clock's
             domain_id=domain_id,
             writer=writer,
             nodes=('recorder', 'excitation', 'plant'),
         ) as g:
             rec, plant_node = g.recorder, g.plant
             assert rec is not None and plant_node is not None
-            wall = g.run_until_finished(60.0 + steps / 500.0)
-            g.spin_until(lambda: min(rec.counts.values()) >= steps, 5.0)
+            wall = g.run_until_finished(60.0 + (steps / 500.0 if lockstep else duration_s))
+            if lockstep:
+                g.spin_until(lambda: min(rec.counts.values()) >= steps, 5.0)
+            else:
+                g.spin_until(lambda: False, 0.2)  # what is still in flight
             counts = dict(rec.counts)
+            misses = getattr(plant_node, 'deadline_misses', None)
     finally:
         writer.close()
-    want = {t: steps + (plant_node.stall_resends if t == '/clock' else 0) for t in counts}
-    if counts != want:
-        raise GraphError(f'messages lost: recorded {counts}, published {want}')
+    extra: dict[str, Any] = {}
+    if lockstep:
+        want = {t: steps + (plant_node.stall_resends if t == '/clock' else 0) for t in counts}
+        if counts != want:
+            raise GraphError(f'messages lost: recorded {counts}, published {want}')
+    else:
+        extra = {'mode': mode, 'deadline_misses': misses}
     return {
+        **extra,
         'steps': steps,
         'sample_period_s': ts,
         'wall_s': wall,
