@@ -2,12 +2,12 @@
 channels), ``metadata.yaml`` (version 9, on close) and, while writing, the message counts in
 ``<dir>_0.mcap.progress.json`` (for `recover`'s loss report).
 
-Records are written by mcap's Writer, schema texts and RIHS01 hashes come from rosbags' typesys,
-QoS profiles are rosbags' ``Qos`` (why not ``rosbags.rosbag2.Writer``: see the README).  Ours:
-the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.  The open chunk's
-messages are held here and handed to mcap, sorted by log time, when the chunk closes: at
-``chunk_size`` bytes of message records or ``flush_interval_s`` after its first message, which
-bounds what a SIGKILL loses.
+Records and chunks are written by mcap's Writer (a chunk closes past ``chunk_size`` bytes), schema
+texts and RIHS01 hashes come from rosbags' typesys, QoS profiles are rosbags' ``Qos`` (why not
+``rosbags.rosbag2.Writer``: see the README).  Ours: ``metadata.yaml``, the progress file, the
+disk-full error, and two more reasons to close a chunk: ``flush_interval_s`` after its first
+message (which bounds what a SIGKILL loses) and before a message older than the last (mcap does
+not sort a chunk's message index, which the MCAP spec wants in log-time order).
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ DEFAULT_CHUNK_SIZE = 768 * 1024
 PARAMETERS_METADATA = 'ude_piezo_control.parameters'
 VERSION_METADATA = 'ude_piezo_control.version'
 PROGRESS_SUFFIX = '.progress.json'
-_MESSAGE_OVERHEAD = 31  # opcode, length, channel, sequence, log and publish time
 _U64 = 2**64
 
 
@@ -53,26 +52,21 @@ def offered_qos(
     lease); policies by the names rosbag2 writes (``reliable``, ``best_effort``, ...)."""
     from rosbags import interfaces as i
 
-    def policy(kind: Any, field: str, name: str) -> Any:
+    if depth < 0:
+        raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
+    policies = []
+    for field, kind, name in (
+        ('history', i.QosHistory, history),
+        ('reliability', i.QosReliability, reliability),
+        ('durability', i.QosDurability, durability),
+    ):
         if name.upper() not in kind.__members__:
             known = ', '.join(m.lower() for m in kind.__members__)
             raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}')
-        return kind[name.upper()]
-
-    if depth < 0:
-        raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
+        policies.append(kind[name.upper()])
     infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
-    return i.Qos(
-        policy(i.QosHistory, 'history', history),
-        int(depth),
-        policy(i.QosReliability, 'reliability', reliability),
-        policy(i.QosDurability, 'durability', durability),
-        infinite,
-        infinite,
-        i.QosLiveliness.AUTOMATIC,
-        infinite,
-        False,
-    )
+    lease = (i.QosLiveliness.AUTOMATIC, infinite)  # liveliness and its lease duration
+    return i.Qos(policies[0], int(depth), *policies[1:], infinite, infinite, *lease, False)
 
 
 def _dump_yaml(data: Any) -> str:
@@ -124,8 +118,8 @@ class BagWriter:
     ``<dir>_0.mcap``) and ``listed_file_name`` (the name ``metadata.yaml`` lists, default the
     real one; `recover` renames its output) name the file; ``write_metadata_yaml=False`` leaves
     a bare, finished ``.mcap``.  The progress file is written at most every
-    ``progress_interval_s`` (None: never); a chunk closes at ``chunk_size`` bytes of message
-    records or ``flush_interval_s`` after its first message (checked on `write` and
+    ``progress_interval_s`` (None: never); a chunk closes past ``chunk_size`` bytes of records
+    or ``flush_interval_s`` after its first message (checked on `write` and
     `flush_if_due`; None: by size only).
     """
 
@@ -178,14 +172,13 @@ class BagWriter:
         self._topics: dict[str, _Topic] = {}
         self._lookup = self._topics  # emptied on close
         self._schemas: dict[str, int] = {}
-        self._pending: list[tuple[int, int, int, int, bytes]] = []
-        self._pending_bytes = 0
-        self._in_order = True
-        self._last_log = self._start = self._end = -1
+        self._open = 0  # messages given to mcap since the last `_close_chunk`
+        self._last_log = self._end = -1
+        self._start = _U64
         self._flush_due = self._progress_due = _U64  # monotonic ns
         self._mcap = Writer(
             self._file,
-            chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
+            chunk_size=self._chunk_size,
             compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
         )
         self._io(self._mcap.start, 'ros2', f'ude_piezo_control.bag, {LIBRARY_IDENTIFIER}')
@@ -296,19 +289,20 @@ class BagWriter:
                 f'{topic}: times must be uint64 nanoseconds, got log_time_ns='
                 f'{log_time_ns!r}, publish_time_ns={publish_time_ns!r}'
             )
-        if log_time_ns < self._last_log:
-            self._in_order = False
-        self._last_log = log_time_ns
-        payload = bytes(data)
-        now = time.monotonic_ns()
-        if not self._pending and self._flush_ns is not None:
-            self._flush_due = now + self._flush_ns
-        self._pending.append((log_time_ns, topic_.id, pub, topic_.count & 0xFFFFFFFF, payload))
-        topic_.count += 1
-        self._pending_bytes += _MESSAGE_OVERHEAD + len(payload)
-        if self._pending_bytes >= self._chunk_size:
+        if log_time_ns < self._last_log:  # a chunk's message index must be in log-time order
             self._deferred(self._close_chunk)
-        elif now >= self._flush_due or now >= self._progress_due:
+        self._last_log = log_time_ns
+        self._start, self._end = min(self._start, log_time_ns), max(self._end, log_time_ns)
+        now = time.monotonic_ns()
+        if not self._open and self._flush_ns is not None:
+            self._flush_due = now + self._flush_ns
+        self._open += 1
+        sequence = topic_.count & 0xFFFFFFFF
+        topic_.count += 1
+        self._deferred(
+            self._io, self._mcap.add_message, topic_.id, log_time_ns, bytes(data), pub, sequence
+        )
+        if now >= self._flush_due or now >= self._progress_due:
             self._deferred(self.flush_if_due)
 
     def write_float64_values(
@@ -335,7 +329,7 @@ class BagWriter:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
         self._check_open()
         now = time.monotonic_ns()
-        if self._pending and now >= self._flush_due:
+        if self._open and now >= self._flush_due:
             self._close_chunk()
         elif now >= self._progress_due:
             self._write_progress(now)
@@ -408,12 +402,11 @@ class BagWriter:
     @staticmethod
     def _times(topic: str, name: str, values: ArrayLike, n: int) -> list[int]:
         raw = np.asarray(values).reshape(-1)
-        if raw.shape != (n,):
-            raise ValueError(f'{topic}: {name} has {raw.size} entries, payloads {n}')
-        if raw.dtype.kind not in 'iu':
-            raise ValueError(f'{topic}: {name} must hold integers (ns), got {raw.dtype}')
-        if raw.size and raw.dtype.kind == 'i' and int(raw.min()) < 0:
-            raise ValueError(f'{topic}: {name} must be >= 0, got {int(raw.min())}')
+        if raw.shape != (n,) or raw.dtype.kind not in 'iu' or (raw.size and raw.min() < 0):
+            raise ValueError(
+                f'{topic}: {name} must be {n} integers (ns) >= 0, one per value; got '
+                f'{raw.size} of {raw.dtype}' + (f', min {raw.min()}' if raw.size else '')
+            )
         return [int(x) for x in raw.tolist()]
 
     def _io(self, action: Any, *args: Any) -> Any:
@@ -436,27 +429,17 @@ class BagWriter:
             )
             raise self.error from None
 
-    def _deferred(self, action: Any) -> None:
+    def _deferred(self, action: Any, *args: Any) -> None:
         try:
-            action()
+            action(*args)
         except BagError:
             if not self.defer_errors:
                 raise
 
     def _close_chunk(self) -> None:
-        """Hand the open chunk's messages (sorted by log time) to mcap and write the chunk."""
-        pending = self._pending
-        if pending:
-            if not self._in_order:
-                pending.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
-            add = self._mcap.add_message
-            for log, channel_id, pub, sequence, payload in pending:
-                add(channel_id, log, payload, pub, sequence)
-            first, last = pending[0][0], pending[-1][0]
-            self._start = first if self._start < 0 else min(self._start, first)
-            self._end = max(self._end, last)
-            self._pending, self._pending_bytes, self._in_order = [], 0, True
-            self._flush_due = _U64
+        """Write the open chunk (mcap's ``flush``, also of the file) and the progress file."""
+        if self._open:
+            self._open, self._flush_due = 0, _U64
             self._io(self._mcap.flush)
         self._write_progress()
 
@@ -502,11 +485,9 @@ class BagWriter:
             return
         now = time.monotonic_ns() if now is None else now
         self._progress_due = now + self._progress_ns
-        state: dict[str, Any] = {'file': self.path.name, 'message_counts': self.counts}
-        state['bytes_flushed'] = self._file.tell()
         tmp = self.progress_path.with_name('.' + self.progress_path.name + '.tmp')
         try:
-            tmp.write_text(json.dumps(state), encoding='utf-8')
+            tmp.write_text(json.dumps({'message_counts': self.counts}), encoding='utf-8')
             os.replace(tmp, self.progress_path)
         except OSError:
             tmp.unlink(missing_ok=True)  # best effort (a full disk): the last one stays
