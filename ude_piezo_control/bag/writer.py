@@ -54,7 +54,7 @@ def offered_qos(
 
     if depth < 0:
         raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
-    policies = []
+    policies: list[Any] = []
     for field, kind, name in (
         ('history', i.QosHistory, history),
         ('reliability', i.QosReliability, reliability),
@@ -65,8 +65,9 @@ def offered_qos(
             raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}')
         policies.append(kind[name.upper()])
     infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
-    lease = (i.QosLiveliness.AUTOMATIC, infinite)  # liveliness and its lease duration
-    return i.Qos(policies[0], int(depth), *policies[1:], infinite, infinite, *lease, False)
+    hist, rel, dur = policies
+    auto = i.QosLiveliness.AUTOMATIC
+    return i.Qos(hist, int(depth), rel, dur, infinite, infinite, auto, infinite, False)
 
 
 def _dump_yaml(data: Any) -> str:
