@@ -213,16 +213,15 @@ class BagWriter:
         Schema text and RIHS01 hash default to rosbags' (Jazzy store); a type not in the store
         needs ``definition`` (its hash is then ``''`` unless given).
         """
+        from rosbags.typesys.msg import normalize_msgtype
+
         self._check_open()
         if not name:
             raise ValueError('topic name must not be empty')
         if name in self._topics:
             raise ValueError(f'topic {name!r} is already registered')
-        parts = type_name.split('/')
-        if len(parts) == 2:
-            parts.insert(1, 'msg')
-        full = '/'.join(parts)
-        if len(parts) != 3 or not all(parts):
+        full = normalize_msgtype(type_name)
+        if len(full.split('/')) != 3 or not all(full.split('/')):
             raise ValueError(f'type {type_name!r}: expected package/msg/Name')
         store = typestore()
         known = full in store.types
@@ -315,12 +314,9 @@ class BagWriter:
     ) -> None:
         """`write` of ``std_msgs/msg/Float64`` messages given as numbers and integer ns times."""
         flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
+        pub_ns = log_time_ns if publish_time_ns is None else publish_time_ns
         log = self._times(topic, 'log_time_ns', log_time_ns, flat.size)
-        pub = (
-            log
-            if publish_time_ns is None
-            else self._times(topic, 'publish_time_ns', publish_time_ns, flat.size)
-        )
+        pub = self._times(topic, 'publish_time_ns', pub_ns, flat.size)
         store = typestore()
         message, serialize = store.types[FLOAT64], store.serialize_cdr
         for v, t, p in zip(flat.tolist(), log, pub):
