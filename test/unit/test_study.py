@@ -191,7 +191,6 @@ def test_robustness_map_paper_gains_fail_on_low_damping_tuned_do_not(capsys, tmp
 def test_rescale_design_moves_the_internal_model():
     p = study.load_controller(study.tuned_yaml('default', 100.0))
     assert p.internal_model_harmonics == (1, 3, 5)
-    cfg = build_config('default')
     same = study.rescale_design(p, 100.0)
     assert same == p
     moved = study.rescale_design(p, 300.0)
