@@ -522,7 +522,7 @@ def main() -> int:
     for r in ident_designs:
         a, b = r['identified'], r['true']
         ratio = a['rms_ref_error_m'] / b['rms_ref_error_m']
-        ok = a['feasible'] and b['feasible'] and a['stable'] and ratio <= 1.2
+        ok = a['feasible'] and b['feasible'] and a['stable'] and b['stable'] and ratio <= 1.2
         flags = ''.join(
             f' ({k}: no feasible design, the initial one run)'
             for k, v in (('identified', a), ('true', b))
@@ -530,7 +530,8 @@ def main() -> int:
         )
         w(
             f'| {r["preset"]} | {r["frequency_hz"]:g} Hz | {nm(a["rms_ref_error_m"])} '
-            f'{"stable" if a["stable"] else "UNSTABLE"} | {nm(b["rms_ref_error_m"])} | '
+            f'{"stable" if a["stable"] else "UNSTABLE"} | {nm(b["rms_ref_error_m"])} '
+            f'{"stable" if b["stable"] else "UNSTABLE"} | '
             f'{ratio:.3f} | {a["harmonics"]} / {b["harmonics"]}{flags} | {yes(ok)} |'
         )
     w('')

@@ -26,6 +26,7 @@ import yaml
 
 from .core.controllers import CONTROLLER_TYPES, parameters_class, type_of
 from .core.design_model import SECTION as DESIGN_MODEL
+from .core.design_model import DesignModel
 from .core.errors import ParameterError
 from .core.params import ParameterSet, flatten_sections, parameter_names
 from .core.plant import PRESETS, PlantParameters, preset
@@ -50,6 +51,18 @@ CONTROLLER_TYPE_KEY = 'controller_type'
 AMPLIFIER_KEYS = ('input_voltage_min_v', 'input_voltage_max_v')
 
 
+#: Design-model fields a controller type carries but no part of it uses (the tuner is the
+#: UDE's only).
+UNUSED_DESIGN_MODEL = {
+    'inverse-pi+pi': (
+        'first_order_pole_rad_s',
+        'first_order_gain_m_per_v_s',
+        'resonance_frequency_hz',
+        'damping_ratio',
+    ),
+}
+
+
 class ConfigError(ValueError):
     """A configuration file or override is malformed; the message names file and key."""
 
@@ -63,6 +76,8 @@ class RunConfig:
     controller: Any
     reference: ReferenceParameters
     preset: str = 'default'
+    #: Remarks from building it (e.g. a file's design_model section a type has no use for).
+    notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         periods = {
@@ -108,8 +123,16 @@ class RunConfig:
 
     def warnings(self) -> list[str]:
         """Consistency remarks that are not errors (a deliberate mismatch is allowed)."""
-        notes = []
+        notes = list(self.notes)
         r, c = self.reference, self.controller
+        unused = UNUSED_DESIGN_MODEL.get(self.controller_type, ())
+        changed = [n for n in unused if getattr(c, n) != getattr(DesignModel(), n)]
+        if changed:
+            notes.append(
+                f'the {self.controller_type} controller does not use '
+                + ', '.join(f'{DESIGN_MODEL}.{n}' for n in changed)
+                + ' (set, no effect)'
+            )
         if (
             isinstance(c, ControllerParameters)
             and r.waveform == 'sine'
@@ -337,6 +360,19 @@ def build_config(
         values[comp].update(vals)
     src = ', '.join(sources)
     plant = _build(PlantParameters, values['plant'], src)
+    notes: list[str] = []
+    if DESIGN_MODEL + '.' + 'damping_ratio' not in _field_names('controller', ctype):
+        # A type without a design model (pid): a file's design_model section (e.g. the one
+        # `ude-piezo identify --write-config` writes) is set aside, not an error; --set is.
+        dropped = [k for k in values['controller'] if k.startswith(DESIGN_MODEL + '.')]
+        dropped = [k for k in dropped if k not in ov['controller']]
+        for k in dropped:
+            del values['controller'][k]
+        if dropped:
+            notes.append(
+                f"the {ctype} controller has no design model: the files' {DESIGN_MODEL} section "
+                f'({len(dropped)} keys) is not used'
+            )
     ctrl_values = values['controller']
     design = None if controller_design is None else controller_design(ctype, plant)
     if design is not None:
@@ -346,7 +382,7 @@ def build_config(
         ctrl_values = {**kept, **values['controller']}  # files and --set win
     ctrl = _build_controller(ctrl_values, controller_type, src)
     ref = _build(ReferenceParameters, values['reference'], src)
-    return RunConfig(plant, ctrl, ref, preset_name)
+    return RunConfig(plant, ctrl, ref, preset_name, tuple(notes))
 
 
 def load_samples_csv(path: str) -> Sampled:

@@ -52,6 +52,8 @@ def test_excitation_run_is_the_open_loop_response_sample_for_sample(tmp_path, do
     ts_ns = round(cfg.sample_period_s * 1e9)
     k = np.arange(n)
     assert got['/clock'][1] == list(k * ts_ns)
+    last_y = got['/displacement'][0][-1]
+    assert sum(t > last_y for t in got['/voltage'][0]) <= 2  # none after the plant stopped
     u = np.array(got['/voltage'][1])
     np.testing.assert_array_equal(u, exc.build()(k * cfg.sample_period_s))
     plant = Plant(cfg.plant.model())

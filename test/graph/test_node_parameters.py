@@ -169,6 +169,12 @@ def test_mismatched_sample_periods_are_reported(domain_id):
         ('controller_node', 'error_gain_per_s:=fast', 'error_gain_per_s'),
         ('controller_node', 'internal_model_frequency_hz:=100000.0', 'Nyquist'),
         ('reference_node', 'waveform:=samples', 'samples_file'),
+        # an earlier version's name: refused with the new one
+        (
+            'controller_node',
+            'model_gain_m_per_v_s:=0.9',
+            "renamed to 'design_model.first_order_gain_m_per_v_s'",
+        ),
     ],
 )
 def test_invalid_start_parameters_exit_with_one_line(exe, arg, needle, domain_id):

@@ -9,7 +9,8 @@ import pytest
 from ude_piezo_control.analysis.linear import closed_loop
 from ude_piezo_control.analysis.runs import simulate_run
 from ude_piezo_control.config import build_config
-from ude_piezo_control.core.design_model import DesignModel
+from ude_piezo_control.core.design_model import DesignModel, first_order_model
+from ude_piezo_control.core.errors import ParameterError
 from ude_piezo_control.core.plant import PlantParameters
 from ude_piezo_control.core.ude import ControllerParameters
 from ude_piezo_control.design.report import (
@@ -269,3 +270,27 @@ def test_the_tuner_drops_a_harmonic_that_no_point_of_the_robustness_set_allows()
     # Harmonics the caller names are never dropped.
     _, fixed = tune(cfg, 100.0, harmonics=(1, 3, 5), budget=12, time_limit_s=0.0, duration_s=0.3)
     assert not fixed['feasible'] and 'dropped_harmonics' not in fixed
+
+
+def test_no_harmonic_is_dropped_for_lack_of_time_and_derive_keeps_a_and_the_sign_of_b():
+    cfg = build_config(
+        'low-damping',
+        frequency_hz=100.0,
+        overrides=['design_model.damping_ratio=0.05', 'reference.ramp_in_s=0.05'],
+    )
+    _, info = tune(cfg, 100.0, budget=300, time_limit_s=1e-3, duration_s=0.3)
+    assert info['stopped_by'] == 'time limit' and 'dropped_harmonics' not in info
+    with pytest.raises(ParameterError, match='time_limit_s'):
+        tune(cfg, 100.0, time_limit_s=-1.0)
+    # derive: the configured a (the bandwidth choice) stays, b/a follows the model, b keeps
+    # the sign of the configured b.
+    neg = build_config(
+        frequency_hz=1100.0,
+        overrides=[
+            'design_model.first_order_pole_rad_s=100000',
+            'design_model.first_order_gain_m_per_v_s=-0.5',
+        ],
+    )
+    a, b = first_order_model(DesignModel(), pole_rad_s=1e5)
+    p, _ = tune(neg, 1100.0, budget=3, time_limit_s=0.0, duration_s=0.1)
+    assert p.first_order_pole_rad_s == 1e5 and p.first_order_gain_m_per_v_s == -b

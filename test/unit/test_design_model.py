@@ -65,9 +65,11 @@ def test_earlier_names_are_refused_in_configs_with_the_new_name_and_load_from_ba
     ctrl['model_gain_m_per_v_s'] = ctrl.pop('design_model.first_order_gain_m_per_v_s')
     ctrl['model_pole_rad_s'] = ctrl.pop('design_model.first_order_pole_rad_s')
     ctrl['model_gain_m_per_v_s'] = 0.5
+    del ctrl['internal_model_correction']  # added since: that run had no correction
     info = {'nodes': {node: body['ros__parameters'] for node, body in params.items()}}
     loaded = _config_from_run_info(tmp_path / 'bag', info)
     assert loaded.controller.first_order_gain_m_per_v_s == 0.5
+    assert loaded.controller.internal_model_correction is False
     assert (
         InversePIPIParameters.from_mapping({'feedforward_amplifier_gain': 9.0}).amplifier_gain
         == 9.0
@@ -116,3 +118,29 @@ def test_a_wrong_design_model_is_one_set_away_and_changes_the_run_not_the_plant(
     e0 = simulate_run(base, 0.05)['rms_ref_error_m']
     e1 = simulate_run(wrong, 0.05)['rms_ref_error_m']
     assert e0 != e1
+
+
+def test_design_model_keys_a_type_does_not_use_are_reported_not_silently_taken(tmp_path):
+    c = build_config(
+        controller_type='inverse-pi+pi', overrides=['design_model.first_order_gain_m_per_v_s=0.3']
+    )
+    assert c.warnings() == [
+        'the inverse-pi+pi controller does not use design_model.first_order_gain_m_per_v_s '
+        '(set, no effect)'
+    ]
+    assert build_config(controller_type='inverse-pi+pi').warnings() == []
+    # A file with a design_model section (as identify --write-config writes it) and a pid:
+    # the plant section is used, the design model set aside with a note; --set is refused.
+    f = tmp_path / 'stage.yaml'
+    f.write_text(
+        'piezo_plant:\n  ros__parameters:\n    resonance_frequency_hz: 2500.0\n'
+        'ude_controller:\n  ros__parameters:\n    design_model:\n      damping_ratio: 0.1\n'
+    )
+    pid = build_config(files=[f], controller_type='pid')
+    assert pid.plant.resonance_frequency_hz == 2500.0
+    assert pid.warnings() == [
+        "the pid controller has no design model: the files' design_model section (1 keys) "
+        'is not used'
+    ]
+    with pytest.raises(ConfigError, match='design_model.damping_ratio'):
+        build_config(controller_type='pid', overrides=['design_model.damping_ratio=0.1'])

@@ -227,8 +227,10 @@ def _config_from_run_info(path: Path, info: Mapping[str, Any]) -> RunConfig:
             except ParameterError as exc:
                 raise BagError(path, f'run info: {node}: {exc}') from None
         names = set(parameter_names(cls)) | set(getattr(cls, 'RENAMED', {}))
+        # A run recorded before a field existed ran as the field's ADDED value says.
+        given = {**getattr(cls, 'ADDED', {}), **values}
         try:
-            parts[comp] = cls.from_mapping({k: v for k, v in values.items() if k in names})
+            parts[comp] = cls.from_mapping({k: v for k, v in given.items() if k in names})
         except (ParameterError, TypeError) as exc:
             raise BagError(path, f'run info: {node}: {exc}') from None
     try:

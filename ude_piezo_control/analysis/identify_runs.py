@@ -452,8 +452,9 @@ def plant_section(result: dict[str, Any]) -> dict[str, Any]:
     return sec
 
 
-#: design_model.<key> the identification writes (issue 12); the first-order a, b are derived
-#: from these by the controller's side, not written here.
+#: design_model.<key> the identification writes (issue 12). The first-order a, b are not
+#: written: the tuner derives them from these (``ude-piezo design --tune``, ``--first-order
+#: derive``); a controller run without tuning uses the configured ones (default: the paper's).
 DESIGN_MODEL_KEYS = (
     'hysteresis_thresholds_v',
     'hysteresis_weights_m_per_v',

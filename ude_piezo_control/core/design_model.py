@@ -28,7 +28,7 @@ from typing import Any
 from .errors import ParameterError
 from .hysteresis import HysteresisParameters
 from .params import ParameterSet, param
-from .plant import DEFAULT_THRESHOLDS_V, DEFAULT_WEIGHTS_M_PER_V, PlantParameters
+from .plant import DEFAULT_THRESHOLDS_V, DEFAULT_WEIGHTS_M_PER_V
 
 SECTION = 'design_model'
 PI = math.pi
@@ -39,7 +39,7 @@ GAIN_MIN_M_PER_V_S, GAIN_MAX_M_PER_V_S = 1.0e-3, 1.0e3
 
 
 _FIRST_ORDER = 'the UDE'
-_HYSTERESIS = 'the inverse-PI feedforward'
+_HYSTERESIS = 'the inverse-PI feedforward, and the tuner (its hysteresis slopes, a and b)'
 _RESONANCE = 'the tuner (ude-piezo design --tune)'
 
 #: name -> (default, description, used by, bounds and flags) of every design-model field. Only
@@ -150,23 +150,6 @@ class DesignModel(ParameterSet):
         """The design model a controller parameter set carries (defaults for what it lacks)."""
         names = {f for f in DesignModel.__dataclass_fields__ if hasattr(params, f)}
         return DesignModel(**{f: getattr(params, f) for f in names})
-
-    @staticmethod
-    def of_plant(plant: PlantParameters) -> 'DesignModel':
-        """The design model that is exactly ``plant`` (hysteresis, amplifier, resonance; the
-        rate dependence, which no model-based part uses, is left out) with a, b of
-        :func:`first_order_model`."""
-        a, b = first_order_model(plant)
-        return DesignModel(
-            first_order_pole_rad_s=a,
-            first_order_gain_m_per_v_s=b,
-            hysteresis_thresholds_v=plant.hysteresis_thresholds_v,
-            hysteresis_weights_m_per_v=plant.hysteresis_weights_m_per_v,
-            hysteresis_linear_gain_m_per_v=plant.hysteresis_linear_gain_m_per_v,
-            amplifier_gain=plant.amplifier_gain,
-            resonance_frequency_hz=plant.resonance_frequency_hz,
-            damping_ratio=plant.damping_ratio,
-        )
 
 
 #: Remark 5 asks for b/a *greater than* the stage's static gain; the paper's own choice for the

@@ -165,6 +165,9 @@ class ParameterSet:
     #: :meth:`from_mapping` (bags recorded by an earlier version); the configuration loader
     #: refuses them with the new name.
     RENAMED: ClassVar[Mapping[str, str]] = {}
+    #: Fields added in later versions: {name: the value that reproduces the earlier
+    #: behaviour}, for a recorded run whose parameters lack them (a bag's run info).
+    ADDED: ClassVar[Mapping[str, Any]] = {}
 
     def _validate_specs(self) -> None:
         for f, spec in specs(type(self)):

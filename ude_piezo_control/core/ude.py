@@ -117,6 +117,7 @@ class ControllerParameters(ParameterSet):
         'model_pole_rad_s': 'design_model.first_order_pole_rad_s',
         'model_gain_m_per_v_s': 'design_model.first_order_gain_m_per_v_s',
     }
+    ADDED: ClassVar[Mapping[str, Any]] = {'internal_model_correction': False}
 
     sample_period_s: float = sample_period('Sample period of the controller in seconds')
     first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
@@ -411,8 +412,9 @@ def internal_model_correction(
     v = (k - a_m) y_m + b_m rt, and the FOH reference model gives y_m = H_d(z) rt, so
     Y = F Y_m with F = [(k - a_m) + b_m / H_d(z_0)] / (j n w + k): 1 for the continuous
     H = b_m / (s + a_m), but H_d differs from it by O((w T_s)^2), which leaves a small error at
-    w (0.31 nm RMS at 1100 Hz on the trajectory path). Scaling the residue by 1/F makes
-    Y = Y_m exactly at every internal-model frequency (and y = r on the trajectory path).
+    w (3.0e-10 m amplitude, 0.21 nm RMS, at 1100 Hz with the paper's gains). Scaling the
+    residue by 1/F makes Y = Y_m exactly at every internal-model frequency (and y = r on the
+    trajectory path).
     Only the v-path, which carries the reference, changes: the loop's stability does not.
     At DC (the integrator) F = 1 already: the FOH keeps the DC gain b_m / a_m.
     """

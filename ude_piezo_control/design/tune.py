@@ -97,14 +97,27 @@ def model_plant(plant: PlantParameters, model: DesignModel) -> PlantParameters:
 def robust_plants(
     base: PlantParameters, cases: Sequence[tuple[float, float]] = ROBUST_SET
 ) -> list[PlantParameters]:
-    """The plants of the robustness set: ``base``'s damping and resonance times the factors."""
-    return [
-        base.replace(
-            damping_ratio=z * base.damping_ratio,
-            resonance_frequency_hz=f * base.resonance_frequency_hz,
-        )
-        for z, f in cases
-    ]
+    """The plants of the robustness set: ``base``'s damping and resonance times the factors.
+
+    ParameterError naming the design model's key when a factor takes it out of a plant's
+    bounds (e.g. a damping ratio of 8 times 4/3)."""
+    out = []
+    for z, f in cases:
+        try:
+            out.append(
+                base.replace(
+                    damping_ratio=z * base.damping_ratio,
+                    resonance_frequency_hz=f * base.resonance_frequency_hz,
+                )
+            )
+        except ParameterError as exc:
+            raise ParameterError(
+                f'design_model.{exc.field}',
+                getattr(base, exc.field, exc.value),
+                f'the robustness set (x {z:.3g} damping, x {f:.3g} resonance) gives '
+                f'{exc.value!r}, which {exc.bound}',
+            ) from None
+    return out
 
 
 def large_signal_gains(plant: PlantParameters, points: int = 3) -> list[float]:
@@ -289,8 +302,9 @@ def tune(
         those of 1, 3, 5 with n f below half the lowest resonance of the robustness set; a
         resonator near or above the resonance cannot keep the margin while fn moves by
         +-20 % (measured: [1, 5] and [1, 3, 5] at 1100 Hz find no feasible point). If no
-        point of the default set is feasible, the highest harmonic is dropped and the search
-        run again (``dropped_harmonics`` in the report), down to [1].
+        point of the default set is found within the budget, the highest harmonic is dropped
+        and the search run again with a budget of its own (``dropped_harmonics`` and
+        ``attempts`` in the report), down to [1]; not after the wall-clock limit ended it.
     gain_margin_db, phase_margin_deg
         The robustness margin required on every plant of ``robust_set`` and every slope of the
         large-signal hysteresis range.
@@ -319,14 +333,19 @@ def tune(
     cfg = _config(cfg_or_preset, frequency_hz)
     if first_order not in ('derive', 'keep'):
         raise ParameterError('first_order', first_order, "must be 'derive' or 'keep'")
+    if not time_limit_s >= 0.0:
+        raise ParameterError('time_limit_s', time_limit_s, 'must be >= 0 (0: no limit)')
     model = DesignModel.of(cfg.controller)
     configured = cfg.controller  # the paper's gains (or the file's) for the comparison
     if first_order == 'derive':
-        a, b = first_order_model(model)
+        # Remark 5: a is the bandwidth choice (the configured one is kept), b/a follows the
+        # model's static gain, with the sign of the configured b (the plant gain's sign).
+        a, b = first_order_model(model, pole_rad_s=configured.first_order_pole_rad_s)
         cfg = dataclasses.replace(
             cfg,
             controller=cfg.controller.replace(
-                first_order_pole_rad_s=a, first_order_gain_m_per_v_s=b
+                first_order_pole_rad_s=a,
+                first_order_gain_m_per_v_s=math.copysign(b, configured.first_order_gain_m_per_v_s),
             ),
         )
     modelled = model_plant(cfg.plant, model)
@@ -418,9 +437,18 @@ def tune(
     paper = tracking_rms(
         cfg, configured.replace(internal_model_frequency_hz=float(frequency_hz)), duration_s
     )
-    if best['params'] is None and chosen and len(harmonics) > 1 and initial is None:
-        # The harmonics were the tuner's choice: try again without the highest one (a
-        # resonator at n f costs margin; on a lightly damped model 1, 3, 5 may find no point).
+    left_s = time_limit_s - elapsed if time_limit_s > 0.0 else math.inf
+    if (
+        best['params'] is None
+        and chosen
+        and len(harmonics) > 1
+        and initial is None
+        and stopped['by'] != 'time limit'
+        and left_s > 0.0
+    ):
+        # The harmonics were the tuner's choice and its budget found no point that keeps the
+        # margin: try again without the highest one (a resonator at n f costs margin; on a
+        # lightly damped model 1, 3, 5 may find none). Not when the wall clock ended it.
         params, report = tune(
             cfg_or_preset,
             frequency_hz,
@@ -429,7 +457,7 @@ def tune(
             phase_margin_deg=phase_margin_deg,
             robust_set=robust_set,
             budget=budget,
-            time_limit_s=max(0.0, time_limit_s - elapsed) if time_limit_s > 0.0 else 0.0,
+            time_limit_s=left_s if time_limit_s > 0.0 else 0.0,
             duration_s=duration_s,
             seed=seed,
             startup_weight=startup_weight,
@@ -439,6 +467,11 @@ def tune(
         dropped = [int(n) for n in harmonics[len(harmonics) - 1 :]]
         report['dropped_harmonics'] = dropped + report.get('dropped_harmonics', [])
         report['evaluations'] += evals['n']
+        report['elapsed_s'] += elapsed
+        report['attempts'] = [
+            {'harmonics': [int(n) for n in harmonics], 'stopped_by': stopped['by']},
+            *report.get('attempts', []),
+        ]
         return params, report
     if best['params'] is None:
         return start, {

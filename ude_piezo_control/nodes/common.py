@@ -28,7 +28,7 @@ import struct
 import sys
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 from ..core.errors import ParameterError
 from ..core.params import ParameterSet, Spec, parameter_name, parameter_names, specs
@@ -234,10 +234,13 @@ def _from_ros(value: Any) -> Any:
     return value
 
 
-def check_overrides(node: Any, tolerated: Sequence[str] = ('use_sim_time',)) -> None:
+def check_overrides(
+    node: Any, tolerated: Sequence[str] = ('use_sim_time',), renamed: Mapping[str, str] = {}
+) -> None:
     """Refuse parameters given for this node (params file, -p) that it does not have.
 
     rclpy ignores them silently; a misspelt key would then leave a default in place.
+    ``renamed``: names of earlier versions, refused with the new name.
     """
     import difflib
 
@@ -246,12 +249,12 @@ def check_overrides(node: Any, tolerated: Sequence[str] = ('use_sim_time',)) -> 
         if name in declared or name in tolerated or name.startswith('qos_overrides.'):
             continue
         close = difflib.get_close_matches(name, sorted(declared), n=1)
-        raise ParameterError(
-            name,
-            p.value,
-            f'unknown parameter of {node.get_name()}'
-            + (f' (did you mean {close[0]!r}?)' if close else ''),
+        hint = (
+            f' (renamed to {renamed[name]!r})'
+            if name in renamed
+            else (f' (did you mean {close[0]!r}?)' if close else '')
         )
+        raise ParameterError(name, p.value, f'unknown parameter of {node.get_name()}' + hint)
 
 
 def check_params_files(argv: Sequence[str], known: Sequence[str]) -> list[str]:

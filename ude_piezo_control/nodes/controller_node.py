@@ -383,7 +383,7 @@ class ControllerNode(Node):
         )
         self.rearm_service = self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        check_overrides(self)
+        check_overrides(self, renamed=type(self.params).RENAMED)
 
     def _inputs_found(self) -> bool:
         subs = [getattr(self, name, None) for name in ('sub_r', 'sub_y')]

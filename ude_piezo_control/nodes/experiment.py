@@ -155,6 +155,8 @@ def excite_run(
             if lockstep:
                 g.spin_until(lambda: min(rec.counts.values()) >= steps, 5.0)
             else:
+                assert g.excitation is not None
+                g.excitation.stop()  # no commands after the plant's last sample
                 g.spin_until(lambda: False, 0.2)  # what is still in flight
             counts = dict(rec.counts)
             misses = getattr(plant_node, 'deadline_misses', None)

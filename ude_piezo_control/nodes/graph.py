@@ -27,6 +27,7 @@ import yaml
 from numpy.typing import NDArray
 
 from ..config import RunConfig
+from ..core.params import parameter_names
 from ..core.reference import ReferenceParameters
 from ..core.simulate import step_count
 from ..topics import DIAGNOSTICS_TOPIC, SIGNAL_TOPICS, diagnostics_mode, loop_topics
@@ -166,7 +167,7 @@ def node_parameters(
         # generator's own definition (nodes.controller_node notes).
         ref = ros['reference_generator']
         ros['ude_controller']['reference_ahead_source'] = 'definition'
-        for name in ReferenceParameters.__dataclass_fields__:
+        for name in parameter_names(ReferenceParameters):
             if name in ref:
                 ros['ude_controller']['reference_ahead.' + name] = ref[name]
     extra = 1 if recording else 0
@@ -864,12 +865,16 @@ def _drain_diagnostics(
         plant.send_signal(signal.SIGINT)
     deadline = time.perf_counter() + limit_s
     seen, quiet_since = recorder.counts[DIAGNOSTICS_TOPIC], time.perf_counter()
+    arrived = False
     while time.perf_counter() < deadline:  # a controller stopping now sends it as it exits
         executor.spin_once(timeout_sec=0.02)
         now = time.perf_counter()
         if recorder.counts[DIAGNOSTICS_TOPIC] != seen:
-            seen, quiet_since = recorder.counts[DIAGNOSTICS_TOPIC], now
-        elif now - quiet_since > 0.2:
+            seen, quiet_since, arrived = recorder.counts[DIAGNOSTICS_TOPIC], now, True
+        elif arrived and now - quiet_since > 0.2:
+            # Quiet after a block: done. Before one, wait to the limit (a loaded machine
+            # took more than 0.2 s for the controller to notice the idle loop; a CI run lost
+            # its last 499 samples so).
             return
 
 

@@ -97,7 +97,16 @@ class SignalSource(Node):
         self.pub.publish(self._msg)
         self.published += 1
 
+    def stop(self) -> None:
+        """Publish nothing more (wall clock: the timer is cancelled)."""
+        self.finished = True
+        timer = getattr(self, '_timer', None)
+        if timer is not None:
+            timer.cancel()
+
     def _on_tick(self) -> None:
+        if self.finished:
+            return
         now = self.get_clock().now().nanoseconds
         if self._t0 is None:
             self._t0 = now
