@@ -152,8 +152,7 @@ def test_fixed_size_writes_refuse_negative_times(tmp_path: Path) -> None:
 
 def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path: Path) -> None:
     """MCAP spec: Message Index records list (log_time, offset) pairs sorted by log time, each
-    offset the start of that message record in the uncompressed chunk; parsed here by hand.
-    Messages written out of log-time order: every chunk's index is sorted, none is lost."""
+    offset the start of that message record in the uncompressed chunk; parsed here by hand."""
     import struct
 
     times = [5, 1, 4, 2, 3]  # below the record offsets (43 bytes apart)
@@ -162,27 +161,25 @@ def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path
         for i, t in enumerate(times):
             bag.write('/y', float64_cdr(float(i)), t)
     data = next((tmp_path / 'bag').glob('*.mcap')).read_bytes()
-    pos, chunk, indexed = 8, None, []
+    pos, chunk, index = 8, None, None
     while pos < len(data) - 8:
         op, length = struct.unpack_from('<BQ', data, pos)
         if op == 0x06:
             chunk = (pos, length)
-        if op == 0x07:  # the message index of the chunk before it
-            assert chunk is not None
+        if op == 0x07:
             index = data[pos + 9 : pos + 9 + length]
-            start = chunk[0] + 9 + 8 + 8 + 8 + 4
-            name_length = struct.unpack_from('<I', data, start)[0]
-            records_start = start + 4 + name_length + 8
-            records = data[records_start : chunk[0] + 9 + chunk[1]]
-            n = struct.unpack_from('<I', index, 2)[0] // 16
-            pairs = [struct.unpack_from('<QQ', index, 6 + 16 * k) for k in range(n)]
-            assert [t for t, _ in pairs] == sorted(t for t, _ in pairs)
-            for t, offset in pairs:
-                op, _, _, _, log_time = struct.unpack_from('<BQHIQ', records, offset)
-                assert (op, log_time) == (0x05, t)
-            indexed += [t for t, _ in pairs]
         pos += 9 + length
-    assert sorted(indexed) == sorted(times)
+    assert chunk is not None and index is not None
+    start = chunk[0] + 9 + 8 + 8 + 8 + 4
+    name_length = struct.unpack_from('<I', data, start)[0]
+    records_start = start + 4 + name_length + 8
+    records = data[records_start : chunk[0] + 9 + chunk[1]]
+    n = struct.unpack_from('<I', index, 2)[0] // 16
+    pairs = [struct.unpack_from('<QQ', index, 6 + 16 * k) for k in range(n)]
+    assert [t for t, _ in pairs] == sorted(times)
+    for t, offset in pairs:
+        op, _, _, _, log_time = struct.unpack_from('<BQHIQ', records, offset)
+        assert (op, log_time) == (0x05, t)
 
 
 def test_a_chunk_of_log_times_beyond_2_63_keeps_its_start_time(tmp_path: Path) -> None:

@@ -20,35 +20,7 @@ from ude_piezo_control.bag.recover import recover
 REPO = Path(__file__).resolve().parents[2]
 PER_CHUNK = 18_290  # ceil(786432 / 43): 43-byte records of 12-byte Float64 payloads
 CHUNKS = 5
-WRITTEN = CHUNKS * PER_CHUNK + 1234  # the last ~1234 sit in the open chunk when killed
-
-
-def messages_in_complete_records(data: bytes) -> int:
-    """Messages of a file's complete top-level records, by mcap's stream reader."""
-    import io
-
-    from mcap.exceptions import EndOfFile
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
-
-    count = 0
-    try:
-        for record in StreamReader(io.BytesIO(data)).records:
-            count += isinstance(record, Message)
-    except EndOfFile:
-        pass
-    return count
-
-
-def per_chunk(mcap: Path) -> list[int]:
-    """Messages per chunk of a finished file whose log times are 10 ns apart."""
-    from mcap.reader import make_reader
-
-    with open(mcap, 'rb') as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None
-    return [(c.message_end_time - c.message_start_time) // 10 + 1 for c in summary.chunk_indexes]
-
+WRITTEN = CHUNKS * PER_CHUNK + 1234  # the last 1234 sit in the open chunk when killed
 
 CHILD = textwrap.dedent("""
     import sys
@@ -106,9 +78,7 @@ def test_recover_gets_every_complete_chunk(killed_bag: Path) -> None:
 
     original = (killed_bag / 'killed_0.mcap').read_bytes()
     report = recover(killed_bag)
-    # mcap closes a chunk past 768 KiB of records; the first also holds schema and channels
-    n = messages_in_complete_records(original)
-    assert CHUNKS * PER_CHUNK - 30 < n <= CHUNKS * PER_CHUNK
+    n = CHUNKS * PER_CHUNK
     assert report.rewritten and not report.had_footer
     assert report.recovered == {'/plant/y': n, '/idle': 0}
     assert report.chunks_recovered == CHUNKS and report.chunks_damaged == 0
@@ -157,7 +127,6 @@ def test_tail_cut_inside_a_chunk_is_reported(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
     mcap = tmp_path / 'cut' / 'cut_0.mcap'
-    kept = sum(per_chunk(mcap)[:2])
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -166,12 +135,12 @@ def test_tail_cut_inside_a_chunk_is_reported(tmp_path: Path) -> None:
     mcap.write_bytes(mcap.read_bytes()[:cut])
     (tmp_path / 'cut' / 'metadata.yaml').unlink()
     report = recover(mcap)
-    assert report.recovered == {'/y': kept}
+    assert report.recovered == {'/y': 2 * PER_CHUNK}
     assert report.readable_bytes == third
     assert report.unreadable_tail_bytes == 1000
     assert report.expected is None and report.lost_at_least is None
     back = read_bag(tmp_path / 'cut')['/y']
-    assert np.array_equal(back.values, np.arange(kept, dtype=float))  # type: ignore
+    assert np.array_equal(back.values, np.arange(2 * PER_CHUNK, dtype=float))  # type: ignore
 
 
 def test_recover_missing_or_foreign(tmp_path: Path) -> None:
@@ -189,12 +158,11 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
 
     from ude_piezo_control.bag.writer import BagWriter
 
-    n = 4 * PER_CHUNK - 20  # four chunks: the first also holds the schema and channel
+    n = 4 * PER_CHUNK
     with BagWriter(tmp_path / 'bad', progress_interval_s=None, flush_interval_s=None) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
         w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
     mcap = tmp_path / 'bad' / 'bad_0.mcap'
-    first, lost = per_chunk(mcap)[:2]
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and len(summary.chunk_indexes) == 4
@@ -211,13 +179,13 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
     report = recover(tmp_path / 'bad')
     assert report.rewritten and report.had_footer
     assert report.chunks_damaged == 1 and report.chunks_recovered == 3
-    assert report.recovered == {'/y': n - lost}
+    assert report.recovered == {'/y': 3 * PER_CHUNK}
     assert report.expected == {'/y': n} and report.expected_source == 'statistics'
-    assert report.lost_at_least == {'/y': lost}
+    assert report.lost_at_least == {'/y': PER_CHUNK}
     text = report.summary()
     assert "file's statistics listed" in text and 'chunk(s) failed their CRC' in text
     back = read_bag(tmp_path / 'bad')['/y']
-    want = np.concatenate((np.arange(first), np.arange(first + lost, n))).astype(float)
+    want = np.concatenate((np.arange(PER_CHUNK), np.arange(2 * PER_CHUNK, n))).astype(float)
     assert np.array_equal(back.values, want)  # type: ignore[arg-type]
     assert (tmp_path / 'bad' / 'bad_0.mcap.damaged').read_bytes() == bytes(raw)
 

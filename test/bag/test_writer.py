@@ -259,11 +259,9 @@ def test_chunks_close_at_768_kib_of_messages_uncompressed(tmp_path: Path) -> Non
     per_chunk = [
         (c.message_end_time - c.message_start_time) // 10 + 1 for c in summary.chunk_indexes
     ]
-    assert sum(per_chunk) == n and per_chunk[1:] == [18_290] * 2 + [n - 18_277 - 2 * 18_290]
-    # mcap closes a chunk at the record that takes it past 768 KiB; the first also holds the
-    # schema and channel records (13 messages' worth)
+    assert per_chunk == [18_290] * 3 + [n - 3 * 18_290]
     sizes = [c.uncompressed_size for c in summary.chunk_indexes]
-    assert all(786_432 < size <= 786_432 + 43 for size in sizes[:3])
+    assert sizes[1:3] == [18_290 * 43] * 2  # the first also holds the schema and channel
     assert {c.compression for c in summary.chunk_indexes} == {''}
     assert summary.statistics is not None and summary.statistics.message_count == n
 

@@ -2,12 +2,12 @@
 channels), ``metadata.yaml`` (version 9, on close) and, while writing, the message counts in
 ``<dir>_0.mcap.progress.json`` (for `recover`'s loss report).
 
-Records and chunks are written by mcap's Writer (a chunk closes past ``chunk_size`` bytes), schema
-texts and RIHS01 hashes come from rosbags' typesys, QoS profiles are rosbags' ``Qos`` (why not
-``rosbags.rosbag2.Writer``: see the README).  Ours: ``metadata.yaml``, the progress file, the
-disk-full error, and two more reasons to close a chunk: ``flush_interval_s`` after its first
-message (which bounds what a SIGKILL loses) and before a message older than the last (mcap does
-not sort a chunk's message index, which the MCAP spec wants in log-time order).
+Records are written by mcap's Writer, schema texts and RIHS01 hashes come from rosbags' typesys,
+QoS profiles are rosbags' ``Qos`` (why not ``rosbags.rosbag2.Writer``: see the README).  Ours:
+the chunk policy, ``metadata.yaml``, the progress file and the disk-full error.  The open chunk's
+messages are held here and handed to mcap, sorted by log time, when the chunk closes: at
+``chunk_size`` bytes of message records or ``flush_interval_s`` after its first message, which
+bounds what a SIGKILL loses.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ DEFAULT_CHUNK_SIZE = 768 * 1024
 PARAMETERS_METADATA = 'ude_piezo_control.parameters'
 VERSION_METADATA = 'ude_piezo_control.version'
 PROGRESS_SUFFIX = '.progress.json'
+_MESSAGE_OVERHEAD = 31  # opcode, length, channel, sequence, log and publish time
 _U64 = 2**64
 
 
@@ -119,8 +120,8 @@ class BagWriter:
     ``<dir>_0.mcap``) and ``listed_file_name`` (the name ``metadata.yaml`` lists, default the
     real one; `recover` renames its output) name the file; ``write_metadata_yaml=False`` leaves
     a bare, finished ``.mcap``.  The progress file is written at most every
-    ``progress_interval_s`` (None: never); a chunk closes past ``chunk_size`` bytes of records
-    or ``flush_interval_s`` after its first message (checked on `write` and
+    ``progress_interval_s`` (None: never); a chunk closes at ``chunk_size`` bytes of message
+    records or ``flush_interval_s`` after its first message (checked on `write` and
     `flush_if_due`; None: by size only).
     """
 
@@ -173,13 +174,14 @@ class BagWriter:
         self._topics: dict[str, _Topic] = {}
         self._lookup = self._topics  # emptied on close
         self._schemas: dict[str, int] = {}
-        self._open = 0  # messages given to mcap since the last `_close_chunk`
-        self._last_log = self._end = -1
-        self._start = _U64
+        self._pending: list[tuple[int, int, int, int, bytes]] = []
+        self._pending_bytes = 0
+        self._in_order = True
+        self._last_log = self._start = self._end = -1
         self._flush_due = self._progress_due = _U64  # monotonic ns
         self._mcap = Writer(
             self._file,
-            chunk_size=self._chunk_size,
+            chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
             compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
         )
         self._io(self._mcap.start, 'ros2', f'ude_piezo_control.bag, {LIBRARY_IDENTIFIER}')
@@ -289,20 +291,19 @@ class BagWriter:
                 f'{topic}: times must be uint64 nanoseconds, got log_time_ns='
                 f'{log_time_ns!r}, publish_time_ns={publish_time_ns!r}'
             )
-        if log_time_ns < self._last_log:  # a chunk's message index must be in log-time order
-            self._deferred(self._close_chunk)
+        if log_time_ns < self._last_log:
+            self._in_order = False
         self._last_log = log_time_ns
-        self._start, self._end = min(self._start, log_time_ns), max(self._end, log_time_ns)
+        payload = bytes(data)
         now = time.monotonic_ns()
-        if not self._open and self._flush_ns is not None:
+        if not self._pending and self._flush_ns is not None:
             self._flush_due = now + self._flush_ns
-        self._open += 1
-        sequence = topic_.count & 0xFFFFFFFF
+        self._pending.append((log_time_ns, topic_.id, pub, topic_.count & 0xFFFFFFFF, payload))
         topic_.count += 1
-        self._deferred(
-            self._io, self._mcap.add_message, topic_.id, log_time_ns, bytes(data), pub, sequence
-        )
-        if now >= self._flush_due or now >= self._progress_due:
+        self._pending_bytes += _MESSAGE_OVERHEAD + len(payload)
+        if self._pending_bytes >= self._chunk_size:
+            self._deferred(self._close_chunk)
+        elif now >= self._flush_due or now >= self._progress_due:
             self._deferred(self.flush_if_due)
 
     def write_float64_values(
@@ -326,7 +327,7 @@ class BagWriter:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
         self._check_open()
         now = time.monotonic_ns()
-        if self._open and now >= self._flush_due:
+        if self._pending and now >= self._flush_due:
             self._close_chunk()
         elif now >= self._progress_due:
             self._write_progress(now)
@@ -426,17 +427,27 @@ class BagWriter:
             )
             raise self.error from None
 
-    def _deferred(self, action: Any, *args: Any) -> None:
+    def _deferred(self, action: Any) -> None:
         try:
-            action(*args)
+            action()
         except BagError:
             if not self.defer_errors:
                 raise
 
     def _close_chunk(self) -> None:
-        """Write the open chunk (mcap's ``flush``, also of the file) and the progress file."""
-        if self._open:
-            self._open, self._flush_due = 0, _U64
+        """Hand the open chunk's messages (sorted by log time) to mcap and write the chunk."""
+        pending = self._pending
+        if pending:
+            if not self._in_order:
+                pending.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
+            add = self._mcap.add_message
+            for log, channel_id, pub, sequence, payload in pending:
+                add(channel_id, log, payload, pub, sequence)
+            first, last = pending[0][0], pending[-1][0]
+            self._start = first if self._start < 0 else min(self._start, first)
+            self._end = max(self._end, last)
+            self._pending, self._pending_bytes, self._in_order = [], 0, True
+            self._flush_due = _U64
             self._io(self._mcap.flush)
         self._write_progress()
 
