@@ -17,8 +17,9 @@ setup(
     ],
     python_requires='>=3.10',
     # What the package imports at run time (test/unit/test_declared_dependencies.py checks it):
-    # python-control for `ude-piezo design`, rosbags for bag schemas and diagnostics, zstandard
-    # and lz4 for compressed MCAP chunks. ROS packages come from ROS (package.xml).
+    # python-control for `ude-piezo design`, rosbags for bag schemas and diagnostics (compressed
+    # MCAP chunks are mcap's job: it requires zstandard and lz4). ROS packages come from ROS
+    # (package.xml).
     install_requires=[
         'numpy',
         'scipy',
@@ -29,8 +30,6 @@ setup(
         'control',
         'matplotlib',
         'tqdm',
-        'zstandard',
-        'lz4',
     ],
     extras_require={
         'test': ['pytest', 'hypothesis', 'mcap-ros2-support'],
