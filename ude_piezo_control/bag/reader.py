@@ -116,14 +116,12 @@ def resolve_bag_files(path: str | Path) -> tuple[list[Path], dict[str, Any] | No
         return found, None
     info = _load_metadata_yaml(meta)
     names = info.get('relative_file_paths')
-    if (
-        not names
-        or not isinstance(names, list)
-        or not all(isinstance(n, str) and n for n in names)
-    ):
+    if names is None or names == []:
+        raise BagError(meta, 'relative_file_paths is empty')
+    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
         raise BagError(
             meta,
-            'relative_file_paths must be a non-empty list of file names, not '
+            'relative_file_paths must be a list of file names, not '
             f'{type(names).__name__} {str(names)[:60]!r}',
         )
     doubled = sorted({n for n in names if names.count(n) > 1})
