@@ -26,6 +26,7 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError(str(exc)) from None
     os.environ[domains.ENV] = str(block[0])
     os.environ[domains.RUN_MARK_ENV] = _MARK
+    domains.clean_zombie_shared_memory()  # left by SIGKILLed nodes of earlier runs
     domains.install_guards()
 
 

@@ -228,3 +228,25 @@ def reap_leftovers(mark: str, grace_s: float = 5.0) -> dict[int, str]:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)  # started by this run (it carries the run's mark)
     return left
+
+
+def clean_zombie_shared_memory() -> str:
+    """Remove Fast DDS shared-memory segments and ports whose owners are gone (``fastdds shm
+    clean``, the tool the venv's Fast DDS ships); returns its report, '' if it is not there.
+
+    SIGKILLed nodes (the fault tests kill some on purpose) leave their segments in /dev/shm.
+    Three clean-clone CI runs on one machine: with 1042 such files left over from a day of
+    runs, two runs in a row lost the first 247 and 841 ``/reference`` samples of a
+    process-mode graph to the recorder (reported as lost messages; the test failed); after the
+    tool removed 346 zombie segments the next run passed. Only zombies are removed: a segment
+    a live process holds stays.
+    """
+    import sys
+
+    tool = Path(sys.prefix) / 'tools' / 'fastdds' / 'fastdds.py'
+    if not tool.exists():
+        return ''
+    run = subprocess.run(
+        [sys.executable, str(tool), 'shm', 'clean'], capture_output=True, text=True, timeout=60
+    )
+    return run.stdout.strip()

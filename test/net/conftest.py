@@ -26,6 +26,17 @@ from pathlib import Path
 
 import pytest
 
+
+@pytest.fixture(autouse=True, scope='module')
+def _no_zombie_shared_memory():
+    """The graph tests before these SIGKILL nodes on purpose: their Fast DDS segments go first
+    (``ude_test_domains.clean_zombie_shared_memory``)."""
+    import ude_test_domains
+
+    ude_test_domains.clean_zombie_shared_memory()
+    yield
+
+
 LINKTYPE_LINUX_SLL2 = 276
 RTPS_MAGIC = b'RTPS'
 PORT_BASE, DOMAIN_GAIN = 7400, 250
