@@ -282,6 +282,28 @@ class ResonanceFit:
         )
 
 
+def _fit_points(
+    f: NDArray[np.float64],
+    h: NDArray[np.complex128],
+    g: NDArray[np.float64],
+    lo: float,
+    hi: float,
+    nyquist: float,
+    min_coherence: float,
+) -> NDArray[np.bool_]:
+    """The points a resonance fit uses: in the band (lo, hi], below Nyquist, coherent enough,
+    with a finite, nonzero response."""
+    return (
+        (f > lo)
+        & (f <= hi)
+        & (f > 0.0)
+        & (f < nyquist)
+        & (g >= min_coherence)
+        & np.isfinite(h)
+        & (np.abs(h) > 0.0)
+    )
+
+
 def fit_resonance(
     freq_hz: ArrayLike,
     H: ArrayLike,
@@ -350,15 +372,7 @@ def fit_resonance(
     lo, hi = (0.0, nyquist) if band_hz is None else (float(band_hz[0]), float(band_hz[1]))
     if not (0.0 <= lo < hi):
         raise ValueError(f'band_hz = {band_hz!r}: need 0 <= low < high')
-    keep = (
-        (f > lo)
-        & (f <= hi)
-        & (f > 0.0)
-        & (f < nyquist)
-        & (g >= min_coherence)
-        & np.isfinite(h)
-        & (np.abs(h) > 0.0)
-    )
+    keep = _fit_points(f, h, g, lo, hi, nyquist, min_coherence)
     n = int(np.count_nonzero(keep))
     if n < 8:
         raise ValueError(
@@ -528,15 +542,7 @@ def second_mode_check(
     ts = first.sample_period_s
     lo, hi = first.band_hz
     nyquist = 0.5 / ts
-    keep = (
-        (f > lo)
-        & (f <= hi)
-        & (f > 0.0)
-        & (f < nyquist)
-        & (g >= min_coherence)
-        & np.isfinite(h)
-        & (np.abs(h) > 0.0)
-    )
+    keep = _fit_points(f, h, g, lo, hi, nyquist, min_coherence)
     f, h, g = f[keep], h[keep], g[keep]
     n = f.size
     mag = np.abs(h)
