@@ -26,7 +26,7 @@ import yaml
 
 from .core.controllers import CONTROLLER_TYPES, parameters_class, type_of
 from .core.design_model import SECTION as DESIGN_MODEL
-from .core.design_model import DesignModel
+from .core.design_model import DesignModel, DesignModelFields
 from .core.errors import ParameterError
 from .core.params import ParameterSet, flatten_sections, parameter_names
 from .core.plant import PRESETS, PlantParameters, preset
@@ -361,7 +361,7 @@ def build_config(
     src = ', '.join(sources)
     plant = _build(PlantParameters, values['plant'], src)
     notes: list[str] = []
-    if DESIGN_MODEL + '.' + 'damping_ratio' not in _field_names('controller', ctype):
+    if not issubclass(parameters_class(ctype), DesignModelFields):
         # A type without a design model (pid): a file's design_model section (e.g. the one
         # `ude-piezo identify --write-config` writes) is set aside, not an error; --set is.
         dropped = [k for k in values['controller'] if k.startswith(DESIGN_MODEL + '.')]

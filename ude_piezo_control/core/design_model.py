@@ -42,69 +42,87 @@ _FIRST_ORDER = 'the UDE'
 _HYSTERESIS = 'the inverse-PI feedforward, and the tuner (its hysteresis slopes, a and b)'
 _RESONANCE = 'the tuner (ude-piezo design --tune)'
 
-#: name -> (default, description, used by, bounds and flags) of every design-model field. Only
-#: a and b may change while a node runs: the hysteresis model and the amplifier gain are
-#: read-only (a new model would restart an inverse's operators from rest in mid-run), and so
-#: are the resonance's (no running controller reads them).
-_SPECS: dict[str, tuple[Any, str, str, dict[str, Any]]] = {
-    'first_order_pole_rad_s': (
+
+def _field(default: Any, text: str, used_by: str, **kwargs: Any) -> Any:
+    return param(default, f'{text} [design model; used by {used_by}]', section=SECTION, **kwargs)
+
+
+@dataclass(frozen=True)
+class DesignModelFields:
+    """The design model's fields, the one declaration every parameter set that carries them
+    inherits (:class:`DesignModel`, the UDE's and the inverse-PI type's parameters).
+
+    Only a and b may change while a node runs: the hysteresis model and the amplifier gain are
+    read-only (a new model would restart an inverse's operators from rest in mid-run), and so
+    are the resonance's (no running controller reads them).
+    """
+
+    first_order_pole_rad_s: float = _field(
         60000.0 * PI,
         'a of the first-order model b/(s+a), rad/s',
         _FIRST_ORDER,
-        {'minimum': POLE_MIN_RAD_S, 'maximum': POLE_MAX_RAD_S},
-    ),
-    'first_order_gain_m_per_v_s': (
+        minimum=POLE_MIN_RAD_S,
+        maximum=POLE_MAX_RAD_S,
+    )
+    first_order_gain_m_per_v_s: float = _field(
         0.26 * PI,
         'b of the first-order model b/(s+a), m/(V s); sign of the plant gain, '
         f'{GAIN_MIN_M_PER_V_S:g} <= |b| <= {GAIN_MAX_M_PER_V_S:g}',
         _FIRST_ORDER,
-        {'minimum': -GAIN_MAX_M_PER_V_S, 'maximum': GAIN_MAX_M_PER_V_S},
-    ),
-    'hysteresis_thresholds_v': (
+        minimum=-GAIN_MAX_M_PER_V_S,
+        maximum=GAIN_MAX_M_PER_V_S,
+    )
+    hysteresis_thresholds_v: tuple[float, ...] = _field(
         DEFAULT_THRESHOLDS_V,
         'Play-operator thresholds on the piezo voltage, V',
         _HYSTERESIS,
-        {'minimum': 0.0, 'maximum': 1000.0, 'read_only': True},
-    ),
-    'hysteresis_weights_m_per_v': (
+        minimum=0.0,
+        maximum=1000.0,
+        read_only=True,
+    )
+    hysteresis_weights_m_per_v: tuple[float, ...] = _field(
         DEFAULT_WEIGHTS_M_PER_V,
         'Play-operator weights, m per piezo volt',
         _HYSTERESIS,
-        {'minimum': 0.0, 'exclusive_minimum': True, 'maximum': 1.0e-5, 'read_only': True},
-    ),
-    'hysteresis_linear_gain_m_per_v': (
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0e-5,
+        read_only=True,
+    )
+    hysteresis_linear_gain_m_per_v: float = _field(
         0.1311e-6,
         'Linear term a_0 of the PI model, m per piezo volt (at least 1 pm/V: an inverse '
         'divides by it)',
         _HYSTERESIS,
-        {'minimum': 1.0e-12, 'maximum': 1.0e-5, 'read_only': True},
-    ),
-    'amplifier_gain': (
+        minimum=1.0e-12,
+        maximum=1.0e-5,
+        read_only=True,
+    )
+    amplifier_gain: float = _field(
         10.0,
         'Amplifier gain G, V/V (a feedforward divides by it)',
         _HYSTERESIS,
-        {'minimum': 0.1, 'maximum': 1000.0, 'read_only': True},
-    ),
-    'resonance_frequency_hz': (
+        minimum=0.1,
+        maximum=1000.0,
+        read_only=True,
+    )
+    resonance_frequency_hz: float = _field(
         2900.0,
         'First resonance fn of the stage, Hz',
         _RESONANCE,
-        {'minimum': 10.0, 'maximum': 1.0e6, 'read_only': True},
-    ),
-    'damping_ratio': (
+        minimum=10.0,
+        maximum=1.0e6,
+        read_only=True,
+    )
+    damping_ratio: float = _field(
         0.15,
         'Damping ratio zeta of the first resonance',
         _RESONANCE,
-        {'minimum': 0.0, 'exclusive_minimum': True, 'maximum': 10.0, 'read_only': True},
-    ),
-}
-
-
-def design_field(name: str) -> Any:
-    """A new dataclass field for the design-model parameter ``name`` (one per class that
-    carries it; the specs are written once, here)."""
-    default, text, used_by, kwargs = _SPECS[name]
-    return param(default, f'{text} [design model; used by {used_by}]', section=SECTION, **kwargs)
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=10.0,
+        read_only=True,
+    )
 
 
 def check_design_model(params: Any) -> HysteresisParameters:
@@ -129,17 +147,8 @@ def check_design_model(params: Any) -> HysteresisParameters:
 
 
 @dataclass(frozen=True)
-class DesignModel(ParameterSet):
-    """The whole design model (every field a controller type may carry; module notes)."""
-
-    first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
-    first_order_gain_m_per_v_s: float = design_field('first_order_gain_m_per_v_s')
-    hysteresis_thresholds_v: tuple[float, ...] = design_field('hysteresis_thresholds_v')
-    hysteresis_weights_m_per_v: tuple[float, ...] = design_field('hysteresis_weights_m_per_v')
-    hysteresis_linear_gain_m_per_v: float = design_field('hysteresis_linear_gain_m_per_v')
-    amplifier_gain: float = design_field('amplifier_gain')
-    resonance_frequency_hz: float = design_field('resonance_frequency_hz')
-    damping_ratio: float = design_field('damping_ratio')
+class DesignModel(DesignModelFields, ParameterSet):
+    """The design model on its own (module notes)."""
 
     def __post_init__(self) -> None:
         self._validate_specs()
@@ -148,8 +157,9 @@ class DesignModel(ParameterSet):
     @staticmethod
     def of(params: Any) -> 'DesignModel':
         """The design model a controller parameter set carries (defaults for what it lacks)."""
-        names = {f for f in DesignModel.__dataclass_fields__ if hasattr(params, f)}
-        return DesignModel(**{f: getattr(params, f) for f in names})
+        if not isinstance(params, DesignModelFields):
+            return DesignModel()
+        return DesignModel(**{f: getattr(params, f) for f in DesignModel.__dataclass_fields__})
 
 
 #: Remark 5 asks for b/a *greater than* the stage's static gain; the paper's own choice for the
@@ -193,7 +203,7 @@ __all__ = [
     'SECTION',
     'DesignModel',
     'check_design_model',
-    'design_field',
+    'DesignModelFields',
     'first_order_model',
     'static_gain_range_m_per_v',
 ]

@@ -32,7 +32,7 @@ from typing import ClassVar, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .design_model import check_design_model, design_field
+from .design_model import DesignModelFields, check_design_model
 from .errors import ParameterError
 from .hysteresis import HysteresisParameters
 from .params import param
@@ -184,7 +184,7 @@ class InversePIFeedforward:
 
 
 @dataclass(frozen=True)
-class InversePIPIParameters(PIDParameters):
+class InversePIPIParameters(DesignModelFields, PIDParameters):
     """PID/PI feedback (:class:`~ude_piezo_control.core.pid.PIDParameters`) plus the inverse-PI
     feedforward of its own design model (module notes).
 
@@ -201,14 +201,6 @@ class InversePIPIParameters(PIDParameters):
         'feedforward_amplifier_gain': 'design_model.amplifier_gain',
     }
 
-    first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
-    first_order_gain_m_per_v_s: float = design_field('first_order_gain_m_per_v_s')
-    hysteresis_thresholds_v: tuple[float, ...] = design_field('hysteresis_thresholds_v')
-    hysteresis_weights_m_per_v: tuple[float, ...] = design_field('hysteresis_weights_m_per_v')
-    hysteresis_linear_gain_m_per_v: float = design_field('hysteresis_linear_gain_m_per_v')
-    amplifier_gain: float = design_field('amplifier_gain')
-    resonance_frequency_hz: float = design_field('resonance_frequency_hz')
-    damping_ratio: float = design_field('damping_ratio')
     lookahead_samples: int = param(
         1,
         'd: the feedforward reads the reference this many samples ahead (the DAC delay)',

@@ -88,7 +88,7 @@ from .controller import (
     reference_model_inverse,
     sample_period,
 )
-from .design_model import check_design_model, design_field
+from .design_model import DesignModelFields, check_design_model
 from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
@@ -104,7 +104,7 @@ def _rate(default: float, text: str) -> Any:
 
 
 @dataclass(frozen=True)
-class ControllerParameters(ParameterSet):
+class ControllerParameters(DesignModelFields, ParameterSet):
     """Parameters of the UDE controller (node ``ude_controller``); defaults: Section IV.B.
 
     The model b / (s + a) is in SI units: y in metres, u in volts, so b is in m/(V s)
@@ -120,14 +120,6 @@ class ControllerParameters(ParameterSet):
     ADDED: ClassVar[Mapping[str, Any]] = {'internal_model_correction': False}
 
     sample_period_s: float = sample_period('Sample period of the controller in seconds')
-    first_order_pole_rad_s: float = design_field('first_order_pole_rad_s')
-    first_order_gain_m_per_v_s: float = design_field('first_order_gain_m_per_v_s')
-    hysteresis_thresholds_v: tuple[float, ...] = design_field('hysteresis_thresholds_v')
-    hysteresis_weights_m_per_v: tuple[float, ...] = design_field('hysteresis_weights_m_per_v')
-    hysteresis_linear_gain_m_per_v: float = design_field('hysteresis_linear_gain_m_per_v')
-    amplifier_gain: float = design_field('amplifier_gain')
-    resonance_frequency_hz: float = design_field('resonance_frequency_hz')
-    damping_ratio: float = design_field('damping_ratio')
     reference_model_pole_rad_s: float = _rate(
         50000.0 * PI, 'a_m of the reference model (2), rad/s'
     )
