@@ -11,7 +11,8 @@ names are errors, never silently ignored. Overrides name a component and a field
 ``reference.waveform=triangle`` (the node names work as prefixes too). The controller's design
 model (:mod:`~ude_piezo_control.core.design_model`) is a section of its own: a ``design_model:``
 mapping under ``ude_controller``'s parameters (or dotted keys ``design_model.<field>``), and
-``--set design_model.<field>=VALUE``.
+``--set design_model.<field>=VALUE``; so is the UDE's harmonic suppression
+(``harmonic_suppression.<field>``, :mod:`~ude_piezo_control.core.suppression`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .core.errors import ParameterError
 from .core.params import ParameterSet, flatten_sections, parameter_names
 from .core.plant import PRESETS, PlantParameters, preset
 from .core.reference import ReferenceParameters, Sampled, sampled_from_rows
+from .core.suppression import SECTION as SUPPRESSION
 from .core.ude import ControllerParameters
 
 NODE_NAMES = {
@@ -277,7 +279,7 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
             raise ConfigError(
                 f'--set {item!r}: the key needs a component, e.g. plant.damping_ratio'
             )
-        if comp == DESIGN_MODEL:  # the controller's section: controller.design_model.<field>
+        if comp in (DESIGN_MODEL, SUPPRESSION):  # controller sections: controller.<section>.<f>
             comp, name = 'controller', key.strip()
         comp = _component(comp)
         _check_key(comp, name, f'--set {key}')

@@ -7,12 +7,13 @@ coefficients — a :class:`LinearRealisation` that its parameter set builds:
     rt_k  = p_0 r_k + p_1 r_k-1 + q_1 rt_k-1                         (reference pre-filter)
     y_m,k = phi_m y_m,k-1 + gamma_0 rt_k-1 + gamma_1 rt_k            (FOH of eq. 2)
     v_k   = v_ym y_m,k + v_r rt_k
-    u*_k  = f_k + C x_k + d_y y_k + d_v v_k,       u_k = sat(u*_k)
+    u*_k  = C x_k + d_y y_k + d_v v_k [+ f_k + c_ym y_m,k + c_rt rt_k],  u_k = sat(u*_k)
     x_k+1 = Phi x_k + Gamma_y y_k + Gamma_v v_k + L (u_k - u*_k)       (anti-windup)
     e_k   = y_m,k - y_k
     u_d^_k = h_m y_m,k + h_r rt_k + h_e e_k + h_y y_k + h_u u*_k       (the UDE's estimate)
 
-with f_k an optional feedforward (volts, from the reference; zero unless a design has one).
+with f_k an optional feedforward (volts; zero unless a design has one), and c_ym, c_rt
+nonzero only for a feedforward that replaces the design's own model feedforward.
 The pre-filter is (p_0, p_1, q_1) = (1, 0, 0), rt = r, unless a design follows the trajectory
 itself: then it is the exact inverse of the discretised reference model, (1, -phi_m, -gamma_0)
 / gamma_1, so y_m,k = r_k (a two-degree-of-freedom reference path: the reference model's lag
@@ -182,6 +183,10 @@ class LinearRealisation:
     #: (p_0, p_1, q_1) of the reference pre-filter rt_k = p_0 r_k + p_1 r_k-1 + q_1 rt_k-1
     #: that feeds the reference model; (1, 0, 0): none, rt = r.
     prefilter: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    #: (c_ym, c_rt): with a feedforward the command is u* + f_k + c_ym y_m,k + c_rt rt_k, the
+    #: feedforward taking the place of the design's own model feedforward (the UDE's
+    #: harmonic suppression, :mod:`~ude_piezo_control.core.suppression`); (0, 0): f_k alone.
+    feedforward_model: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         m = self.c.size
@@ -259,7 +264,10 @@ class LinearController:
             float(z.v_r),
             float(z.voltage_min_v),
             float(z.voltage_max_v),
+            *(float(x) for x in z.feedforward_model),
         )
+        # With a model term the feedforward branch runs every sample (f_k = 0 included).
+        self._always_ff = any(x != 0.0 for x in z.feedforward_model)
         self._estimate = tuple(float(h) for h in z.estimate)
         # Load (or compile) the compiled step now, not at the first sample of a live loop;
         # pure functions: nothing of the state changes.
@@ -362,7 +370,7 @@ class LinearController:
             r,
             y,
             float(feedforward_v),
-            feedforward_v != 0.0,
+            self._always_ff or feedforward_v != 0.0,
             self._coefficients,
         )
         dhat = self._estimate_fn(ym, rt, e, y, u, self._estimate)

@@ -37,6 +37,13 @@ POLE_MIN_RAD_S, POLE_MAX_RAD_S = 1.0, 1.0e9
 #: Range of |b|, m/(V s) (the paper's 0.82 within three decades).
 GAIN_MIN_M_PER_V_S, GAIN_MAX_M_PER_V_S = 1.0e-3, 1.0e3
 
+#: (damping factor, resonance factor) of the robustness set: multiples of the design model's
+#: damping ratio and resonance frequency (on the nominal model: zeta 0.05, 0.15, 0.2 x fn 2320,
+#: 2900, 3480 Hz, which contains the four presets). The tuner keeps its margins on all of them
+#: and the harmonic suppression learns only where it converges on all of them.
+ROBUST_SET: tuple[tuple[float, float], ...] = tuple(
+    (z, f) for z in (1.0 / 3.0, 1.0, 4.0 / 3.0) for f in (0.8, 1.0, 1.2)
+)
 
 _FIRST_ORDER = 'the UDE'
 _HYSTERESIS = 'the inverse-PI feedforward, and the tuner (its hysteresis slopes, a and b)'
@@ -200,6 +207,7 @@ def first_order_model(
 
 __all__ = [
     'GAIN_MARGIN',
+    'ROBUST_SET',
     'SECTION',
     'DesignModel',
     'check_design_model',

@@ -160,13 +160,15 @@ def controller_step(cx, ym_prev, r_prev, rt_prev, rk, y, ff, has_ff, cc):  # typ
 
     ``r_prev``, ``rt_prev``: the previous raw and pre-filtered references; ``cc`` = (Phi
     row-major, Gamma_y, Gamma_v, C, L, d_y, d_v, the reference model's phi, g0, g1, the
-    pre-filter's p0, p1, q1, v_ym, v_r, umin, umax): the coefficients in one tuple. Returns
+    pre-filter's p0, p1, q1, v_ym, v_r, umin, umax, c_ym, c_rt): the coefficients in one
+    tuple. With ``has_ff`` the command gets f_k + c_ym y_m,k + c_rt rt_k (a design whose
+    feedforward replaces the controller's own model feedforward sets c_ym, c_rt; else 0). Returns
     (u_k saturated, u*_k, y_m,k, e_k = y_m,k - y_k, the pre-filtered reference rt_k, x+); the
     disturbance estimate of that sample is :func:`estimate`.
     """
     (
         c_phi, c_gy, c_gv, c_c, c_aw, d_y, d_v, ref_phi, ref_g0, ref_g1,
-        pf0, pf1, pf_q, v_ym, v_r, umin, umax,
+        pf0, pf1, pf_q, v_ym, v_r, umin, umax, ff_ym, ff_rt,
     ) = cc  # fmt: skip
     rt = rk
     if pf0 != 1.0 or pf1 != 0.0 or pf_q != 0.0:
@@ -179,7 +181,7 @@ def controller_step(cx, ym_prev, r_prev, rt_prev, rk, y, ff, has_ff, cc):  # typ
     for i in range(m):
         u += c_c[i] * cx[i]
     if has_ff:
-        u += ff
+        u += ff + ff_ym * ym + ff_rt * rt
     cmd = min(max(u, umin), umax)
     excess = cmd - u
     new_c = cx

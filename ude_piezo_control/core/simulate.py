@@ -166,6 +166,9 @@ class ClosedLoop:
         #: The controller's own feedforward (``inverse-pi+pi``): f_k from the reference
         #: ``lookahead_samples`` ahead, computed chunk by chunk (None: none).
         self.feedforward = feedforward_source(controller)
+        #: The UDE's harmonic suppression (:mod:`~ude_piezo_control.core.suppression`): its
+        #: blocks are run and learned from here (None: off).
+        self.suppression = None if cd is None else cd.params.suppression(reference)
         self.plant_model = pm
         self.realisation = z
         #: The UDE design (None for other controllers).
@@ -213,6 +216,7 @@ class ClosedLoop:
             z.v_r,
             z.voltage_min_v,
             z.voltage_max_v,
+            *z.feedforward_model,
         )
         self._params = (
             plant_params,
@@ -274,6 +278,43 @@ class ClosedLoop:
                 own = np.array([src.step(v) for v in x.tolist()], dtype=np.float64)
             ff = own if ff.size == 0 else ff + own
 
+        sup = self.suppression
+        if sup is None:
+            self._segment(out, start, stop, r, dist, ff)
+            self.step_index = k0 + n
+            return
+        # The suppression's blocks: a segment ends at a block boundary (or at stop), and the
+        # block's errors reach the learning before the next block's command is made.
+        a = start
+        while a < stop:
+            k = k0 + a - start
+            kb = k - k % sup.block
+            b = min(stop, a + kb + sup.block - k)
+            i, j = a - start, b - start
+            f = sup.values(kb)[k - kb : k - kb + j - i]
+            self._segment(
+                out,
+                a,
+                b,
+                r[i:j],
+                dist[i:j] if dist.size else dist,
+                f if ff.size == 0 else ff[i:j] + f,
+            )
+            sup.observe_block(k, r[i:j] - out.measurement_m[a:b])
+            a = b
+        self.step_index = k0 + n
+
+    def _segment(
+        self,
+        out: SimulationResult,
+        start: int,
+        stop: int,
+        r: FloatArray,
+        dist: FloatArray,
+        ff: FloatArray,
+    ) -> None:
+        """Run the engine over samples [start, stop) of ``out`` (``r``: those samples')."""
+
         def part(x: FloatArray) -> FloatArray:
             return x[start:stop] if x.size else x
 
@@ -287,11 +328,11 @@ class ClosedLoop:
             part(out.unsaturated_command_v),
         )
         if self.engine == 'compiled':
+            n = stop - start
             noise = self._noise.take(n) if self._noise.std != 0.0 else np.zeros(0)
             _run_compiled(self, r, noise, dist, ff, outs)
         else:
             _run_python(self, r, dist, ff, outs)
-        self.step_index = k0 + n
 
     @property
     def controller_state_max(self) -> FloatArray:

@@ -93,6 +93,7 @@ from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
 from .plant import AMPLIFIER_INPUT_BOUND_V
+from .suppression import HarmonicSuppression, SuppressionFields
 
 PI = math.pi
 #: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
@@ -104,13 +105,14 @@ def _rate(default: float, text: str) -> Any:
 
 
 @dataclass(frozen=True)
-class ControllerParameters(DesignModelFields, ParameterSet):
+class ControllerParameters(SuppressionFields, DesignModelFields, ParameterSet):
     """Parameters of the UDE controller (node ``ude_controller``); defaults: Section IV.B.
 
     The model b / (s + a) is in SI units: y in metres, u in volts, so b is in m/(V s)
     (the paper's b = 260000 pi um/(V s) is 0.26 pi m/(V s)). It is part of the controller's
     design model (``design_model.*``, :mod:`~ude_piezo_control.core.design_model`), which
-    carries the stage's hysteresis and resonance as well (for the tuner).
+    carries the stage's hysteresis and resonance as well (for the tuner and the harmonic
+    suppression, ``harmonic_suppression.*``, :mod:`~ude_piezo_control.core.suppression`).
     """
 
     RENAMED: ClassVar[Mapping[str, str]] = {
@@ -207,6 +209,16 @@ class ControllerParameters(DesignModelFields, ParameterSet):
                     self.sample_period_s,
                 )
             )
+
+        if self.learning:
+            HarmonicSuppression(self, None)  # the learning's block and fit exist
+
+    def suppression(self, reference: Any = None) -> HarmonicSuppression | None:
+        """A fresh harmonic suppression for ``reference`` (a function of time; None: no
+        definition, learning only), or None when both of its parts are off."""
+        if not (self.feedforward or self.learning):
+            return None
+        return HarmonicSuppression(self, reference)
 
     def filter(self) -> UDEFilter:
         """The UDE filter G_f these parameters describe."""
@@ -378,6 +390,15 @@ class DiscreteUDE:
                 reference_model_inverse((self.ref_phi, self.ref_gamma0, self.ref_gamma1))
                 if p.reference_path == 'trajectory'
                 else (1.0, 0.0, 0.0)
+            ),
+            # The suppression's feedforward replaces the model feedforward (y_m' + a y_m)/b.
+            feedforward_model=(
+                (
+                    (am - p.first_order_pole_rad_s) / p.first_order_gain_m_per_v_s,
+                    -bm / p.first_order_gain_m_per_v_s,
+                )
+                if p.feedforward
+                else (0.0, 0.0)
             ),
         )
 

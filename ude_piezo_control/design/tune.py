@@ -56,18 +56,11 @@ from numpy.typing import NDArray
 
 from ..analysis.linear import closed_loop
 from ..config import RunConfig, build_config
-from ..core.design_model import DesignModel, first_order_model
+from ..core.design_model import ROBUST_SET, DesignModel, first_order_model
 from ..core.errors import ParameterError
 from ..core.plant import PlantParameters
 from ..core.ude import ControllerParameters, DiscreteUDE
 from .report import GAIN_MARGIN_DB, PHASE_MARGIN_DEG
-
-#: (damping factor, resonance factor) of the robustness set: multiples of the design model's
-#: damping ratio and resonance frequency (on the nominal model: zeta 0.05, 0.15, 0.2 x fn 2320,
-#: 2900, 3480 Hz, which contains the four presets).
-ROBUST_SET: tuple[tuple[float, float], ...] = tuple(
-    (z, f) for z in (1.0 / 3.0, 1.0, 4.0 / 3.0) for f in (0.8, 1.0, 1.2)
-)
 
 #: w_run of the objective: the whole run's RMS e_r counts with this weight (module notes).
 STARTUP_WEIGHT = 0.05

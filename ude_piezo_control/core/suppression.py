@@ -1,0 +1,530 @@
+"""Harmonic suppression for the UDE: a UDE-aware inverse feedforward and learning from the period.
+
+After the trajectory path (``reference_path = trajectory``) the UDE's residual error is the odd
+harmonics of the hysteresis (3f, 5f, ...): beyond the internal model (the tuner's margins keep
+its resonators at f, and at 3f, 5f only well below the resonance), and at 1100 Hz past the
+feedback's bandwidth. Two optional parts, both from the controller's *design model*
+(:mod:`~ude_piezo_control.core.design_model`), never from the plant, added to the UDE command
+as the contract's feedforward f_k (:mod:`~ude_piezo_control.core.controller`):
+
+**Feedforward** (``harmonic_suppression.feedforward``). The inverse of the design model's
+stage applied to the reference a little ahead:
+
+    f_k = H^-1[h_d](k) / G - (y_m' + a y_m)_k / b,
+    h_d(t) = r(t + d T_s) + (2 zeta / w_n) r'(t + d T_s) + r''(t + d T_s) / w_n^2
+
+- h_d inverts the resonance w_n^2 / (s^2 + 2 zeta w_n s + w_n^2) (dynamic inversion), H^-1 the
+  rate-independent Prandtl-Ishlinskii model (:class:`~ude_piezo_control.core.inverse_pi.
+  InversePIModel`), G the amplifier gain. The derivatives are central differences of the
+  reference one sample apart (exact for a ramp; on a triangle the corner becomes an impulse
+  of one sample).
+- d = ``feedforward_lookahead_samples``: the DAC delay plus half a sample of the hold (1.5 for
+  smooth references). On a triangle a fractional d splits each corner's impulse over two
+  samples; a whole number keeps it on one (use 1 or 2 there).
+- The second term is "UDE-aware": the feedforward takes the place of the UDE's own model
+  feedforward (y_m' + a y_m)/b = ((a - a_m) y_m + b_m rt)/b, which the UDE's command
+  already contains; added naively, the two would both drive the stage and the UDE's
+  estimator would have to cancel the surplus (the start-up error doubles). It enters the
+  compiled step as the coefficients (c_ym, c_rt) = ((a_m - a) / b, -b_m / b) of the contract.
+  Its estimator never sees f_k as a known input: what the model gets wrong is a disturbance
+  the UDE absorbs.
+- It needs r ahead of time: offline the run's reference; over ROS the controller node's
+  ``reference_ahead.*`` definition (lockstep). Without one (wall-clock mode, a foreign
+  reference) the feedforward is off and only the learning acts.
+
+**Learning** (``harmonic_suppression.learning``): iterative learning on the periodic
+reference, in blocks of B samples covering whole periods of f0 = ``internal_model_frequency_hz``
+(B = round(P / (f0 T_s)) for the fewest periods P lasting ``learning_block_s``):
+
+- after each block, the tracking error e_r = r - y is fitted by least squares with the harmonics
+  n f0 (n = 1, 2, ...) below Nyquist and a constant, E_n its phasor at the absolute time
+  t_k = k T_s;
+- for each learned harmonic the learned command U_n <- Q_n (U_n + L E_n / PS_n), with PS_n the
+  design model's closed-loop response from an added command to the position at n f0
+  (:func:`command_response`), L = ``learning_gain``, and Q_n = 1 / (1 + (n f0 / f_c)^8), the
+  gain of a zero-phase 4th-order Butterworth low-pass at f_c = ``learning_cutoff_hz``;
+- the next block's learned command is sum_n Re(U_n exp(j n w0 t_k)).
+
+Learned harmonics: n f0 <= ``learning_cutoff_hz`` x 1.5, except the internal-model harmonics
+(the UDE's resonators already hold e = 0 there and PS_n = 0). Convergence condition, per
+learned harmonic, on the true plant's response PS*_n (:func:`learning_contraction`):
+
+    |Q_n (1 - L_n PS*_n / PS_n)| < 1.
+
+The learning is designed robust (:func:`learning_design`): per harmonic, the gain L_n (L, L/2
+or L/4, turned by up to 80 degrees) that contracts best on all nine plants of the tuner's
+robustness set around the design model (damping x 1/3, 1, 4/3; resonance x 0.8, 1, 1.2), and
+where even that does not reach ``CONTRACTION_MAX`` (near the resonance, where the set's
+phases spread over almost 180 degrees) a lower Q_n: the learning there converges to a
+partial correction instead of diverging. ``ude-piezo design`` reports the worst contraction.
+On the nominal plant the error at a harmonic shrinks by about (1 - L) per block.
+
+Reset and re-learn: the learned command starts at zero, and is set back to zero (and learns
+again) by the controller's reset (a trip, a re-arm), by any change of the controller's
+parameters, and by the guard: a block whose RMS e_r exceeds ``learning_reset_ratio`` times
+the smallest block RMS since the last reset, and ``learning_reset_floor_m``, means the
+reference has changed (frequency, amplitude, waveform) or the learning is wrong: it starts
+again from zero. A block with a sample missing (the node held the command) is not learned from.
+
+Offline and over ROS the same object computes the same floats: the block's feedforward in
+one vectorised call, the update from the block's errors (:class:`HarmonicSuppression`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .design_model import static_gain_range_m_per_v
+from .errors import ParameterError
+from .params import param
+
+FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complex128]
+
+SECTION = 'harmonic_suppression'
+#: Learned harmonics reach up to this many times the learning cutoff (Q = 0.04 there).
+LEARN_UP_TO = 1.5
+#: Most harmonics fitted per block (the fit's columns: 2 per harmonic and a constant).
+MAX_FIT_HARMONICS = 200
+
+
+def _field(default: Any, text: str, **kwargs: Any) -> Any:
+    return param(default, text + ' [harmonic suppression]', section=SECTION, **kwargs)
+
+
+@dataclass(frozen=True)
+class SuppressionFields:
+    """The harmonic suppression's parameters (``harmonic_suppression.<field>``; module notes).
+
+    Inherited by the UDE's parameter set; both parts are off by default (the paper's loop).
+    """
+
+    feedforward: bool = _field(
+        False,
+        "UDE-aware inverse feedforward of the design model's stage (hysteresis and resonance) "
+        'from the reference feedforward_lookahead_samples ahead',
+    )
+    feedforward_lookahead_samples: float = _field(
+        1.5,
+        'd: the feedforward inverts the reference d samples ahead (the DAC delay + half a '
+        'sample of hold; a whole number for triangles)',
+        minimum=0.0,
+        maximum=100.0,
+    )
+    learning: bool = _field(
+        False,
+        'Learn the periodic error: an added command at the harmonics of '
+        'internal_model_frequency_hz, updated block by block',
+    )
+    learning_gain: float = _field(
+        0.5,
+        'L of the update U <- Q (U + L E / PS) (0 < L <= 1)',
+        minimum=0.0,
+        exclusive_minimum=True,
+        maximum=1.0,
+    )
+    learning_cutoff_hz: float = _field(
+        10000.0,
+        'f_c of the zero-phase 4th-order low-pass Q of the learning, Hz',
+        minimum=1.0,
+        maximum=1.0e6,
+    )
+    learning_block_s: float = _field(
+        0.005,
+        'Shortest block of whole reference periods the learning updates after, s',
+        minimum=0.0,
+        maximum=10.0,
+    )
+    learning_delay_samples: int = _field(
+        1,
+        "The DAC delay in samples the learning's model assumes (the plant's input_delay_samples)",
+        minimum=0,
+        maximum=100,
+    )
+    learning_reset_ratio: float = _field(
+        4.0,
+        'Start learning again when a block RMS e_r exceeds this many times the best since the '
+        'last reset (and learning_reset_floor_m)',
+        minimum=1.0,
+        exclusive_minimum=True,
+        maximum=1.0e6,
+    )
+    learning_reset_floor_m: float = _field(
+        5.0e-9,
+        'A block RMS e_r below this never resets the learning, m',
+        minimum=0.0,
+        maximum=1.0e-3,
+    )
+
+
+def block_samples(params: Any) -> int:
+    """B: samples of the learning block (the fewest whole periods lasting learning_block_s)."""
+    per_period = 1.0 / (params.internal_model_frequency_hz * params.sample_period_s)
+    periods = max(1, math.ceil(params.learning_block_s / (per_period * params.sample_period_s)))
+    return max(2, int(round(periods * per_period)))
+
+
+def learned_harmonics(params: Any) -> tuple[int, ...]:
+    """The harmonics n the learning acts on (module notes)."""
+    f0 = params.internal_model_frequency_hz
+    top = min(LEARN_UP_TO * params.learning_cutoff_hz, 0.5 / params.sample_period_s)
+    skip = set(params.internal_model_harmonics)
+    return tuple(n for n in range(1, int(top / f0) + 1) if n not in skip and n * f0 < top)
+
+
+def q_filter(params: Any, harmonics: Sequence[int]) -> FloatArray:
+    """Q_n: the zero-phase 4th-order Butterworth gain |H(j n w0)|^2 at f_c."""
+    f = np.asarray(harmonics, dtype=float) * params.internal_model_frequency_hz
+    return np.asarray(1.0 / (1.0 + (f / params.learning_cutoff_hz) ** 8))
+
+
+def model_plant(params: Any, **overrides: Any) -> Any:
+    """The stage as the design model describes it, as plant parameters (the learning's model;
+    ``overrides``: fields to change, e.g. the true plant's resonance for a robustness check)."""
+    from .plant import PlantParameters
+
+    fields = {
+        'sample_period_s': params.sample_period_s,
+        'input_delay_samples': params.learning_delay_samples,
+        'amplifier_gain': params.amplifier_gain,
+        'resonance_frequency_hz': params.resonance_frequency_hz,
+        'damping_ratio': params.damping_ratio,
+        'hysteresis_thresholds_v': params.hysteresis_thresholds_v,
+        'hysteresis_weights_m_per_v': params.hysteresis_weights_m_per_v,
+        'hysteresis_linear_gain_m_per_v': params.hysteresis_linear_gain_m_per_v,
+        'input_voltage_min_v': params.input_voltage_min_v,
+        'input_voltage_max_v': params.input_voltage_max_v,
+    }
+    fields.update(overrides)
+    return PlantParameters(**fields)
+
+
+def command_response(
+    controller: Any, plant: Any, frequencies_hz: Sequence[float] | FloatArray
+) -> ComplexArray:
+    """PS(f): the closed loop's response from a command added to the controller's output to
+    the position, y = P (f + C_y y), at each frequency.
+
+    ``controller``: the UDE's parameters (its realisation gives C_y(z) = d_y + C (zI -
+    Phi)^-1 Gamma_y, the command's response to y); ``plant``: plant parameters, whose linear
+    stage, DAC delay and amplifier gain make P(z), with the hysteresis as the mean of its
+    smallest and largest incremental slopes (:func:`~ude_piezo_control.core.design_model.
+    static_gain_range_m_per_v`).
+    """
+    z_real = controller.discretise().realisation()
+    pm = plant.model()
+    low, high = static_gain_range_m_per_v(plant)
+    gain = 0.5 * (low + high)
+    out = np.empty(len(frequencies_hz), dtype=complex)
+    eye_p, eye_c = np.eye(pm.order), np.eye(z_real.order)
+    for i, f in enumerate(frequencies_hz):
+        z = complex(np.exp(2j * math.pi * float(f) * pm.sample_period_s))
+        p = (
+            gain
+            * z ** (-pm.delay_samples)
+            * (pm.c @ np.linalg.solve(z * eye_p - pm.phi, pm.gamma))
+        )
+        cy = z_real.d_y + z_real.c @ np.linalg.solve(z * eye_c - z_real.phi, z_real.gamma_y)
+        out[i] = p / (1.0 - p * cy)
+    return out
+
+
+#: Largest contraction |Q_n (1 - L_n PS*_n / PS_n)| over the robustness set a learned harmonic
+#: may have (the others are not learned).
+CONTRACTION_MAX = 0.97
+#: A harmonic whose Q_n would fall below this to contract is not learned.
+Q_MIN = 0.05
+#: Phase corrections tried per harmonic, degrees, and the gain factors (times L).
+_PHASES_DEG = np.linspace(-80.0, 80.0, 33)
+_GAIN_FACTORS = (1.0, 0.5, 0.25)
+
+
+@dataclass(frozen=True)
+class LearningDesign:
+    """What the learning acts on and how (module notes: the robust per-harmonic design)."""
+
+    #: Learned harmonics n, and the candidates left out (no gain converging on the whole set).
+    harmonics: tuple[int, ...]
+    dropped: tuple[int, ...]
+    #: L_n / PS_n per learned harmonic (complex), Q_n, and the worst contraction per harmonic.
+    steps: ComplexArray
+    q: FloatArray
+    contraction: FloatArray
+
+    @property
+    def worst(self) -> float:
+        """The largest contraction over the learned harmonics (< 1: converges on the set)."""
+        return float(np.max(self.contraction)) if self.contraction.size else 0.0
+
+
+def robust_plants(params: Any, cases: Sequence[tuple[float, float]] | None = None) -> list[Any]:
+    """The design model's stage with its damping and resonance times each factor pair of the
+    robustness set (:data:`~ude_piezo_control.core.design_model.ROBUST_SET`)."""
+    from .design_model import ROBUST_SET
+
+    out = []
+    for z, f in ROBUST_SET if cases is None else cases:
+        out.append(
+            model_plant(
+                params,
+                damping_ratio=z * params.damping_ratio,
+                resonance_frequency_hz=f * params.resonance_frequency_hz,
+            )
+        )
+    return out
+
+
+def learning_design(params: Any) -> LearningDesign:
+    """Per candidate harmonic n (:func:`learned_harmonics`), the learning gain L_n = g e^(j theta)
+    with g in L x (1, 1/2, 1/4) and |theta| <= 80 degrees that minimises the worst contraction
+    |1 - L_n PS*_n / PS_n| over the robustness set's plants PS* (:func:`robust_plants`); where
+    that best exceeds ``CONTRACTION_MAX`` / Q_n, Q_n is lowered to make the contraction
+    ``CONTRACTION_MAX`` (harmonics whose Q_n would fall below ``Q_MIN`` are not learned).
+    Below the resonance L_n is L itself (theta = 0 gives the least contraction there)."""
+    ns = learned_harmonics(params)
+    if not ns:
+        empty = np.zeros(0)
+        return LearningDesign((), (), empty.astype(complex), empty, empty)
+    f = np.asarray(ns, dtype=float) * params.internal_model_frequency_hz
+    q = q_filter(params, ns)
+    model = command_response(params, model_plant(params), f)
+    rho = np.array([command_response(params, p, f) / model for p in robust_plants(params)])
+    gains = np.array(
+        [
+            g * params.learning_gain * np.exp(1j * math.radians(t))
+            for g in _GAIN_FACTORS
+            for t in _PHASES_DEG
+        ]
+    )
+    # spread[c, n]: worst |1 - L_c rho| over the plants of candidate gain c at harmonic n
+    spread = np.max(np.abs(1.0 - gains[:, None, None] * rho[None, :, :]), axis=1)
+    # the least; ties go to the first: full gain, then small phases
+    order = np.argsort(np.abs(np.angle(gains)) + 1e-3 * np.arange(gains.size), kind='stable')
+    best = order[np.argmin(spread[order], axis=0)]
+    worst = spread[best, np.arange(len(ns))]
+    # Where even the best gain does not contract on every plant, Q_n is lowered until it
+    # does (a partial, biased but convergent learning); below Q_MIN the harmonic is left out.
+    q = np.minimum(q, CONTRACTION_MAX / worst)
+    keep = q >= Q_MIN
+    return LearningDesign(
+        tuple(n for n, k in zip(ns, keep) if k),
+        tuple(n for n, k in zip(ns, keep) if not k),
+        (gains[best] / model)[keep],
+        q[keep],
+        (q * worst)[keep],
+    )
+
+
+def learning_contraction(params: Any, plants: Sequence[Any]) -> tuple[float, float, int]:
+    """(worst |Q_n (1 - L_n PS*_n / PS_n)| over ``plants`` and the learned harmonics, the
+    frequency in Hz and the index of the plant where it occurs); < 1: the learning converges
+    on every one of them (module notes)."""
+    design = learning_design(params)
+    if not design.harmonics:
+        return 0.0, 0.0, 0
+    f = np.asarray(design.harmonics, dtype=float) * params.internal_model_frequency_hz
+    model = command_response(params, model_plant(params), f)
+    worst = (-1.0, 0.0, 0)
+    for j, plant in enumerate(plants):
+        rho = command_response(params, plant, f) / model
+        c = np.abs(design.q * (1.0 - design.steps * model * rho))
+        i = int(np.argmax(c))
+        if c[i] > worst[0]:
+            worst = (float(c[i]), float(f[i]), j)
+    return worst
+
+
+class HarmonicSuppression:
+    """The feedforward f_k of the suppression, block by block (module notes).
+
+    ``reference``: the run's reference, a function of time arrays (None: no definition; the
+    feedforward part is then off). Offline (:class:`~ude_piezo_control.core.simulate.
+    ClosedLoop`) and the controller node use it the same way: :meth:`values` for the block
+    containing sample k, :meth:`observe` with that block's (r, y) as they come.
+    """
+
+    def __init__(self, params: Any, reference: Callable[[FloatArray], Any] | None) -> None:
+        self.params = params
+        from .inverse_pi import InversePIModel, InversePrandtlIshlinskii  # (it imports the UDE)
+
+        self.sample_period_s = float(params.sample_period_s)
+        self.block = block_samples(params)
+        self.reference = reference if params.feedforward else None
+        self.lookahead_samples = float(params.feedforward_lookahead_samples)
+        self._inverse = InversePrandtlIshlinskii(InversePIModel.of(_hysteresis(params)))
+        self._gain = float(params.amplifier_gain)
+        wn = 2.0 * math.pi * params.resonance_frequency_hz
+        self._d1 = 2.0 * params.damping_ratio / wn
+        self._d2 = 1.0 / (wn * wn)
+        self.learning = bool(params.learning)
+        self.design = learning_design(params) if self.learning else None
+        self.harmonics = self.design.harmonics if self.design is not None else ()
+        w0 = 2.0 * math.pi * params.internal_model_frequency_hz
+        self._w0_ts = w0 * self.sample_period_s
+        if self.learning:
+            self._setup_learning(params)
+        #: Blocks learned from, resets by the guard (with the sample index), blocks skipped.
+        self.updates = 0
+        self.resets: list[int] = []
+        self.skipped = 0
+        self.reset()
+
+    def _setup_learning(self, params: Any) -> None:
+        nyq = int((0.5 / self.sample_period_s) / params.internal_model_frequency_hz - 1e-9)
+        fit = list(range(1, min(nyq, MAX_FIT_HARMONICS) + 1))
+        for n in self.harmonics:
+            if n not in fit:
+                raise ParameterError(
+                    SECTION + '.learning_cutoff_hz',
+                    params.learning_cutoff_hz,
+                    'learns above the harmonics the block can fit',
+                )
+        tau = np.arange(self.block, dtype=float) * self._w0_ts
+        cols = [np.ones(self.block)]
+        for n in fit:
+            cols += [np.cos(n * tau), np.sin(n * tau)]
+        basis = np.column_stack(cols)
+        if np.linalg.matrix_rank(basis) < basis.shape[1]:
+            raise ParameterError(
+                SECTION + '.learning_block_s',
+                params.learning_block_s,
+                f'a block of {self.block} samples cannot fit {len(fit)} harmonics',
+            )
+        self._fit = np.linalg.pinv(basis)  # (1 + 2 n_fit) x B
+        idx = np.array([fit.index(n) for n in self.harmonics], dtype=int)
+        self._rows_c, self._rows_s = 1 + 2 * idx, 2 + 2 * idx
+        self._synth = basis[:, 1:][:, np.ravel(np.column_stack((2 * idx, 2 * idx + 1)))]
+        assert self.design is not None
+        self._n = np.asarray(self.harmonics, dtype=float)
+        self._step = self.design.steps
+        self._q = self.design.q
+
+    def reset(self) -> None:
+        """From rest: the inverse's operators at 0, nothing learned, no block under way."""
+        self._inverse.reset()
+        self._u = np.zeros(len(self.harmonics), dtype=complex)
+        self._best = math.inf
+        self._k0 = -1
+        self._values: list[float] = []
+        self._values_arr = np.zeros(0)
+        self._errors: list[float] = []
+        self._complete = True
+        self._ff_next = -1
+
+    def drop_reference(self) -> None:
+        """The reference is no longer the definition's: the feedforward part is off from now."""
+        if self.reference is not None:
+            self.reference = None
+            k = self._k0
+            if k >= 0:
+                self._start(k, keep=self._position)
+
+    # --- the block's command ---------------------------------------------------------------
+
+    def values(self, k0: int) -> FloatArray:
+        """f for the block of samples [k0, k0 + B) (the array; :meth:`value` indexes it)."""
+        if k0 != self._k0:
+            self._start(k0)
+        return self._values_arr
+
+    def value(self, k: int) -> float:
+        """f_k (the block is computed when k enters it)."""
+        k0 = k - (k % self.block)
+        if k0 != self._k0:
+            self._start(k0)
+        return self._values[k - k0]
+
+    def _start(self, k0: int, keep: int = 0) -> None:
+        b = self.block
+        f = np.zeros(b)
+        if self.reference is not None:
+            if self._ff_next != k0:
+                self._inverse.reset()  # not the block after the last: restart from rest
+            t = np.arange(k0 - 1, k0 + b + 1, dtype=np.float64) + self.lookahead_samples
+            x = np.asarray(self.reference(t * self.sample_period_s), dtype=np.float64)
+            ts = self.sample_period_s
+            r0 = x[1:-1]
+            h_d = r0 + self._d1 * ((x[2:] - x[:-2]) / (2.0 * ts))
+            h_d = h_d + self._d2 * ((x[2:] - 2.0 * r0 + x[:-2]) / (ts * ts))
+            f = self._inverse.run(h_d) / self._gain
+            self._ff_next = k0 + b
+        if self.learning and self.harmonics:
+            rot = self._u * np.exp(1j * self._n * (self._w0_ts * k0))
+            coeff = np.ravel(np.column_stack((rot.real, -rot.imag)))
+            f = f + self._synth @ coeff
+        if keep:
+            f[:keep] = self._values_arr[:keep]
+        self._k0 = k0
+        self._values_arr = f
+        self._values = f.tolist()
+        self._position = 0
+
+    # --- learning --------------------------------------------------------------------------
+
+    def observe(self, k: int, error_m: float) -> None:
+        """Sample k's e_r = r_k - y_k (in order; a gap marks the block as incomplete)."""
+        k0 = k - (k % self.block)
+        if k0 != self._k0 or k - k0 != len(self._errors):
+            self._complete = False
+            if k == k0:
+                self._errors, self._complete = [], True
+        self._errors.append(error_m)
+        self._position = k - k0 + 1
+        if k - k0 == self.block - 1:
+            self._finish(k0)
+
+    def observe_block(self, k: int, errors_m: FloatArray) -> None:
+        """:meth:`observe` for samples k, k + 1, ... at once (the same values)."""
+        for j, e in enumerate(np.asarray(errors_m, dtype=np.float64).tolist()):
+            self.observe(k + j, e)
+
+    def _finish(self, k0: int) -> None:
+        errors, complete = self._errors, self._complete and len(self._errors) == self.block
+        self._errors, self._complete = [], True
+        if not self.learning or not self.harmonics:
+            return
+        if not complete:
+            self.skipped += 1
+            return
+        e = np.asarray(errors, dtype=np.float64)
+        rms = float(np.sqrt(np.mean(e * e)))
+        p = self.params
+        if rms > p.learning_reset_ratio * self._best and rms > p.learning_reset_floor_m:
+            self._u = np.zeros_like(self._u)
+            self._best = math.inf
+            self.resets.append(k0 + self.block)
+            return
+        self._best = min(self._best, rms)
+        c = self._fit @ e
+        phasor = (c[self._rows_c] - 1j * c[self._rows_s]) * np.exp(
+            -1j * self._n * (self._w0_ts * k0)
+        )
+        self._u = self._q * (self._u + self._step * phasor)
+        self.updates += 1
+
+
+def _hysteresis(params: Any) -> Any:
+    from .design_model import check_design_model
+
+    return check_design_model(params)
+
+
+__all__ = [
+    'SECTION',
+    'HarmonicSuppression',
+    'LearningDesign',
+    'SuppressionFields',
+    'block_samples',
+    'command_response',
+    'learned_harmonics',
+    'learning_contraction',
+    'learning_design',
+    'robust_plants',
+    'model_plant',
+    'q_filter',
+]
