@@ -300,7 +300,7 @@ class ClosedLoop:
                 dist[i:j] if dist.size else dist,
                 f if ff.size == 0 else ff[i:j] + f,
             )
-            sup.observe_block(k, r[i:j] - out.measurement_m[a:b])
+            sup.observe_block(k, r[i:j], out.measurement_m[a:b])
             a = b
         self.step_index = k0 + n
 

@@ -98,7 +98,9 @@ class Supervisor:
     """A controller (``update(r, y[, f])``, ``reset(y0)``, ``fault()``) under the watchdog.
 
     ``feedforward_input(r)`` (optional, with ``feedforward``): the input x_k the feedforward
-    stepper gets for the reference r_k (the reference ahead, or r_k).
+    stepper gets for the reference r_k (the reference ahead, or r_k). ``suppression``
+    (optional): the UDE's harmonic suppression (:mod:`~ude_piezo_control.core.suppression`),
+    asked for f_k by the sample index k and told each computed sample's r_k and y_k.
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class Supervisor:
         rearm_ramp_s: float,
         feedforward: Any = None,
         feedforward_input: Callable[[float], float] | None = None,
+        suppression: Any = None,
     ) -> None:
         self.controller = controller
         self.divergence = divergence
@@ -118,6 +121,7 @@ class Supervisor:
         self.rearm_ramp_s = rearm_ramp_s
         self.feedforward = feedforward
         self.feedforward_input = feedforward_input or (lambda r: r)
+        self.suppression = suppression
         #: The reason of the trip in force (None: running).
         self.tripped: str | None = None
         #: Command of the last sample (the safe voltage before any).
@@ -128,8 +132,8 @@ class Supervisor:
         self._ramp_i = 0
         self._ramp_from = 0.0
 
-    def step(self, r: float, y: float, y_valid: bool) -> tuple[float, str, str | None]:
-        """One sample: (the command, what it is, the trip reason if this sample tripped).
+    def step(self, r: float, y: float, y_valid: bool, k: int = 0) -> tuple[float, str, str | None]:
+        """One sample k: (the command, what it is, the trip reason if this sample tripped).
 
         What it is: ``'computed'`` by the controller; ``'held'``, the previous command
         (``y_valid`` False: the states never see the sample); ``'safe'``, the safe voltage
@@ -144,7 +148,10 @@ class Supervisor:
             return self.held, 'held', None
         self.last_y = y
         c = self.controller
-        if self.feedforward is None:
+        if self.suppression is not None:
+            u = c.update(r, y, self.suppression.value(k))
+            self.suppression.observe(k, r, y)
+        elif self.feedforward is None:
             u = c.update(r, y)
         else:
             u = c.update(r, y, self.feedforward.step(self.feedforward_input(r)))
@@ -173,8 +180,7 @@ class Supervisor:
         """Stop computing: states reset, the safe voltage until :meth:`rearm`."""
         self.tripped = reason
         self.controller.reset()
-        if self.feedforward is not None:
-            self.feedforward.reset()
+        self._reset_feedforward()
         self.divergence.reset()
 
     def rearm(self) -> int | None:
@@ -186,12 +192,17 @@ class Supervisor:
         self.tripped = None
         y0 = self.last_y
         self.controller.reset(y0)
-        if self.feedforward is not None:
-            self.feedforward.reset()
+        self._reset_feedforward()
         self.divergence.reset()
         self._ramp_n = round(self.rearm_ramp_s / self.sample_period_s)
         self._ramp_i, self._ramp_from = 0, y0
         return self._ramp_n
+
+    def _reset_feedforward(self) -> None:
+        if self.feedforward is not None:
+            self.feedforward.reset()
+        if self.suppression is not None:
+            self.suppression.reset()  # what it learned is forgotten: it learns again
 
     def _ramped(self, r: float) -> float:
         i, n, y0 = self._ramp_i, self._ramp_n, self._ramp_from

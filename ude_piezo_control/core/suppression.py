@@ -61,10 +61,11 @@ On the nominal plant the error at a harmonic shrinks by about (1 - L) per block.
 
 Reset and re-learn: the learned command starts at zero, and is set back to zero (and learns
 again) by the controller's reset (a trip, a re-arm), by any change of the controller's
-parameters, and by the guard: a block whose RMS e_r exceeds ``learning_reset_ratio`` times
-the smallest block RMS since the last reset, and ``learning_reset_floor_m``, means the
-reference has changed (frequency, amplitude, waveform) or the learning is wrong: it starts
-again from zero. A block with a sample missing (the node held the command) is not learned from.
+parameters, and by the guard: a block whose relative error (RMS e_r over the RMS of r about
+its mean) exceeds ``learning_reset_ratio`` times the smallest since the last reset, with an
+RMS e_r above ``learning_reset_floor_m``, means the reference has changed (frequency,
+waveform) or the learning is wrong: it starts again from zero. An amplitude change alone
+scales error and reference together and is learned on from where the learning stands. A block with a sample missing (the node held the command) is not learned from.
 
 Offline and over ROS the same object computes the same floats: the block's feedforward in
 one vectorised call, the update from the block's errors (:class:`HarmonicSuppression`).
@@ -148,8 +149,9 @@ class SuppressionFields:
     )
     learning_reset_ratio: float = _field(
         4.0,
-        'Start learning again when a block RMS e_r exceeds this many times the best since the '
-        'last reset (and learning_reset_floor_m)',
+        'Start learning again when a block RMS e_r relative to the RMS of the reference about '
+        'its mean exceeds this many times the best since the last reset (and the RMS e_r '
+        'exceeds learning_reset_floor_m)',
         minimum=1.0,
         exclusive_minimum=True,
         maximum=1.0e6,
@@ -413,7 +415,9 @@ class HarmonicSuppression:
         self._values: list[float] = []
         self._values_arr = np.zeros(0)
         self._errors: list[float] = []
+        self._refs: list[float] = []
         self._complete = True
+        self._position = 0
         self._ff_next = -1
 
     def drop_reference(self) -> None:
@@ -466,26 +470,30 @@ class HarmonicSuppression:
 
     # --- learning --------------------------------------------------------------------------
 
-    def observe(self, k: int, error_m: float) -> None:
-        """Sample k's e_r = r_k - y_k (in order; a gap marks the block as incomplete)."""
+    def observe(self, k: int, reference_m: float, measurement_m: float) -> None:
+        """Sample k's r_k and y_k (in order; a gap marks the block as incomplete)."""
         k0 = k - (k % self.block)
         if k0 != self._k0 or k - k0 != len(self._errors):
             self._complete = False
             if k == k0:
-                self._errors, self._complete = [], True
-        self._errors.append(error_m)
+                self._errors, self._refs, self._complete = [], [], True
+        self._errors.append(reference_m - measurement_m)
+        self._refs.append(reference_m)
         self._position = k - k0 + 1
         if k - k0 == self.block - 1:
             self._finish(k0)
 
-    def observe_block(self, k: int, errors_m: FloatArray) -> None:
+    def observe_block(self, k: int, reference_m: FloatArray, measurement_m: FloatArray) -> None:
         """:meth:`observe` for samples k, k + 1, ... at once (the same values)."""
-        for j, e in enumerate(np.asarray(errors_m, dtype=np.float64).tolist()):
-            self.observe(k + j, e)
+        r = np.asarray(reference_m, dtype=np.float64).tolist()
+        y = np.asarray(measurement_m, dtype=np.float64).tolist()
+        for j in range(len(r)):
+            self.observe(k + j, r[j], y[j])
 
     def _finish(self, k0: int) -> None:
-        errors, complete = self._errors, self._complete and len(self._errors) == self.block
-        self._errors, self._complete = [], True
+        errors, refs = self._errors, self._refs
+        complete = self._complete and len(errors) == self.block
+        self._errors, self._refs, self._complete = [], [], True
         if not self.learning or not self.harmonics:
             return
         if not complete:
@@ -493,13 +501,15 @@ class HarmonicSuppression:
             return
         e = np.asarray(errors, dtype=np.float64)
         rms = float(np.sqrt(np.mean(e * e)))
+        spread = float(np.std(np.asarray(refs, dtype=np.float64)))
+        relative = rms / spread if spread > 0.0 else math.inf
         p = self.params
-        if rms > p.learning_reset_ratio * self._best and rms > p.learning_reset_floor_m:
+        if relative > p.learning_reset_ratio * self._best and rms > p.learning_reset_floor_m:
             self._u = np.zeros_like(self._u)
             self._best = math.inf
             self.resets.append(k0 + self.block)
             return
-        self._best = min(self._best, rms)
+        self._best = min(self._best, relative)
         c = self._fit @ e
         phasor = (c[self._rows_c] - 1j * c[self._rows_s]) * np.exp(
             -1j * self._n * (self._w0_ts * k0)

@@ -13,7 +13,12 @@ evaluates the reference definition of its ``reference_ahead.*`` parameters (thos
 reference generator) at t_(k+d), and uses it only for a sample whose received r_k equals the
 definition's r_k; otherwise (``causal``, wall-clock mode, a foreign or changed reference, a
 clipped or ramped sample) the feedforward takes r_k itself, d samples late; the first such
-sample is reported on ``~/fault``.
+sample is reported on ``~/fault``. The UDE's harmonic suppression
+(``harmonic_suppression.*``, :mod:`ude_piezo_control.core.suppression`) reads the same
+definition for its feedforward (from the first sample whose r_k differs from it, its
+feedforward is off and the learning goes on alone; in wall-clock mode only the learning
+acts); it computes each learning block's command as the offline loop does, sample for sample,
+and any parameter change, trip or re-arm starts its learning again.
 
 Topics (relative names; SI units):
 
@@ -274,9 +279,11 @@ class ControllerNode(Node):
         self.controller = make_stepper(self.params)
         self.feedforward = feedforward_source(self.params)
         self.ahead: SignalSamples | None = None
+        self._ahead_reference: Any = None  # the definition as a function of time
         self.ahead_misses = 0  # samples whose r_k was not the definition's (causal path)
-        if self.feedforward is not None:
+        if self.feedforward is not None or getattr(self.params, 'feedforward', False):
             self._declare_ahead()
+        self.suppression = self._make_suppression(self.params)
         self.divergence = DivergenceMonitor(self.watchdog, self.params.sample_period_s)
         self.fault_reporter = FaultReporter(self)
         self.faults = self.fault_reporter.faults
@@ -299,6 +306,7 @@ class ControllerNode(Node):
             self.watchdog.rearm_ramp_s,
             self.feedforward,
             self._feedforward_input,
+            self.suppression,
         )
         self._latest_r: float | None = None
         self.trips: list[tuple[int, str]] = []
@@ -594,7 +602,9 @@ class ControllerNode(Node):
         valid = s.measurement_min_m <= y <= s.measurement_max_m
         if not valid and sup.tripped is None:
             valid = self._valid_y(y)  # counts, logs and publishes the refusal
-        u, what, reason = sup.step(r, y, valid)
+        if self.ahead is not None and self.suppression is not None:
+            self._check_suppression_reference(r)
+        u, what, reason = sup.step(r, y, valid, self.samples)
         if reason is not None:
             self._tripped_now(reason)
         self._u.data = u
@@ -636,7 +646,25 @@ class ControllerNode(Node):
                 'in wall-clock mode the feedforward takes r_k (causal path)'
             )
             return
-        self.ahead = SignalSamples(rp.build(load_samples_csv), rp.sample_period_s)
+        self._ahead_reference = rp.build(load_samples_csv)
+        self.ahead = SignalSamples(self._ahead_reference, rp.sample_period_s)
+
+    def _make_suppression(self, params: Any) -> Any:
+        make = getattr(params, 'suppression', None)
+        return None if make is None else make(self._ahead_reference)
+
+    def _check_suppression_reference(self, r: float) -> None:
+        # The suppression's feedforward holds while r_k is the definition's (module notes).
+        ahead, k, sup = self.ahead, self.samples, self.suppression
+        if ahead is None or sup.reference is None or ahead.value_at(k) == r:
+            return
+        self.ahead_misses += 1
+        sup.drop_reference()
+        self.fault_reporter.report(
+            f'reference at sample {k} is {r!r} m, its definition ({AHEAD_PREFIX}*) gives '
+            f"{ahead.value_at(k)!r} m: the harmonic suppression's feedforward is off from "
+            'here (its learning goes on)'
+        )
 
     def _feedforward_input(self, r: float) -> float:
         # x_k of the feedforward: r_(k+d) from the definition while it is the reference the
@@ -752,6 +780,8 @@ class ControllerNode(Node):
         changed = {k: v for k, v in new.as_dict().items() if v != old[k]}
         retune(self.controller, new)
         self.params = new
+        self.suppression = self._make_suppression(new)  # it learns again
+        self.supervisor.suppression = self.suppression
         self.changes_applied.append((self.samples, changed))
         self.get_logger().info(
             f'parameters applied at sample {self.samples}: '

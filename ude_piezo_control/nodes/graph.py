@@ -162,7 +162,10 @@ def node_parameters(
         # one process: one DDS participant, matched at once
         start_settle_s=0.0 if autostart else 0.5,
     )
-    if mode == 'lockstep' and int(getattr(cfg.controller, 'lookahead_samples', 0)) > 0:
+    ahead = int(getattr(cfg.controller, 'lookahead_samples', 0)) > 0 or getattr(
+        cfg.controller, 'feedforward', False
+    )
+    if mode == 'lockstep' and ahead:
         # The feedforward reads the reference ahead: the controller evaluates the reference
         # generator's own definition (nodes.controller_node notes).
         ref = ros['reference_generator']
