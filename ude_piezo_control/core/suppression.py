@@ -65,7 +65,8 @@ parameters, and by the guard: a block whose relative error (RMS e_r over the RMS
 its mean) exceeds ``learning_reset_ratio`` times the smallest since the last reset, with an
 RMS e_r above ``learning_reset_floor_m``, means the reference has changed (frequency,
 waveform) or the learning is wrong: it starts again from zero. An amplitude change alone
-scales error and reference together and is learned on from where the learning stands. A block with a sample missing (the node held the command) is not learned from.
+scales error and reference together and is learned on from where the learning stands. A
+block with a sample missing (the node held the command) is not learned from.
 
 Offline and over ROS the same object computes the same floats: the block's feedforward in
 one vectorised call, the update from the block's errors (:class:`HarmonicSuppression`).
