@@ -91,7 +91,8 @@ ComplexArray = NDArray[np.complex128]
 SECTION = 'harmonic_suppression'
 #: Learned harmonics reach up to this many times the learning cutoff (Q = 0.04 there).
 LEARN_UP_TO = 1.5
-#: Most harmonics fitted per block (the fit's columns: 2 per harmonic and a constant).
+#: Most harmonics fitted per block (the fit's columns: 2 per harmonic and a constant); below
+#: 50 Hz (at 10 kHz cut-off) the learning stops short of 1.5 f_c.
 MAX_FIT_HARMONICS = 200
 
 
@@ -173,11 +174,13 @@ def block_samples(params: Any) -> int:
 
 
 def learned_harmonics(params: Any) -> tuple[int, ...]:
-    """The harmonics n the learning acts on (module notes)."""
+    """The harmonics n the learning may act on (module notes): n f0 up to 1.5 f_c and below
+    Nyquist, at most the first ``MAX_FIT_HARMONICS``, the internal model's left out."""
     f0 = params.internal_model_frequency_hz
     top = min(LEARN_UP_TO * params.learning_cutoff_hz, 0.5 / params.sample_period_s)
     skip = set(params.internal_model_harmonics)
-    return tuple(n for n in range(1, int(top / f0) + 1) if n not in skip and n * f0 < top)
+    last = min(int(top / f0), MAX_FIT_HARMONICS)
+    return tuple(n for n in range(1, last + 1) if n not in skip and n * f0 < top)
 
 
 def q_filter(params: Any, harmonics: Sequence[int]) -> FloatArray:

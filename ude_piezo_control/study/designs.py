@@ -9,6 +9,10 @@ Controllers (all on the same plant, loop, saturation and metrics; DESIGN.md 5):
   designs robust over every preset) in the package's ``config/`` when one matches the
   frequency; otherwise ``compare`` runs the tuner, and the sweeps *rescale* the nearest tuned
   design (:func:`rescale_design`), which every result states as its ``source``;
+- ``ude:suppressed``: the tuned design with the harmonic suppression on (both parts,
+  :mod:`~ude_piezo_control.core.suppression`), its design model and suppression settings
+  those of the configured controller (so ``--set design_model.<key>=...`` makes the
+  suppression's model wrong while the plant stays);
 - ``ude:conventional``: first-order G_f (:func:`~ude_piezo_control.baselines.conventional_ude`);
 - ``pid``: Ziegler-Nichols PID on the linear model
   (:func:`~ude_piezo_control.baselines.pid_baseline`);
@@ -43,6 +47,7 @@ __all__ = [
     'controller_type_and_design',
     'load_controller',
     'rescale_design',
+    'suppressed',
     'tuned_design',
     'tuned_dirs',
     'tuned_files',
@@ -52,7 +57,14 @@ __all__ = [
 
 PACKAGE = 'ude_piezo_control'
 #: The rows a study runs, named ``type`` or ``type:design`` (types: `core.controllers`).
-CONTROLLERS = ('ude:paper', 'ude:tuned', 'ude:conventional', 'pid', 'inverse-pi+pi')
+CONTROLLERS = (
+    'ude:paper',
+    'ude:tuned',
+    'ude:suppressed',
+    'ude:conventional',
+    'pid',
+    'inverse-pi+pi',
+)
 #: The names these rows had before types and designs were told apart.
 RENAMED = {
     'paper-ude': 'ude:paper',
@@ -70,6 +82,7 @@ def controller_type_and_design(name: str) -> tuple[str, str]:
 LABELS = {
     'ude:paper': 'UDE, paper gains (eq. 33)',
     'ude:tuned': 'UDE, tuned',
+    'ude:suppressed': 'UDE, tuned + harmonic suppression',
     'ude:conventional': 'UDE, first-order G_f',
     'pid': 'PID (Ziegler-Nichols)',
     'inverse-pi+pi': 'inverse-PI FF + PI',
@@ -336,6 +349,15 @@ class Designer:
                 tune_time_limit_s=self.tune_time_limit_s,
                 dirs=self.dirs,
             )
+        if controller == 'ude:suppressed':
+            tuned = self.design('ude:tuned', f)
+            assert tuned.ude is not None
+            return Design(
+                controller,
+                f,
+                ude=suppressed(tuned.ude, cfg.controller),
+                source=tuned.source + ' + harmonic suppression (the configured design model)',
+            )
         if controller == 'ude:conventional':
             p, info = self._once('conv', lambda: conventional_ude(cfg.plant, cfg.controller))
             return Design(
@@ -355,6 +377,21 @@ class Designer:
             b = self._once('ipi', lambda: inverse_pi_baseline(cfg.plant))
             return Design(controller, f, baseline=b, source=b.rule)
         raise ParameterError('controller', controller, 'must be one of ' + ', '.join(CONTROLLERS))
+
+
+def suppressed(tuned: ControllerParameters, configured: Any) -> ControllerParameters:
+    """``tuned``'s gains with both parts of the harmonic suppression on, the design model and
+    the suppression's settings taken from ``configured`` (a UDE's parameters; other types
+    give the defaults)."""
+    from ..core.design_model import DesignModelFields
+    from ..core.suppression import SuppressionFields
+
+    names = [f.name for f in dataclasses.fields(DesignModelFields)]
+    names += [f.name for f in dataclasses.fields(SuppressionFields)]
+    source = configured if isinstance(configured, ControllerParameters) else ControllerParameters()
+    kept = {n: getattr(source, n) for n in names}
+    kept.update(feedforward=True, learning=True)
+    return tuned.replace(**kept)
 
 
 def check_controllers(names: Iterable[str]) -> list[str]:
