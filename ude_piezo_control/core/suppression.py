@@ -247,7 +247,7 @@ CONTRACTION_MAX = 0.97
 Q_MIN = 0.05
 #: Phase corrections tried per harmonic, degrees, and the gain factors (times L).
 _PHASES_DEG = np.linspace(-80.0, 80.0, 33)
-_GAIN_FACTORS = (1.0, 0.5, 0.25)
+_GAIN_FACTORS = (1.0, 0.5, 0.25, 0.125, 0.0625)
 
 
 @dataclass(frozen=True)
@@ -287,11 +287,13 @@ def robust_plants(params: Any, cases: Sequence[tuple[float, float]] | None = Non
 
 def learning_design(params: Any) -> LearningDesign:
     """Per candidate harmonic n (:func:`learned_harmonics`), the learning gain L_n = g e^(j theta)
-    with g in L x (1, 1/2, 1/4) and |theta| <= 80 degrees that minimises the worst contraction
-    |1 - L_n PS*_n / PS_n| over the robustness set's plants PS* (:func:`robust_plants`); where
-    that best exceeds ``CONTRACTION_MAX`` / Q_n, Q_n is lowered to make the contraction
-    ``CONTRACTION_MAX`` (harmonics whose Q_n would fall below ``Q_MIN`` are not learned).
-    Below the resonance L_n is L itself (theta = 0 gives the least contraction there)."""
+    (g = L x 1, 1/2 ... 1/16, |theta| <= 80 degrees) and Q_n that converge on every plant of the
+    robustness set (:func:`robust_plants`): each candidate's worst |1 - L_n PS*_n / PS_n| over
+    the set, Q_n lowered where needed so that |Q_n (1 - L_n PS*_n / PS_n)| <=
+    ``CONTRACTION_MAX``; of those, the one leaving the least error at the fixed point on the
+    design model (a lower Q_n leaves (1 - Q_n) / (1 - Q_n (1 - L_n)) of the error). Harmonics
+    whose Q_n would fall below ``Q_MIN`` are not learned. Away from the resonance that is
+    L_n = L, Q_n unchanged."""
     ns = learned_harmonics(params)
     if not ns:
         empty = np.zeros(0)
@@ -307,22 +309,25 @@ def learning_design(params: Any) -> LearningDesign:
             for t in _PHASES_DEG
         ]
     )
-    # spread[c, n]: worst |1 - L_c rho| over the plants of candidate gain c at harmonic n
+    # spread[c, n]: worst |1 - L_c rho| over the plants of candidate gain c at harmonic n;
+    # where it exceeds CONTRACTION_MAX / Q_n, that candidate needs a lower Q_n to contract.
     spread = np.max(np.abs(1.0 - gains[:, None, None] * rho[None, :, :]), axis=1)
-    # the least; ties go to the first: full gain, then small phases
-    order = np.argsort(np.abs(np.angle(gains)) + 1e-3 * np.arange(gains.size), kind='stable')
-    best = order[np.argmin(spread[order], axis=0)]
-    worst = spread[best, np.arange(len(ns))]
-    # Where even the best gain does not contract on every plant, Q_n is lowered until it
-    # does (a partial, biased but convergent learning); below Q_MIN the harmonic is left out.
-    q = np.minimum(q, CONTRACTION_MAX / worst)
+    q_c = np.minimum(q[None, :], CONTRACTION_MAX / spread)
+    # Each candidate's error left at the fixed point on the design model itself (rho = 1),
+    # |(1 - Q) / (1 - Q (1 - L))|, and its nominal contraction |Q (1 - L)|: the least residue
+    # wins, the faster of near ties (0.1 of the contraction).
+    residue = np.abs((1.0 - q_c) / (1.0 - q_c * (1.0 - gains[:, None])))
+    score = residue + 0.1 * np.abs(q_c * (1.0 - gains[:, None]))
+    best = np.argmin(score, axis=0)
+    cols = np.arange(len(ns))
+    q = q_c[best, cols]
     keep = q >= Q_MIN
     return LearningDesign(
         tuple(n for n, k in zip(ns, keep) if k),
         tuple(n for n, k in zip(ns, keep) if not k),
         (gains[best] / model)[keep],
         q[keep],
-        (q * worst)[keep],
+        (q * spread[best, cols])[keep],
     )
 
 
