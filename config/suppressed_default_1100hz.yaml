@@ -54,7 +54,7 @@ ude_controller:
       learning: true
       learning_gain: 0.5
       learning_cutoff_hz: 10000.0
-      learning_block_s: 0.005
+      learning_block_s: 0.0
       learning_delay_samples: 1
       learning_reset_ratio: 4.0
       learning_reset_floor_m: 5.0e-09

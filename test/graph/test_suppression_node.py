@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 F_HZ = 1100.0
-STEPS = 2400  # 4.4 learning blocks of 545 samples
-FOREIGN_FROM = 1635  # the end of the third learning block
+STEPS = 2400  # 26.4 learning blocks of one period (91 samples)
+FOREIGN_FROM = 18 * 91  # the end of the 18th learning block
 
 
 @pytest.fixture
@@ -61,7 +61,7 @@ def test_node_commands_equal_the_offline_loop_with_suppression(context):
 
     cfg = _config()
     out, loop = _offline(cfg, FOREIGN_FROM)
-    assert loop.suppression is not None and loop.suppression.updates >= 3
+    assert loop.suppression is not None and loop.suppression.block == 91
     values = {k: v for k, v in cfg.controller.as_dict().items() if k != 'sample_period_s'}
     values['reference_ahead_source'] = 'definition'
     for k, v in cfg.reference.as_dict().items():
@@ -110,7 +110,7 @@ def test_node_commands_equal_the_offline_loop_with_suppression(context):
             plant.step(got[k])
         # Sample for sample the offline loop's commands, while the reference is the definition.
         np.testing.assert_array_equal(np.array(got[:FOREIGN_FROM]), out.command_v)
-        assert learned is not None and learned[0] == loop.suppression.updates == 3
+        assert learned is not None and learned[0] == loop.suppression.updates == 18
         np.testing.assert_array_equal(learned[1], loop.suppression._u)
         assert np.all(learned[1] != 0)  # the learning acts on every harmonic it learns
         reports = [f for f in ctrl.faults if 'harmonic suppression' in f]

@@ -34,7 +34,8 @@ stage applied to the reference a little ahead:
 
 **Learning** (``harmonic_suppression.learning``): iterative learning on the periodic
 reference, in blocks of B samples covering whole periods of f0 = ``internal_model_frequency_hz``
-(B = round(P / (f0 T_s)) for the fewest periods P lasting ``learning_block_s``):
+(B = round(P / (f0 T_s)) for the fewest periods P lasting ``learning_block_s``, at least one;
+the default is one period, the fastest to converge):
 
 - after each block, the tracking error e_r = r - y is fitted by least squares with the harmonics
   n f0 (n = 1, 2, ...) below Nyquist and a constant, E_n its phasor at the absolute time
@@ -138,8 +139,9 @@ class SuppressionFields:
         maximum=1.0e6,
     )
     learning_block_s: float = _field(
-        0.005,
-        'Shortest block of whole reference periods the learning updates after, s',
+        0.0,
+        'Shortest block of whole reference periods the learning updates after, s (0: one '
+        'period, the fastest)',
         minimum=0.0,
         maximum=10.0,
     )
@@ -387,7 +389,9 @@ class HarmonicSuppression:
 
     def _setup_learning(self, params: Any) -> None:
         nyq = int((0.5 / self.sample_period_s) / params.internal_model_frequency_hz - 1e-9)
-        fit = list(range(1, min(nyq, MAX_FIT_HARMONICS) + 1))
+        # every harmonic below Nyquist (they would leak into the learned ones), as many as
+        # the block's samples determine
+        fit = list(range(1, min(nyq, MAX_FIT_HARMONICS, (self.block - 2) // 2) + 1))
         for n in self.harmonics:
             if n not in fit:
                 raise ParameterError(
