@@ -50,7 +50,7 @@ ude_controller:
       damping_ratio: 0.15
     harmonic_suppression:
       feedforward: true
-      feedforward_lookahead_samples: 1.5
+      feedforward_lookahead_samples: 2.0
       learning: true
       learning_gain: 0.5
       learning_cutoff_hz: 10000.0

@@ -18,9 +18,12 @@ stage applied to the reference a little ahead:
   InversePIModel`), G the amplifier gain. The derivatives are central differences of the
   reference one sample apart (exact for a ramp; on a triangle the corner becomes an impulse
   of one sample).
-- d = ``feedforward_lookahead_samples``: the DAC delay plus half a sample of the hold (1.5 for
-  smooth references). On a triangle a fractional d splits each corner's impulse over two
-  samples; a whole number keeps it on one (use 1 or 2 there).
+- d = ``feedforward_lookahead_samples``, 2 by default: the DAC delay, the hold and the
+  sampled resonance. Measured with the learning on (default plant, 0.5 s): on sines d = 2 is as
+  good as the 1.5 a half-sample hold suggests (1100 Hz: 0.57 against 0.59 nm RMS e_r) and
+  starts better (3.7 against 11.7 nm); on triangles a fractional d splits each corner's impulse
+  over two samples, rings the resonance where the learning is weakest and stalls at 57 nm RMS
+  at 500 Hz (d = 1 or 2: 2 nm).
 - The second term is "UDE-aware": the feedforward takes the place of the UDE's own model
   feedforward (y_m' + a y_m)/b = ((a - a_m) y_m + b_m rt)/b, which the UDE's command
   already contains; added naively, the two would both drive the stage and the UDE's
@@ -114,9 +117,9 @@ class SuppressionFields:
         'from the reference feedforward_lookahead_samples ahead',
     )
     feedforward_lookahead_samples: float = _field(
-        1.5,
-        'd: the feedforward inverts the reference d samples ahead (the DAC delay + half a '
-        'sample of hold; a whole number for triangles)',
+        2.0,
+        'd: the feedforward inverts the reference d samples ahead (a whole number keeps a '
+        "triangle's corner on one sample)",
         minimum=0.0,
         maximum=100.0,
     )
