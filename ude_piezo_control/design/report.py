@@ -399,8 +399,52 @@ def design_report(
         'hd': hd_rows,
         'hd_gain_m_per_v': hi,
         'condition_25': cond,
+        'harmonic_suppression': _suppression_report(ctrl, plant_params, warn),
         'warnings': warn,
     }
+
+
+def _suppression_report(ctrl: Any, plant: Any, warn: list[str]) -> dict[str, Any] | None:
+    """The harmonic suppression's design and its convergence condition (None: off)."""
+    from ..core.plant import preset
+    from ..core.suppression import (
+        block_samples,
+        learning_contraction,
+        learning_design,
+        q_filter,
+    )
+
+    if not (getattr(ctrl, 'feedforward', False) or getattr(ctrl, 'learning', False)):
+        return None
+    out: dict[str, Any] = {
+        'feedforward': bool(ctrl.feedforward),
+        'feedforward_lookahead_samples': ctrl.feedforward_lookahead_samples,
+        'learning': bool(ctrl.learning),
+    }
+    if not ctrl.learning:
+        return out
+    d = learning_design(ctrl)
+    on_plant = learning_contraction(ctrl, [plant])
+    presets = {}
+    for name in ('default', 'low-damping', 'fn-low', 'fn-high'):
+        presets[name] = learning_contraction(ctrl, [preset(name)])[0]
+    out.update(
+        block_samples=block_samples(ctrl),
+        harmonics=list(d.harmonics),
+        dropped=list(d.dropped),
+        reduced_q=[n for n, q, q0 in zip(d.harmonics, d.q, q_filter(ctrl, d.harmonics)) if q < q0],
+        robust_set_contraction=d.worst,
+        plant_contraction=on_plant[0],
+        plant_contraction_at_hz=on_plant[1],
+        preset_contraction=presets,
+    )
+    if on_plant[0] >= 1.0:
+        warn.append(
+            f'the learning does not converge on this plant: |Q (1 - L PS*/PS)| = '
+            f'{on_plant[0]:.3f} >= 1 at {on_plant[1]:.0f} Hz (the design model is too far '
+            'from the plant)'
+        )
+    return out
 
 
 def _control_version() -> str:
@@ -476,6 +520,36 @@ def format_report(rep: dict[str, Any]) -> str:
         + ('holds' if c['holds'] else 'FAILS')
         + f' (max {c["max_hd_db"]:.1f} dB at {c["at_hz"]:.1f} Hz)'
     )
+    hs = rep.get('harmonic_suppression')
+    if hs is not None:
+        lines.append(
+            'harmonic suppression: feedforward '
+            + (
+                f'on ({hs["feedforward_lookahead_samples"]:g} samples ahead)'
+                if hs['feedforward']
+                else 'off'
+            )
+            + ', learning '
+            + ('on' if hs['learning'] else 'off')
+        )
+        if hs['learning']:
+            ns = hs['harmonics']
+            lines.append(
+                f'  learning: blocks of {hs["block_samples"]} samples, {len(ns)} harmonics '
+                + (f'({ns[0]}..{ns[-1]})' if ns else '')
+                + (f', left out {hs["dropped"]}' if hs['dropped'] else '')
+                + (
+                    f', Q lowered at {len(hs["reduced_q"])} near the resonance'
+                    if hs['reduced_q']
+                    else ''
+                )
+            )
+            pc = ', '.join(f'{k} {v:.3f}' for k, v in hs['preset_contraction'].items())
+            lines.append(
+                '  convergence |Q_n (1 - L_n PS*_n / PS_n)| < 1: robustness set '
+                f'{hs["robust_set_contraction"]:.3f}, this plant {hs["plant_contraction"]:.3f} '
+                f'(at {hs["plant_contraction_at_hz"]:.0f} Hz); presets {pc}'
+            )
     for w in rep['warnings']:
         lines.append('WARNING: ' + w)
     return '\n'.join(lines)
