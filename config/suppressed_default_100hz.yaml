@@ -51,6 +51,7 @@ ude_controller:
     harmonic_suppression:
       feedforward: true
       feedforward_lookahead_samples: 2.0
+      feedforward_difference_samples: 6
       learning: true
       learning_gain: 0.5
       learning_cutoff_hz: 10000.0

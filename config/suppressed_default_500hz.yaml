@@ -49,18 +49,9 @@ ude_controller:
       resonance_frequency_hz: 2900.0
       damping_ratio: 0.15
     harmonic_suppression:
-      feedforward: false
-      feedforward_lookahead_samples: 2.0
-      learning: false
-      learning_gain: 0.5
-      learning_cutoff_hz: 10000.0
-      learning_block_s: 0.0
-      learning_delay_samples: 1
-      learning_reset_ratio: 4.0
-      learning_reset_floor_m: 5.0e-09
-    harmonic_suppression:
       feedforward: true
       feedforward_lookahead_samples: 2.0
+      feedforward_difference_samples: 6
       learning: true
       learning_gain: 0.5
       learning_cutoff_hz: 10000.0

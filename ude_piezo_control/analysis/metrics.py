@@ -222,6 +222,7 @@ def tracking_metrics(
     *,
     noise_std_m: float = 0.0,
     linear: dict[str, Any] | None = None,
+    ramp_period_s: float | None = None,
 ) -> dict[str, Any]:
     """Metrics of one run from its recorded signals (the keys of ``ude-piezo simulate --json``).
 
@@ -248,6 +249,9 @@ def tracking_metrics(
         ``{'linear_stable', 'max_abs_pole'}`` of the design
         (:func:`~ude_piezo_control.analysis.linear.linear_stability`) when the controller is
         known; ``stable`` is false when the linear loop is unstable. None: both keys None.
+    ramp_period_s
+        The period of a triangle reference (starting at its bottom at t = 0): adds the keys of
+        :func:`ramp_metrics` (None: not a triangle, no such keys).
 
     Returns
     -------
@@ -316,7 +320,38 @@ def tracking_metrics(
     startup = StartupTracker(sample_period_s, period_s, steps)
     startup.update(reference_m - measurement_m)
     out.update(startup.result(out['rms_ref_error_m']))
+    if ramp_period_s is not None:
+        mask = ramp_mask(w.start, er.size, sample_period_s, ramp_period_s)
+        peak = float(np.max(np.abs(er[mask]))) if finite and np.any(mask) else math.inf
+        out.update(ramp_metrics(peak if np.any(mask) else math.nan, ptp))
     return out
+
+
+#: The part of each ramp of a triangle the ramp metrics look at: its central 80 %.
+RAMP_CENTRE = 0.8
+
+
+def ramp_mask(
+    start: int, n: int, sample_period_s: float, ramp_period_s: float
+) -> NDArray[np.bool_]:
+    """Which of the samples start .. start + n - 1 lie in the central ``RAMP_CENTRE`` of a ramp
+    of a triangle of period ``ramp_period_s`` (bottom at t = 0, each half period one ramp)."""
+    k = np.arange(start, start + n, dtype=np.float64)
+    half = np.mod(k * sample_period_s / ramp_period_s, 0.5) * 2.0  # 0..1 along the ramp
+    edge = 0.5 * (1.0 - RAMP_CENTRE)
+    return np.asarray((half >= edge) & (half <= 1.0 - edge))
+
+
+def ramp_metrics(peak_m: float, peak_to_peak_m: float) -> dict[str, float]:
+    """``ramp_max_abs_ref_error_m``: max |e_r| over the central 80 % of every ramp of a
+    triangle in the window (raster scanning uses the ramps; the corners are turned around),
+    and ``ramp_max_ref_error_fraction``: that over the reference's peak-to-peak."""
+    return {
+        'ramp_max_abs_ref_error_m': peak_m,
+        'ramp_max_ref_error_fraction': (
+            peak_m / peak_to_peak_m if peak_to_peak_m > 0.0 else math.nan
+        ),
+    }
 
 
 def plant_input_limits_v(

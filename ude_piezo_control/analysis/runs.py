@@ -87,6 +87,11 @@ def reference_frequency_hz(cfg: RunConfig) -> float | None:
     return cfg.reference.frequency_hz if cfg.reference.waveform in ('sine', 'triangle') else None
 
 
+def ramp_period_s(cfg: RunConfig) -> float | None:
+    """The period of a triangle reference (its ramps are measured), else None."""
+    return 1.0 / cfg.reference.frequency_hz if cfg.reference.waveform == 'triangle' else None
+
+
 def metrics_of(
     cfg: RunConfig, result: SimulationResult | StreamedRun, reference: Reference
 ) -> dict[str, Any]:
@@ -105,6 +110,7 @@ def metrics_of(
             result.sample_period_s,
             period_s=fundamental_period_s(reference),
             frequency_hz=reference_frequency_hz(cfg),
+            ramp_period_s=ramp_period_s(cfg),
             **run_stability_inputs(cfg, result.reference_m),
         )
     else:
@@ -137,7 +143,12 @@ def simulate_run(
     ts = loop.sample_period_s
     steps = step_count(duration_s, ts)
     acc = TrackingAccumulator(
-        steps, ts, input_limits_v(cfg), fundamental_period_s(ref), reference_frequency_hz(cfg)
+        steps,
+        ts,
+        input_limits_v(cfg),
+        fundamental_period_s(ref),
+        reference_frequency_hz(cfg),
+        ramp_period_s(cfg),
     )
     writer = None if trace is None else TraceWriter(trace, steps, ts)
     try:

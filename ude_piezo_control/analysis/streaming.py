@@ -38,7 +38,7 @@ from ..core.simulate import (
     signal_buffers,
 )
 from . import stability
-from .metrics import StartupTracker, steady_state_window
+from .metrics import StartupTracker, ramp_mask, ramp_metrics, steady_state_window
 from .pairwise import PairwiseSum
 
 FloatArray = NDArray[np.float64]
@@ -59,7 +59,7 @@ class TrackingAccumulator:
     ----------
     steps
         Samples of the whole run (known in advance: the window is its second half).
-    sample_period_s, voltage_limits_v, period_s, frequency_hz
+    sample_period_s, voltage_limits_v, period_s, frequency_hz, ramp_period_s
         As for ``tracking_metrics``.
     """
 
@@ -70,6 +70,7 @@ class TrackingAccumulator:
         voltage_limits_v: tuple[float, float],
         period_s: float | None = None,
         frequency_hz: float | None = None,
+        ramp_period_s: float | None = None,
     ) -> None:
         if steps < 1:
             raise ParameterError('steps', steps, 'must be >= 1')
@@ -105,6 +106,9 @@ class TrackingAccumulator:
         self._run_lo = math.inf  # extent of the run's finite reference values
         self._run_hi = -math.inf
         self._startup = StartupTracker(self.sample_period_s, period_s, self.steps)
+        self.ramp_period_s = ramp_period_s
+        self._ramp_max = 0.0
+        self._ramp_any = False
 
     @property
     def samples(self) -> int:
@@ -157,6 +161,13 @@ class TrackingAccumulator:
         with np.errstate(invalid='ignore'):
             self._max_e = max(self._max_e, float(np.max(np.abs(e))))
             self._max_er = max(self._max_er, float(np.max(np.abs(er))))
+            if self.ramp_period_s is not None:
+                mask = ramp_mask(
+                    self._pos - n + lo, er.size, self.sample_period_s, self.ramp_period_s
+                )
+                if np.any(mask):
+                    self._ramp_any = True
+                    self._ramp_max = max(self._ramp_max, float(np.max(np.abs(er[mask]))))
         self._ref_lo = np.minimum(self._ref_lo, np.min(rw))
         self._ref_hi = np.maximum(self._ref_hi, np.max(rw))
         self._feed_stability(e, uw, rw)
@@ -221,6 +232,9 @@ class TrackingAccumulator:
         }
         out.update(verdict)
         out.update(self._startup.result(out['rms_ref_error_m']))
+        if self.ramp_period_s is not None:
+            peak = (self._ramp_max if finite else math.inf) if self._ramp_any else math.nan
+            out.update(ramp_metrics(peak, ptp))
         return out
 
 

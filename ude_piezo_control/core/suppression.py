@@ -16,8 +16,13 @@ stage applied to the reference a little ahead:
 - h_d inverts the resonance w_n^2 / (s^2 + 2 zeta w_n s + w_n^2) (dynamic inversion), H^-1 the
   rate-independent Prandtl-Ishlinskii model (:class:`~ude_piezo_control.core.inverse_pi.
   InversePIModel`), G the amplifier gain. The derivatives are central differences of the
-  reference one sample apart (exact for a ramp; on a triangle the corner becomes an impulse
-  of one sample).
+  reference m = ``feedforward_difference_samples`` samples apart (exact for a ramp). On a
+  triangle the corner then becomes a pulse of 2m samples instead of an impulse of one: with
+  m = 1 the command jumps 0.62 V in one sample at 500 Hz, past the controller node's slew
+  watchdog (0.1 V), with the default m = 6 by 0.026 V, and the ramps are tracked as well
+  (max |e_r| on the central 80 %: 0.12 % of p-p); on sines m = 6 costs nothing measurable
+  (1100 Hz: 0.571 nm either way). m = 3 and 4 rang the resonance (2.9 kHz, 34 samples a period)
+  and left 0.9-1.3 %.
 - d = ``feedforward_lookahead_samples``, 2 by default: the DAC delay, the hold and the
   sampled resonance. Measured with the learning on (default plant, 0.5 s): on sines d = 2 is as
   good as the 1.5 a half-sample hold suggests (1100 Hz: 0.57 against 0.59 nm RMS e_r) and
@@ -123,6 +128,13 @@ class SuppressionFields:
         minimum=0.0,
         maximum=100.0,
     )
+    feedforward_difference_samples: int = _field(
+        6,
+        "m: the feedforward's derivatives are central differences of the reference m samples "
+        "apart (a triangle's corner spreads over 2m samples, its peak 1/m as high)",
+        minimum=1,
+        maximum=50,
+    )
     learning: bool = _field(
         False,
         'Learn the periodic error: an added command at the harmonics of '
@@ -188,6 +200,19 @@ def learned_harmonics(params: Any) -> tuple[int, ...]:
     return tuple(n for n in range(1, last + 1) if n not in skip and n * f0 < top)
 
 
+def check_learning(params: Any) -> None:
+    """ParameterError when the learning has no harmonic to act on (all of them in the
+    internal model or above its reach)."""
+    if not learned_harmonics(params):
+        raise ParameterError(
+            SECTION + '.learning',
+            True,
+            f'no harmonic of {params.internal_model_frequency_hz:g} Hz to learn below '
+            f'{LEARN_UP_TO:g} x learning_cutoff_hz = '
+            f'{LEARN_UP_TO * params.learning_cutoff_hz:g} Hz outside the internal model',
+        )
+
+
 def q_filter(params: Any, harmonics: Sequence[int]) -> FloatArray:
     """Q_n: the zero-phase 4th-order Butterworth gain |H(j n w0)|^2 at f_c."""
     f = np.asarray(harmonics, dtype=float) * params.internal_model_frequency_hz
@@ -215,8 +240,21 @@ def model_plant(params: Any, **overrides: Any) -> Any:
     return PlantParameters(**fields)
 
 
+def _responses(
+    phi: NDArray[np.float64], gamma: NDArray[np.float64], c: NDArray[np.float64], z: ComplexArray
+) -> ComplexArray:
+    """c (zI - phi)^-1 gamma at every z (one batched solve)."""
+    n = phi.shape[0]
+    if n == 0:
+        return np.zeros(z.size, dtype=complex)
+    m = z[:, None, None] * np.eye(n) - phi
+    return np.asarray(
+        np.linalg.solve(m, np.broadcast_to(gamma, (z.size, n))[..., None])[..., 0] @ c
+    )
+
+
 def command_response(
-    controller: Any, plant: Any, frequencies_hz: Sequence[float] | FloatArray
+    controller: Any, plant: Any, frequencies_hz: Sequence[float] | FloatArray, _cy: Any = None
 ) -> ComplexArray:
     """PS(f): the closed loop's response from a command added to the controller's output to
     the position, y = P (f + C_y y), at each frequency.
@@ -224,25 +262,22 @@ def command_response(
     ``controller``: the UDE's parameters (its realisation gives C_y(z) = d_y + C (zI -
     Phi)^-1 Gamma_y, the command's response to y); ``plant``: plant parameters, whose linear
     stage, DAC delay and amplifier gain make P(z), with the hysteresis as the mean of its
-    smallest and largest incremental slopes (:func:`~ude_piezo_control.core.design_model.
+    smallest and largest incremental slopes (:func:`~ude_piezo_control.design_model.
     static_gain_range_m_per_v`).
     """
-    z_real = controller.discretise().realisation()
     pm = plant.model()
+    z = np.exp(2j * math.pi * np.asarray(frequencies_hz, dtype=float) * pm.sample_period_s)
+    if _cy is None:
+        _cy = controller_response(controller, z)
     low, high = static_gain_range_m_per_v(plant)
-    gain = 0.5 * (low + high)
-    out = np.empty(len(frequencies_hz), dtype=complex)
-    eye_p, eye_c = np.eye(pm.order), np.eye(z_real.order)
-    for i, f in enumerate(frequencies_hz):
-        z = complex(np.exp(2j * math.pi * float(f) * pm.sample_period_s))
-        p = (
-            gain
-            * z ** (-pm.delay_samples)
-            * (pm.c @ np.linalg.solve(z * eye_p - pm.phi, pm.gamma))
-        )
-        cy = z_real.d_y + z_real.c @ np.linalg.solve(z * eye_c - z_real.phi, z_real.gamma_y)
-        out[i] = p / (1.0 - p * cy)
-    return out
+    p = 0.5 * (low + high) * z ** (-pm.delay_samples) * _responses(pm.phi, pm.gamma, pm.c, z)
+    return np.asarray(p / (1.0 - p * _cy))
+
+
+def controller_response(controller: Any, z: ComplexArray) -> ComplexArray:
+    """C_y(z) = d_y + C (zI - Phi)^-1 Gamma_y of the controller's realisation."""
+    r = controller.discretise().realisation()
+    return np.asarray(r.d_y + _responses(r.phi, r.gamma_y, r.c, z))
 
 
 #: Largest contraction |Q_n (1 - L_n PS*_n / PS_n)| over the robustness set a learned harmonic
@@ -305,8 +340,9 @@ def learning_design(params: Any) -> LearningDesign:
         return LearningDesign((), (), empty.astype(complex), empty, empty)
     f = np.asarray(ns, dtype=float) * params.internal_model_frequency_hz
     q = q_filter(params, ns)
-    model = command_response(params, model_plant(params), f)
-    rho = np.array([command_response(params, p, f) / model for p in robust_plants(params)])
+    cy = controller_response(params, np.exp(2j * math.pi * f * params.sample_period_s))
+    model = command_response(params, model_plant(params), f, cy)
+    rho = np.array([command_response(params, p, f, cy) / model for p in robust_plants(params)])
     gains = np.array(
         [
             g * params.learning_gain * np.exp(1j * math.radians(t))
@@ -372,6 +408,7 @@ class HarmonicSuppression:
         self.block = block_samples(params)
         self.reference = reference if params.feedforward else None
         self.lookahead_samples = float(params.feedforward_lookahead_samples)
+        self._spacing = int(params.feedforward_difference_samples)
         self._inverse = InversePrandtlIshlinskii(InversePIModel.of(_hysteresis(params)))
         self._gain = float(params.amplifier_gain)
         wn = 2.0 * math.pi * params.resonance_frequency_hz
@@ -407,13 +444,21 @@ class HarmonicSuppression:
         for n in fit:
             cols += [np.cos(n * tau), np.sin(n * tau)]
         basis = np.column_stack(cols)
-        if np.linalg.matrix_rank(basis) < basis.shape[1]:
-            raise ParameterError(
-                SECTION + '.learning_block_s',
-                params.learning_block_s,
-                f'a block of {self.block} samples cannot fit {len(fit)} harmonics',
-            )
-        self._fit = np.linalg.pinv(basis)  # (1 + 2 n_fit) x B
+        periods = self.block * params.internal_model_frequency_hz * self.sample_period_s
+        if abs(periods - round(periods)) < 1e-9:
+            # whole periods: the columns are orthogonal, the fit is the DFT's
+            scale = np.full(basis.shape[1], 2.0 / self.block)
+            scale[0] = 1.0 / self.block
+            self._fit = scale[:, None] * basis.T
+        else:
+            u, sv, vt = np.linalg.svd(basis, full_matrices=False)
+            if sv[-1] <= sv[0] * max(basis.shape) * np.finfo(float).eps:
+                raise ParameterError(
+                    SECTION + '.learning_block_s',
+                    params.learning_block_s,
+                    f'a block of {self.block} samples cannot fit {len(fit)} harmonics',
+                )
+            self._fit = (vt.T / sv) @ u.T  # (1 + 2 n_fit) x B, the pseudo-inverse
         idx = np.array([fit.index(n) for n in self.harmonics], dtype=int)
         self._rows_c, self._rows_s = 1 + 2 * idx, 2 + 2 * idx
         self._synth = basis[:, 1:][:, np.ravel(np.column_stack((2 * idx, 2 * idx + 1)))]
@@ -465,12 +510,13 @@ class HarmonicSuppression:
         if self.reference is not None:
             if self._ff_next != k0:
                 self._inverse.reset()  # not the block after the last: restart from rest
-            t = np.arange(k0 - 1, k0 + b + 1, dtype=np.float64) + self.lookahead_samples
+            m = self._spacing
+            t = np.arange(k0 - m, k0 + b + m, dtype=np.float64) + self.lookahead_samples
             x = np.asarray(self.reference(t * self.sample_period_s), dtype=np.float64)
-            ts = self.sample_period_s
-            r0 = x[1:-1]
-            h_d = r0 + self._d1 * ((x[2:] - x[:-2]) / (2.0 * ts))
-            h_d = h_d + self._d2 * ((x[2:] - 2.0 * r0 + x[:-2]) / (ts * ts))
+            h = m * self.sample_period_s
+            r0, up, down = x[m:-m], x[2 * m :], x[: -2 * m]
+            h_d = r0 + self._d1 * ((up - down) / (2.0 * h))
+            h_d = h_d + self._d2 * ((up - 2.0 * r0 + down) / (h * h))
             f = self._inverse.run(h_d) / self._gain
             self._ff_next = k0 + b
         if self.learning and self.harmonics:
@@ -546,6 +592,7 @@ __all__ = [
     'LearningDesign',
     'SuppressionFields',
     'block_samples',
+    'check_learning',
     'command_response',
     'learned_harmonics',
     'learning_contraction',

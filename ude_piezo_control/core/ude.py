@@ -93,7 +93,7 @@ from .errors import ParameterError
 from .filters import UDEFilter
 from .params import ParameterSet, param
 from .plant import AMPLIFIER_INPUT_BOUND_V
-from .suppression import HarmonicSuppression, SuppressionFields
+from .suppression import HarmonicSuppression, SuppressionFields, check_learning
 
 PI = math.pi
 #: Range of every rate gain (a, a_m, b_m, k, alpha, alpha_n), rad/s (module notes: Bounds).
@@ -211,7 +211,7 @@ class ControllerParameters(SuppressionFields, DesignModelFields, ParameterSet):
             )
 
         if self.learning:
-            HarmonicSuppression(self, None)  # the learning's block and fit exist
+            check_learning(self)
 
     def suppression(self, reference: Any = None) -> HarmonicSuppression | None:
         """A fresh harmonic suppression for ``reference`` (a function of time; None: no

@@ -8,6 +8,7 @@ from ..analysis.runs import (
     build_reference,
     fundamental_period_s,
     input_limits_v,
+    ramp_period_s,
     reference_frequency_hz,
     run_parameters,
     run_stability_inputs,
@@ -49,6 +50,7 @@ def experiment_run(
                 input_limits_v(cfg),
                 fundamental_period_s(ref),
                 reference_frequency_hz(cfg),
+                ramp_period_s(cfg),
             )
         )
 
