@@ -220,11 +220,31 @@ def _numeric_hint(value: Any) -> str:
     return ''
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the
+    last one silently: a file with two ``harmonic_suppression:`` sections ran the second)."""
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f'the key {key!r} is given twice (line {seen[key] + 1} and line '
+                    f'{key_node.start_mark.line + 1})',
+                    key_node.start_mark,
+                )
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml(path: str | Path) -> dict[str, dict[str, Any]]:
     """Read a ROS parameter file into {component: {field: value}}; every key is checked."""
     p = Path(path)
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yaml.load(p.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
     except OSError as exc:
         raise ConfigError(f'{p}: cannot read: {exc.strerror or exc}') from None
     except yaml.YAMLError as exc:

@@ -175,3 +175,16 @@ def test_retuned_plant_applies_new_sensor_noise():
     plant.retune(p.replace(sensor_noise_std_m=1e-6).model())
     plant.step(1.0)
     assert plant.measurement != plant.position_m
+
+
+def test_a_key_given_twice_in_a_file_is_refused(tmp_path):
+    """PyYAML would keep the second value silently; the loader names both lines."""
+    path = tmp_path / 'twice.yaml'
+    path.write_text(
+        'ude_controller:\n  ros__parameters:\n    harmonic_suppression:\n      learning: false\n'
+        '    harmonic_suppression:\n      learning: true\n'
+    )
+    with pytest.raises(
+        ConfigError, match=r"'harmonic_suppression' is given twice \(line 3 and line 5\)"
+    ):
+        build_config('default', [path])
