@@ -42,8 +42,10 @@ stage applied to the reference a little ahead:
 
 **Learning** (``harmonic_suppression.learning``): iterative learning on the periodic
 reference, in blocks of B samples covering whole periods of f0 = ``internal_model_frequency_hz``
-(B = round(P / (f0 T_s)) for the fewest periods P lasting ``learning_block_s``, at least one;
-the default is one period, the fastest to converge):
+(B = round(P / (f0 T_s)) for the fewest periods P, at least one, lasting ``learning_block_s``
+and 1.5 time constants of the slowest mode of the design model's loop near a learned harmonic,
+:func:`slowest_learned_mode_s`: the update assumes each block's error is the settled response
+to its command; with the tuned designs that is one period, the fastest to converge):
 
 - after each block, the tracking error e_r = r - y is fitted by least squares with the harmonics
   n f0 (n = 1, 2, ...) below Nyquist and a constant, E_n its phasor at the absolute time
@@ -183,11 +185,50 @@ class SuppressionFields:
     )
 
 
+#: A learning block lasts at least this many time constants of the slowest loop mode near a
+#: learned harmonic (module notes).
+BLOCK_TIME_CONSTANTS = 1.5
+
+
 def block_samples(params: Any) -> int:
-    """B: samples of the learning block (the fewest whole periods lasting learning_block_s)."""
+    """B: samples of the learning block, the fewest whole periods lasting learning_block_s and
+    ``BLOCK_TIME_CONSTANTS`` times :func:`slowest_learned_mode_s` (module notes)."""
     per_period = 1.0 / (params.internal_model_frequency_hz * params.sample_period_s)
-    periods = max(1, math.ceil(params.learning_block_s / (per_period * params.sample_period_s)))
+    least_s = max(params.learning_block_s, BLOCK_TIME_CONSTANTS * slowest_learned_mode_s(params))
+    periods = max(1, math.ceil(least_s / (per_period * params.sample_period_s) - 1e-9))
     return max(2, int(round(periods * per_period)))
+
+
+def slowest_learned_mode_s(params: Any) -> float:
+    """The time constant of the slowest mode of the design model's closed loop (mean hysteresis
+    slope) whose frequency lies nearer a learned harmonic than any other harmonic or DC, s;
+    0 when there is none. An unstable mode gives inf (nothing can be learned).
+
+    A block's error is the settled response to that block's command only if such modes have
+    died out within it: the paper's gains leave a mode at 2.99 kHz with a 2.8 ms time constant,
+    and one-period blocks at 1100 Hz (0.91 ms) made the learning diverge while 2 ms ones
+    converged. Modes at DC or near the internal model's harmonics fall on the fit's columns
+    that are not learned.
+    """
+    from .loop import closed_loop
+
+    if not params.learning:
+        return 0.0
+    plant = model_plant(params)
+    low, high = static_gain_range_m_per_v(plant)
+    slope = 0.5 * (low + high) / plant.amplifier_gain
+    z = closed_loop(plant.model(), params, slope).poles()
+    z = z[np.abs(z) > 1e-12]
+    f0, ts = params.internal_model_frequency_hz, params.sample_period_s
+    learned = set(learned_harmonics(params))
+    worst = 0.0
+    for p in z:
+        n = int(round(abs(np.angle(p)) / (2.0 * math.pi * ts) / f0))
+        if n not in learned:
+            continue
+        mag = abs(p)
+        worst = max(worst, math.inf if mag >= 1.0 else -ts / math.log(mag))
+    return worst
 
 
 def learned_harmonics(params: Any) -> tuple[int, ...]:
@@ -592,6 +633,7 @@ __all__ = [
     'LearningDesign',
     'SuppressionFields',
     'block_samples',
+    'slowest_learned_mode_s',
     'check_learning',
     'command_response',
     'learned_harmonics',
