@@ -334,6 +334,21 @@ def test_a_disturbance_five_times_larger_trips_the_guard_and_the_learning_starts
     assert rms[-1] / rms[14] == pytest.approx(5.0, rel=0.1)
 
 
+def test_the_guard_also_trips_at_a_constant_reference():
+    """A setpoint (r constant, its spread 0): the guard compares RMS e_r against the floor-
+    limited spread, so a disturbance five times larger still starts the learning again (it
+    could never fire here while the relative error divided by a zero spread)."""
+    p = paper(reference_path='trajectory')
+    block = block_samples(p)
+    blocks, change = 30, 15 * block + block // 2
+    d, _ = disturbance(p, blocks * block, [2, 5])
+    d[change:] *= 5.0
+    loop = ClosedLoop(design_model_linear_plant(p), p, reference=lambda t: 1e-6 + 0.0 * t)
+    out = signal_buffers(blocks * block, p.sample_period_s)
+    loop.advance(out, disturbance=d)
+    assert loop.suppression.resets == [16 * block]
+
+
 # --- the offline engines ----------------------------------------------------------------------
 
 

@@ -73,7 +73,8 @@ On the nominal plant the error at a harmonic shrinks by about (1 - L) per block.
 Reset and re-learn: the learned command starts at zero, and is set back to zero (and learns
 again) by the controller's reset (a trip, a re-arm), by any change of the controller's
 parameters, and by the guard: a block whose relative error (RMS e_r over the RMS of r about
-its mean) exceeds ``learning_reset_ratio`` times the smallest since the last reset, with an
+its mean, at least ``learning_reset_floor_m``) exceeds ``learning_reset_ratio`` times the
+smallest since the last reset, with an
 RMS e_r above ``learning_reset_floor_m``, means the reference has changed (frequency,
 waveform) or the learning is wrong: it starts again from zero. An amplitude change alone
 scales error and reference together and is learned on from where the learning stands. A
@@ -304,7 +305,8 @@ def command_response(
     Phi)^-1 Gamma_y, the command's response to y); ``plant``: plant parameters, whose linear
     stage, DAC delay and amplifier gain make P(z), with the hysteresis as the mean of its
     smallest and largest incremental slopes (:func:`~ude_piezo_control.design_model.
-    static_gain_range_m_per_v`).
+    static_gain_range_m_per_v`). The frequencies must not be the controller's poles (DC, the
+    internal model's harmonics, where PS = 0): numpy's solve refuses them (LinAlgError).
     """
     pm = plant.model()
     z = np.exp(2j * math.pi * np.asarray(frequencies_hz, dtype=float) * pm.sample_period_s)
@@ -604,9 +606,11 @@ class HarmonicSuppression:
             return
         e = np.asarray(errors, dtype=np.float64)
         rms = float(np.sqrt(np.mean(e * e)))
-        spread = float(np.std(np.asarray(refs, dtype=np.float64)))
-        relative = rms / spread if spread > 0.0 else math.inf
         p = self.params
+        # (the floor keeps a constant reference, spread 0, comparable: a setpoint run's guard
+        # then compares RMS e_r itself)
+        spread = max(float(np.std(np.asarray(refs, dtype=np.float64))), p.learning_reset_floor_m)
+        relative = rms / spread if spread > 0.0 else rms
         if relative > p.learning_reset_ratio * self._best and rms > p.learning_reset_floor_m:
             self._u = np.zeros_like(self._u)
             self._best = math.inf
