@@ -102,7 +102,20 @@ DESIGN_MODEL = {  # core/design_model.py, carried by the UDE and the inverse-PI 
     'resonance_frequency_hz': between(10.0, 1e6),
     'damping_ratio': positive(10.0),
 }
+SUPPRESSION = {  # core/suppression.py, the UDE's harmonic_suppression section
+    'feedforward': Bound('bool'),
+    'feedforward_lookahead_samples': between(0.0, 100.0),
+    'feedforward_difference_samples': Bound('int', 1, 50),
+    'learning': Bound('bool'),
+    'learning_gain': Bound('float', 0.0, 1.0, low_open=True),
+    'learning_cutoff_hz': between(1.0, 1e6),
+    'learning_block_s': between(0.0, 10.0),
+    'learning_delay_samples': Bound('int', 0, 100),
+    'learning_reset_ratio': Bound('float', 1.0, 1e6, low_open=True),
+    'learning_reset_floor_m': between(0.0, 1e-3),
+}
 CONTROLLER = {
+    **SUPPRESSION,
     'sample_period_s': positive(1e-2),
     **DESIGN_MODEL,
     'reference_model_pole_rad_s': RATE,
@@ -415,6 +428,8 @@ def controller_values(draw: Callable[..., Any]) -> dict[str, Any]:
     x = values['reference_model_pole_rad_s'] * ts
     if values['reference_path'] == 'trajectory' and x < 0.5:
         values['reference_path'] = 'model'
+    # Learning needs a harmonic to learn (a cross-field rule, tested in test_suppression_*).
+    values['learning'] = False
     return values
 
 

@@ -59,7 +59,7 @@ def test_compare_json_has_every_controller_and_frequency(capsys):
     assert res['frequencies_hz'] == [100.0, 1100.0]
     pairs = {(r['controller'], r['frequency_hz']) for r in res['rows']}
     assert pairs == {(c, f) for c in study.CONTROLLERS for f in (100.0, 1100.0)}
-    assert len(res['rows']) == 10
+    assert len(res['rows']) == 2 * len(study.CONTROLLERS)
     for r in res['rows']:
         assert set(r) == ROW_KEYS
         kind, _, design = r['controller'].partition(':')
@@ -212,9 +212,9 @@ def test_tuned_yaml_lookup(tmp_path):
         study.tuned_yaml('default', 1100.0).read_text()
     )
     assert study.tuned_yaml('fn-low', 1100.0, [tmp_path]).name == 'tuned_fn-low_1100hz.yaml'
-    d = study.tuned_design(build_config('default'), 700.0, mode='rescale')
+    d = study.tuned_design(build_config('default'), 900.0, mode='rescale')
     assert 'rescaled from' in d.source and 'tuned_default_1100hz' in d.source
-    assert d.ude.internal_model_frequency_hz == 700.0
+    assert d.ude.internal_model_frequency_hz == 900.0
 
 
 def test_designer_paper_is_the_configured_controller():

@@ -67,11 +67,12 @@ def test_a_config_folder_in_the_working_directory_is_not_read(decoy_cwd):
     designer = study.Designer(build_config('default'), tuned_mode='rescale')
     exact = designer.design('ude:tuned', 1100.0)
     assert exact.ude == package_1100 and exact.ude.error_gain_per_s != 1.0e5
-    # No package file at 700 Hz: the package's 1100 Hz design rescaled (nearest in log f),
+    # No package file at 700 Hz: the package's 500 Hz design rescaled (nearest in log f),
     # not the working directory's tuned_default_700hz.yaml.
+    package_500 = study.load_controller(REPO_CONFIG / 'tuned_default_500hz.yaml')
     moved = designer.design('ude:tuned', 700.0)
-    assert moved.source.startswith('rescaled from ') and 'tuned_default_1100hz' in moved.source
-    assert moved.ude == study.rescale_design(package_1100, 700.0)
+    assert moved.source.startswith('rescaled from ') and 'tuned_default_500hz' in moved.source
+    assert moved.ude == study.rescale_design(package_500, 700.0)
 
 
 def test_explicit_dirs_replace_the_package_config(decoy_cwd):
