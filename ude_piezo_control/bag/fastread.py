@@ -118,19 +118,6 @@ def records(handle: BinaryIO, start: int, end: int) -> Iterator[tuple[int, int, 
 
 
 @lru_cache(maxsize=64)
-def _head_dtype(record_size: int) -> np.dtype[Any]:
-    """Opcode and length of a record of ``record_size`` bytes (the rest skipped)."""
-    return np.dtype(
-        {
-            'names': ['op', 'length'],
-            'formats': ['u1', '<u8'],
-            'offsets': [0, 1],
-            'itemsize': record_size,
-        }
-    )
-
-
-@lru_cache(maxsize=64)
 def _message_dtype(payload_size: int) -> np.dtype[Any]:
     """A whole message record with a payload of ``payload_size`` bytes (packed)."""
     fields = [('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4')]
@@ -170,10 +157,9 @@ def _run_periods(data: bytes, pos: int, end: int, lengths: Sequence[int]) -> int
     good = (end - pos) // stride
     column = 0
     for n in lengths:
-        heads = np.ndarray(
-            (good,), _head_dtype(_HEAD.size + n), data, pos + column, strides=(stride,)
-        )
-        bad = (heads['op'] != OP_MESSAGE) | (heads['length'] != n)
+        op = np.ndarray((good,), 'u1', data, pos + column, strides=(stride,))
+        length = np.ndarray((good,), '<u8', data, pos + column + 1, strides=(stride,))
+        bad = (op != OP_MESSAGE) | (length != n)
         if bool(bad.any()):
             good = int(bad.argmax())
         column += _HEAD.size + n
