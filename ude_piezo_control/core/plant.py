@@ -304,7 +304,8 @@ class NoiseSource:
 
     def __init__(self, std: float, seed: int) -> None:
         self.std = std
-        self._rng = np.random.default_rng(seed)
+        self._seed = seed
+        self._rng: np.random.Generator | None = None  # seeded by the first block drawn
         self._block: NDArray[np.float64] = np.zeros(0)
         self._i = 0
 
@@ -313,8 +314,7 @@ class NoiseSource:
         if self.std == 0.0:
             return 0.0
         if self._i >= self._block.size:
-            self._block = self._rng.standard_normal(NOISE_BLOCK) * self.std
-            self._i = 0
+            self._refill()
         x = float(self._block[self._i])
         self._i += 1
         return x
@@ -329,13 +329,20 @@ class NoiseSource:
         i = 0
         while i < n:
             if self._i >= self._block.size:
-                self._block = self._rng.standard_normal(NOISE_BLOCK) * self.std
-                self._i = 0
+                self._refill()
             k = min(n - i, self._block.size - self._i)
             out[i : i + k] = self._block[self._i : self._i + k]
             self._i += k
             i += k
         return out
+
+    def _refill(self) -> None:
+        # The generator is made here, not in __init__: a noise-free loop (the default) never
+        # draws, and seeding one costs ~7 us of every simulate() call.
+        if self._rng is None:
+            self._rng = np.random.default_rng(self._seed)
+        self._block = self._rng.standard_normal(NOISE_BLOCK) * self.std
+        self._i = 0
 
 
 @dataclass
