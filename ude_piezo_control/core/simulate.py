@@ -135,7 +135,8 @@ def run_steps(duration_s: float | None, steps: int | None, sample_period_s: floa
 
 
 def _floats(x: FloatArray | tuple[float, ...] | list[float]) -> tuple[float, ...]:
-    return tuple(float(v) for v in np.ravel(np.asarray(x, dtype=np.float64)))
+    # tolist: the same Python floats as float() of each element, without a generator
+    return tuple(np.ravel(np.asarray(x, dtype=np.float64)).tolist())
 
 
 class ClosedLoop:
@@ -301,11 +302,12 @@ class ClosedLoop:
 
 def available_memory_bytes() -> int | None:
     """Memory available to a new allocation now (Linux ``MemAvailable``), None if unknown."""
-    try:
-        with open('/proc/meminfo', encoding='ascii') as f:
-            info = dict(line.split(':', 1) for line in f)
-        return int(info['MemAvailable'].split()[0]) * 1024
-    except (OSError, KeyError, ValueError):
+    try:  # one search, not a dict of the ~50 lines: simulate() asks on every call
+        with open('/proc/meminfo', 'rb') as f:
+            text = f.read()
+        start = text.index(b'MemAvailable:') + len(b'MemAvailable:')
+        return int(text[start : text.index(b'kB', start)]) * 1024
+    except (OSError, ValueError):
         return None
 
 
