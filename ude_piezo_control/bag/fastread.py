@@ -168,8 +168,9 @@ def _run_periods(data: bytes, pos: int, end: int, lengths: Sequence[int]) -> int
 
 def _gather(data: NDArray[np.uint8], offsets: NDArray[np.int64], width: int) -> NDArray[np.uint8]:
     """``width`` bytes at each of ``offsets``, shape (n, width): whole rows of a sliding-window
-    view taken by index (a copy per row, no index per byte: 10-40x faster at any width)."""
-    return np.lib.stride_tricks.sliding_window_view(data, width)[offsets]
+    view taken by index (a copy per row, no index per byte: 10-40x faster at any width; made
+    here, not by numpy's sliding_window_view, whose checks cost 17 us a call)."""
+    return np.ndarray((data.size - width + 1, width), np.uint8, data, 0, (1, 1))[offsets]
 
 
 def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, Any]]:
