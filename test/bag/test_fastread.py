@@ -500,6 +500,28 @@ def test_damaged_records_without_crc(
         compare(mcap, refuse=refuse, keep_payloads=keep)
 
 
+def test_damage_in_the_first_column_of_a_longer_run(tmp_path: Path) -> None:
+    """A run of two interleaved record sizes whose first column breaks while the second still
+    matches further on: the run ends at the first break of any column, so the unknown record
+    there is skipped, as mcap skips it, not read as a message (and the statistics, which count
+    it, refuse the file for both readers)."""
+    with BagWriter(tmp_path / 'p') as w:
+        w.add_topic('/a', 'std_msgs/msg/Float64')
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        for k in range(2000):
+            w.write('/a', float64_cdr(float(k)), 1000 * k)
+            w.write('/clock', clock_cdr(1000 * k) + b'\0\0\0\0', 1000 * k)  # 16 bytes
+        for k in range(2000, 2100):  # /a alone: the second column breaks here, much later
+            w.write('/a', float64_cdr(float(k)), 1000 * k)
+
+    def edit(data: bytearray, first: int) -> None:
+        data[first + (43 + 47) * 500] = 0x99  # the 501st /a record: unknown, same length
+
+    mcap = tmp_path / 'p' / 'p_0.mcap'
+    patch_chunk(mcap, edit, zero_crc=True)
+    assert isinstance(compare(mcap), BagError)
+
+
 def test_chunk_index_pointing_elsewhere(tmp_path: Path) -> None:
     """read_bag walks the records, not the summary's chunk indexes: a damaged index (mcap's
     reader fails on it) loses nothing, and the statistics still vouch for the counts."""
