@@ -82,7 +82,7 @@ def controller_type_and_design(name: str) -> tuple[str, str]:
 LABELS = {
     'ude:paper': 'UDE, paper gains (eq. 33)',
     'ude:tuned': 'UDE, tuned',
-    'ude:suppressed': 'UDE, tuned + harmonic suppression',
+    'ude:suppressed': 'UDE, tuned + suppression',
     'ude:conventional': 'UDE, first-order G_f',
     'pid': 'PID (Ziegler-Nichols)',
     'inverse-pi+pi': 'inverse-PI FF + PI',
