@@ -70,3 +70,40 @@ def test_the_suppression_is_what_makes_the_difference():
     )
     alone = simulate_run(build_config('default', ['config/tuned_default_1100hz.yaml']), 0.5)
     assert off['rms_ref_error_m'] == alone['rms_ref_error_m']
+
+
+def test_a_changed_waveform_resets_the_learning_and_it_learns_again():
+    """The reference turns from the 1100 Hz sine into a triangle of the same period halfway
+    (the controller is not told): the guard sees the error jump against the reference's
+    spread, forgets what it learned for the sine and learns the triangle, to where a run of
+    that triangle from the start gets (13 nm RMS: an 1100 Hz triangle's corners hold
+    harmonics far beyond the learning's 15 kHz)."""
+    import numpy as np
+
+    from ude_piezo_control.core.reference import Triangle
+    from ude_piezo_control.core.simulate import ClosedLoop, signal_buffers
+
+    cfg = build_config('default', ['config/suppressed_default_1100hz.yaml'])
+    sine = cfg.reference.build()
+    tri = Triangle(1100.0, 1.0e-6, 0.0)  # 0 .. 2 um, as the sine
+    switch_s = 0.25
+
+    def reference(t):
+        return np.where(t < switch_s, sine(t), tri(t))
+
+    loop = ClosedLoop(cfg.plant, cfg.controller, reference)
+    steps = 60000
+    out = signal_buffers(steps, cfg.plant.sample_period_s)
+    loop.advance(out)
+    sup = loop.suppression
+    switch = int(switch_s / cfg.plant.sample_period_s)
+    assert len(sup.resets) >= 1 and all(switch <= k <= switch + 3 * sup.block for k in sup.resets)
+    e = out.reference_m - out.measurement_m
+    before = np.sqrt(np.mean(e[switch - 5000 : switch - 1000] ** 2))
+    after = np.sqrt(np.mean(e[-5000:] ** 2))
+    assert before < 1.0e-9  # the sine was learned
+    fresh = ClosedLoop(cfg.plant, cfg.controller, tri)
+    out2 = signal_buffers(steps - switch, cfg.plant.sample_period_s)
+    fresh.advance(out2)
+    e2 = out2.reference_m - out2.measurement_m
+    assert after <= 1.1 * np.sqrt(np.mean(e2[-5000:] ** 2))
