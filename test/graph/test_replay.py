@@ -241,6 +241,10 @@ class Outside:
         return True
 
     def close(self):
+        # The executor first: a node still added to an EventsExecutor keeps its DDS endpoints
+        # after destroy_node (found alive minutes later: this node's best-effort /reference
+        # publisher met test_loopback's graph in the same domain).
+        self.executor.shutdown()
         self.node.destroy_node()
         self.context.try_shutdown()
 
