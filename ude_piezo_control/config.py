@@ -226,9 +226,15 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
     def construct_mapping(self, node: Any, deep: bool = False) -> Any:
         seen: dict[Any, Any] = {}
-        for key_node, _ in node.value:
+        for key_node, _ in getattr(node, 'value', ()):
+            if key_node.tag == 'tag:yaml.org,2002:merge':
+                continue  # a merge key (<<: *anchor): its keys may be overridden here
             key = self.construct_object(key_node, deep=deep)
-            if key in seen:
+            try:
+                again = key in seen
+            except TypeError:  # unhashable: the loader itself reports it
+                continue
+            if again:
                 raise yaml.constructor.ConstructorError(
                     None,
                     None,

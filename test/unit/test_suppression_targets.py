@@ -107,3 +107,82 @@ def test_a_changed_waveform_resets_the_learning_and_it_learns_again():
     fresh.advance(out2)
     e2 = out2.reference_m - out2.measurement_m
     assert after <= 1.1 * np.sqrt(np.mean(e2[-5000:] ** 2))
+
+
+def _supervised_run(cfg, steps, trip_at, rearm_at, r_of_k, definition=None):
+    """The node's per-sample path without ROS: Supervisor + the controller's stepper + the
+    plant stepper, the suppression asked and told as the node does."""
+    from ude_piezo_control.core.controllers import make_stepper
+    from ude_piezo_control.core.plant import Plant
+    from ude_piezo_control.core.safety import ControllerSafety
+    from ude_piezo_control.core.supervision import Supervisor
+    from ude_piezo_control.core.ude import ControllerWatchdog, DivergenceMonitor
+
+    ts = cfg.plant.sample_period_s
+    watchdog = ControllerWatchdog()
+    sup = cfg.controller.suppression(cfg.reference.build())
+    s = Supervisor(
+        make_stepper(cfg.controller),
+        DivergenceMonitor(watchdog, ts),
+        ControllerSafety(),
+        ts,
+        watchdog.rearm_ramp_s,
+        suppression=sup,
+    )
+    plant = Plant(cfg.plant.model())
+    trips, u_all, e_all = [], [], []
+    for k in range(steps):
+        if k == trip_at:
+            s.trip('a test trip')
+        if k == rearm_at:
+            s.rearm()
+        r, y = r_of_k(k), plant.measurement
+        if definition is not None and sup.feedforward_on and definition(k) != r:
+            sup.drop_reference(k)  # as the node does when r_k leaves its definition
+        u, _, reason = s.step(r, y, True, k)
+        if reason is not None:
+            trips.append((k, reason))
+        u_all.append(u)
+        e_all.append(r - y)
+        plant.step(u)
+    return trips, sup, e_all
+
+
+def test_a_rearm_with_the_suppression_on_does_not_trip_again():
+    """Trip, then re-arm: the feedforward stays off (it would drive the stage to the reference
+    past the ramp, its operators from rest; the UDE keeps its own model feedforward), the
+    ramp is not learned from, and the learning starts again after it (helper-20's review: the
+    re-armed loop tripped again 45 samples later)."""
+    import numpy as np
+
+    cfg = build_config('default', ['config/suppressed_default_1100hz.yaml'])
+    ref = cfg.reference.build()
+    r_all = np.asarray(ref(np.arange(40000) * cfg.plant.sample_period_s)).tolist()
+    trips, sup, e = _supervised_run(cfg, 40000, 15000, 16000, lambda k: r_all[k])
+    assert trips == []
+    assert sup.reference is None and sup.updates > 0  # feedforward off, learning again
+    assert np.sqrt(np.mean(np.square(e[-5000:]))) < 5e-9
+
+
+def test_a_reference_that_leaves_the_definition_fades_the_feedforward_out_without_a_trip():
+    """The reference generator's amplitude changes x1.5 at a mean crossing; the controller's
+    definition does not (the node's case of a foreign or changed reference): the feedforward
+    and its subtraction fade out over 5 ms instead of stepping (helper-20's review: a 0.51 V
+    step tripped the 0.1 V slew watchdog at once), and the loop goes on with the learning."""
+    import numpy as np
+
+    cfg = build_config('default', ['config/suppressed_default_1100hz.yaml'])
+    ts = cfg.plant.sample_period_s
+    t = np.arange(40000) * ts
+    ref = cfg.reference.build()
+    d = np.asarray(ref(t))
+    change = int(round(0.20025 / ts))  # a mean crossing of the 1100 Hz sine (1 um offset)
+    r = d.copy()
+    r[change:] = 1e-6 + 1.5 * (d[change:] - 1e-6)
+    r_l, d_l = r.tolist(), d.tolist()
+    trips, sup, e = _supervised_run(
+        cfg, 40000, -1, -1, lambda k: r_l[k], definition=lambda k: d_l[k]
+    )
+    assert trips == []
+    assert sup.reference is None  # faded out and off
+    assert np.max(np.abs(e[change:])) < 1e-6

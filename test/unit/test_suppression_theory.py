@@ -212,7 +212,7 @@ def test_feedforward_on_subtracts_the_model_feedforward_sample_by_sample():
     du, ym, sat = np.empty(n), np.empty(n), True
     for i in range(n):
         u_off = c_off.update(r[i], r[i])
-        u_on = c_on.update(r[i], r[i])
+        u_on = c_on.update(r[i], r[i], 0.0, True)  # the model term on (the feedforward acts)
         sat = sat and u_off == c_off.unsaturated_command and u_on == c_on.unsaturated_command
         du[i] = c_on.unsaturated_command - c_off.unsaturated_command
         ym[i] = c_on.reference_model

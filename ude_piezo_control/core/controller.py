@@ -266,8 +266,10 @@ class LinearController:
             float(z.voltage_max_v),
             *(float(x) for x in z.feedforward_model),
         )
-        # With a model term the feedforward branch runs every sample (f_k = 0 included).
-        self._always_ff = any(x != 0.0 for x in z.feedforward_model)
+        # The model term acts only while the caller's feedforward replaces it (``update``'s
+        # ``model``); the same coefficients without it otherwise.
+        self._has_model = any(x != 0.0 for x in z.feedforward_model)
+        self._plain = self._coefficients[:-2] + (0.0, 0.0)
         self._estimate = tuple(float(h) for h in z.estimate)
         # Load (or compile) the compiled step now, not at the first sample of a live loop;
         # pure functions: nothing of the state changes.
@@ -353,10 +355,26 @@ class LinearController:
                 )
         return 'the controller states do not sum to a finite value'
 
+    def _scaled(self, model: float) -> tuple[Any, ...]:
+        if model == 1.0:
+            return self._coefficients
+        if model == 0.0:
+            return self._plain
+        c = self._coefficients
+        return c[:-2] + (model * float(c[-2]), model * float(c[-1]))  # type: ignore[arg-type]
+
     def update(
-        self, reference_m: float, measurement_m: float, feedforward_v: float = 0.0
+        self,
+        reference_m: float,
+        measurement_m: float,
+        feedforward_v: float = 0.0,
+        model: float = 0.0,
     ) -> float:
         """One sample: read r_k, y_k (and f_k), return u_k (volts); the module's equations.
+
+        ``model``: how much of the realisation's model term c_ym y_m + c_rt rt is added with
+        f_k this sample (1 or True: f_k takes the place of the design's model feedforward; 0 or
+        False: f_k alone; in between while a feedforward fades out).
 
         The sample is :func:`~ude_piezo_control.core.kernel.controller_step` and
         :func:`~ude_piezo_control.core.kernel.estimate`, the compiled loop's own functions.
@@ -370,8 +388,8 @@ class LinearController:
             r,
             y,
             float(feedforward_v),
-            self._always_ff or feedforward_v != 0.0,
-            self._coefficients,
+            (model != 0.0 and self._has_model) or feedforward_v != 0.0,
+            self._scaled(float(model)),
         )
         dhat = self._estimate_fn(ym, rt, e, y, u, self._estimate)
         self._ym = ym

@@ -6,6 +6,10 @@ saturation or quantisation. Closed-loop state, in this order: plant x (n), DAC q
 controller x_c (m), reference path (y_m,k-1, r_k-1, rt_k-1) (3). Inputs: the reference r and
 an additive disturbance at the input of the linear stage; output: the position y.
 
+A feedforward's model term (``LinearRealisation.feedforward_model``) is not part of it: the
+poles and the disturbance column are those of any design, the r -> y column is that of the
+design without its feedforward.
+
 Here in the core because the harmonic suppression's learning reads the loop's modes
 (:mod:`~ude_piezo_control.core.suppression`); :mod:`ude_piezo_control.analysis.linear`, which
 builds the stability analyses on it, re-exports both names.

@@ -170,6 +170,11 @@ class ClosedLoop:
         #: The UDE's harmonic suppression (:mod:`~ude_piezo_control.core.suppression`): its
         #: blocks are run and learned from here (None: off).
         self.suppression = None if cd is None else cd.params.suppression(reference)
+        #: The realisation's model-feedforward term acts: only while the suppression's
+        #: feedforward takes its place (a bare realisation carrying it runs without it).
+        self.model_feedforward = (
+            self.suppression is not None and self.suppression.reference is not None
+        )
         self.plant_model = pm
         self.realisation = z
         #: The UDE design (None for other controllers).
@@ -219,6 +224,8 @@ class ClosedLoop:
             z.voltage_max_v,
             *z.feedforward_model,
         )
+        if not self.model_feedforward:  # the feedforward that would replace it is not there
+            controller_coefficients = controller_coefficients[:-2] + (0.0, 0.0)
         self._params = (
             plant_params,
             _floats(pm.c),
@@ -444,7 +451,7 @@ def _run_python(
         y = plant.measurement
         if full:
             yt_o[s] = plant.position_m
-        u = ctrl.update(float(r[s]), y, float(ff[s]) if ff.size else 0.0)
+        u = ctrl.update(float(r[s]), y, float(ff[s]) if ff.size else 0.0, loop.model_feedforward)
         y_o[s] = y
         u_o[s] = u
         ym_o[s] = ctrl.reference_model

@@ -142,15 +142,19 @@ class Supervisor:
         if self.tripped is not None:
             self.held = self.safety.safe_voltage_v
             return self.held, 'safe', None
-        if self._ramp_n:
+        ramping = self._ramp_n > 0
+        if ramping:
             r = self._ramped(r)
         if not y_valid:
             return self.held, 'held', None
         self.last_y = y
         c = self.controller
         if self.suppression is not None:
-            u = c.update(r, y, self.suppression.value(k))
-            self.suppression.observe(k, r, y)
+            sup = self.suppression
+            f = sup.value(k)
+            u = c.update(r, y, f, sup.model_scale(k))
+            if not ramping:  # a re-arm ramp is not the periodic reference: not learned from
+                sup.observe(k, r, y)
         elif self.feedforward is None:
             u = c.update(r, y)
         else:
@@ -193,6 +197,11 @@ class Supervisor:
         y0 = self.last_y
         self.controller.reset(y0)
         self._reset_feedforward()
+        if self.suppression is not None:
+            # from the measurement, not the reference: the feedforward would drive the stage
+            # to the reference past the ramp (and its operators start from rest), so it stays
+            # off; the learning starts again after the ramp
+            self.suppression.drop_reference()
         self.divergence.reset()
         self._ramp_n = round(self.rearm_ramp_s / self.sample_period_s)
         self._ramp_i, self._ramp_from = 0, y0

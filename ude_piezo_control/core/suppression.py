@@ -37,8 +37,10 @@ stage applied to the reference a little ahead:
   Its estimator never sees f_k as a known input: what the model gets wrong is a disturbance
   the UDE absorbs.
 - It needs r ahead of time: offline the run's reference; over ROS the controller node's
-  ``reference_ahead.*`` definition (lockstep). Without one (wall-clock mode, a foreign
-  reference) the feedforward is off and only the learning acts.
+  ``reference_ahead.*`` definition (lockstep). Without one (wall-clock mode, a node started
+  without the definition, a re-arm, a reference that left the definition) the feedforward is
+  off *and so is the subtraction* (the UDE keeps its own model feedforward) and only the
+  learning acts.
 
 **Learning** (``harmonic_suppression.learning``): iterative learning on the periodic
 reference, in blocks of B samples covering whole periods of f0 = ``internal_model_frequency_hz``
@@ -62,12 +64,13 @@ learned harmonic, on the true plant's response PS*_n (:func:`learning_contractio
 
     |Q_n (1 - L_n PS*_n / PS_n)| < 1.
 
-The learning is designed robust (:func:`learning_design`): per harmonic, the gain L_n (L, L/2
-or L/4, turned by up to 80 degrees) that contracts best on all nine plants of the tuner's
-robustness set around the design model (damping x 1/3, 1, 4/3; resonance x 0.8, 1, 1.2), and
-where even that does not reach ``CONTRACTION_MAX`` (near the resonance, where the set's
-phases spread over almost 180 degrees) a lower Q_n: the learning there converges to a
-partial correction instead of diverging. ``ude-piezo design`` reports the worst contraction.
+The learning is designed robust (:func:`learning_design`): per harmonic, a gain L_n (L down to
+L/16, turned by up to 80 degrees) and Q_n that contract on all nine plants of the tuner's
+robustness set around the design model (damping x 1/3, 1, 4/3; resonance x 0.8, 1, 1.2), Q_n
+lowered where even the best gain does not reach ``CONTRACTION_MAX`` (near the resonance, where
+the set's phases spread over almost 180 degrees: a partial correction instead of divergence),
+the candidate leaving the least error at the design model's fixed point chosen.
+``ude-piezo design`` reports the worst contraction.
 On the nominal plant the error at a harmonic shrinks by about (1 - L) per block.
 
 Reset and re-learn: the learned command starts at zero, and is set back to zero (and learns
@@ -195,9 +198,33 @@ def block_samples(params: Any) -> int:
     """B: samples of the learning block, the fewest whole periods lasting learning_block_s and
     ``BLOCK_TIME_CONSTANTS`` times :func:`slowest_learned_mode_s` (module notes)."""
     per_period = 1.0 / (params.internal_model_frequency_hz * params.sample_period_s)
-    least_s = max(params.learning_block_s, BLOCK_TIME_CONSTANTS * slowest_learned_mode_s(params))
+    slowest = slowest_learned_mode_s(params)
+    if not math.isfinite(slowest):
+        raise ParameterError(
+            SECTION + '.learning',
+            True,
+            "the design model's closed loop (the controller on the design model's stage) is "
+            'unstable near a learned harmonic: there is nothing a learning could converge to',
+        )
+    least_s = max(params.learning_block_s, BLOCK_TIME_CONSTANTS * slowest)
     periods = max(1, math.ceil(least_s / (per_period * params.sample_period_s) - 1e-9))
-    return max(2, int(round(periods * per_period)))
+    block = max(2, int(round(periods * per_period)))
+    if block > MAX_BLOCK_SAMPLES:
+        raise ParameterError(
+            SECTION + '.learning_block_s',
+            params.learning_block_s,
+            f'a learning block of {block} samples (> {MAX_BLOCK_SAMPLES}) would hold a fit of '
+            f'{block} x up to {2 * MAX_FIT_HARMONICS + 1} values; learn over shorter blocks or '
+            'a higher reference frequency',
+        )
+    return block
+
+
+#: A feedforward whose reference left the definition fades out over this time, s.
+FADE_S = 0.005
+
+#: Longest learning block, samples (its fit matrices are block x up to 401 floats: 32 MB).
+MAX_BLOCK_SAMPLES = 10000
 
 
 def slowest_learned_mode_s(params: Any) -> float:
@@ -464,6 +491,8 @@ class HarmonicSuppression:
         self._w0_ts = w0 * self.sample_period_s
         if self.learning:
             self._setup_learning(params)
+        self._fade_from: int | None = None
+        self._fade_samples = max(1, int(round(FADE_S / self.sample_period_s)))
         #: Blocks learned from, resets by the guard (with the sample index), blocks skipped.
         self.updates = 0
         self.resets: list[int] = []
@@ -524,13 +553,38 @@ class HarmonicSuppression:
         self._position = 0
         self._ff_next = -1
 
-    def drop_reference(self) -> None:
-        """The reference is no longer the definition's: the feedforward part is off from now."""
-        if self.reference is not None:
-            self.reference = None
-            k = self._k0
-            if k >= 0:
-                self._start(k, keep=self._position)
+    @property
+    def feedforward_on(self) -> bool:
+        """The feedforward acts and is not fading out."""
+        return self.reference is not None and self._fade_from is None
+
+    def drop_reference(self, k: int | None = None) -> None:
+        """The reference is no longer the definition's: the feedforward goes, and with it the
+        subtraction of the UDE's model feedforward (:meth:`model_scale`). ``k``: faded out
+        linearly over ``FADE_S`` from sample k (a step of the two would trip a slew watchdog:
+        0.5 V at 1100 Hz); None: at once (a re-arm, whose controller restarts from zero)."""
+        if self.reference is None:
+            return
+        if k is not None:
+            if self._fade_from is None:
+                self._fade_from = int(k)
+            return
+        self._end_feedforward()
+
+    def _end_feedforward(self) -> None:
+        self.reference = None
+        self._fade_from = None
+        if self._k0 >= 0:
+            self._start(self._k0, keep=self._position)
+
+    def model_scale(self, k: int) -> float:
+        """How much of the realisation's model-feedforward term acts at sample k: 1 while the
+        feedforward replaces it, 0 without it, in between while it fades out."""
+        if self.reference is None:
+            return 0.0
+        if self._fade_from is None:
+            return 1.0
+        return max(0.0, 1.0 - (k - self._fade_from) / self._fade_samples)
 
     # --- the block's command ---------------------------------------------------------------
 
@@ -545,11 +599,19 @@ class HarmonicSuppression:
         k0 = k - (k % self.block)
         if k0 != self._k0:
             self._start(k0)
-        return self._values[k - k0]
+        if self._fade_from is None:
+            return self._values[k - k0]
+        alpha = self.model_scale(k)
+        if alpha <= 0.0:
+            self._position = k - k0
+            self._end_feedforward()
+            return self._values[k - k0]
+        return self._values[k - k0] - (1.0 - alpha) * self._ff_values[k - k0]
 
     def _start(self, k0: int, keep: int = 0) -> None:
         b = self.block
         f = np.zeros(b)
+        ff = f
         if self.reference is not None:
             if self._ff_next != k0:
                 self._inverse.reset()  # not the block after the last: restart from rest
@@ -560,7 +622,7 @@ class HarmonicSuppression:
             r0, up, down = x[m:-m], x[2 * m :], x[: -2 * m]
             h_d = r0 + self._d1 * ((up - down) / (2.0 * h))
             h_d = h_d + self._d2 * ((up - 2.0 * r0 + down) / (h * h))
-            f = self._inverse.run(h_d) / self._gain
+            f = ff = self._inverse.run(h_d) / self._gain
             self._ff_next = k0 + b
         if self.learning and self.harmonics:
             rot = self._u * np.exp(1j * self._n * (self._w0_ts * k0))
@@ -571,6 +633,7 @@ class HarmonicSuppression:
         self._k0 = k0
         self._values_arr = f
         self._values = f.tolist()
+        self._ff_values = ff.tolist()  # the feedforward's part, for a fade
         self._position = 0
 
     # --- learning --------------------------------------------------------------------------

@@ -105,6 +105,7 @@ from ..core.pid import PIDParameters
 from ..core.reference import ReferenceParameters, SignalSamples
 from ..core.safety import ControllerSafety
 from ..core.supervision import InputGuard, SamplePairer, Supervisor
+from ..core.suppression import FADE_S
 from ..core.ude import ControllerParameters, ControllerWatchdog, DivergenceMonitor
 from ..diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
 from ..topics import diagnostics_mode
@@ -656,14 +657,15 @@ class ControllerNode(Node):
     def _check_suppression_reference(self, r: float) -> None:
         # The suppression's feedforward holds while r_k is the definition's (module notes).
         ahead, k, sup = self.ahead, self.samples, self.suppression
-        if ahead is None or sup.reference is None or ahead.value_at(k) == r:
+        if ahead is None or not sup.feedforward_on or ahead.value_at(k) == r:
             return
         self.ahead_misses += 1
-        sup.drop_reference()
+        sup.drop_reference(k)
         self.fault_reporter.report(
             f'reference at sample {k} is {r!r} m, its definition ({AHEAD_PREFIX}*) gives '
-            f"{ahead.value_at(k)!r} m: the harmonic suppression's feedforward is off from "
-            'here (its learning goes on)'
+            f"{ahead.value_at(k)!r} m: the harmonic suppression's feedforward fades out over "
+            f"{FADE_S * 1e3:g} ms from here, the UDE's own model feedforward back in (the "
+            'learning goes on)'
         )
 
     def _feedforward_input(self, r: float) -> float:

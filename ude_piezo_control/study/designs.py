@@ -382,7 +382,9 @@ class Designer:
 def suppressed(tuned: ControllerParameters, configured: Any) -> ControllerParameters:
     """``tuned``'s gains with both parts of the harmonic suppression on, the design model and
     the suppression's settings taken from ``configured`` (a UDE's parameters; other types
-    give the defaults)."""
+    give the defaults). The design model includes the UDE's own a and b: a configured
+    ``design_model.first_order_*`` changes the row's loop gains too (the shipped tuned files
+    keep the defaults, the paper's a and b)."""
     from ..core.design_model import DesignModelFields
     from ..core.suppression import SuppressionFields
 
