@@ -96,7 +96,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .design_model import static_gain_range_m_per_v
+from .design_model import check_design_model, static_gain_range_m_per_v
 from .errors import ParameterError
 from .params import param
 
@@ -442,18 +442,22 @@ def learning_design(params: Any) -> LearningDesign:
     )
 
 
-def learning_contraction(params: Any, plants: Sequence[Any]) -> tuple[float, float, int]:
+def learning_contraction(
+    params: Any, plants: Sequence[Any], design: LearningDesign | None = None
+) -> tuple[float, float, int]:
     """(worst |Q_n (1 - L_n PS*_n / PS_n)| over ``plants`` and the learned harmonics, the
     frequency in Hz and the index of the plant where it occurs); < 1: the learning converges
-    on every one of them (module notes)."""
-    design = learning_design(params)
+    on every one of them (module notes). ``design``: :func:`learning_design` of ``params``,
+    when the caller has it already."""
+    design = learning_design(params) if design is None else design
     if not design.harmonics:
         return 0.0, 0.0, 0
     f = np.asarray(design.harmonics, dtype=float) * params.internal_model_frequency_hz
-    model = command_response(params, model_plant(params), f)
+    cy = controller_response(params, np.exp(2j * math.pi * f * params.sample_period_s))
+    model = command_response(params, model_plant(params), f, cy)
     worst = (-1.0, 0.0, 0)
     for j, plant in enumerate(plants):
-        rho = command_response(params, plant, f) / model
+        rho = command_response(params, plant, f, cy) / model
         c = np.abs(design.q * (1.0 - design.steps * model * rho))
         i = int(np.argmax(c))
         if c[i] > worst[0]:
@@ -479,7 +483,7 @@ class HarmonicSuppression:
         self.reference = reference if params.feedforward else None
         self.lookahead_samples = float(params.feedforward_lookahead_samples)
         self._spacing = int(params.feedforward_difference_samples)
-        self._inverse = InversePrandtlIshlinskii(InversePIModel.of(_hysteresis(params)))
+        self._inverse = InversePrandtlIshlinskii(InversePIModel.of(check_design_model(params)))
         self._gain = float(params.amplifier_gain)
         wn = 2.0 * math.pi * params.resonance_frequency_hz
         self._d1 = 2.0 * params.damping_ratio / wn
@@ -686,12 +690,6 @@ class HarmonicSuppression:
         )
         self._u = self._q * (self._u + self._step * phasor)
         self.updates += 1
-
-
-def _hysteresis(params: Any) -> Any:
-    from .design_model import check_design_model
-
-    return check_design_model(params)
 
 
 __all__ = [

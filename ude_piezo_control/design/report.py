@@ -424,10 +424,10 @@ def _suppression_report(ctrl: Any, plant: Any, warn: list[str]) -> dict[str, Any
     if not ctrl.learning:
         return out
     d = learning_design(ctrl)
-    on_plant = learning_contraction(ctrl, [plant])
+    on_plant = learning_contraction(ctrl, [plant], d)
     presets = {}
     for name in ('default', 'low-damping', 'fn-low', 'fn-high'):
-        presets[name] = learning_contraction(ctrl, [preset(name)])[0]
+        presets[name] = learning_contraction(ctrl, [preset(name)], d)[0]
     out.update(
         block_samples=block_samples(ctrl),
         harmonics=list(d.harmonics),
