@@ -11,10 +11,8 @@ reference, and r_k itself (the causal path) once the client sends something else
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
-import pytest
+from ros_client import PlainClient, cli
 from scipy.optimize import brentq
 
 KP, TI, TT = 5.0e4, 2.0e-4, 1.0e-4
@@ -47,22 +45,8 @@ def textbook_command(x: np.ndarray, r: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.fixture
-def context(domain_id):
-    import rclpy
-    from rclpy.context import Context
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    yield ctx
-    ctx.try_shutdown()
-
-
 def test_the_node_feeds_the_reference_ahead_forward_and_falls_back_to_r_k(context):
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64
 
     from ude_piezo_control.nodes import controller_node
 
@@ -83,30 +67,10 @@ def test_the_node_feeds_the_reference_ahead_forward_and_falls_back_to_r_k(contex
     ctrl = controller_node.make_node(
         context=context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()]
     )
-    client = __import__('rclpy').create_node('ipi_client', context=context)
-    executor = SingleThreadedExecutor(context=context)
+    client = PlainClient(context, ctrl, 'ipi_client')
     try:
         assert ctrl.describe_parameter('lookahead_samples').read_only
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=100,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        pub_r = client.create_publisher(Float64, 'reference', qos)
-        pub_y = client.create_publisher(Float64, 'displacement', qos)
-        got: list[float] = []
-        client.create_subscription(Float64, 'voltage', lambda m: got.append(m.data), qos)
-        executor.add_node(ctrl)
-        executor.add_node(client)
-        deadline = time.monotonic() + 20.0
-        while (
-            pub_r.get_subscription_count() < 1
-            or pub_y.get_subscription_count() < 1
-            or ctrl.pub_u.subscription_count() < 1
-        ):
-            executor.spin_once(timeout_sec=0.05)
-            assert time.monotonic() < deadline, 'the client and the node did not match'
+        client.match()
         steps = 300
         # The definition: the node's default sine (offset 1 um, A 1 um, phase -pi/2) at F_HZ,
         # as the reference generator evaluates it (t_k = k T_s).
@@ -116,12 +80,7 @@ def test_the_node_feeds_the_reference_ahead_forward_and_falls_back_to_r_k(contex
         sent = definition[:steps].copy()
         sent[FOREIGN_FROM:] += 1e-9
         y = 0.8 * sent
-        for k in range(steps):
-            pub_r.publish(Float64(data=float(sent[k])))
-            pub_y.publish(Float64(data=float(y[k])))
-            while len(got) <= k:
-                executor.spin_once(timeout_sec=0.05)
-                assert time.monotonic() < deadline, f'no command for sample {k}'
+        got = [client.command(sent[k], y[k]) for k in range(steps)]
         x = np.where(np.arange(steps) < FOREIGN_FROM, definition[1:], sent)
         assert np.all(np.diff(x) > 0)  # a rising input: the inverse is phi^-1 throughout
         want = textbook_command(x, sent, y)
@@ -133,24 +92,7 @@ def test_the_node_feeds_the_reference_ahead_forward_and_falls_back_to_r_k(contex
         reports = [f for f in ctrl.faults if 'definition' in f]
         assert len(reports) == 1 and f'sample {FOREIGN_FROM}' in reports[0]
     finally:
-        executor.shutdown()
-        client.destroy_node()
-        ctrl.destroy_node()
-
-
-def _cli(*args, domain_id):
-    import json
-    import os
-    import shutil
-    import subprocess
-    import sys
-
-    exe = shutil.which('ude-piezo')
-    cmd = [exe] if exe else [sys.executable, '-m', 'ude_piezo_control.cli']
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    run = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=120, env=env)
-    assert run.returncode == 0, run.stderr
-    return json.loads(run.stdout), run.stderr
+        client.close()
 
 
 def test_experiment_with_inverse_pi_equals_simulate(tmp_path, domain_id):
@@ -161,17 +103,17 @@ def test_experiment_with_inverse_pi_equals_simulate(tmp_path, domain_id):
     """
     extra: list[str] = []
     args = ['--controller', 'inverse-pi+pi', '--duration', '0.05', '--json']
-    live, err = _cli(
+    live, err = cli(
         'experiment', *args, '--bag', str(tmp_path / 'bag'), *extra, domain_id=domain_id
     )
-    offline, _ = _cli('simulate', *args, domain_id=domain_id)
+    offline, _ = cli('simulate', *args, domain_id=domain_id)
     keys = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'rma', 'stable', 'steps')
     assert {k: live[k] for k in keys} == {k: offline[k] for k in keys}
     assert live['controller_type'] == 'inverse-pi+pi'
     assert 'definition' not in err  # the graph's reference is the definition: no fallback
     # The feedforward is there: the PI alone (pid type, same Ziegler-Nichols feedback family)
     # tracks 1100 Hz far worse.
-    pid, _ = _cli(
+    pid, _ = cli(
         'simulate', '--controller', 'pid', '--duration', '0.05', '--json', domain_id=domain_id
     )
     assert live['rms_error_m'] < 0.5 * pid['rms_error_m']

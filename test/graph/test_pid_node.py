@@ -10,10 +10,10 @@ package's realisation; parameters of the wrong type are refused, the type is rea
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
+from ros_client import PlainClient, cli
 
 KP, TI, TD, N, TT = 2.0e5, 1.2e-4, 3.0e-5, 10.0, 6.0e-5
 TS = 1.0e-5
@@ -37,17 +37,6 @@ def textbook_pid(r: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.fixture
-def context(domain_id):
-    import rclpy
-    from rclpy.context import Context
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    yield ctx
-    ctx.try_shutdown()
-
-
 def _pid_overrides(**extra):
     from rclpy.parameter import Parameter
 
@@ -66,10 +55,6 @@ def _pid_overrides(**extra):
 
 
 def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64
-
     from ude_piezo_control.nodes import controller_node
 
     # The arithmetic under test, not the watchdog: the synthetic measurement (noise, a burst)
@@ -77,31 +62,11 @@ def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
     ctrl = controller_node.make_node(
         context=context, parameter_overrides=_pid_overrides(command_slew_bound_v=0.0)
     )
-    client = __import__('rclpy').create_node('pid_client', context=context)
-    executor = SingleThreadedExecutor(context=context)
+    client = PlainClient(context, ctrl, 'pid_client')
     try:
         assert type(ctrl.params).__name__ == 'PIDParameters'
         assert ctrl.describe_parameter('controller_type').read_only
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=100,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        pub_r = client.create_publisher(Float64, 'reference', qos)
-        pub_y = client.create_publisher(Float64, 'displacement', qos)
-        got: list[float] = []
-        client.create_subscription(Float64, 'voltage', lambda m: got.append(m.data), qos)
-        executor.add_node(ctrl)
-        executor.add_node(client)
-        deadline = time.monotonic() + 20.0
-        while (
-            pub_r.get_subscription_count() < 1
-            or pub_y.get_subscription_count() < 1
-            or ctrl.pub_u.subscription_count() < 1
-        ):
-            executor.spin_once(timeout_sec=0.05)
-            assert time.monotonic() < deadline, 'the client and the node did not match'
+        client.match()
         rng = np.random.default_rng(11)
         steps = 300
         t = np.arange(steps) * TS
@@ -110,19 +75,12 @@ def test_pid_node_answers_a_plain_client_with_the_textbook_pid(context):
         # A burst 1.5 um off (inside the divergence watchdog's 2 um): the command saturates,
         # the anti-windup acts.
         y[150:160] = r[150:160] + 1.5e-6
-        for k in range(steps):
-            pub_r.publish(Float64(data=float(r[k])))
-            pub_y.publish(Float64(data=float(y[k])))
-            while len(got) <= k:
-                executor.spin_once(timeout_sec=0.05)
-                assert time.monotonic() < deadline, f'no command for sample {k}'
+        got = [client.command(r[k], y[k]) for k in range(steps)]
         want = textbook_pid(r, y)
         assert np.min(got) == VMIN and np.max(got) == VMAX  # the commands did saturate
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     finally:
-        executor.shutdown()
-        client.destroy_node()
-        ctrl.destroy_node()
+        client.close()
 
 
 def test_pid_node_refuses_the_ude_parameters_and_keeps_its_type(context):
@@ -154,18 +112,7 @@ def test_pid_node_refuses_the_ude_parameters_and_keeps_its_type(context):
 
 
 def _cli(*args, domain_id):
-    import json
-    import os
-    import shutil
-    import subprocess
-    import sys
-
-    exe = shutil.which('ude-piezo')
-    cmd = [exe] if exe else [sys.executable, '-m', 'ude_piezo_control.cli']
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    run = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=120, env=env)
-    assert run.returncode == 0, run.stderr
-    return json.loads(run.stdout)
+    return cli(*args, domain_id=domain_id)[0]
 
 
 @pytest.mark.parametrize('processes', [False, True])

@@ -10,25 +10,12 @@ turns the feedforward off with one fault; a parameter change starts the learning
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
-import pytest
+from ros_client import PlainClient, cli
 
 F_HZ = 1100.0
 STEPS = 2400  # 26.4 learning blocks of one period (91 samples)
 FOREIGN_FROM = 18 * 91  # the end of the 18th learning block
-
-
-@pytest.fixture
-def context(domain_id):
-    import rclpy
-    from rclpy.context import Context
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    yield ctx
-    ctx.try_shutdown()
 
 
 def _config():
@@ -51,10 +38,7 @@ def _offline(cfg, steps):
 
 
 def test_node_commands_equal_the_offline_loop_with_suppression(context):
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64
 
     from ude_piezo_control.core.plant import Plant
     from ude_piezo_control.nodes import controller_node
@@ -71,29 +55,9 @@ def test_node_commands_equal_the_offline_loop_with_suppression(context):
     ctrl = controller_node.make_node(
         context=context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()]
     )
-    client = __import__('rclpy').create_node('suppression_client', context=context)
-    executor = SingleThreadedExecutor(context=context)
+    client = PlainClient(context, ctrl, 'suppression_client', timeout_s=60.0)
     try:
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=100,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        pub_r = client.create_publisher(Float64, 'reference', qos)
-        pub_y = client.create_publisher(Float64, 'displacement', qos)
-        got: list[float] = []
-        client.create_subscription(Float64, 'voltage', lambda m: got.append(m.data), qos)
-        executor.add_node(ctrl)
-        executor.add_node(client)
-        deadline = time.monotonic() + 60.0
-        while (
-            pub_r.get_subscription_count() < 1
-            or pub_y.get_subscription_count() < 1
-            or ctrl.pub_u.subscription_count() < 1
-        ):
-            executor.spin_once(timeout_sec=0.05)
-            assert time.monotonic() < deadline, 'the client and the node did not match'
+        client.match()
         plant = Plant(cfg.plant.model())
         ref = cfg.reference.build()
         r_all = np.asarray(ref(np.arange(STEPS, dtype=np.float64) * cfg.plant.sample_period_s))
@@ -102,12 +66,8 @@ def test_node_commands_equal_the_offline_loop_with_suppression(context):
             if k == FOREIGN_FROM:
                 learned = (ctrl.suppression.updates, ctrl.suppression._u.copy())
             r = float(r_all[k]) + (1e-9 if k >= FOREIGN_FROM else 0.0)
-            pub_r.publish(Float64(data=r))
-            pub_y.publish(Float64(data=plant.measurement))
-            while len(got) <= k:
-                executor.spin_once(timeout_sec=0.05)
-                assert time.monotonic() < deadline, f'no command for sample {k}'
-            plant.step(got[k])
+            plant.step(client.command(r, plant.measurement))
+        got = client.got
         # Sample for sample the offline loop's commands, while the reference is the definition.
         np.testing.assert_array_equal(np.array(got[:FOREIGN_FROM]), out.command_v)
         assert learned is not None and learned[0] == loop.suppression.updates == 18
@@ -119,39 +79,20 @@ def test_node_commands_equal_the_offline_loop_with_suppression(context):
         assert np.all(np.isfinite(got))
         # A parameter change: the learning starts again from nothing.
         ctrl.set_parameters([Parameter('harmonic_suppression.learning_gain', value=0.4)])
-        pub_r.publish(Float64(data=float(r_all[-1])))
-        pub_y.publish(Float64(data=plant.measurement))
-        while len(got) <= STEPS:
-            executor.spin_once(timeout_sec=0.05)
-            assert time.monotonic() < deadline, 'no command after the change'
+        client.command(r_all[-1], plant.measurement)
         assert ctrl.suppression.updates == 0 and not np.any(ctrl.suppression._u)
         assert ctrl.supervisor.suppression is ctrl.suppression
     finally:
-        executor.shutdown()
-        client.destroy_node()
-        ctrl.destroy_node()
-
-
-def _cli(*args, domain_id):
-    import json
-    import os
-    import shutil
-    import subprocess
-    import sys
-
-    exe = shutil.which('ude-piezo')
-    cmd = [exe] if exe else [sys.executable, '-m', 'ude_piezo_control.cli']
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    run = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300, env=env)
-    assert run.returncode == 0, run.stderr
-    return json.loads(run.stdout), run.stderr
+        client.close()
 
 
 def test_experiment_with_suppression_equals_simulate(tmp_path, domain_id):
     """The shipped suppression config through the graph (one process), sample-exact."""
     args = ['--config', 'config/suppressed_default_1100hz.yaml', '--duration', '0.03', '--json']
-    live, err = _cli('experiment', *args, '--bag', str(tmp_path / 'bag'), domain_id=domain_id)
-    offline, _ = _cli('simulate', *args, domain_id=domain_id)
+    live, err = cli(
+        'experiment', *args, '--bag', str(tmp_path / 'bag'), domain_id=domain_id, timeout_s=300
+    )
+    offline, _ = cli('simulate', *args, domain_id=domain_id, timeout_s=300)
     keys = ('rms_error_m', 'max_abs_error_m', 'rms_ref_error_m', 'startup_max_abs_ref_error_m')
     assert {k: live[k] for k in keys} == {k: offline[k] for k in keys}
     assert 'harmonic suppression' not in err  # the graph's reference is the definition
