@@ -30,6 +30,7 @@ from bag_samples import (
     clock_cdr,
     float64_cdr,
     write_sample_bag,
+    write_values,
 )
 
 from ude_piezo_control.bag.cdr import CDR_LE_HEADER
@@ -207,8 +208,8 @@ def test_small_chunks_and_batch_writes(
         w.add_topic('/empty', 'std_msgs/msg/Float64')
         w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
         t = np.arange(n) * 10
-        w.write_float64_values('/a', np.sin(np.arange(n)), t)
-        w.write_float64_values('/b', -np.arange(n, dtype=float), t + 3, t)
+        write_values(w, '/a', np.sin(np.arange(n)), t)
+        write_values(w, '/b', -np.arange(n, dtype=float), t + 3, t)
         for k in range(0, n, 7):
             w.write('/clock', clock_cdr(int(t[k])), int(t[k]))
     got = compare(tmp_path / 'b', keep_payloads=True)
@@ -279,7 +280,7 @@ def test_multi_file_bag(tmp_path: Path) -> None:
     n = 20_000
     with BagWriter(d, file_name='multi_0.mcap', write_metadata_yaml=False) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
-        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+        write_values(w, '/y', np.arange(n, dtype=float), np.arange(n) * 10)
     info = dict(w.bag_information())
     with open(d / 'multi_1.mcap', 'wb') as f:
         mw = McapWriter(f, compression=CompressionType.ZSTD)
@@ -355,6 +356,28 @@ def test_mcap_package_writer(
         mw.finish()
     got = compare(path, keep_payloads=True)
     assert isinstance(got, BagContents) and got.metadata['extra'] == {'k': 'v'}
+
+
+def test_channel_ids_above_255(tmp_path: Path) -> None:
+    """Channel ids are uint16: a file with 300 channels, messages on ids 1, 256, 258 and 300,
+    interleaved and alone, read as mcap reads them (a wrong high byte moves a message to
+    another listed topic)."""
+    from mcap.writer import Writer as McapWriter
+
+    path = tmp_path / 'many.mcap'
+    with open(path, 'wb') as f:
+        mw = McapWriter(f, chunk_size=4000)
+        mw.start('ros2', 'test')
+        schema = mw.register_schema('std_msgs/msg/Float64', 'ros2msg', b'float64 data\n')
+        ids = [mw.register_channel(f'/t{i}', 'cdr', schema) for i in range(300)]
+        used = [ids[0], ids[255], ids[257], ids[299]]
+        assert used == [1, 256, 258, 300]
+        for k in range(400):
+            for j, c in enumerate(used if k < 300 else used[3:]):
+                mw.add_message(c, log_time=k, publish_time=k, data=float64_cdr(k + j / 8))
+        mw.finish()
+    got = compare(path)
+    assert isinstance(got, BagContents) and got['/t299'].count == 400
 
 
 # --------------------------------------------------------------------------------------------

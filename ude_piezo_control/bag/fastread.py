@@ -1,13 +1,13 @@
-"""MCAP records parsed with numpy: the top-level framing that `read_bag` and `recover` walk
-(`records`, `footer`), and `Collector.scan`, which cuts the message records out of a chunk
-without a Python step per message.
+"""MCAP records parsed without a Python step per record: the top-level framing that `read_bag`
+and `recover` walk (`records`, `footer`), and `Collector.scan`, which cuts the message records
+out of a chunk with a compiled walk (:func:`_walk`, numba) and groups them per channel with
+numpy.
 
-A run of message records whose lengths repeat with a short period (one 43-byte record per message
-when every payload is 12 bytes, as a loop run is recorded) is verified and read through a strided
-structured view; anything else is walked record by record and the messages gathered with numpy
-afterwards (schema, channel and unknown records are skipped by their length).  Messages are kept
-per channel in record order, as `Piece` arrays.  What is not well-formed (a record running past
-its chunk, a channel the summary does not list, a time >= 2**63, ...) raises `McapFormatError`.
+The walk follows the records by their lengths (schema, channel and unknown records are skipped),
+reading each message's channel, times and payload place; the payloads are then gathered per
+channel.  Messages are kept per channel in record order, as `Piece` arrays.  What is not
+well-formed (a record running past its chunk, a channel the summary does not list, a time
+>= 2**63, ...) raises `McapFormatError`.
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ import io
 import struct
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator, Mapping, Sequence
+from typing import Any, BinaryIO, Iterator, Mapping
 
 import numpy as np
 from mcap.opcode import Opcode
+from numba import njit
 from numpy.typing import NDArray
 
 from .errors import BagError
@@ -32,14 +32,19 @@ MAGIC = b'\x89MCAP0\r\n'
 
 __all__ = ['Collector', 'McapFormatError', 'chunk_records', 'footer', 'open_mcap', 'records']
 
-# opcode, length | channel id, sequence, log time, publish time: the fixed part of a message
+# channel id, sequence, log time, publish time: the fixed part of a message record's body
 _MESSAGE_FIXED = 22
 _HEAD = struct.Struct('<BQ')  # opcode, record length
 _FOOTER = struct.Struct('<BQQQI')  # opcode, length, summary start, summary offset start, crc
-# Message records looked at one by one before a run is tried: a period of up to half this many
-# records (7 topics interleaved with different payload sizes: period 7) is recognised.
-_WINDOW = 32
+# Topics interleaved sample by sample with a period of up to this many are split without a sort.
+_MAX_PERIOD = 32
 _INT64_LIMIT = np.uint64(2**63)
+_PROBLEMS = (
+    '',
+    'record header cut off at the end of a chunk',
+    'record runs past the end of its chunk',
+    'message record shorter than its 22 fixed bytes',
+)
 
 
 class McapFormatError(ValueError):
@@ -117,13 +122,6 @@ def records(handle: BinaryIO, start: int, end: int) -> Iterator[tuple[int, int, 
         position += _HEAD.size + length
 
 
-@lru_cache(maxsize=64)
-def _message_dtype(payload_size: int) -> np.dtype[Any]:
-    """A whole message record with a payload of ``payload_size`` bytes (packed)."""
-    fields = [('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4')]
-    return np.dtype([*fields, ('log', '<u8'), ('pub', '<u8'), ('data', 'u1', (payload_size,))])
-
-
 def chunk_records(handle: BinaryIO, start: int, length: int) -> bytes:
     """The records of the chunk record at ``start``, decompressed and CRC-checked by mcap."""
     from mcap.data_stream import ReadDataStream
@@ -142,28 +140,41 @@ def chunk_records(handle: BinaryIO, start: int, length: int) -> bytes:
     return bytes(stream.read(size))
 
 
-def _period(lengths: Sequence[int]) -> int:
-    """Smallest period of ``lengths`` seen at least twice; 0 if none."""
-    n = len(lengths)
-    for period in range(1, n // 2 + 1):
-        if lengths[period:] == lengths[: n - period]:
-            return period
-    return 0
+@njit(cache=True, nogil=True, inline='always')
+def _u64(data, at):
+    """The little-endian uint64 at ``data[at:at + 8]``."""
+    value = np.uint64(0)
+    for i in range(7, -1, -1):
+        value = (value << np.uint64(8)) | np.uint64(data[at + i])
+    return value
 
 
-def _run_periods(data: bytes, pos: int, end: int, lengths: Sequence[int]) -> int:
-    """How many whole periods of message records of ``lengths`` follow from ``pos``."""
-    stride = sum(_HEAD.size + n for n in lengths)
-    good = (end - pos) // stride
-    column = 0
-    for n in lengths:
-        op = np.ndarray((good,), 'u1', data, pos + column, strides=(stride,))
-        length = np.ndarray((good,), '<u8', data, pos + column + 1, strides=(stride,))
-        bad = (op != OP_MESSAGE) | (length != n)
-        if bool(bad.any()):
-            good = int(bad.argmax())
-        column += _HEAD.size + n
-    return good
+@njit(cache=True, nogil=True)
+def _walk(data, op_message, offset, length, channel, log, pub):
+    """Fill, per message record of the records ``data`` (uint8), its offset, body length,
+    channel id and times; returns (messages, problem: an index of `_PROBLEMS`, 0 if none)."""
+    end = data.size
+    pos = 0
+    k = 0
+    while pos < end:
+        if end - pos < 9:
+            return k, 1
+        if data[pos + 8] != 0:  # a length >= 2**56 cannot end inside a chunk
+            return k, 2
+        size = np.int64(_u64(data, pos + 1))
+        if size > end - pos - 9:
+            return k, 2
+        if data[pos] == op_message:
+            if size < 22:
+                return k, 3
+            offset[k] = pos
+            length[k] = size
+            channel[k] = np.uint16(data[pos + 9]) | (np.uint16(data[pos + 10]) << np.uint16(8))
+            log[k] = _u64(data, pos + 15)
+            pub[k] = _u64(data, pos + 23)
+            k += 1
+        pos += 9 + size
+    return k, 0
 
 
 def _gather(data: NDArray[np.uint8], offsets: NDArray[np.int64], width: int) -> NDArray[np.uint8]:
@@ -179,7 +190,7 @@ def _groups(channel: NDArray[np.uint16]) -> list[tuple[int, Any]]:
     if bool((channel == first).all()):
         return [(int(first), slice(None))]
     # topics interleaved sample by sample (a lockstep loop): every p-th record, no sort
-    for p in range(2, min(_WINDOW, channel.size // 2) + 1):
+    for p in range(2, min(_MAX_PERIOD, channel.size // 2) + 1):
         head = channel[:p].tolist()
         if len(set(head)) == p and bool((channel[p:] == channel[:-p]).all()):
             return [(c, slice(j, None, p)) for j, c in enumerate(head)]
@@ -201,112 +212,37 @@ class Collector:
         self.pieces: dict[int, list[Piece]] = {}
         self.count = 0
 
-    def _wanted(self, channel_id: int) -> bool:
-        try:
-            return self.channels[channel_id]
-        except KeyError:
-            raise McapFormatError(
-                f'message on channel {channel_id}, which the summary does not list'
-            ) from None
-
-    def _add(self, channel_id: int, log: Any, pub: Any, rows: Any, blobs: Any) -> None:
-        # copies: a view would keep the whole chunk alive
-        log, pub = np.array(log, dtype=np.uint64), np.array(pub, dtype=np.uint64)
-        if bool(log.max() >= _INT64_LIMIT) or bool(pub.max() >= _INT64_LIMIT):
-            raise McapFormatError(f'channel {channel_id}: a message time >= 2**63 ns')
-        rows = None if rows is None else np.array(rows)
-        self.pieces.setdefault(channel_id, []).append(Piece(log, pub, rows, blobs))
-        self.count += int(log.size)
-
-    def _run(self, data: bytes, pos: int, periods: int, payload_size: int) -> None:
-        """``periods`` message records of one size from ``pos``, read through a strided view."""
-        view = np.ndarray((periods,), dtype=_message_dtype(payload_size), buffer=data, offset=pos)
-        for channel_id, idx in _groups(view['channel']):
-            if self._wanted(channel_id):
-                self._add(channel_id, view['log'][idx], view['pub'][idx], view['data'][idx], None)
-
-    def _gathered(
-        self, data: bytes, offsets: NDArray[np.int64], lengths: NDArray[np.int64]
-    ) -> None:
-        """Message records at ``offsets`` (record order) with body ``lengths``."""
-        if not offsets.size:
-            return
-        raw = np.frombuffer(data, dtype=np.uint8)
-        channel = _gather(raw, offsets + 9, 2).view('<u2').reshape(-1)
-        log = _gather(raw, offsets + 15, 8).view('<u8').reshape(-1)
-        pub = _gather(raw, offsets + 23, 8).view('<u8').reshape(-1)
-        starts = offsets + _HEAD.size + _MESSAGE_FIXED
-        sizes = lengths - _MESSAGE_FIXED
-        for channel_id, idx in _groups(channel):
-            if not self._wanted(channel_id):
-                continue
-            own, at = sizes[idx], starts[idx]
-            if bool((own == own[0]).all()):
-                self._add(channel_id, log[idx], pub[idx], _gather(raw, at, int(own[0])), None)
-            else:
-                blobs = [data[s : s + n] for s, n in zip(at.tolist(), own.tolist())]
-                self._add(channel_id, log[idx], pub[idx], None, blobs)
-
     def scan(self, data: bytes) -> None:
         """Collect the message records of a chunk's (or a file's) records ``data``."""
-        end = len(data)
-        pos = 0
-        head = _HEAD.unpack_from
-        single_offsets: list[int] = []
-        single_lengths: list[int] = []
-
-        def flush() -> None:
-            self._gathered(
-                data,
-                np.array(single_offsets, dtype=np.int64),
-                np.array(single_lengths, dtype=np.int64),
-            )
-            single_offsets.clear()
-            single_lengths.clear()
-
-        while pos < end:
-            window: list[int] = []
-            other: tuple[int, int] | None = None
-            p = pos
-            while p < end and len(window) < _WINDOW:
-                if end - p < _HEAD.size:
-                    raise McapFormatError('record header cut off at the end of a chunk')
-                opcode, length = head(data, p)
-                if length > end - p - _HEAD.size:
-                    raise McapFormatError('record runs past the end of its chunk')
-                if opcode != OP_MESSAGE:
-                    other = (opcode, length)
-                    break
-                if length < _MESSAGE_FIXED:
-                    raise McapFormatError(f'message record of length {length}')
-                window.append(length)
-                p += _HEAD.size + length
-            period = _period(window)
-            if period:
-                lengths = window[:period]
-                periods = _run_periods(data, pos, end, lengths)
-                if periods < 2:
-                    raise McapFormatError('run verification disagrees with the record walk')
-                stride = sum(_HEAD.size + n for n in lengths)
-                flush()
-                if period == 1:
-                    self._run(data, pos, periods, lengths[0] - _MESSAGE_FIXED)
-                else:
-                    columns = np.cumsum([0] + [_HEAD.size + n for n in lengths[:-1]])
-                    rows = stride * np.arange(periods, dtype=np.int64)[:, None]
-                    self._gathered(
-                        data,
-                        (pos + columns[None, :] + rows).reshape(-1).astype(np.int64),
-                        np.tile(np.array(lengths, dtype=np.int64), periods),
-                    )
-                pos += periods * stride
-                continue
-            whole = other is not None or len(window) < _WINDOW
-            take = len(window) if whole else len(window) // 2
-            for length in window[:take]:
-                single_offsets.append(pos)
-                single_lengths.append(length)
-                pos += _HEAD.size + length
-            if whole and other is not None:  # a schema, channel or unknown record: skipped
-                pos += _HEAD.size + other[1]
-        flush()
+        raw = np.frombuffer(data, dtype=np.uint8)
+        cap = raw.size // (_HEAD.size + _MESSAGE_FIXED) + 1
+        offset, length = np.empty(cap, np.int64), np.empty(cap, np.int64)
+        channel = np.empty(cap, np.uint16)
+        log, pub = np.empty(cap, np.uint64), np.empty(cap, np.uint64)
+        n, problem = _walk(raw, OP_MESSAGE, offset, length, channel, log, pub)
+        if problem:
+            raise McapFormatError(_PROBLEMS[problem])
+        if n == 0:
+            return
+        starts = offset[:n] + _HEAD.size + _MESSAGE_FIXED
+        sizes = length[:n] - _MESSAGE_FIXED
+        for channel_id, idx in _groups(channel[:n]):
+            try:
+                if not self.channels[channel_id]:
+                    continue
+            except KeyError:
+                raise McapFormatError(
+                    f'message on channel {channel_id}, which the summary does not list'
+                ) from None
+            # copies (a slice is a view): a view would keep the whole chunk alive
+            own_log, own_pub = np.array(log[:n][idx]), np.array(pub[:n][idx])
+            if bool(own_log.max() >= _INT64_LIMIT) or bool(own_pub.max() >= _INT64_LIMIT):
+                raise McapFormatError(f'channel {channel_id}: a message time >= 2**63 ns')
+            own, at = sizes[idx], starts[idx]
+            rows, blobs = None, None
+            if bool((own == own[0]).all()):
+                rows = _gather(raw, at, int(own[0]))
+            else:
+                blobs = [data[s : s + z] for s, z in zip(at.tolist(), own.tolist())]
+            self.pieces.setdefault(channel_id, []).append(Piece(own_log, own_pub, rows, blobs))
+            self.count += int(own_log.size)
