@@ -30,6 +30,23 @@ def clock_cdr(time_ns: int) -> bytes:
     return bytes(store.serialize_cdr(store.types[CLOCK](clock=stamp), CLOCK))
 
 
+def write_values(
+    bag: BagWriter,
+    topic: str,
+    values: object,
+    log_time_ns: object,
+    publish_time_ns: object = None,
+) -> None:
+    """``bag.write`` of ``std_msgs/msg/Float64`` messages given as numbers and integer ns times
+    (publish times default to the log times)."""
+    flat = np.asarray(values, dtype=float).reshape(-1)
+    log = np.asarray(log_time_ns).reshape(-1)
+    pub = log if publish_time_ns is None else np.asarray(publish_time_ns).reshape(-1)
+    assert log.dtype.kind in 'iu' and pub.dtype.kind in 'iu' and log.size == pub.size == flat.size
+    for v, t, p in zip(flat.tolist(), log.tolist(), pub.tolist()):
+        bag.write(topic, float64_cdr(v), t, p)
+
+
 def y_value(i: int) -> float:
     """A value whose bits a reader cannot get right by accident."""
     return 1e-6 * np.sin(0.001 * i) + i * 1e-12

@@ -116,15 +116,6 @@ def test_a_finished_file_without_a_summary_section_is_refused_saying_so(tmp_path
         read_bag(path)
 
 
-def test_fixed_size_writes_need_integer_times(tmp_path: Path) -> None:
-    import numpy as np
-
-    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
-        bag.add_topic('/y', 'std_msgs/msg/Float64')
-        with pytest.raises(ValueError, match='integers'):
-            bag.write_float64_values('/y', [1.0, 2.0], np.array([10.5, 11.0]))
-
-
 def test_chunks_of_messages_at_time_zero_end_at_zero(tmp_path: Path) -> None:
     """Every chunk's time range is that of its own messages (read back by mcap's reader)."""
     from mcap.reader import make_reader
@@ -139,15 +130,6 @@ def test_chunks_of_messages_at_time_zero_end_at_zero(tmp_path: Path) -> None:
     assert [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes] == [
         (0, 0)
     ] * 3
-
-
-def test_fixed_size_writes_refuse_negative_times(tmp_path: Path) -> None:
-    import numpy as np
-
-    with BagWriter(tmp_path / 'bag', progress_interval_s=None) as bag:
-        bag.add_topic('/y', 'std_msgs/msg/Float64')
-        with pytest.raises(ValueError, match='>= 0'):
-            bag.write_float64_values('/y', [1.0, 2.0], np.array([-1, 5], dtype=np.int64))
 
 
 def test_message_index_is_sorted_by_log_time_and_points_at_the_messages(tmp_path: Path) -> None:

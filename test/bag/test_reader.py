@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, y_value
+from bag_samples import CLOCK_TOPIC, PERIOD_NS, START_NS, U_TOPIC, Y_TOPIC, write_values, y_value
 
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag
@@ -51,7 +51,7 @@ def test_progress_is_called_while_streaming(tmp_path: Path) -> None:
     n = 50_000
     with BagWriter(tmp_path / 'big') as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
-        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+        write_values(w, '/y', np.arange(n, dtype=float), np.arange(n) * 10)
     calls: list[tuple[int, int]] = []
     bag = read_bag(tmp_path / 'big', progress=lambda k, t: calls.append((k, t)))
     assert calls == [(16384, n), (32768, n), (49152, n), (n, n)]

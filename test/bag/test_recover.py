@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_samples import Y_TOPIC, write_sample_bag
+from bag_samples import Y_TOPIC, write_sample_bag, write_values
 
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag
@@ -123,7 +123,7 @@ def test_tail_cut_inside_a_chunk_is_reported(tmp_path: Path) -> None:
     n = 3 * PER_CHUNK + 10
     with BagWriter(tmp_path / 'cut', progress_interval_s=None, flush_interval_s=None) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
-        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+        write_values(w, '/y', np.arange(n, dtype=float), np.arange(n) * 10)
     from mcap.reader import make_reader
 
     mcap = tmp_path / 'cut' / 'cut_0.mcap'
@@ -161,7 +161,7 @@ def test_finished_file_with_a_corrupt_chunk_is_salvaged(tmp_path: Path, damage: 
     n = 4 * PER_CHUNK
     with BagWriter(tmp_path / 'bad', progress_interval_s=None, flush_interval_s=None) as w:
         w.add_topic('/y', 'std_msgs/msg/Float64')
-        w.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+        write_values(w, '/y', np.arange(n, dtype=float), np.arange(n) * 10)
     mcap = tmp_path / 'bad' / 'bad_0.mcap'
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()

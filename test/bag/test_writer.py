@@ -23,6 +23,7 @@ from bag_samples import (
     Y_TOPIC,
     float64_cdr,
     write_sample_bag,
+    write_values,
     y_value,
 )
 
@@ -251,7 +252,7 @@ def test_chunks_close_at_768_kib_of_messages_uncompressed(tmp_path: Path) -> Non
     n = 60_000  # 43-byte message records: 18 290 reach 786 432 bytes
     with BagWriter(tmp_path / 'c', flush_interval_s=None) as bag:
         bag.add_topic('/y', 'std_msgs/msg/Float64')
-        bag.write_float64_values('/y', np.arange(n, dtype=float), np.arange(n) * 10)
+        write_values(bag, '/y', np.arange(n, dtype=float), np.arange(n) * 10)
     with open(tmp_path / 'c' / 'c_0.mcap', 'rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -314,30 +315,13 @@ def test_zstd_bag_reads_back_smaller(tmp_path: Path) -> None:
     for comp, name in ((None, 'plain'), ('zstd', 'zstd')):
         with BagWriter(tmp_path / name, compression=comp) as bag:
             bag.add_topic('/y', 'std_msgs/msg/Float64')
-            bag.write_float64_values('/y', values, np.arange(n) * 10)
+            write_values(bag, '/y', values, np.arange(n) * 10)
     plain = (tmp_path / 'plain' / 'plain_0.mcap').stat().st_size
     small = (tmp_path / 'zstd' / 'zstd_0.mcap').stat().st_size
     assert small < plain / 2  # message indexes (16 B a message) stay uncompressed
     back = read_bag(tmp_path / 'zstd')
     assert back['/y'].count == n and not back['/y'].values.any()  # type: ignore[union-attr]
     assert len(_rosbags_values(tmp_path / 'zstd')['/y']) == n
-
-
-def test_batch_writes_give_the_same_file_as_single_writes(tmp_path: Path) -> None:
-    n = 40_000
-    values = np.cos(np.arange(n) * 0.01)
-    times = START_NS + np.arange(n, dtype=np.int64) * PERIOD_NS
-    kw = {'file_name': 'x.mcap', 'write_metadata_yaml': False, 'flush_interval_s': None}
-    with BagWriter(tmp_path / 'a', **kw) as bag:  # type: ignore[arg-type]
-        bag.add_topic('/y', 'std_msgs/msg/Float64')
-        for v, t in zip(values, times):
-            bag.write('/y', float64_cdr(float(v)), int(t), int(t) - 5)
-    with BagWriter(tmp_path / 'b', **kw) as bag:  # type: ignore[arg-type]
-        bag.add_topic('/y', 'std_msgs/msg/Float64')
-        bag.write_float64_values('/y', values[:777], times[:777], times[:777] - 5)
-        bag.write_float64_values('/y', values[777:], times[777:], times[777:] - 5)
-    assert (tmp_path / 'a' / 'x.mcap').read_bytes() == (tmp_path / 'b' / 'x.mcap').read_bytes()
-    assert not (tmp_path / 'a' / 'metadata.yaml').exists()
 
 
 def test_writer_refuses_misuse(tmp_path: Path) -> None:

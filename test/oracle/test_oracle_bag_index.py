@@ -126,16 +126,9 @@ def write_sample(directory, n, compression):
             bag.write('/displacement', serialize_message(Float64(data=v)), log, p)
             log, p, v = next(late)
             bag.write('/late', serialize_message(Float64(data=v)), log, p)
-        # The vectorised path of the recorder, in blocks.
-        volts = pub['/voltage']
-        for lo in range(0, n, 700):
-            part = volts[lo : lo + 700]
-            bag.write_float64_values(
-                '/voltage',
-                [v for _, _, v in part],
-                np.array([x for x, _, _ in part], dtype=np.uint64),
-                np.array([p for _, p, _ in part], dtype=np.uint64),
-            )
+        # One topic written after all the others: its messages land in the last chunks.
+        for log, p, v in pub['/voltage']:
+            bag.write('/voltage', serialize_message(Float64(data=v)), log, p)
     return pub
 
 

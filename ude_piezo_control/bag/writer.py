@@ -23,9 +23,8 @@ from typing import Any, Mapping
 
 import numpy as np
 import yaml
-from numpy.typing import ArrayLike
 
-from .cdr import FLOAT64, typestore
+from .cdr import typestore
 from .errors import BagError
 
 __all__ = ['BagWriter', 'bag_file_name', 'offered_qos', 'qos_text', 'write_metadata_yaml']
@@ -306,23 +305,6 @@ class BagWriter:
         elif now >= self._flush_due or now >= self._progress_due:
             self._deferred(self.flush_if_due)
 
-    def write_float64_values(
-        self,
-        topic: str,
-        values: ArrayLike,
-        log_time_ns: ArrayLike,
-        publish_time_ns: ArrayLike | None = None,
-    ) -> None:
-        """`write` of ``std_msgs/msg/Float64`` messages given as numbers and integer ns times."""
-        flat = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
-        pub_ns = log_time_ns if publish_time_ns is None else publish_time_ns
-        log = self._times(topic, 'log_time_ns', log_time_ns, flat.size)
-        pub = self._times(topic, 'publish_time_ns', pub_ns, flat.size)
-        store = typestore()
-        message, serialize = store.types[FLOAT64], store.serialize_cdr
-        for v, t, p in zip(flat.tolist(), log, pub):
-            self.write(topic, bytes(serialize(message(data=v), FLOAT64)), t, p)
-
     def flush_if_due(self) -> None:
         """Close the open chunk if it is `flush_interval_s` old; write the progress file if due."""
         self._check_open()
@@ -396,16 +378,6 @@ class BagWriter:
             return ValueError(f'{self.path}: bag writer is closed')
         known = ', '.join(sorted(self._topics)) or 'none'
         return ValueError(f'topic {topic!r} is not registered (registered: {known})')
-
-    @staticmethod
-    def _times(topic: str, name: str, values: ArrayLike, n: int) -> list[int]:
-        raw = np.asarray(values).reshape(-1)
-        if raw.shape != (n,) or raw.dtype.kind not in 'iu' or (raw.size and raw.min() < 0):
-            raise ValueError(
-                f'{topic}: {name} must be {n} integers (ns) >= 0, one per value; got '
-                f'{raw.size} of {raw.dtype}' + (f', min {raw.min()}' if raw.size else '')
-            )
-        return [int(x) for x in raw.tolist()]
 
     def _io(self, action: Any, *args: Any) -> Any:
         """Run a call that writes to the file; the first OSError becomes `error` (a BagError)."""
