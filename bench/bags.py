@@ -230,7 +230,7 @@ def bench_ros(n: int, burst: int, repeats: int, domain_id: int, tmp: Path) -> di
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from ude_piezo_control.bag.cdr import decode_clock
+    from ude_piezo_control.bag.cdr import decode
     from ude_piezo_control.bag.writer import BagWriter
     from ude_piezo_control.nodes import recorder_node
     from ude_piezo_control.nodes.common import loop_qos
@@ -267,8 +267,7 @@ def bench_ros(n: int, burst: int, repeats: int, domain_id: int, tmp: Path) -> di
 
             def cb(data: bytes, t: str = t, cid: int = cid, clock: bool = ty == CLOCK) -> None:
                 if clock:
-                    sec, nsec = decode_clock(data)
-                    state['now'] = sec * 1_000_000_000 + nsec
+                    state['now'] = decode(data, CLOCK)
                 node.counts[t] += 1
                 if add:
                     add[0](cid, state['now'], data, state['now'])

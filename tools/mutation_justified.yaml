@@ -29,7 +29,7 @@ reader-ee57ca9881: >-
 reader-b565edde8d: >-
   Equivalent in result: 12-byte Float64 payloads then take the slow decode path (same values),
   and longer ones are read by the vectorised path from their first 8 data bytes, exactly what
-  cdr.decode_float64 reads from them.
+  cdr.decode reads from them.
 reader-ab430da025: >-
   Equivalent by design: with the fast path off every file is read by mcap's iter_messages, and
   the fast path must give exactly that result (test/bag/test_fastread.py compares the two); only

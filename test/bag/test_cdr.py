@@ -25,12 +25,12 @@ def rclpy_float64(value: float) -> bytes:
 def test_float64_from_rclpy(value: float) -> None:
     payload = rclpy_float64(value)
     assert payload[:4] == cdr.CDR_LE_HEADER and len(payload) == 12
-    assert struct.pack('<d', cdr.decode_float64(payload)) == struct.pack('<d', value)
+    assert struct.pack('<d', cdr.decode(payload, cdr.FLOAT64)) == struct.pack('<d', value)
 
 
 def test_float64_known_bytes() -> None:
     # 1.5 = 0x3FF8000000000000, little endian after the encapsulation header
-    assert cdr.decode_float64(bytes.fromhex('00010000' + '000000000000f83f')) == 1.5
+    assert cdr.decode(bytes.fromhex('00010000' + '000000000000f83f'), cdr.FLOAT64) == 1.5
 
 
 @pytest.mark.parametrize('sec,nanosec', TIMES)
@@ -40,7 +40,7 @@ def test_clock_from_rclpy(sec: int, nanosec: int) -> None:
     from rosgraph_msgs.msg import Clock
 
     payload = bytes(serialize_message(Clock(clock=Time(sec=sec, nanosec=nanosec))))
-    assert cdr.decode_clock(payload) == (sec, nanosec)
+    assert cdr.decode(payload, cdr.CLOCK) == sec * 1_000_000_000 + nanosec
     rows = np.frombuffer(payload, np.uint8).reshape(1, 12)
     assert cdr.decode_rows(rows, cdr.CLOCK).tolist() == [sec * 1_000_000_000 + nanosec]
 
@@ -49,14 +49,14 @@ def test_many_equals_one_by_one() -> None:
     payloads = [rclpy_float64(v) for v in FLOATS]
     decoded = cdr.decode_float64_many(b''.join(payloads), len(FLOATS))
     assert decoded.tobytes() == np.array(FLOATS).tobytes()
-    assert [cdr.decode_float64(p) for p in payloads] == decoded.tolist()
+    assert [cdr.decode(p, cdr.FLOAT64) for p in payloads] == decoded.tolist()
 
 
 def test_bad_payloads_raise() -> None:
     with pytest.raises(cdr.CdrError, match='12'):
-        cdr.decode_float64(b'\x00\x01\x00\x00\x00')
+        cdr.decode(b'\x00\x01\x00\x00\x00', cdr.FLOAT64)
     with pytest.raises(cdr.CdrError, match='little-endian'):
-        cdr.decode_float64(b'\x00\x00\x00\x00' + bytes(8))
+        cdr.decode(b'\x00\x00\x00\x00' + bytes(8), cdr.CLOCK)
     with pytest.raises(cdr.CdrError):
         cdr.decode_float64_many(bytes(13), 1)
     with pytest.raises(cdr.CdrError, match='little-endian'):

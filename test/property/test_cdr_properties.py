@@ -42,7 +42,7 @@ def test_float64_from_rclpy_and_rosbags_decodes_bit_for_bit(store, value: float)
 
     theirs = bytes(serialize_message(Float64(data=value)))
     assert bytes(store.serialize_cdr(store.types[cdr.FLOAT64](data=value), cdr.FLOAT64)) == theirs
-    assert bits(cdr.decode_float64(theirs)) == bits(value)
+    assert bits(cdr.decode(theirs, cdr.FLOAT64)) == bits(value)
 
 
 @given(st.lists(ANY_FLOAT, max_size=20))
@@ -59,7 +59,7 @@ def test_clock_from_rclpy_decodes(sec: int, nanosec: int) -> None:
     from rosgraph_msgs.msg import Clock
 
     theirs = bytes(serialize_message(Clock(clock=Time(sec=sec, nanosec=nanosec))))
-    assert cdr.decode_clock(theirs) == (sec, nanosec)
+    assert cdr.decode(theirs, cdr.CLOCK) == sec * 1_000_000_000 + nanosec
     rows = np.frombuffer(theirs, np.uint8).reshape(1, 12)
     assert cdr.decode_rows(rows, cdr.CLOCK).tolist() == [sec * 1_000_000_000 + nanosec]
 
@@ -68,15 +68,16 @@ def test_clock_from_rclpy_decodes(sec: int, nanosec: int) -> None:
 def test_arbitrary_bytes_decode_or_give_a_cdr_error(raw: bytes, kind: type) -> None:
     payload = kind(raw)
     header_ok = raw[:4] == b'\x00\x01\x00\x00'
-    for decode, size, unpack in ((cdr.decode_float64, 12, '<d'), (cdr.decode_clock, 12, '<iI')):
-        if len(raw) >= size and header_ok:
-            expected = struct.unpack_from(unpack, raw, 4)
-            got = decode(payload)
-            got = got if isinstance(got, tuple) else (got,)
-            assert struct.pack(unpack, *got) == struct.pack(unpack, *expected)
+    for type_name in (cdr.FLOAT64, cdr.CLOCK):
+        if len(raw) >= 12 and header_ok:
+            if type_name == cdr.FLOAT64:
+                assert bits(cdr.decode(payload, type_name)) == raw[4:12]
+            else:
+                sec, nanosec = struct.unpack_from('<iI', raw, 4)
+                assert cdr.decode(payload, type_name) == sec * 10**9 + nanosec
         else:
             with pytest.raises(CdrError):
-                decode(payload)
+                cdr.decode(payload, type_name)
 
 
 @given(st.binary(max_size=60), st.integers(-3, 6))

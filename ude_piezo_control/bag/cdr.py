@@ -15,42 +15,32 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ['CdrError', 'decode_clock', 'decode_float64', 'decode_float64_many', 'typestore']
+__all__ = ['CdrError', 'decode', 'decode_float64_many', 'decode_rows', 'typestore']
 
 FLOAT64 = 'std_msgs/msg/Float64'
 CLOCK = 'rosgraph_msgs/msg/Clock'
 CDR_LE_HEADER = b'\x00\x01\x00\x00'
 _HEADER_U32 = int.from_bytes(CDR_LE_HEADER, 'little')
 _SIZE = 12  # of both types
-_FLOAT64 = struct.Struct('<4sd')
-_CLOCK = struct.Struct('<4siI')
+_FIELDS = {FLOAT64: struct.Struct('<4sd'), CLOCK: struct.Struct('<4siI')}
 
 
 class CdrError(ValueError):
     """A payload is not a little-endian CDR encoding of the expected type."""
 
 
-def _check(payload: bytes | bytearray | memoryview, type_name: str) -> None:
+def decode(payload: bytes | bytearray | memoryview, type_name: str) -> Any:
+    """The value of one CDR payload of ``type_name``: a Float64's ``data`` (float) or a Clock's
+    time in ns (int); CdrError if it is not a little-endian CDR payload of that type."""
     if len(payload) < _SIZE:
         raise CdrError(f'{type_name} payload has {len(payload)} bytes, expected {_SIZE}')
-    if bytes(payload[:4]) != CDR_LE_HEADER:
+    header, first, *rest = _FIELDS[type_name].unpack_from(payload)
+    if header != CDR_LE_HEADER:
         raise CdrError(
-            f'{type_name} payload starts with {bytes(payload[:4]).hex(" ")}, expected '
+            f'{type_name} payload starts with {header.hex(" ")}, expected '
             f'{CDR_LE_HEADER.hex(" ")} (little-endian CDR)'
         )
-
-
-def decode_float64(payload: bytes | bytearray | memoryview) -> float:
-    """The ``data`` field of a ``std_msgs/msg/Float64`` CDR payload (CdrError if it is not one)."""
-    _check(payload, FLOAT64)
-    return float(_FLOAT64.unpack_from(payload)[1])
-
-
-def decode_clock(payload: bytes | bytearray | memoryview) -> tuple[int, int]:
-    """``(sec, nanosec)`` of a ``rosgraph_msgs/msg/Clock`` CDR payload (CdrError if not one)."""
-    _check(payload, CLOCK)
-    _, sec, nanosec = _CLOCK.unpack_from(payload)
-    return int(sec), int(nanosec)
+    return float(first) if type_name == FLOAT64 else first * 1_000_000_000 + rest[0]
 
 
 def decode_rows(rows: NDArray[np.uint8], type_name: str) -> NDArray[Any] | None:

@@ -300,12 +300,9 @@ def _decode(topic: _Topic, keep_payloads: bool, source: Path) -> TopicData:
         values = None if blobs is not None else cdr.decode_rows(rows, topic.type_name)
         if values is None:  # unequal sizes, or a payload that is not CDR: one by one
             blobs = fastread.rows_to_bytes(rows) if blobs is None else blobs
+            kind = np.float64 if topic.type_name == FLOAT64 else np.int64
             try:
-                if topic.type_name == FLOAT64:
-                    values = np.array([cdr.decode_float64(d) for d in blobs], np.float64)
-                else:
-                    pairs = [cdr.decode_clock(d) for d in blobs]
-                    values = np.array([s * 1_000_000_000 + n for s, n in pairs], np.int64)
+                values = np.array([cdr.decode(d, topic.type_name) for d in blobs], kind)
             except cdr.CdrError as exc:
                 raise BagError(source, f'topic {topic.name}: {exc}') from None
     payloads = None

@@ -18,7 +18,7 @@ from typing import Any
 
 from rclpy.node import Node
 
-from ..bag.cdr import decode_clock
+from ..bag.cdr import CLOCK, decode
 from ..topics import LOOP_TOPIC_TYPES
 from .common import NodeParameter, declare_common, loop_qos, parameters_help, run_node
 
@@ -143,8 +143,7 @@ class RecorderNode(Node):
 
     def _clock_callback(self, name: str) -> Any:
         def cb(data: bytes) -> None:
-            sec, nsec = decode_clock(data)
-            self.now_ns = sec * 1_000_000_000 + nsec
+            self.now_ns = decode(data, CLOCK)
             t = self.now_ns if self.lockstep else self.get_clock().now().nanoseconds
             self._store(name, data, t)
 
