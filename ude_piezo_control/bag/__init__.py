@@ -1,7 +1,7 @@
 """MCAP bags in rosbag2's format: write, read, recover; no rclpy needed.
 
 Modules: `writer` (`BagWriter`, over mcap's Writer and rosbags' typesys), `reader` (`read_bag`),
-`recover`, `fastread` (MCAP records parsed with numpy, for both), `cdr` (Float64 and Clock
+`recover`, `fastread` (MCAP records walked by compiled code, for both), `cdr` (Float64 and Clock
 payloads).
 """
 
