@@ -361,10 +361,9 @@ def write_lockstep_bag(n: int, directory: Path) -> Path:
 
     from ude_piezo_control import __version__, topics
     from ude_piezo_control.analysis.runs import build_reference, run_parameters
-    from ude_piezo_control.bag.writer import BagWriter, offered_qos
+    from ude_piezo_control.bag.writer import BagWriter
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
-    from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
     from ude_piezo_control.nodes.graph import node_parameters
 
     cfg = build_config('default', [], [], None)
@@ -390,16 +389,14 @@ def write_lockstep_bag(n: int, directory: Path) -> Path:
     with BagWriter(directory) as w:
         w.write_run_info(run_parameters(cfg, params), __version__)
         for name, _ in cols:
-            w.add_topic(name, CLOCK if name == '/clock' else FLOAT64, offered_qos(LOOP_QOS_DEPTH))
+            w.add_topic(name, CLOCK if name == '/clock' else FLOAT64)  # QoS: none known
         batcher = None
         if batched:
             from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
             from ude_piezo_control.diagnostics import DEFAULT_BATCH_SAMPLES, DiagnosticsBatcher
 
-            w.add_topic(
-                topics.DIAGNOSTICS_TOPIC, topics.DIAGNOSTICS_TYPE, offered_qos(LOOP_QOS_DEPTH)
-            )
+            w.add_topic(topics.DIAGNOSTICS_TOPIC, topics.DIAGNOSTICS_TYPE)
             now = [0]
             batcher = DiagnosticsBatcher(
                 lambda m: w.write(topics.DIAGNOSTICS_TOPIC, serialize_message(m), now[0], now[0]),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,25 @@ U_TOPIC = '/controller/u'
 CLOCK_TOPIC = '/clock'
 PERIOD_NS = 100_000  # 10 kHz
 START_NS = 1_700_000_000_000_000_000
+
+
+def qos(depth: int = 10, reliability: str = 'RELIABLE', history: str = 'KEEP_LAST') -> Any:
+    """A rosbags ``Qos`` as an rclpy publisher offers it (volatile, no deadline, lifespan or
+    lease: rmw's infinite, 2**63 - 1 ns)."""
+    from rosbags import interfaces as i
+
+    infinite = i.QosTime(9223372036, 854775807)
+    return i.Qos(
+        i.QosHistory[history],
+        depth,
+        i.QosReliability[reliability],
+        i.QosDurability.VOLATILE,
+        infinite,
+        infinite,
+        i.QosLiveliness.AUTOMATIC,
+        infinite,
+        False,
+    )
 
 
 def float64_cdr(value: float) -> bytes:
@@ -55,9 +75,9 @@ def y_value(i: int) -> float:
 def write_sample_bag(directory: Path, n: int = 1000, **kwargs: object) -> Path:
     """Float64 on two topics plus /clock; publish time 7 us before log time."""
     with BagWriter(directory, **kwargs) as bag:  # type: ignore[arg-type]
-        bag.add_topic(Y_TOPIC, 'std_msgs/msg/Float64')
-        bag.add_topic(U_TOPIC, 'std_msgs/msg/Float64')
-        bag.add_topic(CLOCK_TOPIC, 'rosgraph_msgs/msg/Clock')
+        bag.add_topic(Y_TOPIC, 'std_msgs/msg/Float64', qos())
+        bag.add_topic(U_TOPIC, 'std_msgs/msg/Float64', qos())
+        bag.add_topic(CLOCK_TOPIC, 'rosgraph_msgs/msg/Clock', qos())
         bag.write_run_info({'plant': {'gain_m_per_v': 1.5e-6}, 'sample_period_s': 1e-4}, '0.1.0')
         for i in range(n):
             t = START_NS + i * PERIOD_NS

@@ -29,6 +29,7 @@ from bag_samples import (
     Y_TOPIC,
     clock_cdr,
     float64_cdr,
+    qos,
     write_sample_bag,
     write_values,
 )
@@ -615,7 +616,6 @@ def test_experiment_sized_bag(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     from ude_piezo_control.analysis.runs import build_reference
-    from ude_piezo_control.bag.writer import offered_qos
     from ude_piezo_control.config import build_config
     from ude_piezo_control.core.simulate import simulate
     from ude_piezo_control.nodes.common import LOOP_QOS_DEPTH
@@ -646,7 +646,7 @@ def test_experiment_sized_bag(
         )
     with BagWriter(tmp_path / 'exp', compression=compression) as w:
         for topic, type_name in DEFAULT_TOPICS:
-            w.add_topic(topic, type_name, offered_qos(LOOP_QOS_DEPTH))
+            w.add_topic(topic, type_name, qos(LOOP_QOS_DEPTH))
         write = w.write
         for k, t in enumerate(times.tolist()):
             for topic, col in cols:

@@ -22,13 +22,14 @@ from bag_samples import (
     U_TOPIC,
     Y_TOPIC,
     float64_cdr,
+    qos,
     write_sample_bag,
     write_values,
     y_value,
 )
 
 from ude_piezo_control.bag.errors import BagError
-from ude_piezo_control.bag.writer import BagWriter, offered_qos, qos_text
+from ude_piezo_control.bag.writer import BagWriter, qos_text
 
 N = 1000
 SHARE = Path(sys.prefix) / 'share'
@@ -210,8 +211,8 @@ def test_mcap_ros2_reader_gets_our_values(sample_bag: Path) -> None:
 def test_qos_string_is_rosbag2s_format() -> None:
     from rosbags.interfaces import QosTime
 
-    qos = offered_qos(depth=0, reliability='best_effort', history='keep_all')
-    text = qos_text(qos._replace(deadline=QosTime(1, 500_000_000)))
+    profile = qos(depth=0, reliability='BEST_EFFORT', history='KEEP_ALL')
+    text = qos_text(profile._replace(deadline=QosTime(1, 500_000_000)))
     assert text == (
         '- history: keep_all\n'
         '  depth: 0\n'
@@ -229,20 +230,19 @@ def test_qos_string_is_rosbag2s_format() -> None:
         '    nsec: 854775807\n'
         '  avoid_ros_namespace_conventions: false'
     )
-    assert qos_text([qos, qos]).count('- history') == 2
-    with pytest.raises(ValueError, match='reliability'):
-        offered_qos(reliability='sometimes')
+    assert qos_text([profile, profile]).count('- history') == 2
+    assert qos_text([]) == ''
 
 
 def test_custom_qos_reaches_rosbags(tmp_path: Path) -> None:
     from rosbags.rosbag2 import Reader
 
     with BagWriter(tmp_path / 'q') as bag:
-        bag.add_topic('/y', 'std_msgs/msg/Float64', offered_qos(1, 'best_effort'))
+        bag.add_topic('/y', 'std_msgs/msg/Float64', qos(1, 'BEST_EFFORT'))
         bag.write('/y', float64_cdr(2.0), 5)
     with Reader(tmp_path / 'q') as reader:
-        qos = reader.connections[0].ext.offered_qos_profiles[0]
-        assert (qos.reliability.name, qos.depth) == ('BEST_EFFORT', 1)
+        got = reader.connections[0].ext.offered_qos_profiles[0]
+        assert (got.reliability.name, got.depth) == ('BEST_EFFORT', 1)
         assert [t for _, t, _ in reader.messages()] == [5]
 
 

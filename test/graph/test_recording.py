@@ -116,3 +116,65 @@ def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
             assert report.expected[topic] - n <= 13000
     assert (bag_dir / 'killed_0.mcap').exists()
     assert any(p.name.endswith('.damaged') for p in bag_dir.iterdir())
+
+
+def test_the_bag_records_the_qos_its_publishers_offer(tmp_path, context):
+    """A publisher not of ours (plain rclpy: best effort, transient local, a 1 s deadline) and a
+    topic that gets no message: the bag's channel carries the publisher's offered QoS as the
+    graph shows it (history and depth are not discovered: unknown, 0), not the recorder's own
+    subscription's (volatile, no deadline), and the silent topic is in the bag all the same.
+    Read back by rosbags, which parses the QoS itself."""
+    import time
+
+    import rclpy
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.rosbag2 import Reader
+    from std_msgs.msg import Float64
+
+    from ude_piezo_control.bag.writer import BagWriter
+    from ude_piezo_control.nodes import recorder_node
+
+    outside = rclpy.create_node('outside_qos', context=context)
+    offered = QoSProfile(
+        depth=3,
+        reliability=ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        deadline=Duration(seconds=1),
+    )
+    pub = outside.create_publisher(Float64, '/y', offered)
+    topics = (('/y', 'std_msgs/msg/Float64'), ('/silent', 'std_msgs/msg/Float64'))
+    with BagWriter(tmp_path / 'q') as writer:
+        rec = recorder_node.make_node(
+            context=context,
+            topics=topics,
+            writer=writer,
+            parameter_overrides=[
+                Parameter('mode', value='wallclock'),
+                Parameter('qos_reliability', value='best_effort'),
+            ],
+        )
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(rec)
+        deadline = time.monotonic() + 20
+        while rec.matched()['/y'] < 1 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        for k in range(5):
+            pub.publish(Float64(data=float(k)))
+        while rec.counts['/y'] < 5 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert rec.counts == {'/y': 5, '/silent': 0}
+        executor.shutdown()
+        rec.destroy_node()
+    outside.destroy_node()
+    with Reader(tmp_path / 'q') as reader:
+        conns = {c.topic: c for c in reader.connections}
+        assert set(conns) == {'/y', '/silent'} and conns['/silent'].msgcount == 0
+        (qos,) = conns['/y'].ext.offered_qos_profiles
+        assert qos.durability.name == 'TRANSIENT_LOCAL'
+        assert (qos.deadline.sec, qos.deadline.nsec) == (1, 0)
+        assert (qos.history.name, qos.depth) == ('UNKNOWN', 0)
+        assert qos.reliability.name == 'BEST_EFFORT'
+        assert conns['/silent'].ext.offered_qos_profiles == []

@@ -8,7 +8,7 @@ payloads).
 from .errors import BagError
 from .reader import BagContents, TopicData, read_bag
 from .recover import RecoveryReport, recover
-from .writer import BagWriter, offered_qos
+from .writer import BagWriter
 
 __all__ = [
     'BagContents',
@@ -16,7 +16,6 @@ __all__ = [
     'BagWriter',
     'RecoveryReport',
     'TopicData',
-    'offered_qos',
     'read_bag',
     'recover',
 ]

@@ -1,12 +1,13 @@
 """Read finished rosbag2 MCAP bags into numpy arrays, one set per topic.
 
 A bag directory (``metadata.yaml``, or exactly one ``.mcap`` file) or a bare ``.mcap``, written
-by `BagWriter`, rosbag2, rosbags or mcap's Writer.  The summary (channels, statistics, metadata)
+by `BagWriter`, rosbag2, rosbags or mcap's Writer. The summary (channels, statistics, metadata)
 is read by ``mcap`` after the footer's summary CRC is checked (mcap does not); the data section
 is walked by `fastread` (a 1e6-sample lockstep bag, 4e6 messages, in about 0.45 s; mcap's
-``iter_messages`` takes about 11 s for 1e6 messages).  Each topic comes out in log-time order (a stable sort).  An unfinished file (no footer,
-as a SIGKILLed writer leaves it), a damaged record, any error of ``mcap``, and a message count
-per channel other than the statistics record's are a `BagError` naming the file.
+``iter_messages`` takes about 11 s for 1e6 messages). Each topic comes out in log-time order (a
+stable sort). An unfinished file (no footer, as a SIGKILLed writer leaves it), a damaged record,
+any error of ``mcap``, and a message count per channel other than the statistics record's are a
+`BagError` naming the file.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ import yaml
 from .cdr import typestore
 from .errors import BagError
 
-__all__ = ['BagWriter', 'bag_file_name', 'offered_qos', 'qos_text', 'write_metadata_yaml']
+__all__ = ['BagWriter', 'bag_file_name', 'qos_text', 'write_metadata_yaml']
 
 DEFAULT_CHUNK_SIZE = 768 * 1024
 PARAMETERS_METADATA = 'ude_piezo_control.parameters'
@@ -40,34 +40,6 @@ _U64 = 2**64
 def bag_file_name(directory: str | Path) -> str:
     """Name rosbag2 gives the first (and here only) file of a bag directory: ``<dir>_0.mcap``."""
     return f'{Path(directory).resolve().name}_0.mcap'
-
-
-def offered_qos(
-    depth: int = 10,
-    reliability: str = 'reliable',
-    durability: str = 'volatile',
-    history: str = 'keep_last',
-) -> Any:
-    """A ``rosbags.interfaces.Qos`` as an rclpy publisher offers it (no deadline, lifespan,
-    lease); policies by the names rosbag2 writes (``reliable``, ``best_effort``, ...)."""
-    from rosbags import interfaces as i
-
-    if depth < 0:
-        raise ValueError(f'Qos.depth = {depth!r}: must be >= 0')
-    policies: list[Any] = []
-    for field, kind, name in (
-        ('history', i.QosHistory, history),
-        ('reliability', i.QosReliability, reliability),
-        ('durability', i.QosDurability, durability),
-    ):
-        if name.upper() not in kind.__members__:
-            known = ', '.join(m.lower() for m in kind.__members__)
-            raise ValueError(f'Qos.{field} = {name!r}: must be one of {known}')
-        policies.append(kind[name.upper()])
-    infinite = i.QosTime(9223372036, 854775807)  # 2**63 - 1 ns, rmw's "infinite"
-    hist, rel, dur = policies
-    auto = i.QosLiveliness.AUTOMATIC
-    return i.Qos(hist, int(depth), rel, dur, infinite, infinite, auto, infinite, False)
 
 
 def _dump_yaml(data: Any) -> str:
@@ -209,8 +181,9 @@ class BagWriter:
     ) -> int:
         """Register a topic (an MCAP channel with its schema); returns the channel id.
 
-        ``type_name`` is ``pkg/msg/Name`` (or ``pkg/Name``); ``qos`` one rosbags ``Qos``, a
-        sequence of them, or an ``offered_qos_profiles`` string (default `offered_qos` ()).
+        ``type_name`` is ``pkg/msg/Name`` (or ``pkg/Name``); ``qos`` the QoS profiles the
+        topic's publishers offer: rosbags ``Qos`` objects or an ``offered_qos_profiles`` string
+        (default none known, ``''``, as rosbag2 writes it for a topic without publishers).
         Schema text and RIHS01 hash default to rosbags' (Jazzy store); a type not in the store
         needs ``definition`` (its hash is then ``''`` unless given).
         """
@@ -238,7 +211,7 @@ class BagWriter:
         digest = type_description_hash
         if digest is None:
             digest = store.hash_rihs01(full) if known else ''
-        text = qos if isinstance(qos, str) else qos_text(offered_qos() if qos is None else qos)
+        text = qos if isinstance(qos, str) else qos_text([] if qos is None else qos)
         meta = {'offered_qos_profiles': text, 'topic_type_hash': digest}
         channel_id = self._io(self._mcap.register_channel, name, 'cdr', self._schemas[full], meta)
         self._topics[name] = _Topic(channel_id, name, full, text, digest)

@@ -5,9 +5,13 @@ directory (``bag_directory``; MCAP in rosbag2's format, see ``ude_piezo_control.
 are kept in memory for the run's analysis. Receive times: in lockstep the simulated time of the
 latest /clock tick (the recorder subscribes /clock itself), otherwise the wall clock.
 The recorder counts what it received per topic; whoever started the run compares those counts
-with what was published. A SIGKILLed recorder loses at most the writer's open chunk: 768 KiB of
-message records or one second of recording, whichever is less (``BagWriter.flush_interval_s``,
-checked on every message and by a steady-clock timer every `FLUSH_CHECK_S`).
+with what was published. A topic's channel is written at its first message (or, for a topic that
+got none, when the node is destroyed or closes its own bag), with the QoS profiles its
+publishers offer as the graph shows them then (`offered_qos`): a driver node of the user's own
+is recorded with its own QoS, not the recorder's. A SIGKILLed recorder loses at most the
+writer's open chunk: 768 KiB of message records or one second of recording, whichever is less
+(``BagWriter.flush_interval_s``, checked on every message and by a steady-clock timer every
+`FLUSH_CHECK_S`).
 """
 
 from __future__ import annotations
@@ -29,6 +33,34 @@ PARAMETERS = (
 
 #: The loop's topics as seen from the root namespace, with their types.
 DEFAULT_TOPICS = LOOP_TOPIC_TYPES
+
+
+def offered_qos(node: Node, topic: str) -> list[Any]:
+    """The QoS profiles that ``topic``'s publishers offer, as ``node`` sees them in the graph
+    (rosbag2's ``offered_qos_profiles``), as rosbags ``Qos``; DDS discovery does not carry the
+    history and depth, which rmw reports as unknown and 0, and so they are recorded."""
+    from rosbags import interfaces as i
+
+    def span(duration: Any) -> Any:
+        return i.QosTime(*divmod(int(duration.nanoseconds), 1_000_000_000))
+
+    out = []
+    for info in node.get_publishers_info_by_topic(topic):
+        q = info.qos_profile
+        out.append(
+            i.Qos(
+                i.QosHistory(int(q.history)),
+                int(q.depth),
+                i.QosReliability(int(q.reliability)),
+                i.QosDurability(int(q.durability)),
+                span(q.deadline),
+                span(q.lifespan),
+                i.QosLiveliness(int(q.liveliness)),
+                span(q.liveliness_lease_duration),
+                bool(q.avoid_ros_namespace_conventions),
+            )
+        )
+    return out
 
 
 def message_class(type_name: str) -> Any:
@@ -79,11 +111,8 @@ class RecorderNode(Node):
         self.exit_code = 0
         qos = loop_qos(rel)
         self.subscriptions_by_topic = {}
+        self.channels: set[str] = set()  # topics whose channel the bag has
         for name, type_name in self.topics:
-            if self.writer is not None:
-                from ..bag.writer import offered_qos
-
-                self.writer.add_topic(name, type_name, offered_qos(qos.depth, rel))
             cb = (
                 self._clock_callback(name)
                 if type_name == 'rosgraph_msgs/msg/Clock'
@@ -124,7 +153,22 @@ class RecorderNode(Node):
         """Publishers matched to each subscription."""
         return {n: s.get_publisher_count() for n, s in self.subscriptions_by_topic.items()}
 
+    def open_channels(self, *names: str) -> None:
+        """Give the bag the channels of ``names`` (default: every topic) that it lacks."""
+        if self.writer is None or self.writer.closed or self.writer.error is not None:
+            return  # a failed writer is reported by whoever runs the recorder
+        for name, type_name in self.topics:
+            if name not in self.channels and (not names or name in names):
+                self.writer.add_topic(name, type_name, offered_qos(self, name))
+                self.channels.add(name)
+
+    def destroy_node(self) -> None:
+        self.open_channels()  # a topic without messages is in the bag all the same
+        super().destroy_node()
+
     def _store(self, name: str, data: bytes, t: int) -> None:
+        if name not in self.channels:
+            self.open_channels(name)
         self.counts[name] += 1
         if self.keep:
             self.payloads[name].append(data)
@@ -154,6 +198,7 @@ class RecorderNode(Node):
             f'{self.get_name()}: ' + ', '.join(f'{k} {v}' for k, v in self.counts.items()) + '\n'
         )
         if self.owns_writer and self.writer is not None:
+            self.open_channels()
             self.writer.close()
             sys.stderr.write(f'{self.get_name()}: bag closed: {self.bag_directory}\n')
 
