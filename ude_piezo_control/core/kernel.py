@@ -26,14 +26,19 @@ those of eq. (31)-(32) (play operators with rate-dependent thresholds), the plan
 
 Speed (``bench/sim_speed.py``): the matrices, gains and thresholds arrive as tuples, so the
 kernel is compiled once per model size (plant order, controller order, number of play
-operators; each cached on disk) with every inner loop unrolled, and inside a chunk the states
-are tuples too, held in registers instead of memory. One sample is then a chain of dependent
-floating-point operations (the sensor's rounding, the controller, the rate-dependent play
-operators, the linear stage) with nothing else in its way. The DAC queue advances without an
-integer division, and the quantiser rounds with ``np.floor`` on the float: the same value as
-``math.floor`` wherever that is exact (|y / LSB| < 2**63), and a non-finite position gives a
-non-finite measurement instead of the -9.2e18 LSB that the float-to-integer conversion made of
-it.
+operators, DAC delay; each cached on disk) with every inner loop unrolled, and inside a chunk
+the states are tuples too, held in registers instead of memory. One sample is then a chain of
+dependent floating-point operations (the sensor's rounding, the controller, the rate-dependent
+play operators, the linear stage) with nothing else in its way, and the loop's speed is the
+latency of that chain: from a command through the DAC queue, the amplifier, the play
+operators (a division and eleven additions in their order), the stage and the sensor (a
+division) back to the next command that depends on it. So the compiled loop keeps off that
+chain whatever does not change its floats: the inputs that are absent (:func:`_samples`), the
+amplifier's saturation of a command already within its limits, the ring index of the DAC
+queue (:func:`dac_shift`) and an addition of zero in the sensor (:func:`sense`). The quantiser
+rounds with ``np.floor`` on the float: the same value as ``math.floor`` wherever that is exact
+(|y / LSB| < 2**63), and a non-finite position gives a non-finite measurement instead of the
+-9.2e18 LSB that the float-to-integer conversion made of it.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 from numba.cpython.unsafe.tuple import tuple_setitem as _tuple_setitem
+from numba.extending import overload
 
 #: numba's own tuple update (a new tuple with one element replaced; an intrinsic, called as
 #: ``tuple_setitem(tup, index, value)`` in compiled code).
@@ -92,43 +98,38 @@ def sense(px, p_c, noise, has_noise, res):  # type: ignore[no-untyped-def]
 
     Rounding is ``res * floor(y / res + 0.5)`` on the float (ties upwards): a non-finite
     position reads as non-finite, never as a huge integer.
+
+    The true position is the sum 0 + c_0 x_0 + c_1 x_1 + ...; the rounded reading starts the
+    same sum at c_0 x_0, one addition shorter on the loop's critical path. The two sums are
+    the same float except that the first is +0 where the second is -0 (0 + (-0) = +0; every
+    other addend passes through both alike), and a signed zero reads as +0 after rounding
+    (floor(+-0 / res + 0.5) = 0), so the reading is the same bits. Without rounding the
+    reading is the true position's sum itself.
     """
-    ytrue = 0.0
-    for i in range(len(px)):
-        ytrue += p_c[i] * px[i]
-    y = ytrue
-    if has_noise:
-        y = y + noise
+    acc = p_c[0] * px[0]
+    for i in range(1, len(px)):
+        acc += p_c[i] * px[i]
+    ytrue = 0.0 + acc
     if res != 0.0:
+        y = acc
+        if has_noise:
+            y = y + noise
         y = res * np.floor(y / res + 0.5)
+    else:
+        y = ytrue
+        if has_noise:
+            y = y + noise
     return ytrue, y
 
 
 @njit(cache=True, nogil=True, inline='always')
-def plant_step(px, pw, v_prev, started, q, dq, delay, cmd, dist, has_dist, pp):  # type: ignore[no-untyped-def]
-    """Take the command u_k and advance the stage one sample.
-
-    ``pp`` = (Phi row-major, Gamma, thresholds, weights, nop, a_0, beta, amplifier gain,
-    vmin, vmax, T_s): the plant's parameters in one tuple.
-
-    Amplifier input saturation to ``vmin`` .. ``vmax``, the DAC queue (the tuple ``dq`` of
-    ``delay`` commands not yet applied, ``q`` its next slot; ``delay`` 0: none, ``dq`` one
-    placeholder), the amplifier gain, the rate-dependent PI model, the additive input
-    ``dist`` of the linear stage (if ``has_dist``), and the linear stage x+ = Phi x + Gamma h
-    (``p_phi`` row-major). Returns (x+, w+, the piezo voltage v_k, q+, dq+, the voltage the
-    DAC applied). The queue is a tuple, not an array: an array passed into an inlined
-    function costs the loop two reference-count calls per sample (measured: 0.75-0.8 of the
-    fused loop's speed).
+def stage_step(px, pw, v_prev, started, ua, dist, has_dist, pp):  # type: ignore[no-untyped-def]
+    """Advance the stage one sample from the voltage ``ua`` the DAC applies: the amplifier
+    gain, the rate-dependent PI model, the additive input ``dist`` of the linear stage (if
+    ``has_dist``), and the linear stage x+ = Phi x + Gamma h (``pp`` of :func:`plant_step`).
+    Returns (x+, w+, the piezo voltage v_k).
     """
     p_phi, p_gamma, thr, wgt, nop, a0, beta, gain, vmin, vmax, ts = pp
-    ua = min(max(cmd, vmin), vmax)
-    if delay > 0:
-        held = dq[q]
-        dq = tuple_setitem(dq, q, ua)
-        q += 1
-        if q == delay:
-            q = 0
-        ua = held
     vin = gain * ua
     h, pw = play_operators(pw, vin, v_prev, started, thr, wgt, nop, a0, beta, ts)
     if has_dist:
@@ -140,7 +141,54 @@ def plant_step(px, pw, v_prev, started, q, dq, delay, cmd, dist, has_dist, pp): 
         for j in range(n):
             acc += p_phi[i * n + j] * px[j]
         new_p = tuple_setitem(new_p, i, acc)
+    return new_p, pw, vin
+
+
+@njit(cache=True, nogil=True, inline='always')
+def plant_step(px, pw, v_prev, started, q, dq, delay, cmd, dist, has_dist, pp):  # type: ignore[no-untyped-def]
+    """Take the command u_k and advance the stage one sample.
+
+    ``pp`` = (Phi row-major, Gamma, thresholds, weights, nop, a_0, beta, amplifier gain,
+    vmin, vmax, T_s): the plant's parameters in one tuple.
+
+    Amplifier input saturation to ``vmin`` .. ``vmax``, the DAC queue (the tuple ``dq`` of
+    ``delay`` commands not yet applied, ``q`` its next slot; ``delay`` 0: none, ``dq`` one
+    placeholder), then :func:`stage_step`. Returns (x+, w+, the piezo voltage v_k, q+, dq+,
+    the voltage the DAC applied). The queue is a tuple, not an array: an array passed into an
+    inlined function costs the loop two reference-count calls per sample (measured: 0.75-0.8
+    of the fused loop's speed).
+    """
+    vmin, vmax = pp[8], pp[9]
+    ua = min(max(cmd, vmin), vmax)
+    if delay > 0:
+        held = dq[q]
+        dq = tuple_setitem(dq, q, ua)
+        q += 1
+        if q == delay:
+            q = 0
+        ua = held
+    new_p, pw, vin = stage_step(px, pw, v_prev, started, ua, dist, has_dist, pp)
     return new_p, pw, vin, q, dq, ua
+
+
+def dac_shift(dq: tuple[float, ...], ua: float) -> tuple[float, tuple[float, ...]]:
+    """The DAC queue as a shift register: (the voltage applied now, the queue after ``ua``
+    joined it). ``dq`` holds the queued commands oldest first (empty: no delay).
+
+    The compiled loop's queue: the same first-in first-out order as :func:`plant_step`'s
+    ring buffer, but every index is a constant, so the queue stays in registers (the ring's
+    index into a tuple held it in memory, a store and a load on the loop's critical path).
+    """
+    if len(dq) == 0:
+        return ua, dq
+    return dq[0], dq[1:] + (ua,)
+
+
+@overload(dac_shift, inline='always')
+def _dac_shift(dq, ua):  # type: ignore[no-untyped-def]
+    if len(dq) == 0:  # chosen when compiling: the queue's length is part of its type
+        return lambda dq, ua: (ua, dq)
+    return lambda dq, ua: (dq[0], dq[1:] + (ua,))
 
 
 @njit(cache=True, nogil=True, inline='always')
@@ -208,8 +256,65 @@ def plant_sample(px, pw, v_prev, started, q, dq, delay, cmd, dist, noise, pp, p_
     return px, pw, vin, q, dq, ua, ytrue, y
 
 
+@njit(cache=True, nogil=True, inline='always')
+def _samples(  # type: ignore[no-untyped-def]
+    lo, hi, state, started, has_noise, has_dist, has_ff, saturate, full,
+    r, noise, disturbance, feedforward, pp, p_c, res, cc, est,
+    out_y, out_u, out_ym, out_e, out_ytrue, out_dhat, out_uraw,
+):  # fmt: skip
+    """Samples ``lo`` .. ``hi`` - 1 of :func:`run_loop` from ``state``; returns the new state.
+
+    ``state`` = (x, w, v_prev, DAC queue oldest first, controller x, max |x_c|, max |y_m|,
+    y_m, r, rt of the previous sample). :func:`run_loop` calls it with constants for the
+    flags where it can, so the compiled loop has no selects for the inputs that are absent
+    (a select waits for both of its values: the noise and the disturbance each put an
+    addition on the critical path even when absent). ``saturate`` False: the controller's
+    saturated command is within the amplifier's limits (checked by the caller), where the
+    amplifier's saturation min(max(u, vmin), vmax) returns u itself, bit for bit.
+    """
+    px, pw, vprev, dq, cx, smax, smax_ym, ym_prev, r_prev, rt_prev = state
+    vmin, vmax = pp[8], pp[9]
+    m = len(cx)
+    for s in range(lo, hi):
+        # --- sensor: y_k
+        ytrue, y = sense(px, p_c, noise[s] if has_noise else 0.0, has_noise, res)
+        # --- controller: u_k from r_k, y_k
+        rk = r[s]
+        cmd, u, ym, e, rt, cx = controller_step(
+            cx, ym_prev, r_prev, rt_prev, rk, y,
+            feedforward[s] if has_ff else 0.0, has_ff, cc,
+        )  # fmt: skip
+        for i in range(m):
+            ax = abs(cx[i])
+            if ax > smax[i]:
+                smax = tuple_setitem(smax, i, ax)
+        ym_prev = ym
+        r_prev = rk
+        rt_prev = rt
+        if abs(ym) > smax_ym:
+            smax_ym = abs(ym)
+        out_y[s] = y
+        out_u[s] = cmd
+        out_ym[s] = ym
+        out_e[s] = e
+        if full:
+            out_ytrue[s] = ytrue
+            out_uraw[s] = u
+            out_dhat[s] = estimate(ym, rt, e, y, u, est)
+        # --- plant: amplifier saturation, DAC queue, then plant_step's stage_step
+        ua = cmd
+        if saturate:
+            ua = min(max(cmd, vmin), vmax)
+        ua, dq = dac_shift(dq, ua)
+        px, pw, vprev = stage_step(
+            px, pw, vprev, started, ua,
+            disturbance[s] if has_dist else 0.0, has_dist, pp,
+        )  # fmt: skip
+    return px, pw, vprev, dq, cx, smax, smax_ym, ym_prev, r_prev, rt_prev
+
+
 @njit(cache=True, nogil=True)
-def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
+def run_loop(  # type: ignore[no-untyped-def]
     r,
     noise,
     disturbance,
@@ -250,9 +355,14 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
 
     State arrays (updated in place): ``px_io`` plant states, ``pw_io`` play operators,
     ``pv_io[0]`` previous piezo voltage, ``pi_io[0]`` PI started flag, ``pi_io[1]`` DAC queue
-    index, ``dbuf`` DAC queue, ``cx_io`` controller states, ``cym_io`` the previous (y_m, r, rt).
-    ``state_max`` accumulates max |state| of (cx..., y_m). ``dq0``: a tuple of
-    max(1, ``dbuf.size``) floats that shapes the DAC queue held in registers.
+    index, ``dbuf`` DAC queue (the ring buffer of :func:`plant_step`), ``cx_io`` controller
+    states, ``cym_io`` the previous (y_m, r, rt). ``state_max`` accumulates max |state| of
+    (cx..., y_m). ``dq0``: a tuple of ``dbuf.size`` floats (empty without delay) that shapes
+    the DAC queue held in registers (:func:`dac_shift`).
+
+    The samples are :func:`_samples`: the first sample of a run (the PI model's start) on its
+    own, then the rest in one loop, without the noise, disturbance and feedforward inputs and
+    the amplifier's saturation where they are absent or change nothing.
     """
     p_gamma, thr, nop = pp[1], pp[2], pp[4]
     c_c = cc[3]
@@ -266,59 +376,53 @@ def run_loop(  # type: ignore[no-untyped-def]  # noqa: C901
     for i in range(nop):
         pw = tuple_setitem(pw, i, pw_io[i])
     delay = dbuf.size
+    q = pi_io[1]
     dq = dq0
-    for i in range(delay):
-        dq = tuple_setitem(dq, i, dbuf[i])
+    for i in range(delay):  # the ring from its next slot on: oldest first
+        j = q + i
+        if j >= delay:
+            j -= delay
+        _, dq = dac_shift(dq, dbuf[j])
     cx = c_c
     smax = c_c
     for i in range(m):
         cx = tuple_setitem(cx, i, cx_io[i])
         smax = tuple_setitem(smax, i, state_max[i])
-    smax_ym = state_max[m]
-    vprev = pv_io[0]
-    started = pi_io[0] != 0
-    q = pi_io[1]
-    ym_prev = cym_io[0]
-    r_prev = cym_io[1]
-    rt_prev = cym_io[2]
+    state = (px, pw, pv_io[0], dq, cx, smax, state_max[m], cym_io[0], cym_io[1], cym_io[2])
     has_noise = noise.size > 0
     has_dist = disturbance.size > 0
     has_ff = feedforward.size > 0
     full = out_ytrue.size > 0
-    for s in range(r.size):
-        # --- sensor: y_k
-        ytrue, y = sense(px, p_c, noise[s] if has_noise else 0.0, has_noise, res)
-        # --- controller: u_k from r_k, y_k
-        rk = r[s]
-        cmd, u, ym, e, rt, cx = controller_step(
-            cx, ym_prev, r_prev, rt_prev, rk, y,
-            feedforward[s] if has_ff else 0.0, has_ff, cc,
+    lo = 0
+    if pi_io[0] == 0 and r.size > 0:
+        state = _samples(
+            0, 1, state, False, has_noise, has_dist, has_ff, True, full,
+            r, noise, disturbance, feedforward, pp, p_c, res, cc, est,
+            out_y, out_u, out_ym, out_e, out_ytrue, out_dhat, out_uraw,
         )  # fmt: skip
-        for i in range(m):
-            ax = abs(cx[i])
-            if ax > smax[i]:
-                smax = tuple_setitem(smax, i, ax)
-        ym_prev = ym
-        r_prev = rk
-        rt_prev = rt
-        if abs(ym) > smax_ym:
-            smax_ym = abs(ym)
-        out_y[s] = y
-        out_u[s] = cmd
-        out_ym[s] = ym
-        out_e[s] = e
-        if full:
-            out_ytrue[s] = ytrue
-            out_uraw[s] = u
-            out_dhat[s] = estimate(ym, rt, e, y, u, est)
-        # --- plant: DAC queue, amplifier, hysteresis, linear stage
-        px, pw, vprev, q, dq, _ = plant_step(
-            px, pw, vprev, started, q, dq, delay, cmd,
-            disturbance[s] if has_dist else 0.0, has_dist, pp,
+        lo = 1
+    # the controller's command limits within the amplifier's: its saturation changes nothing
+    nested = pp[8] <= cc[15] and cc[16] <= pp[9]
+    if nested and not (has_noise or has_dist or has_ff):
+        state = _samples(
+            lo, r.size, state, True, False, False, False, False, full,
+            r, noise, disturbance, feedforward, pp, p_c, res, cc, est,
+            out_y, out_u, out_ym, out_e, out_ytrue, out_dhat, out_uraw,
         )  # fmt: skip
-        started = True
-    for i in range(delay):
-        dbuf[i] = dq[i]
+    else:
+        state = _samples(
+            lo, r.size, state, True, has_noise, has_dist, has_ff, True, full,
+            r, noise, disturbance, feedforward, pp, p_c, res, cc, est,
+            out_y, out_u, out_ym, out_e, out_ytrue, out_dhat, out_uraw,
+        )  # fmt: skip
+    px, pw, vprev, dq, cx, smax, smax_ym, ym_prev, r_prev, rt_prev = state
+    if delay > 0:
+        q = (q + r.size) % delay
+    for i in range(delay):  # back into the ring from its next slot on
+        j = q + i
+        if j >= delay:
+            j -= delay
+        dbuf[j], dq = dac_shift(dq, 0.0)
     for i in range(n):
         px_io[i] = px[i]
     for i in range(nop):
@@ -359,3 +463,15 @@ def pi_run(y, thr, wgt, nop, a0, w_io, prev_io, out):  # type: ignore[no-untyped
         w_io[i] = w[i]
     prev_io[0] = y_prev
     prev_io[1] = 1.0 if started else 0.0
+
+
+@njit(cache=True, nogil=True)
+def sine_argument(k0, ts, w, phase, out):  # type: ignore[no-untyped-def]
+    """out[i] = w (k0 + i) T_s + phase, the argument of a sine sampled at t = (k0 + i) T_s.
+
+    The operations of :class:`~ude_piezo_control.core.reference.Sine` on
+    ``np.arange(k0, k0 + n) * ts`` (t = k T_s rounded, then w t rounded, then + phase): the same
+    floats, in one pass without the time array.
+    """
+    for i in range(out.size):
+        out[i] = w * (float(k0 + i) * ts) + phase

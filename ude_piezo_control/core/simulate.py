@@ -230,7 +230,7 @@ class ClosedLoop:
             plant_params,
             _floats(pm.c),
             pm.resolution_m,
-            (0.0,) * max(1, pm.delay_samples),  # the DAC queue's tuple (a placeholder if none)
+            (0.0,) * pm.delay_samples,  # the shape of the DAC queue's tuple (empty: none)
             controller_coefficients,
             tuple(float(h) for h in z.estimate),
         )
