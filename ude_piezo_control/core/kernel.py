@@ -35,7 +35,9 @@ operators (a division and eleven additions in their order), the stage and the se
 division) back to the next command that depends on it. So the compiled loop keeps off that
 chain whatever does not change its floats: the inputs that are absent (:func:`_samples`), the
 amplifier's saturation of a command already within its limits, the ring index of the DAC
-queue (:func:`dac_shift`) and an addition of zero in the sensor (:func:`sense`). The quantiser
+queue (:func:`dac_shift`), an addition of zero in the sensor (:func:`sense`), and, with
+predicted branches (:func:`_rare_path`), the controller's saturation of a command within its
+limits and the sensor's division where a multiplication gives the same level. The quantiser
 rounds with ``np.floor`` on the float: the same value as ``math.floor`` wherever that is exact
 (|y / LSB| < 2**63), and a non-finite position gives a non-finite measurement instead of the
 -9.2e18 LSB that the float-to-integer conversion made of it.
@@ -46,13 +48,37 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numba.cpython.unsafe.tuple import tuple_setitem as _tuple_setitem
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 
 #: numba's own tuple update (a new tuple with one element replaced; an intrinsic, called as
 #: ``tuple_setitem(tup, index, value)`` in compiled code).
 tuple_setitem: Any = _tuple_setitem
+
+
+@intrinsic
+def _rare_path(typingctx):  # type: ignore[no-untyped-def]
+    """An empty statement the compiler must keep (an empty ``asm volatile``): no instruction.
+
+    It keeps the ``if`` it stands in a branch. The compiler turns a short ``if`` into a select,
+    which waits for the values of both sides, so a result that is nearly always the cheap side
+    still waits for the expensive one; a branch is predicted and the loop goes on with the
+    cheap side at once (the other side is computed only when the condition says so, and the
+    result is the same either way).
+    """
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        # The IR types come from the builder numba hands over (the package does not import
+        # llvmlite itself): void() from the declaration of llvm.assume, void(i1).
+        assume = builder.module.declare_intrinsic('llvm.assume').function_type
+        builder.asm(type(assume)(assume.return_type, ()), '', '', (), side_effect=True)
+        return context.get_dummy_value()
+
+    return types.none(), codegen
+
+
+rare_path: Any = _rare_path
 
 
 @njit(cache=True, nogil=True, inline='always')
@@ -114,7 +140,15 @@ def sense(px, p_c, noise, has_noise, res):  # type: ignore[no-untyped-def]
         y = acc
         if has_noise:
             y = y + noise
-        y = res * np.floor(y / res + 0.5)
+        level = np.floor(y / res + 0.5)
+        # The same level from a multiplication by 1 / res (4 cycles, the division 14) is
+        # taken where it agrees: always but within an ulp or two of a rounding boundary.
+        guess = np.floor(y * (1.0 / res) + 0.5)
+        if guess == level:  # equal is the same bits: neither is -0 (x + 0.5 is never -0)
+            y = res * guess
+        else:
+            rare_path()
+            y = res * level
     else:
         y = ytrue
         if has_noise:
@@ -230,7 +264,11 @@ def controller_step(cx, ym_prev, r_prev, rt_prev, rk, y, ff, has_ff, cc):  # typ
         u += c_c[i] * cx[i]
     if has_ff:
         u += ff + ff_ym * ym + ff_rt * rt
-    cmd = min(max(u, umin), umax)
+    if umin <= u <= umax:  # min(max(u, umin), umax) is u: without its latency in the loop
+        cmd = u
+    else:
+        rare_path()
+        cmd = min(max(u, umin), umax)
     excess = cmd - u
     new_c = cx
     for i in range(m):
