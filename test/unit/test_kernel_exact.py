@@ -14,7 +14,7 @@ import pytest
 
 from ude_piezo_control.core.kernel import controller_step, sense
 from ude_piezo_control.core.plant import preset
-from ude_piezo_control.core.reference import Sine, Step
+from ude_piezo_control.core.reference import Clipped, RampIn, Sine, Step, sample_into
 from ude_piezo_control.core.simulate import ClosedLoop, signal_buffers, simulate
 from ude_piezo_control.core.ude import ControllerParameters
 
@@ -131,3 +131,25 @@ def test_dac_queue_continues_across_chunks_of_one_and_two_samples():
     assert start == 3000
     for f in ('measurement_m', 'command_v', 'position_m'):
         assert np.array_equal(bits(getattr(whole, f)), bits(getattr(out, f))), f
+
+
+@pytest.mark.parametrize(
+    'ref',
+    [
+        Sine(1100.0),
+        Sine(1e-3, -3e-6, 2e-6, 6.2),
+        Sine(1e6, 1e-5, 0.0, -6.0),
+        Sine(123.456, 2e-6, 1e-6, 0.1),
+        Clipped(Sine(1100.0, 3e-6, 1e-6), 0.0, 2e-6),
+        RampIn(Sine(500.0), 0.01),  # no sample_into of its own: the times
+    ],
+)
+@pytest.mark.parametrize('ts', [1e-5, 2e-5, 3.3e-6])
+def test_sample_into_gives_the_floats_of_the_call_on_the_times(ref, ts):
+    rng = np.random.default_rng(3)
+    for k0 in [0, 1, 16383, 16384, 10**7, int(rng.integers(0, 2**40))]:
+        n = int(rng.integers(1, 5000))
+        want = np.asarray(ref(np.arange(k0, k0 + n, dtype=np.float64) * ts))
+        buf = np.full(n + 1, np.nan)
+        sample_into(ref, k0, ts, buf[1:])  # an unaligned view, as a chunk of the output
+        assert np.array_equal(bits(buf[1:]), bits(want)), k0

@@ -67,6 +67,18 @@ class Sine:
         x += self.offset_m
         return x
 
+    def sample_into(self, k0: int, sample_period_s: float, out: FloatArray) -> None:
+        """out[i] = y_r((k0 + i) T_s) in place: the floats of ``self(np.arange(k0, k0 + n) *
+        sample_period_s)`` (the same operations), without the time array and the
+        temporaries."""
+        from .kernel import sine_argument
+
+        w = 2.0 * math.pi * self.frequency_hz
+        sine_argument(int(k0), float(sample_period_s), w, float(self.phase_rad), out)
+        np.sin(out, out=out)
+        out *= self.amplitude_m
+        out += self.offset_m
+
     @property
     def period_s(self) -> float | None:
         """The period, for choosing whole-period analysis windows."""
@@ -255,6 +267,12 @@ class Clipped:
         x = np.asarray(self.inner(t), dtype=np.float64)
         return np.clip(x, self.low_m, self.high_m, out=x if x.ndim else None)
 
+    def sample_into(self, k0: int, sample_period_s: float, out: FloatArray) -> None:
+        """out[i] = y_r((k0 + i) T_s) in place (:func:`sample_into` of the inner reference,
+        then clipped)."""
+        sample_into(self.inner, k0, sample_period_s, out)
+        np.clip(out, self.low_m, self.high_m, out=out)
+
     def exceeds(self, t: ArrayLike) -> bool:
         """Whether the unclipped reference leaves the travel at any of the times ``t``."""
         raw = self.inner(t)
@@ -300,6 +318,24 @@ class RampIn:
 
 
 Reference = Sine | Step | Triangle | Multisine | Chirp | Sampled | Clipped | RampIn
+
+
+def sample_into(
+    reference: Callable[[FloatArray], Any], k0: int, sample_period_s: float, out: FloatArray
+) -> None:
+    """out[i] = y_r((k0 + i) T_s) for i = 0 .. out.size - 1: the floats of
+    ``reference(np.arange(k0, k0 + out.size, dtype=np.float64) * sample_period_s)``.
+
+    A reference with a ``sample_into`` method (:class:`Sine`, :class:`Clipped`) computes them
+    in place with the same operations; any other is called on the times.
+    """
+    fill = getattr(reference, 'sample_into', None)
+    if fill is not None:
+        fill(k0, sample_period_s, out)
+        return
+    t = np.arange(k0, k0 + out.size, dtype=np.float64) * sample_period_s
+    out[:] = reference(t)
+
 
 WAVEFORMS = ('sine', 'step', 'triangle', 'multisine', 'chirp', 'samples')
 #: Bounds of ReferenceParameters (module notes).

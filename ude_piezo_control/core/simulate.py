@@ -24,7 +24,7 @@ from .controller import LinearController, LinearRealisation
 from .controllers import feedforward_source
 from .errors import ParameterError
 from .plant import NoiseSource, Plant, PlantModel, PlantParameters
-from .reference import Reference
+from .reference import Reference, sample_into
 from .ude import ControllerParameters, DiscreteUDE, UDEController
 
 FloatArray = NDArray[np.float64]
@@ -267,7 +267,7 @@ class ClosedLoop:
         k0 = self.step_index
         ts = self.sample_period_s
         r = out.reference_m[start:stop]
-        r[:] = self.reference(np.arange(k0, k0 + n, dtype=np.float64) * ts)
+        sample_into(self.reference, k0, ts, r)  # r_k = y_r(k T_s), straight into the output
         dist = np.zeros(0) if disturbance is None else np.ascontiguousarray(disturbance, float)
         if dist.size not in (0, n):
             raise ParameterError('disturbance', f'{dist.size} samples', f'needs {n} samples')
