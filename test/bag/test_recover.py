@@ -212,6 +212,7 @@ def test_run_info_survives_a_kill_before_the_first_chunk(tmp_path: Path) -> None
     report = recover(directory)
     assert report.rewritten and report.recovered == {} and report.chunks_recovered == 0
     assert report.expected == {'/plant/y': 10, '/idle': 0}  # from the progress file
+    assert '/plant/y: 0 recovered, writer had recorded 10, lost >= 10' in report.summary()
     bag = read_bag(directory)
     assert bag.parameters == {'sample_period_s': 1e-4} and bag.package_version == '0.1.0'
     assert bag.message_count == 0

@@ -102,8 +102,8 @@ class RecoveryReport:
         if self.expected_source == 'statistics':
             said = "file's statistics listed"
         lost = self.lost_at_least or {}
-        for topic, n in self.recovered.items():
-            line = f'  {topic}: {n} recovered'
+        for topic in {**self.recovered, **(self.expected or {})}:  # also those lost whole
+            line = f'  {topic}: {self.recovered.get(topic, 0)} recovered'
             if self.expected is not None and topic in self.expected:
                 line += f', {said} {self.expected[topic]}, lost >= {lost.get(topic, 0)}'
             lines.append(line)
