@@ -38,14 +38,19 @@ DEFAULT_TOPICS = LOOP_TOPIC_TYPES
 def offered_qos(node: Node, topic: str) -> list[Any]:
     """The QoS profiles that ``topic``'s publishers offer, as ``node`` sees them in the graph
     (rosbag2's ``offered_qos_profiles``), as rosbags ``Qos``; DDS discovery does not carry the
-    history and depth, which rmw reports as unknown and 0, and so they are recorded."""
+    history and depth, which rmw reports as unknown and 0, and so they are recorded. None
+    known (an empty list) if the graph cannot be asked (a context already shut down)."""
     from rosbags import interfaces as i
 
     def span(duration: Any) -> Any:
         return i.QosTime(*divmod(int(duration.nanoseconds), 1_000_000_000))
 
+    try:
+        found = node.get_publishers_info_by_topic(topic)
+    except Exception:  # noqa: BLE001 - a node being torn down: no publisher known
+        found = []
     out = []
-    for info in node.get_publishers_info_by_topic(topic):
+    for info in found:
         q = info.qos_profile
         out.append(
             i.Qos(
