@@ -43,8 +43,9 @@ from .pairwise import PairwiseSum
 
 FloatArray = NDArray[np.float64]
 
-#: Samples per block of :func:`run_streaming` (the kernel runs them in chunks of ``CHUNK``).
-BLOCK = 4 * CHUNK
+#: Samples per block of :func:`run_streaming` (the kernel runs them in chunks of ``CHUNK``;
+#: 65536 as ever: the accumulated metrics' sums, and so their last bits, depend on it).
+BLOCK = 65536
 #: Arrays of one float64 per block the stability verdict holds at its end (the peaks; its
 #: envelope fit works in slices).
 STABILITY_ARRAYS_PER_BLOCK = 1

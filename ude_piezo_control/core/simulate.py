@@ -35,8 +35,11 @@ ReferenceLike = Reference | Callable[[FloatArray], FloatArray]
 #: or the realisation itself.
 ControllerLike = ControllerParameters | DiscreteUDE | LinearRealisation | Any
 
-#: Samples per kernel call: a chunk's reference, noise and outputs stay in the cache.
-CHUNK = 16384
+#: Samples per kernel call. A call costs about 30 us besides its samples (numba types every
+#: argument, the coefficient tuples element by element), 0.15 ms per 1e5 samples at 16384 a
+#: call: 317x real time against 333x at 65536 (``simulate()``, best of 15, side by side); a
+#: chunk still returns within milliseconds, so Ctrl-C and the streaming blocks stay prompt.
+CHUNK = 65536
 #: Arrays of ``steps`` float64 values that :func:`simulate` holds (eight signals).
 TRACE_ARRAYS = 8
 
