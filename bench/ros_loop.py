@@ -274,12 +274,17 @@ def run_ours_one_process(
             p, r, c = g.plant, g.reference, g.controller
             extra = 1 if recording else 0
 
+            def subscribers(gated: Any) -> int:
+                # a gated publisher's DDS publisher may not exist yet (the controller creates
+                # its voltage publisher once its own subscriptions have matched)
+                return -1 if gated.publisher is None else gated.publisher.get_subscription_count()
+
             def matched() -> bool:
                 return (
-                    p.pub_clock.publisher.get_subscription_count() >= CLOCK_SUBSCRIBERS + extra
-                    and p.pub_y.publisher.get_subscription_count() >= 1 + extra
-                    and r.pub.publisher.get_subscription_count() >= 1 + extra
-                    and c.pub_u.publisher.get_subscription_count() >= 1 + extra
+                    subscribers(p.pub_clock) >= CLOCK_SUBSCRIBERS + extra
+                    and subscribers(p.pub_y) >= 1 + extra
+                    and subscribers(r.pub) >= 1 + extra
+                    and subscribers(c.pub_u) >= 1 + extra
                     and p.sub_u.get_publisher_count() >= 1
                     and r.sub.get_publisher_count() >= 1
                     and c.sub_y.get_publisher_count() >= 1
