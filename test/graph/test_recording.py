@@ -178,3 +178,53 @@ def test_the_bag_records_the_qos_its_publishers_offer(tmp_path, context):
         assert (qos.history.name, qos.depth) == ('UNKNOWN', 0)
         assert qos.reliability.name == 'BEST_EFFORT'
         assert conns['/silent'].ext.offered_qos_profiles == []
+
+
+def test_a_disk_full_at_a_topics_first_message_is_kept_for_the_run_not_raised(tmp_path, context):
+    """The channel is written at the topic's first message, inside the subscription callback;
+    a full disk there must not escape the callback (it would end the executor's spin with a
+    traceback): the writer keeps the error, as for a failed message write, and the run's
+    owner reports it (``writer.error``)."""
+    import errno
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Float64
+
+    from ude_piezo_control.bag.errors import BagError
+    from ude_piezo_control.bag.writer import BagWriter
+    from ude_piezo_control.nodes import recorder_node
+
+    outside = rclpy.create_node('outside_full', context=context)
+    pub = outside.create_publisher(Float64, '/y', 10)
+    writer = BagWriter(tmp_path / 'full', progress_interval_s=None)
+    writer.defer_errors = True  # as the graph runners set it
+
+    def disk_full(*args: object) -> int:
+        raise OSError(errno.ENOSPC, 'No space left on device')
+
+    # the schema record is the first write a topic's channel makes
+    writer._mcap.register_schema = disk_full  # type: ignore[method-assign]
+    rec = recorder_node.make_node(
+        context=context,
+        topics=(('/y', 'std_msgs/msg/Float64'),),
+        writer=writer,
+        parameter_overrides=[Parameter('mode', value='wallclock')],
+    )
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(rec)
+    deadline = time.monotonic() + 20
+    while rec.matched()['/y'] < 1 and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    for k in range(3):
+        pub.publish(Float64(data=float(k)))
+    while rec.counts['/y'] < 3 and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)  # raises here if the callback let it out
+    assert rec.counts['/y'] == 3
+    assert isinstance(writer.error, BagError) and 'disk full' in str(writer.error)
+    executor.shutdown()
+    rec.destroy_node()  # the same: no second error at teardown
+    outside.destroy_node()
+    writer.close()

@@ -162,9 +162,14 @@ class RecorderNode(Node):
         """Give the bag the channels of ``names`` (default: every topic) that it lacks."""
         if self.writer is None or self.writer.closed or self.writer.error is not None:
             return  # a failed writer is reported by whoever runs the recorder
+        from ..bag.errors import BagError
+
         for name, type_name in self.topics:
             if name not in self.channels and (not names or name in names):
-                self.writer.add_topic(name, type_name, offered_qos(self, name))
+                try:
+                    self.writer.add_topic(name, type_name, offered_qos(self, name))
+                except BagError:
+                    return  # kept as writer.error (a full disk): the run's owner reports it
                 self.channels.add(name)
 
     def destroy_node(self) -> None:
