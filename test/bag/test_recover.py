@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bag_samples import Y_TOPIC, write_sample_bag, write_values
+from bag_samples import Y_TOPIC, write_sample_bag, write_values, y_value
 
 from ude_piezo_control.bag.errors import BagError
 from ude_piezo_control.bag.reader import read_bag
@@ -216,3 +216,27 @@ def test_run_info_survives_a_kill_before_the_first_chunk(tmp_path: Path) -> None
     bag = read_bag(directory)
     assert bag.parameters == {'sample_period_s': 1e-4} and bag.package_version == '0.1.0'
     assert bag.message_count == 0
+
+
+def test_a_finished_file_whose_summary_fails_its_crc_is_rewritten(tmp_path: Path) -> None:
+    """read_bag refuses a file whose summary section fails its CRC and says to run recover;
+    recover must then rewrite it (its chunks are whole), not call it finished and do nothing.
+    The footer is located by hand from the MCAP spec: magic (8) at the end, before it the
+    footer record (opcode 1, length 8, summary_start 8, summary_offset_start 8, crc 4)."""
+    import struct
+
+    bag = write_sample_bag(tmp_path / 'run', n=5000)
+    mcap = bag / 'run_0.mcap'
+    data = bytearray(mcap.read_bytes())
+    (summary_start,) = struct.unpack_from('<Q', data, len(data) - 8 - 29 + 9)
+    data[summary_start + 30] ^= 0xFF  # inside the summary's first record
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match='summary section fails its CRC.*bag recover'):
+        read_bag(bag)
+    report = recover(bag)
+    assert report.rewritten and report.chunks_damaged == 0
+    back = read_bag(bag)
+    assert back.message_count == 3 * 5000
+    y = back[Y_TOPIC]
+    assert y.values is not None
+    assert y.values.tolist() == [y_value(i) for i in range(5000)]

@@ -3,9 +3,10 @@ refused by every seeking reader), or of a finished file with a damaged chunk, in
 
 The complete top-level records are walked in file order, each parsed and CRC-checked by mcap's
 `StreamReader`; the schemas, channels, metadata and messages of every intact chunk are written
-again with `BagWriter`.  A finished file is left alone if every chunk passes its CRC; otherwise
-its statistics record says what the damaged chunks held.  Nothing is deleted: the damaged file,
-its progress file and an old ``metadata.yaml`` are renamed ``<name>.damaged``.
+again with `BagWriter`. A finished file is left alone if `read_bag` reads it (chunk CRCs,
+framing, the summary's CRC); otherwise its statistics record says what the damaged chunks held.
+Nothing is deleted: the damaged file, its progress file and an old ``metadata.yaml`` are renamed
+``<name>.damaged``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from mcap.opcode import Opcode
 
 from .errors import BagError
 from .fastread import MAGIC, OP_CHUNK, OP_FOOTER, footer, open_mcap, records
+from .reader import read_bag
 from .writer import (
     PROGRESS_SUFFIX,
     VERSION_METADATA,
@@ -158,6 +160,15 @@ def _walk(handle: BinaryIO, size: int) -> Iterator[tuple[int, int, list[Any] | N
             return
 
 
+def _readable(path: Path) -> bool:
+    """Whether `read_bag` reads the file (chunk CRCs, framing, summary CRC), keeping nothing."""
+    try:
+        read_bag(path, topics=())
+    except BagError:
+        return False
+    return True
+
+
 def _read_progress(path: Path) -> dict[str, int] | None:
     try:
         counts = json.loads(path.read_text(encoding='utf-8'))['message_counts']
@@ -179,11 +190,7 @@ def recover(path: str | Path) -> RecoveryReport:
         expected = _read_progress(progress_path) if progress_path.is_file() else None
         expected_source = 'progress file' if expected is not None else None
         finished = footer(handle, size) is not None
-        intact = finished
-        if finished:  # every chunk passes its CRC and the framing reaches the footer
-            walked = [(op, parsed is None) for op, _, parsed in _walk(handle, size)]
-            intact = not any(op == OP_CHUNK and bad for op, bad in walked)
-            intact = intact and bool(walked) and walked[-1][0] == OP_FOOTER
+        intact = finished and _readable(mcap_path)
         if finished and not intact:
             # A finished file with a damaged chunk: its statistics say what should be there.
             counts = _statistics_counts(handle)
