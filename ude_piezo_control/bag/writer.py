@@ -23,6 +23,9 @@ from typing import Any, Mapping
 
 import numpy as np
 import yaml
+from rosbags.interfaces import Qos
+from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.typesys.msg import normalize_msgtype
 
 from .cdr import typestore
 from .errors import BagError
@@ -48,9 +51,6 @@ def _dump_yaml(data: Any) -> str:
 
 def qos_text(profiles: Any) -> str:
     """The ``offered_qos_profiles`` channel metadata string of one Qos or a sequence of them."""
-    from rosbags.interfaces import Qos
-    from rosbags.rosbag2.metadata import dump_qos_v9
-
     items = [profiles] if isinstance(profiles, Qos) else list(profiles)
     return _dump_yaml(dump_qos_v9(items)).strip() if items else ''
 
@@ -155,6 +155,7 @@ class BagWriter:
             chunk_size=2**62,  # chunks are closed here, by `_close_chunk`
             compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE,
         )
+        typestore()  # loaded now (0.5 s), not at a recording's first message, mid-loop
         self._io(self._mcap.start, 'ros2', f'ude_piezo_control.bag, {LIBRARY_IDENTIFIER}')
         self._io(self._file.flush)
 
@@ -187,8 +188,6 @@ class BagWriter:
         Schema text and RIHS01 hash default to rosbags' (Jazzy store); a type not in the store
         needs ``definition`` (its hash is then ``''`` unless given).
         """
-        from rosbags.typesys.msg import normalize_msgtype
-
         self._check_open()
         if not name:
             raise ValueError('topic name must not be empty')
