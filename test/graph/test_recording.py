@@ -118,17 +118,37 @@ def test_sigkilled_recorder_is_recovered(tmp_path, domain_id):
     assert any(p.name.endswith('.damaged') for p in bag_dir.iterdir())
 
 
+def record_y(context, rec, pub, n):
+    """Spin the recorder ``rec`` until it hears ``pub`` on /y, publish ``n`` Float64 values and
+    spin until it has them all (20 s at most); the executor is shut down after."""
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64
+
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(rec)
+    try:
+        deadline = time.monotonic() + 20
+        while rec.matched()['/y'] < 1 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        for k in range(n):
+            pub.publish(Float64(data=float(k)))
+        while rec.counts['/y'] < n and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+
+
 def test_the_bag_records_the_qos_its_publishers_offer(tmp_path, context):
     """A publisher not of ours (plain rclpy: best effort, transient local, a 1 s deadline) and a
     topic that gets no message: the bag's channel carries the publisher's offered QoS as the
     graph shows it (history and depth are not discovered: unknown, 0), not the recorder's own
     subscription's (volatile, no deadline), and the silent topic is in the bag all the same.
     Read back by rosbags, which parses the QoS itself."""
-    import time
 
     import rclpy
     from rclpy.duration import Duration
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rosbags.rosbag2 import Reader
@@ -156,17 +176,8 @@ def test_the_bag_records_the_qos_its_publishers_offer(tmp_path, context):
                 Parameter('qos_reliability', value='best_effort'),
             ],
         )
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(rec)
-        deadline = time.monotonic() + 20
-        while rec.matched()['/y'] < 1 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        for k in range(5):
-            pub.publish(Float64(data=float(k)))
-        while rec.counts['/y'] < 5 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+        record_y(context, rec, pub, 5)
         assert rec.counts == {'/y': 5, '/silent': 0}
-        executor.shutdown()
         rec.destroy_node()
     outside.destroy_node()
     with Reader(tmp_path / 'q') as reader:
@@ -186,10 +197,8 @@ def test_a_disk_full_at_a_topics_first_message_is_kept_for_the_run_not_raised(tm
     traceback): the writer keeps the error, as for a failed message write, and the run's
     owner reports it (``writer.error``)."""
     import errno
-    import time
 
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from std_msgs.msg import Float64
 
@@ -213,18 +222,9 @@ def test_a_disk_full_at_a_topics_first_message_is_kept_for_the_run_not_raised(tm
         writer=writer,
         parameter_overrides=[Parameter('mode', value='wallclock')],
     )
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(rec)
-    deadline = time.monotonic() + 20
-    while rec.matched()['/y'] < 1 and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
-    for k in range(3):
-        pub.publish(Float64(data=float(k)))
-    while rec.counts['/y'] < 3 and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)  # raises here if the callback let it out
+    record_y(context, rec, pub, 3)  # raises if the callback let the error out
     assert rec.counts['/y'] == 3
     assert isinstance(writer.error, BagError) and 'disk full' in str(writer.error)
-    executor.shutdown()
     rec.destroy_node()  # the same: no second error at teardown
     outside.destroy_node()
     writer.close()
